@@ -1,0 +1,1 @@
+//! Capture sessions and the capture folder. (Being written.)

@@ -1,0 +1,251 @@
+//! Device traits and opening devices from URIs.
+//!
+//! | URI | device |
+//! | --- | --- |
+//! | `sim:sr300`, `sim:d3400`, `sim:turntable` | the simulated rig's devices ([`crate::sim::SimRig`]) |
+//! | `serial:/dev/ttyUSB0` | the serial turntable ([`crate::turntable::SerialTurntable`]) |
+//! | `gphoto2:auto`, `gphoto2:usb:001,004`, `gphoto2:disk:/path` | a still camera through libgphoto2 (feature `gphoto2`) |
+//! | `realsense:<serial>`, `realsense:auto` | an RGB-D camera through librealsense2 (feature `realsense`) |
+
+use crate::error::{HalError, Result};
+use crate::frame::{RgbdFrame, StillFrame};
+use crate::geometry::Intrinsics;
+use std::time::Duration;
+
+/// What a device says about itself.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct DeviceInfo {
+    /// The URI it was opened with.
+    pub uri: String,
+    /// Model name (`Intel RealSense SR300`, `Nikon DSC D3400`, `Kreisel turntable`).
+    pub model: String,
+    /// Serial number or port, if known.
+    pub serial: Option<String>,
+    /// Firmware version, if known.
+    pub firmware: Option<String>,
+}
+
+/// An RGB-D camera streaming colour and registered depth.
+///
+/// Frames go into a bounded queue (the last few seconds); a consumer polls it. A consumer that
+/// polls late loses the oldest frames, as with librealsense's frame queue.
+pub trait RgbdCamera: Send {
+    fn info(&self) -> DeviceInfo;
+    /// Colour intrinsics (depth is registered to colour).
+    fn intrinsics(&self) -> Intrinsics;
+    /// Starts streaming.
+    fn start(&mut self) -> Result<()>;
+    /// Stops streaming.
+    fn stop(&mut self) -> Result<()>;
+    /// Drops every queued frame.
+    fn flush(&mut self) -> Result<()>;
+    /// Takes every frame queued since the last call, oldest first.
+    fn poll_frames(&mut self) -> Result<Vec<RgbdFrame>>;
+    /// Waits for the next frame.
+    fn wait_frame(&mut self, timeout: Duration) -> Result<RgbdFrame>;
+}
+
+/// Where a DSLR stores a shot before it is downloaded.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CaptureTarget {
+    /// Internal RAM: every shot must be downloaded before the next (Nikon's default).
+    Ram,
+    /// The memory card: shots are kept on the card as well.
+    Card,
+}
+
+/// A still camera (the DSLR): trigger, then download.
+pub trait StillCamera: Send {
+    fn info(&self) -> DeviceInfo;
+    /// Nominal intrinsics at the delivered resolution.
+    fn intrinsics(&self) -> Intrinsics;
+    fn set_capture_target(&mut self, target: CaptureTarget) -> Result<()>;
+    /// Triggers a shot and downloads it (blocks for the whole capture + download).
+    fn capture(&mut self) -> Result<StillFrame>;
+}
+
+/// State of the turntable.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TurntableStatus {
+    /// Whether the turntable knows where zero is.
+    pub homed: bool,
+    /// Whether it is moving (or settling after a move).
+    pub moving: bool,
+    /// Where it is, radians in `[0, 2π)`.
+    pub angle_rad: f64,
+    /// Where it is going.
+    pub target_rad: f64,
+    /// Speed, radians per second.
+    pub speed_rad_s: f64,
+}
+
+/// The turntable. Angles are radians, positive counter-clockwise seen from above.
+pub trait Turntable: Send {
+    fn info(&self) -> DeviceInfo;
+    /// Finds the home position (angle 0) and waits until there.
+    fn home(&mut self) -> Result<()>;
+    /// Turns to an absolute angle, waits until the turntable stands still, and returns the
+    /// angle it reports having reached.
+    fn rotate_to(&mut self, angle_rad: f64) -> Result<f64>;
+    /// Turns by a relative angle; as [`Turntable::rotate_to`].
+    fn rotate_by(&mut self, delta_rad: f64) -> Result<f64>;
+    /// The angle it reports now.
+    fn position(&mut self) -> Result<f64>;
+    /// Sets the speed for the next moves.
+    fn set_speed(&mut self, speed_rad_s: f64) -> Result<()>;
+    fn status(&mut self) -> Result<TurntableStatus>;
+}
+
+/// A parsed device URI.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum DeviceUri {
+    /// `sim:<device>`.
+    Sim(String),
+    /// `serial:<path>`.
+    Serial(String),
+    /// `gphoto2:auto` (`None`) or `gphoto2:<port>`.
+    Gphoto2(Option<String>),
+    /// `realsense:auto` (`None`) or `realsense:<serial>`.
+    Realsense(Option<String>),
+}
+
+impl DeviceUri {
+    /// Parses a URI, saying what is wrong with a bad one.
+    pub fn parse(uri: &str) -> Result<DeviceUri> {
+        let bad = |reason: &str| HalError::BadUri {
+            uri: uri.to_string(),
+            reason: reason.to_string(),
+        };
+        let (scheme, rest) = uri
+            .split_once(':')
+            .ok_or_else(|| bad("expected `scheme:…` (sim:, serial:, gphoto2:, realsense:)"))?;
+        let auto = |r: &str| {
+            if r.is_empty() || r == "auto" {
+                None
+            } else {
+                Some(r.to_string())
+            }
+        };
+        match scheme {
+            "sim" => match rest {
+                "sr300" | "d3400" | "turntable" => Ok(DeviceUri::Sim(rest.to_string())),
+                _ => Err(bad("simulated devices are sim:sr300, sim:d3400 and sim:turntable")),
+            },
+            "serial" if rest.is_empty() => Err(bad("serial: needs a port path, e.g. serial:/dev/ttyUSB0")),
+            "serial" => Ok(DeviceUri::Serial(rest.to_string())),
+            "gphoto2" => Ok(DeviceUri::Gphoto2(auto(rest))),
+            "realsense" => Ok(DeviceUri::Realsense(auto(rest))),
+            _ => Err(bad("unknown scheme; known: sim:, serial:, gphoto2:, realsense:")),
+        }
+    }
+}
+
+/// Opens a turntable from a non-simulated URI (`serial:…`). Simulated devices are opened from a
+/// [`crate::sim::SimRig`].
+pub fn open_turntable(uri: &str) -> Result<Box<dyn Turntable>> {
+    match DeviceUri::parse(uri)? {
+        DeviceUri::Serial(path) => Ok(Box::new(crate::turntable::SerialTurntable::open(
+            &path,
+            crate::turntable::DriverConfig::default(),
+            std::sync::Arc::new(crate::clock::SystemClock::new()),
+        )?)),
+        DeviceUri::Sim(_) => Err(HalError::BadUri {
+            uri: uri.into(),
+            reason: "simulated devices are opened from the simulated rig (use --sim)".into(),
+        }),
+        _ => Err(HalError::BadUri {
+            uri: uri.into(),
+            reason: "not a turntable URI (expected serial:<path>)".into(),
+        }),
+    }
+}
+
+/// Opens a still camera from a non-simulated URI (`gphoto2:…`).
+pub fn open_still_camera(uri: &str) -> Result<Box<dyn StillCamera>> {
+    match DeviceUri::parse(uri)? {
+        #[cfg(feature = "gphoto2")]
+        DeviceUri::Gphoto2(port) => Ok(Box::new(crate::gphoto::GphotoCamera::open(port.as_deref())?)),
+        #[cfg(not(feature = "gphoto2"))]
+        DeviceUri::Gphoto2(_) => Err(HalError::FeatureMissing {
+            uri: uri.into(),
+            feature: "gphoto2",
+        }),
+        DeviceUri::Sim(_) => Err(HalError::BadUri {
+            uri: uri.into(),
+            reason: "simulated devices are opened from the simulated rig (use --sim)".into(),
+        }),
+        _ => Err(HalError::BadUri {
+            uri: uri.into(),
+            reason: "not a still-camera URI (expected gphoto2:auto or gphoto2:<port>)".into(),
+        }),
+    }
+}
+
+/// Opens an RGB-D camera from a non-simulated URI (`realsense:…`).
+pub fn open_rgbd_camera(uri: &str) -> Result<Box<dyn RgbdCamera>> {
+    match DeviceUri::parse(uri)? {
+        #[cfg(feature = "realsense")]
+        DeviceUri::Realsense(serial) => Ok(Box::new(crate::realsense::RealsenseCamera::open(serial.as_deref())?)),
+        #[cfg(not(feature = "realsense"))]
+        DeviceUri::Realsense(_) => Err(HalError::FeatureMissing {
+            uri: uri.into(),
+            feature: "realsense",
+        }),
+        DeviceUri::Sim(_) => Err(HalError::BadUri {
+            uri: uri.into(),
+            reason: "simulated devices are opened from the simulated rig (use --sim)".into(),
+        }),
+        _ => Err(HalError::BadUri {
+            uri: uri.into(),
+            reason: "not an RGB-D camera URI (expected realsense:auto or realsense:<serial>)".into(),
+        }),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_known_uris() {
+        assert_eq!(DeviceUri::parse("sim:sr300").unwrap(), DeviceUri::Sim("sr300".into()));
+        assert_eq!(
+            DeviceUri::parse("serial:/dev/ttyUSB0").unwrap(),
+            DeviceUri::Serial("/dev/ttyUSB0".into())
+        );
+        assert_eq!(DeviceUri::parse("gphoto2:auto").unwrap(), DeviceUri::Gphoto2(None));
+        assert_eq!(
+            DeviceUri::parse("gphoto2:usb:001,004").unwrap(),
+            DeviceUri::Gphoto2(Some("usb:001,004".into()))
+        );
+        assert_eq!(
+            DeviceUri::parse("realsense:0123").unwrap(),
+            DeviceUri::Realsense(Some("0123".into()))
+        );
+    }
+
+    #[test]
+    fn bad_uris_say_what_is_wrong() {
+        for (uri, needle) in [
+            ("ttyUSB0", "scheme"),
+            ("usb:1", "unknown scheme"),
+            ("sim:kinect", "sim:sr300"),
+            ("serial:", "port path"),
+        ] {
+            let e = DeviceUri::parse(uri).unwrap_err().to_string();
+            assert!(e.contains(uri) && e.contains(needle), "{uri}: {e}");
+        }
+    }
+
+    #[test]
+    fn wrong_kind_of_uri_is_refused() {
+        let e = open_turntable("gphoto2:auto").err().unwrap().to_string();
+        assert!(e.contains("not a turntable"), "{e}");
+        #[cfg(not(feature = "gphoto2"))]
+        {
+            let e = open_still_camera("gphoto2:auto").err().unwrap().to_string();
+            assert!(e.contains("feature `gphoto2`"), "{e}");
+        }
+    }
+}

@@ -1,0 +1,1 @@
+//! Timestamp matching between the RGB-D stream and the DSLR stills. (Being written.)

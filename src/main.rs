@@ -1,0 +1,2 @@
+//! `kreisel`: the workstation command line. Thin: it parses arguments and calls the crates.
+fn main() {}
