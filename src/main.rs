@@ -1,2 +1,427 @@
-//! `kreisel`: the workstation command line. Thin: it parses arguments and calls the crates.
-fn main() {}
+//! `kreisel`: the workstation command line. Thin: it parses arguments, calls the crates and
+//! prints. Nothing a test needs lives here.
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use kreisel_hal::capture::{run_capture, CaptureConfig, Operator, Progress, Rig};
+use kreisel_hal::clock::{Clock, SystemClock};
+use kreisel_hal::device::{self, Turntable};
+use kreisel_hal::sim::rig::{SimRig, SimRigConfig};
+use std::io::{BufRead, IsTerminal, Write};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+#[derive(Parser)]
+#[command(
+    name = "kreisel",
+    version,
+    about = "Teach a robot a new object: capture, train, perceive"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// The capture rig: cameras, turntable, capture sessions.
+    #[command(subcommand)]
+    Rig(RigCommand),
+}
+
+#[derive(Subcommand)]
+enum RigCommand {
+    /// Capture an object: background frame, then sequences × turntable stops.
+    Capture(CaptureArgs),
+    /// Render one simulated frame (colour, depth, mask PNGs) for a person to look at.
+    Render(RenderArgs),
+    /// Drive the turntable.
+    Turntable(TurntableArgs),
+    /// List the devices this build can open.
+    Devices(DevicesArgs),
+}
+
+#[derive(Args, Clone)]
+struct SimArgs {
+    /// Use the simulated rig (SR300, D3400 and turntable firmware on a pseudo-terminal).
+    #[arg(long)]
+    sim: bool,
+    /// Object on the simulated turntable: a procedural name, an object file (.toml) or an OBJ.
+    #[arg(long, default_value = "epsom_salts")]
+    object: String,
+    /// Seed of the simulated rig.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Width of the simulated DSLR stills (the 6000×4000 sensor is rendered smaller).
+    #[arg(long, default_value_t = 1200)]
+    still_width: u32,
+    /// Run the simulated clock at this multiple of real time (default: as fast as possible).
+    #[arg(long)]
+    sim_speed: Option<f64>,
+}
+
+impl SimArgs {
+    fn rig(&self) -> Result<SimRig> {
+        let mut config = SimRigConfig {
+            seed: self.seed,
+            object: self.object.clone(),
+            clock_speed: self.sim_speed,
+            ..SimRigConfig::default()
+        };
+        if !(64..=6000).contains(&self.still_width) {
+            bail!("--still-width {} is not in 64..=6000", self.still_width);
+        }
+        config.d3400.width = self.still_width;
+        SimRig::new(config).context("starting the simulated rig")
+    }
+}
+
+#[derive(Args)]
+struct CaptureArgs {
+    #[command(flatten)]
+    sim: SimArgs,
+    /// Placements of the object (a different face up each).
+    #[arg(long, default_value_t = 2)]
+    sequences: u32,
+    /// Turntable stops per placement.
+    #[arg(long, default_value_t = 20)]
+    stops: u32,
+    /// The capture folder.
+    #[arg(long)]
+    out: PathBuf,
+    /// Overwrite an existing capture in --out.
+    #[arg(long)]
+    force: bool,
+    /// Pairs further apart than this are discarded, milliseconds.
+    #[arg(long, default_value_t = 20.0)]
+    max_dt_ms: f64,
+    /// Wait after each turntable move, milliseconds.
+    #[arg(long, default_value_t = 300)]
+    settle_ms: u64,
+    /// RGB-D camera of a real rig.
+    #[arg(long, default_value = "realsense:auto")]
+    rgbd: String,
+    /// Still camera of a real rig.
+    #[arg(long, default_value = "gphoto2:auto")]
+    still: String,
+    /// Turntable of a real rig.
+    #[arg(long, default_value = "serial:/dev/ttyUSB0")]
+    turntable: String,
+}
+
+#[derive(Args)]
+struct RenderArgs {
+    #[command(flatten)]
+    sim: SimArgs,
+    /// Output folder for the PNGs.
+    #[arg(long)]
+    out: PathBuf,
+    /// Turntable angle, degrees.
+    #[arg(long, default_value_t = 0.0)]
+    angle_deg: f64,
+    /// Placement (sequence) of the object.
+    #[arg(long, default_value_t = 0)]
+    sequence: u32,
+}
+
+#[derive(Args)]
+struct TurntableArgs {
+    #[command(subcommand)]
+    action: TurntableAction,
+    /// The turntable (`serial:/dev/ttyUSB0`), or `sim:turntable` for the simulated one.
+    #[arg(long, global = true, default_value = "serial:/dev/ttyUSB0")]
+    device: String,
+}
+
+#[derive(Subcommand)]
+enum TurntableAction {
+    /// Find the home position.
+    Home,
+    /// Turn to an absolute angle.
+    Goto {
+        /// Degrees.
+        angle_deg: f64,
+    },
+    /// Print where it is and what it does.
+    Status,
+}
+
+#[derive(Args)]
+struct DevicesArgs {
+    /// Also list the simulated devices.
+    #[arg(long)]
+    sim: bool,
+}
+
+fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("KREISEL_LOG")
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    if let Err(e) = run(Cli::parse()) {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Rig(RigCommand::Capture(a)) => capture(a),
+        Command::Rig(RigCommand::Render(a)) => render(a),
+        Command::Rig(RigCommand::Turntable(a)) => turntable(a),
+        Command::Rig(RigCommand::Devices(a)) => devices(a),
+    }
+}
+
+/// Asks the person at the rig, on the terminal.
+struct TerminalOperator;
+
+impl TerminalOperator {
+    fn ask(&self, what: &str) -> kreisel_hal::Result<()> {
+        if !std::io::stdin().is_terminal() {
+            return Err(kreisel_hal::HalError::invalid(
+                "operator",
+                format!("{what}: needs a person at the terminal (stdin is not a terminal)"),
+            ));
+        }
+        eprint!("{what} Press Enter when done. ");
+        let _ = std::io::stderr().flush();
+        let mut line = String::new();
+        std::io::stdin()
+            .lock()
+            .read_line(&mut line)
+            .map_err(|e| kreisel_hal::HalError::invalid("operator", e.to_string()))?;
+        Ok(())
+    }
+}
+
+impl Operator for TerminalOperator {
+    fn clear_turntable(&mut self) -> kreisel_hal::Result<()> {
+        self.ask("Take everything off the turntable for the background frame.")
+    }
+    fn place_object(&mut self, sequence: u32, resuming: bool) -> kreisel_hal::Result<()> {
+        if resuming {
+            self.ask(&format!(
+                "Resuming sequence {sequence}: leave the object as it stands (or put it back exactly)."
+            ))
+        } else {
+            self.ask(&format!(
+                "Sequence {sequence}: put the object on the turntable with a new face up."
+            ))
+        }
+    }
+}
+
+fn capture(a: CaptureArgs) -> Result<()> {
+    let config = CaptureConfig {
+        object: a.sim.object.clone(),
+        sequences: a.sequences,
+        stops: a.stops,
+        max_dt: Duration::try_from_secs_f64(a.max_dt_ms / 1e3)
+            .map_err(|_| anyhow::anyhow!("--max-dt-ms {} is not a duration", a.max_dt_ms))?,
+        settle: Duration::from_millis(a.settle_ms),
+        force: a.force,
+        seed: a.sim.sim.then_some(a.sim.seed),
+        ..CaptureConfig::default()
+    };
+    let sim;
+    let (mut rig, mut operator): (Rig, Box<dyn Operator>) = if a.sim.sim {
+        sim = a.sim.rig()?;
+        (sim.rig()?, Box::new(sim.operator()))
+    } else {
+        let rig = Rig {
+            rgbd: device::open_rgbd_camera(&a.rgbd)?,
+            still: device::open_still_camera(&a.still)?,
+            turntable: device::open_turntable(&a.turntable)?,
+            clock: Arc::new(SystemClock::new()),
+            depth_scale_m: 1.0 / 8000.0,
+            truth: None,
+        };
+        (rig, Box::new(TerminalOperator))
+    };
+    let bar = ProgressBar::new(u64::from(a.sequences * a.stops));
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} capture [{bar:40}] {pos}/{len} stops {msg} ({eta})",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> "),
+    );
+    let mut on_progress = |p: &Progress| match p {
+        Progress::Started { total, done } => {
+            bar.set_length(u64::from(*total));
+            bar.set_position(u64::from(*done));
+            if *done > 0 {
+                bar.println(format!(
+                    "resuming: {done} of {total} stops already captured"
+                ));
+            }
+        }
+        Progress::Sequence { sequence } => bar.set_message(format!("sequence {sequence}")),
+        Progress::Stop {
+            dt_ms, discarded, ..
+        } => {
+            bar.inc(1);
+            if *discarded > 0 {
+                bar.println(format!(
+                    "{discarded} still(s) discarded, kept pair dt {dt_ms:.1} ms"
+                ));
+            }
+        }
+    };
+    let summary = run_capture(
+        &mut rig,
+        operator.as_mut(),
+        &config,
+        &a.out,
+        &mut on_progress,
+    )
+    .with_context(|| format!("capture into {}", a.out.display()))?;
+    bar.finish_and_clear();
+    println!(
+        "captured {} pairs ({} discarded, largest kept dt {:.1} ms) into {}",
+        summary.matched_pairs,
+        summary.discarded_pairs,
+        summary.max_kept_dt_ms,
+        a.out.join("capture.json").display()
+    );
+    Ok(())
+}
+
+fn render(a: RenderArgs) -> Result<()> {
+    if !a.sim.sim {
+        bail!("`kreisel rig render` renders the simulated rig: pass --sim");
+    }
+    let sim = a.sim.rig()?;
+    let mut tt = sim.open_turntable()?;
+    tt.home()?;
+    tt.rotate_to(a.angle_deg.to_radians())?;
+    sim.clock().sleep(Duration::from_millis(500));
+    sim.place_object(a.sequence);
+    let written = kreisel_hal::sim::preview::write_preview(&sim, &a.out)?;
+    for p in written {
+        println!("{}", p.display());
+    }
+    Ok(())
+}
+
+fn turntable(a: TurntableArgs) -> Result<()> {
+    let sim;
+    let mut tt: Box<dyn Turntable> = if a.device == "sim:turntable" {
+        sim = SimRig::new(SimRigConfig::default())?;
+        Box::new(sim.open_turntable()?)
+    } else {
+        device::open_turntable(&a.device)?
+    };
+    match a.action {
+        TurntableAction::Home => {
+            tt.home()?;
+            println!("homed");
+        }
+        TurntableAction::Goto { angle_deg } => {
+            if !angle_deg.is_finite() {
+                bail!("angle {angle_deg} is not a number of degrees");
+            }
+            if !tt.status()?.homed {
+                println!("not homed: homing first");
+                tt.home()?;
+            }
+            let reached = tt.rotate_to(angle_deg.to_radians())?;
+            println!("at {:.3}°", reached.to_degrees());
+        }
+        TurntableAction::Status => {
+            let s = tt.status()?;
+            let info = tt.info();
+            println!(
+                "{} ({}{}): {}, {}, at {:.3}°, target {:.3}°, speed {:.1}°/s",
+                info.model,
+                info.uri,
+                info.firmware
+                    .map(|f| format!(", firmware {f}"))
+                    .unwrap_or_default(),
+                if s.homed { "homed" } else { "not homed" },
+                if s.moving { "moving" } else { "standing" },
+                s.angle_rad.to_degrees(),
+                s.target_rad.to_degrees(),
+                s.speed_rad_s.to_degrees()
+            );
+        }
+    }
+    Ok(())
+}
+
+fn devices(a: DevicesArgs) -> Result<()> {
+    println!("serial ports (turntables, serial:<path>):");
+    match serial_ports() {
+        Ok(ports) if ports.is_empty() => println!("  none"),
+        Ok(ports) => ports.iter().for_each(|p| println!("  serial:{p}")),
+        Err(e) => println!("  cannot list: {e}"),
+    }
+    println!("still cameras (gphoto2:):");
+    #[cfg(feature = "gphoto2")]
+    match kreisel_hal::gphoto::list_cameras() {
+        Ok(cams) if cams.is_empty() => println!("  none found"),
+        Ok(cams) => cams
+            .iter()
+            .for_each(|c| println!("  {} ({})", c.uri, c.model)),
+        Err(e) => println!("  cannot list: {e}"),
+    }
+    #[cfg(not(feature = "gphoto2"))]
+    println!("  (this build has no gphoto2 support: build with --features gphoto2)");
+    println!("RGB-D cameras (realsense:):");
+    #[cfg(feature = "realsense")]
+    match kreisel_hal::realsense::list_devices() {
+        Ok(cams) if cams.is_empty() => println!("  none found"),
+        Ok(cams) => cams
+            .iter()
+            .for_each(|c| println!("  {} ({})", c.uri, c.model)),
+        Err(e) => println!("  cannot list: {e}"),
+    }
+    #[cfg(not(feature = "realsense"))]
+    println!("  (this build has no librealsense support: build with --features realsense)");
+    if a.sim {
+        let sim = SimRig::new(SimRigConfig::default())?;
+        let mut tt = sim.open_turntable()?;
+        println!("simulated rig (--sim):");
+        for info in [
+            kreisel_hal::device::RgbdCamera::info(&sim.open_rgbd()),
+            kreisel_hal::device::StillCamera::info(&sim.open_still()),
+            tt.info(),
+        ] {
+            println!(
+                "  {} ({}, firmware {})",
+                info.uri,
+                info.model,
+                info.firmware.unwrap_or_default()
+            );
+        }
+        let _ = tt.status()?;
+    }
+    Ok(())
+}
+
+/// Serial ports from /sys/class/tty that have a real device behind them.
+fn serial_ports() -> Result<Vec<String>> {
+    let mut out = Vec::new();
+    let dir = std::path::Path::new("/sys/class/tty");
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return Ok(out);
+    };
+    for e in entries.flatten() {
+        // Ports with a driver behind them (USB adapters, on-board UARTs) have a `device` link.
+        if e.path().join("device").exists() {
+            let name = e.file_name().to_string_lossy().to_string();
+            if name.starts_with("ttyUSB") || name.starts_with("ttyACM") || name.starts_with("ttyS")
+            {
+                out.push(format!("/dev/{name}"));
+            }
+        }
+    }
+    out.sort();
+    Ok(out)
+}

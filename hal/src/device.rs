@@ -43,6 +43,14 @@ pub trait RgbdCamera: Send {
     fn poll_frames(&mut self) -> Result<Vec<RgbdFrame>>;
     /// Waits for the next frame.
     fn wait_frame(&mut self, timeout: Duration) -> Result<RgbdFrame>;
+    /// Takes every queued frame, like [`RgbdCamera::poll_frames`], and keeps those whose host
+    /// time lies within `window_ns` of `host_time_ns` (timestamp matching needs no others).
+    /// Backends that decode frames lazily (the simulator) override it to skip the rest.
+    fn frames_near(&mut self, host_time_ns: crate::clock::TimeNs, window_ns: crate::clock::TimeNs) -> Result<Vec<RgbdFrame>> {
+        let mut frames = self.poll_frames()?;
+        frames.retain(|f| (f.host_time_ns - host_time_ns).abs() <= window_ns);
+        Ok(frames)
+    }
 }
 
 /// Where a DSLR stores a shot before it is downloaded.
