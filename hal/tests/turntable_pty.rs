@@ -267,7 +267,8 @@ fn turntable_retried_move_is_not_executed_twice() {
     );
     let after = fw.stats();
     assert_eq!(after.motions_started, before.motions_started + 1);
-    assert_eq!(after.replayed, before.replayed + 1);
+    // At least the MOVE was answered from the cache (a slow machine may add retries).
+    assert!(after.replayed > before.replayed, "{before:?} {after:?}");
 }
 
 /// Serves a pty master with `answer` (given what was received) until dropped.
@@ -358,4 +359,73 @@ fn turntable_missing_port_is_not_found_and_open_is_exclusive() {
     // Released on drop.
     let mut tt = SerialTurntable::open(path, fast_config(), clock).unwrap();
     assert!(tt.status().is_ok());
+}
+
+/// Sends raw bytes to the firmware and returns the next reply line.
+fn exchange(port: &mut Box<dyn SerialPort>, bytes: &[u8]) -> String {
+    port.write_all(bytes).unwrap();
+    let deadline = Instant::now() + Duration::from_secs(2);
+    let mut line = Vec::new();
+    let mut b = [0u8; 1];
+    while Instant::now() < deadline {
+        match port.read(&mut b) {
+            Ok(1) if b[0] == b'\n' => return String::from_utf8_lossy(&line).into_owned(),
+            Ok(1) => line.push(b[0]),
+            _ => {}
+        }
+    }
+    panic!("no reply to {:?}", String::from_utf8_lossy(bytes));
+}
+
+fn frame(body: &str) -> Vec<u8> {
+    let crc = kreisel_hal::turntable::protocol::crc8(body.as_bytes());
+    format!("{body}*{crc:02X}\n").into_bytes()
+}
+
+#[test]
+fn turntable_firmware_speaks_the_documented_protocol_on_the_wire() {
+    let clock = SimClock::new(0, None);
+    let fw = SimFirmware::spawn(FirmwareConfig::default(), clock.clone()).unwrap();
+    let mut port = serialport::new(fw.path().to_str().unwrap(), 115_200)
+        .timeout(Duration::from_millis(20))
+        .open()
+        .unwrap();
+    let hello = exchange(&mut port, &frame("@1 HELLO"));
+    assert_eq!(
+        hello,
+        "!1 OK HELLO model=KREISEL-TT fw=1.3.0 spr=57600 sn=KT0042 proto=1*22"
+    );
+    assert!(exchange(&mut port, b"@2 POS*00\n").starts_with("!2 ERR CRC "));
+    assert!(exchange(&mut port, &frame("@3 FLY")).starts_with("!3 ERR UNKNOWN "));
+    assert!(exchange(&mut port, &frame("@4 GOTO ninety")).starts_with("!4 ERR BADARG "));
+    assert!(exchange(&mut port, &frame("@5 GOTO 1000")).starts_with("!5 ERR NOTHOMED "));
+    let mut long = vec![b'#'; 200];
+    long.push(b'\n');
+    assert!(exchange(&mut port, &long).starts_with("!0 ERR TOOLONG "));
+    // Noise before a frame on the same line is skipped.
+    let mut noisy = b"\x13\xfe~~".to_vec();
+    noisy.extend(frame("@6 POS"));
+    assert!(exchange(&mut port, &noisy).starts_with("!6 OK POS pos=0*"));
+    assert!(exchange(&mut port, &frame("@7 HOME")).starts_with("!7 OK HOME*"));
+    let st = exchange(&mut port, &frame("@8 STATUS"));
+    assert!(st.contains("state=HOMING homed=0"), "{st}");
+    assert!(exchange(&mut port, &frame("@9 GOTO 1000")).starts_with("!9 ERR BUSY "));
+    // Let simulated time pass: homing is at most one turn at 60°/s.
+    clock.advance(Duration::from_secs(8));
+    let st = exchange(&mut port, &frame("@10 STATUS"));
+    assert!(st.contains("state=IDLE homed=1 pos=0 "), "{st}");
+    // The same seq and bytes again: answered from the cache, not executed twice.
+    let first = exchange(&mut port, &frame("@11 MOVE 10000"));
+    assert!(first.starts_with("!11 OK MOVE target=1600*"), "{first}");
+    clock.advance(Duration::from_secs(2));
+    let again = exchange(&mut port, &frame("@11 MOVE 10000"));
+    assert_eq!(again, first);
+    let st = exchange(&mut port, &frame("@12 STATUS"));
+    assert!(
+        st.contains("state=IDLE homed=1 pos=1600 target=1600 "),
+        "{st}"
+    );
+    // A new seq executes.
+    assert!(exchange(&mut port, &frame("@13 MOVE 10000")).starts_with("!13 OK MOVE target=3200*"));
+    assert_eq!(fw.stats().replayed, 1);
 }

@@ -538,6 +538,16 @@ impl SerialTurntable {
         }
     }
 
+    /// `STATUS`, first waiting for a motion left over from an earlier, failed call.
+    fn idle_status(&mut self) -> LinkResult<StatusReport> {
+        let st = self.status_report()?;
+        if st.state == MotionState::Idle {
+            Ok(st)
+        } else {
+            self.wait_idle("STATUS (waiting for an earlier motion to end)")
+        }
+    }
+
     fn home_link(&mut self) -> LinkResult<()> {
         self.request(Command::Home)?;
         let st = self.wait_idle("HOME")?;
@@ -777,7 +787,7 @@ impl Turntable for SerialTurntable {
         let spr = self.hello.steps_per_rev as i64;
         let wanted =
             ((angle_rad.rem_euclid(TAU) / TAU * spr as f64).round() as i64).rem_euclid(spr);
-        let here = self.with_recovery(|tt| tt.status_report())?.position_steps as i64;
+        let here = self.with_recovery(|tt| tt.idle_status())?.position_steps as i64;
         let target_steps = here + shortest_delta(wanted - here, spr);
         self.run_move(Plan::Goto { target_steps })
     }
@@ -793,7 +803,7 @@ impl Turntable for SerialTurntable {
         let delta_mdeg = mdeg as i32;
         let known_before = self.last_position_steps;
         let reconnects_before = self.reconnects;
-        let here = self.with_recovery(|tt| tt.status_report())?.position_steps as i64;
+        let here = self.with_recovery(|tt| tt.idle_status())?.position_steps as i64;
         let delta_steps = mdeg_to_steps(delta_mdeg as i64, self.hello.steps_per_rev);
         let plan = match known_before {
             // Re-powered before the move was sent: move relative to where it stood before.
@@ -837,7 +847,10 @@ impl Turntable for SerialTurntable {
         let st = self.with_recovery(|tt| tt.status_report())?;
         Ok(TurntableStatus {
             homed: st.homed,
-            moving: st.state != MotionState::Idle,
+            moving: matches!(
+                st.state,
+                MotionState::Moving | MotionState::Settling | MotionState::Homing
+            ),
             angle_rad: self.steps_to_rad(st.position_steps as i64),
             target_rad: self.steps_to_rad(st.target_steps as i64),
             speed_rad_s: (st.speed_mdeg_s as f64 / 1000.0).to_radians(),

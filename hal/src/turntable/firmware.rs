@@ -817,9 +817,12 @@ impl SimFirmware {
         let thread = std::thread::Builder::new()
             .name("kreisel-tt-firmware".into())
             .spawn(move || worker.run())
-            .map_err(|e| HalError::DeviceIo {
-                device: device_name(&link_path),
-                source: e,
+            .map_err(|e| {
+                let _ = std::fs::remove_dir_all(&dir);
+                HalError::DeviceIo {
+                    device: device_name(&link_path),
+                    source: e,
+                }
             })?;
         Ok(SimFirmware {
             link_path: dir.join(LINK_NAME),
