@@ -93,6 +93,12 @@ fn turntable_home_goto_rotate_by_status() {
     assert!((deg(reached) - 350.0).abs() < 0.01, "{}", deg(reached));
     assert_eq!(fw.status_now().position_steps, -1600);
 
+    let stopped = tt.stop().unwrap();
+    assert!(
+        (deg(stopped) - 350.0).abs() < 0.01,
+        "stop when idle stays put"
+    );
+
     tt.set_speed(60f64.to_radians()).unwrap();
     let st = tt.status().unwrap();
     assert!((deg(st.speed_rad_s) - 60.0).abs() < 1e-9);
@@ -428,4 +434,16 @@ fn turntable_firmware_speaks_the_documented_protocol_on_the_wire() {
     // A new seq executes.
     assert!(exchange(&mut port, &frame("@13 MOVE 10000")).starts_with("!13 OK MOVE target=3200*"));
     assert_eq!(fw.stats().replayed, 1);
+    // STOP mid-move decelerates (30°/s at 90°/s²: 5° more) and stays homed.
+    clock.advance(Duration::from_secs(2));
+    assert!(exchange(&mut port, &frame("@14 GOTO 180000")).starts_with("!14 OK GOTO target=28800*"));
+    clock.advance(Duration::from_secs(2)); // cruising: 5° + 30°/s · 1.667 s = 55° past 20°
+    assert!(exchange(&mut port, &frame("@15 STOP")).starts_with("!15 OK STOP*"));
+    clock.advance(Duration::from_secs(1));
+    let st = exchange(&mut port, &frame("@16 STATUS"));
+    // 20° + 55° + 5° = 80° = 12800 steps.
+    assert!(
+        st.contains("state=IDLE homed=1 pos=12800 target=12800 "),
+        "{st}"
+    );
 }

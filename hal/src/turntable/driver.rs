@@ -271,6 +271,17 @@ impl SerialTurntable {
         self.hello.steps_per_rev
     }
 
+    /// Stops any motion (controlled deceleration) and waits until the platter stands still;
+    /// returns where it stopped, radians in `[0, 2π)`. Harmless when idle. An interrupted
+    /// homing leaves the turntable not homed.
+    pub fn stop(&mut self) -> Result<f64> {
+        let st = self.with_recovery(|tt| {
+            tt.request(Command::Stop)?;
+            tt.wait_idle("STOP")
+        })?;
+        Ok(self.steps_to_rad(st.position_steps as i64))
+    }
+
     /// How many times the port was reopened after it went away.
     pub fn reconnect_count(&self) -> u64 {
         self.reconnects

@@ -403,6 +403,8 @@ impl fmt::Display for DecodeError {
     }
 }
 
+impl std::error::Error for DecodeError {}
+
 /// Replaces characters that cannot appear in `ERR` text (`*`, `!`, `@`, control, non-ASCII)
 /// with `?` and truncates it to 60 bytes, so any message fits in a frame.
 pub fn sanitize_text(text: &str) -> String {
