@@ -543,14 +543,16 @@ impl StillCamera for GphotoCamera {
             .try_wait()
         {
             Ok(Ok(w)) => w,
-            Ok(Err(e)) => return Err(HalError::DeviceError {
-                device: self.uri.clone(),
-                command,
-                reason: format!(
+            Ok(Err(e)) => {
+                return Err(HalError::DeviceError {
+                    device: self.uri.clone(),
+                    command,
+                    reason: format!(
                     "camera `{}` has no `{CAPTURE_TARGET_WIDGET}` config widget (libgphoto2: {e})",
                     self.model
                 ),
-            }),
+                })
+            }
             Err(_) => {
                 return Err(HalError::DeviceError {
                     device: self.uri.clone(),
