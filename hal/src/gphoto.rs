@@ -48,10 +48,11 @@ pub const D3400_FULL_WIDTH_PX: u32 = 6000;
 pub const D3400_FULL_HEIGHT_PX: u32 = 4000;
 /// Focal length assumed when the JPEG has no EXIF `FocalLength`, millimetres.
 pub const DEFAULT_FOCAL_LENGTH_MM: f64 = 35.0;
-/// Nominal delay from sending the trigger to the exposure, nanoseconds: 100 ms, the order of a
-/// pre-focused DSLR's shutter lag. Tethered PTP adds USB latency and autofocus adds more; the
-/// capture session's clock-offset estimation (or a flash seen by both cameras) refines it.
-pub const NOMINAL_SHUTTER_LAG_NS: TimeNs = 100_000_000;
+/// Nominal delay from sending the trigger to the exposure, nanoseconds: 85 ms, the value the
+/// simulated D3400 assumes (the middle of the 50–120 ms range it draws its lag from,
+/// `firmware-notes/rig.md`). Not measured on the real camera: tethered PTP adds USB latency and
+/// autofocus adds more, so measure it on the rig (a flash or an LED seen by both cameras).
+pub const NOMINAL_SHUTTER_LAG_NS: TimeNs = 85_000_000;
 /// The libgphoto2 config widget that selects where shots are stored.
 pub const CAPTURE_TARGET_WIDGET: &str = "capturetarget";
 /// libgphoto2's model name of the driver that serves a folder as a camera.
