@@ -382,6 +382,13 @@ fn rgbd_from_frames(
         .into_iter()
         .next()
         .ok_or("frame set without a depth frame")?;
+    let formats = (
+        colour.stream_profile().format(),
+        depth.stream_profile().format(),
+    );
+    if formats != (Rs2Format::Rgb8, Rs2Format::Z16) {
+        return Err(format!("frame formats are {formats:?}, not (Rgb8, Z16)"));
+    }
     if (colour.width(), colour.height()) != (depth.width(), depth.height()) {
         return Err(format!(
             "aligned depth is {}×{}, colour {}×{}",
