@@ -16,6 +16,7 @@ use kreisel_hal::device::{CaptureTarget, StillCamera};
 use kreisel_hal::gphoto::{self, GphotoCamera, NOMINAL_SHUTTER_LAG_NS};
 use kreisel_hal::HalError;
 use rand::{Rng, SeedableRng};
+use std::io::Write;
 use std::path::Path;
 use std::sync::{Mutex, MutexGuard};
 
@@ -32,9 +33,11 @@ static VUSB: Mutex<()> = Mutex::new(());
 /// `Some(guard)` when the vusb tests should run; otherwise prints why not.
 fn vusb(test: &str) -> Option<MutexGuard<'static, ()>> {
     if std::env::var_os("KREISEL_GPHOTO2_VUSB").is_none() {
-        eprintln!(
-            "skipping {test}: KREISEL_GPHOTO2_VUSB is unset (run `bash .ci/gphoto2-vusb.sh`, source \
-             $HOME/.cache/kreisel/libgphoto2-vusb/env.sh, set KREISEL_GPHOTO2_VUSB=1)"
+        // Straight to stderr, past the test harness's capture, so the skip shows in CI logs.
+        let _ = writeln!(
+            std::io::stderr(),
+            "skipping {test}: KREISEL_GPHOTO2_VUSB is unset (run `bash .ci/gphoto2-vusb.sh`, \
+             source $HOME/.cache/kreisel/libgphoto2-vusb/env.sh, set KREISEL_GPHOTO2_VUSB=1)"
         );
         return None;
     }
