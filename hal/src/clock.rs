@@ -17,7 +17,8 @@ pub trait Clock: Send + Sync + std::fmt::Debug {
     fn sleep(&self, duration: Duration);
 }
 
-/// The host's monotonic clock.
+/// The host's monotonic clock. Every `SystemClock` of a process counts from the same epoch
+/// (the first one made), so devices stamped by different instances share one time line.
 #[derive(Debug)]
 pub struct SystemClock {
     start: Instant,
@@ -25,8 +26,9 @@ pub struct SystemClock {
 
 impl SystemClock {
     pub fn new() -> Self {
+        static EPOCH: std::sync::OnceLock<Instant> = std::sync::OnceLock::new();
         SystemClock {
-            start: Instant::now(),
+            start: *EPOCH.get_or_init(Instant::now),
         }
     }
 }
@@ -97,6 +99,14 @@ mod tests {
         c.sleep(Duration::from_secs(3600));
         assert_eq!(c.now_ns(), 5 + 3_600_000_000_000);
         assert!(t0.elapsed() < Duration::from_secs(1));
+    }
+
+    #[test]
+    fn system_clocks_share_one_time_line() {
+        let a = SystemClock::new();
+        std::thread::sleep(Duration::from_millis(5));
+        let b = SystemClock::new();
+        assert!((a.now_ns() - b.now_ns()).abs() < 1_000_000);
     }
 
     #[test]
