@@ -16,6 +16,7 @@
 //! Real camera backends live behind cargo features: `gphoto2` (Nikon D3400 through libgphoto2)
 //! and `realsense` (RGB-D cameras through librealsense2).
 
+pub mod calibration;
 pub mod capture;
 pub mod clock;
 pub mod device;
