@@ -463,3 +463,84 @@ fn bad_captures_give_clear_errors() {
         "{err}"
     );
 }
+
+#[test]
+fn without_reported_angles_the_first_frame_is_angle_zero() {
+    let rig = rig();
+    let board = ring_board(1.0);
+    let config = AxisCheckConfig::default();
+    let start = 25f64.to_radians();
+    let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(13);
+    let dets: Vec<FrameDetections> = (0..36)
+        .map(|i| {
+            let a = start + angle(i, 10.0);
+            let pose = camera_from_board(&rig, &rig.rgbd_from_base, a);
+            FrameDetections {
+                label: format!("stop {i:02}"),
+                detections: noisy(ideal_detections(&rig.rgbd, &pose, &board), &mut rng),
+                turntable_angle_rad: None,
+            }
+        })
+        .collect();
+    let poses = frames_from_detections(&rig.rgbd, &board, &dets, &config).unwrap();
+    let fit = fit_axis(&poses, &config).unwrap();
+    assert!(fit.angle_errors_rad.is_none());
+    // Recovered angles are relative to the first frame and increase counter-clockwise.
+    for (i, a) in fit.angles_rad.iter().enumerate() {
+        let e = (a - angle(i, 10.0)).abs().to_degrees();
+        assert!(e < 0.2, "frame {i}: {} vs {}", a.to_degrees(), i * 10);
+    }
+    // The base frame is the true one turned by the first frame's angle.
+    let expected = rig.rgbd_from_base * Isometry3::rotation(Vector3::z() * start);
+    let (centre_mm, axis_deg) = centre_and_axis_errors(&fit.camera_from_base, &expected);
+    let rot_deg =
+        rotation_angle_between(&fit.camera_from_base.rotation, &expected.rotation).to_degrees();
+    assert!(
+        centre_mm < 1.0 && axis_deg < 0.2 && rot_deg < 0.3,
+        "{centre_mm} mm {axis_deg}° {rot_deg}°"
+    );
+}
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig::with_cases(12))]
+    /// Exact corners, any board placement and camera: the axis and centre come out exact.
+    #[test]
+    fn clean_corners_give_the_exact_axis(tilt_deg in 0.0f64..4.0, tilt_dir in 0.0f64..std::f64::consts::TAU,
+                                          ox in -0.02f64..0.02, oy in -0.02f64..0.02,
+                                          az in 0.0f64..std::f64::consts::TAU, el_deg in 30.0f64..70.0,
+                                          dist in 0.5f64..0.9) {
+        let tilt = UnitQuaternion::from_scaled_axis(
+            Vector3::new(tilt_dir.cos(), tilt_dir.sin(), 0.0) * tilt_deg.to_radians(),
+        );
+        let n = tilt * Vector3::z();
+        let x = (Vector3::x() - n * n.x).normalize();
+        let board_from_turntable = Isometry3::from_parts(
+            Translation3::new(ox, oy, 0.0),
+            UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(
+                Matrix3::from_columns(&[x, n.cross(&x), n]),
+            )),
+        );
+        let mut rig = rig();
+        rig.turntable_from_board = board_from_turntable.inverse();
+        let el = el_deg.to_radians();
+        let eye = Point3::new(dist * el.cos() * az.cos(), dist * el.cos() * az.sin(), dist * el.sin());
+        let truth = look_at(&eye, &Point3::origin(), &Vector3::z());
+        let board = ring_board(1.0);
+        let dets: Vec<FrameDetections> = (0..12)
+            .map(|i| FrameDetections {
+                label: format!("stop {i:02}"),
+                detections: ideal_detections(&rig.rgbd, &camera_from_board(&rig, &truth, angle(i, 30.0)), &board),
+                turntable_angle_rad: Some(angle(i, 30.0)),
+            })
+            .collect();
+        let config = AxisCheckConfig::default();
+        let poses = frames_from_detections(&rig.rgbd, &board, &dets, &config).unwrap();
+        let fit = fit_axis(&poses, &config).unwrap();
+        let (centre_mm, axis_deg) = centre_and_axis_errors(&fit.camera_from_base, &truth);
+        proptest::prop_assert!(centre_mm < 1e-3 && axis_deg < 1e-4, "{} mm {}°", centre_mm, axis_deg);
+        let gs = (Vector3::from(fit.grid_search.centre_camera_m) - truth.translation.vector).norm();
+        proptest::prop_assert!(gs < 1e-5, "grid search {} m", gs);
+        let rot = rotation_angle_between(&fit.camera_from_base.rotation, &truth.rotation);
+        proptest::prop_assert!(rot < 1e-6, "rotation {}", rot);
+    }
+}

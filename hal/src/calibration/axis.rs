@@ -144,9 +144,11 @@ pub struct AxisFit {
     pub axis_board: [f64; 3],
     /// The axis direction in camera coordinates (unit, base `z`).
     pub axis_camera: [f64; 3],
-    /// Origin and in-plane unit vectors of the 2D plane coordinates, board frame.
+    /// Origin of the 2D plane coordinates (the centroid of the camera centres), board frame.
     pub plane_origin_board_m: [f64; 3],
+    /// First in-plane unit vector (the board's x projected onto the plane), board frame.
     pub plane_u_board: [f64; 3],
+    /// Second in-plane unit vector, `axis × u`, board frame.
     pub plane_v_board: [f64; 3],
     /// The camera centres in plane coordinates, one per frame, in input order.
     pub points_plane_m: Vec<[f64; 2]>,
@@ -169,8 +171,9 @@ pub struct AxisFit {
     pub angle_errors_rad: Option<Vec<f64>>,
     /// How much of the turn the frames cover (2π minus the largest gap), radians.
     pub coverage_rad: f64,
-    /// Frame labels and reprojection RMS, in input order.
+    /// Frame labels, in input order.
     pub labels: Vec<String>,
+    /// Per frame: the board pose's reprojection RMS, pixels.
     pub frame_rms_px: Vec<f64>,
 }
 

@@ -76,11 +76,13 @@ pub struct ExtrinsicsEstimate {
     pub mean_still_from_rgbd: Pose,
     /// Per frame: distance of its own estimate from [`Self::still_from_rgbd`].
     pub frames: Vec<ExtrinsicsFrame>,
-    /// RMS over frames of those distances.
+    /// RMS over frames of the translation differences, millimetres.
     pub spread_mm: f64,
+    /// RMS over frames of the rotation differences, degrees.
     pub spread_deg: f64,
-    /// Reprojection RMS of the joint fit in each camera, pixels.
+    /// Reprojection RMS of the joint fit in the still camera, pixels.
     pub rms_px_still: f64,
+    /// Reprojection RMS of the joint fit in the RGB-D camera, pixels.
     pub rms_px_rgbd: f64,
 }
 

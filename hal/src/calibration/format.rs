@@ -77,6 +77,7 @@ pub struct BoardRecord {
 /// One tag of the board.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TagRecord {
+    /// Tag id in the family.
     pub id: u32,
     /// Side of the black square, metres.
     pub size_m: f64,
@@ -174,9 +175,13 @@ pub struct CircleRecord {
 /// One frame of the rotation.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FrameRecord {
+    /// The frame's label (image name or stop).
     pub label: String,
+    /// Reprojection RMS of the board pose, pixels.
     pub reprojection_rms_px: f64,
+    /// Distance from the fitted circle (camera centre), millimetres.
     pub radial_residual_mm: f64,
+    /// Distance from the fitted plane (camera centre), millimetres.
     pub plane_residual_mm: f64,
     /// Turntable angle recovered from the image, degrees.
     pub turntable_angle_deg: f64,
@@ -189,11 +194,13 @@ pub struct ExtrinsicsRecord {
     pub pose: PoseRecord,
     /// Frames used.
     pub frames: usize,
-    /// RMS distance of the per-frame estimates from `pose`, millimetres / degrees.
+    /// RMS translation difference of the per-frame estimates from `pose`, millimetres.
     pub spread_mm: f64,
+    /// RMS rotation difference of the per-frame estimates from `pose`, degrees.
     pub spread_deg: f64,
-    /// Reprojection RMS of the joint fit, pixels.
+    /// Reprojection RMS of the joint fit in the still camera, pixels.
     pub rms_px_still: f64,
+    /// Reprojection RMS of the joint fit in the RGB-D camera, pixels.
     pub rms_px_rgbd: f64,
 }
 
@@ -314,8 +321,9 @@ pub struct GroundTruthErrors {
     pub rgbd: AxisErrors,
     /// The still camera's axis fit.
     pub still: Option<AxisErrors>,
-    /// Translation and rotation difference of `still_from_rgbd`.
+    /// Translation difference of `still_from_rgbd`, millimetres.
     pub extrinsics_mm: Option<f64>,
+    /// Rotation difference of `still_from_rgbd`, degrees.
     pub extrinsics_deg: Option<f64>,
 }
 

@@ -39,6 +39,8 @@
 //! In the image (y down) the detector returns the same corners in the same order, which
 //! appears counter-clockwise on screen. A test in [`detect`] checks this against the library.
 
+#![warn(missing_docs)]
+
 pub mod axis;
 pub mod detect;
 pub mod extrinsics;
