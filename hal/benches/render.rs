@@ -1,1 +1,145 @@
-fn main() {}
+//! Rendering speed of the simulator's rasteriser, one core: prints ms/frame for the rig scene
+//! (640×480), a 20k-triangle scene (640×480) and a bin scene.
+//!
+//! Run: `cargo bench -p kreisel-hal --bench render`.
+
+use kreisel_hal::geometry::{look_at, Intrinsics, Pose};
+use kreisel_hal::sim::apriltag::BoardLayout;
+use kreisel_hal::sim::mesh::{Instance, Material, Mesh, Scene};
+use kreisel_hal::sim::objects::load_object;
+use kreisel_hal::sim::raster::render;
+use kreisel_hal::sim::scene::{bin_scene, RigAssets, RigGeometry};
+use nalgebra::{Isometry3, Point3, Vector3};
+use std::sync::Arc;
+use std::time::Instant;
+
+/// CPU time this thread has run, in ms (`/proc/thread-self/schedstat`, first field): unlike the
+/// wall clock it does not count time other processes held the core.
+fn thread_cpu_ms() -> Option<f64> {
+    let text = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    let ns: f64 = text.split_whitespace().next()?.parse().ok()?;
+    Some(ns / 1e6)
+}
+
+fn time(label: &str, scene: &Scene, camera_from_world: &Pose, k: &Intrinsics, frames: usize) {
+    let triangles: usize = scene
+        .instances
+        .iter()
+        .map(|i| i.mesh.triangle_count())
+        .sum();
+    for _ in 0..3 {
+        std::hint::black_box(render(scene, camera_from_world, k));
+    }
+    let mut ms = Vec::with_capacity(frames);
+    let mut cpu_ms = Vec::with_capacity(frames);
+    let mut covered = 0;
+    for _ in 0..frames {
+        let t = Instant::now();
+        let c0 = thread_cpu_ms();
+        let out = render(scene, camera_from_world, k);
+        ms.push(t.elapsed().as_secs_f64() * 1e3);
+        if let (Some(a), Some(b)) = (c0, thread_cpu_ms()) {
+            cpu_ms.push(b - a);
+        }
+        covered = out.covered_pixels();
+        std::hint::black_box(out);
+    }
+    ms.sort_by(f64::total_cmp);
+    cpu_ms.sort_by(f64::total_cmp);
+    let cpu = if cpu_ms.is_empty() {
+        "n/a".to_string()
+    } else {
+        format!("{:.2}", cpu_ms[cpu_ms.len() / 2])
+    };
+    println!(
+        "{label:<34} {}x{} {triangles:>6} triangles, {:>5.1}% covered: median {:.2} ms/frame wall \
+         (min {:.2}), median {cpu} ms/frame CPU",
+        k.width,
+        k.height,
+        100.0 * covered as f64 / (k.width * k.height) as f64,
+        ms[ms.len() / 2],
+        ms[0]
+    );
+}
+
+fn main() {
+    let k = Intrinsics {
+        width: 640,
+        height: 480,
+        fx: 615.0,
+        fy: 615.0,
+        cx: 320.5,
+        cy: 240.5,
+        distortion: Default::default(),
+    };
+    let frames = 40;
+    let assets = RigAssets::new(&RigGeometry::default(), &BoardLayout::default());
+    let rig_camera = look_at(
+        &Point3::new(0.05, -0.5, 0.45),
+        &Point3::new(0.0, 0.0, 0.05),
+        &Vector3::z(),
+    );
+    let drill = load_object("drill_1").unwrap_or_else(|e| panic!("{e}"));
+    let rig = assets.scene(0.4, Some((&drill, &drill.resting_poses[0])));
+    time("rig scene + drill_1", &rig, &rig_camera, &k, frames);
+
+    // 20k triangles: the rig plus a finely tessellated bottle-like solid on the turntable.
+    let profile: Vec<(f32, f32)> = (0..=50)
+        .map(|i| {
+            let t = i as f32 / 50.0;
+            let r = if i == 0 || i == 50 {
+                0.0
+            } else {
+                0.05 + 0.02 * (t * 9.0).sin()
+            };
+            (r, 0.22 * t)
+        })
+        .collect();
+    let mut scene = rig.clone();
+    let rig_triangles: usize = scene
+        .instances
+        .iter()
+        .map(|i| i.mesh.triangle_count())
+        .sum();
+    let segments = ((20_000 - rig_triangles) as f32 / (2.0 * 49.0 + 2.0)).ceil() as u32;
+    let bottle = Mesh::lathe(&profile, segments, Material::matte([0.6, 0.4, 0.2]));
+    scene.instances.push(Instance {
+        mesh: Arc::new(bottle),
+        world_from_object: Isometry3::translation(0.08, 0.05, 0.0),
+        instance_id: 2,
+        label: 1,
+    });
+    time(
+        "rig + drill + 20k-triangle solid",
+        &scene,
+        &rig_camera,
+        &k,
+        frames,
+    );
+
+    let objects: Vec<_> = [
+        "epsom_salts",
+        "paper_roll",
+        "drill_1",
+        "drill_4",
+        "brush",
+        "dumbbell",
+        "spray_bottle",
+    ]
+    .iter()
+    .map(|n| load_object(n).unwrap_or_else(|e| panic!("{e}")))
+    .collect();
+    let bin = bin_scene(&objects, 12, 1);
+    let bin_camera = look_at(
+        &Point3::new(0.0, -0.15, 0.95),
+        &Point3::origin(),
+        &Vector3::y(),
+    );
+    time(
+        "bin scene (12 objects)",
+        &bin.scene,
+        &bin_camera,
+        &k,
+        frames,
+    );
+}

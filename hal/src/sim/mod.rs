@@ -1,1 +1,19 @@
-//! The simulated rig. (Being written.)
+//! The simulated rig: the ground truth every test and accuracy figure of the project stands on.
+//!
+//! - [`mesh`]: triangle meshes, materials, instances and scenes.
+//! - [`raster`]: the z-buffered rasteriser that renders colour plus exact per-pixel depth,
+//!   instance, label, object coordinates and the surface facts the sensor models need.
+//! - [`objects`]: procedural stand-ins for the thesis's ARC items and OBJ/object-file loading.
+//! - [`apriltag`]: AprilTag 36h11 patterns and the turntable's tag board layout.
+//! - [`scene`]: the capture rig (turntable, tag board, backdrop, table, light) and bin scenes.
+
+pub mod apriltag;
+pub mod mesh;
+pub mod objects;
+pub mod raster;
+pub mod scene;
+// pub mod sensors;
+// pub mod rig;
+
+pub use mesh::{Instance, Material, Mesh, Scene};
+pub use raster::{render, RenderOutput};
