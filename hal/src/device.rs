@@ -46,7 +46,11 @@ pub trait RgbdCamera: Send {
     /// Takes every queued frame, like [`RgbdCamera::poll_frames`], and keeps those whose host
     /// time lies within `window_ns` of `host_time_ns` (timestamp matching needs no others).
     /// Backends that decode frames lazily (the simulator) override it to skip the rest.
-    fn frames_near(&mut self, host_time_ns: crate::clock::TimeNs, window_ns: crate::clock::TimeNs) -> Result<Vec<RgbdFrame>> {
+    fn frames_near(
+        &mut self,
+        host_time_ns: crate::clock::TimeNs,
+        window_ns: crate::clock::TimeNs,
+    ) -> Result<Vec<RgbdFrame>> {
         let mut frames = self.poll_frames()?;
         frames.retain(|f| (f.host_time_ns - host_time_ns).abs() <= window_ns);
         Ok(frames)
@@ -138,13 +142,19 @@ impl DeviceUri {
         match scheme {
             "sim" => match rest {
                 "sr300" | "d3400" | "turntable" => Ok(DeviceUri::Sim(rest.to_string())),
-                _ => Err(bad("simulated devices are sim:sr300, sim:d3400 and sim:turntable")),
+                _ => Err(bad(
+                    "simulated devices are sim:sr300, sim:d3400 and sim:turntable",
+                )),
             },
-            "serial" if rest.is_empty() => Err(bad("serial: needs a port path, e.g. serial:/dev/ttyUSB0")),
+            "serial" if rest.is_empty() => {
+                Err(bad("serial: needs a port path, e.g. serial:/dev/ttyUSB0"))
+            }
             "serial" => Ok(DeviceUri::Serial(rest.to_string())),
             "gphoto2" => Ok(DeviceUri::Gphoto2(auto(rest))),
             "realsense" => Ok(DeviceUri::Realsense(auto(rest))),
-            _ => Err(bad("unknown scheme; known: sim:, serial:, gphoto2:, realsense:")),
+            _ => Err(bad(
+                "unknown scheme; known: sim:, serial:, gphoto2:, realsense:",
+            )),
         }
     }
 }
@@ -173,7 +183,9 @@ pub fn open_turntable(uri: &str) -> Result<Box<dyn Turntable>> {
 pub fn open_still_camera(uri: &str) -> Result<Box<dyn StillCamera>> {
     match DeviceUri::parse(uri)? {
         #[cfg(feature = "gphoto2")]
-        DeviceUri::Gphoto2(port) => Ok(Box::new(crate::gphoto::GphotoCamera::open(port.as_deref())?)),
+        DeviceUri::Gphoto2(port) => Ok(Box::new(crate::gphoto::GphotoCamera::open(
+            port.as_deref(),
+        )?)),
         #[cfg(not(feature = "gphoto2"))]
         DeviceUri::Gphoto2(_) => Err(HalError::FeatureMissing {
             uri: uri.into(),
@@ -194,7 +206,9 @@ pub fn open_still_camera(uri: &str) -> Result<Box<dyn StillCamera>> {
 pub fn open_rgbd_camera(uri: &str) -> Result<Box<dyn RgbdCamera>> {
     match DeviceUri::parse(uri)? {
         #[cfg(feature = "realsense")]
-        DeviceUri::Realsense(serial) => Ok(Box::new(crate::realsense::RealsenseCamera::open(serial.as_deref())?)),
+        DeviceUri::Realsense(serial) => Ok(Box::new(crate::realsense::RealsenseCamera::open(
+            serial.as_deref(),
+        )?)),
         #[cfg(not(feature = "realsense"))]
         DeviceUri::Realsense(_) => Err(HalError::FeatureMissing {
             uri: uri.into(),
@@ -206,7 +220,8 @@ pub fn open_rgbd_camera(uri: &str) -> Result<Box<dyn RgbdCamera>> {
         }),
         _ => Err(HalError::BadUri {
             uri: uri.into(),
-            reason: "not an RGB-D camera URI (expected realsense:auto or realsense:<serial>)".into(),
+            reason: "not an RGB-D camera URI (expected realsense:auto or realsense:<serial>)"
+                .into(),
         }),
     }
 }
@@ -217,12 +232,18 @@ mod tests {
 
     #[test]
     fn parses_known_uris() {
-        assert_eq!(DeviceUri::parse("sim:sr300").unwrap(), DeviceUri::Sim("sr300".into()));
+        assert_eq!(
+            DeviceUri::parse("sim:sr300").unwrap(),
+            DeviceUri::Sim("sr300".into())
+        );
         assert_eq!(
             DeviceUri::parse("serial:/dev/ttyUSB0").unwrap(),
             DeviceUri::Serial("/dev/ttyUSB0".into())
         );
-        assert_eq!(DeviceUri::parse("gphoto2:auto").unwrap(), DeviceUri::Gphoto2(None));
+        assert_eq!(
+            DeviceUri::parse("gphoto2:auto").unwrap(),
+            DeviceUri::Gphoto2(None)
+        );
         assert_eq!(
             DeviceUri::parse("gphoto2:usb:001,004").unwrap(),
             DeviceUri::Gphoto2(Some("usb:001,004".into()))

@@ -15,9 +15,9 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         _ => Path::new("."),
     };
     std::fs::create_dir_all(dir).map_err(|e| HalError::file("create folder", dir, e))?;
-    let file_name = path
-        .file_name()
-        .ok_or_else(|| HalError::invalid("path", format!("`{}` has no file name", path.display())))?;
+    let file_name = path.file_name().ok_or_else(|| {
+        HalError::invalid("path", format!("`{}` has no file name", path.display()))
+    })?;
     let tmp = dir.join(format!(
         ".{}.{}.tmp",
         file_name.to_string_lossy(),

@@ -304,6 +304,10 @@ mod tests {
             translation_m: [0.0; 3],
             rotation_wxyz: [0.0; 4],
         };
-        assert!(bad.to_pose("gt.camera_from_object").unwrap_err().to_string().contains("gt.camera_from_object"));
+        assert!(bad
+            .to_pose("gt.camera_from_object")
+            .unwrap_err()
+            .to_string()
+            .contains("gt.camera_from_object"));
     }
 }

@@ -87,8 +87,11 @@ fn sr300_streams_at_30_hz_on_its_own_clock() {
     cam.start().unwrap();
     r.clock().sleep(Duration::from_secs(2));
     let frames = cam.poll_frames().unwrap();
+    // 2 s at 30 Hz span ~60 frame numbers; a few are lost on the (simulated) USB link.
+    let span = frames.last().unwrap().frame_number - frames[0].frame_number + 1;
+    assert!((57..=61).contains(&span), "{span} frame numbers in 2 s");
     assert!(
-        frames.len() > 50 && frames.len() <= 61,
+        frames.len() > 40 && frames.len() as u64 <= span,
         "{} frames in 2 s",
         frames.len()
     );
@@ -96,9 +99,11 @@ fn sr300_streams_at_30_hz_on_its_own_clock() {
         let gap = w[1].frame_number - w[0].frame_number;
         let dt = (w[1].host_time_ns - w[0].host_time_ns) as f64 / 1e6;
         assert!((dt - 33.333 * gap as f64).abs() < 1.0, "gap {gap}, dt {dt}");
-        // Device clock runs with an offset and drift, but at the same rate within 100 ppm.
+        // The device clock ticks the exact frame period, off by its drift (< 100 ppm); the host
+        // stamps carry the driver's mapping error (< 1 ms).
         let ddev = (w[1].device_time_ns - w[0].device_time_ns) as f64 / 1e6;
-        assert!((ddev - dt).abs() < 0.05);
+        let period = 100.0 / 3.0 * gap as f64;
+        assert!((ddev - period).abs() < period * 1e-4 + 1e-5, "device dt {ddev}");
     }
     assert!((frames[0].device_time_ns - frames[0].host_time_ns).abs() > 1_000_000_000);
 }

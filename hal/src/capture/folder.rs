@@ -165,8 +165,16 @@ impl CaptureFolder {
                 ),
             ));
         }
-        session.rgbd.intrinsics.validate().map_err(|e| HalError::bad_file(&path, format!("rgbd: {e}")))?;
-        session.still.intrinsics.validate().map_err(|e| HalError::bad_file(&path, format!("still: {e}")))?;
+        session
+            .rgbd
+            .intrinsics
+            .validate()
+            .map_err(|e| HalError::bad_file(&path, format!("rgbd: {e}")))?;
+        session
+            .still
+            .intrinsics
+            .validate()
+            .map_err(|e| HalError::bad_file(&path, format!("still: {e}")))?;
         Ok(CaptureFolder {
             root: root.to_path_buf(),
             session,

@@ -140,7 +140,16 @@ pub fn run_capture(
         rig.clock.sleep(config.settle);
         let (pair, discarded) = shoot_pair(rig, config, "background")?;
         discarded_now += discarded;
-        write_pair(out, &background_dir(), None, 0, 0.0, reached, &pair, discarded)?;
+        write_pair(
+            out,
+            &background_dir(),
+            None,
+            0,
+            0.0,
+            reached,
+            &pair,
+            discarded,
+        )?;
     }
 
     for sequence in 0..config.sequences {
@@ -206,10 +215,16 @@ pub fn run_capture(
 
 fn validate(config: &CaptureConfig) -> Result<()> {
     if config.sequences == 0 || config.sequences > 99 {
-        return Err(HalError::invalid("sequences", format!("{} is not in 1..=99", config.sequences)));
+        return Err(HalError::invalid(
+            "sequences",
+            format!("{} is not in 1..=99", config.sequences),
+        ));
     }
     if config.stops == 0 || config.stops > 999 {
-        return Err(HalError::invalid("stops", format!("{} is not in 1..=999", config.stops)));
+        return Err(HalError::invalid(
+            "stops",
+            format!("{} is not in 1..=999", config.stops),
+        ));
     }
     if config.attempts_per_stop == 0 {
         return Err(HalError::invalid("attempts_per_stop", "must be at least 1"));
@@ -240,7 +255,8 @@ fn prepare_folder(out: &Path, session: &SessionRecord, force: bool) -> Result<()
     } else if non_empty {
         if !session_path.exists() {
             return Err(capture_err(
-                "folder is not empty and holds no capture; choose another folder or pass --force".into(),
+                "folder is not empty and holds no capture; choose another folder or pass --force"
+                    .into(),
             ));
         }
         let existing = CaptureFolder::open(out)?;
@@ -271,8 +287,14 @@ fn differing_field(old: &SessionRecord, new: &SessionRecord) -> Option<&'static 
         ("max_dt_ms", old.max_dt_ms == new.max_dt_ms),
         ("seed", old.seed == new.seed),
         ("simulated", old.simulated == new.simulated),
-        ("rgbd.intrinsics", old.rgbd.intrinsics == new.rgbd.intrinsics),
-        ("still.intrinsics", old.still.intrinsics == new.still.intrinsics),
+        (
+            "rgbd.intrinsics",
+            old.rgbd.intrinsics == new.rgbd.intrinsics,
+        ),
+        (
+            "still.intrinsics",
+            old.still.intrinsics == new.still.intrinsics,
+        ),
         ("depth_scale_m", old.depth_scale_m == new.depth_scale_m),
     ];
     checks.iter().find(|(_, same)| !same).map(|(f, _)| *f)
@@ -288,7 +310,8 @@ fn remove_temp_files(dir: &Path) -> Result<()> {
         if path.is_dir() {
             remove_temp_files(&path)?;
         } else if name.starts_with('.') && name.ends_with(".tmp") {
-            std::fs::remove_file(&path).map_err(|e| HalError::file("remove temp file", &path, e))?;
+            std::fs::remove_file(&path)
+                .map_err(|e| HalError::file("remove temp file", &path, e))?;
         }
     }
     Ok(())
@@ -326,20 +349,32 @@ fn shoot_pair(rig: &mut Rig, config: &CaptureConfig, what: &str) -> Result<(Pair
             .map(|t| (t - still.host_time_ns).abs() as f64 / 1e6)
             .fold(f64::INFINITY, f64::min);
         nearest_ms = nearest_ms.min(nearest);
-        tracing::warn!(
-            "{what}: still {} discarded, nearest RGB-D frame {nearest:.1} ms away ({} frames near it)",
-            still.file_name,
-            frames.len()
-        );
+        if frames.is_empty() {
+            tracing::warn!(
+                "{what}: still {} discarded, no RGB-D frame within {:.0} ms (frames dropped)",
+                still.file_name,
+                2.0 * config.max_dt.as_secs_f64() * 1e3
+            );
+        } else {
+            tracing::warn!(
+                "{what}: still {} discarded, nearest RGB-D frame {nearest:.1} ms away",
+                still.file_name
+            );
+        }
     }
     Err(HalError::DeviceError {
         device: rig.rgbd.info().uri,
         command: format!("capture {what}"),
         reason: format!(
-            "no RGB-D frame within {:.1} ms of any of {} stills (nearest {nearest_ms:.1} ms); \
+            "no RGB-D frame within {:.1} ms of any of {} stills (nearest: {}); \
              is the camera streaming?",
             config.max_dt.as_secs_f64() * 1e3,
-            config.attempts_per_stop
+            config.attempts_per_stop,
+            if nearest_ms.is_finite() {
+                format!("{nearest_ms:.1} ms")
+            } else {
+                "none at all".to_string()
+            }
         ),
     })
 }

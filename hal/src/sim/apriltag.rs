@@ -202,7 +202,10 @@ impl BoardLayout {
         if self.family != FAMILY_36H11 {
             return Err(HalError::invalid(
                 "board.family",
-                format!("unknown tag family `{}` (known: {FAMILY_36H11})", self.family),
+                format!(
+                    "unknown tag family `{}` (known: {FAMILY_36H11})",
+                    self.family
+                ),
             ));
         }
         if self.tags.is_empty() {
@@ -351,10 +354,11 @@ fn squares_overlap(a: &TagPlacement, b: &TagPlacement) -> bool {
     };
     for axis in axes(a).into_iter().chain(axes(b)) {
         let proj = |cs: &[[f64; 2]; 4]| {
-            cs.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
-                let d = p[0] * axis[0] + p[1] * axis[1];
-                (lo.min(d), hi.max(d))
-            })
+            cs.iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
+                    let d = p[0] * axis[0] + p[1] * axis[1];
+                    (lo.min(d), hi.max(d))
+                })
         };
         let (alo, ahi) = proj(&ca);
         let (blo, bhi) = proj(&cb);
@@ -396,7 +400,10 @@ mod tests {
             assert!(!cells[1][i] && !cells[8][i] && !cells[i][1] && !cells[i][8]);
         }
         for id in 0..TAG36H11_CODES.len() as u32 {
-            assert_eq!(read_code(&tag_cells(id).unwrap()), TAG36H11_CODES[id as usize]);
+            assert_eq!(
+                read_code(&tag_cells(id).unwrap()),
+                TAG36H11_CODES[id as usize]
+            );
         }
     }
 
@@ -459,7 +466,9 @@ mod tests {
                 assert!(src.contains(&format!("tf->bit_x[{i}] = {};", BIT_X[i])));
                 assert!(src.contains(&format!("tf->bit_y[{i}] = {};", BIT_Y[i])));
             }
-            assert!(src.contains("tf->width_at_border = 8;") && src.contains("tf->total_width = 10;"));
+            assert!(
+                src.contains("tf->width_at_border = 8;") && src.contains("tf->total_width = 10;")
+            );
         }
     }
 
@@ -486,10 +495,18 @@ mod tests {
     fn validation_names_the_field() {
         let mut b = BoardLayout::default();
         b.family = "tag16h5".into();
-        assert!(b.validate().unwrap_err().to_string().contains("board.family"));
+        assert!(b
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("board.family"));
         let mut b = BoardLayout::default();
         b.tags[3].id = 1;
-        assert!(b.validate().unwrap_err().to_string().contains("board.tags[3].id"));
+        assert!(b
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("board.tags[3].id"));
         let mut b = BoardLayout::default();
         b.tags[2].id = 500;
         assert!(b.validate().unwrap_err().to_string().contains("outside"));

@@ -6,14 +6,18 @@
 //! - [`objects`]: procedural stand-ins for the thesis's ARC items and OBJ/object-file loading.
 //! - [`apriltag`]: AprilTag 36h11 patterns and the turntable's tag board layout.
 //! - [`scene`]: the capture rig (turntable, tag board, backdrop, table, light) and bin scenes.
+//! - [`sensors`]: the SR300 and D3400 sensor models (noise, holes, timing, JPEG).
+//! - [`rig`]: [`rig::SimRig`], the three simulated devices on one simulated clock.
+//! - [`preview`]: one simulated frame written as pictures for a person.
 
 pub mod apriltag;
 pub mod mesh;
 pub mod objects;
+pub mod preview;
 pub mod raster;
+pub mod rig;
 pub mod scene;
-// pub mod sensors;
-// pub mod rig;
+pub mod sensors;
 
 pub use mesh::{Instance, Material, Mesh, Scene};
 pub use raster::{render, RenderOutput};

@@ -17,7 +17,12 @@ pub const LABEL_COLOURS: [[u8; 3]; 5] = [
 ];
 
 /// A depth image as a colour ramp (near = warm, far = cold, no depth = black), for people.
-pub fn depth_to_colour(depth: &crate::frame::DepthImage, scale_m: f64, near_m: f64, far_m: f64) -> RgbImage {
+pub fn depth_to_colour(
+    depth: &crate::frame::DepthImage,
+    scale_m: f64,
+    near_m: f64,
+    far_m: f64,
+) -> RgbImage {
     RgbImage::from_fn(depth.width(), depth.height(), |x, y| {
         let d = depth.get_pixel(x, y)[0];
         if d == 0 {
@@ -87,12 +92,21 @@ pub fn write_preview(rig: &SimRig, out: &Path) -> Result<Vec<PathBuf>> {
     let rt = rig.truth();
     let record = PreviewRecord {
         object: rig.object().name.clone(),
-        turntable_angle_deg: truth.as_ref().map(|t| t.turntable_angle_rad.to_degrees()).unwrap_or(0.0),
+        turntable_angle_deg: truth
+            .as_ref()
+            .map(|t| t.turntable_angle_rad.to_degrees())
+            .unwrap_or(0.0),
         rgbd_intrinsics: frame.intrinsics,
         still_intrinsics: still.intrinsics,
         depth_scale_m: frame.depth_scale_m,
-        rgbd_from_object: truth.as_ref().and_then(|t| t.camera_from_object.as_ref()).map(PoseRecord::from),
-        still_from_object: still_truth.as_ref().and_then(|t| t.camera_from_object.as_ref()).map(PoseRecord::from),
+        rgbd_from_object: truth
+            .as_ref()
+            .and_then(|t| t.camera_from_object.as_ref())
+            .map(PoseRecord::from),
+        still_from_object: still_truth
+            .as_ref()
+            .and_then(|t| t.camera_from_object.as_ref())
+            .map(PoseRecord::from),
         rgbd_from_base: rt.rgbd_from_base,
         still_from_base: rt.still_from_base,
     };

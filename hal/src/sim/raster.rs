@@ -217,7 +217,10 @@ fn prepare(scene: &Scene, camera_from_world: &Pose) -> Prepared {
         triangle_offset.push(triangles);
         triangles += inst.mesh.triangles.len() as u32;
         let camera_from_object = camera_from_world * inst.world_from_object;
-        let r: Matrix3<f64> = camera_from_object.rotation.to_rotation_matrix().into_inner();
+        let r: Matrix3<f64> = camera_from_object
+            .rotation
+            .to_rotation_matrix()
+            .into_inner();
         let t = camera_from_object.translation.vector;
         let r32 = r.map(|v| v as f32);
         let t32 = [t.x as f32, t.y as f32, t.z as f32];
@@ -430,11 +433,15 @@ fn raster_triangle_with(
     let min_y = p[0][1].min(p[1][1]).min(p[2][1]);
     let max_y = p[0][1].max(p[1][1]).max(p[2][1]);
     // Pixels whose centres i·256 + 128 lie in [min, max].
-    let x0 = (min_x - HALF_PIXEL_I + SUBPIXEL_I - 1).div_euclid(SUBPIXEL_I).max(0);
+    let x0 = (min_x - HALF_PIXEL_I + SUBPIXEL_I - 1)
+        .div_euclid(SUBPIXEL_I)
+        .max(0);
     let x1 = (max_x - HALF_PIXEL_I)
         .div_euclid(SUBPIXEL_I)
         .min(width as i64 - 1);
-    let y0 = (min_y - HALF_PIXEL_I + SUBPIXEL_I - 1).div_euclid(SUBPIXEL_I).max(0);
+    let y0 = (min_y - HALF_PIXEL_I + SUBPIXEL_I - 1)
+        .div_euclid(SUBPIXEL_I)
+        .max(0);
     let y1 = (max_y - HALF_PIXEL_I)
         .div_euclid(SUBPIXEL_I)
         .min(height as i64 - 1);
@@ -644,9 +651,7 @@ fn shade(scene: &Scene, prepared: &Prepared, cam: &Camera, vis: &Visibility) -> 
     let mut albedo_luma = vec![0u8; n];
     let mut normal_dot_view = vec![0.0f32; n];
     let fallback = Material::matte([0.5; 3]);
-    let ray_x: Vec<f32> = (0..w)
-        .map(|i| (i as f32 + 0.5 - cam.cx) / cam.fx)
-        .collect();
+    let ray_x: Vec<f32> = (0..w).map(|i| (i as f32 + 0.5 - cam.cx) / cam.fx).collect();
     let constants = ShadeConstants {
         light: prepared.light_camera,
         ambient: scene.ambient,
@@ -688,9 +693,15 @@ fn shade(scene: &Scene, prepared: &Prepared, cam: &Camera, vis: &Visibility) -> 
                 };
                 let rays = &ray_x[i..end];
                 match (tri.material.texture.is_some(), tri.material.shiny) {
-                    (false, false) => shade_run::<false, false>(tri, &constants, rays, ray_y, &mut out),
-                    (false, true) => shade_run::<false, true>(tri, &constants, rays, ray_y, &mut out),
-                    (true, false) => shade_run::<true, false>(tri, &constants, rays, ray_y, &mut out),
+                    (false, false) => {
+                        shade_run::<false, false>(tri, &constants, rays, ray_y, &mut out)
+                    }
+                    (false, true) => {
+                        shade_run::<false, true>(tri, &constants, rays, ray_y, &mut out)
+                    }
+                    (true, false) => {
+                        shade_run::<true, false>(tri, &constants, rays, ray_y, &mut out)
+                    }
                     (true, true) => shade_run::<true, true>(tri, &constants, rays, ray_y, &mut out),
                 }
             }

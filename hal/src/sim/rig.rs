@@ -14,7 +14,7 @@ use crate::geometry::{look_at, Intrinsics, Pose, PoseRecord};
 use crate::sim::apriltag::BoardLayout;
 use crate::sim::objects::{load_object, SimObject};
 use crate::sim::raster::{render, RenderOutput};
-use crate::sim::scene::{rig_scene, RigGeometry};
+use crate::sim::scene::{RigAssets, RigGeometry};
 use crate::sim::sensors::*;
 use crate::turntable::{DriverConfig, FirmwareConfig, SerialTurntable, SimFirmware};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
@@ -77,6 +77,7 @@ struct Shared {
     config: SimRigConfig,
     clock: Arc<SimClock>,
     object: SimObject,
+    assets: RigAssets,
     firmware: SimFirmware,
     world: Mutex<World>,
     sr300_from_base: Pose,
@@ -95,15 +96,17 @@ impl Shared {
     }
 
     /// Renders the rig as a camera sees it at time `at_ns`.
-    fn render_at(&self, camera_from_base: &Pose, intrinsics: &Intrinsics, at_ns: TimeNs) -> Rendered {
+    fn render_at(
+        &self,
+        camera_from_base: &Pose,
+        intrinsics: &Intrinsics,
+        at_ns: TimeNs,
+    ) -> Rendered {
         let angle = self.firmware.actual_angle_rad(at_ns);
         let (placement, version) = self.placement();
-        let scene = rig_scene(
-            &self.config.geometry,
-            &self.config.board,
-            angle,
-            placement.as_ref().map(|p| (&self.object, p)),
-        );
+        let scene = self
+            .assets
+            .scene(angle, placement.as_ref().map(|p| (&self.object, p)));
         let output = render(&scene, camera_from_base, intrinsics);
         let camera_from_object =
             placement.map(|p| camera_from_base * base_from_turntable(angle) * p);
@@ -144,11 +147,14 @@ impl SimRig {
         let sr300_from_base = look_at(&Point3::from(config.sr300_eye_m), &target, &Vector3::z());
         let d3400_from_base = look_at(&Point3::from(config.d3400_eye_m), &target, &Vector3::z());
         config.sr300.intrinsics.validate()?;
+        config.board.validate()?;
+        let assets = RigAssets::new(&config.geometry, &config.board);
         config.d3400.intrinsics().validate()?;
         Ok(SimRig {
             shared: Arc::new(Shared {
                 config,
                 clock,
+                assets,
                 object,
                 firmware,
                 world: Mutex::new(World {
@@ -315,7 +321,8 @@ impl SimSr300 {
 
     /// The last frame whose data has reached the host by now.
     fn last_available(&self) -> Option<u64> {
-        let ready = self.shared.clock.now_ns() - self.model().latency.as_nanos() as TimeNs - self.start_ns;
+        let ready =
+            self.shared.clock.now_ns() - self.model().latency.as_nanos() as TimeNs - self.start_ns;
         if ready < 0 {
             return None;
         }
@@ -346,9 +353,11 @@ impl SimSr300 {
             match &self.cache {
                 Some(c) if c.key == (probe_angle.to_bits(), version) => c.clone(),
                 _ => {
-                    let r = self
-                        .shared
-                        .render_at(&self.shared.sr300_from_base, &model.intrinsics, exposure_ns);
+                    let r = self.shared.render_at(
+                        &self.shared.sr300_from_base,
+                        &model.intrinsics,
+                        exposure_ns,
+                    );
                     self.cache = Some(r.clone());
                     r
                 }
@@ -475,9 +484,9 @@ impl RgbdCamera for SimSr300 {
         }
         let ready = self.exposure_ns(k) + self.model().latency.as_nanos() as TimeNs;
         if ready > deadline {
-            self.shared
-                .clock
-                .sleep(Duration::from_nanos((deadline - self.shared.clock.now_ns()).max(0) as u64));
+            self.shared.clock.sleep(Duration::from_nanos(
+                (deadline - self.shared.clock.now_ns()).max(0) as u64,
+            ));
             return Err(HalError::Timeout {
                 device: "sim:sr300".into(),
                 command: "wait for frame".into(),
@@ -487,7 +496,9 @@ impl RgbdCamera for SimSr300 {
         }
         let now = self.shared.clock.now_ns();
         if ready > now {
-            self.shared.clock.sleep(Duration::from_nanos((ready - now) as u64));
+            self.shared
+                .clock
+                .sleep(Duration::from_nanos((ready - now) as u64));
         }
         self.next_frame = k + 1;
         let t = self.exposure_ns(k);
@@ -511,9 +522,12 @@ impl SimD3400 {
         let mut rng = frame_rng(self.shared.config.seed, DEVICE_D3400, shot);
         let clock = &self.shared.clock;
         let trigger = clock.now_ns();
-        let lag = rng.random_range(model.shutter_lag_min.as_nanos()..=model.shutter_lag_max.as_nanos()) as TimeNs;
-        let download =
-            rng.random_range(model.download_min.as_nanos()..=model.download_max.as_nanos()) as TimeNs;
+        let lag = rng
+            .random_range(model.shutter_lag_min.as_nanos()..=model.shutter_lag_max.as_nanos())
+            as TimeNs;
+        let download = rng
+            .random_range(model.download_min.as_nanos()..=model.download_max.as_nanos())
+            as TimeNs;
         let exposure = trigger + lag;
         let rendered = self
             .shared

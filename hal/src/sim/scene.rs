@@ -141,8 +141,7 @@ impl RigAssets {
             g.board_texture_px.max(16),
             g.board_colour,
         );
-        let board_mesh =
-            Mesh::disk_planar(r, 0.0, segments, Material::textured(Arc::new(texture)));
+        let board_mesh = Mesh::disk_planar(r, 0.0, segments, Material::textured(Arc::new(texture)));
         let [bw, bh] = g.backdrop_size_m;
         let thickness = 0.01;
         let mut backdrop = Mesh::new();
@@ -306,7 +305,11 @@ pub fn bin_scene(objects: &[SimObject], count: usize, seed: u64) -> BinScene {
     }];
     let mut placements = Vec::new();
     let mut placed_bounds: Vec<([f64; 3], [f64; 3])> = Vec::new();
-    let count = if objects.is_empty() { 0 } else { count.min(999) };
+    let count = if objects.is_empty() {
+        0
+    } else {
+        count.min(999)
+    };
     for k in 0..count {
         let oi = rng.random_range(0..objects.len());
         let obj = &objects[oi];

@@ -151,7 +151,8 @@ impl Default for D3400Model {
 impl D3400Model {
     /// Intrinsics at the delivered resolution.
     pub fn intrinsics(&self) -> Intrinsics {
-        let height = ((self.width as u64 * self.sensor.height as u64) / self.sensor.width as u64) as u32;
+        let height =
+            ((self.width as u64 * self.sensor.height as u64) / self.sensor.width as u64) as u32;
         self.sensor.scaled_to(self.width, height)
     }
 }
@@ -180,18 +181,45 @@ impl NoiseTable {
 /// Acklam's rational approximation of the standard normal quantile (|error| < 1.2e-9).
 #[allow(clippy::excessive_precision)]
 fn inverse_normal_cdf(p: f64) -> f64 {
-    const A: [f64; 6] = [-3.969683028665376e1, 2.209460984245205e2, -2.759285104469687e2, 1.383577518672690e2, -3.066479806614716e1, 2.506628277459239];
-    const B: [f64; 5] = [-5.447609879822406e1, 1.615858368580409e2, -1.556989798598866e2, 6.680131188771972e1, -1.328068155288572e1];
-    const C: [f64; 6] = [-7.784894002430293e-3, -3.223964580411365e-1, -2.400758277161838, -2.549732539343734, 4.374664141464968, 2.938163982698783];
-    const D: [f64; 4] = [7.784695709041462e-3, 3.224671290700398e-1, 2.445134137142996, 3.754408661907416];
+    const A: [f64; 6] = [
+        -3.969683028665376e1,
+        2.209460984245205e2,
+        -2.759285104469687e2,
+        1.383577518672690e2,
+        -3.066479806614716e1,
+        2.506628277459239,
+    ];
+    const B: [f64; 5] = [
+        -5.447609879822406e1,
+        1.615858368580409e2,
+        -1.556989798598866e2,
+        6.680131188771972e1,
+        -1.328068155288572e1,
+    ];
+    const C: [f64; 6] = [
+        -7.784894002430293e-3,
+        -3.223964580411365e-1,
+        -2.400758277161838,
+        -2.549732539343734,
+        4.374664141464968,
+        2.938163982698783,
+    ];
+    const D: [f64; 4] = [
+        7.784695709041462e-3,
+        3.224671290700398e-1,
+        2.445134137142996,
+        3.754408661907416,
+    ];
     let pl = 0.02425;
     if p < pl {
         let q = (-2.0 * p.ln()).sqrt();
-        (((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5]) / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
+        (((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5])
+            / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
     } else if p <= 1.0 - pl {
         let q = p - 0.5;
         let r = q * q;
-        (((((A[0] * r + A[1]) * r + A[2]) * r + A[3]) * r + A[4]) * r + A[5]) * q / (((((B[0] * r + B[1]) * r + B[2]) * r + B[3]) * r + B[4]) * r + 1.0)
+        (((((A[0] * r + A[1]) * r + A[2]) * r + A[3]) * r + A[4]) * r + A[5]) * q
+            / (((((B[0] * r + B[1]) * r + B[2]) * r + B[3]) * r + B[4]) * r + 1.0)
     } else {
         -inverse_normal_cdf(1.0 - p)
     }
@@ -283,7 +311,13 @@ pub fn truth_of(
     let mask_pixels: Vec<u8> = render
         .label
         .iter()
-        .map(|&l| if l == crate::sim::scene::LABEL_OBJECT { 255 } else { 0 })
+        .map(|&l| {
+            if l == crate::sim::scene::LABEL_OBJECT {
+                255
+            } else {
+                0
+            }
+        })
         .collect();
     let mask = GrayImage::from_raw(render.width, render.height, mask_pixels)
         .unwrap_or_else(|| GrayImage::new(render.width, render.height));
@@ -314,7 +348,12 @@ mod tests {
         let t = noise_table();
         let n = t.values.len() as f64;
         let mean: f64 = t.values.iter().map(|&v| v as f64).sum::<f64>() / n;
-        let var: f64 = t.values.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
+        let var: f64 = t
+            .values
+            .iter()
+            .map(|&v| (v as f64 - mean).powi(2))
+            .sum::<f64>()
+            / n;
         assert!(mean.abs() < 1e-6, "{mean}");
         assert!((var - 1.0).abs() < 0.01, "{var}");
     }
