@@ -4,7 +4,15 @@
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
-use kreisel_hal::capture::{run_capture, CaptureConfig, Operator, Progress, Rig};
+use kreisel_hal::calibration::rotation::{
+    board_from_layout, calibrate_frames, capture_rotation, rotation_from_capture, write_calibration,
+    RotationConfig,
+};
+use kreisel_hal::calibration::AxisCheckConfig;
+use kreisel_hal::capture::{
+    run_capture, CalibrationSource, CaptureConfig, CaptureFolder, Operator, Progress, Rig,
+};
+use kreisel_hal::sim::apriltag::BoardLayout;
 use kreisel_hal::clock::{Clock, SystemClock};
 use kreisel_hal::device::{self, Turntable};
 use kreisel_hal::sim::rig::{SimRig, SimRigConfig};
@@ -35,6 +43,8 @@ enum Command {
 enum RigCommand {
     /// Capture an object: background frame, then sequences × turntable stops.
     Capture(CaptureArgs),
+    /// Calibrate the rig from the AprilTag board on the turntable (one full turn).
+    Calibrate(CalibrateArgs),
     /// Render one simulated frame (colour, depth, mask PNGs) for a person to look at.
     Render(RenderArgs),
     /// Drive the turntable.
@@ -109,6 +119,71 @@ struct CaptureArgs {
     /// Turntable of a real rig.
     #[arg(long, default_value = "serial:/dev/ttyUSB0")]
     turntable: String,
+    /// Calibration the poses come from (from `kreisel rig calibrate`). Without it, a simulated
+    /// capture calibrates the rig first with one turn of the empty turntable.
+    #[arg(long)]
+    calibration: Option<PathBuf>,
+    #[command(flatten)]
+    turn: TurnArgs,
+}
+
+#[derive(Args, Clone)]
+struct TurnArgs {
+    /// Tag board file (JSON, tag ids, sizes and positions); default: the rig's nine-tag ring.
+    #[arg(long)]
+    board: Option<PathBuf>,
+    /// Turntable stops of a calibration turn.
+    #[arg(long, default_value_t = 24)]
+    calibration_stops: u32,
+}
+
+impl TurnArgs {
+    fn board(&self) -> Result<BoardLayout> {
+        match &self.board {
+            Some(p) => Ok(BoardLayout::load(p)?),
+            None => Ok(BoardLayout::default()),
+        }
+    }
+    fn rotation(&self, settle_ms: u64, max_dt_ms: f64) -> Result<RotationConfig> {
+        Ok(RotationConfig {
+            stops: self.calibration_stops,
+            settle: Duration::from_millis(settle_ms),
+            max_dt: duration_ms(max_dt_ms, "--max-dt-ms")?,
+        })
+    }
+}
+
+fn duration_ms(ms: f64, flag: &str) -> Result<Duration> {
+    Duration::try_from_secs_f64(ms / 1e3).map_err(|_| anyhow::anyhow!("{flag} {ms} is not a duration"))
+}
+
+#[derive(Args)]
+struct CalibrateArgs {
+    #[command(flatten)]
+    sim: SimArgs,
+    #[command(flatten)]
+    turn: TurnArgs,
+    /// Calibrate from the stops of a capture folder instead of turning the turntable now.
+    #[arg(long)]
+    from: Option<PathBuf>,
+    /// Where calibration.json and the plots go.
+    #[arg(long)]
+    out: PathBuf,
+    /// Wait after each turntable move, milliseconds.
+    #[arg(long, default_value_t = 300)]
+    settle_ms: u64,
+    /// RGB-D frame and still further apart than this are not paired, milliseconds.
+    #[arg(long, default_value_t = 20.0)]
+    max_dt_ms: f64,
+    /// RGB-D camera of a real rig.
+    #[arg(long, default_value = "realsense:auto")]
+    rgbd: String,
+    /// Still camera of a real rig.
+    #[arg(long, default_value = "gphoto2:auto")]
+    still: String,
+    /// Turntable of a real rig.
+    #[arg(long, default_value = "serial:/dev/ttyUSB0")]
+    turntable: String,
 }
 
 #[derive(Args)]
@@ -174,6 +249,7 @@ fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Rig(RigCommand::Capture(a)) => capture(a),
         Command::Rig(RigCommand::Render(a)) => render(a),
+        Command::Rig(RigCommand::Calibrate(a)) => calibrate(a),
         Command::Rig(RigCommand::Turntable(a)) => turntable(a),
         Command::Rig(RigCommand::Devices(a)) => devices(a),
     }
@@ -223,11 +299,20 @@ fn capture(a: CaptureArgs) -> Result<()> {
         object: a.sim.object.clone(),
         sequences: a.sequences,
         stops: a.stops,
-        max_dt: Duration::try_from_secs_f64(a.max_dt_ms / 1e3)
-            .map_err(|_| anyhow::anyhow!("--max-dt-ms {} is not a duration", a.max_dt_ms))?,
+        max_dt: duration_ms(a.max_dt_ms, "--max-dt-ms")?,
         settle: Duration::from_millis(a.settle_ms),
         force: a.force,
         seed: a.sim.sim.then_some(a.sim.seed),
+        calibration: match (&a.calibration, a.sim.sim) {
+            (Some(p), _) => CalibrationSource::File(p.clone()),
+            (None, true) => CalibrationSource::Turn {
+                board: a.turn.board()?,
+                rotation: a.turn.rotation(a.settle_ms, a.max_dt_ms)?,
+            },
+            (None, false) => bail!(
+                "a real rig needs --calibration FILE: run `kreisel rig calibrate` after the cameras were last moved"
+            ),
+        },
         ..CaptureConfig::default()
     };
     let sim;
@@ -235,15 +320,7 @@ fn capture(a: CaptureArgs) -> Result<()> {
         sim = a.sim.rig()?;
         (sim.rig()?, Box::new(sim.operator()))
     } else {
-        let rig = Rig {
-            rgbd: device::open_rgbd_camera(&a.rgbd)?,
-            still: device::open_still_camera(&a.still)?,
-            turntable: device::open_turntable(&a.turntable)?,
-            clock: Arc::new(SystemClock::new()),
-            depth_scale_m: 1.0 / 8000.0,
-            truth: None,
-        };
-        (rig, Box::new(TerminalOperator))
+        (real_rig(&a.rgbd, &a.still, &a.turntable)?, Box::new(TerminalOperator))
     };
     let bar = ProgressBar::new(u64::from(a.sequences * a.stops));
     bar.set_style(
@@ -254,6 +331,10 @@ fn capture(a: CaptureArgs) -> Result<()> {
         .progress_chars("=> "),
     );
     let mut on_progress = |p: &Progress| match p {
+        Progress::Calibrating { done, total } => {
+            bar.set_message(format!("calibration turn {done}/{total}"));
+            bar.tick();
+        }
         Progress::Started { total, done } => {
             bar.set_length(u64::from(*total));
             bar.set_position(u64::from(*done));
@@ -305,6 +386,72 @@ fn render(a: RenderArgs) -> Result<()> {
     sim.clock().sleep(Duration::from_millis(500));
     sim.place_object(a.sequence);
     let written = kreisel_hal::sim::preview::write_preview(&sim, &a.out)?;
+    for p in written {
+        println!("{}", p.display());
+    }
+    Ok(())
+}
+
+fn real_rig(rgbd: &str, still: &str, turntable: &str) -> Result<Rig> {
+    Ok(Rig {
+        rgbd: device::open_rgbd_camera(rgbd)?,
+        still: device::open_still_camera(still)?,
+        turntable: device::open_turntable(turntable)?,
+        clock: Arc::new(SystemClock::new()),
+        depth_scale_m: 1.0 / 8000.0,
+        truth: None,
+    })
+}
+
+fn calibrate(a: CalibrateArgs) -> Result<()> {
+    let board_layout = a.turn.board()?;
+    let board = board_from_layout(&board_layout).context("the tag board")?;
+    let sim;
+    let (frames, rgbd_k, still_k, truth) = if let Some(from) = &a.from {
+        let folder = CaptureFolder::open(from)?;
+        let frames = rotation_from_capture(&folder)?;
+        let truth = folder.rig_truth()?;
+        (frames, folder.session.rgbd.intrinsics, folder.session.still.intrinsics, truth)
+    } else {
+        let (mut rig, mut operator): (Rig, Box<dyn Operator>) = if a.sim.sim {
+            sim = a.sim.rig()?;
+            (sim.rig()?, Box::new(sim.operator()))
+        } else {
+            (real_rig(&a.rgbd, &a.still, &a.turntable)?, Box::new(TerminalOperator))
+        };
+        let bar = ProgressBar::new(u64::from(a.turn.calibration_stops));
+        let rotation = a.turn.rotation(a.settle_ms, a.max_dt_ms)?;
+        let frames = capture_rotation(&mut rig, operator.as_mut(), &rotation, &mut |done, _| {
+            bar.set_position(u64::from(done))
+        })?;
+        bar.finish_and_clear();
+        (frames, rig.rgbd.intrinsics(), rig.still.intrinsics(), rig.truth.clone())
+    };
+    let run = calibrate_frames(&board, &rgbd_k, Some(&still_k), &frames, &AxisCheckConfig::default())
+        .context("calibration")?;
+    let (calibration, written) = write_calibration(&a.out, &run, truth.as_ref())?;
+    let report = |name: &str, fit: &kreisel_hal::calibration::AxisFit| {
+        println!(
+            "{name}: turntable radius {:.1} mm seen from the camera, circle residual {:.2} mm RMS \
+             (grid search {:.2} mm)",
+            fit.least_squares.radius_m * 1e3,
+            fit.least_squares.residual_rms_mm,
+            fit.grid_search.residual_rms_mm
+        );
+    };
+    report("SR300", &run.rgbd_fit);
+    if let Some(f) = &run.still_fit {
+        report("D3400", f);
+    }
+    if let Some(e) = &calibration.error_vs_ground_truth {
+        println!(
+            "against the simulator's truth: centre {:.3} mm, axis {:.4}°, extrinsics {:.3} mm / {:.4}°",
+            e.centre_mm,
+            e.axis_deg,
+            e.extrinsics_mm.unwrap_or(f64::NAN),
+            e.extrinsics_deg.unwrap_or(f64::NAN)
+        );
+    }
     for p in written {
         println!("{}", p.display());
     }

@@ -317,6 +317,11 @@ pub struct AxisErrors {
 /// How far a calibration is from the simulator's truth.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct GroundTruthErrors {
+    /// Distance between the estimated and the true turntable centre, millimetres: the worse
+    /// of the two cameras' fits (each in its own camera frame).
+    pub centre_mm: f64,
+    /// Angle between the estimated and the true turntable axis, degrees: the worse camera.
+    pub axis_deg: f64,
     /// The RGB-D camera's axis fit.
     pub rgbd: AxisErrors,
     /// The still camera's axis fit.
@@ -368,6 +373,8 @@ pub fn ground_truth_errors(
         _ => (None, None),
     };
     Ok(GroundTruthErrors {
+        centre_mm: still.map_or(rgbd.centre_mm, |s| s.centre_mm.max(rgbd.centre_mm)),
+        axis_deg: still.map_or(rgbd.axis_deg, |s| s.axis_deg.max(rgbd.axis_deg)),
         rgbd,
         still,
         extrinsics_mm,

@@ -50,6 +50,7 @@ pub mod report;
 pub mod synthetic;
 
 mod solve;
+pub mod rotation;
 
 use crate::error::{HalError, Result};
 use crate::geometry::Intrinsics;

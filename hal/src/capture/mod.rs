@@ -24,6 +24,9 @@
 //!       truth.json             true poses and turntable angle ([`TruthRecord`])
 //!       mask.png still_mask.png   exact object masks (255 = object)
 //!       labels.png still_labels.png  exact labels (0 none, 1 object, 2 turntable, 3 tags, 4 backdrop)
+//!   calibration/               the calibration the poses come from: calibration.json (a copy
+//!                              of `--calibration FILE`, or made by a calibration turn of the
+//!                              empty turntable at the start), rgbd_axis.png, still_axis.png
 //!   capture.json               written when the capture is complete ([`CaptureSummary`])
 //! ```
 //!
@@ -34,7 +37,7 @@
 //! settings, is never overwritten without `--force`.
 
 mod folder;
-mod session;
+pub(crate) mod session;
 
 pub use folder::*;
 pub use session::*;

@@ -1,7 +1,11 @@
 //! Running a capture session.
 
 use super::folder::*;
+use crate::calibration::format::Calibration;
+use crate::calibration::rotation::{board_from_layout, calibrate_frames, capture_rotation, write_calibration, RotationConfig};
+use crate::calibration::AxisCheckConfig;
 use crate::clock::{Clock, TimeNs};
+use crate::sim::apriltag::BoardLayout;
 use crate::device::{RgbdCamera, StillCamera, Turntable};
 use crate::error::{HalError, Result};
 use crate::frame::{FrameTruth, RgbdFrame, StillFrame};
@@ -9,7 +13,7 @@ use crate::fsutil::{write_atomic, write_json_atomic, write_png_atomic};
 use crate::geometry::PoseRecord;
 use crate::sync::match_greedy;
 use std::f64::consts::TAU;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -32,6 +36,24 @@ pub struct CaptureConfig {
     pub force: bool,
     /// Seed of the simulated rig (recorded), if simulated.
     pub seed: Option<u64>,
+    /// Where the calibration the poses come from is taken from.
+    pub calibration: CalibrationSource,
+}
+
+/// Where a capture's calibration comes from. Whichever it is, the capture folder keeps a copy
+/// (`calibration/calibration.json`), so every capture carries the calibration of its poses.
+#[derive(Debug, Clone, Default)]
+pub enum CalibrationSource {
+    /// None: the capture has no calibration (later stages refuse to make poses from it).
+    #[default]
+    None,
+    /// A file written by `kreisel rig calibrate`.
+    File(PathBuf),
+    /// Calibrate first: one turn of the empty turntable, the tags of `board` detected.
+    Turn {
+        board: BoardLayout,
+        rotation: RotationConfig,
+    },
 }
 
 impl Default for CaptureConfig {
@@ -45,6 +67,7 @@ impl Default for CaptureConfig {
             attempts_per_stop: 4,
             force: false,
             seed: None,
+            calibration: CalibrationSource::None,
         }
     }
 }
@@ -74,6 +97,8 @@ pub struct Rig {
 /// What a running capture reports.
 #[derive(Debug, Clone)]
 pub enum Progress {
+    /// The calibration turn: `done` of `total` stops.
+    Calibrating { done: u32, total: u32 },
     /// The capture starts: `done` of `total` stops are already on disk.
     Started { total: u32, done: u32 },
     /// A sequence starts (the operator has placed the object).
@@ -130,6 +155,7 @@ pub fn run_capture(
     }
 
     let started_ns = rig.clock.now_ns();
+    ensure_calibration(rig, operator, config, out, progress)?;
     rig.turntable.home()?;
     rig.rgbd.start()?;
 
@@ -211,6 +237,60 @@ pub fn run_capture(
     debug_assert!(discarded_now <= summary.discarded_pairs);
     write_json_atomic(&out.join("capture.json"), &summary)?;
     Ok(summary)
+}
+
+/// Puts the capture's calibration into `out/calibration/` unless it is there already (a
+/// resumed capture keeps the calibration it started with).
+fn ensure_calibration(
+    rig: &mut Rig,
+    operator: &mut dyn Operator,
+    config: &CaptureConfig,
+    out: &Path,
+    progress: &mut dyn FnMut(&Progress),
+) -> Result<()> {
+    let dir = out.join("calibration");
+    let path = dir.join("calibration.json");
+    if path.exists() {
+        Calibration::load(&path)?;
+        return Ok(());
+    }
+    match &config.calibration {
+        CalibrationSource::None => Ok(()),
+        CalibrationSource::File(source) => {
+            let calibration = Calibration::load(source)?;
+            let rgbd = rig.rgbd.intrinsics();
+            if calibration.rgbd.intrinsics.width != rgbd.width
+                || calibration.rgbd.intrinsics.height != rgbd.height
+            {
+                return Err(HalError::bad_file(
+                    source,
+                    format!(
+                        "rgbd.intrinsics are for {}×{} images, the camera delivers {}×{}",
+                        calibration.rgbd.intrinsics.width,
+                        calibration.rgbd.intrinsics.height,
+                        rgbd.width,
+                        rgbd.height
+                    ),
+                ));
+            }
+            calibration.save(&path)
+        }
+        CalibrationSource::Turn { board, rotation } => {
+            let board = board_from_layout(board)?;
+            let frames = capture_rotation(rig, operator, rotation, &mut |done, total| {
+                progress(&Progress::Calibrating { done, total })
+            })?;
+            let run = calibrate_frames(
+                &board,
+                &rig.rgbd.intrinsics(),
+                Some(&rig.still.intrinsics()),
+                &frames,
+                &AxisCheckConfig::default(),
+            )?;
+            write_calibration(&dir, &run, rig.truth.as_ref())?;
+            Ok(())
+        }
+    }
 }
 
 fn validate(config: &CaptureConfig) -> Result<()> {
@@ -318,14 +398,14 @@ fn remove_temp_files(dir: &Path) -> Result<()> {
 }
 
 /// A matched pair.
-struct Pair {
-    rgbd: RgbdFrame,
-    still: StillFrame,
-    dt_ns: TimeNs,
+pub(crate) struct Pair {
+    pub(crate) rgbd: RgbdFrame,
+    pub(crate) still: StillFrame,
+    pub(crate) dt_ns: TimeNs,
 }
 
 /// Shoots stills until one matches an RGB-D frame; returns it and how many were discarded.
-fn shoot_pair(rig: &mut Rig, config: &CaptureConfig, what: &str) -> Result<(Pair, u32)> {
+pub(crate) fn shoot_pair(rig: &mut Rig, config: &CaptureConfig, what: &str) -> Result<(Pair, u32)> {
     let max_dt_ns = config.max_dt.as_nanos() as TimeNs;
     let mut nearest_ms = f64::INFINITY;
     for attempt in 0..config.attempts_per_stop {

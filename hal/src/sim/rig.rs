@@ -45,6 +45,10 @@ pub struct SimRigConfig {
     pub d3400_eye_m: [f64; 3],
     /// Where both cameras look, base frame.
     pub look_at_m: [f64; 3],
+    /// How the operator actually laid the printed board on the platter: shift x, y (metres)
+    /// and turn (radians) of the board frame relative to the turntable frame. Nobody lays it
+    /// perfectly centred; calibration must not depend on it.
+    pub board_misplacement: [f64; 3],
 }
 
 impl Default for SimRigConfig {
@@ -61,6 +65,7 @@ impl Default for SimRigConfig {
             sr300_eye_m: [0.04, -0.52, 0.34],
             d3400_eye_m: [-0.14, -0.78, 0.46],
             look_at_m: [0.0, 0.0, 0.05],
+            board_misplacement: [0.0042, -0.0031, 0.047],
         }
     }
 }
@@ -119,6 +124,19 @@ impl Shared {
     }
 }
 
+/// The board laid on the platter shifted by `(dx_m, dy_m)` and turned by `yaw_rad` about the
+/// platter's z axis: tag positions in turntable coordinates.
+pub fn board_laid_on_platter(board: &BoardLayout, dx_m: f64, dy_m: f64, yaw_rad: f64) -> BoardLayout {
+    let (s, c) = yaw_rad.sin_cos();
+    let mut placed = board.clone();
+    for t in &mut placed.tags {
+        let [x, y] = t.centre_m;
+        t.centre_m = [c * x - s * y + dx_m, s * x + c * y + dy_m];
+        t.rotation_rad += yaw_rad;
+    }
+    placed
+}
+
 /// `base_from_turntable` for a platter angle.
 pub fn base_from_turntable(angle_rad: f64) -> Pose {
     Isometry3::rotation(Vector3::z() * angle_rad)
@@ -148,7 +166,10 @@ impl SimRig {
         let d3400_from_base = look_at(&Point3::from(config.d3400_eye_m), &target, &Vector3::z());
         config.sr300.intrinsics.validate()?;
         config.board.validate()?;
-        let assets = RigAssets::new(&config.geometry, &config.board);
+        let [dx, dy, yaw] = config.board_misplacement;
+        let placed = board_laid_on_platter(&config.board, dx, dy, yaw);
+        placed.validate()?;
+        let assets = RigAssets::new(&config.geometry, &placed);
         config.d3400.intrinsics().validate()?;
         Ok(SimRig {
             shared: Arc::new(Shared {
@@ -175,6 +196,11 @@ impl SimRig {
     /// The object on the rig.
     pub fn object(&self) -> &SimObject {
         &self.shared.object
+    }
+
+    /// The tag board as printed (board coordinates), what an operator's board file says.
+    pub fn board(&self) -> &BoardLayout {
+        &self.shared.config.board
     }
 
     /// The simulated turntable firmware (for fault injection in tests).
