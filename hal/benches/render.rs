@@ -7,7 +7,7 @@ use kreisel_hal::geometry::{look_at, Intrinsics, Pose};
 use kreisel_hal::sim::apriltag::BoardLayout;
 use kreisel_hal::sim::mesh::{Instance, Material, Mesh, Scene};
 use kreisel_hal::sim::objects::load_object;
-use kreisel_hal::sim::raster::render;
+use kreisel_hal::sim::raster::{render, render_into, RenderOutput};
 use kreisel_hal::sim::scene::{bin_scene, RigAssets, RigGeometry};
 use nalgebra::{Isometry3, Point3, Vector3};
 use std::sync::Arc;
@@ -51,14 +51,25 @@ fn time(label: &str, scene: &Scene, camera_from_world: &Pose, k: &Intrinsics, fr
     } else {
         format!("{:.2}", cpu_ms[cpu_ms.len() / 2])
     };
+    // The same with buffers reused across frames (render_into).
+    let mut reuse = RenderOutput::empty();
+    let mut reuse_ms = Vec::with_capacity(frames);
+    for _ in 0..frames {
+        let t = Instant::now();
+        render_into(scene, camera_from_world, k, &mut reuse);
+        reuse_ms.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    reuse_ms.sort_by(f64::total_cmp);
     println!(
         "{label:<34} {}x{} {triangles:>6} triangles, {:>5.1}% covered: median {:.2} ms/frame wall \
-         (min {:.2}), median {cpu} ms/frame CPU",
+         (min {:.2}), median {cpu} ms/frame CPU; render_into: median {:.2} (min {:.2})",
         k.width,
         k.height,
         100.0 * covered as f64 / (k.width * k.height) as f64,
         ms[ms.len() / 2],
-        ms[0]
+        ms[0],
+        reuse_ms[reuse_ms.len() / 2],
+        reuse_ms[0]
     );
 }
 

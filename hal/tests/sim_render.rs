@@ -331,7 +331,12 @@ fn textures_are_sampled_upright_and_exactly() {
         mid[0] > 30 && mid[0] < 200 && mid[1] > 30 && mid[1] < 200,
         "{mid:?}"
     );
-    assert_eq!(out.albedo_luma[240 * 640 + 320] > 0, true);
+    // Albedo luminance is linear: red texel (200, 30, 30) decodes to (0.578, 0.0123, 0.0123),
+    // luma 0.1326 → 34 of 255.
+    let p = cam * Point3::new(-0.05, -0.005, 0.05);
+    let (x, y) = k.project(&p).unwrap();
+    let luma = out.albedo_luma[y as usize * 640 + x as usize];
+    assert!((33..=35).contains(&luma), "{luma}");
 }
 
 #[test]
@@ -590,10 +595,7 @@ fn check_bin(out: &RenderOutput, placements: &[(usize, Pose)], objs: &[objects::
             assert!(p.y.abs() <= scene::TOTE_INNER_M[1] / 2.0 + 1e-6);
         }
     }
-    assert!(
-        out.label.iter().any(|&l| l == scene::LABEL_BACKDROP),
-        "tote visible"
-    );
+    assert!(out.label.contains(&scene::LABEL_BACKDROP), "tote visible");
     // Crowded: some objects got stacked on others (their lowest point is off the floor).
     let stacked = placements.iter().filter(|(oi, pose)| {
         let lowest = objs[*oi]

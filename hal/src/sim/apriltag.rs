@@ -89,11 +89,11 @@ pub const BIT_Y: [u32; NBITS] = [
 pub fn tag_cells(id: u32) -> Option<[[bool; 10]; 10]> {
     let code = *TAG36H11_CODES.get(id as usize)?;
     let mut cells = [[false; 10]; 10];
-    for i in 0..10 {
-        cells[0][i] = true;
-        cells[9][i] = true;
-        cells[i][0] = true;
-        cells[i][9] = true;
+    cells[0] = [true; 10];
+    cells[9] = [true; 10];
+    for row in cells.iter_mut() {
+        row[0] = true;
+        row[9] = true;
     }
     for i in 0..NBITS {
         if code & (1u64 << (NBITS - 1 - i)) != 0 {
@@ -202,7 +202,10 @@ impl BoardLayout {
         if self.family != FAMILY_36H11 {
             return Err(HalError::invalid(
                 "board.family",
-                format!("unknown tag family `{}` (known: {FAMILY_36H11})", self.family),
+                format!(
+                    "unknown tag family `{}` (known: {FAMILY_36H11})",
+                    self.family
+                ),
             ));
         }
         if self.tags.is_empty() {
@@ -351,10 +354,11 @@ fn squares_overlap(a: &TagPlacement, b: &TagPlacement) -> bool {
     };
     for axis in axes(a).into_iter().chain(axes(b)) {
         let proj = |cs: &[[f64; 2]; 4]| {
-            cs.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
-                let d = p[0] * axis[0] + p[1] * axis[1];
-                (lo.min(d), hi.max(d))
-            })
+            cs.iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
+                    let d = p[0] * axis[0] + p[1] * axis[1];
+                    (lo.min(d), hi.max(d))
+                })
         };
         let (alo, ahi) = proj(&ca);
         let (blo, bhi) = proj(&cb);
@@ -389,14 +393,15 @@ mod tests {
         let row2: Vec<bool> = (2..7).map(|x| cells[2][x]).collect();
         assert_eq!(row2, vec![true, true, false, true, false]);
         // Rings: outer white, inner black.
-        for i in 0..10 {
-            assert!(cells[0][i] && cells[9][i] && cells[i][0] && cells[i][9]);
-        }
-        for i in 1..9 {
-            assert!(!cells[1][i] && !cells[8][i] && !cells[i][1] && !cells[i][8]);
-        }
+        assert!(cells[0].iter().chain(&cells[9]).all(|&c| c));
+        assert!(cells.iter().all(|row| row[0] && row[9]));
+        assert!(cells[1][1..9].iter().chain(&cells[8][1..9]).all(|&c| !c));
+        assert!(cells[1..9].iter().all(|row| !row[1] && !row[8]));
         for id in 0..TAG36H11_CODES.len() as u32 {
-            assert_eq!(read_code(&tag_cells(id).unwrap()), TAG36H11_CODES[id as usize]);
+            assert_eq!(
+                read_code(&tag_cells(id).unwrap()),
+                TAG36H11_CODES[id as usize]
+            );
         }
     }
 
@@ -459,7 +464,9 @@ mod tests {
                 assert!(src.contains(&format!("tf->bit_x[{i}] = {};", BIT_X[i])));
                 assert!(src.contains(&format!("tf->bit_y[{i}] = {};", BIT_Y[i])));
             }
-            assert!(src.contains("tf->width_at_border = 8;") && src.contains("tf->total_width = 10;"));
+            assert!(
+                src.contains("tf->width_at_border = 8;") && src.contains("tf->total_width = 10;")
+            );
         }
     }
 
@@ -484,12 +491,22 @@ mod tests {
 
     #[test]
     fn validation_names_the_field() {
-        let mut b = BoardLayout::default();
-        b.family = "tag16h5".into();
-        assert!(b.validate().unwrap_err().to_string().contains("board.family"));
+        let b = BoardLayout {
+            family: "tag16h5".into(),
+            ..Default::default()
+        };
+        assert!(b
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("board.family"));
         let mut b = BoardLayout::default();
         b.tags[3].id = 1;
-        assert!(b.validate().unwrap_err().to_string().contains("board.tags[3].id"));
+        assert!(b
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("board.tags[3].id"));
         let mut b = BoardLayout::default();
         b.tags[2].id = 500;
         assert!(b.validate().unwrap_err().to_string().contains("outside"));

@@ -256,8 +256,8 @@ impl Mesh {
         let material_offset = self.materials.len() as u16;
         self.materials.extend(other.materials.iter().cloned());
         for (p, n) in other.positions.iter().zip(&other.normals) {
-            let q = this_from_other
-                * Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+            let q =
+                this_from_other * Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
             let m = this_from_other.rotation
                 * Vector3::new(f64::from(n[0]), f64::from(n[1]), f64::from(n[2]));
             self.positions.push([q.x as f32, q.y as f32, q.z as f32]);
@@ -396,7 +396,9 @@ impl Mesh {
             .iter()
             .position(|p| p.iter().any(|v| !v.is_finite()))
         {
-            return Err(bad(format!("vertex {i} has non-finite texture coordinates")));
+            return Err(bad(format!(
+                "vertex {i} has non-finite texture coordinates"
+            )));
         }
         for (t, tri) in self.triangles.iter().enumerate() {
             if let Some(&i) = tri.iter().find(|&&i| i as usize >= n) {
@@ -496,7 +498,13 @@ mod tests {
     /// positions are welded.
     fn closed_volume(mesh: &Mesh) -> (f64, bool) {
         use std::collections::HashMap;
-        let key = |p: [f32; 3]| ((p[0] + 0.0).to_bits(), (p[1] + 0.0).to_bits(), (p[2] + 0.0).to_bits());
+        let key = |p: [f32; 3]| {
+            (
+                (p[0] + 0.0).to_bits(),
+                (p[1] + 0.0).to_bits(),
+                (p[2] + 0.0).to_bits(),
+            )
+        };
         let mut weld: HashMap<(u32, u32, u32), usize> = HashMap::new();
         let ids: Vec<usize> = mesh
             .positions
@@ -562,7 +570,11 @@ mod tests {
     #[test]
     fn disk_rim_matches_lathe_rim() {
         let disk = Mesh::disk_planar(0.2, 0.0, 32, Material::matte([1.0; 3]));
-        let side = Mesh::lathe(&[(0.0, -0.05), (0.2, -0.05), (0.2, 0.0)], 32, Material::matte([1.0; 3]));
+        let side = Mesh::lathe(
+            &[(0.0, -0.05), (0.2, -0.05), (0.2, 0.0)],
+            32,
+            Material::matte([1.0; 3]),
+        );
         let merged = disk.with(&side, &Pose::identity());
         let (vol, closed) = closed_volume(&merged);
         assert!(closed, "disk + open cylinder should close");
@@ -577,8 +589,16 @@ mod tests {
         assert!(e.contains("thing.obj") && e.contains("triangle 3"), "{e}");
         let mut m = Mesh::cuboid([0.1; 3], Material::matte([0.5; 3]));
         m.positions[0][0] = f32::NAN;
-        assert!(m.validate("x").unwrap_err().to_string().contains("non-finite"));
-        assert!(Mesh::new().validate("e").unwrap_err().to_string().contains("empty"));
+        assert!(m
+            .validate("x")
+            .unwrap_err()
+            .to_string()
+            .contains("non-finite"));
+        assert!(Mesh::new()
+            .validate("e")
+            .unwrap_err()
+            .to_string()
+            .contains("empty"));
     }
 
     proptest! {

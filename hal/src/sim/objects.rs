@@ -215,8 +215,8 @@ pub fn load_obj_mesh(path: &Path) -> Result<Mesh> {
         single_index: true,
         ..Default::default()
     };
-    let (models, materials) =
-        tobj::load_obj(path, &options).map_err(|e| HalError::bad_file(path, format!("OBJ: {e}")))?;
+    let (models, materials) = tobj::load_obj(path, &options)
+        .map_err(|e| HalError::bad_file(path, format!("OBJ: {e}")))?;
     let materials = materials
         .map_err(|e| HalError::bad_file(path, format!("material library (mtllib): {e}")))?;
     let dir = path.parent().unwrap_or(Path::new("."));
@@ -273,7 +273,11 @@ pub fn load_obj_mesh(path: &Path) -> Result<Mesh> {
                 mm.positions[3 * i + 2],
             ]);
             mesh.normals.push(if has_normals {
-                [mm.normals[3 * i], mm.normals[3 * i + 1], mm.normals[3 * i + 2]]
+                [
+                    mm.normals[3 * i],
+                    mm.normals[3 * i + 1],
+                    mm.normals[3 * i + 2],
+                ]
             } else {
                 [0.0, 0.0, 1.0]
             });
@@ -313,8 +317,7 @@ pub fn load_obj_mesh(path: &Path) -> Result<Mesh> {
                     ),
                 ));
             }
-            mesh.triangles
-                .push([base + t[0], base + t[1], base + t[2]]);
+            mesh.triangles.push([base + t[0], base + t[1], base + t[2]]);
             mesh.triangle_material.push(material);
         }
     }
@@ -443,11 +446,7 @@ fn epsom_salts() -> SimObject {
         [0.6, 0.25, 1.0, 0.5],
         [0.6, 0.0, 1.0, 0.25],
     ];
-    let mesh = Mesh::cuboid_with_uv_rects(
-        [0.15, 0.055, 0.095],
-        Material::textured(texture),
-        rects,
-    );
+    let mesh = Mesh::cuboid_with_uv_rects([0.15, 0.055, 0.095], Material::textured(texture), rects);
     finish("epsom_salts".into(), mesh, Symmetry::None, &all_faces())
 }
 
@@ -487,7 +486,14 @@ fn epsom_texture() -> image::RgbImage {
         fill(&mut img, x0, y0, x1, y1, white);
         fill(&mut img, x0, y0, x1, y0 + h / 5, blue);
         fill(&mut img, x0, y1 - h / 6, x1, y1, green);
-        draw_text(&mut img, text, x0 + (x1 - x0) / 12, y0 + h * 2 / 5, (x1 - x0) * 5 / 6, dark);
+        draw_text(
+            &mut img,
+            text,
+            x0 + (x1 - x0) / 12,
+            y0 + h * 2 / 5,
+            (x1 - x0) * 5 / 6,
+            dark,
+        );
         // A thin stripe under the text.
         fill(
             &mut img,
@@ -503,8 +509,22 @@ fn epsom_texture() -> image::RgbImage {
         let (x0, y0, x1, y1) = region(rect);
         fill(&mut img, x0, y0, x1, y1, blue);
         let (w, h) = (x1 - x0, y1 - y0);
-        fill(&mut img, x0 + w / 6, y0 + h / 3, x1 - w / 6, y0 + h * 2 / 3, white);
-        draw_text(&mut img, "EPSOM", x0 + w / 5, y0 + h * 5 / 12, w * 3 / 5, dark);
+        fill(
+            &mut img,
+            x0 + w / 6,
+            y0 + h / 3,
+            x1 - w / 6,
+            y0 + h * 2 / 3,
+            white,
+        );
+        draw_text(
+            &mut img,
+            "EPSOM",
+            x0 + w / 5,
+            y0 + h * 5 / 12,
+            w * 3 / 5,
+            dark,
+        );
     }
     for rect in [[0.6, 0.25, 1.0, 0.5], [0.6, 0.0, 1.0, 0.25]] {
         let (x0, y0, x1, y1) = region(rect);
@@ -764,7 +784,13 @@ fn drill(spec: &DrillSpec) -> SimObject {
     };
     let collar = cylinder(r * 0.65, 0.02, 32, Material::matte(spec.grip));
     let chuck = Mesh::lathe(
-        &[(0.0, 0.0), (0.019, 0.0), (0.019, 0.03), (0.012, 0.045), (0.0, 0.045)],
+        &[
+            (0.0, 0.0),
+            (0.019, 0.0),
+            (0.019, 0.03),
+            (0.012, 0.045),
+            (0.0, 0.045),
+        ],
         32,
         metal,
     );
@@ -776,7 +802,7 @@ fn drill(spec: &DrillSpec) -> SimObject {
     let battery = Mesh::cuboid(spec.battery_m, Material::matte(spec.battery));
     let tilt = spec.handle_tilt_rad;
     // Grip centre below the body, leaning back (towards −x) at the bottom.
-    let gx = -0.2 * f64::from(l) + 0.5 * f64::from(spec.handle_length_m) * tilt.sin() * -1.0;
+    let gx = -0.2 * f64::from(l) - 0.5 * f64::from(spec.handle_length_m) * tilt.sin();
     let gz = -f64::from(r) - 0.5 * f64::from(spec.handle_length_m) * tilt.cos() + 0.01;
     let bottom_x = gx - 0.5 * f64::from(spec.handle_length_m) * tilt.sin();
     let bottom_z = gz - 0.5 * f64::from(spec.handle_length_m) * tilt.cos();
@@ -784,7 +810,10 @@ fn drill(spec: &DrillSpec) -> SimObject {
     drill.merge(&body, &along_x([0.0, 0.0, 0.0]));
     drill.merge(&collar, &along_x([f64::from(h) + 0.01, 0.0, 0.0]));
     drill.merge(&chuck, &along_x([f64::from(h) + 0.02, 0.0, 0.0]));
-    drill.merge(&bit, &along_x([f64::from(h) + 0.065 + 0.0175 - 0.002, 0.0, 0.0]));
+    drill.merge(
+        &bit,
+        &along_x([f64::from(h) + 0.065 + 0.0175 - 0.002, 0.0, 0.0]),
+    );
     drill.merge(&grip, &pose([gx, 0.0, gz], 0.0, -tilt, 0.0));
     drill.merge(
         &battery,
@@ -821,7 +850,11 @@ mod tests {
                 assert!((lo[k] + hi[k]).abs() < 1e-5, "{name} not centred");
                 assert!(((hi[k] - lo[k]) as f64 - o.size_m[k]).abs() < 1e-6);
             }
-            assert!(o.size_m.iter().all(|&s| s > 0.005 && s < 0.35), "{name} {:?}", o.size_m);
+            assert!(
+                o.size_m.iter().all(|&s| s > 0.005 && s < 0.35),
+                "{name} {:?}",
+                o.size_m
+            );
             assert!(o.resting_poses.len() >= 2, "{name}");
             let mut downs = Vec::new();
             for p in &o.resting_poses {
@@ -838,7 +871,9 @@ mod tests {
                 // The object direction that points down.
                 let down = p.rotation.inverse() * -Vector3::z();
                 assert!(
-                    downs.iter().all(|d: &Vector3<f64>| (d - down).norm() > 1e-6),
+                    downs
+                        .iter()
+                        .all(|d: &Vector3<f64>| (d - down).norm() > 1e-6),
                     "{name}: two resting poses on the same face"
                 );
                 downs.push(down);
@@ -866,8 +901,7 @@ mod tests {
         let text = toml::to_string(&f).unwrap();
         let back: ObjectFile = toml::from_str(&text).unwrap();
         assert_eq!(back, f);
-        let none: ObjectFile =
-            toml::from_str("name = \"x\"\nsize_m = [0.1, 0.1, 0.1]\n").unwrap();
+        let none: ObjectFile = toml::from_str("name = \"x\"\nsize_m = [0.1, 0.1, 0.1]\n").unwrap();
         assert_eq!(none.symmetry, Symmetry::None);
     }
 

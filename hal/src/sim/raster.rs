@@ -77,6 +77,22 @@ pub struct RenderOutput {
 }
 
 impl RenderOutput {
+    /// An empty output (0 × 0), to be filled by [`render_into`].
+    pub fn empty() -> Self {
+        RenderOutput {
+            width: 0,
+            height: 0,
+            colour: RgbImage::new(0, 0),
+            depth_m: Vec::new(),
+            instance: Vec::new(),
+            label: Vec::new(),
+            object_coords: Vec::new(),
+            shiny: Vec::new(),
+            albedo_luma: Vec::new(),
+            normal_dot_view: Vec::new(),
+        }
+    }
+
     /// 255 where `instance == instance_id`, 0 elsewhere.
     pub fn instance_mask(&self, instance_id: u16) -> image::GrayImage {
         let data = self
@@ -111,36 +127,82 @@ impl RenderOutput {
     }
 }
 
+/// Resizes `v` to `n` copies of `value`, reusing its allocation.
+fn fill<T: Copy>(v: &mut Vec<T>, n: usize, value: T) {
+    v.clear();
+    v.resize(n, value);
+}
+
 /// Renders `scene` as seen by a pinhole camera at `camera_from_world` with `intrinsics`
 /// (distortion ignored). Deterministic: the same inputs give the same bytes.
 pub fn render(scene: &Scene, camera_from_world: &Pose, intrinsics: &Intrinsics) -> RenderOutput {
+    let mut out = RenderOutput::empty();
+    render_into(scene, camera_from_world, intrinsics, &mut out);
+    out
+}
+
+/// [`render`] into an existing output, reusing its buffers (and a per-thread visibility
+/// buffer): for render loops, it saves the page faults of fresh allocations every frame. The
+/// result is identical to [`render`]'s.
+pub fn render_into(
+    scene: &Scene,
+    camera_from_world: &Pose,
+    intrinsics: &Intrinsics,
+    out: &mut RenderOutput,
+) {
+    thread_local! {
+        static VISIBILITY: std::cell::RefCell<Visibility> = const {
+            std::cell::RefCell::new(Visibility {
+                width: 0,
+                height: 0,
+                inv_z: Vec::new(),
+                id: Vec::new(),
+            })
+        };
+    }
     let width = intrinsics.width as usize;
     let height = intrinsics.height as usize;
     let prepared = prepare(scene, camera_from_world);
     let cam = Camera::new(intrinsics);
-    let mut vis = Visibility {
-        width,
-        height,
-        inv_z: vec![0.0; width * height],
-        id: vec![0; width * height],
-    };
-    for (ii, inst) in scene.instances.iter().enumerate() {
-        let vo = prepared.vertex_offset[ii] as usize;
-        let to = prepared.triangle_offset[ii];
-        let pos = &prepared.camera_positions[vo..vo + inst.mesh.positions.len()];
-        if !prepared.instance_visible[ii] {
-            continue;
+    VISIBILITY.with(|cell| {
+        // A re-entrant call (impossible today) would get a fresh buffer instead of panicking.
+        let mut fresh;
+        let mut borrowed = cell.try_borrow_mut().ok();
+        let vis: &mut Visibility = match borrowed.as_deref_mut() {
+            Some(v) => v,
+            None => {
+                fresh = Visibility {
+                    width: 0,
+                    height: 0,
+                    inv_z: Vec::new(),
+                    id: Vec::new(),
+                };
+                &mut fresh
+            }
+        };
+        vis.width = width;
+        vis.height = height;
+        vis.inv_z.clear();
+        vis.inv_z.resize(width * height, 0.0);
+        vis.id.clear();
+        vis.id.resize(width * height, 0);
+        for (ii, inst) in scene.instances.iter().enumerate() {
+            if !prepared.instance_visible[ii] {
+                continue;
+            }
+            let vo = prepared.vertex_offset[ii] as usize;
+            let to = prepared.triangle_offset[ii];
+            let pos = &prepared.camera_positions[vo..vo + inst.mesh.positions.len()];
+            for (t, tri) in inst.mesh.triangles.iter().enumerate() {
+                let (a, b, c) = (tri[0] as usize, tri[1] as usize, tri[2] as usize);
+                if a >= pos.len() || b >= pos.len() || c >= pos.len() {
+                    continue; // invalid mesh: skip the triangle rather than panic
+                }
+                draw_triangle(&cam, vis, [pos[a], pos[b], pos[c]], to + t as u32 + 1);
+            }
         }
-        for (t, tri) in inst.mesh.triangles.iter().enumerate() {
-            let v = [
-                pos[tri[0] as usize],
-                pos[tri[1] as usize],
-                pos[tri[2] as usize],
-            ];
-            draw_triangle(&cam, &mut vis, v, to + t as u32 + 1);
-        }
-    }
-    shade(scene, &prepared, &cam, &vis)
+        shade(scene, &prepared, &cam, vis, out);
+    });
 }
 
 /// Camera constants in `f32`, plus the clip planes.
@@ -217,7 +279,10 @@ fn prepare(scene: &Scene, camera_from_world: &Pose) -> Prepared {
         triangle_offset.push(triangles);
         triangles += inst.mesh.triangles.len() as u32;
         let camera_from_object = camera_from_world * inst.world_from_object;
-        let r: Matrix3<f64> = camera_from_object.rotation.to_rotation_matrix().into_inner();
+        let r: Matrix3<f64> = camera_from_object
+            .rotation
+            .to_rotation_matrix()
+            .into_inner();
         let t = camera_from_object.translation.vector;
         let r32 = r.map(|v| v as f32);
         let t32 = [t.x as f32, t.y as f32, t.z as f32];
@@ -430,11 +495,15 @@ fn raster_triangle_with(
     let min_y = p[0][1].min(p[1][1]).min(p[2][1]);
     let max_y = p[0][1].max(p[1][1]).max(p[2][1]);
     // Pixels whose centres i·256 + 128 lie in [min, max].
-    let x0 = (min_x - HALF_PIXEL_I + SUBPIXEL_I - 1).div_euclid(SUBPIXEL_I).max(0);
+    let x0 = (min_x - HALF_PIXEL_I + SUBPIXEL_I - 1)
+        .div_euclid(SUBPIXEL_I)
+        .max(0);
     let x1 = (max_x - HALF_PIXEL_I)
         .div_euclid(SUBPIXEL_I)
         .min(width as i64 - 1);
-    let y0 = (min_y - HALF_PIXEL_I + SUBPIXEL_I - 1).div_euclid(SUBPIXEL_I).max(0);
+    let y0 = (min_y - HALF_PIXEL_I + SUBPIXEL_I - 1)
+        .div_euclid(SUBPIXEL_I)
+        .max(0);
     let y1 = (max_y - HALF_PIXEL_I)
         .div_euclid(SUBPIXEL_I)
         .min(height as i64 - 1);
@@ -455,6 +524,7 @@ fn raster_triangle_with(
     ];
     let inv_area = 1.0 / area as f32;
     let (iz0, iz1, iz2) = (iz[0] * inv_area, iz[1] * inv_area, iz[2] * inv_area);
+    let dz_dx = step_x[0] as f32 * iz0 + step_x[1] as f32 * iz1 + step_x[2] as f32 * iz2;
     let start_x = x0 * SUBPIXEL_I + HALF_PIXEL_I;
     let columns = x1 - x0;
     for j in y0..=y1 {
@@ -465,40 +535,52 @@ fn raster_triangle_with(
             edge(ea[1].0, ea[1].1, c) - bias[1],
             edge(ea[2].0, ea[2].1, c) - bias[2],
         ];
-        // The covered pixels of a row form one span: solve w_k + n·step_k >= 0 for n.
+        // The covered pixels of a row form one span [lo, hi]. Narrow triangles find it by
+        // testing pixels (cheap); wide ones solve w_k + n·step_k >= 0 for n (a division per
+        // edge, but no per-pixel tests).
         let (mut lo, mut hi) = (0i64, columns);
-        for k in 0..3 {
-            let (wk, sk) = (w[k], step_x[k]);
-            if sk > 0 {
-                if wk < 0 {
-                    lo = lo.max((-wk + sk - 1) / sk);
-                }
-            } else if sk < 0 {
-                if wk < 0 {
+        if columns < 24 {
+            let covered = |n: i64| {
+                (w[0] + n * step_x[0]) | (w[1] + n * step_x[1]) | (w[2] + n * step_x[2]) >= 0
+            };
+            while lo <= hi && !covered(lo) {
+                lo += 1;
+            }
+            while hi >= lo && !covered(hi) {
+                hi -= 1;
+            }
+        } else {
+            for k in 0..3 {
+                let (wk, sk) = (w[k], step_x[k]);
+                if sk > 0 {
+                    if wk < 0 {
+                        lo = lo.max((-wk + sk - 1) / sk);
+                    }
+                } else if sk < 0 {
+                    if wk < 0 {
+                        hi = -1;
+                    } else {
+                        hi = hi.min(wk / -sk);
+                    }
+                } else if wk < 0 {
                     hi = -1;
-                } else {
-                    hi = hi.min(wk / -sk);
                 }
-            } else if wk < 0 {
-                hi = -1;
             }
         }
         if lo > hi {
             continue;
         }
         let row = j as usize * width + x0 as usize;
-        let (mut w0, mut w1, mut w2) = (
+        // 1/z is affine along the span: exact at its start, then stepped.
+        let (w0, w1, w2) = (
             w[0] + lo * step_x[0],
             w[1] + lo * step_x[1],
             w[2] + lo * step_x[2],
         );
-        for n in lo..=hi {
-            debug_assert!((w0 | w1 | w2) >= 0);
-            let z = w0 as f32 * iz0 + w1 as f32 * iz1 + w2 as f32 * iz2;
-            fragment(row + n as usize, z);
-            w0 += step_x[0];
-            w1 += step_x[1];
-            w2 += step_x[2];
+        debug_assert!((w0 | w1 | w2) >= 0);
+        let z_start = w0 as f32 * iz0 + w1 as f32 * iz1 + w2 as f32 * iz2;
+        for (k, n) in (lo..=hi).enumerate() {
+            fragment(row + n as usize, z_start + k as f32 * dz_dx);
         }
     }
 }
@@ -547,15 +629,6 @@ fn sub(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
 #[inline(always)]
 fn deltas(v: [[f32; 3]; 3]) -> [[f32; 3]; 3] {
     [v[0], sub(v[1], v[0]), sub(v[2], v[0])]
-}
-
-#[inline(always)]
-fn interpolate(q: &[[f32; 3]; 3], b1: f32, b2: f32) -> [f32; 3] {
-    [
-        q[0][0] + b1 * q[1][0] + b2 * q[2][0],
-        q[0][1] + b1 * q[1][1] + b2 * q[2][1],
-        q[0][2] + b1 * q[1][2] + b2 * q[2][2],
-    ]
 }
 
 fn setup_triangle<'a>(
@@ -632,28 +705,49 @@ struct ShadeConstants<'a> {
 
 /// Pass 2: one shading evaluation per covered pixel, in runs of consecutive pixels on the same
 /// triangle (per-triangle constants hoisted, branch-free inner loops).
-fn shade(scene: &Scene, prepared: &Prepared, cam: &Camera, vis: &Visibility) -> RenderOutput {
+fn shade(
+    scene: &Scene,
+    prepared: &Prepared,
+    cam: &Camera,
+    vis: &Visibility,
+    output: &mut RenderOutput,
+) {
     let (w, h) = (vis.width, vis.height);
     let n = w * h;
-    let mut colour = RgbImage::from_pixel(w as u32, h as u32, image::Rgb(scene.background));
-    let mut depth_m = vec![0.0f32; n];
-    let mut instance = vec![0u16; n];
-    let mut label = vec![0u8; n];
-    let mut object_coords = vec![[0.0f32; 3]; n];
-    let mut shiny = vec![false; n];
-    let mut albedo_luma = vec![0u8; n];
-    let mut normal_dot_view = vec![0.0f32; n];
+    output.width = w as u32;
+    output.height = h as u32;
+    let mut colour_raw = std::mem::replace(&mut output.colour, RgbImage::new(0, 0)).into_raw();
+    colour_raw.clear();
+    colour_raw.reserve(3 * n);
+    for _ in 0..n {
+        colour_raw.extend_from_slice(&scene.background);
+    }
+    let RenderOutput {
+        depth_m,
+        instance,
+        label,
+        object_coords,
+        shiny,
+        albedo_luma,
+        normal_dot_view,
+        ..
+    } = output;
+    fill(depth_m, n, 0.0f32);
+    fill(instance, n, 0u16);
+    fill(label, n, 0u8);
+    fill(object_coords, n, [0.0f32; 3]);
+    fill(shiny, n, false);
+    fill(albedo_luma, n, 0u8);
+    fill(normal_dot_view, n, 0.0f32);
     let fallback = Material::matte([0.5; 3]);
-    let ray_x: Vec<f32> = (0..w)
-        .map(|i| (i as f32 + 0.5 - cam.cx) / cam.fx)
-        .collect();
+    let ray_x: Vec<f32> = (0..w).map(|i| (i as f32 + 0.5 - cam.cx) / cam.fx).collect();
     let constants = ShadeConstants {
         light: prepared.light_camera,
         ambient: scene.ambient,
         intensity: scene.light_intensity,
         lut: SrgbTables::get(),
     };
-    let pixels: &mut [u8] = colour.as_mut();
+    let pixels: &mut [u8] = &mut colour_raw;
     let mut current: Option<(u32, TriangleSetup)> = None;
     for j in 0..h {
         let ray_y = (j as f32 + 0.5 - cam.cy) / cam.fy;
@@ -688,31 +782,35 @@ fn shade(scene: &Scene, prepared: &Prepared, cam: &Camera, vis: &Visibility) -> 
                 };
                 let rays = &ray_x[i..end];
                 match (tri.material.texture.is_some(), tri.material.shiny) {
-                    (false, false) => shade_run::<false, false>(tri, &constants, rays, ray_y, &mut out),
-                    (false, true) => shade_run::<false, true>(tri, &constants, rays, ray_y, &mut out),
-                    (true, false) => shade_run::<true, false>(tri, &constants, rays, ray_y, &mut out),
+                    (false, false) => {
+                        shade_run::<false, false>(tri, &constants, rays, ray_y, &mut out)
+                    }
+                    (false, true) => {
+                        shade_run::<false, true>(tri, &constants, rays, ray_y, &mut out)
+                    }
+                    (true, false) => {
+                        shade_run::<true, false>(tri, &constants, rays, ray_y, &mut out)
+                    }
                     (true, true) => shade_run::<true, true>(tri, &constants, rays, ray_y, &mut out),
                 }
             }
             i = end;
         }
     }
-    RenderOutput {
-        width: w as u32,
-        height: h as u32,
-        colour,
-        depth_m,
-        instance,
-        label,
-        object_coords,
-        shiny,
-        albedo_luma,
-        normal_dot_view,
-    }
+    output.colour = RgbImage::from_raw(w as u32, h as u32, colour_raw)
+        .unwrap_or_else(|| RgbImage::new(w as u32, h as u32));
 }
+
+/// Pixels shaded together: the per-lane loops below compile to SIMD across pixels, which turns
+/// the long per-pixel dependency chain (division, square roots) from latency- into
+/// throughput-bound.
+const LANES: usize = 4;
 
 /// Shades a run of pixels on one triangle: `rays_x[k]` is the normalised x of pixel k's ray,
 /// `ray_y` the row's.
+// Lanes are indexed on purpose (the loops vectorise); `max(0).min(1)` instead of `clamp`
+// maps NaN to 0 instead of propagating it.
+#[allow(clippy::needless_range_loop, clippy::manual_clamp)]
 #[inline(always)]
 fn shade_run<const TEXTURED: bool, const SHINY: bool>(
     tri: &TriangleSetup,
@@ -734,78 +832,113 @@ fn shade_run<const TEXTURED: bool, const SHINY: bool>(
         tri.den[1] * ray_y + tri.den[2],
     );
     let len = rays_x.len();
-    for k in 0..len {
-        let x = rays_x[k];
-        let det = tri.den[0] * x + denr;
-        let inv = 1.0 / det;
-        let mut b1 = (tri.a1[0] * x + a1r) * inv;
-        let mut b2 = (tri.a2[0] * x + a2r) * inv;
-        // Pixels on the rim of a triangle can land a hair outside it in f32 (and a degenerate
-        // triangle gives NaN): clamp into the triangle.
-        b1 = if b1 >= 0.0 { b1 } else { 0.0 };
-        b2 = if b2 >= 0.0 { b2 } else { 0.0 };
-        let sum = b1 + b2;
-        let scale = if sum > 1.0 { 1.0 / sum } else { 1.0 };
-        b1 *= scale;
-        b2 *= scale;
-        let p = interpolate(&tri.camera, b1, b2);
-        out.depth_m[k] = p[2];
-        out.instance[k] = tri.instance_id;
-        out.label[k] = tri.label;
-        out.object_coords[k] = interpolate(&tri.object, b1, b2);
-        out.shiny[k] = SHINY;
-
-        let mut albedo = material.colour;
-        if let Some(tex) = texture {
-            let u = tri.uv[0][0] + b1 * tri.uv[1][0] + b2 * tri.uv[2][0];
-            let v = tri.uv[0][1] + b1 * tri.uv[1][1] + b2 * tri.uv[2][1];
-            let t = sample_bilinear(tex, u, v, c.lut);
-            albedo = [albedo[0] * t[0], albedo[1] * t[1], albedo[2] * t[2]];
+    let mut start = 0;
+    while start < len {
+        let n = (len - start).min(LANES);
+        let mut x = [rays_x[start + n - 1]; LANES];
+        x[..n].copy_from_slice(&rays_x[start..start + n]);
+        let mut b1 = [0.0f32; LANES];
+        let mut b2 = [0.0f32; LANES];
+        for l in 0..LANES {
+            let inv = 1.0 / (tri.den[0] * x[l] + denr);
+            // Pixels on the rim of a triangle can land a hair outside it in f32 (a degenerate
+            // triangle gives NaN): clamp into the triangle (`max` drops NaN).
+            let u = ((tri.a1[0] * x[l] + a1r) * inv).max(0.0);
+            let v = ((tri.a2[0] * x[l] + a2r) * inv).max(0.0);
+            let sum = u + v;
+            let scale = if sum > 1.0 { 1.0 / sum } else { 1.0 };
+            b1[l] = u * scale;
+            b2[l] = v * scale;
         }
-        let luma = 0.2126 * albedo[0] + 0.7152 * albedo[1] + 0.0722 * albedo[2];
-        out.albedo_luma[k] = (luma.clamp(0.0, 1.0) * 255.0 + 0.5) as u8;
+        let lerp = |q: &[[f32; 3]; 3], axis: usize, out: &mut [f32; LANES]| {
+            for l in 0..LANES {
+                out[l] = q[0][axis] + b1[l] * q[1][axis] + b2[l] * q[2][axis];
+            }
+        };
+        let (mut px, mut py, mut pz) = ([0.0f32; LANES], [0.0f32; LANES], [0.0f32; LANES]);
+        lerp(&tri.camera, 0, &mut px);
+        lerp(&tri.camera, 1, &mut py);
+        lerp(&tri.camera, 2, &mut pz);
+        let (mut ox, mut oy, mut oz) = ([0.0f32; LANES], [0.0f32; LANES], [0.0f32; LANES]);
+        lerp(&tri.object, 0, &mut ox);
+        lerp(&tri.object, 1, &mut oy);
+        lerp(&tri.object, 2, &mut oz);
+        let (mut nx, mut ny, mut nz) = ([0.0f32; LANES], [0.0f32; LANES], [0.0f32; LANES]);
+        lerp(&tri.normal, 0, &mut nx);
+        lerp(&tri.normal, 1, &mut ny);
+        lerp(&tri.normal, 2, &mut nz);
 
-        // Normal (unnormalised, turned to face the camera), view and light directions.
-        let nrm = interpolate(&tri.normal, b1, b2);
-        let nrm = [
-            nrm[0] * tri.facing,
-            nrm[1] * tri.facing,
-            nrm[2] * tri.facing,
+        let mut albedo = [
+            [material.colour[0]; LANES],
+            [material.colour[1]; LANES],
+            [material.colour[2]; LANES],
         ];
-        let nn = dot(nrm, nrm).max(1e-30);
-        let pp = dot(p, p).max(1e-30);
-        let ndv = -dot(nrm, p) / (nn * pp).sqrt();
-        out.normal_dot_view[k] = ndv.max(0.0);
-        let to_light = sub(c.light, p);
-        let ll = dot(to_light, to_light).max(1e-6);
-        let nl = dot(nrm, to_light).max(0.0);
-        // cos(n, l) · intensity / d² in one division.
-        let lambert = c.intensity * nl / ((nn * ll).sqrt() * ll);
-        let shade = c.ambient + lambert;
-        let mut rgb = [albedo[0] * shade, albedo[1] * shade, albedo[2] * shade];
-        if SHINY {
-            // Blinn–Phong half vector between the unit light and view directions.
-            let (il, ip) = (1.0 / ll.sqrt(), 1.0 / pp.sqrt());
-            let hv = [
-                to_light[0] * il - p[0] * ip,
-                to_light[1] * il - p[1] * ip,
-                to_light[2] * il - p[2] * ip,
-            ];
-            let hh = dot(hv, hv).max(1e-30);
-            let mut s = (dot(nrm, hv) / (nn * hh).sqrt()).max(0.0);
-            if nl <= 0.0 {
-                s = 0.0;
+        if let Some(tex) = texture {
+            for l in 0..n {
+                let u = tri.uv[0][0] + b1[l] * tri.uv[1][0] + b2[l] * tri.uv[2][0];
+                let v = tri.uv[0][1] + b1[l] * tri.uv[1][1] + b2[l] * tri.uv[2][1];
+                let t = sample_bilinear(tex, u, v, c.lut);
+                for ch in 0..3 {
+                    albedo[ch][l] *= t[ch];
+                }
             }
-            for _ in 0..5 {
-                s *= s; // s^32
-            }
-            let spec = 0.6 * s * c.intensity / ll;
-            rgb = [rgb[0] + spec, rgb[1] + spec, rgb[2] + spec];
         }
-        let o = 3 * k;
-        out.colour[o] = c.lut.encode(rgb[0]);
-        out.colour[o + 1] = c.lut.encode(rgb[1]);
-        out.colour[o + 2] = c.lut.encode(rgb[2]);
+        let mut luma = [0u8; LANES];
+        let mut ndv = [0.0f32; LANES];
+        let mut code = [[0u16; LANES]; 3];
+        for l in 0..LANES {
+            let y = 0.2126 * albedo[0][l] + 0.7152 * albedo[1][l] + 0.0722 * albedo[2][l];
+            luma[l] = (y.max(0.0).min(1.0) * 255.0 + 0.5) as i32 as u8;
+            // Normal (unnormalised, turned to face the camera), view and light directions.
+            let (mx, my, mz) = (nx[l] * tri.facing, ny[l] * tri.facing, nz[l] * tri.facing);
+            let nn = (mx * mx + my * my + mz * mz).max(1e-30);
+            let pp = (px[l] * px[l] + py[l] * py[l] + pz[l] * pz[l]).max(1e-30);
+            let d = -(mx * px[l] + my * py[l] + mz * pz[l]) / (nn * pp).sqrt();
+            ndv[l] = d.max(0.0);
+            let (lx, ly, lz) = (c.light[0] - px[l], c.light[1] - py[l], c.light[2] - pz[l]);
+            let ll = (lx * lx + ly * ly + lz * lz).max(1e-6);
+            let nl = (mx * lx + my * ly + mz * lz).max(0.0);
+            // cos(n, l) · intensity / d² in one division.
+            let lambert = c.intensity * nl / ((nn * ll).sqrt() * ll);
+            let shade = c.ambient + lambert;
+            let mut spec = 0.0;
+            if SHINY {
+                // Blinn–Phong half vector between the unit light and view directions.
+                let (il, ip) = (1.0 / ll.sqrt(), 1.0 / pp.sqrt());
+                let (hx, hy, hz) = (
+                    lx * il - px[l] * ip,
+                    ly * il - py[l] * ip,
+                    lz * il - pz[l] * ip,
+                );
+                let hh = (hx * hx + hy * hy + hz * hz).max(1e-30);
+                let mut s = ((mx * hx + my * hy + mz * hz) / (nn * hh).sqrt()).max(0.0);
+                if nl <= 0.0 {
+                    s = 0.0;
+                }
+                for _ in 0..5 {
+                    s *= s; // s^32
+                }
+                spec = 0.6 * s * c.intensity / ll;
+            }
+            for ch in 0..3 {
+                let v = albedo[ch][l] * shade + spec;
+                code[ch][l] = (v.max(0.0).min(1.0) * 4095.0 + 0.5) as i32 as u16;
+            }
+        }
+        for l in 0..n {
+            let k = start + l;
+            out.depth_m[k] = pz[l];
+            out.instance[k] = tri.instance_id;
+            out.label[k] = tri.label;
+            out.object_coords[k] = [ox[l], oy[l], oz[l]];
+            out.shiny[k] = SHINY;
+            out.albedo_luma[k] = luma[l];
+            out.normal_dot_view[k] = ndv[l];
+            for ch in 0..3 {
+                out.colour[3 * k + ch] = c.lut.encode_code(code[ch][l]);
+            }
+        }
+        start += n;
     }
 }
 
@@ -832,7 +965,14 @@ impl SrgbTables {
         })
     }
 
+    /// sRGB code of a linear value quantised to `0..=4095`.
     #[inline(always)]
+    fn encode_code(&self, code: u16) -> u8 {
+        self.encode[(code as usize).min(4095)]
+    }
+
+    #[inline(always)]
+    #[cfg(test)]
     fn encode(&self, linear: f32) -> u8 {
         let i = (linear.clamp(0.0, 1.0) * 4095.0 + 0.5) as usize;
         self.encode[i.min(4095)]
@@ -885,9 +1025,7 @@ fn sample_bilinear(tex: &RgbImage, u: f32, v: f32, lut: &SrgbTables) -> [f32; 3]
     // x ∈ [-0.5, tw - 0.5): xf ∈ [-1, tw - 1]; wrap without integer division.
     let wrap = |a: f32, n: usize| {
         let i = a as i64;
-        if i < 0 {
-            n - 1
-        } else if i as usize >= n {
+        if i < 0 || i as usize >= n {
             n - 1
         } else {
             i as usize
@@ -949,18 +1087,21 @@ mod tests {
         /// A jittered grid of (still convex) quads, each split into two triangles with random diagonals, tiles
         /// a rectangle: every pixel centre inside is covered exactly once, none outside.
         #[test]
-        fn fill_rule_tiles_without_cracks_or_double_pixels(seed in 0u64..1000) {
+        fn fill_rule_tiles_without_cracks_or_double_pixels(seed in 0u64..1000, wide in proptest::bool::ANY) {
             use rand::{Rng, SeedableRng};
             let mut rng = rand_pcg::Pcg32::seed_from_u64(seed);
-            let k = camera(64, 48);
+            // Cells of 8 px exercise the per-pixel span search, cells of 40 px the solved spans.
+            let spacing = if wide { 40.0f32 } else { 8.0 };
             let (nx, ny) = (7usize, 5usize);
+            let (iw, ih) = (8 + nx as u32 * spacing as u32, 8 + ny as u32 * spacing as u32);
+            let k = camera(iw, ih);
             let mut pts = vec![[0.0f32; 2]; (nx + 1) * (ny + 1)];
             for j in 0..=ny {
                 for i in 0..=nx {
-                    let mut u = 4.0 + i as f32 * 8.0;
-                    let mut v = 4.0 + j as f32 * 8.0;
-                    if i > 0 && i < nx { u += rng.random_range(-1.2..1.2); }
-                    if j > 0 && j < ny { v += rng.random_range(-1.2..1.2); }
+                    let mut u = 4.0 + i as f32 * spacing;
+                    let mut v = 4.0 + j as f32 * spacing;
+                    if i > 0 && i < nx { u += rng.random_range(-0.15 * spacing..0.15 * spacing); }
+                    if j > 0 && j < ny { v += rng.random_range(-0.15 * spacing..0.15 * spacing); }
                     // Some vertices exactly on pixel centres / edges to exercise ties.
                     if i > 0 && i < nx && rng.random_bool(0.3) { u = u.round() + 0.5; }
                     if j > 0 && j < ny && rng.random_bool(0.3) { v = v.round(); }
@@ -985,14 +1126,16 @@ mod tests {
                 }
             }
             let counts = coverage_counts(&k, &tris);
-            // Pixels well inside the outer boundary (4..60 × 4..44, boundary straight).
-            for y in 0..48usize {
-                for x in 0..64usize {
+            // Pixels inside the outer boundary [4, iw - 4] × [4, ih - 4] (straight: its
+            // vertices are not jittered) exactly once, outside never.
+            let (xr, yr) = ((iw - 4) as f32, (ih - 4) as f32);
+            for y in 0..ih as usize {
+                for x in 0..iw as usize {
                     let (cx, cy) = (x as f32 + 0.5, y as f32 + 0.5);
-                    let c = counts[y * 64 + x];
-                    if cx > 4.0 && cx < 60.0 && cy > 4.0 && cy < 44.0 {
+                    let c = counts[y * iw as usize + x];
+                    if cx > 4.0 && cx < xr && cy > 4.0 && cy < yr {
                         prop_assert_eq!(c, 1, "pixel ({}, {})", x, y);
-                    } else if cx < 4.0 || cx > 60.0 || cy < 4.0 || cy > 44.0 {
+                    } else {
                         prop_assert_eq!(c, 0, "pixel ({}, {})", x, y);
                     }
                 }

@@ -70,7 +70,9 @@ pub struct RigGeometry {
     pub turntable_colour: [f32; 3],
     /// sRGB colour of the board where no tag is printed.
     pub board_colour: [u8; 3],
-    /// Texture resolution of the tag board (pixels across its diameter).
+    /// Texture resolution of the tag board (pixels across its diameter). The default 512
+    /// (0.78 mm texels, 7 per tag cell) suits 640×480 views; raise it for high-resolution
+    /// stills.
     pub board_texture_px: u32,
     /// Distance from the turntable axis to the front of the backdrop panel, along base +y.
     pub backdrop_distance_m: f64,
@@ -99,7 +101,7 @@ impl Default for RigGeometry {
             turntable_height_m: 0.06,
             turntable_colour: [0.05, 0.05, 0.055],
             board_colour: [225, 225, 220],
-            board_texture_px: 1024,
+            board_texture_px: 512,
             backdrop_distance_m: 0.45,
             backdrop_size_m: [1.2, 0.9],
             backdrop_colour: [0.12, 0.3, 0.16],
@@ -141,8 +143,7 @@ impl RigAssets {
             g.board_texture_px.max(16),
             g.board_colour,
         );
-        let board_mesh =
-            Mesh::disk_planar(r, 0.0, segments, Material::textured(Arc::new(texture)));
+        let board_mesh = Mesh::disk_planar(r, 0.0, segments, Material::textured(Arc::new(texture)));
         let [bw, bh] = g.backdrop_size_m;
         let thickness = 0.01;
         let mut backdrop = Mesh::new();
@@ -306,7 +307,11 @@ pub fn bin_scene(objects: &[SimObject], count: usize, seed: u64) -> BinScene {
     }];
     let mut placements = Vec::new();
     let mut placed_bounds: Vec<([f64; 3], [f64; 3])> = Vec::new();
-    let count = if objects.is_empty() { 0 } else { count.min(999) };
+    let count = if objects.is_empty() {
+        0
+    } else {
+        count.min(999)
+    };
     for k in 0..count {
         let oi = rng.random_range(0..objects.len());
         let obj = &objects[oi];
