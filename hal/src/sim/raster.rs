@@ -462,23 +462,28 @@ fn fill_bias(a: [i64; 2], b: [i64; 2]) -> i64 {
 /// Rasterises a fixed-point screen triangle into the visibility buffers.
 #[inline]
 fn raster_triangle(vis: &mut Visibility, p: [[i64; 2]; 3], iz: [f32; 3], gid: u32) {
-    raster_triangle_with(vis.width, vis.height, p, iz, |idx, z| {
-        // SAFETY-free fast path: idx < width * height by construction of the loop bounds.
-        if z > vis.inv_z[idx] {
-            vis.inv_z[idx] = z;
-            vis.id[idx] = gid;
+    raster_triangle_with(vis.width, vis.height, p, iz, |start, count, z_start, dz_dx| {
+        let depth = &mut vis.inv_z[start..start + count];
+        let ids = &mut vis.id[start..start + count];
+        // Branch-free depth test so the span loop vectorises.
+        for (k, (zb, ib)) in depth.iter_mut().zip(ids.iter_mut()).enumerate() {
+            let z = z_start + k as f32 * dz_dx;
+            let nearer = z > *zb;
+            *zb = if nearer { z } else { *zb };
+            *ib = if nearer { gid } else { *ib };
         }
     });
 }
 
-/// The coverage loop: calls `fragment(pixel index, 1/z)` for every covered pixel centre.
+/// The coverage loop: calls `span(first pixel index, pixel count, 1/z at the first pixel,
+/// d(1/z)/dx)` for each row's run of covered pixel centres.
 #[inline(always)]
 fn raster_triangle_with(
     width: usize,
     height: usize,
     p: [[i64; 2]; 3],
     iz: [f32; 3],
-    mut fragment: impl FnMut(usize, f32),
+    mut span: impl FnMut(usize, usize, f32, f32),
 ) {
     let (mut p, mut iz) = (p, iz);
     let mut area = edge(p[0], p[1], p[2]);
@@ -579,9 +584,7 @@ fn raster_triangle_with(
         );
         debug_assert!((w0 | w1 | w2) >= 0);
         let z_start = w0 as f32 * iz0 + w1 as f32 * iz1 + w2 as f32 * iz2;
-        for (k, n) in (lo..=hi).enumerate() {
-            fragment(row + n as usize, z_start + k as f32 * dz_dx);
-        }
+        span(row + lo as usize, (hi - lo + 1) as usize, z_start, dz_dx);
     }
 }
 
@@ -1009,7 +1012,7 @@ pub fn linear_to_srgb(l: f32) -> f32 {
 
 /// Bilinear texture lookup with wrap-around; `v` up (row 0 is `v = 1`). Filters the sRGB codes
 /// and decodes the result to linear light.
-#[inline]
+#[inline(always)]
 fn sample_bilinear(tex: &RgbImage, u: f32, v: f32, lut: &SrgbTables) -> [f32; 3] {
     let (tw, th) = (tex.width() as usize, tex.height() as usize);
     if tw == 0 || th == 0 {
@@ -1060,7 +1063,11 @@ pub fn coverage_counts(intrinsics: &Intrinsics, triangles: &[[[f32; 3]; 3]]) -> 
         }
         let s = tri.map(|p| snap(cam.project(p)));
         let iz = tri.map(|p| 1.0 / p[2]);
-        raster_triangle_with(w, h, s, iz, |idx, _| counts[idx] += 1);
+        raster_triangle_with(w, h, s, iz, |start, count, _, _| {
+            for c in &mut counts[start..start + count] {
+                *c += 1;
+            }
+        });
     }
     counts
 }
