@@ -462,17 +462,23 @@ fn fill_bias(a: [i64; 2], b: [i64; 2]) -> i64 {
 /// Rasterises a fixed-point screen triangle into the visibility buffers.
 #[inline]
 fn raster_triangle(vis: &mut Visibility, p: [[i64; 2]; 3], iz: [f32; 3], gid: u32) {
-    raster_triangle_with(vis.width, vis.height, p, iz, |start, count, z_start, dz_dx| {
-        let depth = &mut vis.inv_z[start..start + count];
-        let ids = &mut vis.id[start..start + count];
-        // Branch-free depth test so the span loop vectorises.
-        for (k, (zb, ib)) in depth.iter_mut().zip(ids.iter_mut()).enumerate() {
-            let z = z_start + k as f32 * dz_dx;
-            let nearer = z > *zb;
-            *zb = if nearer { z } else { *zb };
-            *ib = if nearer { gid } else { *ib };
-        }
-    });
+    raster_triangle_with(
+        vis.width,
+        vis.height,
+        p,
+        iz,
+        |start, count, z_start, dz_dx| {
+            let depth = &mut vis.inv_z[start..start + count];
+            let ids = &mut vis.id[start..start + count];
+            // Branch-free depth test so the span loop vectorises.
+            for (k, (zb, ib)) in depth.iter_mut().zip(ids.iter_mut()).enumerate() {
+                let z = z_start + k as f32 * dz_dx;
+                let nearer = z > *zb;
+                *zb = if nearer { z } else { *zb };
+                *ib = if nearer { gid } else { *ib };
+            }
+        },
+    );
 }
 
 /// The coverage loop: calls `span(first pixel index, pixel count, 1/z at the first pixel,

@@ -291,12 +291,67 @@ fn bounds(mesh: &Mesh, pose: &Pose) -> ([f64; 3], [f64; 3]) {
     (lo, hi)
 }
 
+/// Edge of a height-map cell for stacking objects in the tote.
+const HEIGHT_CELL_M: f64 = 0.004;
+
+/// The tote's height map: for each cell of its floor, the highest surface placed so far.
+struct HeightMap {
+    nx: usize,
+    ny: usize,
+    height_m: Vec<f64>,
+}
+
+impl HeightMap {
+    fn new() -> Self {
+        let nx = (TOTE_INNER_M[0] / HEIGHT_CELL_M).ceil() as usize;
+        let ny = (TOTE_INNER_M[1] / HEIGHT_CELL_M).ceil() as usize;
+        HeightMap {
+            nx,
+            ny,
+            height_m: vec![0.0; nx * ny],
+        }
+    }
+
+    fn cell(&self, x: f64, y: f64) -> usize {
+        let cx = ((x + TOTE_INNER_M[0] / 2.0) / HEIGHT_CELL_M).floor();
+        let cy = ((y + TOTE_INNER_M[1] / 2.0) / HEIGHT_CELL_M).floor();
+        let cx = (cx.max(0.0) as usize).min(self.nx - 1);
+        let cy = (cy.max(0.0) as usize).min(self.ny - 1);
+        cy * self.nx + cx
+    }
+}
+
+/// Points on the surface of `mesh` under `pose`, about one height-map cell apart (each
+/// triangle sampled on a barycentric grid).
+fn surface_samples(mesh: &Mesh, pose: &Pose) -> Vec<[f64; 3]> {
+    let world: Vec<Point3<f64>> = mesh
+        .positions
+        .iter()
+        .map(|p| pose * Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2])))
+        .collect();
+    let mut out = Vec::new();
+    for t in &mesh.triangles {
+        let [a, b, c] = t.map(|i| world[i as usize]);
+        let longest = (b - a).norm().max((c - b).norm()).max((a - c).norm());
+        let n = ((longest / HEIGHT_CELL_M).ceil() as usize).clamp(1, 100);
+        for i in 0..=n {
+            for j in 0..=n - i {
+                let (u, v) = (i as f64 / n as f64, j as f64 / n as f64);
+                let p = a + (b - a) * u + (c - a) * v;
+                out.push([p.x, p.y, p.z]);
+            }
+        }
+    }
+    out
+}
+
 /// `count` objects drawn from `objects` dropped into a tote: each gets a random resting pose
-/// and yaw and a random position whose footprint lies inside the tote; where its footprint
-/// overlaps objects already placed it is stacked on the highest of them, so objects occlude
-/// each other. Instance ids are `1..=count`, labels `10 + object index` (see the module doc),
-/// the tote is [`TOTE_INSTANCE_ID`] with label 4. Deterministic in `seed`. An empty `objects`
-/// gives an empty tote.
+/// and yaw and a random position whose footprint lies inside the tote. Objects are stacked: a
+/// height map of the tote records the highest surface placed so far, and each new object is
+/// lifted until its underside clears it (resting on what lies below, without physics), so
+/// objects occlude each other. Instance ids are `1..=count`, labels `10 + object index` (see
+/// the module doc), the tote is [`TOTE_INSTANCE_ID`] with label 4. Deterministic in `seed`.
+/// An empty `objects` gives an empty tote.
 pub fn bin_scene(objects: &[SimObject], count: usize, seed: u64) -> BinScene {
     let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed);
     let mut instances = vec![Instance {
@@ -306,7 +361,7 @@ pub fn bin_scene(objects: &[SimObject], count: usize, seed: u64) -> BinScene {
         label: LABEL_BACKDROP,
     }];
     let mut placements = Vec::new();
-    let mut placed_bounds: Vec<([f64; 3], [f64; 3])> = Vec::new();
+    let mut heights = HeightMap::new();
     let count = if objects.is_empty() {
         0
     } else {
@@ -336,22 +391,28 @@ pub fn bin_scene(objects: &[SimObject], count: usize, seed: u64) -> BinScene {
                 0.0
             };
         }
-        let foot_lo = [centre[0] - half[0], centre[1] - half[1]];
-        let foot_hi = [centre[0] + half[0], centre[1] + half[1]];
-        let base_z = placed_bounds
-            .iter()
-            .filter(|(l, h)| {
-                l[0] < foot_hi[0] && h[0] > foot_lo[0] && l[1] < foot_hi[1] && h[1] > foot_lo[1]
-            })
-            .map(|(_, h)| h[2] + 0.0005)
-            .fold(0.0, f64::max);
-        let shift = Translation3::new(
-            centre[0] - (lo[0] + hi[0]) / 2.0,
-            centre[1] - (lo[1] + hi[1]) / 2.0,
-            base_z - lo[2],
-        );
-        let world_from_object = Isometry3::from_parts(shift, UnitQuaternion::identity()) * rotated;
-        placed_bounds.push(bounds(&obj.mesh, &world_from_object));
+        // On the floor first (lowest point at z = 0), then lifted onto what lies below.
+        let on_floor = Isometry3::from_parts(
+            Translation3::new(
+                centre[0] - (lo[0] + hi[0]) / 2.0,
+                centre[1] - (lo[1] + hi[1]) / 2.0,
+                -lo[2],
+            ),
+            UnitQuaternion::identity(),
+        ) * rotated;
+        let samples = surface_samples(&obj.mesh, &on_floor);
+        let mut lift = 0.0f64;
+        for p in &samples {
+            lift = lift.max(heights.height_m[heights.cell(p[0], p[1])] - p[2]);
+        }
+        if lift > 0.0 {
+            lift += 0.0005; // a hair of clearance: no coplanar contact faces
+        }
+        for p in &samples {
+            let c = heights.cell(p[0], p[1]);
+            heights.height_m[c] = heights.height_m[c].max(p[2] + lift);
+        }
+        let world_from_object = Isometry3::translation(0.0, 0.0, lift) * on_floor;
         instances.push(Instance {
             mesh: obj.mesh.clone(),
             world_from_object,
