@@ -1,5 +1,7 @@
-//! Rendering speed of the simulator's rasteriser, one core: prints ms/frame for the rig scene
-//! (640×480), a 20k-triangle scene (640×480) and a bin scene.
+//! Rendering speed of the simulator's rasteriser, one core: prints wall-clock ms/frame (median
+//! and minimum of 40 frames after 3 warm-up frames) for the rig scene (640×480), the rig with
+//! 20k triangles (640×480) and a bin scene, through `render` (fresh buffers) and `render_into`
+//! (buffers reused).
 //!
 //! Run: `cargo bench -p kreisel-hal --bench render`.
 
@@ -13,14 +15,6 @@ use nalgebra::{Isometry3, Point3, Vector3};
 use std::sync::Arc;
 use std::time::Instant;
 
-/// CPU time this thread has run, in ms (`/proc/thread-self/schedstat`, first field): unlike the
-/// wall clock it does not count time other processes held the core.
-fn thread_cpu_ms() -> Option<f64> {
-    let text = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
-    let ns: f64 = text.split_whitespace().next()?.parse().ok()?;
-    Some(ns / 1e6)
-}
-
 fn time(label: &str, scene: &Scene, camera_from_world: &Pose, k: &Intrinsics, frames: usize) {
     let triangles: usize = scene
         .instances
@@ -31,26 +25,15 @@ fn time(label: &str, scene: &Scene, camera_from_world: &Pose, k: &Intrinsics, fr
         std::hint::black_box(render(scene, camera_from_world, k));
     }
     let mut ms = Vec::with_capacity(frames);
-    let mut cpu_ms = Vec::with_capacity(frames);
     let mut covered = 0;
     for _ in 0..frames {
         let t = Instant::now();
-        let c0 = thread_cpu_ms();
         let out = render(scene, camera_from_world, k);
         ms.push(t.elapsed().as_secs_f64() * 1e3);
-        if let (Some(a), Some(b)) = (c0, thread_cpu_ms()) {
-            cpu_ms.push(b - a);
-        }
         covered = out.covered_pixels();
         std::hint::black_box(out);
     }
     ms.sort_by(f64::total_cmp);
-    cpu_ms.sort_by(f64::total_cmp);
-    let cpu = if cpu_ms.is_empty() {
-        "n/a".to_string()
-    } else {
-        format!("{:.2}", cpu_ms[cpu_ms.len() / 2])
-    };
     // The same with buffers reused across frames (render_into).
     let mut reuse = RenderOutput::empty();
     let mut reuse_ms = Vec::with_capacity(frames);
@@ -62,7 +45,7 @@ fn time(label: &str, scene: &Scene, camera_from_world: &Pose, k: &Intrinsics, fr
     reuse_ms.sort_by(f64::total_cmp);
     println!(
         "{label:<34} {}x{} {triangles:>6} triangles, {:>5.1}% covered: median {:.2} ms/frame wall \
-         (min {:.2}), median {cpu} ms/frame CPU; render_into: median {:.2} (min {:.2})",
+         (min {:.2}); render_into (buffers reused): median {:.2} (min {:.2})",
         k.width,
         k.height,
         100.0 * covered as f64 / (k.width * k.height) as f64,

@@ -608,3 +608,31 @@ fn check_bin(out: &RenderOutput, placements: &[(usize, Pose)], objs: &[objects::
     });
     assert!(stacked.count() >= 1, "nothing stacked");
 }
+
+#[test]
+fn render_into_reused_buffers_matches_a_fresh_render() {
+    let drill = load_object("drill_5").unwrap();
+    let assets = RigAssets::new(&RigGeometry::default(), &BoardLayout::default());
+    let with_object = assets.scene(0.2, Some((&drill, &drill.resting_poses[0])));
+    let empty = assets.scene(1.0, None);
+    let cam = rig_camera();
+    let small = Intrinsics::from_hfov(200, 150, 0.9);
+    let mut out = RenderOutput::empty();
+    // Previous frames of other content and size leave nothing behind.
+    kreisel_hal::sim::raster::render_into(&with_object, &cam, &sr300(), &mut out);
+    kreisel_hal::sim::raster::render_into(&empty, &cam, &small, &mut out);
+    let fresh = render(&empty, &cam, &small);
+    assert_eq!((out.width, out.height), (200, 150));
+    assert_eq!(out.colour.as_raw(), fresh.colour.as_raw());
+    assert_eq!(out.depth_m, fresh.depth_m);
+    assert_eq!(out.instance, fresh.instance);
+    assert_eq!(out.label, fresh.label);
+    assert_eq!(out.object_coords, fresh.object_coords);
+    assert_eq!(out.shiny, fresh.shiny);
+    assert_eq!(out.albedo_luma, fresh.albedo_luma);
+    assert_eq!(out.normal_dot_view, fresh.normal_dot_view);
+    assert!(fresh
+        .instance
+        .iter()
+        .all(|&i| i != scene::OBJECT_INSTANCE_ID));
+}

@@ -127,12 +127,6 @@ impl RenderOutput {
     }
 }
 
-/// Resizes `v` to `n` copies of `value`, reusing its allocation.
-fn fill<T: Copy>(v: &mut Vec<T>, n: usize, value: T) {
-    v.clear();
-    v.resize(n, value);
-}
-
 /// Renders `scene` as seen by a pinhole camera at `camera_from_world` with `intrinsics`
 /// (distortion ignored). Deterministic: the same inputs give the same bytes.
 pub fn render(scene: &Scene, camera_from_world: &Pose, intrinsics: &Intrinsics) -> RenderOutput {
@@ -186,6 +180,17 @@ pub fn render_into(
         vis.inv_z.resize(width * height, 0.0);
         vis.id.clear();
         vis.id.resize(width * height, 0);
+        // Vertices are projected and snapped once (each is shared by several triangles);
+        // triangles whose vertices all lie in front of the near plane and inside the guard
+        // band take the fast path.
+        let g = GUARD_BAND_PX;
+        let mut screen: Vec<[i64; 2]> = Vec::new();
+        let mut inv_z: Vec<f32> = Vec::new();
+        let mut fast: Vec<bool> = Vec::new();
+        let (max_x, max_y) = (
+            i64::from(intrinsics.width) * SUBPIXEL_I,
+            i64::from(intrinsics.height) * SUBPIXEL_I,
+        );
         for (ii, inst) in scene.instances.iter().enumerate() {
             if !prepared.instance_visible[ii] {
                 continue;
@@ -193,12 +198,39 @@ pub fn render_into(
             let vo = prepared.vertex_offset[ii] as usize;
             let to = prepared.triangle_offset[ii];
             let pos = &prepared.camera_positions[vo..vo + inst.mesh.positions.len()];
+            screen.clear();
+            inv_z.clear();
+            fast.clear();
+            for p in pos {
+                if p[2] >= NEAR_PLANE_M {
+                    let (u, v) = cam.project(*p);
+                    fast.push(u >= -g && v >= -g && u <= cam.width + g && v <= cam.height + g);
+                    screen.push(snap((u, v)));
+                    inv_z.push(1.0 / p[2]);
+                } else {
+                    fast.push(false);
+                    screen.push([0, 0]);
+                    inv_z.push(0.0);
+                }
+            }
             for (t, tri) in inst.mesh.triangles.iter().enumerate() {
                 let (a, b, c) = (tri[0] as usize, tri[1] as usize, tri[2] as usize);
                 if a >= pos.len() || b >= pos.len() || c >= pos.len() {
                     continue; // invalid mesh: skip the triangle rather than panic
                 }
-                draw_triangle(&cam, vis, [pos[a], pos[b], pos[c]], to + t as u32 + 1);
+                let gid = to + t as u32 + 1;
+                if fast[a] && fast[b] && fast[c] {
+                    let s = [screen[a], screen[b], screen[c]];
+                    let outside = (s[0][0] < 0 && s[1][0] < 0 && s[2][0] < 0)
+                        || (s[0][1] < 0 && s[1][1] < 0 && s[2][1] < 0)
+                        || (s[0][0] > max_x && s[1][0] > max_x && s[2][0] > max_x)
+                        || (s[0][1] > max_y && s[1][1] > max_y && s[2][1] > max_y);
+                    if !outside {
+                        raster_triangle(vis, s, [inv_z[a], inv_z[b], inv_z[c]], gid);
+                    }
+                } else {
+                    draw_triangle(&cam, vis, [pos[a], pos[b], pos[c]], gid);
+                }
             }
         }
         shade(scene, &prepared, &cam, vis, out);
@@ -725,12 +757,10 @@ fn shade(
     let n = w * h;
     output.width = w as u32;
     output.height = h as u32;
+    // Buffers keep their old contents: every pixel is written below (background runs too),
+    // which saves clearing them first.
     let mut colour_raw = std::mem::replace(&mut output.colour, RgbImage::new(0, 0)).into_raw();
-    colour_raw.clear();
-    colour_raw.reserve(3 * n);
-    for _ in 0..n {
-        colour_raw.extend_from_slice(&scene.background);
-    }
+    colour_raw.resize(3 * n, 0);
     let RenderOutput {
         depth_m,
         instance,
@@ -741,13 +771,13 @@ fn shade(
         normal_dot_view,
         ..
     } = output;
-    fill(depth_m, n, 0.0f32);
-    fill(instance, n, 0u16);
-    fill(label, n, 0u8);
-    fill(object_coords, n, [0.0f32; 3]);
-    fill(shiny, n, false);
-    fill(albedo_luma, n, 0u8);
-    fill(normal_dot_view, n, 0.0f32);
+    depth_m.resize(n, 0.0);
+    instance.resize(n, 0);
+    label.resize(n, 0);
+    object_coords.resize(n, [0.0; 3]);
+    shiny.resize(n, false);
+    albedo_luma.resize(n, 0);
+    normal_dot_view.resize(n, 0.0);
     let fallback = Material::matte([0.5; 3]);
     let ray_x: Vec<f32> = (0..w).map(|i| (i as f32 + 0.5 - cam.cx) / cam.fx).collect();
     let constants = ShadeConstants {
@@ -757,7 +787,10 @@ fn shade(
         lut: SrgbTables::get(),
     };
     let pixels: &mut [u8] = &mut colour_raw;
-    let mut current: Option<(u32, TriangleSetup)> = None;
+    // Direct-mapped cache of triangle setups: a triangle's runs on the following rows reuse
+    // its setup.
+    const CACHE: usize = 256;
+    let mut cache: Vec<Option<(u32, TriangleSetup)>> = (0..CACHE).map(|_| None).collect();
     for j in 0..h {
         let ray_y = (j as f32 + 0.5 - cam.cy) / cam.fy;
         let row = j * w;
@@ -765,19 +798,31 @@ fn shade(
         let mut i = 0;
         while i < w {
             let id = ids[i];
-            if id == 0 {
-                i += 1;
-                continue;
-            }
             let mut end = i + 1;
             while end < w && ids[end] == id {
                 end += 1;
             }
-            let gid = id - 1;
-            if current.as_ref().map(|c| c.0) != Some(gid) {
-                current = Some((gid, setup_triangle(scene, prepared, &fallback, gid)));
+            if id == 0 {
+                let (a, b) = (row + i, row + end);
+                depth_m[a..b].fill(0.0);
+                instance[a..b].fill(0);
+                label[a..b].fill(0);
+                object_coords[a..b].fill([0.0; 3]);
+                shiny[a..b].fill(false);
+                albedo_luma[a..b].fill(0);
+                normal_dot_view[a..b].fill(0.0);
+                for px in pixels[3 * a..3 * b].chunks_exact_mut(3) {
+                    px.copy_from_slice(&scene.background);
+                }
+                i = end;
+                continue;
             }
-            if let Some((_, tri)) = current.as_ref() {
+            let gid = id - 1;
+            let slot = &mut cache[gid as usize % CACHE];
+            if slot.as_ref().map(|c| c.0) != Some(gid) {
+                *slot = Some((gid, setup_triangle(scene, prepared, &fallback, gid)));
+            }
+            if let Some((_, tri)) = slot.as_ref() {
                 let (a, b) = (row + i, row + end);
                 let mut out = RunOutput {
                     depth_m: &mut depth_m[a..b],
@@ -1044,11 +1089,18 @@ fn sample_bilinear(tex: &RgbImage, u: f32, v: f32, lut: &SrgbTables) -> [f32; 3]
     let x1 = if x0 + 1 == tw { 0 } else { x0 + 1 };
     let y1 = if y0 + 1 == th { 0 } else { y0 + 1 };
     let raw = tex.as_raw();
-    let at = |x: usize, y: usize, c: usize| f32::from(raw[(y * tw + x) * 3 + c]);
+    let texel = |x: usize, y: usize| {
+        let o = (y * tw + x) * 3;
+        match raw.get(o..o + 3) {
+            Some(t) => [f32::from(t[0]), f32::from(t[1]), f32::from(t[2])],
+            None => [255.0; 3],
+        }
+    };
+    let (t00, t10, t01, t11) = (texel(x0, y0), texel(x1, y0), texel(x0, y1), texel(x1, y1));
     let mut out = [0.0f32; 3];
     for (c, o) in out.iter_mut().enumerate() {
-        let top = at(x0, y0, c) + fx * (at(x1, y0, c) - at(x0, y0, c));
-        let bottom = at(x0, y1, c) + fx * (at(x1, y1, c) - at(x0, y1, c));
+        let top = t00[c] + fx * (t10[c] - t00[c]);
+        let bottom = t01[c] + fx * (t11[c] - t01[c]);
         *o = lut.decode_f(top + fy * (bottom - top));
     }
     out
