@@ -881,6 +881,38 @@ mod tests {
         }
     }
 
+    /// Every part of every procedural object is a closed surface: with positions welded, each
+    /// directed edge is matched by its reverse exactly once (watertight, consistently wound).
+    #[test]
+    fn procedural_objects_are_watertight() {
+        use std::collections::HashMap;
+        for name in procedural_names() {
+            let o = load_object(name).unwrap();
+            let key = |p: [f32; 3]| p.map(|v| (v + 0.0).to_bits());
+            let mut weld: HashMap<[u32; 3], usize> = HashMap::new();
+            let ids: Vec<usize> = o
+                .mesh
+                .positions
+                .iter()
+                .map(|&p| {
+                    let n = weld.len();
+                    *weld.entry(key(p)).or_insert(n)
+                })
+                .collect();
+            let mut edges: HashMap<(usize, usize), i32> = HashMap::new();
+            for t in &o.mesh.triangles {
+                for k in 0..3 {
+                    let e = (ids[t[k] as usize], ids[t[(k + 1) % 3] as usize]);
+                    *edges.entry(e).or_default() += 1;
+                }
+            }
+            for (&(a, b), &n) in &edges {
+                assert_eq!(n, 1, "{name}: edge used {n} times");
+                assert_eq!(edges.get(&(b, a)), Some(&1), "{name}: open edge");
+            }
+        }
+    }
+
     #[test]
     fn unknown_names_are_errors() {
         let e = load_object("not_an_object").unwrap_err().to_string();
