@@ -489,6 +489,33 @@ mod tests {
         assert_eq!(c[3], [-0.05, 0.05, 0.0]);
     }
 
+    proptest::proptest! {
+        /// Corners form a square of edge `size_m` around the centre, counter-clockwise seen from
+        /// above (+z), whatever the placement; a JSON round trip keeps the layout (to an ulp).
+        #[test]
+        fn corners_are_a_ccw_square(x in -0.2f64..0.2, y in -0.2f64..0.2, rot in -7.0f64..7.0, size in 0.01f64..0.1) {
+            let tag = TagPlacement { id: 3, size_m: size, centre_m: [x, y], rotation_rad: rot };
+            let board = BoardLayout { family: FAMILY_36H11.into(), tags: vec![tag] };
+            let c = board.corners_turntable(&tag);
+            for i in 0..4 {
+                let (a, b) = (c[i], c[(i + 1) % 4]);
+                let edge = ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt();
+                proptest::prop_assert!((edge - size).abs() < 1e-12);
+            }
+            let area: f64 = (0..4).map(|i| c[i][0] * c[(i + 1) % 4][1] - c[(i + 1) % 4][0] * c[i][1]).sum::<f64>() / 2.0;
+            proptest::prop_assert!((area - size * size).abs() < 1e-12, "area {}", area);
+            let mx = c.iter().map(|p| p[0]).sum::<f64>() / 4.0;
+            let my = c.iter().map(|p| p[1]).sum::<f64>() / 4.0;
+            proptest::prop_assert!((mx - x).abs() < 1e-12 && (my - y).abs() < 1e-12);
+            let json = serde_json::to_string(&board).unwrap();
+            let back: BoardLayout = serde_json::from_str(&json).unwrap();
+            // serde_json (without its `float_roundtrip` feature) may be one ulp off.
+            let t = back.tags[0];
+            proptest::prop_assert!((t.centre_m[0] - x).abs() <= 1e-15 && (t.centre_m[1] - y).abs() <= 1e-15);
+            proptest::prop_assert!((t.rotation_rad - rot).abs() <= 1e-14 && t.id == 3);
+        }
+    }
+
     #[test]
     fn validation_names_the_field() {
         let b = BoardLayout {
