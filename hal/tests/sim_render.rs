@@ -331,7 +331,12 @@ fn textures_are_sampled_upright_and_exactly() {
         mid[0] > 30 && mid[0] < 200 && mid[1] > 30 && mid[1] < 200,
         "{mid:?}"
     );
-    assert_eq!(out.albedo_luma[240 * 640 + 320] > 0, true);
+    // Albedo luminance is linear: red texel (200, 30, 30) decodes to (0.578, 0.0123, 0.0123),
+    // luma 0.1326 → 34 of 255.
+    let p = cam * Point3::new(-0.05, -0.005, 0.05);
+    let (x, y) = k.project(&p).unwrap();
+    let luma = out.albedo_luma[y as usize * 640 + x as usize];
+    assert!((33..=35).contains(&luma), "{luma}");
 }
 
 #[test]
@@ -590,10 +595,7 @@ fn check_bin(out: &RenderOutput, placements: &[(usize, Pose)], objs: &[objects::
             assert!(p.y.abs() <= scene::TOTE_INNER_M[1] / 2.0 + 1e-6);
         }
     }
-    assert!(
-        out.label.iter().any(|&l| l == scene::LABEL_BACKDROP),
-        "tote visible"
-    );
+    assert!(out.label.contains(&scene::LABEL_BACKDROP), "tote visible");
     // Crowded: some objects got stacked on others (their lowest point is off the floor).
     let stacked = placements.iter().filter(|(oi, pose)| {
         let lowest = objs[*oi]
@@ -605,4 +607,32 @@ fn check_bin(out: &RenderOutput, placements: &[(usize, Pose)], objs: &[objects::
         lowest > 0.01
     });
     assert!(stacked.count() >= 1, "nothing stacked");
+}
+
+#[test]
+fn render_into_reused_buffers_matches_a_fresh_render() {
+    let drill = load_object("drill_5").unwrap();
+    let assets = RigAssets::new(&RigGeometry::default(), &BoardLayout::default());
+    let with_object = assets.scene(0.2, Some((&drill, &drill.resting_poses[0])));
+    let empty = assets.scene(1.0, None);
+    let cam = rig_camera();
+    let small = Intrinsics::from_hfov(200, 150, 0.9);
+    let mut out = RenderOutput::empty();
+    // Previous frames of other content and size leave nothing behind.
+    kreisel_hal::sim::raster::render_into(&with_object, &cam, &sr300(), &mut out);
+    kreisel_hal::sim::raster::render_into(&empty, &cam, &small, &mut out);
+    let fresh = render(&empty, &cam, &small);
+    assert_eq!((out.width, out.height), (200, 150));
+    assert_eq!(out.colour.as_raw(), fresh.colour.as_raw());
+    assert_eq!(out.depth_m, fresh.depth_m);
+    assert_eq!(out.instance, fresh.instance);
+    assert_eq!(out.label, fresh.label);
+    assert_eq!(out.object_coords, fresh.object_coords);
+    assert_eq!(out.shiny, fresh.shiny);
+    assert_eq!(out.albedo_luma, fresh.albedo_luma);
+    assert_eq!(out.normal_dot_view, fresh.normal_dot_view);
+    assert!(fresh
+        .instance
+        .iter()
+        .all(|&i| i != scene::OBJECT_INSTANCE_ID));
 }
