@@ -5,16 +5,16 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use kreisel_hal::calibration::rotation::{
-    board_from_layout, calibrate_frames, capture_rotation, rotation_from_capture, write_calibration,
-    RotationConfig,
+    board_from_layout, calibrate_frames, capture_rotation, rotation_from_capture,
+    write_calibration, RotationConfig,
 };
 use kreisel_hal::calibration::AxisCheckConfig;
 use kreisel_hal::capture::{
     run_capture, CalibrationSource, CaptureConfig, CaptureFolder, Operator, Progress, Rig,
 };
-use kreisel_hal::sim::apriltag::BoardLayout;
 use kreisel_hal::clock::{Clock, SystemClock};
 use kreisel_hal::device::{self, Turntable};
+use kreisel_hal::sim::apriltag::BoardLayout;
 use kreisel_hal::sim::rig::{SimRig, SimRigConfig};
 use std::io::{BufRead, IsTerminal, Write};
 use std::path::PathBuf;
@@ -154,7 +154,8 @@ impl TurnArgs {
 }
 
 fn duration_ms(ms: f64, flag: &str) -> Result<Duration> {
-    Duration::try_from_secs_f64(ms / 1e3).map_err(|_| anyhow::anyhow!("{flag} {ms} is not a duration"))
+    Duration::try_from_secs_f64(ms / 1e3)
+        .map_err(|_| anyhow::anyhow!("{flag} {ms} is not a duration"))
 }
 
 #[derive(Args)]
@@ -320,7 +321,10 @@ fn capture(a: CaptureArgs) -> Result<()> {
         sim = a.sim.rig()?;
         (sim.rig()?, Box::new(sim.operator()))
     } else {
-        (real_rig(&a.rgbd, &a.still, &a.turntable)?, Box::new(TerminalOperator))
+        (
+            real_rig(&a.rgbd, &a.still, &a.turntable)?,
+            Box::new(TerminalOperator),
+        )
     };
     let bar = ProgressBar::new(u64::from(a.sequences * a.stops));
     bar.set_style(
@@ -411,13 +415,21 @@ fn calibrate(a: CalibrateArgs) -> Result<()> {
         let folder = CaptureFolder::open(from)?;
         let frames = rotation_from_capture(&folder)?;
         let truth = folder.rig_truth()?;
-        (frames, folder.session.rgbd.intrinsics, folder.session.still.intrinsics, truth)
+        (
+            frames,
+            folder.session.rgbd.intrinsics,
+            folder.session.still.intrinsics,
+            truth,
+        )
     } else {
         let (mut rig, mut operator): (Rig, Box<dyn Operator>) = if a.sim.sim {
             sim = a.sim.rig()?;
             (sim.rig()?, Box::new(sim.operator()))
         } else {
-            (real_rig(&a.rgbd, &a.still, &a.turntable)?, Box::new(TerminalOperator))
+            (
+                real_rig(&a.rgbd, &a.still, &a.turntable)?,
+                Box::new(TerminalOperator),
+            )
         };
         let bar = ProgressBar::new(u64::from(a.turn.calibration_stops));
         let rotation = a.turn.rotation(a.settle_ms, a.max_dt_ms)?;
@@ -425,10 +437,21 @@ fn calibrate(a: CalibrateArgs) -> Result<()> {
             bar.set_position(u64::from(done))
         })?;
         bar.finish_and_clear();
-        (frames, rig.rgbd.intrinsics(), rig.still.intrinsics(), rig.truth.clone())
+        (
+            frames,
+            rig.rgbd.intrinsics(),
+            rig.still.intrinsics(),
+            rig.truth.clone(),
+        )
     };
-    let run = calibrate_frames(&board, &rgbd_k, Some(&still_k), &frames, &AxisCheckConfig::default())
-        .context("calibration")?;
+    let run = calibrate_frames(
+        &board,
+        &rgbd_k,
+        Some(&still_k),
+        &frames,
+        &AxisCheckConfig::default(),
+    )
+    .context("calibration")?;
     let (calibration, written) = write_calibration(&a.out, &run, truth.as_ref())?;
     let report = |name: &str, fit: &kreisel_hal::calibration::AxisFit| {
         println!(

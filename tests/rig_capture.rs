@@ -81,6 +81,14 @@ fn capture_on_the_simulated_rig_writes_a_complete_folder() {
     assert!(summary["discarded_pairs"].as_u64().is_some());
     assert_eq!(summary["has_ground_truth"], true);
 
+    // No --calibration: the simulated rig was calibrated first, and the capture keeps it.
+    let cal = json(&out.join("calibration").join("calibration.json"));
+    assert!(
+        cal["error_vs_ground_truth"]["centre_mm"].as_f64().unwrap() <= 1.0,
+        "{cal}"
+    );
+    assert!(out.join("calibration").join("rgbd_axis.png").is_file());
+
     let session = json(&out.join("session.json"));
     assert_eq!(session["rgbd"]["intrinsics"]["width"], 640);
     assert_eq!(session["object"], "drill_2");

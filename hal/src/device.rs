@@ -2,7 +2,7 @@
 //!
 //! | URI | device |
 //! | --- | --- |
-//! | `sim:sr300`, `sim:d3400`, `sim:turntable` | the simulated rig's devices ([`crate::sim::SimRig`]) |
+//! | `sim:sr300`, `sim:d3400`, `sim:turntable` | the simulated rig's devices ([`crate::sim::rig::SimRig`]) |
 //! | `serial:/dev/ttyUSB0` | the serial turntable ([`crate::turntable::SerialTurntable`]) |
 //! | `gphoto2:auto`, `gphoto2:usb:001,004`, `gphoto2:disk:/path` | a still camera through libgphoto2 (feature `gphoto2`) |
 //! | `realsense:<serial>`, `realsense:auto` | an RGB-D camera through librealsense2 (feature `realsense`) |
@@ -160,7 +160,7 @@ impl DeviceUri {
 }
 
 /// Opens a turntable from a non-simulated URI (`serial:…`). Simulated devices are opened from a
-/// [`crate::sim::SimRig`].
+/// [`crate::sim::rig::SimRig`].
 pub fn open_turntable(uri: &str) -> Result<Box<dyn Turntable>> {
     match DeviceUri::parse(uri)? {
         DeviceUri::Serial(path) => Ok(Box::new(crate::turntable::SerialTurntable::open(

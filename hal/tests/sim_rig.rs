@@ -103,7 +103,10 @@ fn sr300_streams_at_30_hz_on_its_own_clock() {
         // stamps carry the driver's mapping error (< 1 ms).
         let ddev = (w[1].device_time_ns - w[0].device_time_ns) as f64 / 1e6;
         let period = 100.0 / 3.0 * gap as f64;
-        assert!((ddev - period).abs() < period * 1e-4 + 1e-5, "device dt {ddev}");
+        assert!(
+            (ddev - period).abs() < period * 1e-4 + 1e-5,
+            "device dt {ddev}"
+        );
     }
     assert!((frames[0].device_time_ns - frames[0].host_time_ns).abs() > 1_000_000_000);
 }

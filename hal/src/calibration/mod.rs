@@ -49,8 +49,8 @@ pub mod pnp;
 pub mod report;
 pub mod synthetic;
 
-mod solve;
 pub mod rotation;
+mod solve;
 
 use crate::error::{HalError, Result};
 use crate::geometry::Intrinsics;

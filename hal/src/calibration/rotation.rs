@@ -4,7 +4,10 @@
 
 use super::format::{ground_truth_errors, Calibration};
 use super::report::write_axis_plot;
-use super::{calibrate, AxisCheckConfig, Board, CalibrationRun, ExtrinsicsConfig, FrameDetections, TagDetector, DetectorConfig};
+use super::{
+    calibrate, AxisCheckConfig, Board, CalibrationRun, DetectorConfig, ExtrinsicsConfig,
+    FrameDetections, TagDetector,
+};
 use crate::capture::session::shoot_pair;
 use crate::capture::{CaptureConfig, CaptureFolder, Operator, Rig, RigTruth};
 use crate::error::{HalError, Result};
@@ -32,8 +35,11 @@ pub struct RotationFrame {
 /// The board as the calibration needs it: tag id → corners on the platter.
 pub fn board_from_layout(layout: &BoardLayout) -> Result<Board> {
     layout.validate()?;
-    let tags: BTreeMap<u32, [[f64; 3]; 4]> =
-        layout.tags.iter().map(|t| (t.id, layout.corners_turntable(t))).collect();
+    let tags: BTreeMap<u32, [[f64; 3]; 4]> = layout
+        .tags
+        .iter()
+        .map(|t| (t.id, layout.corners_turntable(t)))
+        .collect();
     Board::new(tags)
 }
 
@@ -68,7 +74,10 @@ pub fn capture_rotation(
     if config.stops < 6 {
         return Err(HalError::invalid(
             "calibration stops",
-            format!("{} stops cannot show a full turn (at least 6)", config.stops),
+            format!(
+                "{} stops cannot show a full turn (at least 6)",
+                config.stops
+            ),
         ));
     }
     operator.clear_turntable()?;
@@ -80,7 +89,9 @@ pub fn capture_rotation(
     };
     let mut frames = Vec::new();
     for stop in 0..config.stops {
-        let reached = rig.turntable.rotate_to(TAU * stop as f64 / config.stops as f64)?;
+        let reached = rig
+            .turntable
+            .rotate_to(TAU * stop as f64 / config.stops as f64)?;
         rig.clock.sleep(config.settle);
         let label = format!("stop {stop:02}");
         let (pair, _) = shoot_pair(rig, &shoot, &format!("calibration {label}"))?;
@@ -117,7 +128,11 @@ pub fn rotation_from_capture(folder: &CaptureFolder) -> Result<Vec<RotationFrame
             .map_err(|e| HalError::bad_file(&still_path, e.to_string()))?
             .to_luma8();
         frames.push(RotationFrame {
-            label: format!("seq {} stop {:03}", f.record.sequence.unwrap_or(0), f.record.stop),
+            label: format!(
+                "seq {} stop {:03}",
+                f.record.sequence.unwrap_or(0),
+                f.record.stop
+            ),
             turntable_angle_rad: f.record.turntable_angle_deg.to_radians(),
             rgbd,
             still: Some(still),
@@ -158,7 +173,14 @@ pub fn calibrate_frames(
         }
     }
     let still_arg = still.map(|k| (k, still_frames.as_slice()));
-    calibrate(board, rgbd, &rgbd_frames, still_arg, axis, &ExtrinsicsConfig::default())
+    calibrate(
+        board,
+        rgbd,
+        &rgbd_frames,
+        still_arg,
+        axis,
+        &ExtrinsicsConfig::default(),
+    )
 }
 
 /// Writes `calibration.json` (with `error_vs_ground_truth` when the rig's truth is known) and
@@ -185,7 +207,11 @@ pub fn write_calibration(
     calibration.save(&path)?;
     written.push(path);
     let p = out.join("rgbd_axis.png");
-    write_axis_plot(&p, &run.rgbd_fit, "SR300: camera centres around the turntable axis")?;
+    write_axis_plot(
+        &p,
+        &run.rgbd_fit,
+        "SR300: camera centres around the turntable axis",
+    )?;
     written.push(p);
     if let Some(fit) = &run.still_fit {
         let p = out.join("still_axis.png");

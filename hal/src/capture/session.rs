@@ -2,15 +2,17 @@
 
 use super::folder::*;
 use crate::calibration::format::Calibration;
-use crate::calibration::rotation::{board_from_layout, calibrate_frames, capture_rotation, write_calibration, RotationConfig};
+use crate::calibration::rotation::{
+    board_from_layout, calibrate_frames, capture_rotation, write_calibration, RotationConfig,
+};
 use crate::calibration::AxisCheckConfig;
 use crate::clock::{Clock, TimeNs};
-use crate::sim::apriltag::BoardLayout;
 use crate::device::{RgbdCamera, StillCamera, Turntable};
 use crate::error::{HalError, Result};
 use crate::frame::{FrameTruth, RgbdFrame, StillFrame};
 use crate::fsutil::{write_atomic, write_json_atomic, write_png_atomic};
 use crate::geometry::PoseRecord;
+use crate::sim::apriltag::BoardLayout;
 use crate::sync::match_greedy;
 use std::f64::consts::TAU;
 use std::path::{Path, PathBuf};

@@ -126,7 +126,12 @@ impl Shared {
 
 /// The board laid on the platter shifted by `(dx_m, dy_m)` and turned by `yaw_rad` about the
 /// platter's z axis: tag positions in turntable coordinates.
-pub fn board_laid_on_platter(board: &BoardLayout, dx_m: f64, dy_m: f64, yaw_rad: f64) -> BoardLayout {
+pub fn board_laid_on_platter(
+    board: &BoardLayout,
+    dx_m: f64,
+    dy_m: f64,
+    yaw_rad: f64,
+) -> BoardLayout {
     let (s, c) = yaw_rad.sin_cos();
     let mut placed = board.clone();
     for t in &mut placed.tags {

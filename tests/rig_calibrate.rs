@@ -1,0 +1,174 @@
+//! End-to-end tests of `kreisel rig calibrate` on the simulated rig (SR300 noise, the board
+//! laid off-centre on the platter), against the simulator's ground truth.
+
+use serde_json::Value;
+use std::path::Path;
+use std::process::{Command, Stdio};
+
+fn kreisel(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_kreisel"))
+        .args(args)
+        .stdin(Stdio::null())
+        .output()
+        .expect("run kreisel")
+}
+
+fn json(path: &Path) -> Value {
+    serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap()
+}
+
+#[test]
+fn calibration_on_the_simulated_rig_meets_the_accuracy_targets() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("cal");
+    let o = kreisel(&[
+        "rig",
+        "calibrate",
+        "--sim",
+        "--seed",
+        "11",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let c = json(&out.join("calibration.json"));
+    let e = &c["error_vs_ground_truth"];
+    let centre_mm = e["centre_mm"].as_f64().unwrap();
+    let axis_deg = e["axis_deg"].as_f64().unwrap();
+    let ext_mm = e["extrinsics_mm"].as_f64().unwrap();
+    let ext_deg = e["extrinsics_deg"].as_f64().unwrap();
+    assert!(centre_mm <= 1.0, "centre {centre_mm} mm");
+    assert!(axis_deg <= 0.2, "axis {axis_deg}°");
+    assert!(ext_mm <= 2.0, "extrinsics {ext_mm} mm");
+    assert!(ext_deg <= 0.3, "extrinsics {ext_deg}°");
+    // Both methods are reported, so the thesis's grid search is measured against least squares.
+    assert!(e["rgbd"]["grid_search_centre_mm"].as_f64().is_some());
+    assert!(c["rgbd"]["axis_fit"]["grid_search"]["residual_rms_mm"]
+        .as_f64()
+        .is_some());
+    for png in ["rgbd_axis.png", "still_axis.png"] {
+        let img = image::open(out.join(png)).unwrap();
+        assert!(img.width() > 400, "{png}");
+    }
+}
+
+#[test]
+fn a_wrong_board_file_is_refused_not_calibrated() {
+    let dir = tempfile::tempdir().unwrap();
+    // The rig's board, but with tags 1.25× too large: every pose reprojects badly.
+    let mut board: Value = serde_json::from_str(include_str!("../hal/data/board.json")).unwrap();
+    for t in board["tags"].as_array_mut().unwrap() {
+        let s = t["size_m"].as_f64().unwrap();
+        t["size_m"] = (s * 1.25).into();
+    }
+    let board_path = dir.path().join("board.json");
+    std::fs::write(&board_path, serde_json::to_vec(&board).unwrap()).unwrap();
+    let out = dir.path().join("cal");
+    let o = kreisel(&[
+        "rig",
+        "calibrate",
+        "--sim",
+        "--board",
+        board_path.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("stop") && err.contains("px"), "{err}");
+    assert!(
+        !out.join("calibration.json").exists(),
+        "a bad calibration was written"
+    );
+}
+
+#[test]
+fn calibration_reads_a_capture_folder_and_refuses_a_partial_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let cap = dir.path().join("cap");
+    let cap_s = cap.to_str().unwrap();
+    let o = kreisel(&[
+        "rig",
+        "capture",
+        "--sim",
+        "--sequences",
+        "1",
+        "--stops",
+        "12",
+        "--out",
+        cap_s,
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // The capture carries the calibration its poses come from.
+    let inner = json(&cap.join("calibration/calibration.json"));
+    assert!(
+        inner["error_vs_ground_truth"]["centre_mm"]
+            .as_f64()
+            .unwrap()
+            <= 1.0
+    );
+
+    let out = dir.path().join("cal");
+    let o = kreisel(&[
+        "rig",
+        "calibrate",
+        "--from",
+        cap_s,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let e = &json(&out.join("calibration.json"))["error_vs_ground_truth"];
+    assert!(e["centre_mm"].as_f64().unwrap() <= 1.0, "{e}");
+
+    // Four stops cannot calibrate: the error says how many frames there are and need to be.
+    let small = dir.path().join("small");
+    let o = kreisel(&[
+        "rig",
+        "capture",
+        "--sim",
+        "--sequences",
+        "1",
+        "--stops",
+        "4",
+        "--out",
+        small.to_str().unwrap(),
+    ]);
+    assert!(o.status.success());
+    let o = kreisel(&[
+        "rig",
+        "calibrate",
+        "--from",
+        small.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("4 frames") || err.contains("at least 6"),
+        "{err}"
+    );
+
+    // A capture made with a calibration file copies it.
+    let with = dir.path().join("with");
+    let cal_file = out.join("calibration.json");
+    let o = kreisel(&[
+        "rig",
+        "capture",
+        "--sim",
+        "--sequences",
+        "1",
+        "--stops",
+        "3",
+        "--calibration",
+        cal_file.to_str().unwrap(),
+        "--out",
+        with.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(
+        json(&with.join("calibration/calibration.json"))["rgbd"],
+        json(&cal_file)["rgbd"]
+    );
+}
