@@ -535,24 +535,12 @@ fn devices(a: DevicesArgs) -> Result<()> {
     }
     println!("still cameras (gphoto2:):");
     #[cfg(feature = "gphoto2")]
-    match kreisel_hal::gphoto::list_cameras() {
-        Ok(cams) if cams.is_empty() => println!("  none found"),
-        Ok(cams) => cams
-            .iter()
-            .for_each(|c| println!("  {} ({})", c.uri, c.model)),
-        Err(e) => println!("  cannot list: {e}"),
-    }
+    print_cameras(kreisel_hal::gphoto::list_cameras());
     #[cfg(not(feature = "gphoto2"))]
     println!("  (this build has no gphoto2 support: build with --features gphoto2)");
     println!("RGB-D cameras (realsense:):");
     #[cfg(feature = "realsense")]
-    match kreisel_hal::realsense::list_devices() {
-        Ok(cams) if cams.is_empty() => println!("  none found"),
-        Ok(cams) => cams
-            .iter()
-            .for_each(|c| println!("  {} ({})", c.uri, c.model)),
-        Err(e) => println!("  cannot list: {e}"),
-    }
+    print_cameras(kreisel_hal::realsense::list_devices());
     #[cfg(not(feature = "realsense"))]
     println!("  (this build has no librealsense support: build with --features realsense)");
     if a.sim {
@@ -574,6 +562,17 @@ fn devices(a: DevicesArgs) -> Result<()> {
         let _ = tt.status()?;
     }
     Ok(())
+}
+
+#[cfg(any(feature = "gphoto2", feature = "realsense"))]
+fn print_cameras(found: kreisel_hal::Result<Vec<kreisel_hal::device::DeviceInfo>>) {
+    match found {
+        Ok(cams) if cams.is_empty() => println!("  none found"),
+        Ok(cams) => cams
+            .iter()
+            .for_each(|c| println!("  {} ({})", c.uri, c.model)),
+        Err(e) => println!("  cannot list: {e}"),
+    }
 }
 
 /// Serial ports from /sys/class/tty that have a real device behind them.

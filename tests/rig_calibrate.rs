@@ -1,21 +1,10 @@
 //! End-to-end tests of `kreisel rig calibrate` on the simulated rig (SR300 noise, the board
 //! laid off-centre on the platter), against the simulator's ground truth.
 
+mod common;
+
+use common::{json, run as kreisel};
 use serde_json::Value;
-use std::path::Path;
-use std::process::{Command, Stdio};
-
-fn kreisel(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_kreisel"))
-        .args(args)
-        .stdin(Stdio::null())
-        .output()
-        .expect("run kreisel")
-}
-
-fn json(path: &Path) -> Value {
-    serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap()
-}
 
 #[test]
 fn calibration_on_the_simulated_rig_meets_the_accuracy_targets() {

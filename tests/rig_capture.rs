@@ -1,37 +1,12 @@
 //! End-to-end tests of the capture rig through the `kreisel` binary, on the simulated rig:
 //! capture, resume after a real kill, overwrite protection, and the render command.
 
-use serde_json::Value;
+mod common;
+
+use common::{json, kreisel, run_err, run_ok};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-
-fn kreisel() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_kreisel"));
-    c.stdin(Stdio::null());
-    c
-}
-
-fn run_ok(args: &[&str]) -> String {
-    let out = kreisel().args(args).output().expect("run kreisel");
-    assert!(
-        out.status.success(),
-        "kreisel {args:?} failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).to_string()
-}
-
-fn run_err(args: &[&str]) -> String {
-    let out = kreisel().args(args).output().expect("run kreisel");
-    assert!(!out.status.success(), "kreisel {args:?} should have failed");
-    String::from_utf8_lossy(&out.stderr).to_string()
-}
-
-fn json(path: &Path) -> Value {
-    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    serde_json::from_slice(&bytes).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
-}
 
 fn frame_dirs(root: &Path, sequences: u32, stops: u32) -> Vec<PathBuf> {
     let mut v = Vec::new();

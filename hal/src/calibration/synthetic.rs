@@ -6,9 +6,8 @@
 //! perspective are exact and edges are area-averaged like a real sensor's; the
 //! [`ideal_detections`] are the exact projections of the same corners.
 //!
-//! Only the codes of tag36h11 ids 0..=8 (the rig's board) are carried here, transcribed with
-//! the bit layout from the AprilTag library's `tag36h11.c`; the detector test decodes every one
-//! of them back to its id.
+//! The tag patterns are the simulator's ([`crate::sim::apriltag`], transcribed from the
+//! AprilTag library's `tag36h11.c`); the detector test decodes them back to their ids.
 
 use super::detect::TagDetection;
 use super::Board;
@@ -16,56 +15,17 @@ use crate::error::{HalError, Result};
 use crate::geometry::{Intrinsics, Pose};
 use nalgebra::{Point3, Vector3};
 
-/// tag36h11 codes of ids 0..=8 (`codedata` in `tag36h11.c`).
-const TAG36H11_CODES: [u64; 9] = [
-    0x0000000d7e00984b,
-    0x0000000dda664ca7,
-    0x0000000dc4a1c821,
-    0x0000000e17b470e9,
-    0x0000000ef91d01b1,
-    0x0000000f429cdd73,
-    0x000000005da29225,
-    0x00000001106cba43,
-    0x0000000223bed79d,
-];
-
-/// Bit `i` (most significant first) sits at `(BIT_X[i], BIT_Y[i])` inside the black border
-/// (`bit_x`, `bit_y` in `tag36h11.c`; x right, y down in the upright tag).
-const BIT_X: [u8; 36] = [
-    1, 2, 3, 4, 5, 2, 3, 4, 3, 6, 6, 6, 6, 6, 5, 5, 5, 4, 6, 5, 4, 3, 2, 5, 4, 3, 4, 1, 1, 1, 1, 1,
-    2, 2, 2, 3,
-];
-const BIT_Y: [u8; 36] = [
-    1, 1, 1, 1, 1, 2, 2, 2, 3, 1, 2, 3, 4, 5, 2, 3, 4, 3, 6, 6, 6, 6, 6, 5, 5, 5, 4, 6, 5, 4, 3, 2,
-    5, 4, 3, 4,
-];
-
 /// Modules across a tag36h11 including the one-module white quiet zone (`total_width`).
-pub const TAG36H11_TOTAL_MODULES: u32 = 10;
+pub const TAG36H11_TOTAL_MODULES: u32 = crate::sim::apriltag::TOTAL_WIDTH_CELLS;
 /// Modules across the black square whose corners are the tag corners (`width_at_border`).
-pub const TAG36H11_BORDER_MODULES: u32 = 8;
+pub const TAG36H11_BORDER_MODULES: u32 = crate::sim::apriltag::WIDTH_AT_BORDER_CELLS;
 
 /// Whether module `(col, row)` of tag `id` is white, counted in the 10 × 10 grid of the upright
-/// tag (col right, row down, the quiet zone included); `None` for an id that is not carried
-/// here or a module outside the grid.
+/// tag (col right, row down, the quiet zone included); `None` for an id outside the code table
+/// of [`crate::sim::apriltag`] or a module outside the grid.
 pub fn tag36h11_module(id: u32, col: u32, row: u32) -> Option<bool> {
-    let code = *TAG36H11_CODES.get(id as usize)?;
-    if col >= TAG36H11_TOTAL_MODULES || row >= TAG36H11_TOTAL_MODULES {
-        return None;
-    }
-    if col == 0 || row == 0 || col == 9 || row == 9 {
-        return Some(true); // quiet zone
-    }
-    if col == 1 || row == 1 || col == 8 || row == 8 {
-        return Some(false); // black border
-    }
-    // Data bits: grid (col, row) = border start 1 + (bit_x, bit_y).
-    for i in 0..36 {
-        if u32::from(BIT_X[i]) + 1 == col && u32::from(BIT_Y[i]) + 1 == row {
-            return Some(code & (1u64 << (35 - i)) != 0);
-        }
-    }
-    Some(false)
+    let cells = crate::sim::apriltag::tag_cells(id)?;
+    cells.get(row as usize)?.get(col as usize).copied()
 }
 
 /// Grey level of the board paper, the tag's white and black modules, and rays that miss the
@@ -156,7 +116,10 @@ pub fn render_board_view(
     }
     let mut maps = Vec::new();
     for (&id, corners) in board.tags() {
-        if TAG36H11_CODES.get(id as usize).is_none() {
+        if crate::sim::apriltag::TAG36H11_CODES
+            .get(id as usize)
+            .is_none()
+        {
             return Err(HalError::invalid(
                 format!("render_board_view.board.tags[{id}]"),
                 "only tag36h11 ids 0..=8 can be rendered",

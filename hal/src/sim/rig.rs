@@ -418,6 +418,28 @@ impl SimSr300 {
         }
     }
 
+    /// Empties the queue (the last `queue_frames` frames that reached the host), rendering the
+    /// frames whose exposure time passes `wanted` and that the USB link did not lose.
+    fn take_queued(&mut self, wanted: impl Fn(TimeNs) -> bool) -> Result<Vec<RgbdFrame>> {
+        if !self.streaming {
+            return Err(self.not_streaming());
+        }
+        let Some(last) = self.last_available() else {
+            return Ok(Vec::new());
+        };
+        let queue = self.model().queue_frames as u64;
+        let first = self.next_frame.max((last + 1).saturating_sub(queue));
+        let mut out = Vec::new();
+        for k in first..=last {
+            let t = self.exposure_ns(k);
+            if wanted(t) && !self.dropped(k) {
+                out.push(self.make_frame(k, t));
+            }
+        }
+        self.next_frame = last + 1;
+        Ok(out)
+    }
+
     fn not_streaming(&self) -> HalError {
         HalError::DeviceError {
             device: "sim:sr300".into(),
@@ -461,48 +483,15 @@ impl RgbdCamera for SimSr300 {
         Ok(())
     }
     fn poll_frames(&mut self) -> Result<Vec<RgbdFrame>> {
-        if !self.streaming {
-            return Err(self.not_streaming());
-        }
-        let Some(last) = self.last_available() else {
-            return Ok(Vec::new());
-        };
-        let queue = self.model().queue_frames as u64;
-        let first = self.next_frame.max((last + 1).saturating_sub(queue));
-        let mut out = Vec::new();
-        for k in first..=last {
-            if !self.dropped(k) {
-                let t = self.exposure_ns(k);
-                out.push(self.make_frame(k, t));
-            }
-        }
-        self.next_frame = last + 1;
-        Ok(out)
+        self.take_queued(|_| true)
     }
     fn frames_near(&mut self, host_time_ns: TimeNs, window_ns: TimeNs) -> Result<Vec<RgbdFrame>> {
-        if !self.streaming {
-            return Err(self.not_streaming());
-        }
-        let Some(last) = self.last_available() else {
-            return Ok(Vec::new());
-        };
-        let queue = self.model().queue_frames as u64;
-        let first = self.next_frame.max((last + 1).saturating_sub(queue));
-        // Host time is exposure time ± the mapping error, so a margin of that error decides
-        // which frames to render; the exact host time then filters.
+        // Host time is exposure time ± the mapping error: frames outside the window plus that
+        // margin are never rendered; the exact host time then filters.
         let margin = window_ns + self.model().host_time_error.as_nanos() as TimeNs;
-        let mut out = Vec::new();
-        for k in first..=last {
-            let t = self.exposure_ns(k);
-            if (t - host_time_ns).abs() <= margin && !self.dropped(k) {
-                let f = self.make_frame(k, t);
-                if (f.host_time_ns - host_time_ns).abs() <= window_ns {
-                    out.push(f);
-                }
-            }
-        }
-        self.next_frame = last + 1;
-        Ok(out)
+        let mut frames = self.take_queued(|exposure| (exposure - host_time_ns).abs() <= margin)?;
+        frames.retain(|f| (f.host_time_ns - host_time_ns).abs() <= window_ns);
+        Ok(frames)
     }
     fn wait_frame(&mut self, timeout: Duration) -> Result<RgbdFrame> {
         if !self.streaming {
