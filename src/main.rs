@@ -200,6 +200,9 @@ struct RenderArgs {
     /// Placement (sequence) of the object.
     #[arg(long, default_value_t = 0)]
     sequence: u32,
+    /// Also render a bin scene: a tote holding this many of the procedural objects (seeded).
+    #[arg(long)]
+    bin: Option<usize>,
 }
 
 #[derive(Args)]
@@ -389,7 +392,15 @@ fn render(a: RenderArgs) -> Result<()> {
     tt.rotate_to(a.angle_deg.to_radians())?;
     sim.clock().sleep(Duration::from_millis(500));
     sim.place_object(a.sequence);
-    let written = kreisel_hal::sim::preview::write_preview(&sim, &a.out)?;
+    let mut written = kreisel_hal::sim::preview::write_preview(&sim, &a.out)?;
+    if let Some(count) = a.bin {
+        if !(1..=60).contains(&count) {
+            bail!("--bin {count} is not in 1..=60");
+        }
+        written.extend(kreisel_hal::sim::preview::write_bin_preview(
+            count, a.sim.seed, &a.out,
+        )?);
+    }
     for p in written {
         println!("{}", p.display());
     }

@@ -4,9 +4,10 @@
 //!
 //! `cargo bench -p kreisel-hal --bench calibration` (`-- --quick` for fewer repetitions).
 
-use kreisel_hal::calibration::rotation::{board_from_layout, calibrate_frames, capture_rotation, RotationConfig};
+use kreisel_hal::calibration::rotation::{
+    board_from_layout, calibrate_frames, capture_rotation, RotationConfig,
+};
 use kreisel_hal::calibration::{AxisCheckConfig, DetectorConfig, TagDetector};
-use kreisel_hal::device::StillCamera;
 use kreisel_hal::sim::rig::{SimRig, SimRigConfig};
 use std::time::Instant;
 

@@ -113,3 +113,96 @@ pub fn write_preview(rig: &SimRig, out: &Path) -> Result<Vec<PathBuf>> {
     write_json_atomic(&put("render.json"), &record)?;
     Ok(written)
 }
+
+#[derive(serde::Serialize)]
+struct BinPreviewRecord {
+    intrinsics: crate::geometry::Intrinsics,
+    camera_from_world: PoseRecord,
+    depth_scale_m: f64,
+    /// Per instance (id = index + 1): object name, label value in `bin_labels.png`, pose.
+    instances: Vec<BinInstanceRecord>,
+}
+
+#[derive(serde::Serialize)]
+struct BinInstanceRecord {
+    instance_id: u16,
+    object: String,
+    label: u8,
+    camera_from_object: PoseRecord,
+    visible_pixels: usize,
+}
+
+/// Renders a bin scene (a tote with `count` of the procedural objects in random resting poses,
+/// seeded) as the SR300 above the tote sees it, and writes `bin_colour.png`, `bin_depth.png`,
+/// `bin_depth_colour.png`, `bin_instances.png` (colour per instance), `bin_labels.png` (8-bit
+/// label map: 0 none, 4 tote, 10 + object index) and `bin.json`.
+pub fn write_bin_preview(count: usize, seed: u64, out: &Path) -> Result<Vec<PathBuf>> {
+    use crate::sim::objects::{load_object, procedural_names};
+    use crate::sim::sensors::{frame_rng, noisy_colour, sr300_depth, Sr300Model};
+    let objects = procedural_names()
+        .iter()
+        .map(|n| load_object(n))
+        .collect::<Result<Vec<_>>>()?;
+    let bin = crate::sim::scene::bin_scene(&objects, count, seed);
+    let model = Sr300Model::default();
+    let camera_from_world = crate::geometry::look_at(
+        &nalgebra::Point3::new(0.0, -0.2, 1.0),
+        &nalgebra::Point3::new(0.0, 0.0, 0.0),
+        &nalgebra::Vector3::z(),
+    );
+    let render = crate::sim::raster::render(&bin.scene, &camera_from_world, &model.intrinsics);
+    let mut rng = frame_rng(seed, 9, 0);
+    let colour = noisy_colour(&render.colour, model.colour_noise, &mut rng);
+    let depth = sr300_depth(&render, &model, &mut rng);
+    let instances = RgbImage::from_fn(render.width, render.height, |x, y| {
+        let id = render.instance[(y * render.width + x) as usize];
+        if id == 0 || id as usize > bin.placements.len() {
+            return Rgb([0, 0, 0]);
+        }
+        // Well-separated hues per instance id.
+        let h = (id as f64 * 0.618_034).fract() * 6.0;
+        let f = |o: f64| ((((h + o) % 6.0) - 3.0).abs() - 1.0).clamp(0.0, 1.0);
+        Rgb([
+            (f(0.0) * 255.0) as u8,
+            (f(4.0) * 255.0) as u8,
+            (f(2.0) * 255.0) as u8,
+        ])
+    });
+    let labels = render.label_image();
+    let mut written = Vec::new();
+    let mut put = |name: &str| {
+        let p = out.join(name);
+        written.push(p.clone());
+        p
+    };
+    write_png_atomic(&put("bin_colour.png"), &colour)?;
+    write_png_atomic(&put("bin_depth.png"), &depth)?;
+    write_png_atomic(
+        &put("bin_depth_colour.png"),
+        &depth_to_colour(&depth, model.depth_scale_m, 0.7, 1.15),
+    )?;
+    write_png_atomic(&put("bin_instances.png"), &instances)?;
+    write_png_atomic(&put("bin_labels.png"), &labels)?;
+    let record = BinPreviewRecord {
+        intrinsics: model.intrinsics,
+        camera_from_world: PoseRecord::from(&camera_from_world),
+        depth_scale_m: model.depth_scale_m,
+        instances: bin
+            .placements
+            .iter()
+            .enumerate()
+            .map(|(k, (object, world_from_object))| {
+                let id = (k + 1) as u16;
+                BinInstanceRecord {
+                    instance_id: id,
+                    object: objects[*object].name.clone(),
+                    label: crate::sim::scene::LABEL_BIN_OBJECT_BASE + *object as u8,
+                    camera_from_object: PoseRecord::from(&(camera_from_world * world_from_object)),
+                    visible_pixels: render.instance.iter().filter(|&&i| i == id).count(),
+                }
+            })
+            .collect(),
+    };
+    write_json_atomic(&put("bin.json"), &record)?;
+    Ok(written)
+}

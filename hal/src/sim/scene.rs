@@ -345,11 +345,14 @@ fn surface_samples(mesh: &Mesh, pose: &Pose) -> Vec<[f64; 3]> {
     out
 }
 
+/// Random drops tried per bin object; the lowest resting one is kept.
+const DROP_CANDIDATES: usize = 6;
+
 /// `count` objects drawn from `objects` dropped into a tote: each gets a random resting pose
-/// and yaw and a random position whose footprint lies inside the tote. Objects are stacked: a
-/// height map of the tote records the highest surface placed so far, and each new object is
-/// lifted until its underside clears it (resting on what lies below, without physics), so
-/// objects occlude each other. Instance ids are `1..=count`, labels `10 + object index` (see
+/// and yaw and a random position whose footprint lies inside the tote (of a few such drops the
+/// one ending lowest). Objects are stacked: a height map of the tote records the highest
+/// surface placed so far, and each new object is lifted until its underside clears it (resting
+/// on what lies below, without physics), so objects occlude each other. Instance ids are `1..=count`, labels `10 + object index` (see
 /// the module doc), the tote is [`TOTE_INSTANCE_ID`] with label 4. Deterministic in `seed`.
 /// An empty `objects` gives an empty tote.
 pub fn bin_scene(objects: &[SimObject], count: usize, seed: u64) -> BinScene {
@@ -370,44 +373,56 @@ pub fn bin_scene(objects: &[SimObject], count: usize, seed: u64) -> BinScene {
     for k in 0..count {
         let oi = rng.random_range(0..objects.len());
         let obj = &objects[oi];
-        let rest = if obj.resting_poses.is_empty() {
-            Pose::identity()
-        } else {
-            obj.resting_poses[rng.random_range(0..obj.resting_poses.len())]
-        };
-        let yaw = rng.random_range(0.0..std::f64::consts::TAU);
-        let rotated = Isometry3::from_parts(
-            Translation3::identity(),
-            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw),
-        ) * rest;
-        let (lo, hi) = bounds(&obj.mesh, &rotated);
-        let half = [(hi[0] - lo[0]) / 2.0, (hi[1] - lo[1]) / 2.0];
-        let mut centre = [0.0; 2];
-        for a in 0..2 {
-            let room = TOTE_INNER_M[a] / 2.0 - half[a];
-            centre[a] = if room > 0.0 {
-                rng.random_range(-room..=room)
+        // A dropped object comes to rest low: of a few random drops (resting face, yaw,
+        // position), keep the one whose top ends lowest, so piles spread instead of towering.
+        let mut best: Option<(f64, Pose, Vec<[f64; 3]>, f64)> = None;
+        for _ in 0..DROP_CANDIDATES {
+            let rest = if obj.resting_poses.is_empty() {
+                Pose::identity()
             } else {
-                0.0
+                obj.resting_poses[rng.random_range(0..obj.resting_poses.len())]
             };
+            let yaw = rng.random_range(0.0..std::f64::consts::TAU);
+            let rotated = Isometry3::from_parts(
+                Translation3::identity(),
+                UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw),
+            ) * rest;
+            let (lo, hi) = bounds(&obj.mesh, &rotated);
+            let half = [(hi[0] - lo[0]) / 2.0, (hi[1] - lo[1]) / 2.0];
+            let mut centre = [0.0; 2];
+            for a in 0..2 {
+                let room = TOTE_INNER_M[a] / 2.0 - half[a];
+                centre[a] = if room > 0.0 {
+                    rng.random_range(-room..=room)
+                } else {
+                    0.0
+                };
+            }
+            // On the floor first (lowest point at z = 0), then lifted onto what lies below.
+            let on_floor = Isometry3::from_parts(
+                Translation3::new(
+                    centre[0] - (lo[0] + hi[0]) / 2.0,
+                    centre[1] - (lo[1] + hi[1]) / 2.0,
+                    -lo[2],
+                ),
+                UnitQuaternion::identity(),
+            ) * rotated;
+            let samples = surface_samples(&obj.mesh, &on_floor);
+            let mut lift = 0.0f64;
+            for p in &samples {
+                lift = lift.max(heights.height_m[heights.cell(p[0], p[1])] - p[2]);
+            }
+            if lift > 0.0 {
+                lift += 0.0005; // a hair of clearance: no coplanar contact faces
+            }
+            let top = lift + (hi[2] - lo[2]);
+            if best.as_ref().is_none_or(|b| top < b.0) {
+                best = Some((top, on_floor, samples, lift));
+            }
         }
-        // On the floor first (lowest point at z = 0), then lifted onto what lies below.
-        let on_floor = Isometry3::from_parts(
-            Translation3::new(
-                centre[0] - (lo[0] + hi[0]) / 2.0,
-                centre[1] - (lo[1] + hi[1]) / 2.0,
-                -lo[2],
-            ),
-            UnitQuaternion::identity(),
-        ) * rotated;
-        let samples = surface_samples(&obj.mesh, &on_floor);
-        let mut lift = 0.0f64;
-        for p in &samples {
-            lift = lift.max(heights.height_m[heights.cell(p[0], p[1])] - p[2]);
-        }
-        if lift > 0.0 {
-            lift += 0.0005; // a hair of clearance: no coplanar contact faces
-        }
+        let Some((_, on_floor, samples, lift)) = best else {
+            continue;
+        };
         for p in &samples {
             let c = heights.cell(p[0], p[1]);
             heights.height_m[c] = heights.height_m[c].max(p[2] + lift);
