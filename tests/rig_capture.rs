@@ -437,3 +437,34 @@ fn a_full_disk_is_reported_and_loses_nothing() {
         done.len()
     );
 }
+
+#[test]
+fn a_corrupt_capture_folder_is_named_not_overwritten() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("cap");
+    let out_s = out.to_str().unwrap();
+    let args = [
+        "rig",
+        "capture",
+        "--sim",
+        "--sequences",
+        "1",
+        "--stops",
+        "6",
+        "--out",
+        out_s,
+    ];
+    run_ok(&args);
+    std::fs::remove_file(out.join("capture.json")).unwrap(); // as if interrupted at the end
+    let frame = out.join("seq_00/stop_002/frame.json");
+    std::fs::write(&frame, b"{\"sequence\": 0, \"stop\": ").unwrap();
+    let e = run_err(&args);
+    assert!(e.contains("seq_00/stop_002/frame.json"), "{e}");
+    std::fs::write(out.join("session.json"), b"not json").unwrap();
+    let e = run_err(&args);
+    assert!(e.contains("session.json"), "{e}");
+    assert!(
+        out.join("seq_00/stop_003/rgb.png").exists(),
+        "nothing may be deleted"
+    );
+}
