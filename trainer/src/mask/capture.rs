@@ -1,0 +1,229 @@
+//! Masks of a whole capture folder: loading at the edge, the automatic thresholds from a
+//! sample of frames, every stop's masks, and writing them beside the capture.
+
+use super::pipeline::*;
+use super::settings::{MaskRecord, MaskSettings, ThresholdChoice};
+use super::threshold::{automatic_threshold, Histogram};
+use image::{GrayImage, RgbImage};
+use kreisel_hal::calibration::format::Calibration;
+use kreisel_hal::capture::{stop_dir, CaptureFolder, StoredFrame};
+use kreisel_hal::frame::DepthImage;
+use kreisel_hal::fsutil::write_png_atomic;
+use kreisel_hal::{HalError, Result};
+use rayon::prelude::*;
+use std::path::{Path, PathBuf};
+
+/// The two masks of one stop (255 = object).
+#[derive(Debug, Clone)]
+pub struct StopMasks {
+    /// Sequence index.
+    pub sequence: u32,
+    /// Stop index.
+    pub stop: u32,
+    /// The SR300 mask, 640×480 (the colour image's size).
+    pub rgbd: GrayImage,
+    /// The DSLR still's mask, the still's size.
+    pub still: GrayImage,
+}
+
+/// The masks of a capture and the settings they were made with.
+#[derive(Debug, Clone)]
+pub struct CaptureMasks {
+    /// Per captured stop, sequence-major.
+    pub stops: Vec<StopMasks>,
+    /// What was used (written as `masks/settings.json`).
+    pub record: MaskRecord,
+}
+
+/// Folder of a capture's masks.
+pub const MASKS_DIR: &str = "masks";
+
+/// Reads an 8-bit RGB image, naming the file on failure.
+pub fn load_rgb(path: &Path) -> Result<RgbImage> {
+    let img = image::open(path).map_err(|e| HalError::bad_file(path, e.to_string()))?;
+    Ok(img.into_rgb8())
+}
+
+/// Reads a 16-bit depth PNG, naming the file on failure (an 8-bit file is refused).
+pub fn load_depth(path: &Path) -> Result<DepthImage> {
+    let img = image::open(path).map_err(|e| HalError::bad_file(path, e.to_string()))?;
+    match img {
+        image::DynamicImage::ImageLuma16(d) => Ok(d),
+        other => Err(HalError::bad_file(
+            path,
+            format!("depth must be 16-bit grey, found {:?}", other.color()),
+        )),
+    }
+}
+
+/// Reads a stored frame's images.
+pub fn load_stop(frame: &StoredFrame) -> Result<StopImages> {
+    Ok(StopImages {
+        colour: load_rgb(&frame.dir.join("rgb.png"))?,
+        depth: load_depth(&frame.dir.join("depth.png"))?,
+        still: load_rgb(&frame.dir.join("still.jpg"))?,
+        turntable_angle_rad: frame.record.turntable_angle_deg.to_radians(),
+    })
+}
+
+/// Reads the capture's background frame.
+pub fn load_background(folder: &CaptureFolder) -> Result<Background> {
+    let bg = folder.background()?.ok_or_else(|| HalError::Capture {
+        path: folder.root.clone(),
+        reason: "no background frame (background/frame.json)".into(),
+    })?;
+    let s = load_stop(&bg)?;
+    Ok(Background {
+        colour: s.colour,
+        depth: s.depth,
+        still: s.still,
+        turntable_angle_rad: s.turntable_angle_rad,
+    })
+}
+
+fn label(f: &StoredFrame) -> String {
+    format!(
+        "seq_{:02}/stop_{:03}",
+        f.record.sequence.unwrap_or(0),
+        f.record.stop
+    )
+}
+
+/// Masks every stop of a capture: the SR300 mask and the still mask per stop, with the
+/// thresholds of `settings` or, where it gives none, the automatic ones estimated from
+/// `settings.sample_frames` frames spread over the capture. Frames run in parallel.
+pub fn mask_capture(
+    folder: &CaptureFolder,
+    calibration: &Calibration,
+    settings: &MaskSettings,
+) -> Result<CaptureMasks> {
+    let background = load_background(folder)?;
+    let (masker, measured) = Masker::new(
+        calibration,
+        background,
+        folder.session.depth_scale_m,
+        settings,
+    )
+    .map_err(|e| HalError::Capture {
+        path: folder.root.clone(),
+        reason: e.to_string(),
+    })?;
+    let frames = folder.frames()?;
+    let in_frame = |f: &StoredFrame, e: HalError| HalError::Capture {
+        path: f.dir.clone(),
+        reason: e.to_string(),
+    };
+
+    // The sample the automatic thresholds come from.
+    let n = frames.len();
+    let k = settings.sample_frames.min(n);
+    let sample: Vec<&StoredFrame> = (0..k).map(|i| &frames[i * n / k.max(1)]).collect();
+    let need_auto = settings.threshold.is_none() || settings.still_threshold.is_none();
+    let (rgbd_threshold, still_threshold) = if need_auto && !sample.is_empty() {
+        let hists = sample
+            .par_iter()
+            .map(|f| -> Result<([Histogram; 3], [Histogram; 3])> {
+                let stop = load_stop(f)?;
+                let a = masker.analyse_rgbd(&stop).map_err(|e| in_frame(f, e))?;
+                let s = masker
+                    .analyse_still(&stop, &a)
+                    .map_err(|e| in_frame(f, e))?;
+                let mut hr = [[0u64; 256]; 3];
+                let mut hs = [[0u64; 256]; 3];
+                add_rgbd_histograms(&a, &mut hr);
+                add_still_histograms(&s, &mut hs);
+                Ok((hr, hs))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let mut hr = [[0u64; 256]; 3];
+        let mut hs = [[0u64; 256]; 3];
+        for (a, b) in &hists {
+            for c in 0..3 {
+                for i in 0..256 {
+                    hr[c][i] += a[c][i];
+                    hs[c][i] += b[c][i];
+                }
+            }
+        }
+        let fpr = settings.max_false_positive_rate;
+        (
+            settings.threshold.map_or_else(
+                || automatic_threshold(&hr[0], &hr[1], &hr[2], fpr),
+                ThresholdChoice::operator,
+            ),
+            settings.still_threshold.map_or_else(
+                || automatic_threshold(&hs[0], &hs[1], &hs[2], fpr),
+                ThresholdChoice::operator,
+            ),
+        )
+    } else {
+        let t = |v: Option<f32>| {
+            ThresholdChoice::operator(v.unwrap_or(super::threshold::DEFAULT_THRESHOLD))
+        };
+        (t(settings.threshold), t(settings.still_threshold))
+    };
+
+    let stops = frames
+        .par_iter()
+        .map(|f| -> Result<StopMasks> {
+            let stop = load_stop(f)?;
+            let a = masker.analyse_rgbd(&stop).map_err(|e| in_frame(f, e))?;
+            let s = masker
+                .analyse_still(&stop, &a)
+                .map_err(|e| in_frame(f, e))?;
+            Ok(StopMasks {
+                sequence: f.record.sequence.unwrap_or(0),
+                stop: f.record.stop,
+                rgbd: masker.rgbd_mask(&a, rgbd_threshold.value),
+                still: masker.still_mask(&s, still_threshold.value),
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok(CaptureMasks {
+        stops,
+        record: MaskRecord {
+            settings: settings.clone(),
+            rgbd_threshold,
+            still_threshold,
+            turntable_radius_m: masker.rgbd_view.radius_m,
+            turntable_radius_measured: measured,
+            sample_frames: sample.iter().map(|f| label(f)).collect(),
+        },
+    })
+}
+
+/// Where a stop's masks are written: `DIR/masks/seq_XX/stop_YYY/`.
+pub fn stop_masks_dir(capture_root: &Path, sequence: u32, stop: u32) -> PathBuf {
+    capture_root.join(MASKS_DIR).join(stop_dir(sequence, stop))
+}
+
+/// Writes `masks/settings.json` and every stop's `mask.png` and `still_mask.png`, atomically.
+pub fn write_capture_masks(capture_root: &Path, masks: &CaptureMasks) -> Result<()> {
+    for s in &masks.stops {
+        let dir = stop_masks_dir(capture_root, s.sequence, s.stop);
+        write_png_atomic(&dir.join("mask.png"), &s.rgbd)?;
+        write_png_atomic(&dir.join("still_mask.png"), &s.still)?;
+    }
+    masks
+        .record
+        .save(&capture_root.join(MASKS_DIR).join("settings.json"))
+}
+
+/// Intersection over union of two masks (non-zero = object). Two empty masks agree (1.0);
+/// masks of different sizes do not (0.0).
+pub fn mask_iou(a: &GrayImage, b: &GrayImage) -> f64 {
+    if a.dimensions() != b.dimensions() {
+        return 0.0;
+    }
+    let (mut inter, mut union) = (0u64, 0u64);
+    for (p, q) in a.pixels().zip(b.pixels()) {
+        let (x, y) = (p[0] != 0, q[0] != 0);
+        inter += (x && y) as u64;
+        union += (x || y) as u64;
+    }
+    if union == 0 {
+        1.0
+    } else {
+        inter as f64 / union as f64
+    }
+}

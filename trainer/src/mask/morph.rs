@@ -1,0 +1,240 @@
+//! Binary mask clean-up: morphology, the largest connected component, holes and convex hulls.
+
+use super::settings::MaskShape;
+use image::{GrayImage, Luma};
+use imageproc::distance_transform::Norm;
+use imageproc::point::Point;
+use imageproc::region_labelling::{connected_components, Connectivity};
+
+/// Object value of a mask.
+pub const OBJECT: u8 = 255;
+
+/// Morphological closing then opening with a disk of `radius_px` (0 = unchanged): closes
+/// cracks, then removes specks and one-pixel lines.
+pub fn close_open(mask: &GrayImage, radius_px: u8) -> GrayImage {
+    if radius_px == 0 {
+        return mask.clone();
+    }
+    let closed = imageproc::morphology::close(mask, Norm::L2, radius_px);
+    imageproc::morphology::open(&closed, Norm::L2, radius_px)
+}
+
+/// The largest 8-connected component of `mask` (255 = object), or an empty mask when there is
+/// none or it has fewer than `min_px` pixels.
+pub fn largest_component(mask: &GrayImage, min_px: u32) -> GrayImage {
+    let labels = connected_components(mask, Connectivity::Eight, Luma([0u8]));
+    let mut counts: Vec<u32> = Vec::new();
+    for p in labels.pixels() {
+        let l = p[0] as usize;
+        if l > 0 {
+            if counts.len() <= l {
+                counts.resize(l + 1, 0);
+            }
+            counts[l] += 1;
+        }
+    }
+    let best = counts
+        .iter()
+        .enumerate()
+        .max_by_key(|(_, &c)| c)
+        .filter(|(_, &c)| c > 0 && c >= min_px)
+        .map(|(l, _)| l as u32);
+    let mut out = GrayImage::new(mask.width(), mask.height());
+    if let Some(best) = best {
+        for (o, l) in out.pixels_mut().zip(labels.pixels()) {
+            if l[0] == best {
+                o[0] = OBJECT;
+            }
+        }
+    }
+    out
+}
+
+/// Fills the holes of `mask` (background regions not 4-connected to the image border) that
+/// have fewer than `max_hole_px` pixels; `u32::MAX` fills every hole.
+pub fn fill_holes(mask: &GrayImage, max_hole_px: u32) -> GrayImage {
+    let (w, h) = mask.dimensions();
+    let mut inverse = GrayImage::new(w, h);
+    for (i, m) in inverse.pixels_mut().zip(mask.pixels()) {
+        i[0] = if m[0] == 0 { OBJECT } else { 0 };
+    }
+    let labels = connected_components(&inverse, Connectivity::Four, Luma([0u8]));
+    let mut counts: Vec<u32> = Vec::new();
+    let mut touches_border: Vec<bool> = Vec::new();
+    for (x, y, p) in labels.enumerate_pixels() {
+        let l = p[0] as usize;
+        if l == 0 {
+            continue;
+        }
+        if counts.len() <= l {
+            counts.resize(l + 1, 0);
+            touches_border.resize(l + 1, false);
+        }
+        counts[l] += 1;
+        if x == 0 || y == 0 || x + 1 == w || y + 1 == h {
+            touches_border[l] = true;
+        }
+    }
+    let mut out = mask.clone();
+    for (o, l) in out.pixels_mut().zip(labels.pixels()) {
+        let l = l[0] as usize;
+        if l > 0 && !touches_border[l] && counts[l] < max_hole_px {
+            o[0] = OBJECT;
+        }
+    }
+    out
+}
+
+/// The filled convex hull of the object pixels (pixel squares, so a single pixel stays one).
+pub fn convex_hull_mask(mask: &GrayImage) -> GrayImage {
+    let (w, h) = mask.dimensions();
+    let mut corners = Vec::new();
+    for (x, y, p) in mask.enumerate_pixels() {
+        if p[0] != 0 {
+            // Only boundary pixels can be hull vertices; their four corners bound the square.
+            let interior = x > 0
+                && y > 0
+                && x + 1 < w
+                && y + 1 < h
+                && mask.get_pixel(x - 1, y)[0] != 0
+                && mask.get_pixel(x + 1, y)[0] != 0
+                && mask.get_pixel(x, y - 1)[0] != 0
+                && mask.get_pixel(x, y + 1)[0] != 0;
+            if !interior {
+                let (x, y) = (x as i64, y as i64);
+                corners.extend([
+                    Point::new(x, y),
+                    Point::new(x + 1, y),
+                    Point::new(x, y + 1),
+                    Point::new(x + 1, y + 1),
+                ]);
+            }
+        }
+    }
+    let mut out = GrayImage::new(w, h);
+    if corners.is_empty() {
+        return out;
+    }
+    let hull = imageproc::geometry::convex_hull(corners);
+    let (min_x, max_x) = hull
+        .iter()
+        .fold((i64::MAX, i64::MIN), |(a, b), p| (a.min(p.x), b.max(p.x)));
+    let (min_y, max_y) = hull
+        .iter()
+        .fold((i64::MAX, i64::MIN), |(a, b), p| (a.min(p.y), b.max(p.y)));
+    // Orientation of the hull, so "inside" is the same side of every edge.
+    let n = hull.len();
+    let area2: i64 = (0..n)
+        .map(|i| {
+            let (a, b) = (hull[i], hull[(i + 1) % n]);
+            a.x * b.y - b.x * a.y
+        })
+        .sum();
+    let sign = if area2 < 0 { -1.0 } else { 1.0 };
+    for y in min_y.max(0)..max_y.min(h as i64) {
+        for x in min_x.max(0)..max_x.min(w as i64) {
+            let (px, py) = (x as f64 + 0.5, y as f64 + 0.5);
+            let inside = n < 3
+                || (0..n).all(|i| {
+                    let (a, b) = (hull[i], hull[(i + 1) % n]);
+                    let cross = (b.x - a.x) as f64 * (py - a.y as f64)
+                        - (b.y - a.y) as f64 * (px - a.x as f64);
+                    sign * cross >= -1e-9
+                });
+            if inside {
+                out.put_pixel(x as u32, y as u32, Luma([OBJECT]));
+            }
+        }
+    }
+    out
+}
+
+/// The clean-up every mask goes through: closing and opening, the largest component (none if
+/// smaller than `min_object_px`), then the shape option.
+pub fn clean_mask(
+    raw: &GrayImage,
+    radius_px: u8,
+    min_object_px: u32,
+    shape: MaskShape,
+    min_hole_px: u32,
+) -> GrayImage {
+    let m = close_open(raw, radius_px);
+    let m = largest_component(&m, min_object_px);
+    match shape {
+        MaskShape::Holes => fill_holes(&m, min_hole_px),
+        MaskShape::Fill => fill_holes(&m, u32::MAX),
+        MaskShape::Convex => convex_hull_mask(&m),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn count(m: &GrayImage) -> usize {
+        m.pixels().filter(|p| p[0] == OBJECT).count()
+    }
+
+    fn rect(m: &mut GrayImage, x0: u32, y0: u32, x1: u32, y1: u32, v: u8) {
+        for y in y0..y1 {
+            for x in x0..x1 {
+                m.put_pixel(x, y, Luma([v]));
+            }
+        }
+    }
+
+    #[test]
+    fn largest_component_keeps_only_the_biggest() {
+        let mut m = GrayImage::new(40, 30);
+        rect(&mut m, 2, 2, 12, 12, OBJECT); // 100 px
+        rect(&mut m, 20, 5, 35, 25, OBJECT); // 300 px
+        m.put_pixel(38, 28, Luma([OBJECT]));
+        let l = largest_component(&m, 1);
+        assert_eq!(count(&l), 300);
+        assert_eq!(l.get_pixel(25, 10)[0], OBJECT);
+        assert_eq!(l.get_pixel(5, 5)[0], 0);
+        // Too small: nothing.
+        assert_eq!(count(&largest_component(&m, 301)), 0);
+        assert_eq!(count(&largest_component(&GrayImage::new(5, 5), 0)), 0);
+    }
+
+    #[test]
+    fn shape_options_treat_holes_as_asked() {
+        // A ring (outer 20×20, hole 8×8) with a 2×2 noise hole elsewhere in the ring.
+        let mut m = GrayImage::new(30, 30);
+        rect(&mut m, 5, 5, 25, 25, OBJECT);
+        rect(&mut m, 11, 11, 19, 19, 0);
+        rect(&mut m, 6, 6, 8, 8, 0);
+        let holes = clean_mask(&m, 0, 1, MaskShape::Holes, 10);
+        assert_eq!(
+            count(&holes),
+            400 - 64,
+            "the big hole stays, the noise hole goes"
+        );
+        let filled = clean_mask(&m, 0, 1, MaskShape::Fill, 10);
+        assert_eq!(count(&filled), 400);
+        // An L shape: its hull is the triangle-cut square.
+        let mut l = GrayImage::new(30, 30);
+        rect(&mut l, 0, 0, 10, 20, OBJECT);
+        rect(&mut l, 0, 10, 20, 20, OBJECT);
+        let hull = clean_mask(&l, 0, 1, MaskShape::Convex, 10);
+        let n = count(&hull);
+        // Square 20×20 minus the triangle above the diagonal from (10,0) to (20,10): 350 ± edge.
+        assert!((340..=360).contains(&n), "{n}");
+        assert_eq!(hull.get_pixel(14, 4)[0], OBJECT);
+        assert_eq!(hull.get_pixel(18, 2)[0], 0);
+        assert_eq!(hull.get_pixel(25, 25)[0], 0);
+    }
+
+    #[test]
+    fn close_open_removes_specks_and_keeps_blocks() {
+        let mut m = GrayImage::new(40, 40);
+        rect(&mut m, 10, 10, 30, 30, OBJECT);
+        m.put_pixel(2, 2, Luma([OBJECT]));
+        rect(&mut m, 19, 19, 20, 20, 0); // a crack pixel inside
+        let c = close_open(&m, 1);
+        assert_eq!(c.get_pixel(2, 2)[0], 0);
+        assert_eq!(c.get_pixel(19, 19)[0], OBJECT);
+        assert_eq!(c.get_pixel(15, 15)[0], OBJECT);
+    }
+}

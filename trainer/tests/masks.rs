@@ -1,0 +1,174 @@
+//! Masks of simulated captures against the simulator's exact masks, with the automatic
+//! thresholds: every procedural object, both cameras. The ground truth is read here only, to
+//! measure.
+//!
+//! `KREISEL_MASK_CAPTURES=DIR` keeps the captures in `DIR` (and reuses them on the next run).
+
+use image::GrayImage;
+use kreisel_hal::calibration::format::Calibration;
+use kreisel_hal::calibration::rotation::RotationConfig;
+use kreisel_hal::capture::{
+    run_capture, stop_dir, CalibrationSource, CaptureConfig, CaptureFolder,
+};
+use kreisel_hal::sim::apriltag::BoardLayout;
+use kreisel_hal::sim::objects::procedural_names;
+use kreisel_hal::sim::rig::{SimRig, SimRigConfig};
+use kreisel_trainer::mask::*;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Captures `object` into `out` (unless a finished capture is there), calibrating first or
+/// taking `calibration` when given.
+fn capture(object: &str, out: &Path, stops: u32, calibration: Option<&Path>) {
+    if out.join("capture.json").exists() {
+        return;
+    }
+    let rig = SimRig::new(SimRigConfig {
+        object: object.into(),
+        seed: 11,
+        ..SimRigConfig::default()
+    })
+    .unwrap();
+    let mut r = rig.rig().unwrap();
+    let mut op = rig.operator();
+    let config = CaptureConfig {
+        object: object.into(),
+        sequences: 2,
+        stops,
+        seed: Some(11),
+        calibration: match calibration {
+            Some(p) => CalibrationSource::File(p.to_path_buf()),
+            None => CalibrationSource::Turn {
+                board: BoardLayout::default(),
+                rotation: RotationConfig {
+                    stops: 12,
+                    ..RotationConfig::default()
+                },
+            },
+        },
+        ..CaptureConfig::default()
+    };
+    run_capture(&mut r, &mut op, &config, out, &mut |_| {}).unwrap();
+}
+
+fn truth_mask(root: &Path, sequence: u32, stop: u32, name: &str) -> GrayImage {
+    let p = root
+        .join("ground_truth")
+        .join(stop_dir(sequence, stop))
+        .join(name);
+    image::open(&p).unwrap().to_luma8()
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        (v[n / 2 - 1] + v[n / 2]) / 2.0
+    }
+}
+
+struct Figures {
+    rgbd: Vec<f64>,
+    still: Vec<f64>,
+}
+
+fn captures_dir() -> (Option<tempfile::TempDir>, PathBuf) {
+    match std::env::var_os("KREISEL_MASK_CAPTURES") {
+        Some(d) => (None, PathBuf::from(d)),
+        None => {
+            let t = tempfile::tempdir().unwrap();
+            let p = t.path().to_path_buf();
+            (Some(t), p)
+        }
+    }
+}
+
+fn measure(root: &Path, settings: &MaskSettings) -> (Figures, CaptureMasks, f64) {
+    let folder = CaptureFolder::open(root).unwrap();
+    let calibration =
+        Calibration::load(&root.join("calibration").join("calibration.json")).unwrap();
+    let t = Instant::now();
+    let masks = mask_capture(&folder, &calibration, settings).unwrap();
+    let secs = t.elapsed().as_secs_f64();
+    let mut f = Figures {
+        rgbd: Vec::new(),
+        still: Vec::new(),
+    };
+    for s in &masks.stops {
+        f.rgbd.push(mask_iou(
+            &s.rgbd,
+            &truth_mask(root, s.sequence, s.stop, "mask.png"),
+        ));
+        f.still.push(mask_iou(
+            &s.still,
+            &truth_mask(root, s.sequence, s.stop, "still_mask.png"),
+        ));
+    }
+    (f, masks, secs)
+}
+
+#[test]
+fn automatic_masks_of_every_object_match_the_simulator() {
+    let (_keep, dir) = captures_dir();
+    let names = procedural_names();
+    let stops = 3;
+    let first = dir.join(names[0]);
+    capture(names[0], &first, stops, None);
+    let cal = first.join("calibration").join("calibration.json");
+    let settings = MaskSettings::default();
+    let mut medians = (Vec::new(), Vec::new());
+    let mut report = String::new();
+    for name in names {
+        let root = dir.join(name);
+        capture(name, &root, stops, Some(&cal));
+        let (mut f, masks, secs) = measure(&root, &settings);
+        assert_eq!(masks.stops.len(), 2 * stops as usize);
+        let (rmin, smin) = (
+            f.rgbd.iter().cloned().fold(1.0, f64::min),
+            f.still.iter().cloned().fold(1.0, f64::min),
+        );
+        let (rmed, smed) = (median(&mut f.rgbd), median(&mut f.still));
+        report += &format!(
+            "{name:>13}: SR300 median {rmed:.4} min {rmin:.4} (t {:.1} {:?}) | still median {smed:.4} min {smin:.4} (t {:.1} {:?}) | {:.2} s\n",
+            masks.record.rgbd_threshold.value,
+            masks.record.rgbd_threshold.source,
+            masks.record.still_threshold.value,
+            masks.record.still_threshold.source,
+            secs
+        );
+        medians.0.push(rmed);
+        medians.1.push(smed);
+        // The record says what was chosen, and round-trips through its file.
+        write_capture_masks(&root, &masks).unwrap();
+        let back = MaskRecord::load(&root.join("masks").join("settings.json")).unwrap();
+        assert_eq!(back, masks.record);
+        assert!(masks.record.turntable_radius_measured);
+        assert!(
+            (masks.record.turntable_radius_m - 0.2).abs() < 0.005,
+            "{}",
+            masks.record.turntable_radius_m
+        );
+    }
+    println!("{report}");
+    let worst = |v: &[f64]| v.iter().cloned().fold(1.0, f64::min);
+    let mut all_r = medians.0.clone();
+    let mut all_s = medians.1.clone();
+    assert!(
+        worst(&medians.0) >= 0.93,
+        "SR300 worst object median:\n{report}"
+    );
+    assert!(
+        worst(&medians.1) >= 0.93,
+        "still worst object median:\n{report}"
+    );
+    assert!(
+        median(&mut all_r) >= 0.97,
+        "SR300 median over objects:\n{report}"
+    );
+    assert!(
+        median(&mut all_s) >= 0.97,
+        "still median over objects:\n{report}"
+    );
+}
