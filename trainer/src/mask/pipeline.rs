@@ -76,6 +76,10 @@ pub struct Masker {
     pub background: Background,
 }
 
+/// Where depth is certain of background, a colour difference must exceed this many times the
+/// threshold to count as object (shadows, reflections and sensor noise on the platter are not).
+pub const VETO_FACTOR: f32 = 3.0;
+
 /// Depth tolerance for the radius measurement (on-plane points), metres.
 const PLANE_TOL_M: f64 = 0.004;
 
@@ -240,8 +244,9 @@ impl Masker {
         })
     }
 
-    /// The SR300 mask at `threshold`: colour difference above it or depth-certain object,
-    /// cleaned up ([`clean_mask`]).
+    /// The SR300 mask at `threshold`: colour difference above it (unless depth is certain of
+    /// background and the difference below [`VETO_FACTOR`] × the threshold) or depth-certain
+    /// object, cleaned up ([`clean_mask`]).
     pub fn rgbd_mask(&self, a: &RgbdAnalysis, threshold: f32) -> GrayImage {
         let mut raw = GrayImage::new(a.difference.width(), a.difference.height());
         for ((o, d), l) in raw
@@ -249,7 +254,9 @@ impl Masker {
             .zip(a.difference.pixels())
             .zip(a.depth.pixels())
         {
-            if d[0] as f32 > threshold || l[0] == DEPTH_OBJECT {
+            let d = d[0] as f32;
+            let vetoed = l[0] == DEPTH_BACKGROUND && d < VETO_FACTOR * threshold;
+            if (d > threshold && !vetoed) || l[0] == DEPTH_OBJECT {
                 o[0] = OBJECT;
             }
         }
@@ -263,7 +270,9 @@ impl Masker {
         )
     }
 
-    /// The still mask at `threshold`: colour difference above it or the (closed) object seed,
+    /// The still mask at `threshold`: colour difference above it (unless an SR300 background
+    /// point lands there and the difference is below [`VETO_FACTOR`] × the threshold) or the
+    /// (closed) object seed,
     /// cleaned up; pixel counts of the settings scale with the image area.
     pub fn still_mask(&self, a: &StillAnalysis, threshold: f32) -> GrayImage {
         let seed = imageproc::morphology::close(&a.seed_object, Norm::L2, 2);

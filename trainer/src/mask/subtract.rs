@@ -30,6 +30,11 @@ pub const DEPTH_OBJECT: u8 = 2;
 /// its height above the platter plane, metres.
 const OVERHANG_M: f64 = 0.05;
 
+/// The warp stops this far inside the platter radius: the rim (and the platter side below
+/// it) looks the same at every angle, so the static background serves it better than a warp
+/// that a slightly long measured radius would push onto the side, metres.
+pub const RIM_MARGIN_M: f64 = 0.003;
+
 /// A calibrated camera looking at the turntable, with each pixel's ray hit on the platter top.
 #[derive(Debug, Clone)]
 pub struct PlatterView {
@@ -40,12 +45,13 @@ pub struct PlatterView {
     /// The platter radius, metres.
     pub radius_m: f64,
     /// Per pixel (row-major) the base (x, y) where its ray meets the platter top, NaN where it
-    /// misses the platter disk.
+    /// misses the platter disk (shrunk by [`RIM_MARGIN_M`]).
     hits: Vec<[f32; 2]>,
 }
 
 impl PlatterView {
-    /// Casts every pixel centre's ray onto the platter top (base z = 0, radius `radius_m`).
+    /// Casts every pixel centre's ray onto the platter top (base z = 0, within `radius_m`
+    /// less [`RIM_MARGIN_M`]).
     pub fn new(intrinsics: Intrinsics, camera_from_base: Pose, radius_m: f64) -> Self {
         let (w, h) = (intrinsics.width as usize, intrinsics.height as usize);
         let base_from_camera = camera_from_base.inverse();
@@ -63,7 +69,7 @@ impl PlatterView {
                     continue;
                 }
                 let x = origin + dir * t;
-                if x.x.hypot(x.y) < radius_m {
+                if x.x.hypot(x.y) < radius_m - RIM_MARGIN_M {
                     hits[v * w + u] = [x.x as f32, x.y as f32];
                 }
             }
