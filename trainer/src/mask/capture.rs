@@ -3,7 +3,7 @@
 
 use super::pipeline::*;
 use super::settings::{MaskRecord, MaskSettings, ThresholdChoice};
-use super::threshold::{automatic_threshold, Histogram};
+use super::threshold::automatic_threshold;
 use image::{GrayImage, RgbImage};
 use kreisel_hal::calibration::format::Calibration;
 use kreisel_hal::capture::{stop_dir, CaptureFolder, StoredFrame};
@@ -119,62 +119,64 @@ pub fn mask_capture(
     let k = settings.sample_frames.min(n);
     let sample: Vec<&StoredFrame> = (0..k).map(|i| &frames[i * n / k.max(1)]).collect();
     let need_auto = settings.threshold.is_none() || settings.still_threshold.is_none();
-    let (rgbd_threshold, still_threshold) = if need_auto && !sample.is_empty() {
-        let hists = sample
+    let fpr = settings.max_false_positive_rate;
+    // SR300 first: the still's seeds come from the SR300's masks at its threshold.
+    let loaded: Vec<(&StoredFrame, StopImages, RgbdAnalysis)> = if need_auto {
+        sample
             .par_iter()
-            .map(|f| -> Result<([Histogram; 3], [Histogram; 3])> {
+            .map(|f| -> Result<_> {
                 let stop = load_stop(f)?;
                 let a = masker.analyse_rgbd(&stop).map_err(|e| in_frame(f, e))?;
-                let s = masker
-                    .analyse_still(&stop, &a)
-                    .map_err(|e| in_frame(f, e))?;
-                let mut hr = [[0u64; 256]; 3];
-                let mut hs = [[0u64; 256]; 3];
-                add_rgbd_histograms(&a, &mut hr);
-                add_still_histograms(&s, &mut hs);
-                Ok((hr, hs))
+                Ok((*f, stop, a))
             })
-            .collect::<Result<Vec<_>>>()?;
-        let mut hr = [[0u64; 256]; 3];
-        let mut hs = [[0u64; 256]; 3];
-        for (a, b) in &hists {
-            for c in 0..3 {
-                for i in 0..256 {
-                    hr[c][i] += a[c][i];
-                    hs[c][i] += b[c][i];
-                }
-            }
-        }
-        let fpr = settings.max_false_positive_rate;
-        (
-            settings.threshold.map_or_else(
-                || automatic_threshold(&hr[0], &hr[1], &hr[2], fpr),
-                ThresholdChoice::operator,
-            ),
-            settings.still_threshold.map_or_else(
-                || automatic_threshold(&hs[0], &hs[1], &hs[2], fpr),
-                ThresholdChoice::operator,
-            ),
-        )
+            .collect::<Result<Vec<_>>>()?
     } else {
-        let t = |v: Option<f32>| {
-            ThresholdChoice::operator(v.unwrap_or(super::threshold::DEFAULT_THRESHOLD))
-        };
-        (t(settings.threshold), t(settings.still_threshold))
+        Vec::new()
     };
+    let rgbd_threshold = match settings.threshold {
+        Some(t) => ThresholdChoice::operator(t),
+        None => {
+            let mut h = [[0u64; 256]; 3];
+            for (_, _, a) in &loaded {
+                add_rgbd_histograms(a, &mut h);
+            }
+            automatic_threshold(&h[0], &h[1], &h[2], fpr)
+        }
+    };
+    let still_threshold = match settings.still_threshold {
+        Some(t) => ThresholdChoice::operator(t),
+        None => {
+            let analyses = loaded
+                .par_iter()
+                .map(|(f, stop, a)| -> Result<StillAnalysis> {
+                    let m = masker.rgbd_mask(a, rgbd_threshold.value);
+                    masker
+                        .analyse_still(stop, a, &m)
+                        .map_err(|e| in_frame(f, e))
+                })
+                .collect::<Result<Vec<_>>>()?;
+            let mut h = [[0u64; 256]; 3];
+            for s in &analyses {
+                add_still_histograms(s, &mut h);
+            }
+            automatic_threshold(&h[0], &h[1], &h[2], fpr)
+        }
+    };
+    drop(loaded);
 
     let stops = frames
         .par_iter()
         .map(|f| -> Result<StopMasks> {
             let stop = load_stop(f)?;
             let a = masker.analyse_rgbd(&stop).map_err(|e| in_frame(f, e))?;
+            let rgbd = masker.rgbd_mask(&a, rgbd_threshold.value);
             let s = masker
-                .analyse_still(&stop, &a)
+                .analyse_still(&stop, &a, &rgbd)
                 .map_err(|e| in_frame(f, e))?;
             Ok(StopMasks {
                 sequence: f.record.sequence.unwrap_or(0),
                 stop: f.record.stop,
-                rgbd: masker.rgbd_mask(&a, rgbd_threshold.value),
+                rgbd,
                 still: masker.still_mask(&s, still_threshold.value),
             })
         })

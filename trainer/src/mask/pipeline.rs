@@ -200,24 +200,37 @@ impl Masker {
         Ok(RgbdAnalysis { difference, depth })
     }
 
-    /// Subtracts the rotated background from the still, seeded by the SR300 frame's depth.
-    pub fn analyse_still(&self, stop: &StopImages, rgbd: &RgbdAnalysis) -> Result<StillAnalysis> {
+    /// Subtracts the rotated background from the still, seeded by the SR300 frame: the depth
+    /// points of its mask `rgbd_mask` (as made by [`Masker::rgbd_mask`]) mapped into the still
+    /// are object, its depth-certain background points away from the mask are background.
+    pub fn analyse_still(
+        &self,
+        stop: &StopImages,
+        rgbd: &RgbdAnalysis,
+        rgbd_mask: &GrayImage,
+    ) -> Result<StillAnalysis> {
         self.check_stop(stop)?;
+        if rgbd_mask.dimensions() != rgbd.depth.dimensions() {
+            return Err(HalError::invalid("rgbd_mask", "not the SR300 frame's size"));
+        }
         let si = &self.still_view.intrinsics;
         let ri = &self.rgbd_view.intrinsics;
         let mut seed_object = GrayImage::new(si.width, si.height);
         let mut seed_background = GrayImage::new(si.width, si.height);
-        for (u, v, l) in rgbd.depth.enumerate_pixels() {
-            let label = l[0];
-            if label == DEPTH_UNKNOWN {
+        let near_mask = imageproc::morphology::dilate(rgbd_mask, Norm::LInf, 2);
+        for (u, v, raw) in stop.depth.enumerate_pixels() {
+            let in_mask = rgbd_mask.get_pixel(u, v)[0] != 0;
+            let background = near_mask.get_pixel(u, v)[0] == 0
+                && rgbd.depth.get_pixel(u, v)[0] == DEPTH_BACKGROUND;
+            if raw[0] == 0 || !(in_mask || background) {
                 continue;
             }
-            let d = stop.depth.get_pixel(u, v)[0] as f64 * self.depth_scale_m;
+            let d = raw[0] as f64 * self.depth_scale_m;
             let p = self.still_from_rgbd * ri.backproject(u as f64 + 0.5, v as f64 + 0.5, d);
             let Some((su, sv)) = si.project(&p) else {
                 continue;
             };
-            let target = if label == DEPTH_OBJECT {
+            let target = if in_mask {
                 &mut seed_object
             } else {
                 &mut seed_background

@@ -342,7 +342,8 @@ pub fn depth_labels(
             let tol = min_height_m.max(4.0 * sigma);
             let bd = background_depth.get_pixel(u, v)[0] as f64 * depth_scale_m;
             let above = x.z > tol && r < view.radius_m + OVERHANG_M;
-            let in_front = bd > 0.0 && d < bd - tol.max(0.01 * d);
+            // Two noisy depths: their difference has √2 σ.
+            let in_front = bd > 0.0 && d < bd - tol.max(6.0 * sigma);
             let label = if above || in_front {
                 DEPTH_OBJECT
             } else if (x.z.abs() < tol && r < view.radius_m) || (bd > 0.0 && (d - bd).abs() < tol) {

@@ -57,16 +57,17 @@ pub fn share_above(hist: &Histogram, threshold: f32) -> f64 {
 /// Pixels each depth class needs before the check is trusted.
 const MIN_CHECKED_PIXELS: u64 = 500;
 
-/// Threshold the check accepts Otsu's threshold at: within this much object recall of the
-/// best separating threshold.
-const RECALL_SLACK: f64 = 0.05;
+/// The check accepts Otsu's threshold when it misclassifies at most this many times the
+/// pixels the best separating threshold does.
+const COST_RATIO: f64 = 1.25;
 
 /// The automatic threshold: Otsu on `all`, checked against the colour differences of the
-/// depth-certain background (`background`) and object (`object`) pixels. Otsu's threshold is
-/// kept when it calls at most `max_false_positive_rate` of the background object and keeps
-/// nearly as much of the object as the threshold separating the two classes best (lowest
-/// false-positive rate + miss rate, among those within the false-positive limit); otherwise
-/// that best threshold is taken. Too few depth-certain pixels: Otsu unchecked.
+/// depth-certain background (`background`) and object (`object`) pixels. The best separating
+/// threshold misclassifies the fewest of those pixels (false positives + misses, as counts)
+/// among those calling at most `max_false_positive_rate` of the background object. Otsu's
+/// threshold is kept when it is within that limit and misclassifies at most [`COST_RATIO`]
+/// times as many; otherwise the best separating threshold is taken. Too
+/// few depth-certain pixels: Otsu unchecked.
 pub fn automatic_threshold(
     all: &Histogram,
     background: &Histogram,
@@ -85,7 +86,8 @@ pub fn automatic_threshold(
             if fpr > max_false_positive_rate {
                 continue;
             }
-            let cost = fpr + (1.0 - share_above(object, t));
+            // Misclassified pixels, as counts: what the masks' overlap pays for.
+            let cost = fpr * n_bg as f64 + (1.0 - share_above(object, t)) * n_obj as f64;
             if best.is_none_or(|(c, _)| cost < c) {
                 best = Some((cost, t));
             }
@@ -94,8 +96,12 @@ pub fn automatic_threshold(
     let depth_best = best.map(|(_, t)| t);
     let (value, source) = match (otsu, depth_best) {
         (Some(o), Some(d)) => {
+            let cost = |t: f32| {
+                share_above(background, t) * n_bg as f64
+                    + (1.0 - share_above(object, t)) * n_obj as f64
+            };
             let ok = share_above(background, o) <= max_false_positive_rate
-                && share_above(object, o) >= share_above(object, d) - RECALL_SLACK;
+                && cost(o) <= COST_RATIO * cost(d) + 1.0;
             if ok {
                 (o, ThresholdSource::Otsu)
             } else {
