@@ -313,8 +313,11 @@ pub fn colour_difference(
     out
 }
 
-/// What depth says about each pixel of an SR300 frame: [`DEPTH_OBJECT`], [`DEPTH_BACKGROUND`]
-/// or [`DEPTH_UNKNOWN`].
+/// What depth says about each pixel of an SR300 frame: [`DEPTH_OBJECT`] (more than
+/// `tol = max(min_height_m, 4σ)` above the platter plane within the turntable's cylinder, or
+/// more than `max(tol, 6σ)` in front of the background's depth), [`DEPTH_BACKGROUND`] (within
+/// `tol / 2` of the platter plane on the platter, or of the background's depth), else
+/// [`DEPTH_UNKNOWN`]; σ = `depth_noise_per_m2 · z²`.
 #[allow(clippy::too_many_arguments)]
 pub fn depth_labels(
     depth: &DepthImage,
@@ -346,7 +349,11 @@ pub fn depth_labels(
             let in_front = bd > 0.0 && d < bd - tol.max(6.0 * sigma);
             let label = if above || in_front {
                 DEPTH_OBJECT
-            } else if (x.z.abs() < tol && r < view.radius_m) || (bd > 0.0 && (d - bd).abs() < tol) {
+            } else if (x.z.abs() < tol / 2.0 && r < view.radius_m)
+                || (bd > 0.0 && (d - bd).abs() < tol / 2.0)
+            {
+                // Half the object tolerance: the bottom millimetres of an object standing on
+                // the platter stay undecided (colour decides) rather than certain background.
                 DEPTH_BACKGROUND
             } else {
                 DEPTH_UNKNOWN
