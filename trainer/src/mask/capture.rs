@@ -229,3 +229,38 @@ pub fn mask_iou(a: &GrayImage, b: &GrayImage) -> f64 {
         inter as f64 / union as f64
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use image::Luma;
+
+    #[test]
+    fn iou_counts_overlap_over_union() {
+        let mut a = GrayImage::new(10, 10);
+        let mut b = GrayImage::new(10, 10);
+        assert_eq!(mask_iou(&a, &b), 1.0);
+        for x in 0..4 {
+            a.put_pixel(x, 0, Luma([255]));
+        }
+        for x in 2..6 {
+            b.put_pixel(x, 0, Luma([255]));
+        }
+        assert!((mask_iou(&a, &b) - 2.0 / 6.0).abs() < 1e-12);
+        assert_eq!(mask_iou(&a, &a), 1.0);
+        assert_eq!(mask_iou(&a, &GrayImage::new(10, 10)), 0.0);
+        assert_eq!(mask_iou(&a, &GrayImage::new(5, 10)), 0.0);
+    }
+
+    #[test]
+    fn an_eight_bit_depth_file_is_refused_by_name() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("depth.png");
+        GrayImage::new(4, 4).save(&p).unwrap();
+        let e = load_depth(&p).unwrap_err().to_string();
+        assert!(e.contains("depth.png") && e.contains("16-bit"), "{e}");
+        let missing = dir.path().join("rgb.png");
+        let e = load_rgb(&missing).unwrap_err().to_string();
+        assert!(e.contains("rgb.png"), "{e}");
+    }
+}

@@ -210,3 +210,36 @@ impl MaskRecord {
         write_json_atomic(path, self)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn settings_files_round_trip_and_name_the_bad_field() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("mask_settings.json");
+        let s = MaskSettings {
+            threshold: Some(12.5),
+            shape: MaskShape::Convex,
+            ..MaskSettings::default()
+        };
+        s.save(&p).unwrap();
+        assert_eq!(MaskSettings::load(&p).unwrap(), s);
+        // An empty object is the defaults.
+        std::fs::write(&p, b"{}").unwrap();
+        assert_eq!(MaskSettings::load(&p).unwrap(), MaskSettings::default());
+        std::fs::write(&p, br#"{"threshold": 300}"#).unwrap();
+        let e = MaskSettings::load(&p).unwrap_err().to_string();
+        assert!(e.contains("mask_settings.json") && e.contains("threshold"), "{e}");
+        std::fs::write(&p, br#"{"shape": "round"}"#).unwrap();
+        let e = MaskSettings::load(&p).unwrap_err().to_string();
+        assert!(e.contains("mask_settings.json") && e.contains("round"), "{e}");
+        std::fs::write(&p, br#"{"treshold": 3}"#).unwrap();
+        let e = MaskSettings::load(&p).unwrap_err().to_string();
+        assert!(e.contains("treshold"), "{e}");
+        std::fs::write(&p, br#"{"turntable_radius_m": -1}"#).unwrap();
+        let e = MaskSettings::load(&p).unwrap_err().to_string();
+        assert!(e.contains("turntable_radius_m"), "{e}");
+    }
+}

@@ -412,3 +412,141 @@ pub fn measure_platter_radius(
     }
     last.map(|b| max_r[b])
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use image::Rgb;
+    use kreisel_hal::geometry::look_at;
+    use proptest::prelude::*;
+
+    /// A smooth texture on the platter (turntable coordinates), and a static value elsewhere.
+    fn texture(x: f64, y: f64) -> f64 {
+        128.0 + 60.0 * (25.0 * x).sin() * (18.0 * y + 0.3).cos() + 300.0 * x * y
+    }
+
+    /// Renders the platter at `angle_rad` by ray casting: what a camera would see.
+    fn render(view: &PlatterView, angle_rad: f64) -> RgbImage {
+        let (w, h) = (view.intrinsics.width, view.intrinsics.height);
+        let base_from_camera = view.camera_from_base.inverse();
+        let o = base_from_camera.translation.vector;
+        RgbImage::from_fn(w, h, |u, v| {
+            let p = view.intrinsics.backproject(u as f64 + 0.5, v as f64 + 0.5, 1.0);
+            let d = base_from_camera.rotation * p.coords;
+            let t = -o.z / d.z;
+            let x = o + d * t;
+            let value = if t > 0.0 && x.x.hypot(x.y) < view.radius_m {
+                // Turntable coordinates of the base point.
+                let (s, c) = (-angle_rad).sin_cos();
+                texture(c * x.x - s * x.y, s * x.x + c * x.y)
+            } else {
+                40.0 + (u % 7) as f64
+            };
+            let g = value.round().clamp(0.0, 255.0) as u8;
+            Rgb([g, g / 2, 255 - g])
+        })
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(24))]
+        #[test]
+        fn warped_background_is_the_platter_at_the_new_angle(
+            angle in -3.1f64..3.1, eye_x in -0.3f64..0.3, eye_y in -0.7f64..-0.4,
+            eye_z in 0.25f64..0.6,
+        ) {
+            let intrinsics = Intrinsics::from_hfov(160, 120, 1.0);
+            let camera_from_base = look_at(
+                &Point3::new(eye_x, eye_y, eye_z),
+                &Point3::new(0.0, 0.0, 0.0),
+                &Vector3::z(),
+            );
+            let view = PlatterView::new(intrinsics, camera_from_base, 0.2);
+            prop_assume!(view.platter_pixels() > 2000);
+            let background = render(&view, 0.0);
+            let frame = render(&view, angle);
+            let warped = warp_background(&background, &view, angle);
+            let diff = colour_difference(&frame, &warped, &view, &PlatterGain::ONE);
+            // Within the interpolation range (plus rounding) nearly everywhere on the platter
+            // (at the rim the interpolated pixels straddle the platter's edge).
+            let mut bad = 0;
+            for (u, v, d) in diff.enumerate_pixels() {
+                if view.platter_hit(u, v).is_some() && d[0] > 2 {
+                    bad += 1;
+                }
+            }
+            prop_assert!(bad * 100 < view.platter_pixels(), "{bad} of {}", view.platter_pixels());
+            // Without the warp the platter differs a lot (the test would catch a no-op warp).
+            let unwarped = warp_background(&background, &view, 0.0);
+            let plain = colour_difference(&frame, &unwarped, &view, &PlatterGain::ONE);
+            let moved = plain.pixels().filter(|d| d[0] > 2).count();
+            prop_assume!(angle.abs() > 0.2);
+            prop_assert!(moved > view.platter_pixels() / 4, "{moved}");
+        }
+    }
+
+    #[test]
+    fn gain_fit_recovers_a_smooth_lighting_change() {
+        let intrinsics = Intrinsics::from_hfov(160, 120, 1.0);
+        let camera_from_base = look_at(
+            &Point3::new(0.0, -0.5, 0.4),
+            &Point3::new(0.0, 0.0, 0.0),
+            &Vector3::z(),
+        );
+        let view = PlatterView::new(intrinsics, camera_from_base, 0.2);
+        let background = RgbImage::from_pixel(160, 120, Rgb([200, 180, 160]));
+        let truth = PlatterGain {
+            coefficients: [0.05, 0.4, -0.3, 0.0, 0.0, 0.0],
+        };
+        let mut frame = background.clone();
+        for (u, v, p) in frame.enumerate_pixels_mut() {
+            if let Some([x, y]) = view.platter_hit(u, v) {
+                let g = truth.at(x as f64, y as f64);
+                for c in &mut p.0 {
+                    *c = (*c as f64 * g).round().min(255.0) as u8;
+                }
+            }
+        }
+        let warped = warp_background(&background, &view, 0.0);
+        let fitted = PlatterGain::fit(&frame, &warped, &view, &|_, _| true);
+        for (x, y) in [(0.0, 0.0), (0.1, -0.1), (-0.15, 0.05)] {
+            assert!(
+                (fitted.at(x, y) - truth.at(x, y)).abs() < 0.01,
+                "{x} {y}: {} vs {}",
+                fitted.at(x, y),
+                truth.at(x, y)
+            );
+        }
+        let diff = colour_difference(&frame, &warped, &view, &fitted);
+        assert!(diff.pixels().all(|d| d[0] <= 2));
+    }
+
+    #[test]
+    fn platter_radius_is_measured_from_depth() {
+        let intrinsics = Intrinsics::from_hfov(160, 120, 1.2);
+        let camera_from_base = look_at(
+            &Point3::new(0.05, -0.5, 0.45),
+            &Point3::new(0.0, 0.0, 0.0),
+            &Vector3::z(),
+        );
+        let scale = 1.0 / 8000.0;
+        let base_from_camera = camera_from_base.inverse();
+        let o = base_from_camera.translation.vector;
+        // Platter top (radius 0.17) over a table 6 cm lower.
+        let depth = DepthImage::from_fn(160, 120, |u, v| {
+            let p = intrinsics.backproject(u as f64 + 0.5, v as f64 + 0.5, 1.0);
+            let d = base_from_camera.rotation * p.coords;
+            let t0 = -o.z / d.z;
+            let x0 = o + d * t0;
+            let t = if x0.x.hypot(x0.y) < 0.17 { t0 } else { (-0.06 - o.z) / d.z };
+            Luma([(t * p.z / scale).round() as u16])
+        });
+        let r = measure_platter_radius(&depth, scale, &intrinsics, &camera_from_base, 0.004)
+            .unwrap();
+        assert!((r - 0.17).abs() < 0.004, "{r}");
+        let flat = DepthImage::new(160, 120);
+        assert_eq!(
+            measure_platter_radius(&flat, scale, &intrinsics, &camera_from_base, 0.004),
+            None
+        );
+    }
+}

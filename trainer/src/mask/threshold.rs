@@ -176,6 +176,31 @@ mod tests {
         let c = automatic_threshold(&all, &bg, &obj, 0.01);
         assert!(c.value > 11.0 && c.value < 46.0, "{c:?}");
         assert_eq!(c.false_positive_rate, Some(0.0));
+        // Otsu far too high: a bright half of the object pulls it above the dim half, which
+        // depth says is object too.
+        let mut all = [0u64; 256];
+        let mut bg = [0u64; 256];
+        let mut obj = [0u64; 256];
+        for i in 0..10 {
+            bg[i] = 20_000;
+        }
+        for i in 20..40 {
+            obj[i] = 500;
+        }
+        for i in 200..220 {
+            obj[i] = 500;
+        }
+        for i in 0..256 {
+            all[i] = bg[i] + obj[i];
+        }
+        let otsu = otsu_threshold(&all).unwrap();
+        assert!(otsu > 30.0, "{otsu}");
+        let c = automatic_threshold(&all, &bg, &obj, 0.01);
+        assert_eq!(c.source, ThresholdSource::DepthChecked, "{c:?}");
+        assert!(c.value > 9.0 && c.value < 20.0, "{c:?}");
+        assert_eq!(c.otsu, Some(otsu));
+        assert_eq!(c.object_recall, Some(1.0));
+        assert_eq!(c.checked_pixels, [200_000, 20_000]);
         // Too few checked pixels: Otsu as is.
         let c = automatic_threshold(&all, &[0; 256], &obj, 0.01);
         assert_eq!(c.source, ThresholdSource::Otsu);
