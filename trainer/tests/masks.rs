@@ -172,3 +172,89 @@ fn automatic_masks_of_every_object_match_the_simulator() {
         "still median over objects:\n{report}"
     );
 }
+
+#[test]
+fn operator_settings_contact_sheet_and_bad_folders() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("cap");
+    capture("drill_3", &root, 2, None);
+    let folder = CaptureFolder::open(&root).unwrap();
+    let cal_path = root.join("calibration").join("calibration.json");
+    let calibration = Calibration::load(&cal_path).unwrap();
+
+    // The operator's thresholds and shape are used as given, and recorded.
+    let settings = MaskSettings {
+        threshold: Some(25.0),
+        still_threshold: Some(30.0),
+        shape: MaskShape::Convex,
+        turntable_radius_m: Some(0.2),
+        ..MaskSettings::default()
+    };
+    let masks = mask_capture(&folder, &calibration, &settings).unwrap();
+    assert_eq!(masks.record.rgbd_threshold, ThresholdChoice::operator(25.0));
+    assert_eq!(
+        masks.record.still_threshold,
+        ThresholdChoice::operator(30.0)
+    );
+    assert!(!masks.record.turntable_radius_measured);
+    assert_eq!(masks.stops.len(), 4);
+    for s in &masks.stops {
+        // Convex: the hull adds (next to) nothing, and the mask still matches the object well.
+        let count = |m: &GrayImage| m.pixels().filter(|p| p[0] != 0).count();
+        let (n, hull) = (count(&s.rgbd), count(&convex_hull_mask(&s.rgbd)));
+        assert!(n > 1000 && hull >= n && hull - n < n / 100, "{n} {hull}");
+        // A drill is not convex: its hull holds the whole object and more.
+        let truth = truth_mask(&root, s.sequence, s.stop, "mask.png");
+        let covered = truth
+            .pixels()
+            .zip(s.rgbd.pixels())
+            .filter(|(t, m)| t[0] != 0 && m[0] != 0)
+            .count();
+        let recall = covered as f64 / count(&truth) as f64;
+        assert!(recall > 0.98, "{recall}");
+        assert_eq!(s.still.dimensions(), (1200, 800));
+    }
+
+    // The contact sheet of one stop: frame, difference, five thresholds, the result.
+    let auto = mask_capture(&folder, &calibration, &MaskSettings::default()).unwrap();
+    let sheet = root.join("masks").join("contact_sheet.png");
+    capture_contact_sheet(&folder, &calibration, &auto.record, 0, 1, &sheet).unwrap();
+    let img = image::open(&sheet).unwrap().to_rgb8();
+    assert_eq!(img.dimensions(), (4 * 324 + 4, 2 * 244 + 4));
+    let err = capture_contact_sheet(&folder, &calibration, &auto.record, 0, 7, &sheet)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("stop 7"), "{err}");
+
+    // A calibration without the still camera cannot mask stills: the field is named.
+    let mut no_still = calibration.clone();
+    no_still.still = None;
+    no_still.still_from_rgbd = None;
+    let err = mask_capture(&folder, &no_still, &settings)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("calibration.still"), "{err}");
+
+    // Invalid settings are refused by field.
+    let bad = MaskSettings {
+        sample_frames: 0,
+        ..MaskSettings::default()
+    };
+    let err = mask_capture(&folder, &calibration, &bad)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("sample_frames"), "{err}");
+
+    // A damaged stop names its file; a folder without background says so.
+    let rgb = root.join(stop_dir(0, 1)).join("rgb.png");
+    std::fs::write(&rgb, b"not a png").unwrap();
+    let err = mask_capture(&folder, &calibration, &settings)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("rgb.png"), "{err}");
+    std::fs::remove_file(root.join("background").join("frame.json")).unwrap();
+    let err = mask_capture(&folder, &calibration, &settings)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("background"), "{err}");
+}

@@ -85,13 +85,15 @@ pub fn fill_holes(mask: &GrayImage, max_hole_px: u32) -> GrayImage {
     out
 }
 
-/// The filled convex hull of the object pixels (pixel squares, so a single pixel stays one).
+/// The filled convex hull of the object pixels: every pixel whose centre lies in (or on) the
+/// convex hull of the object pixels' centres, in exact integer arithmetic, so the hull of a
+/// convex mask is the mask itself.
 pub fn convex_hull_mask(mask: &GrayImage) -> GrayImage {
     let (w, h) = mask.dimensions();
-    let mut corners = Vec::new();
+    let mut points = Vec::new();
     for (x, y, p) in mask.enumerate_pixels() {
         if p[0] != 0 {
-            // Only boundary pixels can be hull vertices; their four corners bound the square.
+            // Only boundary pixels can be hull vertices.
             let interior = x > 0
                 && y > 0
                 && x + 1 < w
@@ -101,46 +103,41 @@ pub fn convex_hull_mask(mask: &GrayImage) -> GrayImage {
                 && mask.get_pixel(x, y - 1)[0] != 0
                 && mask.get_pixel(x, y + 1)[0] != 0;
             if !interior {
-                let (x, y) = (x as i64, y as i64);
-                corners.extend([
-                    Point::new(x, y),
-                    Point::new(x + 1, y),
-                    Point::new(x, y + 1),
-                    Point::new(x + 1, y + 1),
-                ]);
+                points.push(Point::new(x as i64, y as i64));
             }
         }
     }
     let mut out = GrayImage::new(w, h);
-    if corners.is_empty() {
+    if points.is_empty() {
         return out;
     }
-    let hull = imageproc::geometry::convex_hull(corners);
+    let hull = imageproc::geometry::convex_hull(points);
     let (min_x, max_x) = hull
         .iter()
         .fold((i64::MAX, i64::MIN), |(a, b), p| (a.min(p.x), b.max(p.x)));
     let (min_y, max_y) = hull
         .iter()
         .fold((i64::MAX, i64::MIN), |(a, b), p| (a.min(p.y), b.max(p.y)));
-    // Orientation of the hull, so "inside" is the same side of every edge.
     let n = hull.len();
+    let cross = |a: Point<i64>, b: Point<i64>, x: i64, y: i64| {
+        (b.x - a.x) * (y - a.y) - (b.y - a.y) * (x - a.x)
+    };
+    // Orientation of the hull, so "inside" is the same side of every edge.
     let area2: i64 = (0..n)
         .map(|i| {
             let (a, b) = (hull[i], hull[(i + 1) % n]);
             a.x * b.y - b.x * a.y
         })
         .sum();
-    let sign = if area2 < 0 { -1.0 } else { 1.0 };
-    for y in min_y.max(0)..max_y.min(h as i64) {
-        for x in min_x.max(0)..max_x.min(w as i64) {
-            let (px, py) = (x as f64 + 0.5, y as f64 + 0.5);
-            let inside = n < 3
-                || (0..n).all(|i| {
-                    let (a, b) = (hull[i], hull[(i + 1) % n]);
-                    let cross = (b.x - a.x) as f64 * (py - a.y as f64)
-                        - (b.y - a.y) as f64 * (px - a.x as f64);
-                    sign * cross >= -1e-9
-                });
+    let sign = if area2 < 0 { -1 } else { 1 };
+    for y in min_y.max(0)..=max_y.min(h as i64 - 1) {
+        for x in min_x.max(0)..=max_x.min(w as i64 - 1) {
+            let inside = if n < 3 || area2 == 0 {
+                // A point or a segment: the pixels on it.
+                cross(hull[0], hull[n - 1], x, y) == 0
+            } else {
+                (0..n).all(|i| sign * cross(hull[i], hull[(i + 1) % n], x, y) >= 0)
+            };
             if inside {
                 out.put_pixel(x as u32, y as u32, Luma([OBJECT]));
             }
@@ -219,9 +216,18 @@ mod tests {
         rect(&mut l, 0, 10, 20, 20, OBJECT);
         let hull = clean_mask(&l, 0, 1, MaskShape::Convex, 10);
         let n = count(&hull);
-        // Square 20×20 minus the triangle above the diagonal from (10,0) to (20,10): 350 ± edge.
+        // Square 20×20 minus the triangle above the diagonal from (9,0) to (19,10) (centres).
         assert!((340..=360).contains(&n), "{n}");
-        assert_eq!(hull.get_pixel(14, 4)[0], OBJECT);
+        // The hull of a hull is itself; a single pixel and a line stay as they are.
+        assert_eq!(count(&convex_hull_mask(&hull)), n);
+        let mut dot = GrayImage::new(9, 9);
+        dot.put_pixel(4, 5, Luma([OBJECT]));
+        assert_eq!(count(&convex_hull_mask(&dot)), 1);
+        rect(&mut dot, 1, 2, 8, 3, OBJECT);
+        dot.put_pixel(4, 5, Luma([0]));
+        assert_eq!(count(&convex_hull_mask(&dot)), 7);
+        assert_eq!(hull.get_pixel(14, 6)[0], OBJECT);
+        assert_eq!(hull.get_pixel(14, 4)[0], 0);
         assert_eq!(hull.get_pixel(18, 2)[0], 0);
         assert_eq!(hull.get_pixel(25, 25)[0], 0);
     }

@@ -231,10 +231,16 @@ mod tests {
         assert_eq!(MaskSettings::load(&p).unwrap(), MaskSettings::default());
         std::fs::write(&p, br#"{"threshold": 300}"#).unwrap();
         let e = MaskSettings::load(&p).unwrap_err().to_string();
-        assert!(e.contains("mask_settings.json") && e.contains("threshold"), "{e}");
+        assert!(
+            e.contains("mask_settings.json") && e.contains("threshold"),
+            "{e}"
+        );
         std::fs::write(&p, br#"{"shape": "round"}"#).unwrap();
         let e = MaskSettings::load(&p).unwrap_err().to_string();
-        assert!(e.contains("mask_settings.json") && e.contains("round"), "{e}");
+        assert!(
+            e.contains("mask_settings.json") && e.contains("round"),
+            "{e}"
+        );
         std::fs::write(&p, br#"{"treshold": 3}"#).unwrap();
         let e = MaskSettings::load(&p).unwrap_err().to_string();
         assert!(e.contains("treshold"), "{e}");

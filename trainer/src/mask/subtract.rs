@@ -431,7 +431,9 @@ mod tests {
         let base_from_camera = view.camera_from_base.inverse();
         let o = base_from_camera.translation.vector;
         RgbImage::from_fn(w, h, |u, v| {
-            let p = view.intrinsics.backproject(u as f64 + 0.5, v as f64 + 0.5, 1.0);
+            let p = view
+                .intrinsics
+                .backproject(u as f64 + 0.5, v as f64 + 0.5, 1.0);
             let d = base_from_camera.rotation * p.coords;
             let t = -o.z / d.z;
             let x = o + d * t;
@@ -537,11 +539,15 @@ mod tests {
             let d = base_from_camera.rotation * p.coords;
             let t0 = -o.z / d.z;
             let x0 = o + d * t0;
-            let t = if x0.x.hypot(x0.y) < 0.17 { t0 } else { (-0.06 - o.z) / d.z };
+            let t = if x0.x.hypot(x0.y) < 0.17 {
+                t0
+            } else {
+                (-0.06 - o.z) / d.z
+            };
             Luma([(t * p.z / scale).round() as u16])
         });
-        let r = measure_platter_radius(&depth, scale, &intrinsics, &camera_from_base, 0.004)
-            .unwrap();
+        let r =
+            measure_platter_radius(&depth, scale, &intrinsics, &camera_from_base, 0.004).unwrap();
         assert!((r - 0.17).abs() < 0.004, "{r}");
         let flat = DepthImage::new(160, 120);
         assert_eq!(
