@@ -301,8 +301,8 @@ pub fn colour_difference(
             };
             let p = frame.get_pixel(u, v).0;
             let mut d = 0f32;
-            for k in 0..3 {
-                let c = p[k] as f32;
+            for (k, &c) in p.iter().enumerate() {
+                let c = c as f32;
                 let lo = warped.min[i][k] * g;
                 let hi = warped.max[i][k] * g;
                 d = d.max(c - hi).max(lo - c);

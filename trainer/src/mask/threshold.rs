@@ -55,11 +55,11 @@ pub fn share_above(hist: &Histogram, threshold: f32) -> f64 {
 }
 
 /// Pixels each depth class needs before the check is trusted.
-const MIN_CHECKED_PIXELS: u64 = 500;
+pub const MIN_CHECKED_PIXELS: u64 = 500;
 
 /// The check accepts Otsu's threshold when it misclassifies at most this many times the
 /// pixels the best separating threshold does.
-const COST_RATIO: f64 = 1.25;
+pub const COST_RATIO: f64 = 1.25;
 
 /// The automatic threshold: Otsu on `all`, checked against the colour differences of the
 /// depth-certain background (`background`) and object (`object`) pixels. The best separating
@@ -129,6 +129,7 @@ pub fn automatic_threshold(
 pub const DEFAULT_THRESHOLD: f32 = 20.5;
 
 #[cfg(test)]
+#[allow(clippy::needless_range_loop)] // histogram bins by index read clearest
 mod tests {
     use super::*;
 
