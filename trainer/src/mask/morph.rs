@@ -2,21 +2,102 @@
 
 use super::settings::MaskShape;
 use image::{GrayImage, Luma};
-use imageproc::distance_transform::Norm;
 use imageproc::point::Point;
 use imageproc::region_labelling::{connected_components, Connectivity};
 
 /// Object value of a mask.
 pub const OBJECT: u8 = 255;
 
-/// Morphological closing then opening with a disk of `radius_px` (0 = unchanged): closes
-/// cracks, then removes specks and one-pixel lines.
+/// One step of binary dilation (`grow`) or erosion by the 4-neighbour cross; neighbours
+/// outside the image are ignored (a mask touching the border is not eaten from outside).
+fn cross_step(src: &GrayImage, grow: bool) -> GrayImage {
+    let (w, h) = (src.width() as usize, src.height() as usize);
+    let s = src.as_raw();
+    let mut out = vec![0u8; w * h];
+    for y in 0..h {
+        for x in 0..w {
+            let i = y * w + x;
+            let mut on = s[i] != 0;
+            let neighbours = [
+                (x > 0).then(|| i - 1),
+                (x + 1 < w).then(|| i + 1),
+                (y > 0).then(|| i - w),
+                (y + 1 < h).then(|| i + w),
+            ];
+            for j in neighbours.into_iter().flatten() {
+                if grow {
+                    on |= s[j] != 0;
+                } else {
+                    on &= s[j] != 0;
+                }
+            }
+            out[i] = if on { OBJECT } else { 0 };
+        }
+    }
+    GrayImage::from_raw(w as u32, h as u32, out).unwrap_or_else(|| GrayImage::new(0, 0))
+}
+
+/// Binary dilation by the diamond (L1 ball) of `radius_px`, which for radius ≤ 2 is the
+/// Euclidean disk: `radius_px` steps of the 4-neighbour cross.
+pub fn dilate_diamond(mask: &GrayImage, radius_px: u8) -> GrayImage {
+    let mut m = mask.clone();
+    for _ in 0..radius_px {
+        m = cross_step(&m, true);
+    }
+    m
+}
+
+/// Binary erosion by the diamond of `radius_px` (the dual of [`dilate_diamond`]).
+pub fn erode_diamond(mask: &GrayImage, radius_px: u8) -> GrayImage {
+    let mut m = mask.clone();
+    for _ in 0..radius_px {
+        m = cross_step(&m, false);
+    }
+    m
+}
+
+/// Binary dilation by the square of side `2·radius_px + 1`, in time independent of the
+/// radius (running counts along rows, then columns).
+pub fn dilate_square(mask: &GrayImage, radius_px: u32) -> GrayImage {
+    let (w, h) = (mask.width() as usize, mask.height() as usize);
+    let r = radius_px as usize;
+    let s = mask.as_raw();
+    // Rows: is any object pixel within r along the row?
+    let mut rows = vec![0u8; w * h];
+    let mut prefix = vec![0u32; w + 1];
+    for y in 0..h {
+        for x in 0..w {
+            prefix[x + 1] = prefix[x] + (s[y * w + x] != 0) as u32;
+        }
+        for x in 0..w {
+            let (lo, hi) = (x.saturating_sub(r), (x + r + 1).min(w));
+            rows[y * w + x] = (prefix[hi] > prefix[lo]) as u8;
+        }
+    }
+    let mut out = vec![0u8; w * h];
+    let mut prefix = vec![0u32; h + 1];
+    for x in 0..w {
+        for y in 0..h {
+            prefix[y + 1] = prefix[y] + rows[y * w + x] as u32;
+        }
+        for y in 0..h {
+            let (lo, hi) = (y.saturating_sub(r), (y + r + 1).min(h));
+            if prefix[hi] > prefix[lo] {
+                out[y * w + x] = OBJECT;
+            }
+        }
+    }
+    GrayImage::from_raw(w as u32, h as u32, out).unwrap_or_else(|| GrayImage::new(0, 0))
+}
+
+/// Morphological closing then opening with the disk of `radius_px` (a diamond; identical for
+/// radius ≤ 2; 0 = unchanged): closes cracks, then removes specks and one-pixel lines.
 pub fn close_open(mask: &GrayImage, radius_px: u8) -> GrayImage {
     if radius_px == 0 {
         return mask.clone();
     }
-    let closed = imageproc::morphology::close(mask, Norm::L2, radius_px);
-    imageproc::morphology::open(&closed, Norm::L2, radius_px)
+    let closed = erode_diamond(&dilate_diamond(mask, radius_px), radius_px);
+    dilate_diamond(&erode_diamond(&closed, radius_px), radius_px)
 }
 
 /// The largest 8-connected component of `mask` (255 = object), or an empty mask when there is
@@ -156,12 +237,33 @@ pub fn clean_mask(
     min_hole_px: u32,
 ) -> GrayImage {
     let m = close_open(raw, radius_px);
-    let m = largest_component(&m, min_object_px);
-    match shape {
-        MaskShape::Holes => fill_holes(&m, min_hole_px),
-        MaskShape::Fill => fill_holes(&m, u32::MAX),
-        MaskShape::Convex => convex_hull_mask(&m),
+    // Components, holes and hulls only need the object's bounding box (plus a margin, so holes
+    // touching the box are still told from the outside).
+    let (w, h) = m.dimensions();
+    let mut bbox: Option<(u32, u32, u32, u32)> = None;
+    for (x, y, p) in m.enumerate_pixels() {
+        if p[0] != 0 {
+            bbox = Some(match bbox {
+                None => (x, y, x, y),
+                Some((a, b, c, d)) => (a.min(x), b.min(y), c.max(x), d.max(y)),
+            });
+        }
     }
+    let mut out = GrayImage::new(w, h);
+    let Some((x0, y0, x1, y1)) = bbox else {
+        return out;
+    };
+    let (x0, y0) = (x0.saturating_sub(1), y0.saturating_sub(1));
+    let (x1, y1) = ((x1 + 1).min(w - 1), (y1 + 1).min(h - 1));
+    let crop = image::imageops::crop_imm(&m, x0, y0, x1 - x0 + 1, y1 - y0 + 1).to_image();
+    let largest = largest_component(&crop, min_object_px);
+    let shaped = match shape {
+        MaskShape::Holes => fill_holes(&largest, min_hole_px),
+        MaskShape::Fill => fill_holes(&largest, u32::MAX),
+        MaskShape::Convex => convex_hull_mask(&largest),
+    };
+    image::imageops::replace(&mut out, &shaped, x0 as i64, y0 as i64);
+    out
 }
 
 #[cfg(test)]
@@ -230,6 +332,43 @@ mod tests {
         assert_eq!(hull.get_pixel(14, 4)[0], 0);
         assert_eq!(hull.get_pixel(18, 2)[0], 0);
         assert_eq!(hull.get_pixel(25, 25)[0], 0);
+    }
+
+    #[test]
+    fn fast_morphology_matches_imageproc() {
+        use imageproc::distance_transform::Norm;
+        let mut m = GrayImage::new(37, 29);
+        let mut state = 12345u32;
+        for p in m.pixels_mut() {
+            state = state.wrapping_mul(1_103_515_245).wrapping_add(12345);
+            if (state >> 16) % 5 < 2 {
+                p[0] = OBJECT;
+            }
+        }
+        for r in 1..=2u8 {
+            assert_eq!(
+                dilate_diamond(&m, r),
+                imageproc::morphology::dilate(&m, Norm::L2, r),
+                "dilate {r}"
+            );
+            assert_eq!(
+                dilate_square(&m, r as u32),
+                imageproc::morphology::dilate(&m, Norm::LInf, r),
+                "square {r}"
+            );
+        }
+        assert_eq!(
+            dilate_square(&m, 7),
+            imageproc::morphology::dilate(&m, Norm::LInf, 7)
+        );
+        // Erosion: the dual, except that the border is not eaten from outside.
+        let mut block = GrayImage::new(20, 20);
+        rect(&mut block, 0, 5, 12, 15, OBJECT);
+        let e = erode_diamond(&block, 1);
+        assert_eq!(e.get_pixel(0, 10)[0], OBJECT);
+        assert_eq!(e.get_pixel(11, 10)[0], 0);
+        assert_eq!(e.get_pixel(10, 10)[0], OBJECT);
+        assert_eq!(e.get_pixel(5, 5)[0], 0);
     }
 
     #[test]

@@ -1,12 +1,11 @@
 //! One frame's masks: the SR300 (colour + depth) and the DSLR still (colour, seeded by the
 //! SR300's depth mapped through the calibration).
 
-use super::morph::{clean_mask, OBJECT};
+use super::morph::{clean_mask, dilate_diamond, dilate_square, erode_diamond, OBJECT};
 use super::settings::MaskSettings;
 use super::subtract::*;
 use super::threshold::Histogram;
 use image::{GrayImage, Luma, RgbImage};
-use imageproc::distance_transform::Norm;
 use kreisel_hal::calibration::format::Calibration;
 use kreisel_hal::frame::DepthImage;
 use kreisel_hal::geometry::Pose;
@@ -85,7 +84,7 @@ const PLANE_TOL_M: f64 = 0.004;
 
 /// Object seed pixels closer than this to a background seed in the still make the background
 /// seed doubtful (the still may see the object there from its other viewpoint), pixels.
-const SEED_CLEARANCE_PX: u8 = 12;
+const SEED_CLEARANCE_PX: u32 = 12;
 
 impl Masker {
     /// Sets up the views from `calibration` (which must have the still camera) for images the
@@ -217,7 +216,7 @@ impl Masker {
         let ri = &self.rgbd_view.intrinsics;
         let mut seed_object = GrayImage::new(si.width, si.height);
         let mut seed_background = GrayImage::new(si.width, si.height);
-        let near_mask = imageproc::morphology::dilate(rgbd_mask, Norm::LInf, 2);
+        let near_mask = dilate_square(rgbd_mask, 2);
         for (u, v, raw) in stop.depth.enumerate_pixels() {
             let in_mask = rgbd_mask.get_pixel(u, v)[0] != 0;
             let background = near_mask.get_pixel(u, v)[0] == 0
@@ -237,8 +236,7 @@ impl Masker {
             };
             splat(target, su, sv);
         }
-        let near_object =
-            imageproc::morphology::dilate(&seed_object, Norm::LInf, SEED_CLEARANCE_PX);
+        let near_object = dilate_square(&seed_object, SEED_CLEARANCE_PX);
         for (b, n) in seed_background.pixels_mut().zip(near_object.pixels()) {
             if n[0] != 0 {
                 b[0] = 0;
@@ -288,7 +286,7 @@ impl Masker {
     /// (closed) object seed,
     /// cleaned up; pixel counts of the settings scale with the image area.
     pub fn still_mask(&self, a: &StillAnalysis, threshold: f32) -> GrayImage {
-        let seed = imageproc::morphology::close(&a.seed_object, Norm::L2, 2);
+        let seed = erode_diamond(&dilate_diamond(&a.seed_object, 2), 2);
         let mut raw = GrayImage::new(a.difference.width(), a.difference.height());
         for ((o, d), sd) in raw
             .pixels_mut()
