@@ -258,3 +258,64 @@ fn operator_settings_contact_sheet_and_bad_folders() {
         .to_string();
     assert!(err.contains("background"), "{err}");
 }
+
+/// CPU time of the calling thread, seconds (wall time lies on a shared machine).
+fn thread_cpu_s() -> f64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes into the timespec we own.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
+}
+
+/// Throughput of one thread: `cargo test --release -p kreisel-trainer --test masks
+/// throughput -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn throughput() {
+    let (_keep, dir) = captures_dir();
+    let root = dir.join("drill_1");
+    capture("drill_1", &root, 3, None);
+    let folder = CaptureFolder::open(&root).unwrap();
+    let calibration =
+        Calibration::load(&root.join("calibration").join("calibration.json")).unwrap();
+    let (masker, _) = Masker::new(
+        &calibration,
+        load_background(&folder).unwrap(),
+        folder.session.depth_scale_m,
+        &MaskSettings::default(),
+    )
+    .unwrap();
+    let stops: Vec<StopImages> = folder
+        .frames()
+        .unwrap()
+        .iter()
+        .map(|f| load_stop(f).unwrap())
+        .collect();
+    let rounds = 3;
+    let (mut rgbd_s, mut still_s) = (0.0, 0.0);
+    for _ in 0..rounds {
+        for s in &stops {
+            let t = thread_cpu_s();
+            let a = masker.analyse_rgbd(s).unwrap();
+            let m = masker.rgbd_mask(&a, 17.5);
+            let t1 = thread_cpu_s();
+            let st = masker.analyse_still(s, &a, &m).unwrap();
+            let _ = masker.still_mask(&st, 17.5);
+            let t2 = thread_cpu_s();
+            rgbd_s += t1 - t;
+            still_s += t2 - t1;
+        }
+    }
+    let n = (rounds * stops.len()) as f64;
+    println!(
+        "one thread, images decoded: SR300 640×480 mask {:.1} ms ({:.1} masks/s); \
+         still 1200×800 mask {:.1} ms ({:.1} masks/s)",
+        rgbd_s / n * 1e3,
+        n / rgbd_s,
+        still_s / n * 1e3,
+        n / still_s
+    );
+}

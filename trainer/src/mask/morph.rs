@@ -12,26 +12,32 @@ pub const OBJECT: u8 = 255;
 /// outside the image are ignored (a mask touching the border is not eaten from outside).
 fn cross_step(src: &GrayImage, grow: bool) -> GrayImage {
     let (w, h) = (src.width() as usize, src.height() as usize);
-    let s = src.as_raw();
-    let mut out = vec![0u8; w * h];
+    let s: Vec<u8> = src
+        .as_raw()
+        .iter()
+        .map(|&v| if v != 0 { OBJECT } else { 0 })
+        .collect();
+    let mut out = s.clone();
+    let op = |a: u8, b: u8| if grow { a | b } else { a & b };
     for y in 0..h {
-        for x in 0..w {
-            let i = y * w + x;
-            let mut on = s[i] != 0;
-            let neighbours = [
-                (x > 0).then(|| i - 1),
-                (x + 1 < w).then(|| i + 1),
-                (y > 0).then(|| i - w),
-                (y + 1 < h).then(|| i + w),
-            ];
-            for j in neighbours.into_iter().flatten() {
-                if grow {
-                    on |= s[j] != 0;
-                } else {
-                    on &= s[j] != 0;
-                }
+        let row = y * w;
+        let o = &mut out[row..row + w];
+        let cur = &s[row..row + w];
+        for x in 1..w {
+            o[x] = op(o[x], cur[x - 1]);
+            o[x - 1] = op(o[x - 1], cur[x]);
+        }
+        if y > 0 {
+            let up = &s[row - w..row];
+            for x in 0..w {
+                o[x] = op(o[x], up[x]);
             }
-            out[i] = if on { OBJECT } else { 0 };
+        }
+        if y + 1 < h {
+            let down = &s[row + w..row + 2 * w];
+            for x in 0..w {
+                o[x] = op(o[x], down[x]);
+            }
         }
     }
     GrayImage::from_raw(w as u32, h as u32, out).unwrap_or_else(|| GrayImage::new(0, 0))

@@ -202,7 +202,8 @@ impl PlatterGain {
     }
 
     /// Fits the gain from the platter pixels `usable` says are background, robustly (two
-    /// trimmed refits); `ONE` when fewer than 200 pixels qualify.
+    /// trimmed refits); `ONE` when fewer than 200 pixels qualify. Images wider than 640 pixels
+    /// are sampled every `width / 640` pixels each way (a smooth gain needs no more).
     pub fn fit(
         frame: &RgbImage,
         warped: &WarpedBackground,
@@ -211,8 +212,9 @@ impl PlatterGain {
     ) -> PlatterGain {
         let (w, h) = frame.dimensions();
         let mut samples: Vec<([f64; 6], f64)> = Vec::new();
-        for v in 0..h {
-            for u in 0..w {
+        let stride = (w / 640).max(1) as usize;
+        for v in (0..h).step_by(stride) {
+            for u in (0..w).step_by(stride) {
                 let Some([x, y]) = view.platter_hit(u, v) else {
                     continue;
                 };
