@@ -4,3 +4,5 @@
 //! the segmentation and pose networks, training and ONNX export. Its capabilities arrive with
 //! the object-model, synthetic-data and training issues; this crate is laid now so the
 //! workspace has its final shape.
+
+pub mod align;

@@ -1,0 +1,111 @@
+//! Alignment error against the simulator's ground truth (a yardstick only, never an input).
+//!
+//! With `T_s = turntable_from_object` of sequence `s` (from `truth.json`), a point `x` of the
+//! object lies at `T_0·x` in sequence 0 and at `T_s·x` in sequence `s`, so the true
+//! `seq0_from_seq_s = T_0 · T_s⁻¹`.
+//!
+//! Errors of an estimate `E` of it:
+//! - **translation error** (mm): `|E·o_s − T_0·T_s⁻¹·o_s| = |E·o_s − o_0|` with `o_s` the
+//!   object's origin (its bounding-box centre) in sequence `s`: how far the estimate puts the
+//!   object's centre from where it is. A symmetry rotation of the object fixes its origin, so
+//!   this is the same for every equivalent truth.
+//! - **rotation error** (deg): the angle of `E_R⁻¹ · R_0 · R_s⁻¹`; for an object with a
+//!   symmetry the minimum over the symmetry rotations `S` of the object
+//!   (`E_R⁻¹ · R_0 · S · R_s⁻¹`): all `k·2π/order` for a discrete symmetry, a scan of the
+//!   angle about the axis (0.05° steps, then refined) for a continuous one.
+//! - **axis error** (deg, symmetric objects only): the angle between the symmetry axis of
+//!   sequence `s` mapped by the estimate (`E_R·R_s·a`) and by the truth (`R_0·a`), as
+//!   directions. For a continuous symmetry this is the rotation error (the minimum over the
+//!   rotations about the axis equals the angle between the mapped axes).
+
+use kreisel_hal::geometry::{rotation_angle_between, Pose};
+use kreisel_hal::sim::objects::Symmetry;
+use nalgebra::{Unit, UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
+
+/// The error of one `seq0_from_seq_s` against the truth.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TruthError {
+    /// The sequence `s`.
+    pub sequence: u32,
+    /// Rotation error up to the object's symmetry, degrees.
+    pub rotation_error_deg: f64,
+    /// Error at the object's origin, millimetres.
+    pub translation_error_mm: f64,
+    /// Angle between the estimated and true symmetry axis, degrees (symmetric objects only).
+    pub axis_error_deg: Option<f64>,
+}
+
+/// The error of `estimate` (`seq0_from_seq_s`) given the true placements
+/// `turntable_from_object` of sequence 0 (`t0`) and of sequence `s` (`ts`).
+pub fn alignment_error(
+    sequence: u32,
+    estimate: &Pose,
+    t0: &Pose,
+    ts: &Pose,
+    symmetry: &Symmetry,
+) -> TruthError {
+    let o_s = ts.translation.vector;
+    let o_0 = t0.translation.vector;
+    let mapped = estimate * nalgebra::Point3::from(o_s);
+    let translation_error_mm = (mapped.coords - o_0).norm() * 1e3;
+    let truth = |s: &UnitQuaternion<f64>| t0.rotation * s * ts.rotation.inverse();
+    let angle_to = |s: &UnitQuaternion<f64>| rotation_angle_between(&estimate.rotation, &truth(s));
+    let (rotation_rad, axis_error_deg) = match symmetry {
+        Symmetry::None => (angle_to(&UnitQuaternion::identity()), None),
+        Symmetry::Discrete { axis, order } => {
+            let a = Unit::new_normalize(Vector3::from(*axis));
+            let order = (*order).max(1);
+            let best = (0..order)
+                .map(|k| {
+                    angle_to(&UnitQuaternion::from_axis_angle(
+                        &a,
+                        k as f64 * std::f64::consts::TAU / order as f64,
+                    ))
+                })
+                .fold(f64::INFINITY, f64::min);
+            (best, Some(axis_angle_deg(estimate, t0, ts, &a)))
+        }
+        Symmetry::Continuous { axis } => {
+            let a = Unit::new_normalize(Vector3::from(*axis));
+            let f = |phi: f64| angle_to(&UnitQuaternion::from_axis_angle(&a, phi));
+            let steps = 7200;
+            let step = std::f64::consts::TAU / steps as f64;
+            let (mut best_phi, mut best) = (0.0, f64::INFINITY);
+            for k in 0..steps {
+                let phi = k as f64 * step;
+                let v = f(phi);
+                if v < best {
+                    best = v;
+                    best_phi = phi;
+                }
+            }
+            // Golden-section refinement within one step either side.
+            let (mut lo, mut hi) = (best_phi - step, best_phi + step);
+            let g = 0.5 * (5f64.sqrt() - 1.0);
+            for _ in 0..60 {
+                let m1 = hi - g * (hi - lo);
+                let m2 = lo + g * (hi - lo);
+                if f(m1) < f(m2) {
+                    hi = m2;
+                } else {
+                    lo = m1;
+                }
+            }
+            let best = best.min(f(0.5 * (lo + hi)));
+            (best, Some(axis_angle_deg(estimate, t0, ts, &a)))
+        }
+    };
+    TruthError {
+        sequence,
+        rotation_error_deg: rotation_rad.to_degrees(),
+        translation_error_mm,
+        axis_error_deg,
+    }
+}
+
+fn axis_angle_deg(estimate: &Pose, t0: &Pose, ts: &Pose, a: &Unit<Vector3<f64>>) -> f64 {
+    let est = estimate.rotation * (ts.rotation * a.into_inner());
+    let tru = t0.rotation * a.into_inner();
+    est.angle(&tru).to_degrees()
+}
