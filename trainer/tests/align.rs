@@ -71,8 +71,8 @@ fn align_object(object: &str, sequences: u32, stops: u32, seed: u64) -> Measured
 
 #[test]
 fn dev_probe() {
-    for o in ["drill_1"] {
-        let m = align_object(o, 2, 10, 3);
+    for o in ["epsom_salts", "spray_bottle", "drill_4", "brush", "dumbbell", "paper_roll"] {
+        let m = align_object(o, 3, 8, 5);
         let _ = m.aligned;
         let _ = m.errors;
     }
@@ -191,5 +191,31 @@ fn dev_mesh() {
         let d = t.inverse().inverse() * r.target_from_source;
         let q2 = fit_quality(&src, &tgt, &r.target_from_source, &ScoreConfig { max_normal_angle_rad: 3.2, ..ScoreConfig::default() });
         eprintln!("seq {s}: vs mesh at truth rms {:.3} overlap {:.3}; icp moves {:.3} deg {:.3} mm -> rms {:.3} overlap {:.3}", q.residual_rms_m*1e3, q.overlap, d.rotation.angle().to_degrees(), d.translation.vector.norm()*1e3, q2.residual_rms_m*1e3, q2.overlap);
+    }
+}
+
+#[test]
+fn dev_epsom() {
+    let dir = Path::new("/tmp/align_epsom");
+    if !dir.join("capture.json").exists() {
+        let _ = std::fs::remove_dir_all(dir);
+        capture("epsom_salts", 3, 8, 5, dir);
+    }
+    let folder = CaptureFolder::open(dir).expect("open");
+    let masks = MaskDir::ground_truth(&folder);
+    let aligned = align_capture(dir, &masks, None, &AlignConfig::default()).expect("align");
+    let sym = load_object("epsom_salts").unwrap().symmetry;
+    let errs = truth_errors(&folder, &aligned.report.sequences, &sym).unwrap();
+    let src = &aligned.sequence_clouds[1];
+    let tgt = IcpTarget::new(aligned.sequence_clouds[0].clone()).unwrap();
+    let est = aligned.report.sequences[1].pose().unwrap();
+    eprintln!("{errs:?}");
+    for c in kreisel_trainer::align::icp::principal_axis_candidates(src, tgt.cloud()) {
+        let r = icp_point_to_plane(src, &tgt, &c, &IcpConfig::default()).unwrap();
+        let q = fit_quality(src, &tgt, &r.target_from_source, &ScoreConfig::default());
+        let d = est.inverse() * r.target_from_source;
+        if q.overlap > 0.5 {
+            eprintln!("cand: vs est {:.1} deg  rms {:.3} colour {:.3} overlap {:.3} g {:.3} c {:.3} score {:.4}", d.rotation.angle().to_degrees(), q.residual_rms_m * 1e3, q.colour_rms, q.overlap, q.geometric_cost, q.colour_cost, q.score);
+        }
     }
 }

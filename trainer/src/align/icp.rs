@@ -172,17 +172,23 @@ pub fn icp_point_to_plane(
 pub struct FitQuality {
     /// RMS of the point-to-plane distances of the inlier pairs, metres.
     pub residual_rms_m: f64,
-    /// RMS colour difference of the inlier pairs, RGB scaled to [0, 1] (Euclidean over the
-    /// three channels).
+    /// RMS difference of the [`chromaticity`] of the inlier pairs (Euclidean over the three
+    /// channels).
     pub colour_rms: f64,
     /// Fraction of source points with a target point within the inlier distance (and normals
     /// within the gate).
     pub overlap: f64,
     /// Number of inlier pairs.
     pub inliers: usize,
-    /// The combined score (lower is better): mean over source points of a truncated quadratic
-    /// of the point-to-plane distance (1 for a point without a partner) plus `colour_weight` ×
-    /// the mean over inliers of a truncated quadratic of the colour difference.
+    /// Mean over the inliers of the truncated quadratic of the point-to-plane distance.
+    pub geometric_cost: f64,
+    /// Mean over the inliers of the truncated quadratic of the chromaticity difference.
+    pub colour_cost: f64,
+    /// The combined score (lower is better):
+    /// `overlap_weight · (1 − overlap) + geometric_cost + colour_weight · colour_cost`.
+    /// Non-overlap is only mildly penalised: two placements legitimately see different faces
+    /// (each hides the face it stands on), and a geometrically symmetric but wrong candidate
+    /// often overlaps *more* (a box's bottom laid onto its top), so colour must be able to win.
     pub score: f64,
 }
 
@@ -193,12 +199,15 @@ pub struct ScoreConfig {
     pub inlier_m: f64,
     /// Scale of the geometric term: a distance of this many metres costs 1 (truncated there).
     pub geometric_scale_m: f64,
-    /// Scale of the colour term (RGB in [0, 1]): a difference of this costs 1 (truncated).
+    /// Scale of the colour term ([`chromaticity`] difference): a difference of this costs 1
+    /// (truncated).
     pub colour_scale: f64,
     /// Weight of the colour term against the geometric one.
     pub colour_weight: f64,
     /// Pairs with normals further apart than this angle are not inliers, radians.
     pub max_normal_angle_rad: f64,
+    /// Weight of the non-overlapping fraction.
+    pub overlap_weight: f64,
 }
 
 impl Default for ScoreConfig {
@@ -206,11 +215,21 @@ impl Default for ScoreConfig {
         ScoreConfig {
             inlier_m: 0.004,
             geometric_scale_m: 0.004,
-            colour_scale: 0.25,
-            colour_weight: 1.0,
+            colour_scale: 0.1,
+            colour_weight: 2.0,
             max_normal_angle_rad: 60f64.to_radians(),
+            overlap_weight: 0.5,
         }
     }
+}
+
+/// Colour without its brightness: `rgb / (r + g + b + 30)` (the offset keeps dark, noisy
+/// pixels near grey). Shading differs between sequences (another face points at the light);
+/// the hue of a print does not.
+pub fn chromaticity(rgb: [u8; 3]) -> [f64; 3] {
+    let [r, g, b] = rgb.map(|v| v as f64);
+    let s = r + g + b + 30.0;
+    [r / s, g / s, b / s]
 }
 
 /// Residual, colour residual, overlap and score of a registration.
@@ -230,29 +249,32 @@ pub fn fit_quality(
     for (i, p) in source.points_m.iter().enumerate() {
         let q = target_from_source * p;
         let Some((j, d2)) = target.index.nearest(&q) else {
-            geo_cost += 1.0;
             continue;
         };
         let n = target.cloud.normals[j];
         let normal_ok =
             !use_normals || (target_from_source.rotation * source.normals[i]).dot(&n) >= cos_gate;
         if d2 > config.inlier_m * config.inlier_m || !normal_ok {
-            geo_cost += 1.0;
             continue;
         }
         let r = n.dot(&(q - target.cloud.points_m[j]));
         sum_r2 += r * r;
         geo_cost += (r * r / (config.geometric_scale_m * config.geometric_scale_m)).min(1.0);
         let (cs, ct) = (source.colours_rgb[i], target.cloud.colours_rgb[j]);
-        let dc2: f64 = (0..3)
-            .map(|k| ((cs[k] as f64 - ct[k] as f64) / 255.0).powi(2))
-            .sum();
+        let (ks, kt) = (chromaticity(cs), chromaticity(ct));
+        let dc2: f64 = (0..3).map(|k| (ks[k] - kt[k]).powi(2)).sum();
         sum_c2 += dc2;
         colour_cost += (dc2 / (config.colour_scale * config.colour_scale)).min(1.0);
         inliers += 1;
     }
     let n = source.len().max(1) as f64;
     let k = inliers.max(1) as f64;
+    let overlap = inliers as f64 / n;
+    let (geometric_cost, colour_cost) = if inliers > 0 {
+        (geo_cost / k, colour_cost / k)
+    } else {
+        (1.0, 1.0)
+    };
     FitQuality {
         residual_rms_m: if inliers > 0 {
             (sum_r2 / k).sqrt()
@@ -264,10 +286,13 @@ pub fn fit_quality(
         } else {
             f64::INFINITY
         },
-        overlap: inliers as f64 / n,
+        overlap,
         inliers,
-        score: geo_cost / n + config.colour_weight * colour_cost / k
-            + if inliers == 0 { 1.0 } else { 0.0 },
+        geometric_cost,
+        colour_cost,
+        score: config.overlap_weight * (1.0 - overlap)
+            + geometric_cost
+            + config.colour_weight * colour_cost,
     }
 }
 
@@ -336,6 +361,42 @@ pub fn principal_axis_candidates(source: &PointCloud, target: &PointCloud) -> Ve
         .collect()
 }
 
+/// `n` rotations spread evenly over SO(3) (Alexa's super-Fibonacci spiral, CVPR 2022):
+/// deterministic, no clusters, for the global search where principal axes are ambiguous
+/// (near-equal extents, e.g. a roll as tall as it is wide).
+pub fn spread_rotations(n: usize) -> Vec<UnitQuaternion<f64>> {
+    let phi = std::f64::consts::SQRT_2;
+    let psi = 1.533_751_168_755_204_3;
+    (0..n)
+        .map(|i| {
+            let s = i as f64 + 0.5;
+            let r = (s / n as f64).sqrt();
+            let big_r = (1.0 - s / n as f64).sqrt();
+            let alpha = std::f64::consts::TAU * s / phi;
+            let beta = std::f64::consts::TAU * s / psi;
+            UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                big_r * beta.cos(),
+                r * alpha.sin(),
+                r * alpha.cos(),
+                big_r * beta.sin(),
+            ))
+        })
+        .collect()
+}
+
+/// Initial guesses that turn the source about its centroid by [`spread_rotations`] and put
+/// its centroid on the target's.
+pub fn spread_candidates(source: &PointCloud, target: &PointCloud, n: usize) -> Vec<Pose> {
+    let (cs, ct) = (source.centroid(), target.centroid());
+    spread_rotations(n)
+        .into_iter()
+        .map(|q| {
+            let t = ct.coords - (q * cs.coords);
+            Isometry3::from_parts(Translation3::from(t), q)
+        })
+        .collect()
+}
+
 /// Settings of [`register`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RegisterConfig {
@@ -343,6 +404,8 @@ pub struct RegisterConfig {
     pub coarse_voxel_m: f64,
     /// ICP on the thinned clouds.
     pub coarse_icp: IcpConfig,
+    /// Evenly spread rotations tried besides the 24 principal-axis candidates.
+    pub spread_candidates: usize,
     /// Candidates refined at full resolution after the coarse round.
     pub refine_best: usize,
     /// ICP at full resolution.
@@ -354,14 +417,15 @@ pub struct RegisterConfig {
 impl Default for RegisterConfig {
     fn default() -> Self {
         RegisterConfig {
-            coarse_voxel_m: 0.006,
+            coarse_voxel_m: 0.007,
+            spread_candidates: 72,
             coarse_icp: IcpConfig {
-                max_iterations: 25,
+                max_iterations: 20,
                 start_correspondence_m: 0.04,
                 final_correspondence_m: 0.01,
                 ..IcpConfig::default()
             },
-            refine_best: 4,
+            refine_best: 3,
             fine_icp: IcpConfig::default(),
             score: ScoreConfig::default(),
         }
@@ -379,8 +443,8 @@ pub struct Registration {
     pub candidates: usize,
 }
 
-/// Global registration with no initial guess: every principal-axis candidate (plus `extra`
-/// guesses) is refined by ICP on thinned clouds and scored (geometry + colour); the best
+/// Global registration with no initial guess: every principal-axis candidate, the evenly
+/// spread rotations and the `extra` guesses are refined by ICP on thinned clouds and scored (geometry + colour); the best
 /// `refine_best` are refined again at full resolution and the best score wins.
 pub fn register(
     source: &PointCloud,
@@ -398,6 +462,7 @@ pub fn register(
     let coarse_target = IcpTarget::new(voxel_downsample(target, config.coarse_voxel_m))?;
     let fine_target = IcpTarget::new(target.clone())?;
     let mut candidates = principal_axis_candidates(source, target);
+    candidates.extend(spread_candidates(source, target, config.spread_candidates));
     candidates.extend_from_slice(extra);
     let mut coarse: Vec<(Pose, f64)> = Vec::with_capacity(candidates.len());
     let coarse_score = ScoreConfig {

@@ -115,8 +115,8 @@ impl Default for AlignConfig {
         AlignConfig {
             cloud: CloudConfig::default(),
             register: RegisterConfig::default(),
-            min_overlap: 0.3,
-            max_residual_rms_mm: 2.0,
+            min_overlap: 0.5,
+            max_residual_rms_mm: 1.2,
             min_points: 200,
             model_voxel_m: 0.002,
         }
@@ -206,7 +206,7 @@ pub struct SequenceAlignment {
     pub status: AlignmentStatus,
     /// Point-to-plane residual RMS of the inlier pairs, millimetres (`null` when none).
     pub residual_rms_mm: Option<f64>,
-    /// RMS colour difference of the inlier pairs (RGB in [0, 1]).
+    /// RMS chromaticity difference of the inlier pairs ([`icp::chromaticity`]).
     pub colour_rms: Option<f64>,
     /// Fraction of the sequence's points with a partner in sequence 0.
     pub overlap: f64,
