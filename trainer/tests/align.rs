@@ -71,7 +71,7 @@ fn align_object(object: &str, sequences: u32, stops: u32, seed: u64) -> Measured
 
 #[test]
 fn dev_probe() {
-    for o in ["epsom_salts", "spray_bottle", "drill_4", "brush", "dumbbell", "paper_roll"] {
+    for o in std::env::var("OBJS").unwrap_or("epsom_salts".into()).split(",") {
         let m = align_object(o, 3, 8, 5);
         let _ = m.aligned;
         let _ = m.errors;
@@ -206,10 +206,11 @@ fn dev_epsom() {
     let aligned = align_capture(dir, &masks, None, &AlignConfig::default()).expect("align");
     let sym = load_object("epsom_salts").unwrap().symmetry;
     let errs = truth_errors(&folder, &aligned.report.sequences, &sym).unwrap();
-    let src = &aligned.sequence_clouds[1];
     let tgt = IcpTarget::new(aligned.sequence_clouds[0].clone()).unwrap();
-    let est = aligned.report.sequences[1].pose().unwrap();
     eprintln!("{errs:?}");
+    for seq in [2usize] {
+    let src = &aligned.sequence_clouds[seq];
+    let est = aligned.report.sequences[seq].pose().unwrap();
     for c in kreisel_trainer::align::icp::principal_axis_candidates(src, tgt.cloud()) {
         let r = icp_point_to_plane(src, &tgt, &c, &IcpConfig::default()).unwrap();
         let q = fit_quality(src, &tgt, &r.target_from_source, &ScoreConfig::default());
@@ -217,5 +218,6 @@ fn dev_epsom() {
         if q.overlap > 0.5 {
             eprintln!("cand: vs est {:.1} deg  rms {:.3} colour {:.3} overlap {:.3} g {:.3} c {:.3} score {:.4}", d.rotation.angle().to_degrees(), q.residual_rms_m * 1e3, q.colour_rms, q.overlap, q.geometric_cost, q.colour_cost, q.score);
         }
+    }
     }
 }

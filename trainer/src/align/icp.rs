@@ -17,6 +17,8 @@ use nalgebra::{
 pub struct IcpTarget {
     cloud: PointCloud,
     index: PointIndex,
+    /// Per point, the gradient of each [`chromaticity`] channel in the tangent plane (1/m).
+    colour_gradients: Vec<[Vector3<f64>; 3]>,
 }
 
 impl IcpTarget {
@@ -30,13 +32,50 @@ impl IcpTarget {
             ));
         }
         let index = PointIndex::new(&cloud.points_m);
-        Ok(IcpTarget { cloud, index })
+        let colour_gradients = colour_gradients(&cloud, &index, 12);
+        Ok(IcpTarget {
+            cloud,
+            index,
+            colour_gradients,
+        })
     }
 
     /// The indexed cloud.
     pub fn cloud(&self) -> &PointCloud {
         &self.cloud
     }
+}
+
+/// The gradient of each chromaticity channel in every point's tangent plane, by least squares
+/// over its `k` nearest neighbours (as in Park, Zhou & Koltun, "Colored point cloud
+/// registration revisited", ICCV 2017).
+fn colour_gradients(cloud: &PointCloud, index: &PointIndex, k: usize) -> Vec<[Vector3<f64>; 3]> {
+    let chroma: Vec<[f64; 3]> = cloud.colours_rgb.iter().map(|c| chromaticity(*c)).collect();
+    cloud
+        .points_m
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let n = cloud.normals[i];
+            let tangent = Matrix3::identity() - n * n.transpose();
+            let mut a = Matrix3::zeros();
+            let mut b = [Vector3::zeros(); 3];
+            for (j, _) in index.nearest_k(p, k + 1).into_iter().filter(|(j, _)| *j != i) {
+                let u = tangent * (cloud.points_m[j] - p);
+                a += u * u.transpose();
+                for ch in 0..3 {
+                    b[ch] += u * (chroma[j][ch] - chroma[i][ch]);
+                }
+            }
+            // The normal direction is pinned to zero gradient; a small ridge keeps flat
+            // neighbourhoods solvable.
+            let a = a + n * n.transpose() * (a.trace() + 1e-12) + Matrix3::identity() * 1e-9;
+            match a.try_inverse() {
+                Some(inv) => [0, 1, 2].map(|ch| tangent * (inv * b[ch])),
+                None => [Vector3::zeros(); 3],
+            }
+        })
+        .collect()
 }
 
 /// Settings of [`icp_point_to_plane`].
@@ -54,6 +93,14 @@ pub struct IcpConfig {
     pub huber_m: f64,
     /// Correspondences whose normals differ by more than this angle are dropped, radians.
     pub max_normal_angle_rad: f64,
+    /// Weight of the colour residuals (chromaticity difference along the target's colour
+    /// gradient, coloured ICP); 0 for geometry only. Constrains what geometry cannot: a box
+    /// sliding along its faces, a cylinder turning about its axis.
+    pub colour_weight: f64,
+    /// Scale of a point-to-plane residual: residuals are divided by it, metres.
+    pub geometric_sigma_m: f64,
+    /// Scale of a chromaticity residual.
+    pub colour_sigma: f64,
     /// Converged when an update moves by less than this rotation (radians) …
     pub converged_rotation_rad: f64,
     /// … and less than this translation (metres).
@@ -69,6 +116,9 @@ impl Default for IcpConfig {
             gate_shrink: 0.8,
             huber_m: 0.002,
             max_normal_angle_rad: 60f64.to_radians(),
+            colour_weight: 1.0,
+            geometric_sigma_m: 0.001,
+            colour_sigma: 0.05,
             converged_rotation_rad: 1e-5,
             converged_translation_m: 1e-6,
         }
@@ -130,10 +180,33 @@ pub fn icp_point_to_plane(
                 config.huber_m / r.abs()
             };
             let c = q.coords.cross(&n);
-            let jrow = Vector6::new(c.x, c.y, c.z, n.x, n.y, n.z);
+            let jrow = Vector6::new(c.x, c.y, c.z, n.x, n.y, n.z) / config.geometric_sigma_m;
+            let r = r / config.geometric_sigma_m;
             a += w * jrow * jrow.transpose();
             b -= w * r * jrow;
             pairs += 1;
+            if config.colour_weight > 0.0 {
+                let (cs, ct) = (
+                    chromaticity(source.colours_rgb[i]),
+                    chromaticity(target.cloud.colours_rgb[j]),
+                );
+                let d = q - target.cloud.points_m[j];
+                let huber_c = 2.0;
+                for ch in 0..3 {
+                    let g = target.colour_gradients[j][ch];
+                    let rc = (ct[ch] + g.dot(&d) - cs[ch]) / config.colour_sigma;
+                    let wc = config.colour_weight
+                        * if rc.abs() <= huber_c {
+                            1.0
+                        } else {
+                            huber_c / rc.abs()
+                        };
+                    let gc = q.coords.cross(&g);
+                    let jc = Vector6::new(gc.x, gc.y, gc.z, g.x, g.y, g.z) / config.colour_sigma;
+                    a += wc * jc * jc.transpose();
+                    b -= wc * rc * jc;
+                }
+            }
         }
         if pairs < 6 {
             break;
@@ -406,8 +479,15 @@ pub struct RegisterConfig {
     pub coarse_icp: IcpConfig,
     /// Evenly spread rotations tried besides the 24 principal-axis candidates.
     pub spread_candidates: usize,
-    /// Candidates refined at full resolution after the coarse round.
+    /// Distinct candidates refined after the coarse round (on the source thinned to
+    /// `medium_voxel_m`, against the full target); the best is polished at full resolution.
     pub refine_best: usize,
+    /// Voxel of the source in the refinement round, metres.
+    pub medium_voxel_m: f64,
+    /// Coarse results closer than this rotation (radians) …
+    pub distinct_rotation_rad: f64,
+    /// … and this translation (metres) count as one candidate.
+    pub distinct_translation_m: f64,
     /// ICP at full resolution.
     pub fine_icp: IcpConfig,
     /// Scoring (coarse and fine).
@@ -425,7 +505,10 @@ impl Default for RegisterConfig {
                 final_correspondence_m: 0.01,
                 ..IcpConfig::default()
             },
-            refine_best: 3,
+            refine_best: 6,
+            medium_voxel_m: 0.003,
+            distinct_rotation_rad: 10f64.to_radians(),
+            distinct_translation_m: 0.01,
             fine_icp: IcpConfig::default(),
             score: ScoreConfig::default(),
         }
@@ -444,8 +527,9 @@ pub struct Registration {
 }
 
 /// Global registration with no initial guess: every principal-axis candidate, the evenly
-/// spread rotations and the `extra` guesses are refined by ICP on thinned clouds and scored (geometry + colour); the best
-/// `refine_best` are refined again at full resolution and the best score wins.
+/// spread rotations and the `extra` guesses are refined by ICP on thinned clouds and scored
+/// (geometry + colour); the best `refine_best` distinct results are refined again on a
+/// less thinned source, the best score wins and is polished at full resolution.
 pub fn register(
     source: &PointCloud,
     target: &PointCloud,
@@ -481,14 +565,38 @@ pub fn register(
         coarse.push((r.target_from_source, q.score));
     }
     coarse.sort_by(|a, b| a.1.total_cmp(&b.1));
-    let mut best: Option<(Pose, FitQuality)> = None;
-    for (pose, _) in coarse.iter().take(config.refine_best.max(1)) {
-        let r = icp_point_to_plane(source, &fine_target, pose, &config.fine_icp)?;
-        let q = fit_quality(source, &fine_target, &r.target_from_source, &config.score);
-        if best.as_ref().is_none_or(|(_, b)| q.score < b.score) {
-            best = Some((r.target_from_source, q));
+    // Many candidates fall into the same minimum: keep the best of each distinct pose.
+    let mut distinct: Vec<Pose> = Vec::new();
+    for (pose, _) in &coarse {
+        let same = distinct.iter().any(|d| {
+            let delta = d.inverse() * pose;
+            delta.rotation.angle() < config.distinct_rotation_rad
+                && delta.translation.vector.norm() < config.distinct_translation_m
+        });
+        if !same {
+            distinct.push(*pose);
+            if distinct.len() >= config.refine_best.max(1) {
+                break;
+            }
         }
     }
+    let medium_source = voxel_downsample(source, config.medium_voxel_m);
+    let mut best: Option<(Pose, f64)> = None;
+    for pose in &distinct {
+        let r = icp_point_to_plane(&medium_source, &fine_target, pose, &config.fine_icp)?;
+        let q = fit_quality(&medium_source, &fine_target, &r.target_from_source, &config.score);
+        if best.as_ref().is_none_or(|(_, b)| q.score < *b) {
+            best = Some((r.target_from_source, q.score));
+        }
+    }
+    let best = match best {
+        Some((pose, _)) => {
+            let r = icp_point_to_plane(source, &fine_target, &pose, &config.fine_icp)?;
+            let q = fit_quality(source, &fine_target, &r.target_from_source, &config.score);
+            Some((r.target_from_source, q))
+        }
+        None => None,
+    };
     let (target_from_source, quality) = best.ok_or_else(|| {
         HalError::invalid("register", "no candidate survived (no correspondences)")
     })?;
