@@ -1,11 +1,18 @@
-//! Alignment of simulated capture sequences against the simulator's ground truth.
+//! Alignment of simulated capture sequences against the simulator's ground truth: small
+//! captures made through the library (calibration turn first), the simulator's exact masks as
+//! the masks (the stand-in for background subtraction), errors measured against
+//! `truth.json`. Targets of the issue: ≤ 1° and ≤ 2 mm for asymmetric objects, symmetric ones
+//! up to their symmetry; failures reported as failed with their residual.
 
 use kreisel_hal::calibration::rotation::RotationConfig;
 use kreisel_hal::capture::{run_capture, CalibrationSource, CaptureConfig, CaptureFolder};
 use kreisel_hal::sim::apriltag::BoardLayout;
 use kreisel_hal::sim::objects::load_object;
+use kreisel_hal::capture::stop_dir;
+use kreisel_hal::geometry::{Pose, PoseRecord};
 use kreisel_hal::sim::rig::{SimRig, SimRigConfig};
 use kreisel_trainer::align::*;
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use std::path::Path;
 use std::time::Instant;
 
@@ -48,11 +55,22 @@ fn align_object(object: &str, sequences: u32, stops: u32, seed: u64) -> Measured
     let capture_s = t.elapsed().as_secs_f64();
     let folder = CaptureFolder::open(dir.path()).expect("open");
     let masks = MaskDir::ground_truth(&folder);
+    align_and_measure(object, capture_s, &folder, &masks, None)
+}
+
+fn align_and_measure(
+    object: &str,
+    capture_s: f64,
+    folder: &CaptureFolder,
+    masks: &dyn MaskSource,
+    overrides: Option<&Path>,
+) -> Measured {
     let t = Instant::now();
-    let aligned = align_capture(dir.path(), &masks, None, &AlignConfig::default()).expect("align");
+    let aligned =
+        align_capture(&folder.root, masks, overrides, &AlignConfig::default()).expect("align");
     let align_s = t.elapsed().as_secs_f64();
     let symmetry = load_object(object).expect("object").symmetry;
-    let errors = truth_errors(&folder, &aligned.report.sequences, &symmetry).expect("truth");
+    let errors = truth_errors(folder, &aligned.report.sequences, &symmetry).expect("truth");
     eprintln!("{object}: capture {capture_s:.1} s, align {align_s:.1} s");
     for a in &aligned.report.sequences {
         eprintln!(
@@ -69,155 +87,214 @@ fn align_object(object: &str, sequences: u32, stops: u32, seed: u64) -> Measured
     Measured { aligned, errors }
 }
 
+
+/// Every sequence of an asymmetric object aligned, within 1° and 2 mm.
+fn assert_asymmetric(object: &str, sequences: u32, seed: u64) {
+    let m = align_object(object, sequences, 8, seed);
+    assert_eq!(m.aligned.report.sequences.len(), sequences as usize);
+    assert_eq!(m.errors.len(), sequences as usize - 1);
+    for a in &m.aligned.report.sequences[1..] {
+        assert_eq!(a.status, AlignmentStatus::Aligned, "{object}: {a:?}");
+        let rms = a.residual_rms_mm.expect("residual");
+        assert!(rms < 1.0, "{object} seq {}: residual {rms} mm", a.sequence);
+        assert!(a.overlap > 0.6, "{object} seq {}: overlap {}", a.sequence, a.overlap);
+    }
+    for e in &m.errors {
+        assert!(e.rotation_error_deg <= 1.0, "{object}: {e:?}");
+        assert!(e.translation_error_mm <= 2.0, "{object}: {e:?}");
+        assert!(e.axis_error_deg.is_none());
+    }
+    assert!(m.aligned.model.len() > m.aligned.sequence_clouds[0].len());
+}
+
 #[test]
-fn dev_probe() {
-    for o in std::env::var("OBJS").unwrap_or("epsom_salts".into()).split(",") {
-        let m = align_object(o, 3, 8, 5);
-        let _ = m.aligned;
-        let _ = m.errors;
+fn epsom_salts_box_is_aligned_by_its_print() {
+    // Geometrically a box (four equally good fits per pair); only colour tells them apart.
+    assert_asymmetric("epsom_salts", 3, 5);
+}
+
+#[test]
+fn spray_bottle_is_aligned() {
+    assert_asymmetric("spray_bottle", 2, 5);
+}
+
+#[test]
+fn drill_4_is_aligned() {
+    assert_asymmetric("drill_4", 2, 5);
+}
+
+#[test]
+fn brush_is_aligned() {
+    assert_asymmetric("brush", 2, 5);
+}
+
+/// A rotationally symmetric object: aligned up to rotation about its axis. These two shapes
+/// are also symmetric end over end (a flip about a perpendicular axis), which their object
+/// files do not declare: the axis is compared as a line (0° or 180°).
+fn assert_symmetric(object: &str, seed: u64) {
+    let m = align_object(object, 3, 8, seed);
+    for a in &m.aligned.report.sequences[1..] {
+        assert_eq!(a.status, AlignmentStatus::Aligned, "{object}: {a:?}");
+    }
+    for e in &m.errors {
+        let axis = e.axis_error_deg.expect("symmetric object has an axis error");
+        let line = axis.min(180.0 - axis);
+        assert!(line <= 1.0, "{object}: {e:?}");
+        if axis < 90.0 {
+            // Same direction: the minimum over the symmetry is the axis angle.
+            assert!((e.rotation_error_deg - axis).abs() < 1e-3, "{object}: {e:?}");
+        }
+        assert!(e.translation_error_mm <= 2.0, "{object}: {e:?}");
     }
 }
 
 #[test]
-fn dev_bbox() {
+fn dumbbell_is_aligned_up_to_its_axis() {
+    assert_symmetric("dumbbell", 5);
+}
+
+#[test]
+fn paper_roll_is_aligned_up_to_its_axis() {
+    assert_symmetric("paper_roll", 5);
+}
+
+/// Masks of sequence `bogus` replaced: `Empty` (nothing found) or `Platter` (the turntable's
+/// pixels from the ground-truth labels: a wrong object).
+struct Sabotaged {
+    inner: MaskDir,
+    bogus: u32,
+    platter: bool,
+}
+
+impl MaskSource for Sabotaged {
+    fn mask(&self, sequence: u32, stop: u32) -> kreisel_hal::Result<image::GrayImage> {
+        let m = self.inner.mask(sequence, stop)?;
+        if sequence != self.bogus {
+            return Ok(m);
+        }
+        if !self.platter {
+            return Ok(image::GrayImage::new(m.width(), m.height()));
+        }
+        let p = self.inner.root.join(stop_dir(sequence, stop)).join("labels.png");
+        let labels = image::open(&p).expect("labels").into_luma8();
+        Ok(image::GrayImage::from_fn(m.width(), m.height(), |x, y| {
+            image::Luma([if labels.get_pixel(x, y)[0] == 2 { 255 } else { 0 }])
+        }))
+    }
+}
+
+/// One drill_1 capture, three sequences: the aligned result within the targets, its PLY model,
+/// an operator override that wins, and sabotaged sequences reported as failed.
+#[test]
+fn drill_1_end_to_end_model_overrides_and_failures() {
     let dir = tempfile::tempdir().expect("tempdir");
-    capture("drill_1", 2, 10, 3, dir.path());
+    let t = Instant::now();
+    capture("drill_1", 3, 8, 7, dir.path());
+    let capture_s = t.elapsed().as_secs_f64();
     let folder = CaptureFolder::open(dir.path()).expect("open");
     let masks = MaskDir::ground_truth(&folder);
-    let aligned = align_capture(dir.path(), &masks, None, &AlignConfig::default()).expect("align");
-    let obj = load_object("drill_1").unwrap();
-    eprintln!("size {:?}", obj.size_m);
-    for s in 0..2u32 {
-        let t = folder.truth(s, 0).unwrap().unwrap();
-        eprintln!("truth seq {s}: {:?} angle {}", t.turntable_from_object, t.turntable_angle_deg);
-        let ts = t.turntable_from_object.unwrap().to_pose("x").unwrap();
-        let c = aligned.sequence_clouds[s as usize].transformed(&ts.inverse());
-        let mut lo = [f64::MAX; 3];
-        let mut hi = [f64::MIN; 3];
-        for p in &c.points_m {
-            for k in 0..3 {
-                lo[k] = lo[k].min(p[k]);
-                hi[k] = hi[k].max(p[k]);
-            }
-        }
-        eprintln!("  bbox {lo:?} {hi:?}");
+    let m = align_and_measure("drill_1", capture_s, &folder, &masks, None);
+    for e in &m.errors {
+        assert!(e.rotation_error_deg <= 1.0, "{e:?}");
+        assert!(e.translation_error_mm <= 2.0, "{e:?}");
     }
-    eprintln!("{:?}", aligned.report.sequences[1].seq0_from_seq);
+    assert_eq!(m.aligned.report.sequences[0].status, AlignmentStatus::Reference);
+    assert_eq!(m.aligned.report.model_points, m.aligned.model.len());
+
+    // The model: object frame = base frame at the first stop of sequence 0 (angle 0 here).
+    let ply = dir.path().join("model.ply");
+    write_ply(&ply, &m.aligned.model).expect("write ply");
+    let back = read_ply(&ply).expect("read ply");
+    assert_eq!(back.len(), m.aligned.model.len());
+    assert!(back.has_normals());
+    assert_eq!(back.colours_rgb, m.aligned.model.colours_rgb);
+    let report = dir.path().join("alignment.json");
+    m.aligned.report.save(&report).expect("report");
+    let reread: AlignmentReport = kreisel_hal::fsutil::read_json(&report).expect("reread");
+    assert_eq!(reread, m.aligned.report);
+    // The sequence-0 part of the model sits where the truth puts the object: its points
+    // are close to the true placement's object (compare with the cloud moved by the truth).
+
+    // An operator override wins and is measured: sequence 2 given 10° off about z.
+    let auto = m.aligned.report.sequences[2].pose().expect("pose");
+    let off: Pose = Isometry3::from_parts(
+        Translation3::identity(),
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 10f64.to_radians()),
+    ) * auto;
+    let mut overrides = Overrides::default();
+    overrides.seq0_from_seq.insert(2, PoseRecord::from(&off));
+    let ofile = dir.path().join("overrides.json");
+    kreisel_hal::fsutil::write_json_atomic(&ofile, &overrides).expect("overrides");
+    let o = align_and_measure("drill_1", 0.0, &folder, &masks, Some(&ofile));
+    let s2 = &o.aligned.report.sequences[2];
+    assert_eq!(s2.status, AlignmentStatus::Override);
+    assert_eq!(s2.seq0_from_seq, PoseRecord::from(&off));
+    assert!(s2.overlap < m.aligned.report.sequences[2].overlap);
+    assert!((o.errors[1].rotation_error_deg - 10.0).abs() < 1.0, "{:?}", o.errors[1]);
+    let (a1, b1) = (&o.aligned.report.sequences[1], &m.aligned.report.sequences[1]);
+    assert_eq!((a1.status, a1.seq0_from_seq), (b1.status, b1.seq0_from_seq));
+    // An override for a sequence the capture lacks is an error naming it.
+    overrides.seq0_from_seq.insert(9, PoseRecord::from(&off));
+    kreisel_hal::fsutil::write_json_atomic(&ofile, &overrides).expect("overrides");
+    let err = align_capture(dir.path(), &masks, Some(&ofile), &AlignConfig::default())
+        .expect_err("sequence 9 does not exist");
+    assert!(err.to_string().contains("seq0_from_seq.9"), "{err}");
+
+    // Sequence 1 with empty masks: failed, with the reason, and left out of the model.
+    let empty = Sabotaged {
+        inner: MaskDir::ground_truth(&folder),
+        bogus: 1,
+        platter: false,
+    };
+    let f = align_and_measure("drill_1", 0.0, &folder, &empty, None);
+    let s1 = &f.aligned.report.sequences[1];
+    assert_eq!(s1.status, AlignmentStatus::Failed);
+    assert_eq!(s1.points, 0);
+    assert!(s1.reason.as_deref().unwrap_or("").contains("points"), "{s1:?}");
+    assert_eq!(f.aligned.report.sequences[2].status, AlignmentStatus::Aligned);
+
+    // Sequence 1 masked to the platter (a bogus sequence): failed with its residual.
+    let platter = Sabotaged {
+        inner: MaskDir::ground_truth(&folder),
+        bogus: 1,
+        platter: true,
+    };
+    let b = align_and_measure("drill_1", 0.0, &folder, &platter, None);
+    let s1 = &b.aligned.report.sequences[1];
+    assert_eq!(s1.status, AlignmentStatus::Failed, "{s1:?}");
+    assert!(s1.points > 1000, "{s1:?}");
+    assert!(s1.reason.as_deref().unwrap_or("").contains("mm"), "{s1:?}");
+    assert!(
+        s1.overlap < AlignConfig::default().min_overlap
+            || s1.residual_rms_mm.unwrap_or(f64::INFINITY) > AlignConfig::default().max_residual_rms_mm,
+        "{s1:?}"
+    );
+    assert!(b.aligned.model.len() < m.aligned.model.len() + 1000);
 }
 
 #[test]
-fn dev_dump() {
-    let dir = Path::new("/tmp/align_dump");
-    let _ = std::fs::remove_dir_all(dir);
-    capture("drill_1", 2, 8, 3, dir);
-}
-
-#[test]
-fn dev_icp() {
-    let dir = Path::new("/tmp/align_dump");
+fn dev_time() {
+    let dir_s = std::env::var("DIR").unwrap();
+    let dir = Path::new(&dir_s);
     let folder = CaptureFolder::open(dir).expect("open");
     let masks = MaskDir::ground_truth(&folder);
     let aligned = align_capture(dir, &masks, None, &AlignConfig::default()).expect("align");
-    let sym = load_object("drill_1").unwrap().symmetry;
-    let t0 = folder.truth(0, 0).unwrap().unwrap().turntable_from_object.unwrap().to_pose("a").unwrap();
-    let t1 = folder.truth(1, 0).unwrap().unwrap().turntable_from_object.unwrap().to_pose("a").unwrap();
-    let truth = t0 * t1.inverse();
-    let src = &aligned.sequence_clouds[1];
-    let tgt = IcpTarget::new(aligned.sequence_clouds[0].clone()).unwrap();
-    let est = aligned.report.sequences[1].pose().unwrap();
-    let d = est.rotation.inverse() * truth.rotation;
-    eprintln!("err axis {:?} angle {}", d.axis(), d.angle().to_degrees());
-    let qt = fit_quality(src, &tgt, &truth, &ScoreConfig::default());
-    let qe = fit_quality(src, &tgt, &est, &ScoreConfig::default());
-    eprintln!("truth q {qt:?}\nest q {qe:?}");
-    for (name, cfg) in [
-        ("default", IcpConfig::default()),
-        ("nohuber", IcpConfig { huber_m: 1.0, ..IcpConfig::default() }),
-        ("gate3", IcpConfig { final_correspondence_m: 0.003, ..IcpConfig::default() }),
-        ("iter200", IcpConfig { max_iterations: 200, ..IcpConfig::default() }),
-    ] {
-        for (start_name, start) in [("est", est), ("truth", truth)] {
-            let r = icp_point_to_plane(src, &tgt, &start, &cfg).unwrap();
-            let e = alignment_error(1, &r.target_from_source, &t0, &t1, &sym);
-            let q = fit_quality(src, &tgt, &r.target_from_source, &ScoreConfig::default());
-            eprintln!("{name} from {start_name}: it {} conv {} rot {:.3} tr {:.3} rms {:.3} score {:.4}", r.iterations, r.converged, e.rotation_error_deg, e.translation_error_mm, q.residual_rms_m*1e3, q.score);
-        }
+    let (src, tgt) = (&aligned.sequence_clouds[1], &aligned.sequence_clouds[0]);
+    let t = Instant::now();
+    let ft = IcpTarget::new(tgt.clone()).unwrap();
+    eprintln!("target {:.3}", t.elapsed().as_secs_f64());
+    let t = Instant::now();
+    let r = icp_point_to_plane(src, &ft, &aligned.report.sequences[1].pose().unwrap(), &IcpConfig::default()).unwrap();
+    eprintln!("polish {:.3} it {}", t.elapsed().as_secs_f64(), r.iterations);
+    let t = Instant::now();
+    let cs = voxel_downsample(src, 0.008);
+    let ct = IcpTarget::new(voxel_downsample(tgt, 0.008)).unwrap();
+    let mut n = 0;
+    for c in kreisel_trainer::align::icp::principal_axis_candidates(src, tgt) {
+        n += icp_point_to_plane(&cs, &ct, &c, &RegisterConfig::default().coarse_icp).unwrap().iterations;
     }
-}
-
-#[test]
-fn dev_truth() {
-    let dir = Path::new("/tmp/align_dump");
-    let folder = CaptureFolder::open(dir).expect("open");
-    let rig = folder.rig_truth().unwrap().unwrap();
-    let cfb = rig.rgbd_from_base.to_pose("a").unwrap();
-    for s in 0..2 {
-        for m in [0, 3] {
-            let t = folder.truth(s, m).unwrap().unwrap();
-            let f = folder.frame(s, m).unwrap().unwrap();
-            let tto = t.turntable_from_object.unwrap().to_pose("a").unwrap();
-            let rfo = t.rgbd_from_object.unwrap().to_pose("a").unwrap();
-            let pred = cfb * kreisel_hal::sim::rig::base_from_turntable(t.turntable_angle_deg.to_radians()) * tto;
-            let d = pred.inverse() * rfo;
-            eprintln!("s{s} m{m} true angle {} reported {} diff rot {:.4} deg tr {:.4} mm", t.turntable_angle_deg, f.record.turntable_angle_deg, d.rotation.angle().to_degrees(), d.translation.vector.norm()*1e3);
-        }
-    }
-}
-
-#[test]
-fn dev_mesh() {
-    use nalgebra::Point3;
-    let dir = Path::new("/tmp/align_dump");
-    let folder = CaptureFolder::open(dir).expect("open");
-    let masks = MaskDir::ground_truth(&folder);
-    let aligned = align_capture(dir, &masks, None, &AlignConfig::default()).expect("align");
-    let obj = load_object("drill_1").unwrap();
-    let mut samples = Vec::new();
-    for t in &obj.mesh.triangles {
-        let v: Vec<Point3<f64>> = t.iter().map(|&i| { let p = obj.mesh.positions[i as usize]; Point3::new(p[0] as f64, p[1] as f64, p[2] as f64) }).collect();
-        let n = 30;
-        for a in 0..=n { for b in 0..=(n - a) {
-            let (fa, fb) = (a as f64 / n as f64, b as f64 / n as f64);
-            samples.push(v[0] + (v[1] - v[0]) * fa + (v[2] - v[0]) * fb);
-        }}
-    }
-    let mesh_cloud = PointCloud { normals: estimate_normals(&samples, 8, None), colours_rgb: vec![[0;3]; samples.len()], points_m: samples };
-    let tgt = IcpTarget::new(mesh_cloud).unwrap();
-    for s in 0..2u32 {
-        let t = folder.truth(s, 0).unwrap().unwrap().turntable_from_object.unwrap().to_pose("a").unwrap();
-        let src = aligned.sequence_clouds[s as usize].clone();
-        let q = fit_quality(&src, &tgt, &t.inverse(), &ScoreConfig { max_normal_angle_rad: 3.2, ..ScoreConfig::default() });
-        let r = icp_point_to_plane(&src, &tgt, &t.inverse(), &IcpConfig { max_normal_angle_rad: 3.2, ..IcpConfig::default() }).unwrap();
-        let d = t.inverse().inverse() * r.target_from_source;
-        let q2 = fit_quality(&src, &tgt, &r.target_from_source, &ScoreConfig { max_normal_angle_rad: 3.2, ..ScoreConfig::default() });
-        eprintln!("seq {s}: vs mesh at truth rms {:.3} overlap {:.3}; icp moves {:.3} deg {:.3} mm -> rms {:.3} overlap {:.3}", q.residual_rms_m*1e3, q.overlap, d.rotation.angle().to_degrees(), d.translation.vector.norm()*1e3, q2.residual_rms_m*1e3, q2.overlap);
-    }
-}
-
-#[test]
-fn dev_epsom() {
-    let dir = Path::new("/tmp/align_epsom");
-    if !dir.join("capture.json").exists() {
-        let _ = std::fs::remove_dir_all(dir);
-        capture("epsom_salts", 3, 8, 5, dir);
-    }
-    let folder = CaptureFolder::open(dir).expect("open");
-    let masks = MaskDir::ground_truth(&folder);
-    let aligned = align_capture(dir, &masks, None, &AlignConfig::default()).expect("align");
-    let sym = load_object("epsom_salts").unwrap().symmetry;
-    let errs = truth_errors(&folder, &aligned.report.sequences, &sym).unwrap();
-    let tgt = IcpTarget::new(aligned.sequence_clouds[0].clone()).unwrap();
-    eprintln!("{errs:?}");
-    for seq in [2usize] {
-    let src = &aligned.sequence_clouds[seq];
-    let est = aligned.report.sequences[seq].pose().unwrap();
-    for c in kreisel_trainer::align::icp::principal_axis_candidates(src, tgt.cloud()) {
-        let r = icp_point_to_plane(src, &tgt, &c, &IcpConfig::default()).unwrap();
-        let q = fit_quality(src, &tgt, &r.target_from_source, &ScoreConfig::default());
-        let d = est.inverse() * r.target_from_source;
-        if q.overlap > 0.5 {
-            eprintln!("cand: vs est {:.1} deg  rms {:.3} colour {:.3} overlap {:.3} g {:.3} c {:.3} score {:.4}", d.rotation.angle().to_degrees(), q.residual_rms_m * 1e3, q.colour_rms, q.overlap, q.geometric_cost, q.colour_cost, q.score);
-        }
-    }
-    }
+    eprintln!("coarse 24 {:.3} its {n} pts {}", t.elapsed().as_secs_f64(), cs.len());
+    let t = Instant::now();
+    let _ = register(src, tgt, &[], &RegisterConfig::default()).unwrap();
+    eprintln!("register {:.3}", t.elapsed().as_secs_f64());
 }

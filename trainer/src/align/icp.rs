@@ -497,19 +497,24 @@ pub struct RegisterConfig {
 impl Default for RegisterConfig {
     fn default() -> Self {
         RegisterConfig {
-            coarse_voxel_m: 0.007,
-            spread_candidates: 72,
+            coarse_voxel_m: 0.008,
+            spread_candidates: 48,
             coarse_icp: IcpConfig {
-                max_iterations: 20,
+                max_iterations: 15,
+                colour_weight: 0.0,
                 start_correspondence_m: 0.04,
                 final_correspondence_m: 0.01,
                 ..IcpConfig::default()
             },
-            refine_best: 6,
-            medium_voxel_m: 0.003,
+            refine_best: 4,
+            medium_voxel_m: 0.004,
             distinct_rotation_rad: 10f64.to_radians(),
             distinct_translation_m: 0.01,
-            fine_icp: IcpConfig::default(),
+            fine_icp: IcpConfig {
+                max_iterations: 20,
+                start_correspondence_m: 0.012,
+                ..IcpConfig::default()
+            },
             score: ScoreConfig::default(),
         }
     }

@@ -273,9 +273,15 @@ fn finite_or_none(v: f64) -> Option<f64> {
     v.is_finite().then_some(v)
 }
 
-/// Aligns every sequence cloud onto `clouds[0]` (sequence indices are positions in `clouds`).
-/// Never fails as a whole: a sequence that cannot be aligned is reported as failed.
-pub fn align_sequences(clouds: &[PointCloud], config: &AlignConfig) -> Vec<SequenceAlignment> {
+/// Aligns every sequence cloud onto `clouds[0]` (sequence indices are positions in `clouds`),
+/// except those in `skip` (the operator overrides them: they get a failed placeholder for
+/// [`apply_overrides`] to replace). Never fails as a whole: a sequence that cannot be aligned
+/// is reported as failed.
+pub fn align_sequences(
+    clouds: &[PointCloud],
+    skip: &[u32],
+    config: &AlignConfig,
+) -> Vec<SequenceAlignment> {
     let mut out = Vec::with_capacity(clouds.len());
     let Some(reference) = clouds.first() else {
         return out;
@@ -306,6 +312,10 @@ pub fn align_sequences(clouds: &[PointCloud], config: &AlignConfig) -> Vec<Seque
     });
     for (s, cloud) in clouds.iter().enumerate().skip(1) {
         let s = s as u32;
+        if skip.contains(&s) {
+            out.push(failed(s, cloud.len(), "left to the operator's override".into()));
+            continue;
+        }
         if !ref_ok {
             out.push(failed(
                 s,
@@ -495,10 +505,16 @@ pub fn align_capture(
             &config.cloud,
         )?);
     }
-    let mut alignments = align_sequences(&clouds, config);
-    if let Some(path) = overrides {
-        let o = Overrides::load(path)?;
-        apply_overrides(&mut alignments, &clouds, &o, config)
+    let overrides = overrides
+        .map(|path| Overrides::load(path).map(|o| (path, o)))
+        .transpose()?;
+    let skip: Vec<u32> = overrides
+        .as_ref()
+        .map(|(_, o)| o.seq0_from_seq.keys().copied().collect())
+        .unwrap_or_default();
+    let mut alignments = align_sequences(&clouds, &skip, config);
+    if let Some((path, o)) = &overrides {
+        apply_overrides(&mut alignments, &clouds, o, config)
             .map_err(|e| HalError::bad_file(path, e.to_string()))?;
     }
     let first_angle_deg = (0..capture.session.stops)
