@@ -458,3 +458,104 @@ pub fn voxel_downsample(cloud: &PointCloud, voxel_m: f64) -> PointCloud {
     }
     out
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Isometry3, Translation3, UnitQuaternion};
+
+    fn intrinsics() -> Intrinsics {
+        Intrinsics::from_hfov(64, 48, 60f64.to_radians())
+    }
+
+    /// A camera 0.5 m above the turntable centre looking straight down.
+    fn camera_from_base() -> Pose {
+        kreisel_hal::geometry::look_at(
+            &Point3::new(0.0, 0.0, 0.5),
+            &Point3::origin(),
+            &Vector3::y(),
+        )
+    }
+
+    /// A view of the platter plane z = 0.1 m (depth 0.4 m everywhere), mask = a square.
+    fn plane_view(angle_rad: f64) -> MaskedView {
+        let k = intrinsics();
+        let depth_units = (0.4 / 0.000125) as u16;
+        MaskedView {
+            rgb: image::RgbImage::from_pixel(k.width, k.height, image::Rgb([10, 20, 30])),
+            depth: image::ImageBuffer::from_pixel(k.width, k.height, image::Luma([depth_units])),
+            mask: image::GrayImage::from_fn(k.width, k.height, |x, y| {
+                image::Luma([if (16..48).contains(&x) && (8..40).contains(&y) { 255 } else { 0 }])
+            }),
+            turntable_angle_rad: angle_rad,
+        }
+    }
+
+    #[test]
+    fn backprojection_puts_points_in_the_turntable_frame() {
+        let config = CloudConfig {
+            mask_erosion_px: 1,
+            ..CloudConfig::default()
+        };
+        let v0 = backproject_view(&plane_view(0.0), &intrinsics(), &camera_from_base(), 0.000125, &config)
+            .unwrap();
+        // 32×32 mask eroded by one pixel.
+        assert_eq!(v0.cloud.len(), 30 * 30);
+        assert!((v0.camera_centre_m - Point3::new(0.0, 0.0, 0.5)).norm() < 1e-12);
+        for p in &v0.cloud.points_m {
+            assert!((p.z - 0.1).abs() < 1e-9, "{p}");
+        }
+        // The same pixels with the platter turned by 90°: the points turn by −90° about z.
+        let v1 = backproject_view(
+            &plane_view(std::f64::consts::FRAC_PI_2),
+            &intrinsics(),
+            &camera_from_base(),
+            0.000125,
+            &config,
+        )
+        .unwrap();
+        let turn = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), -std::f64::consts::FRAC_PI_2);
+        for (a, b) in v0.cloud.points_m.iter().zip(&v1.cloud.points_m) {
+            assert!((turn * a - b).norm() < 1e-9);
+        }
+        assert_eq!(v0.cloud.colours_rgb[0], [10, 20, 30]);
+    }
+
+    #[test]
+    fn mismatched_images_are_refused_by_name() {
+        let mut v = plane_view(0.0);
+        v.mask = image::GrayImage::new(10, 10);
+        let e = backproject_view(&v, &intrinsics(), &camera_from_base(), 0.000125, &CloudConfig::default())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("view.mask"), "{e}");
+    }
+
+    #[test]
+    fn fusion_downsamples_removes_outliers_and_orients_normals() {
+        let mut cloud = PointCloud::default();
+        for i in 0..60 {
+            for j in 0..60 {
+                cloud.points_m.push(Point3::new(i as f64 * 0.001, j as f64 * 0.001, 0.0));
+                cloud.colours_rgb.push([100, 100, 100]);
+            }
+        }
+        // A stray point far above the plane.
+        cloud.points_m.push(Point3::new(0.03, 0.03, 0.05));
+        cloud.colours_rgb.push([255, 0, 0]);
+        let view = ViewCloud {
+            cloud,
+            camera_centre_m: Point3::new(0.03, 0.03, 0.5),
+        };
+        let fused = fuse_views(&[view], &CloudConfig::default()).unwrap();
+        // 2 mm voxels over a 60 mm square: 30 × 30, the stray point gone.
+        assert_eq!(fused.len(), 900);
+        assert!(fused.points_m.iter().all(|p| p.z.abs() < 1e-12));
+        assert!(fused.normals.iter().all(|n| (n - Vector3::z()).norm() < 1e-6));
+        let moved = fused.transformed(&Isometry3::from_parts(
+            Translation3::new(0.0, 0.0, 1.0),
+            UnitQuaternion::identity(),
+        ));
+        assert!(moved.points_m.iter().all(|p| (p.z - 1.0).abs() < 1e-12));
+    }
+}

@@ -611,3 +611,127 @@ pub fn register(
         candidates: candidates.len(),
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Points every `step_m` on the six faces of an axis-aligned box, with outward normals and
+    /// a colour per face.
+    fn box_surface(centre: [f64; 3], size: [f64; 3], step_m: f64, cloud: &mut PointCloud) {
+        let c = Vector3::from(centre);
+        let h = Vector3::from(size) / 2.0;
+        for axis in 0..3 {
+            for sign in [-1.0, 1.0] {
+                let (u, v) = ((axis + 1) % 3, (axis + 2) % 3);
+                let nu = (size[u] / step_m).round() as i64;
+                let nv = (size[v] / step_m).round() as i64;
+                for i in 0..=nu {
+                    for j in 0..=nv {
+                        let mut p = Vector3::zeros();
+                        p[axis] = sign * h[axis];
+                        p[u] = -h[u] + i as f64 * step_m;
+                        p[v] = -h[v] + j as f64 * step_m;
+                        let mut n = Vector3::zeros();
+                        n[axis] = sign;
+                        cloud.points_m.push(Point3::from(c + p));
+                        cloud.normals.push(n);
+                        let k = (axis * 2 + (sign > 0.0) as usize) as u8;
+                        cloud.colours_rgb.push([40 * k, 200 - 30 * k, 90 + 20 * k]);
+                    }
+                }
+            }
+        }
+    }
+
+    /// An asymmetric object: a box with a smaller box standing off-centre on it.
+    fn asymmetric_object() -> PointCloud {
+        let mut c = PointCloud::default();
+        box_surface([0.0, 0.0, 0.0], [0.12, 0.07, 0.04], 0.003, &mut c);
+        box_surface([0.03, 0.015, 0.035], [0.04, 0.03, 0.03], 0.003, &mut c);
+        c
+    }
+
+    fn pose(axis: Vector3<f64>, angle_deg: f64, t: [f64; 3]) -> Pose {
+        Isometry3::from_parts(
+            Translation3::new(t[0], t[1], t[2]),
+            UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(axis), angle_deg.to_radians()),
+        )
+    }
+
+    #[test]
+    fn icp_recovers_a_known_transform() {
+        let target = asymmetric_object();
+        let target_from_source = pose(Vector3::new(0.3, -1.0, 0.5), 12.0, [0.012, -0.008, 0.005]);
+        let source = target.transformed(&target_from_source.inverse());
+        let t = IcpTarget::new(target).unwrap();
+        let r = icp_point_to_plane(&source, &t, &Pose::identity(), &IcpConfig::default()).unwrap();
+        let d = r.target_from_source.inverse() * target_from_source;
+        assert!(d.rotation.angle() < 1e-5, "{}", d.rotation.angle());
+        assert!(d.translation.vector.norm() < 1e-6, "{}", d.translation.vector.norm());
+        let q = fit_quality(&source, &t, &r.target_from_source, &ScoreConfig::default());
+        assert!(q.residual_rms_m < 1e-6 && q.overlap > 0.9, "{q:?}");
+        // From the wrong start it does not pretend: far off, the fit is visibly worse.
+        let q_bad = fit_quality(&source, &t, &Pose::identity(), &ScoreConfig::default());
+        assert!(q_bad.score > q.score + 0.1, "{q_bad:?}");
+    }
+
+    #[test]
+    fn global_registration_needs_no_initial_guess() {
+        let target = asymmetric_object();
+        for (axis, angle) in [
+            (Vector3::new(1.0, 0.2, 0.0), 170.0),
+            (Vector3::new(0.0, 0.4, 1.0), 95.0),
+            (Vector3::new(-0.5, 1.0, 0.7), 60.0),
+        ] {
+            let target_from_source = pose(axis, angle, [0.05, 0.02, -0.03]);
+            let source = target.transformed(&target_from_source.inverse());
+            let r = register(&source, &target, &[], &RegisterConfig::default()).unwrap();
+            let d = r.target_from_source.inverse() * target_from_source;
+            assert!(d.rotation.angle().to_degrees() < 0.01, "{angle}: {d:?}");
+            assert!(d.translation.vector.norm() < 1e-4, "{angle}: {d:?}");
+        }
+    }
+
+    #[test]
+    fn the_24_cube_rotations_are_distinct_and_proper() {
+        let r = cube_rotations();
+        assert_eq!(r.len(), 24);
+        for (i, a) in r.iter().enumerate() {
+            assert!((a.matrix().determinant() - 1.0).abs() < 1e-12);
+            for b in &r[i + 1..] {
+                assert!(a.angle_to(b) > 1.0);
+            }
+        }
+    }
+
+    #[test]
+    fn spread_rotations_cover_so3_without_clusters() {
+        let r = spread_rotations(48);
+        assert_eq!(r.len(), 48);
+        let mut worst_gap: f64 = 0.0;
+        for a in &r {
+            for b in &r {
+                if !std::ptr::eq(a, b) {
+                    assert!(a.angle_to(b) > 10f64.to_radians());
+                }
+            }
+        }
+        // Every one of many test rotations has a sample within 60°.
+        for t in spread_rotations(500) {
+            let nearest = r.iter().map(|a| a.angle_to(&t)).fold(f64::INFINITY, f64::min);
+            worst_gap = worst_gap.max(nearest);
+        }
+        assert!(worst_gap < 60f64.to_radians(), "{}", worst_gap.to_degrees());
+    }
+
+    #[test]
+    fn chromaticity_ignores_brightness() {
+        let a = chromaticity([200, 100, 50]);
+        let b = chromaticity([100, 50, 25]);
+        let diff: f64 = (0..3).map(|k| (a[k] - b[k]).abs()).sum();
+        assert!(diff < 0.1, "{a:?} {b:?}");
+        let c = chromaticity([50, 100, 200]);
+        assert!((a[2] - c[2]).abs() > 0.3);
+    }
+}

@@ -219,3 +219,96 @@ pub fn decode_ply(bytes: &[u8]) -> std::result::Result<PointCloud, String> {
     }
     Ok(cloud)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn cloud_strategy() -> impl Strategy<Value = PointCloud> {
+        prop::collection::vec(
+            (
+                prop::array::uniform3(-10.0f64..10.0),
+                prop::array::uniform3(-1.0f64..1.0),
+                prop::array::uniform3(any::<u8>()),
+            ),
+            0..200,
+        )
+        .prop_map(|v| PointCloud {
+            points_m: v.iter().map(|(p, _, _)| Point3::from(*p)).collect(),
+            normals: v.iter().map(|(_, n, _)| Vector3::from(*n)).collect(),
+            colours_rgb: v.iter().map(|(_, _, c)| *c).collect(),
+        })
+    }
+
+    proptest! {
+        #[test]
+        fn binary_ply_round_trips(cloud in cloud_strategy()) {
+            let back = decode_ply(&encode_ply(&cloud).unwrap()).unwrap();
+            prop_assert_eq!(back.len(), cloud.len());
+            prop_assert_eq!(&back.colours_rgb, &cloud.colours_rgb);
+            for i in 0..cloud.len() {
+                // Stored as f32.
+                prop_assert!((back.points_m[i] - cloud.points_m[i]).norm() < 1e-5);
+                prop_assert!((back.normals[i] - cloud.normals[i]).norm() < 1e-6);
+            }
+        }
+
+        #[test]
+        fn truncated_files_are_refused(cloud in cloud_strategy(), cut in 1usize..27) {
+            prop_assume!(!cloud.is_empty());
+            let bytes = encode_ply(&cloud).unwrap();
+            let err = decode_ply(&bytes[..bytes.len() - cut]).unwrap_err();
+            prop_assert!(err.contains("bytes"), "{}", err);
+        }
+    }
+
+    #[test]
+    fn ascii_ply_with_extra_properties_is_read() {
+        let text = "ply\nformat ascii 1.0\nelement vertex 2\nproperty double x\nproperty double y\n\
+                    property double z\nproperty float confidence\nproperty uchar red\n\
+                    property uchar green\nproperty uchar blue\nelement face 0\n\
+                    property list uchar int vertex_indices\nend_header\n\
+                    0.1 0.2 0.3 0.9 255 0 10\n-1 -2 -3 0.5 1 2 3\n";
+        let c = decode_ply(text.as_bytes()).unwrap();
+        assert_eq!(c.len(), 2);
+        assert_eq!(c.points_m[1], Point3::new(-1.0, -2.0, -3.0));
+        assert_eq!(c.colours_rgb, vec![[255, 0, 10], [1, 2, 3]]);
+        assert!(c.normals.is_empty());
+    }
+
+    #[test]
+    fn bad_headers_say_what_is_wrong() {
+        assert!(decode_ply(b"plyx\n").unwrap_err().contains("end_header"));
+        let e = decode_ply(b"ply\nformat binary_big_endian 1.0\nend_header\n").unwrap_err();
+        assert!(e.contains("binary_big_endian"), "{e}");
+        let e = decode_ply(b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nend_header\n1\n")
+            .unwrap_err();
+        assert!(e.contains("x, y, z"), "{e}");
+        let e = decode_ply(
+            b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n\
+              property float z\nend_header\n1 2 3\n",
+        )
+        .unwrap_err();
+        assert!(e.contains("2 vertices declared, 1 found"), "{e}");
+    }
+
+    #[test]
+    fn write_ply_is_atomic_and_readable() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("model.ply");
+        let cloud = PointCloud {
+            points_m: vec![Point3::new(0.01, 0.02, 0.03)],
+            normals: vec![Vector3::z()],
+            colours_rgb: vec![[1, 2, 3]],
+        };
+        write_ply(&path, &cloud).unwrap();
+        let names: Vec<_> = std::fs::read_dir(dir.path()).unwrap().collect();
+        assert_eq!(names.len(), 1, "no temporary file left behind");
+        assert_eq!(read_ply(&path).unwrap().colours_rgb, cloud.colours_rgb);
+        let bad = dir.path().join("bad.ply");
+        std::fs::write(&bad, b"ply\n").unwrap();
+        let e = read_ply(&bad).unwrap_err().to_string();
+        assert!(e.contains("bad.ply") && e.contains("end_header"), "{e}");
+    }
+}

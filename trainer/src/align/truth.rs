@@ -109,3 +109,75 @@ fn axis_angle_deg(estimate: &Pose, t0: &Pose, ts: &Pose, a: &Unit<Vector3<f64>>)
     let tru = t0.rotation * a.into_inner();
     est.angle(&tru).to_degrees()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Isometry3, Translation3};
+
+    fn pose(axis: [f64; 3], angle_deg: f64, t: [f64; 3]) -> Pose {
+        Isometry3::from_parts(
+            Translation3::new(t[0], t[1], t[2]),
+            UnitQuaternion::from_axis_angle(
+                &Unit::new_normalize(Vector3::from(axis)),
+                angle_deg.to_radians(),
+            ),
+        )
+    }
+
+    #[test]
+    fn the_true_transform_has_no_error_and_its_inverse_has() {
+        let t0 = pose([0.0, 0.0, 1.0], 30.0, [0.01, -0.01, 0.05]);
+        let ts = pose([1.0, 0.0, 0.2], 80.0, [-0.01, 0.005, 0.03]);
+        let truth = t0 * ts.inverse();
+        let e = alignment_error(1, &truth, &t0, &ts, &Symmetry::None);
+        assert!(e.rotation_error_deg < 1e-4 && e.translation_error_mm < 1e-9, "{e:?}");
+        // The other direction (Ts · T0⁻¹) is wrong.
+        let wrong = ts * t0.inverse();
+        let e = alignment_error(1, &wrong, &t0, &ts, &Symmetry::None);
+        assert!(e.rotation_error_deg > 10.0, "{e:?}");
+    }
+
+    #[test]
+    fn a_known_perturbation_is_measured() {
+        let t0 = pose([0.0, 0.0, 1.0], 10.0, [0.0, 0.0, 0.05]);
+        let ts = pose([0.0, 1.0, 0.0], 90.0, [0.02, 0.0, 0.04]);
+        // Turn by 3° about an axis through the object's centre in sequence 0, shift by 1.5 mm.
+        let o0 = t0.translation.vector;
+        let turn = Translation3::from(o0 + Vector3::new(0.0015, 0.0, 0.0))
+            * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), 3f64.to_radians())
+            * Translation3::from(-o0);
+        let estimate = turn * (t0 * ts.inverse());
+        let e = alignment_error(2, &estimate, &t0, &ts, &Symmetry::None);
+        assert!((e.rotation_error_deg - 3.0).abs() < 1e-9, "{e:?}");
+        assert!((e.translation_error_mm - 1.5).abs() < 1e-9, "{e:?}");
+    }
+
+    #[test]
+    fn symmetric_objects_are_measured_up_to_their_symmetry() {
+        let t0 = pose([0.0, 0.0, 1.0], 10.0, [0.0, 0.0, 0.05]);
+        let ts = pose([1.0, 0.0, 0.0], 90.0, [0.0, 0.0, 0.04]);
+        let axis = [0.0, 0.0, 1.0];
+        let spin = pose(axis, 77.0, [0.0, 0.0, 0.0]);
+        let estimate = t0 * spin * ts.inverse();
+        let asym = alignment_error(1, &estimate, &t0, &ts, &Symmetry::None);
+        assert!((asym.rotation_error_deg - 77.0).abs() < 1e-6, "{asym:?}");
+        let sym = alignment_error(1, &estimate, &t0, &ts, &Symmetry::Continuous { axis });
+        assert!(sym.rotation_error_deg < 1e-4, "{sym:?}");
+        assert!(sym.axis_error_deg.unwrap() < 1e-6);
+        assert!(sym.translation_error_mm < 1e-9);
+        // A tilt of the axis is not hidden by the symmetry.
+        let tilt = pose([1.0, 0.0, 0.0], 2.0, [0.0, 0.0, 0.0]);
+        let estimate = t0 * tilt * spin * ts.inverse();
+        let e = alignment_error(1, &estimate, &t0, &ts, &Symmetry::Continuous { axis });
+        assert!((e.rotation_error_deg - 2.0).abs() < 1e-4, "{e:?}");
+        assert!((e.axis_error_deg.unwrap() - 2.0).abs() < 1e-6, "{e:?}");
+        // A discrete symmetry forgives only its own steps.
+        let quarter = pose(axis, 90.0, [0.0, 0.0, 0.0]);
+        let estimate = t0 * quarter * ts.inverse();
+        let d4 = Symmetry::Discrete { axis, order: 4 };
+        let d3 = Symmetry::Discrete { axis, order: 3 };
+        assert!(alignment_error(1, &estimate, &t0, &ts, &d4).rotation_error_deg < 1e-4);
+        assert!((alignment_error(1, &estimate, &t0, &ts, &d3).rotation_error_deg - 30.0).abs() < 1e-6);
+    }
+}
