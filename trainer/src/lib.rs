@@ -6,5 +6,8 @@
 //!
 //! - [`mask`]: object masks of a capture by background subtraction with the turntable's
 //!   rotation handled (thesis 3.1.2).
+//! - [`align`]: the views of a capture in one object frame: kinematics within a sequence,
+//!   global registration + point-to-plane ICP between sequences (thesis 3.1.3).
 
+pub mod align;
 pub mod mask;
