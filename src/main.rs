@@ -37,6 +37,38 @@ enum Command {
     /// The capture rig: cameras, turntable, capture sessions.
     #[command(subcommand)]
     Rig(RigCommand),
+    /// The offline trainer: object models, (later) synthetic data and networks.
+    #[command(subcommand)]
+    Train(TrainCommand),
+}
+
+#[derive(Subcommand)]
+enum TrainCommand {
+    /// Build the object model of a capture: masks, alignment of the sequences, cut-outs,
+    /// point cloud; `DIR/report.json` says how good it is.
+    Model(ModelArgs),
+}
+
+#[derive(Args)]
+struct ModelArgs {
+    /// The capture folder (from `kreisel rig capture`).
+    capture: PathBuf,
+    /// Where the object model goes.
+    #[arg(long)]
+    out: PathBuf,
+    /// Mask settings (JSON; see trainer/src/mask/settings.rs); default: automatic.
+    #[arg(long)]
+    mask_settings: Option<PathBuf>,
+    /// The operator's SR300 threshold (instead of the automatic one).
+    #[arg(long)]
+    threshold: Option<f32>,
+    /// Object shape for the masks: holes (keep holes), convex (convex hull), fill.
+    #[arg(long)]
+    shape: Option<String>,
+    /// The operator's transforms between sequences (JSON: {"seq0_from_seq": {"1": pose}}),
+    /// which win over the automatic alignment.
+    #[arg(long)]
+    alignment: Option<PathBuf>,
 }
 
 #[derive(Subcommand)]
@@ -256,6 +288,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Rig(RigCommand::Calibrate(a)) => calibrate(a),
         Command::Rig(RigCommand::Turntable(a)) => turntable(a),
         Command::Rig(RigCommand::Devices(a)) => devices(a),
+        Command::Train(TrainCommand::Model(a)) => train_model(a),
     }
 }
 
@@ -404,6 +437,75 @@ fn render(a: RenderArgs) -> Result<()> {
     for p in written {
         println!("{}", p.display());
     }
+    Ok(())
+}
+
+fn train_model(a: ModelArgs) -> Result<()> {
+    use kreisel_trainer::mask::{MaskSettings, MaskShape};
+    let mut masks = match &a.mask_settings {
+        Some(p) => {
+            let bytes = std::fs::read(p).with_context(|| format!("reading {}", p.display()))?;
+            serde_json::from_slice::<MaskSettings>(&bytes)
+                .with_context(|| format!("{}: not mask settings", p.display()))?
+        }
+        None => MaskSettings::default(),
+    };
+    if let Some(t) = a.threshold {
+        masks.threshold = Some(t);
+    }
+    if let Some(shape) = &a.shape {
+        masks.shape = match shape.as_str() {
+            "holes" => MaskShape::Holes,
+            "convex" => MaskShape::Convex,
+            "fill" => MaskShape::Fill,
+            other => bail!("--shape {other}: expected holes, convex or fill"),
+        };
+    }
+    let options = kreisel_trainer::model::ModelOptions {
+        masks,
+        alignment_overrides: a.alignment.clone(),
+        symmetry: None,
+    };
+    eprintln!("building the object model of {} …", a.capture.display());
+    let report = kreisel_trainer::model::build_model(&a.capture, &a.out, &options)
+        .with_context(|| format!("object model of {}", a.capture.display()))?;
+    if let Some(m) = &report.mask_iou {
+        println!(
+            "SR300 mask IoU vs ground truth: median {:.4}, min {:.4} over {} views",
+            m.median, m.min, m.views
+        );
+    }
+    if let Some(m) = &report.still_mask_iou {
+        println!(
+            "D3400 mask IoU vs ground truth: median {:.4}, min {:.4}",
+            m.median, m.min
+        );
+    }
+    for s in &report.alignment {
+        println!(
+            "sequence {}: {:?}, residual {} mm, overlap {:.2}{}{}",
+            s.sequence,
+            s.status,
+            s.residual_rms_mm
+                .map(|r| format!("{r:.2}"))
+                .unwrap_or_else(|| "-".into()),
+            s.overlap,
+            match (s.rotation_deg, s.translation_mm) {
+                (Some(r), Some(t)) => format!("; vs ground truth {r:.3}° / {t:.2} mm"),
+                _ => String::new(),
+            },
+            s.reason
+                .as_ref()
+                .map(|r| format!(" ({r})"))
+                .unwrap_or_default()
+        );
+    }
+    println!(
+        "{} views, {} model points → {}",
+        report.views,
+        report.model_points,
+        a.out.join("report.json").display()
+    );
     Ok(())
 }
 

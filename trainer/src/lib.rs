@@ -11,3 +11,4 @@
 
 pub mod align;
 pub mod mask;
+pub mod model;

@@ -60,7 +60,11 @@ fn colour_gradients(cloud: &PointCloud, index: &PointIndex, k: usize) -> Vec<[Ve
             let tangent = Matrix3::identity() - n * n.transpose();
             let mut a = Matrix3::zeros();
             let mut b = [Vector3::zeros(); 3];
-            for (j, _) in index.nearest_k(p, k + 1).into_iter().filter(|(j, _)| *j != i) {
+            for (j, _) in index
+                .nearest_k(p, k + 1)
+                .into_iter()
+                .filter(|(j, _)| *j != i)
+            {
                 let u = tangent * (cloud.points_m[j] - p);
                 a += u * u.transpose();
                 for ch in 0..3 {
@@ -589,7 +593,12 @@ pub fn register(
     let mut best: Option<(Pose, f64)> = None;
     for pose in &distinct {
         let r = icp_point_to_plane(&medium_source, &fine_target, pose, &config.fine_icp)?;
-        let q = fit_quality(&medium_source, &fine_target, &r.target_from_source, &config.score);
+        let q = fit_quality(
+            &medium_source,
+            &fine_target,
+            &r.target_from_source,
+            &config.score,
+        );
         if best.as_ref().is_none_or(|(_, b)| q.score < *b) {
             best = Some((r.target_from_source, q.score));
         }
@@ -655,7 +664,10 @@ mod tests {
     fn pose(axis: Vector3<f64>, angle_deg: f64, t: [f64; 3]) -> Pose {
         Isometry3::from_parts(
             Translation3::new(t[0], t[1], t[2]),
-            UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(axis), angle_deg.to_radians()),
+            UnitQuaternion::from_axis_angle(
+                &nalgebra::Unit::new_normalize(axis),
+                angle_deg.to_radians(),
+            ),
         )
     }
 
@@ -668,7 +680,11 @@ mod tests {
         let r = icp_point_to_plane(&source, &t, &Pose::identity(), &IcpConfig::default()).unwrap();
         let d = r.target_from_source.inverse() * target_from_source;
         assert!(d.rotation.angle() < 1e-5, "{}", d.rotation.angle());
-        assert!(d.translation.vector.norm() < 1e-6, "{}", d.translation.vector.norm());
+        assert!(
+            d.translation.vector.norm() < 1e-6,
+            "{}",
+            d.translation.vector.norm()
+        );
         let q = fit_quality(&source, &t, &r.target_from_source, &ScoreConfig::default());
         assert!(q.residual_rms_m < 1e-6 && q.overlap > 0.9, "{q:?}");
         // From the wrong start it does not pretend: far off, the fit is visibly worse.
@@ -719,7 +735,10 @@ mod tests {
         }
         // Every one of many test rotations has a sample within 60°.
         for t in spread_rotations(500) {
-            let nearest = r.iter().map(|a| a.angle_to(&t)).fold(f64::INFINITY, f64::min);
+            let nearest = r
+                .iter()
+                .map(|a| a.angle_to(&t))
+                .fold(f64::INFINITY, f64::min);
             worst_gap = worst_gap.max(nearest);
         }
         assert!(worst_gap < 60f64.to_radians(), "{}", worst_gap.to_degrees());
