@@ -181,7 +181,6 @@ pub fn build_model(capture_dir: &Path, out: &Path, options: &ModelOptions) -> Re
     let t = std::time::Instant::now();
     let declared = options
         .symmetry
-        .clone()
         .or_else(|| load_object(&folder.session.object).ok().map(|o| o.symmetry))
         .unwrap_or(Symmetry::None);
     let (views, rgbd_crop, still_crop) =
