@@ -2,7 +2,8 @@
 //! thresholds: every procedural object, both cameras. The ground truth is read here only, to
 //! measure.
 //!
-//! `KREISEL_MASK_CAPTURES=DIR` keeps the captures in `DIR` (and reuses them on the next run).
+//! `KREISEL_MASK_CAPTURES=DIR` keeps the captures in `DIR` (and reuses them on the next run);
+//! `KREISEL_MASK_STOPS=N` captures N stops per placement instead of 2.
 
 use image::GrayImage;
 use kreisel_hal::calibration::format::Calibration;
@@ -113,7 +114,12 @@ fn measure(root: &Path, settings: &MaskSettings) -> (Figures, CaptureMasks, f64)
 fn automatic_masks_of_every_object_match_the_simulator() {
     let (_keep, dir) = captures_dir();
     let names = procedural_names();
-    let stops = 3;
+    // Two placements × two stops each keeps the test quick; `KREISEL_MASK_STOPS=N` measures more.
+    let stops = std::env::var("KREISEL_MASK_STOPS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(2);
+    let dir = dir.join(format!("stops_{stops}"));
     let first = dir.join(names[0]);
     capture(names[0], &first, stops, None);
     let cal = first.join("calibration").join("calibration.json");

@@ -189,13 +189,13 @@ impl Masker {
             &self.rgbd_view,
             s.min_height_m,
             s.depth_noise_per_m2,
-        );
+        )?;
         let delta = stop.turntable_angle_rad - self.background.turntable_angle_rad;
-        let warped = warp_background(&self.background.colour, &self.rgbd_view, delta);
+        let warped = warp_background(&self.background.colour, &self.rgbd_view, delta)?;
         let gain = PlatterGain::fit(&stop.colour, &warped, &self.rgbd_view, &|u, v| {
             depth.get_pixel(u, v)[0] == DEPTH_BACKGROUND
         });
-        let difference = colour_difference(&stop.colour, &warped, &self.rgbd_view, &gain);
+        let difference = colour_difference(&stop.colour, &warped, &self.rgbd_view, &gain)?;
         Ok(RgbdAnalysis { difference, depth })
     }
 
@@ -243,11 +243,11 @@ impl Masker {
             }
         }
         let delta = stop.turntable_angle_rad - self.background.turntable_angle_rad;
-        let warped = warp_background(&self.background.still, &self.still_view, delta);
+        let warped = warp_background(&self.background.still, &self.still_view, delta)?;
         let gain = PlatterGain::fit(&stop.still, &warped, &self.still_view, &|u, v| {
             seed_background.get_pixel(u, v)[0] != 0
         });
-        let difference = colour_difference(&stop.still, &warped, &self.still_view, &gain);
+        let difference = colour_difference(&stop.still, &warped, &self.still_view, &gain)?;
         Ok(StillAnalysis {
             difference,
             seed_object,

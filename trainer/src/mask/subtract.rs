@@ -17,6 +17,7 @@
 use image::{GrayImage, Luma, RgbImage};
 use kreisel_hal::frame::DepthImage;
 use kreisel_hal::geometry::{Intrinsics, Pose};
+use kreisel_hal::{HalError, Result};
 use nalgebra::{Point3, Rotation3, Vector3};
 
 /// Depth label: no depth or undecided.
@@ -108,13 +109,15 @@ pub struct WarpedBackground {
 }
 
 /// Warps `background` (seen by `view` at the background angle) to the platter turned by
-/// `delta_rad` about base z. Pixels off the platter keep the background's own values.
+/// `delta_rad` about base z. Pixels off the platter keep the background's own values. The
+/// background must be the size of the view's camera.
 pub fn warp_background(
     background: &RgbImage,
     view: &PlatterView,
     delta_rad: f64,
-) -> WarpedBackground {
+) -> Result<WarpedBackground> {
     let (w, h) = background.dimensions();
+    check_view_size("background", w, h, view)?;
     let n = (w * h) as usize;
     let mut out = WarpedBackground {
         value: Vec::with_capacity(n),
@@ -169,7 +172,7 @@ pub fn warp_background(
             }
         }
     }
-    out
+    Ok(out)
 }
 
 /// A gain over the platter: `exp(q(x, y))` with `q` quadratic in base coordinates (metres).
@@ -211,6 +214,9 @@ impl PlatterGain {
         usable: &dyn Fn(u32, u32) -> bool,
     ) -> PlatterGain {
         let (w, h) = frame.dimensions();
+        if check_view_size("frame", w, h, view).is_err() || warped.value.len() != (w * h) as usize {
+            return PlatterGain::ONE;
+        }
         let mut samples: Vec<([f64; 6], f64)> = Vec::new();
         let stride = (w / 640).max(1) as usize;
         for v in (0..h).step_by(stride) {
@@ -279,20 +285,39 @@ impl PlatterGain {
     }
 }
 
+/// Checks that an image (or the warped background) is the size of the view's camera.
+fn check_view_size(what: &str, width: u32, height: u32, view: &PlatterView) -> Result<()> {
+    let (w, h) = (view.intrinsics.width, view.intrinsics.height);
+    if (width, height) != (w, h) {
+        return Err(HalError::invalid(
+            what,
+            format!("{width}×{height} image, the camera is {w}×{h}"),
+        ));
+    }
+    Ok(())
+}
+
 fn lum(c: [f32; 3]) -> f32 {
     0.299 * c[0] + 0.587 * c[1] + 0.114 * c[2]
 }
 
 /// The colour difference of `frame` from the warped background, per pixel the largest channel
 /// distance outside the background's interpolation range (gain-corrected on the platter),
-/// rounded and clipped to 0–255.
+/// rounded and clipped to 0–255. The frame and the warp must be the view camera's size.
 pub fn colour_difference(
     frame: &RgbImage,
     warped: &WarpedBackground,
     view: &PlatterView,
     gain: &PlatterGain,
-) -> GrayImage {
+) -> Result<GrayImage> {
     let (w, h) = frame.dimensions();
+    check_view_size("frame", w, h, view)?;
+    if warped.value.len() != (w * h) as usize {
+        return Err(HalError::invalid(
+            "warped background",
+            "not the frame's size",
+        ));
+    }
     let mut out = GrayImage::new(w, h);
     for v in 0..h {
         for u in 0..w {
@@ -312,7 +337,7 @@ pub fn colour_difference(
             out.put_pixel(u, v, Luma([d.round().clamp(0.0, 255.0) as u8]));
         }
     }
-    out
+    Ok(out)
 }
 
 /// What depth says about each pixel of an SR300 frame: [`DEPTH_OBJECT`] (more than
@@ -328,8 +353,15 @@ pub fn depth_labels(
     view: &PlatterView,
     min_height_m: f64,
     depth_noise_per_m2: f64,
-) -> GrayImage {
+) -> Result<GrayImage> {
     let (w, h) = depth.dimensions();
+    check_view_size("depth", w, h, view)?;
+    check_view_size(
+        "background depth",
+        background_depth.width(),
+        background_depth.height(),
+        view,
+    )?;
     let base_from_camera = view.camera_from_base.inverse();
     let mut out = GrayImage::new(w, h);
     for v in 0..h {
@@ -363,7 +395,7 @@ pub fn depth_labels(
             out.put_pixel(u, v, Luma([label]));
         }
     }
-    out
+    Ok(out)
 }
 
 /// The platter radius measured from the background depth: the platter top is the set of
@@ -468,8 +500,8 @@ mod tests {
             prop_assume!(view.platter_pixels() > 2000);
             let background = render(&view, 0.0);
             let frame = render(&view, angle);
-            let warped = warp_background(&background, &view, angle);
-            let diff = colour_difference(&frame, &warped, &view, &PlatterGain::ONE);
+            let warped = warp_background(&background, &view, angle).unwrap();
+            let diff = colour_difference(&frame, &warped, &view, &PlatterGain::ONE).unwrap();
             // Within the interpolation range (plus rounding) nearly everywhere on the platter
             // (at the rim the interpolated pixels straddle the platter's edge).
             let mut bad = 0;
@@ -480,8 +512,8 @@ mod tests {
             }
             prop_assert!(bad * 100 < view.platter_pixels(), "{bad} of {}", view.platter_pixels());
             // Without the warp the platter differs a lot (the test would catch a no-op warp).
-            let unwarped = warp_background(&background, &view, 0.0);
-            let plain = colour_difference(&frame, &unwarped, &view, &PlatterGain::ONE);
+            let unwarped = warp_background(&background, &view, 0.0).unwrap();
+            let plain = colour_difference(&frame, &unwarped, &view, &PlatterGain::ONE).unwrap();
             let moved = plain.pixels().filter(|d| d[0] > 2).count();
             prop_assume!(angle.abs() > 0.2);
             prop_assert!(moved > view.platter_pixels() / 4, "{moved}");
@@ -510,7 +542,7 @@ mod tests {
                 }
             }
         }
-        let warped = warp_background(&background, &view, 0.0);
+        let warped = warp_background(&background, &view, 0.0).unwrap();
         let fitted = PlatterGain::fit(&frame, &warped, &view, &|_, _| true);
         for (x, y) in [(0.0, 0.0), (0.1, -0.1), (-0.15, 0.05)] {
             assert!(
@@ -520,7 +552,10 @@ mod tests {
                 truth.at(x, y)
             );
         }
-        let diff = colour_difference(&frame, &warped, &view, &fitted);
+        let diff = colour_difference(&frame, &warped, &view, &fitted).unwrap();
+        // A frame of another size is refused, not a panic.
+        assert!(colour_difference(&RgbImage::new(10, 10), &warped, &view, &fitted).is_err());
+        assert!(warp_background(&RgbImage::new(10, 10), &view, 0.1).is_err());
         assert!(diff.pixels().all(|d| d[0] <= 2));
     }
 
