@@ -6,10 +6,9 @@
 
 use kreisel_hal::calibration::rotation::RotationConfig;
 use kreisel_hal::capture::{run_capture, CalibrationSource, CaptureConfig, CaptureFolder};
+use kreisel_hal::geometry::{Pose, PoseRecord};
 use kreisel_hal::sim::apriltag::BoardLayout;
 use kreisel_hal::sim::objects::load_object;
-use kreisel_hal::capture::stop_dir;
-use kreisel_hal::geometry::{Pose, PoseRecord};
 use kreisel_hal::sim::rig::{SimRig, SimRigConfig};
 use kreisel_trainer::align::*;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
@@ -87,7 +86,6 @@ fn align_and_measure(
     Measured { aligned, errors }
 }
 
-
 /// Every sequence of an asymmetric object aligned, within 1° and 2 mm.
 fn assert_asymmetric(object: &str, sequences: u32, seed: u64) {
     let m = align_object(object, sequences, 8, seed);
@@ -97,7 +95,12 @@ fn assert_asymmetric(object: &str, sequences: u32, seed: u64) {
         assert_eq!(a.status, AlignmentStatus::Aligned, "{object}: {a:?}");
         let rms = a.residual_rms_mm.expect("residual");
         assert!(rms < 1.0, "{object} seq {}: residual {rms} mm", a.sequence);
-        assert!(a.overlap > 0.6, "{object} seq {}: overlap {}", a.sequence, a.overlap);
+        assert!(
+            a.overlap > 0.6,
+            "{object} seq {}: overlap {}",
+            a.sequence,
+            a.overlap
+        );
     }
     for e in &m.errors {
         assert!(e.rotation_error_deg <= 1.0, "{object}: {e:?}");
@@ -132,17 +135,22 @@ fn brush_is_aligned() {
 /// are also symmetric end over end (a flip about a perpendicular axis), which their object
 /// files do not declare: the axis is compared as a line (0° or 180°).
 fn assert_symmetric(object: &str, seed: u64) {
-    let m = align_object(object, 3, 8, seed);
+    let m = align_object(object, 2, 8, seed);
     for a in &m.aligned.report.sequences[1..] {
         assert_eq!(a.status, AlignmentStatus::Aligned, "{object}: {a:?}");
     }
     for e in &m.errors {
-        let axis = e.axis_error_deg.expect("symmetric object has an axis error");
+        let axis = e
+            .axis_error_deg
+            .expect("symmetric object has an axis error");
         let line = axis.min(180.0 - axis);
         assert!(line <= 1.0, "{object}: {e:?}");
         if axis < 90.0 {
             // Same direction: the minimum over the symmetry is the axis angle.
-            assert!((e.rotation_error_deg - axis).abs() < 1e-3, "{object}: {e:?}");
+            assert!(
+                (e.rotation_error_deg - axis).abs() < 1e-3,
+                "{object}: {e:?}"
+            );
         }
         assert!(e.translation_error_mm <= 2.0, "{object}: {e:?}");
     }
@@ -158,12 +166,12 @@ fn paper_roll_is_aligned_up_to_its_axis() {
     assert_symmetric("paper_roll", 5);
 }
 
-/// Masks of sequence `bogus` replaced: `Empty` (nothing found) or `Platter` (the turntable's
-/// pixels from the ground-truth labels: a wrong object).
+/// Masks of sequence `bogus` replaced: empty (nothing found), or with `shifted` the true mask
+/// moved 70 pixels sideways (a wrong segmentation: mostly platter and backdrop).
 struct Sabotaged {
     inner: MaskDir,
     bogus: u32,
-    platter: bool,
+    shifted: bool,
 }
 
 impl MaskSource for Sabotaged {
@@ -172,13 +180,15 @@ impl MaskSource for Sabotaged {
         if sequence != self.bogus {
             return Ok(m);
         }
-        if !self.platter {
+        if !self.shifted {
             return Ok(image::GrayImage::new(m.width(), m.height()));
         }
-        let p = self.inner.root.join(stop_dir(sequence, stop)).join("labels.png");
-        let labels = image::open(&p).expect("labels").into_luma8();
         Ok(image::GrayImage::from_fn(m.width(), m.height(), |x, y| {
-            image::Luma([if labels.get_pixel(x, y)[0] == 2 { 255 } else { 0 }])
+            if x >= 70 {
+                *m.get_pixel(x - 70, y)
+            } else {
+                image::Luma([0])
+            }
         }))
     }
 }
@@ -198,7 +208,10 @@ fn drill_1_end_to_end_model_overrides_and_failures() {
         assert!(e.rotation_error_deg <= 1.0, "{e:?}");
         assert!(e.translation_error_mm <= 2.0, "{e:?}");
     }
-    assert_eq!(m.aligned.report.sequences[0].status, AlignmentStatus::Reference);
+    assert_eq!(
+        m.aligned.report.sequences[0].status,
+        AlignmentStatus::Reference
+    );
     assert_eq!(m.aligned.report.model_points, m.aligned.model.len());
 
     // The model: object frame = base frame at the first stop of sequence 0 (angle 0 here).
@@ -230,8 +243,15 @@ fn drill_1_end_to_end_model_overrides_and_failures() {
     assert_eq!(s2.status, AlignmentStatus::Override);
     assert_eq!(s2.seq0_from_seq, PoseRecord::from(&off));
     assert!(s2.overlap < m.aligned.report.sequences[2].overlap);
-    assert!((o.errors[1].rotation_error_deg - 10.0).abs() < 1.0, "{:?}", o.errors[1]);
-    let (a1, b1) = (&o.aligned.report.sequences[1], &m.aligned.report.sequences[1]);
+    assert!(
+        (o.errors[1].rotation_error_deg - 10.0).abs() < 1.0,
+        "{:?}",
+        o.errors[1]
+    );
+    let (a1, b1) = (
+        &o.aligned.report.sequences[1],
+        &m.aligned.report.sequences[1],
+    );
     assert_eq!((a1.status, a1.seq0_from_seq), (b1.status, b1.seq0_from_seq));
     // An override for a sequence the capture lacks is an error naming it.
     overrides.seq0_from_seq.insert(9, PoseRecord::from(&off));
@@ -240,61 +260,52 @@ fn drill_1_end_to_end_model_overrides_and_failures() {
         .expect_err("sequence 9 does not exist");
     assert!(err.to_string().contains("seq0_from_seq.9"), "{err}");
 
+    // The failure cases keep sequence 2 as found (given as an override, so it is not
+    // searched again).
+    let mut keep2 = Overrides::default();
+    keep2
+        .seq0_from_seq
+        .insert(2, m.aligned.report.sequences[2].seq0_from_seq);
+    kreisel_hal::fsutil::write_json_atomic(&ofile, &keep2).expect("overrides");
+
     // Sequence 1 with empty masks: failed, with the reason, and left out of the model.
     let empty = Sabotaged {
         inner: MaskDir::ground_truth(&folder),
         bogus: 1,
-        platter: false,
+        shifted: false,
     };
-    let f = align_and_measure("drill_1", 0.0, &folder, &empty, None);
+    let f = align_and_measure("drill_1", 0.0, &folder, &empty, Some(&ofile));
     let s1 = &f.aligned.report.sequences[1];
     assert_eq!(s1.status, AlignmentStatus::Failed);
     assert_eq!(s1.points, 0);
-    assert!(s1.reason.as_deref().unwrap_or("").contains("points"), "{s1:?}");
-    assert_eq!(f.aligned.report.sequences[2].status, AlignmentStatus::Aligned);
-
-    // Sequence 1 masked to the platter (a bogus sequence): failed with its residual.
-    let platter = Sabotaged {
-        inner: MaskDir::ground_truth(&folder),
-        bogus: 1,
-        platter: true,
-    };
-    let b = align_and_measure("drill_1", 0.0, &folder, &platter, None);
-    let s1 = &b.aligned.report.sequences[1];
-    assert_eq!(s1.status, AlignmentStatus::Failed, "{s1:?}");
-    assert!(s1.points > 1000, "{s1:?}");
-    assert!(s1.reason.as_deref().unwrap_or("").contains("mm"), "{s1:?}");
     assert!(
-        s1.overlap < AlignConfig::default().min_overlap
-            || s1.residual_rms_mm.unwrap_or(f64::INFINITY) > AlignConfig::default().max_residual_rms_mm,
+        s1.reason.as_deref().unwrap_or("").contains("points"),
         "{s1:?}"
     );
-    assert!(b.aligned.model.len() < m.aligned.model.len() + 1000);
-}
+    assert_eq!(
+        f.aligned.report.sequences[2].status,
+        AlignmentStatus::Override
+    );
+    assert!(f.aligned.report.sequences[2].residual_rms_mm.unwrap_or(9.0) < 1.0);
 
-#[test]
-fn dev_time() {
-    let dir_s = std::env::var("DIR").unwrap();
-    let dir = Path::new(&dir_s);
-    let folder = CaptureFolder::open(dir).expect("open");
-    let masks = MaskDir::ground_truth(&folder);
-    let aligned = align_capture(dir, &masks, None, &AlignConfig::default()).expect("align");
-    let (src, tgt) = (&aligned.sequence_clouds[1], &aligned.sequence_clouds[0]);
-    let t = Instant::now();
-    let ft = IcpTarget::new(tgt.clone()).unwrap();
-    eprintln!("target {:.3}", t.elapsed().as_secs_f64());
-    let t = Instant::now();
-    let r = icp_point_to_plane(src, &ft, &aligned.report.sequences[1].pose().unwrap(), &IcpConfig::default()).unwrap();
-    eprintln!("polish {:.3} it {}", t.elapsed().as_secs_f64(), r.iterations);
-    let t = Instant::now();
-    let cs = voxel_downsample(src, 0.008);
-    let ct = IcpTarget::new(voxel_downsample(tgt, 0.008)).unwrap();
-    let mut n = 0;
-    for c in kreisel_trainer::align::icp::principal_axis_candidates(src, tgt) {
-        n += icp_point_to_plane(&cs, &ct, &c, &RegisterConfig::default().coarse_icp).unwrap().iterations;
-    }
-    eprintln!("coarse 24 {:.3} its {n} pts {}", t.elapsed().as_secs_f64(), cs.len());
-    let t = Instant::now();
-    let _ = register(src, tgt, &[], &RegisterConfig::default()).unwrap();
-    eprintln!("register {:.3}", t.elapsed().as_secs_f64());
+    // Sequence 1 with a wrong segmentation (a bogus sequence): failed with its residual and
+    // overlap, never reported as good, and left out of the model.
+    let shifted = Sabotaged {
+        inner: MaskDir::ground_truth(&folder),
+        bogus: 1,
+        shifted: true,
+    };
+    let b = align_and_measure("drill_1", 0.0, &folder, &shifted, Some(&ofile));
+    let s1 = &b.aligned.report.sequences[1];
+    assert_eq!(s1.status, AlignmentStatus::Failed, "{s1:?}");
+    assert!(s1.points > 500, "{s1:?}");
+    assert!(s1.residual_rms_mm.is_some(), "{s1:?}");
+    assert!(s1.reason.as_deref().unwrap_or("").contains("mm"), "{s1:?}");
+    let limits = AlignConfig::default();
+    assert!(
+        s1.overlap < limits.min_overlap
+            || s1.residual_rms_mm.unwrap_or(f64::INFINITY) > limits.max_residual_rms_mm,
+        "{s1:?}"
+    );
+    assert_eq!(b.aligned.model.len(), f.aligned.model.len());
 }

@@ -181,10 +181,7 @@ pub fn backproject_view(
         if dims != (w, h) {
             return Err(HalError::invalid(
                 format!("view.{name}"),
-                format!(
-                    "image is {}×{}, the intrinsics say {w}×{h}",
-                    dims.0, dims.1
-                ),
+                format!("image is {}×{}, the intrinsics say {w}×{h}", dims.0, dims.1),
             ));
         }
     }
@@ -280,7 +277,10 @@ pub fn fuse_views(views: &[ViewCloud], config: &CloudConfig) -> Result<PointClou
     if config.neighbours < 3 {
         return Err(HalError::invalid(
             "cloud.neighbours",
-            format!("{} neighbours cannot give a plane (at least 3)", config.neighbours),
+            format!(
+                "{} neighbours cannot give a plane (at least 3)",
+                config.neighbours
+            ),
         ));
     }
     struct Acc {
@@ -448,7 +448,8 @@ pub fn voxel_downsample(cloud: &PointCloud, voxel_m: f64) -> PointCloud {
         let k = count as f64;
         out.points_m.push(Point3::from(p / k));
         if with_normals {
-            out.normals.push(n.try_normalize(1e-12).unwrap_or_else(Vector3::z));
+            out.normals
+                .push(n.try_normalize(1e-12).unwrap_or_else(Vector3::z));
         }
         out.colours_rgb.push([
             (c[0] / k).round() as u8,
@@ -485,7 +486,11 @@ mod tests {
             rgb: image::RgbImage::from_pixel(k.width, k.height, image::Rgb([10, 20, 30])),
             depth: image::ImageBuffer::from_pixel(k.width, k.height, image::Luma([depth_units])),
             mask: image::GrayImage::from_fn(k.width, k.height, |x, y| {
-                image::Luma([if (16..48).contains(&x) && (8..40).contains(&y) { 255 } else { 0 }])
+                image::Luma([if (16..48).contains(&x) && (8..40).contains(&y) {
+                    255
+                } else {
+                    0
+                }])
             }),
             turntable_angle_rad: angle_rad,
         }
@@ -497,8 +502,14 @@ mod tests {
             mask_erosion_px: 1,
             ..CloudConfig::default()
         };
-        let v0 = backproject_view(&plane_view(0.0), &intrinsics(), &camera_from_base(), 0.000125, &config)
-            .unwrap();
+        let v0 = backproject_view(
+            &plane_view(0.0),
+            &intrinsics(),
+            &camera_from_base(),
+            0.000125,
+            &config,
+        )
+        .unwrap();
         // 32×32 mask eroded by one pixel.
         assert_eq!(v0.cloud.len(), 30 * 30);
         assert!((v0.camera_centre_m - Point3::new(0.0, 0.0, 0.5)).norm() < 1e-12);
@@ -514,7 +525,8 @@ mod tests {
             &config,
         )
         .unwrap();
-        let turn = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), -std::f64::consts::FRAC_PI_2);
+        let turn =
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), -std::f64::consts::FRAC_PI_2);
         for (a, b) in v0.cloud.points_m.iter().zip(&v1.cloud.points_m) {
             assert!((turn * a - b).norm() < 1e-9);
         }
@@ -525,9 +537,15 @@ mod tests {
     fn mismatched_images_are_refused_by_name() {
         let mut v = plane_view(0.0);
         v.mask = image::GrayImage::new(10, 10);
-        let e = backproject_view(&v, &intrinsics(), &camera_from_base(), 0.000125, &CloudConfig::default())
-            .unwrap_err()
-            .to_string();
+        let e = backproject_view(
+            &v,
+            &intrinsics(),
+            &camera_from_base(),
+            0.000125,
+            &CloudConfig::default(),
+        )
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("view.mask"), "{e}");
     }
 
@@ -536,7 +554,9 @@ mod tests {
         let mut cloud = PointCloud::default();
         for i in 0..60 {
             for j in 0..60 {
-                cloud.points_m.push(Point3::new(i as f64 * 0.001, j as f64 * 0.001, 0.0));
+                cloud
+                    .points_m
+                    .push(Point3::new(i as f64 * 0.001, j as f64 * 0.001, 0.0));
                 cloud.colours_rgb.push([100, 100, 100]);
             }
         }
@@ -551,7 +571,10 @@ mod tests {
         // 2 mm voxels over a 60 mm square: 30 × 30, the stray point gone.
         assert_eq!(fused.len(), 900);
         assert!(fused.points_m.iter().all(|p| p.z.abs() < 1e-12));
-        assert!(fused.normals.iter().all(|n| (n - Vector3::z()).norm() < 1e-6));
+        assert!(fused
+            .normals
+            .iter()
+            .all(|n| (n - Vector3::z()).norm() < 1e-6));
         let moved = fused.transformed(&Isometry3::from_parts(
             Translation3::new(0.0, 0.0, 1.0),
             UnitQuaternion::identity(),

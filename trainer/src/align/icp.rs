@@ -60,7 +60,11 @@ fn colour_gradients(cloud: &PointCloud, index: &PointIndex, k: usize) -> Vec<[Ve
             let tangent = Matrix3::identity() - n * n.transpose();
             let mut a = Matrix3::zeros();
             let mut b = [Vector3::zeros(); 3];
-            for (j, _) in index.nearest_k(p, k + 1).into_iter().filter(|(j, _)| *j != i) {
+            for (j, _) in index
+                .nearest_k(p, k + 1)
+                .into_iter()
+                .filter(|(j, _)| *j != i)
+            {
                 let u = tangent * (cloud.points_m[j] - p);
                 a += u * u.transpose();
                 for ch in 0..3 {
@@ -470,6 +474,25 @@ pub fn spread_candidates(source: &PointCloud, target: &PointCloud, n: usize) -> 
         .collect()
 }
 
+/// At most `max_points` of `cloud`: every k-th point (k as small as possible), in order.
+fn thin(cloud: &PointCloud, max_points: usize) -> PointCloud {
+    let n = cloud.len();
+    if n <= max_points.max(1) {
+        return cloud.clone();
+    }
+    let stride = n.div_ceil(max_points.max(1));
+    let pick = |i: &usize| i % stride == 0;
+    PointCloud {
+        points_m: (0..n).filter(pick).map(|i| cloud.points_m[i]).collect(),
+        normals: if cloud.has_normals() {
+            (0..n).filter(pick).map(|i| cloud.normals[i]).collect()
+        } else {
+            Vec::new()
+        },
+        colours_rgb: (0..n).filter(pick).map(|i| cloud.colours_rgb[i]).collect(),
+    }
+}
+
 /// Settings of [`register`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RegisterConfig {
@@ -482,6 +505,10 @@ pub struct RegisterConfig {
     /// Distinct candidates refined after the coarse round (on the source thinned to
     /// `medium_voxel_m`, against the full target); the best is polished at full resolution.
     pub refine_best: usize,
+    /// Source points at most in the coarse round (4× that in the refinement round, 16× in the
+    /// polish): an evenly strided subset beyond, so a huge bogus cloud costs no more than a
+    /// real one.
+    pub max_search_points: usize,
     /// Voxel of the source in the refinement round, metres.
     pub medium_voxel_m: f64,
     /// Coarse results closer than this rotation (radians) …
@@ -508,6 +535,7 @@ impl Default for RegisterConfig {
             },
             refine_best: 4,
             medium_voxel_m: 0.004,
+            max_search_points: 1500,
             distinct_rotation_rad: 10f64.to_radians(),
             distinct_translation_m: 0.01,
             fine_icp: IcpConfig {
@@ -547,7 +575,10 @@ pub fn register(
     if target.is_empty() {
         return Err(HalError::invalid("target", "the cloud is empty"));
     }
-    let coarse_source = voxel_downsample(source, config.coarse_voxel_m);
+    let coarse_source = thin(
+        &voxel_downsample(source, config.coarse_voxel_m),
+        config.max_search_points,
+    );
     let coarse_target = IcpTarget::new(voxel_downsample(target, config.coarse_voxel_m))?;
     let fine_target = IcpTarget::new(target.clone())?;
     let mut candidates = principal_axis_candidates(source, target);
@@ -585,18 +616,27 @@ pub fn register(
             }
         }
     }
-    let medium_source = voxel_downsample(source, config.medium_voxel_m);
+    let medium_source = thin(
+        &voxel_downsample(source, config.medium_voxel_m),
+        4 * config.max_search_points,
+    );
+    let polish_source = thin(source, 16 * config.max_search_points);
     let mut best: Option<(Pose, f64)> = None;
     for pose in &distinct {
         let r = icp_point_to_plane(&medium_source, &fine_target, pose, &config.fine_icp)?;
-        let q = fit_quality(&medium_source, &fine_target, &r.target_from_source, &config.score);
+        let q = fit_quality(
+            &medium_source,
+            &fine_target,
+            &r.target_from_source,
+            &config.score,
+        );
         if best.as_ref().is_none_or(|(_, b)| q.score < *b) {
             best = Some((r.target_from_source, q.score));
         }
     }
     let best = match best {
         Some((pose, _)) => {
-            let r = icp_point_to_plane(source, &fine_target, &pose, &config.fine_icp)?;
+            let r = icp_point_to_plane(&polish_source, &fine_target, &pose, &config.fine_icp)?;
             let q = fit_quality(source, &fine_target, &r.target_from_source, &config.score);
             Some((r.target_from_source, q))
         }
@@ -655,7 +695,10 @@ mod tests {
     fn pose(axis: Vector3<f64>, angle_deg: f64, t: [f64; 3]) -> Pose {
         Isometry3::from_parts(
             Translation3::new(t[0], t[1], t[2]),
-            UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(axis), angle_deg.to_radians()),
+            UnitQuaternion::from_axis_angle(
+                &nalgebra::Unit::new_normalize(axis),
+                angle_deg.to_radians(),
+            ),
         )
     }
 
@@ -668,7 +711,11 @@ mod tests {
         let r = icp_point_to_plane(&source, &t, &Pose::identity(), &IcpConfig::default()).unwrap();
         let d = r.target_from_source.inverse() * target_from_source;
         assert!(d.rotation.angle() < 1e-5, "{}", d.rotation.angle());
-        assert!(d.translation.vector.norm() < 1e-6, "{}", d.translation.vector.norm());
+        assert!(
+            d.translation.vector.norm() < 1e-6,
+            "{}",
+            d.translation.vector.norm()
+        );
         let q = fit_quality(&source, &t, &r.target_from_source, &ScoreConfig::default());
         assert!(q.residual_rms_m < 1e-6 && q.overlap > 0.9, "{q:?}");
         // From the wrong start it does not pretend: far off, the fit is visibly worse.
@@ -719,7 +766,10 @@ mod tests {
         }
         // Every one of many test rotations has a sample within 60°.
         for t in spread_rotations(500) {
-            let nearest = r.iter().map(|a| a.angle_to(&t)).fold(f64::INFINITY, f64::min);
+            let nearest = r
+                .iter()
+                .map(|a| a.angle_to(&t))
+                .fold(f64::INFINITY, f64::min);
             worst_gap = worst_gap.max(nearest);
         }
         assert!(worst_gap < 60f64.to_radians(), "{}", worst_gap.to_degrees());

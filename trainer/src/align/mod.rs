@@ -313,7 +313,11 @@ pub fn align_sequences(
     for (s, cloud) in clouds.iter().enumerate().skip(1) {
         let s = s as u32;
         if skip.contains(&s) {
-            out.push(failed(s, cloud.len(), "left to the operator's override".into()));
+            out.push(failed(
+                s,
+                cloud.len(),
+                "left to the operator's override".into(),
+            ));
             continue;
         }
         if !ref_ok {
@@ -405,7 +409,10 @@ pub fn apply_overrides(
         ) else {
             return Err(HalError::invalid(
                 format!("seq0_from_seq.{s}"),
-                format!("the capture has no sequence {s} ({} sequences)", clouds.len()),
+                format!(
+                    "the capture has no sequence {s} ({} sequences)",
+                    clouds.len()
+                ),
             ));
         };
         let quality = target
@@ -522,7 +529,12 @@ pub fn align_capture(
         .map(|f| f.record.turntable_angle_deg)
         .unwrap_or(0.0);
     let object_from_seq0 = base_from_turntable(first_angle_deg.to_radians());
-    let model = object_model(&clouds, &alignments, &object_from_seq0, config.model_voxel_m)?;
+    let model = object_model(
+        &clouds,
+        &alignments,
+        &object_from_seq0,
+        config.model_voxel_m,
+    )?;
     Ok(AlignedCapture {
         report: AlignmentReport {
             object: capture.session.object.clone(),
@@ -559,7 +571,9 @@ pub fn truth_errors(
         path: capture.root.clone(),
         reason: "no ground_truth/rig.json: not a simulated capture".into(),
     })?;
-    let true_camera_from_base = rig.rgbd_from_base.to_pose("ground_truth rig.json rgbd_from_base")?;
+    let true_camera_from_base = rig
+        .rgbd_from_base
+        .to_pose("ground_truth rig.json rgbd_from_base")?;
     let y = camera_from_base.inverse() * true_camera_from_base;
     let placement = |s: u32| -> Result<Pose> {
         let field = format!("ground_truth seq {s} turntable_from_object");

@@ -265,7 +265,8 @@ mod tests {
 
     #[test]
     fn ascii_ply_with_extra_properties_is_read() {
-        let text = "ply\nformat ascii 1.0\nelement vertex 2\nproperty double x\nproperty double y\n\
+        let text =
+            "ply\nformat ascii 1.0\nelement vertex 2\nproperty double x\nproperty double y\n\
                     property double z\nproperty float confidence\nproperty uchar red\n\
                     property uchar green\nproperty uchar blue\nelement face 0\n\
                     property list uchar int vertex_indices\nend_header\n\
@@ -282,8 +283,10 @@ mod tests {
         assert!(decode_ply(b"plyx\n").unwrap_err().contains("end_header"));
         let e = decode_ply(b"ply\nformat binary_big_endian 1.0\nend_header\n").unwrap_err();
         assert!(e.contains("binary_big_endian"), "{e}");
-        let e = decode_ply(b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nend_header\n1\n")
-            .unwrap_err();
+        let e = decode_ply(
+            b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nend_header\n1\n",
+        )
+        .unwrap_err();
         assert!(e.contains("x, y, z"), "{e}");
         let e = decode_ply(
             b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n\

@@ -131,7 +131,10 @@ mod tests {
         let ts = pose([1.0, 0.0, 0.2], 80.0, [-0.01, 0.005, 0.03]);
         let truth = t0 * ts.inverse();
         let e = alignment_error(1, &truth, &t0, &ts, &Symmetry::None);
-        assert!(e.rotation_error_deg < 1e-4 && e.translation_error_mm < 1e-9, "{e:?}");
+        assert!(
+            e.rotation_error_deg < 1e-4 && e.translation_error_mm < 1e-9,
+            "{e:?}"
+        );
         // The other direction (Ts · T0⁻¹) is wrong.
         let wrong = ts * t0.inverse();
         let e = alignment_error(1, &wrong, &t0, &ts, &Symmetry::None);
@@ -178,6 +181,8 @@ mod tests {
         let d4 = Symmetry::Discrete { axis, order: 4 };
         let d3 = Symmetry::Discrete { axis, order: 3 };
         assert!(alignment_error(1, &estimate, &t0, &ts, &d4).rotation_error_deg < 1e-4);
-        assert!((alignment_error(1, &estimate, &t0, &ts, &d3).rotation_error_deg - 30.0).abs() < 1e-6);
+        assert!(
+            (alignment_error(1, &estimate, &t0, &ts, &d3).rotation_error_deg - 30.0).abs() < 1e-6
+        );
     }
 }
