@@ -309,8 +309,8 @@ pub fn fuse_views(views: &[ViewCloud], config: &CloudConfig) -> Result<PointClou
                 }
             });
             acc.sum += p.coords;
-            for k in 0..3 {
-                acc.colour[k] += c[k] as f64;
+            for (sum, v) in acc.colour.iter_mut().zip(c) {
+                *sum += *v as f64;
             }
             acc.towards_camera += towards;
             acc.n += 1;
@@ -420,7 +420,9 @@ fn plane_normal(points: &[Point3<f64>], nn: &[(usize, f64)]) -> Option<Vector3<f
 pub fn voxel_downsample(cloud: &PointCloud, voxel_m: f64) -> PointCloud {
     let with_normals = cloud.has_normals();
     let mut index: HashMap<[i64; 3], usize> = HashMap::new();
-    let mut sums: Vec<(Vector3<f64>, Vector3<f64>, [f64; 3], u32)> = Vec::new();
+    // Per voxel: sum of positions, of normals, of colours, and the count.
+    type Sums = (Vector3<f64>, Vector3<f64>, [f64; 3], u32);
+    let mut sums: Vec<Sums> = Vec::new();
     for i in 0..cloud.len() {
         let p = cloud.points_m[i];
         let key = [
@@ -438,8 +440,8 @@ pub fn voxel_downsample(cloud: &PointCloud, voxel_m: f64) -> PointCloud {
             s.1 += cloud.normals[i];
         }
         let c = cloud.colours_rgb.get(i).copied().unwrap_or([0; 3]);
-        for k in 0..3 {
-            s.2[k] += c[k] as f64;
+        for (sum, v) in s.2.iter_mut().zip(c) {
+            *sum += v as f64;
         }
         s.3 += 1;
     }

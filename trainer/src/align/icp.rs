@@ -481,7 +481,7 @@ fn thin(cloud: &PointCloud, max_points: usize) -> PointCloud {
         return cloud.clone();
     }
     let stride = n.div_ceil(max_points.max(1));
-    let pick = |i: &usize| i % stride == 0;
+    let pick = |i: &usize| i.is_multiple_of(stride);
     PointCloud {
         points_m: (0..n).filter(pick).map(|i| cloud.points_m[i]).collect(),
         normals: if cloud.has_normals() {

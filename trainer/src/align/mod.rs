@@ -30,6 +30,8 @@
 //! Ground truth (simulated captures) is used only to measure ([`truth`]), or in tests as the
 //! stand-in for the masks ([`MaskDir::ground_truth`]).
 
+#![warn(missing_docs)]
+
 pub mod cloud;
 pub mod icp;
 mod kdtree;
@@ -256,7 +258,7 @@ fn judge(quality: &FitQuality, config: &AlignConfig) -> (AlignmentStatus, Option
                 quality.overlap, config.min_overlap
             )),
         )
-    } else if !(rms_mm <= config.max_residual_rms_mm) {
+    } else if rms_mm.is_nan() || rms_mm > config.max_residual_rms_mm {
         (
             AlignmentStatus::Failed,
             Some(format!(
