@@ -166,12 +166,14 @@ fn paper_roll_is_aligned_up_to_its_axis() {
     assert_symmetric("paper_roll", 5);
 }
 
-/// Masks of sequence `bogus` replaced: empty (nothing found), or with `shifted` the true mask
-/// moved 70 pixels sideways (a wrong segmentation: mostly platter and backdrop).
+/// Masks of sequence `bogus` replaced: empty (nothing found), or with `swapped` the mask of
+/// the stop half a turn away (a wrong segmentation: parts of the object and of the platter,
+/// inconsistent from view to view).
 struct Sabotaged {
     inner: MaskDir,
     bogus: u32,
-    shifted: bool,
+    swapped: bool,
+    stops: u32,
 }
 
 impl MaskSource for Sabotaged {
@@ -180,16 +182,11 @@ impl MaskSource for Sabotaged {
         if sequence != self.bogus {
             return Ok(m);
         }
-        if !self.shifted {
+        if !self.swapped {
             return Ok(image::GrayImage::new(m.width(), m.height()));
         }
-        Ok(image::GrayImage::from_fn(m.width(), m.height(), |x, y| {
-            if x >= 70 {
-                *m.get_pixel(x - 70, y)
-            } else {
-                image::Luma([0])
-            }
-        }))
+        self.inner
+            .mask(sequence, (stop + self.stops / 2) % self.stops)
     }
 }
 
@@ -236,6 +233,10 @@ fn drill_1_end_to_end_model_overrides_and_failures() {
     ) * auto;
     let mut overrides = Overrides::default();
     overrides.seq0_from_seq.insert(2, PoseRecord::from(&off));
+    // Sequence 1 kept as found (given too, so that it is not searched again).
+    overrides
+        .seq0_from_seq
+        .insert(1, m.aligned.report.sequences[1].seq0_from_seq);
     let ofile = dir.path().join("overrides.json");
     kreisel_hal::fsutil::write_json_atomic(&ofile, &overrides).expect("overrides");
     let o = align_and_measure("drill_1", 0.0, &folder, &masks, Some(&ofile));
@@ -252,7 +253,13 @@ fn drill_1_end_to_end_model_overrides_and_failures() {
         &o.aligned.report.sequences[1],
         &m.aligned.report.sequences[1],
     );
-    assert_eq!((a1.status, a1.seq0_from_seq), (b1.status, b1.seq0_from_seq));
+    assert_eq!(a1.status, AlignmentStatus::Override);
+    assert_eq!(a1.seq0_from_seq, b1.seq0_from_seq);
+    let (ra, rb) = (
+        a1.residual_rms_mm.unwrap_or(9.0),
+        b1.residual_rms_mm.unwrap_or(0.0),
+    );
+    assert!((ra - rb).abs() < 1e-6, "{ra} {rb}");
     // An override for a sequence the capture lacks is an error naming it.
     overrides.seq0_from_seq.insert(9, PoseRecord::from(&off));
     kreisel_hal::fsutil::write_json_atomic(&ofile, &overrides).expect("overrides");
@@ -272,7 +279,8 @@ fn drill_1_end_to_end_model_overrides_and_failures() {
     let empty = Sabotaged {
         inner: MaskDir::ground_truth(&folder),
         bogus: 1,
-        shifted: false,
+        swapped: false,
+        stops: 8,
     };
     let f = align_and_measure("drill_1", 0.0, &folder, &empty, Some(&ofile));
     let s1 = &f.aligned.report.sequences[1];
@@ -290,12 +298,13 @@ fn drill_1_end_to_end_model_overrides_and_failures() {
 
     // Sequence 1 with a wrong segmentation (a bogus sequence): failed with its residual and
     // overlap, never reported as good, and left out of the model.
-    let shifted = Sabotaged {
+    let swapped = Sabotaged {
         inner: MaskDir::ground_truth(&folder),
         bogus: 1,
-        shifted: true,
+        swapped: true,
+        stops: 8,
     };
-    let b = align_and_measure("drill_1", 0.0, &folder, &shifted, Some(&ofile));
+    let b = align_and_measure("drill_1", 0.0, &folder, &swapped, Some(&ofile));
     let s1 = &b.aligned.report.sequences[1];
     assert_eq!(s1.status, AlignmentStatus::Failed, "{s1:?}");
     assert!(s1.points > 500, "{s1:?}");
