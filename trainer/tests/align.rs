@@ -211,19 +211,65 @@ fn drill_1_end_to_end_model_overrides_and_failures() {
     );
     assert_eq!(m.aligned.report.model_points, m.aligned.model.len());
 
-    // The model: object frame = base frame at the first stop of sequence 0 (angle 0 here).
-    let ply = dir.path().join("model.ply");
-    write_ply(&ply, &m.aligned.model).expect("write ply");
-    let back = read_ply(&ply).expect("read ply");
+    // The model and the report, written atomically; the model reads back as a PLY, the
+    // report as the same alignment (wall times are not written: same capture, same bytes).
+    m.aligned.save(dir.path()).expect("save");
+    let back = read_ply(&dir.path().join("model.ply")).expect("read ply");
     assert_eq!(back.len(), m.aligned.model.len());
     assert!(back.has_normals());
     assert_eq!(back.colours_rgb, m.aligned.model.colours_rgb);
-    let report = dir.path().join("alignment.json");
-    m.aligned.report.save(&report).expect("report");
-    let reread: AlignmentReport = kreisel_hal::fsutil::read_json(&report).expect("reread");
-    assert_eq!(reread, m.aligned.report);
-    // The sequence-0 part of the model sits where the truth puts the object: its points
-    // are close to the true placement's object (compare with the cloud moved by the truth).
+    let reread: AlignmentReport =
+        kreisel_hal::fsutil::read_json(&dir.path().join("alignment.json")).expect("reread");
+    let mut expected = m.aligned.report.clone();
+    for s in &mut expected.sequences {
+        s.time_s = 0.0;
+    }
+    assert_eq!(reread, expected);
+    // The model is in the object frame: the base frame at the first stop of sequence 0
+    // (reported angle 0 here). Moved by the true placement of sequence 0 (in the calibrated
+    // frame) into the object's own frame, the model fills the object's bounding box.
+    assert_eq!(
+        m.aligned.report.object_from_seq0,
+        PoseRecord::from(&Pose::identity())
+    );
+    let calibration = kreisel_hal::calibration::Calibration::load(
+        &dir.path().join("calibration").join("calibration.json"),
+    )
+    .expect("calibration");
+    let y = calibration.rgbd.camera_from_base().expect("pose").inverse()
+        * folder
+            .rig_truth()
+            .expect("rig")
+            .expect("rig truth")
+            .rgbd_from_base
+            .to_pose("rig")
+            .expect("pose");
+    let t0 = folder
+        .truth(0, 0)
+        .expect("truth")
+        .and_then(|t| t.turntable_from_object)
+        .expect("placement")
+        .to_pose("truth")
+        .expect("pose");
+    let size = load_object("drill_1").expect("object").size_m;
+    let object_from_model = (y * t0).inverse();
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in &m.aligned.model.points_m {
+        let q = object_from_model * p;
+        for k in 0..3 {
+            assert!(q[k].abs() <= size[k] / 2.0 + 0.004, "{q} outside {size:?}");
+            lo[k] = lo[k].min(q[k]);
+            hi[k] = hi[k].max(q[k]);
+        }
+    }
+    for k in 0..3 {
+        // Every face seen by some sequence: the model spans (nearly) the whole box.
+        assert!(
+            hi[k] - lo[k] > size[k] - 0.01,
+            "axis {k}: {lo:?} {hi:?} vs {size:?}"
+        );
+    }
 
     // An operator override wins and is measured: sequence 2 given 10° off about z.
     let auto = m.aligned.report.sequences[2].pose().expect("pose");

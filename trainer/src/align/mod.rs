@@ -216,7 +216,9 @@ pub struct SequenceAlignment {
     pub points: usize,
     /// Why it failed, when it did.
     pub reason: Option<String>,
-    /// Wall time of the registration, seconds.
+    /// Wall time of the registration, seconds. Not written to `alignment.json` (the file is
+    /// the same bytes for the same capture).
+    #[serde(skip)]
     pub time_s: f64,
 }
 
@@ -478,6 +480,15 @@ pub struct AlignedCapture {
     pub sequence_clouds: Vec<PointCloud>,
     /// The fused model in the object frame.
     pub model: PointCloud,
+}
+
+impl AlignedCapture {
+    /// Writes `alignment.json` (the report) and `model.ply` (the fused model, binary PLY) into
+    /// `dir`, each atomically.
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        self.report.save(&dir.join("alignment.json"))?;
+        write_ply(&dir.join("model.ply"), &self.model)
+    }
 }
 
 /// Aligns a capture folder: sequence clouds from the masks, global registration onto
