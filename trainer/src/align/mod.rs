@@ -157,10 +157,24 @@ pub fn load_sequence_views(
                 ))
             }
         };
+        let mask = masks.mask(sequence, stop)?;
+        if mask.dimensions() != rgb.dimensions() {
+            return Err(HalError::invalid(
+                format!("mask of sequence {sequence} stop {stop}"),
+                format!(
+                    "{}×{} does not match the colour image {}×{} of {}",
+                    mask.width(),
+                    mask.height(),
+                    rgb.width(),
+                    rgb.height(),
+                    rgb_path.display()
+                ),
+            ));
+        }
         views.push(MaskedView {
             rgb,
             depth,
-            mask: masks.mask(sequence, stop)?,
+            mask,
             turntable_angle_rad: frame.record.turntable_angle_deg.to_radians(),
         });
     }
