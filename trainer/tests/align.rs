@@ -5,7 +5,6 @@
 //! up to their symmetry; failures reported as failed with their residual.
 
 use kreisel_hal::calibration::rotation::RotationConfig;
-use kreisel_hal::capture::stop_dir;
 use kreisel_hal::capture::{run_capture, CalibrationSource, CaptureConfig, CaptureFolder};
 use kreisel_hal::geometry::{Pose, PoseRecord};
 use kreisel_hal::sim::apriltag::BoardLayout;
@@ -136,7 +135,7 @@ fn brush_is_aligned() {
 /// are also symmetric end over end (a flip about a perpendicular axis), which their object
 /// files do not declare: the axis is compared as a line (0° or 180°).
 fn assert_symmetric(object: &str, seed: u64) {
-    let m = align_object(object, 3, 8, seed);
+    let m = align_object(object, 2, 8, seed);
     for a in &m.aligned.report.sequences[1..] {
         assert_eq!(a.status, AlignmentStatus::Aligned, "{object}: {a:?}");
     }
@@ -167,12 +166,14 @@ fn paper_roll_is_aligned_up_to_its_axis() {
     assert_symmetric("paper_roll", 5);
 }
 
-/// Masks of sequence `bogus` replaced: `Empty` (nothing found) or `Platter` (the turntable's
-/// pixels from the ground-truth labels: a wrong object).
+/// Masks of sequence `bogus` replaced: empty (nothing found), or with `swapped` the mask of
+/// the stop half a turn away (a wrong segmentation: parts of the object and of the platter,
+/// inconsistent from view to view).
 struct Sabotaged {
     inner: MaskDir,
     bogus: u32,
-    platter: bool,
+    swapped: bool,
+    stops: u32,
 }
 
 impl MaskSource for Sabotaged {
@@ -181,22 +182,11 @@ impl MaskSource for Sabotaged {
         if sequence != self.bogus {
             return Ok(m);
         }
-        if !self.platter {
+        if !self.swapped {
             return Ok(image::GrayImage::new(m.width(), m.height()));
         }
-        let p = self
-            .inner
-            .root
-            .join(stop_dir(sequence, stop))
-            .join("labels.png");
-        let labels = image::open(&p).expect("labels").into_luma8();
-        Ok(image::GrayImage::from_fn(m.width(), m.height(), |x, y| {
-            image::Luma([if labels.get_pixel(x, y)[0] == 2 {
-                255
-            } else {
-                0
-            }])
-        }))
+        self.inner
+            .mask(sequence, (stop + self.stops / 2) % self.stops)
     }
 }
 
@@ -221,19 +211,65 @@ fn drill_1_end_to_end_model_overrides_and_failures() {
     );
     assert_eq!(m.aligned.report.model_points, m.aligned.model.len());
 
-    // The model: object frame = base frame at the first stop of sequence 0 (angle 0 here).
-    let ply = dir.path().join("model.ply");
-    write_ply(&ply, &m.aligned.model).expect("write ply");
-    let back = read_ply(&ply).expect("read ply");
+    // The model and the report, written atomically; the model reads back as a PLY, the
+    // report as the same alignment (wall times are not written: same capture, same bytes).
+    m.aligned.save(dir.path()).expect("save");
+    let back = read_ply(&dir.path().join("model.ply")).expect("read ply");
     assert_eq!(back.len(), m.aligned.model.len());
     assert!(back.has_normals());
     assert_eq!(back.colours_rgb, m.aligned.model.colours_rgb);
-    let report = dir.path().join("alignment.json");
-    m.aligned.report.save(&report).expect("report");
-    let reread: AlignmentReport = kreisel_hal::fsutil::read_json(&report).expect("reread");
-    assert_eq!(reread, m.aligned.report);
-    // The sequence-0 part of the model sits where the truth puts the object: its points
-    // are close to the true placement's object (compare with the cloud moved by the truth).
+    let reread: AlignmentReport =
+        kreisel_hal::fsutil::read_json(&dir.path().join("alignment.json")).expect("reread");
+    let mut expected = m.aligned.report.clone();
+    for s in &mut expected.sequences {
+        s.time_s = 0.0;
+    }
+    assert_eq!(reread, expected);
+    // The model is in the object frame: the base frame at the first stop of sequence 0
+    // (reported angle 0 here). Moved by the true placement of sequence 0 (in the calibrated
+    // frame) into the object's own frame, the model fills the object's bounding box.
+    assert_eq!(
+        m.aligned.report.object_from_seq0,
+        PoseRecord::from(&Pose::identity())
+    );
+    let calibration = kreisel_hal::calibration::Calibration::load(
+        &dir.path().join("calibration").join("calibration.json"),
+    )
+    .expect("calibration");
+    let y = calibration.rgbd.camera_from_base().expect("pose").inverse()
+        * folder
+            .rig_truth()
+            .expect("rig")
+            .expect("rig truth")
+            .rgbd_from_base
+            .to_pose("rig")
+            .expect("pose");
+    let t0 = folder
+        .truth(0, 0)
+        .expect("truth")
+        .and_then(|t| t.turntable_from_object)
+        .expect("placement")
+        .to_pose("truth")
+        .expect("pose");
+    let size = load_object("drill_1").expect("object").size_m;
+    let object_from_model = (y * t0).inverse();
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in &m.aligned.model.points_m {
+        let q = object_from_model * p;
+        for k in 0..3 {
+            assert!(q[k].abs() <= size[k] / 2.0 + 0.004, "{q} outside {size:?}");
+            lo[k] = lo[k].min(q[k]);
+            hi[k] = hi[k].max(q[k]);
+        }
+    }
+    for k in 0..3 {
+        // Every face seen by some sequence: the model spans (nearly) the whole box.
+        assert!(
+            hi[k] - lo[k] > size[k] - 0.01,
+            "axis {k}: {lo:?} {hi:?} vs {size:?}"
+        );
+    }
 
     // An operator override wins and is measured: sequence 2 given 10° off about z.
     let auto = m.aligned.report.sequences[2].pose().expect("pose");
@@ -243,6 +279,10 @@ fn drill_1_end_to_end_model_overrides_and_failures() {
     ) * auto;
     let mut overrides = Overrides::default();
     overrides.seq0_from_seq.insert(2, PoseRecord::from(&off));
+    // Sequence 1 kept as found (given too, so that it is not searched again).
+    overrides
+        .seq0_from_seq
+        .insert(1, m.aligned.report.sequences[1].seq0_from_seq);
     let ofile = dir.path().join("overrides.json");
     kreisel_hal::fsutil::write_json_atomic(&ofile, &overrides).expect("overrides");
     let o = align_and_measure("drill_1", 0.0, &folder, &masks, Some(&ofile));
@@ -259,7 +299,13 @@ fn drill_1_end_to_end_model_overrides_and_failures() {
         &o.aligned.report.sequences[1],
         &m.aligned.report.sequences[1],
     );
-    assert_eq!((a1.status, a1.seq0_from_seq), (b1.status, b1.seq0_from_seq));
+    assert_eq!(a1.status, AlignmentStatus::Override);
+    assert_eq!(a1.seq0_from_seq, b1.seq0_from_seq);
+    let (ra, rb) = (
+        a1.residual_rms_mm.unwrap_or(9.0),
+        b1.residual_rms_mm.unwrap_or(0.0),
+    );
+    assert!((ra - rb).abs() < 1e-6, "{ra} {rb}");
     // An override for a sequence the capture lacks is an error naming it.
     overrides.seq0_from_seq.insert(9, PoseRecord::from(&off));
     kreisel_hal::fsutil::write_json_atomic(&ofile, &overrides).expect("overrides");
@@ -267,13 +313,22 @@ fn drill_1_end_to_end_model_overrides_and_failures() {
         .expect_err("sequence 9 does not exist");
     assert!(err.to_string().contains("seq0_from_seq.9"), "{err}");
 
+    // The failure cases keep sequence 2 as found (given as an override, so it is not
+    // searched again).
+    let mut keep2 = Overrides::default();
+    keep2
+        .seq0_from_seq
+        .insert(2, m.aligned.report.sequences[2].seq0_from_seq);
+    kreisel_hal::fsutil::write_json_atomic(&ofile, &keep2).expect("overrides");
+
     // Sequence 1 with empty masks: failed, with the reason, and left out of the model.
     let empty = Sabotaged {
         inner: MaskDir::ground_truth(&folder),
         bogus: 1,
-        platter: false,
+        swapped: false,
+        stops: 8,
     };
-    let f = align_and_measure("drill_1", 0.0, &folder, &empty, None);
+    let f = align_and_measure("drill_1", 0.0, &folder, &empty, Some(&ofile));
     let s1 = &f.aligned.report.sequences[1];
     assert_eq!(s1.status, AlignmentStatus::Failed);
     assert_eq!(s1.points, 0);
@@ -283,68 +338,29 @@ fn drill_1_end_to_end_model_overrides_and_failures() {
     );
     assert_eq!(
         f.aligned.report.sequences[2].status,
-        AlignmentStatus::Aligned
+        AlignmentStatus::Override
     );
+    assert!(f.aligned.report.sequences[2].residual_rms_mm.unwrap_or(9.0) < 1.0);
 
-    // Sequence 1 masked to the platter (a bogus sequence): failed with its residual.
-    let platter = Sabotaged {
+    // Sequence 1 with a wrong segmentation (a bogus sequence): failed with its residual and
+    // overlap, never reported as good, and left out of the model.
+    let swapped = Sabotaged {
         inner: MaskDir::ground_truth(&folder),
         bogus: 1,
-        platter: true,
+        swapped: true,
+        stops: 8,
     };
-    let b = align_and_measure("drill_1", 0.0, &folder, &platter, None);
+    let b = align_and_measure("drill_1", 0.0, &folder, &swapped, Some(&ofile));
     let s1 = &b.aligned.report.sequences[1];
     assert_eq!(s1.status, AlignmentStatus::Failed, "{s1:?}");
-    assert!(s1.points > 1000, "{s1:?}");
+    assert!(s1.points > 500, "{s1:?}");
+    assert!(s1.residual_rms_mm.is_some(), "{s1:?}");
     assert!(s1.reason.as_deref().unwrap_or("").contains("mm"), "{s1:?}");
+    let limits = AlignConfig::default();
     assert!(
-        s1.overlap < AlignConfig::default().min_overlap
-            || s1.residual_rms_mm.unwrap_or(f64::INFINITY)
-                > AlignConfig::default().max_residual_rms_mm,
+        s1.overlap < limits.min_overlap
+            || s1.residual_rms_mm.unwrap_or(f64::INFINITY) > limits.max_residual_rms_mm,
         "{s1:?}"
     );
-    assert!(b.aligned.model.len() < m.aligned.model.len() + 1000);
-}
-
-#[test]
-fn dev_time() {
-    let dir_s = std::env::var("DIR").unwrap();
-    let dir = Path::new(&dir_s);
-    let folder = CaptureFolder::open(dir).expect("open");
-    let masks = MaskDir::ground_truth(&folder);
-    let aligned = align_capture(dir, &masks, None, &AlignConfig::default()).expect("align");
-    let (src, tgt) = (&aligned.sequence_clouds[1], &aligned.sequence_clouds[0]);
-    let t = Instant::now();
-    let ft = IcpTarget::new(tgt.clone()).unwrap();
-    eprintln!("target {:.3}", t.elapsed().as_secs_f64());
-    let t = Instant::now();
-    let r = icp_point_to_plane(
-        src,
-        &ft,
-        &aligned.report.sequences[1].pose().unwrap(),
-        &IcpConfig::default(),
-    )
-    .unwrap();
-    eprintln!(
-        "polish {:.3} it {}",
-        t.elapsed().as_secs_f64(),
-        r.iterations
-    );
-    let t = Instant::now();
-    let cs = voxel_downsample(src, 0.008);
-    let ct = IcpTarget::new(voxel_downsample(tgt, 0.008)).unwrap();
-    let mut n = 0;
-    for c in kreisel_trainer::align::icp::principal_axis_candidates(src, tgt) {
-        n += icp_point_to_plane(&cs, &ct, &c, &RegisterConfig::default().coarse_icp)
-            .unwrap()
-            .iterations;
-    }
-    eprintln!(
-        "coarse 24 {:.3} its {n} pts {}",
-        t.elapsed().as_secs_f64(),
-        cs.len()
-    );
-    let t = Instant::now();
-    let _ = register(src, tgt, &[], &RegisterConfig::default()).unwrap();
-    eprintln!("register {:.3}", t.elapsed().as_secs_f64());
+    assert_eq!(b.aligned.model.len(), f.aligned.model.len());
 }

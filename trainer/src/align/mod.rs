@@ -30,6 +30,8 @@
 //! Ground truth (simulated captures) is used only to measure ([`truth`]), or in tests as the
 //! stand-in for the masks ([`MaskDir::ground_truth`]).
 
+#![warn(missing_docs)]
+
 pub mod cloud;
 pub mod icp;
 mod kdtree;
@@ -155,10 +157,24 @@ pub fn load_sequence_views(
                 ))
             }
         };
+        let mask = masks.mask(sequence, stop)?;
+        if mask.dimensions() != rgb.dimensions() {
+            return Err(HalError::invalid(
+                format!("mask of sequence {sequence} stop {stop}"),
+                format!(
+                    "{}×{} does not match the colour image {}×{} of {}",
+                    mask.width(),
+                    mask.height(),
+                    rgb.width(),
+                    rgb.height(),
+                    rgb_path.display()
+                ),
+            ));
+        }
         views.push(MaskedView {
             rgb,
             depth,
-            mask: masks.mask(sequence, stop)?,
+            mask,
             turntable_angle_rad: frame.record.turntable_angle_deg.to_radians(),
         });
     }
@@ -214,7 +230,9 @@ pub struct SequenceAlignment {
     pub points: usize,
     /// Why it failed, when it did.
     pub reason: Option<String>,
-    /// Wall time of the registration, seconds.
+    /// Wall time of the registration, seconds. Not written to `alignment.json` (the file is
+    /// the same bytes for the same capture).
+    #[serde(skip)]
     pub time_s: f64,
 }
 
@@ -256,7 +274,7 @@ fn judge(quality: &FitQuality, config: &AlignConfig) -> (AlignmentStatus, Option
                 quality.overlap, config.min_overlap
             )),
         )
-    } else if !(rms_mm <= config.max_residual_rms_mm) {
+    } else if rms_mm.is_nan() || rms_mm > config.max_residual_rms_mm {
         (
             AlignmentStatus::Failed,
             Some(format!(
@@ -476,6 +494,15 @@ pub struct AlignedCapture {
     pub sequence_clouds: Vec<PointCloud>,
     /// The fused model in the object frame.
     pub model: PointCloud,
+}
+
+impl AlignedCapture {
+    /// Writes `alignment.json` (the report) and `model.ply` (the fused model, binary PLY) into
+    /// `dir`, each atomically.
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        self.report.save(&dir.join("alignment.json"))?;
+        write_ply(&dir.join("model.ply"), &self.model)
+    }
 }
 
 /// Aligns a capture folder: sequence clouds from the masks, global registration onto
