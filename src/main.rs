@@ -142,6 +142,19 @@ struct CaptureArgs {
     /// Wait after each turntable move, milliseconds.
     #[arg(long, default_value_t = 300)]
     settle_ms: u64,
+    #[command(flatten)]
+    devices: RealRigArgs,
+    /// Calibration the poses come from (from `kreisel rig calibrate`). Without it, a simulated
+    /// capture calibrates the rig first with one turn of the empty turntable.
+    #[arg(long)]
+    calibration: Option<PathBuf>,
+    #[command(flatten)]
+    turn: TurnArgs,
+}
+
+/// The devices of a real rig (ignored with --sim).
+#[derive(Args, Clone)]
+struct RealRigArgs {
     /// RGB-D camera of a real rig.
     #[arg(long, default_value = "realsense:auto")]
     rgbd: String,
@@ -151,12 +164,19 @@ struct CaptureArgs {
     /// Turntable of a real rig.
     #[arg(long, default_value = "serial:/dev/ttyUSB0")]
     turntable: String,
-    /// Calibration the poses come from (from `kreisel rig calibrate`). Without it, a simulated
-    /// capture calibrates the rig first with one turn of the empty turntable.
-    #[arg(long)]
-    calibration: Option<PathBuf>,
-    #[command(flatten)]
-    turn: TurnArgs,
+}
+
+impl RealRigArgs {
+    fn open(&self) -> Result<Rig> {
+        Ok(Rig {
+            rgbd: device::open_rgbd_camera(&self.rgbd)?,
+            still: device::open_still_camera(&self.still)?,
+            turntable: device::open_turntable(&self.turntable)?,
+            clock: Arc::new(SystemClock::new()),
+            depth_scale_m: 1.0 / 8000.0,
+            truth: None,
+        })
+    }
 }
 
 #[derive(Args, Clone)]
@@ -208,15 +228,8 @@ struct CalibrateArgs {
     /// RGB-D frame and still further apart than this are not paired, milliseconds.
     #[arg(long, default_value_t = 20.0)]
     max_dt_ms: f64,
-    /// RGB-D camera of a real rig.
-    #[arg(long, default_value = "realsense:auto")]
-    rgbd: String,
-    /// Still camera of a real rig.
-    #[arg(long, default_value = "gphoto2:auto")]
-    still: String,
-    /// Turntable of a real rig.
-    #[arg(long, default_value = "serial:/dev/ttyUSB0")]
-    turntable: String,
+    #[command(flatten)]
+    devices: RealRigArgs,
 }
 
 #[derive(Args)]
@@ -357,10 +370,7 @@ fn capture(a: CaptureArgs) -> Result<()> {
         sim = a.sim.rig()?;
         (sim.rig()?, Box::new(sim.operator()))
     } else {
-        (
-            real_rig(&a.rgbd, &a.still, &a.turntable)?,
-            Box::new(TerminalOperator),
-        )
+        (a.devices.open()?, Box::new(TerminalOperator))
     };
     let bar = ProgressBar::new(u64::from(a.sequences * a.stops));
     bar.set_style(
@@ -509,17 +519,6 @@ fn train_model(a: ModelArgs) -> Result<()> {
     Ok(())
 }
 
-fn real_rig(rgbd: &str, still: &str, turntable: &str) -> Result<Rig> {
-    Ok(Rig {
-        rgbd: device::open_rgbd_camera(rgbd)?,
-        still: device::open_still_camera(still)?,
-        turntable: device::open_turntable(turntable)?,
-        clock: Arc::new(SystemClock::new()),
-        depth_scale_m: 1.0 / 8000.0,
-        truth: None,
-    })
-}
-
 fn calibrate(a: CalibrateArgs) -> Result<()> {
     let board_layout = a.turn.board()?;
     let board = board_from_layout(&board_layout).context("the tag board")?;
@@ -539,10 +538,7 @@ fn calibrate(a: CalibrateArgs) -> Result<()> {
             sim = a.sim.rig()?;
             (sim.rig()?, Box::new(sim.operator()))
         } else {
-            (
-                real_rig(&a.rgbd, &a.still, &a.turntable)?,
-                Box::new(TerminalOperator),
-            )
+            (a.devices.open()?, Box::new(TerminalOperator))
         };
         let bar = ProgressBar::new(u64::from(a.turn.calibration_stops));
         let rotation = a.turn.rotation(a.settle_ms, a.max_dt_ms)?;
