@@ -154,8 +154,6 @@ pub fn render_into(
             })
         };
     }
-    let width = intrinsics.width as usize;
-    let height = intrinsics.height as usize;
     let prepared = prepare(scene, camera_from_world);
     let cam = Camera::new(intrinsics);
     VISIBILITY.with(|cell| {
@@ -174,67 +172,116 @@ pub fn render_into(
                 &mut fresh
             }
         };
-        vis.width = width;
-        vis.height = height;
-        vis.inv_z.clear();
-        vis.inv_z.resize(width * height, 0.0);
-        vis.id.clear();
-        vis.id.resize(width * height, 0);
-        // Vertices are projected and snapped once (each is shared by several triangles);
-        // triangles whose vertices all lie in front of the near plane and inside the guard
-        // band take the fast path.
-        let g = GUARD_BAND_PX;
-        let mut screen: Vec<[i64; 2]> = Vec::new();
-        let mut inv_z: Vec<f32> = Vec::new();
-        let mut fast: Vec<bool> = Vec::new();
-        let (max_x, max_y) = (
-            i64::from(intrinsics.width) * SUBPIXEL_I,
-            i64::from(intrinsics.height) * SUBPIXEL_I,
-        );
-        for (ii, inst) in scene.instances.iter().enumerate() {
-            if !prepared.instance_visible[ii] {
-                continue;
-            }
-            let vo = prepared.vertex_offset[ii] as usize;
-            let to = prepared.triangle_offset[ii];
-            let pos = &prepared.camera_positions[vo..vo + inst.mesh.positions.len()];
-            screen.clear();
-            inv_z.clear();
-            fast.clear();
-            for p in pos {
-                if p[2] >= NEAR_PLANE_M {
-                    let (u, v) = cam.project(*p);
-                    fast.push(u >= -g && v >= -g && u <= cam.width + g && v <= cam.height + g);
-                    screen.push(snap((u, v)));
-                    inv_z.push(1.0 / p[2]);
-                } else {
-                    fast.push(false);
-                    screen.push([0, 0]);
-                    inv_z.push(0.0);
-                }
-            }
-            for (t, tri) in inst.mesh.triangles.iter().enumerate() {
-                let (a, b, c) = (tri[0] as usize, tri[1] as usize, tri[2] as usize);
-                if a >= pos.len() || b >= pos.len() || c >= pos.len() {
-                    continue; // invalid mesh: skip the triangle rather than panic
-                }
-                let gid = to + t as u32 + 1;
-                if fast[a] && fast[b] && fast[c] {
-                    let s = [screen[a], screen[b], screen[c]];
-                    let outside = (s[0][0] < 0 && s[1][0] < 0 && s[2][0] < 0)
-                        || (s[0][1] < 0 && s[1][1] < 0 && s[2][1] < 0)
-                        || (s[0][0] > max_x && s[1][0] > max_x && s[2][0] > max_x)
-                        || (s[0][1] > max_y && s[1][1] > max_y && s[2][1] > max_y);
-                    if !outside {
-                        raster_triangle(vis, s, [inv_z[a], inv_z[b], inv_z[c]], gid);
-                    }
-                } else {
-                    draw_triangle(&cam, vis, [pos[a], pos[b], pos[c]], gid);
-                }
+        draw_frame(scene, &prepared, &cam, intrinsics, vis, out);
+    });
+}
+
+/// Both passes of one frame, with the fastest instruction set the CPU offers. The AVX2 build
+/// of the same code gives bit-identical results: it only widens the vectorised loops (no FMA,
+/// which would change rounding).
+fn draw_frame(
+    scene: &Scene,
+    prepared: &Prepared,
+    cam: &Camera,
+    intrinsics: &Intrinsics,
+    vis: &mut Visibility,
+    out: &mut RenderOutput,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2 (checked just above).
+        unsafe { draw_frame_avx2(scene, prepared, cam, intrinsics, vis, out) };
+        return;
+    }
+    draw_frame_generic(scene, prepared, cam, intrinsics, vis, out);
+}
+
+/// [`draw_frame_generic`] compiled for AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn draw_frame_avx2(
+    scene: &Scene,
+    prepared: &Prepared,
+    cam: &Camera,
+    intrinsics: &Intrinsics,
+    vis: &mut Visibility,
+    out: &mut RenderOutput,
+) {
+    draw_frame_generic(scene, prepared, cam, intrinsics, vis, out);
+}
+
+/// Pass 1 over every visible instance, then pass 2.
+#[inline(always)]
+fn draw_frame_generic(
+    scene: &Scene,
+    prepared: &Prepared,
+    cam: &Camera,
+    intrinsics: &Intrinsics,
+    vis: &mut Visibility,
+    out: &mut RenderOutput,
+) {
+    let width = intrinsics.width as usize;
+    let height = intrinsics.height as usize;
+    vis.width = width;
+    vis.height = height;
+    vis.inv_z.clear();
+    vis.inv_z.resize(width * height, 0.0);
+    vis.id.clear();
+    vis.id.resize(width * height, 0);
+    // Vertices are projected and snapped once (each is shared by several triangles);
+    // triangles whose vertices all lie in front of the near plane and inside the guard
+    // band take the fast path.
+    let g = GUARD_BAND_PX;
+    let mut screen: Vec<[i64; 2]> = Vec::new();
+    let mut inv_z: Vec<f32> = Vec::new();
+    let mut fast: Vec<bool> = Vec::new();
+    let (max_x, max_y) = (
+        i64::from(intrinsics.width) * SUBPIXEL_I,
+        i64::from(intrinsics.height) * SUBPIXEL_I,
+    );
+    for (ii, inst) in scene.instances.iter().enumerate() {
+        if !prepared.instance_visible[ii] {
+            continue;
+        }
+        let vo = prepared.vertex_offset[ii] as usize;
+        let to = prepared.triangle_offset[ii];
+        let pos = &prepared.camera_positions[vo..vo + inst.mesh.positions.len()];
+        screen.clear();
+        inv_z.clear();
+        fast.clear();
+        for p in pos {
+            if p[2] >= NEAR_PLANE_M {
+                let (u, v) = cam.project(*p);
+                fast.push(u >= -g && v >= -g && u <= cam.width + g && v <= cam.height + g);
+                screen.push(snap((u, v)));
+                inv_z.push(1.0 / p[2]);
+            } else {
+                fast.push(false);
+                screen.push([0, 0]);
+                inv_z.push(0.0);
             }
         }
-        shade(scene, &prepared, &cam, vis, out);
-    });
+        for (t, tri) in inst.mesh.triangles.iter().enumerate() {
+            let (a, b, c) = (tri[0] as usize, tri[1] as usize, tri[2] as usize);
+            if a >= pos.len() || b >= pos.len() || c >= pos.len() {
+                continue; // invalid mesh: skip the triangle rather than panic
+            }
+            let gid = to + t as u32 + 1;
+            if fast[a] && fast[b] && fast[c] {
+                let s = [screen[a], screen[b], screen[c]];
+                let outside = (s[0][0] < 0 && s[1][0] < 0 && s[2][0] < 0)
+                    || (s[0][1] < 0 && s[1][1] < 0 && s[2][1] < 0)
+                    || (s[0][0] > max_x && s[1][0] > max_x && s[2][0] > max_x)
+                    || (s[0][1] > max_y && s[1][1] > max_y && s[2][1] > max_y);
+                if !outside {
+                    raster_triangle(vis, s, [inv_z[a], inv_z[b], inv_z[c]], gid);
+                }
+            } else {
+                draw_triangle(cam, vis, [pos[a], pos[b], pos[c]], gid);
+            }
+        }
+    }
+    shade(scene, prepared, cam, vis, out);
 }
 
 /// Camera constants in `f32`, plus the clip planes.
@@ -358,7 +405,7 @@ fn plane_distance(plane: &[f32; 4], p: [f32; 3]) -> f32 {
 }
 
 /// Culls, clips and rasterises one camera-space triangle with id `gid` (> 0).
-#[inline]
+#[inline(always)]
 fn draw_triangle(cam: &Camera, vis: &mut Visibility, v: [[f32; 3]; 3], gid: u32) {
     let near = NEAR_PLANE_M;
     let all_front = v[0][2] >= near && v[1][2] >= near && v[2][2] >= near;
@@ -492,7 +539,7 @@ fn fill_bias(a: [i64; 2], b: [i64; 2]) -> i64 {
 }
 
 /// Rasterises a fixed-point screen triangle into the visibility buffers.
-#[inline]
+#[inline(always)]
 fn raster_triangle(vis: &mut Visibility, p: [[i64; 2]; 3], iz: [f32; 3], gid: u32) {
     raster_triangle_with(
         vis.width,
@@ -504,7 +551,8 @@ fn raster_triangle(vis: &mut Visibility, p: [[i64; 2]; 3], iz: [f32; 3], gid: u3
             let ids = &mut vis.id[start..start + count];
             // Branch-free depth test so the span loop vectorises.
             for (k, (zb, ib)) in depth.iter_mut().zip(ids.iter_mut()).enumerate() {
-                let z = z_start + k as f32 * dz_dx;
+                // `as i32` first: int → float is one instruction from i32, several from usize.
+                let z = z_start + k as i32 as f32 * dz_dx;
                 let nearer = z > *zb;
                 *zb = if nearer { z } else { *zb };
                 *ib = if nearer { gid } else { *ib };
@@ -746,6 +794,7 @@ struct ShadeConstants<'a> {
 
 /// Pass 2: one shading evaluation per covered pixel, in runs of consecutive pixels on the same
 /// triangle (per-triangle constants hoisted, branch-free inner loops).
+#[inline(always)]
 fn shade(
     scene: &Scene,
     prepared: &Prepared,
@@ -942,7 +991,7 @@ fn shade_run<const TEXTURED: bool, const SHINY: bool>(
         let mut code = [[0u16; LANES]; 3];
         for l in 0..LANES {
             let y = 0.2126 * albedo[0][l] + 0.7152 * albedo[1][l] + 0.0722 * albedo[2][l];
-            luma[l] = (y.max(0.0).min(1.0) * 255.0 + 0.5) as i32 as u8;
+            luma[l] = quantise_unit(y, 255.0) as u8;
             // Normal (unnormalised, turned to face the camera), view and light directions.
             let (mx, my, mz) = (nx[l] * tri.facing, ny[l] * tri.facing, nz[l] * tri.facing);
             let nn = (mx * mx + my * my + mz * mz).max(1e-30);
@@ -976,7 +1025,7 @@ fn shade_run<const TEXTURED: bool, const SHINY: bool>(
             }
             for ch in 0..3 {
                 let v = albedo[ch][l] * shade + spec;
-                code[ch][l] = (v.max(0.0).min(1.0) * 4095.0 + 0.5) as i32 as u16;
+                code[ch][l] = quantise_unit(v, 4095.0) as u16;
             }
         }
         for l in 0..n {
@@ -994,6 +1043,20 @@ fn shade_run<const TEXTURED: bool, const SHINY: bool>(
         }
         start += n;
     }
+}
+
+/// `(x.max(0.0).min(1.0) * steps + 0.5) as i32`, the nearest of `0..=steps` to `x · steps`
+/// (`x` clamped into `[0, 1]`, NaN counts as 0), for `steps` in `[0, 2^24]`.
+// `max(0).min(1)` instead of `clamp`: maps NaN to 0 instead of propagating it.
+#[allow(clippy::manual_clamp)]
+#[inline(always)]
+fn quantise_unit(x: f32, steps: f32) -> i32 {
+    let y = x.max(0.0).min(1.0) * steps + 0.5;
+    debug_assert!((0.0..=16_777_216.5).contains(&y));
+    // SAFETY: `max` returns its non-NaN operand, so `y` is finite and within
+    // `[0.5, steps + 0.5]`, which i32 represents; the plain `as i32` would add saturation
+    // checks that keep the lane loops from vectorising well.
+    unsafe { y.to_int_unchecked::<i32>() }
 }
 
 /// Lookup tables between sRGB `u8` and linear light.
