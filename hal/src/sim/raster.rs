@@ -906,8 +906,8 @@ fn shade(
 
 /// Pixels shaded together: the per-lane loops below compile to SIMD across pixels, which turns
 /// the long per-pixel dependency chain (division, square roots) from latency- into
-/// throughput-bound.
-const LANES: usize = 4;
+/// throughput-bound. Eight: one AVX2 register (two SSE2 ones).
+const LANES: usize = 8;
 
 /// Shades a run of pixels on one triangle: `rays_x[k]` is the normalised x of pixel k's ray,
 /// `ray_y` the row's.
