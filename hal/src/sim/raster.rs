@@ -130,7 +130,22 @@ impl RenderOutput {
 /// Renders `scene` as seen by a pinhole camera at `camera_from_world` with `intrinsics`
 /// (distortion ignored). Deterministic: the same inputs give the same bytes.
 pub fn render(scene: &Scene, camera_from_world: &Pose, intrinsics: &Intrinsics) -> RenderOutput {
-    let mut out = RenderOutput::empty();
+    // Zeroed allocations (`vec![0; n]` is a calloc): fresh pages come zero from the OS, so
+    // the buffers are written once, by the shading pass, instead of cleared first.
+    let (w, h) = (intrinsics.width, intrinsics.height);
+    let n = w as usize * h as usize;
+    let mut out = RenderOutput {
+        width: w,
+        height: h,
+        colour: RgbImage::new(w, h),
+        depth_m: vec![0.0; n],
+        instance: vec![0; n],
+        label: vec![0; n],
+        object_coords: vec![[0.0; 3]; n],
+        shiny: vec![false; n],
+        albedo_luma: vec![0; n],
+        normal_dot_view: vec![0.0; n],
+    };
     render_into(scene, camera_from_world, intrinsics, &mut out);
     out
 }
