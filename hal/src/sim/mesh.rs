@@ -9,7 +9,8 @@
 //! Conventions: positions in metres in the object frame; per-vertex unit normals; texture
 //! coordinates with `(0, 0)` at the bottom-left of the texture image and `v` up (the OBJ
 //! convention); triangles wind counter-clockwise seen from outside (the rasteriser draws both
-//! sides, the winding only orients normals).
+//! sides, the winding only orients normals, except on meshes flagged [`Mesh::closed`], whose
+//! back faces it may skip).
 
 use crate::geometry::Pose;
 use crate::{HalError, Result};
@@ -75,6 +76,15 @@ pub struct Mesh {
     pub triangle_material: Vec<u16>,
     /// The materials the triangles refer to.
     pub materials: Vec<Material>,
+    /// Whether the mesh is known to bound a solid: closed (each edge, by vertex position, is
+    /// shared by two triangles of opposite winding), counter-clockwise seen from outside and
+    /// not self-intersecting. Then, seen from outside, every triangle facing away from the
+    /// camera is hidden behind the mesh's own front faces, and the rasteriser skips those
+    /// triangles when the whole instance lies in front of its near plane. Set by
+    /// [`Mesh::cuboid`] and by [`Mesh::lathe`] for simple profiles from axis to axis, kept by
+    /// [`Mesh::merge`] when both meshes have it; `false` by default. Code that edits the
+    /// vectors directly must clear it unless it keeps those properties.
+    pub closed: bool,
 }
 
 /// The six faces of an axis-aligned box, in the order [`Mesh::cuboid_with_uv_rects`] takes
@@ -159,6 +169,9 @@ impl Mesh {
             mesh.push_triangle([a, b, c], m);
             mesh.push_triangle([a, c, d], m);
         }
+        // Shared corners are computed bit-identically above; a box with a non-positive or
+        // non-finite edge would be inside out or degenerate.
+        mesh.closed = size_m.iter().all(|&e| e.is_finite() && e > 0.0);
         mesh
     }
 
@@ -223,7 +236,59 @@ impl Mesh {
                 }
             }
         }
+        mesh.closed =
+            profile_bounds_solid(profile) && mesh.edges_pair_up() && mesh.signed_volume_m3() > 0.0;
         mesh
+    }
+
+    /// Whether every directed edge `a → b` (by vertex position) has as many partners `b → a`,
+    /// i.e. the surface is closed and consistently wound. False for invalid indices.
+    fn edges_pair_up(&self) -> bool {
+        use std::collections::HashMap;
+        // -0.0 and 0.0 are the same position.
+        let key = |p: [f32; 3]| p.map(|v| (v + 0.0).to_bits());
+        let mut edges: HashMap<([u32; 3], [u32; 3]), i64> = HashMap::new();
+        for t in &self.triangles {
+            let Some(v) = t
+                .iter()
+                .map(|&i| self.positions.get(i as usize).copied().map(key))
+                .collect::<Option<Vec<_>>>()
+            else {
+                return false;
+            };
+            for k in 0..3 {
+                let (a, b) = (v[k], v[(k + 1) % 3]);
+                if a == b {
+                    continue;
+                }
+                // Count a → b as +1 under the key (min, max) oriented one way, −1 the other.
+                if a < b {
+                    *edges.entry((a, b)).or_default() += 1;
+                } else {
+                    *edges.entry((b, a)).or_default() -= 1;
+                }
+            }
+        }
+        edges.values().all(|&n| n == 0)
+    }
+
+    /// Signed enclosed volume in m³ (divergence theorem); positive for a closed mesh wound
+    /// counter-clockwise seen from outside.
+    fn signed_volume_m3(&self) -> f64 {
+        let mut vol = 0.0f64;
+        for t in &self.triangles {
+            let v = t.map(|i| {
+                self.positions
+                    .get(i as usize)
+                    .copied()
+                    .unwrap_or([0.0; 3])
+                    .map(f64::from)
+            });
+            vol += v[0][0] * (v[1][1] * v[2][2] - v[1][2] * v[2][1])
+                - v[0][1] * (v[1][0] * v[2][2] - v[1][2] * v[2][0])
+                + v[0][2] * (v[1][0] * v[2][1] - v[1][1] * v[2][0]);
+        }
+        vol / 6.0
     }
 
     /// A flat disk of `radius_m` in the plane `z = z_m` facing +z, with planar texture
@@ -252,6 +317,8 @@ impl Mesh {
     /// Appends `other` transformed by `this_from_other` (positions and normals), keeping its
     /// materials.
     pub fn merge(&mut self, other: &Mesh, this_from_other: &Pose) {
+        // Rigid motions keep a solid a solid; an empty mesh adds nothing.
+        self.closed = (self.closed || self.triangles.is_empty()) && other.closed;
         let vertex_offset = self.positions.len() as u32;
         let material_offset = self.materials.len() as u16;
         self.materials.extend(other.materials.iter().cloned());
@@ -304,6 +371,8 @@ impl Mesh {
 
     /// Scales the vertices uniformly about the origin by `factor` (> 0).
     pub fn scale(&mut self, factor: f32) {
+        // A non-positive factor turns the mesh inside out or flattens it.
+        self.closed &= factor > 0.0;
         for p in &mut self.positions {
             for v in p.iter_mut() {
                 *v *= factor;
@@ -441,6 +510,73 @@ fn ring_angle(k: u32, segments: u32) -> (f32, f32) {
     (s as f32, c as f32)
 }
 
+/// Whether a [`Mesh::lathe`] profile sweeps out a solid without self-intersections: it starts
+/// and ends on the axis, keeps `r >= 0`, and its segments neither cross nor touch except at
+/// the points they share with their neighbours (no fold-backs either). Orientation is checked
+/// separately (signed volume).
+fn profile_bounds_solid(profile: &[(f32, f32)]) -> bool {
+    let pts: Vec<[f64; 2]> = profile
+        .iter()
+        .map(|&(r, z)| [f64::from(r), f64::from(z)])
+        .collect();
+    if pts.len() < 3
+        || pts
+            .iter()
+            .any(|p| !(p[0] >= 0.0 && p[0].is_finite() && p[1].is_finite()))
+        || pts[0][0] != 0.0
+        || pts[pts.len() - 1][0] != 0.0
+    {
+        return false;
+    }
+    // Segments, zero-length ones dropped (the lathe skips them too).
+    let mut seg: Vec<([f64; 2], [f64; 2])> = Vec::new();
+    for w in pts.windows(2) {
+        if w[0] != w[1] {
+            seg.push((w[0], w[1]));
+        }
+    }
+    let orient = |a: [f64; 2], b: [f64; 2], c: [f64; 2]| {
+        (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+    };
+    let on_segment = |a: [f64; 2], b: [f64; 2], p: [f64; 2]| {
+        orient(a, b, p) == 0.0
+            && p[0] >= a[0].min(b[0])
+            && p[0] <= a[0].max(b[0])
+            && p[1] >= a[1].min(b[1])
+            && p[1] <= a[1].max(b[1])
+    };
+    let touch = |(a, b): ([f64; 2], [f64; 2]), (c, d): ([f64; 2], [f64; 2])| {
+        let (o1, o2, o3, o4) = (
+            orient(a, b, c),
+            orient(a, b, d),
+            orient(c, d, a),
+            orient(c, d, b),
+        );
+        (o1 * o2 < 0.0 && o3 * o4 < 0.0)
+            || on_segment(a, b, c)
+            || on_segment(a, b, d)
+            || on_segment(c, d, a)
+            || on_segment(c, d, b)
+    };
+    for i in 0..seg.len() {
+        if i + 1 < seg.len() {
+            // Neighbours share a point; they must not run back over each other.
+            let (a, b) = seg[i];
+            let c = seg[i + 1].1;
+            let back = (b[0] - a[0]) * (c[0] - b[0]) + (b[1] - a[1]) * (c[1] - b[1]);
+            if orient(a, b, c) == 0.0 && back < 0.0 {
+                return false;
+            }
+        }
+        for j in i + 2..seg.len() {
+            if touch(seg[i], seg[j]) {
+                return false;
+            }
+        }
+    }
+    true
+}
+
 /// The point at radius `r`, height `z` and the `k`-th ring angle; every builder computes rims
 /// through this one function so shared rims are bit-identical.
 fn ring_point(r: f32, z: f32, k: u32, segments: u32) -> [f32; 3] {
@@ -565,6 +701,74 @@ mod tests {
         let (vol, closed) = closed_volume(&tube);
         assert!(closed);
         assert!(vol > 0.0);
+    }
+
+    /// `closed` is set only where the builder guarantees a solid, and the guarantee holds.
+    #[test]
+    fn closed_flag_marks_solids_only() {
+        let m = Material::matte([0.5; 3]);
+        let cube = Mesh::cuboid([0.1, 0.2, 0.3], m.clone());
+        assert!(cube.closed && closed_volume(&cube).1);
+        assert!(!Mesh::cuboid([0.1, -0.2, 0.3], m.clone()).closed);
+        let bottle = [
+            (0.0, 0.0),
+            (0.05, 0.0),
+            (0.05, 0.1),
+            (0.02, 0.14),
+            (0.0, 0.14),
+        ];
+        let solid = Mesh::lathe(&bottle, 24, m.clone());
+        let (vol, closed) = closed_volume(&solid);
+        assert!(solid.closed && closed && vol > 0.0);
+        // Walked the wrong way: closed but inside out.
+        let reversed: Vec<_> = bottle.iter().rev().copied().collect();
+        let inside_out = Mesh::lathe(&reversed, 24, m.clone());
+        assert!(closed_volume(&inside_out).1 && !inside_out.closed);
+        // Open profile, self-intersecting profile, fold-back, ring: not marked.
+        assert!(!Mesh::lathe(&[(0.0, 0.0), (0.05, 0.0), (0.05, 0.1)], 24, m.clone()).closed);
+        let crossing = [
+            (0.0, 0.0),
+            (0.05, 0.0),
+            (0.01, 0.1),
+            (0.06, 0.1),
+            (0.0, 0.05),
+        ];
+        assert!(!Mesh::lathe(&crossing, 24, m.clone()).closed);
+        let fold = [
+            (0.0, 0.0),
+            (0.05, 0.0),
+            (0.05, 0.1),
+            (0.05, 0.05),
+            (0.0, 0.05),
+        ];
+        assert!(!Mesh::lathe(&fold, 24, m.clone()).closed);
+        let tube = [
+            (0.02, 0.0),
+            (0.05, 0.0),
+            (0.05, 0.1),
+            (0.02, 0.1),
+            (0.02, 0.0),
+        ];
+        assert!(!Mesh::lathe(&tube, 24, m.clone()).closed);
+        assert!(!Mesh::disk_planar(0.1, 0.0, 24, m.clone()).closed);
+        assert!(!Mesh::new().closed);
+        // Merging keeps it only when both are solids; mirroring or flattening drops it.
+        let pose = nalgebra::Isometry3::translation(0.3, 0.0, 0.0);
+        let both = Mesh::new()
+            .with(&cube, &pose)
+            .with(&solid, &Pose::identity());
+        assert!(both.closed && closed_volume(&both).1);
+        assert!(
+            !both
+                .clone()
+                .with(&Mesh::disk_planar(0.1, 0.0, 8, m), &pose)
+                .closed
+        );
+        let mut scaled = solid.clone();
+        scaled.scale(2.0);
+        assert!(scaled.closed);
+        scaled.scale(-1.0);
+        assert!(!scaled.closed);
     }
 
     #[test]

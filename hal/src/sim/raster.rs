@@ -21,7 +21,9 @@
 //!   edge shared by two triangles belongs to exactly one of them (no cracks, no double pixels).
 //!   1/z, which is affine in screen space, is interpolated for the depth test (nearer wins; on a
 //!   tie the first drawn stays). Both faces of every triangle are drawn, so open meshes and
-//!   views from inside closed ones work. The pass stores 1/z and the triangle id per pixel.
+//!   views from inside closed ones work; only for meshes marked [`super::mesh::Mesh::closed`]
+//!   and wholly in front of the near plane are back faces skipped (provably hidden, see
+//!   `raster_triangle_with`). The pass stores 1/z and the triangle id per pixel.
 //! - **Pass 2 (deferred shading)**: each covered pixel is shaded once. Its barycentrics are
 //!   recovered by intersecting the pixel's ray with the triangle's plane in camera space —
 //!   perspective-correct by construction (the ratio of two functions linear in the ray
@@ -260,6 +262,7 @@ fn draw_frame_generic(
         }
         let vo = prepared.vertex_offset[ii] as usize;
         let to = prepared.triangle_offset[ii];
+        let cull = prepared.cull_back_faces[ii];
         let pos = &prepared.camera_positions[vo..vo + inst.mesh.positions.len()];
         screen.clear();
         inv_z.clear();
@@ -289,10 +292,10 @@ fn draw_frame_generic(
                     || (s[0][0] > max_x && s[1][0] > max_x && s[2][0] > max_x)
                     || (s[0][1] > max_y && s[1][1] > max_y && s[2][1] > max_y);
                 if !outside {
-                    raster_triangle(vis, s, [inv_z[a], inv_z[b], inv_z[c]], gid);
+                    raster_triangle(vis, s, [inv_z[a], inv_z[b], inv_z[c]], gid, cull);
                 }
             } else {
-                draw_triangle(cam, vis, [pos[a], pos[b], pos[c]], gid);
+                draw_triangle(cam, vis, [pos[a], pos[b], pos[c]], gid, cull);
             }
         }
     }
@@ -357,6 +360,8 @@ struct Prepared {
     /// Prefix sums of triangle counts; `len = instances + 1`.
     triangle_offset: Vec<u32>,
     instance_visible: Vec<bool>,
+    /// Closed meshes wholly in front of the near plane: their back-facing triangles are hidden.
+    cull_back_faces: Vec<bool>,
     light_camera: [f32; 3],
 }
 
@@ -367,6 +372,7 @@ fn prepare(scene: &Scene, camera_from_world: &Pose) -> Prepared {
     let mut vertex_offset = Vec::with_capacity(scene.instances.len());
     let mut triangle_offset = Vec::with_capacity(scene.instances.len() + 1);
     let mut instance_visible = Vec::with_capacity(scene.instances.len());
+    let mut cull_back_faces = Vec::with_capacity(scene.instances.len());
     let mut triangles = 0u32;
     for inst in &scene.instances {
         vertex_offset.push(camera_positions.len() as u32);
@@ -380,7 +386,7 @@ fn prepare(scene: &Scene, camera_from_world: &Pose) -> Prepared {
         let t = camera_from_object.translation.vector;
         let r32 = r.map(|v| v as f32);
         let t32 = [t.x as f32, t.y as f32, t.z as f32];
-        let mut any_in_front = false;
+        let (mut any_in_front, mut all_in_front) = (false, true);
         for p in &inst.mesh.positions {
             let q = [
                 r32[(0, 0)] * p[0] + r32[(0, 1)] * p[1] + r32[(0, 2)] * p[2] + t32[0],
@@ -388,6 +394,7 @@ fn prepare(scene: &Scene, camera_from_world: &Pose) -> Prepared {
                 r32[(2, 0)] * p[0] + r32[(2, 1)] * p[1] + r32[(2, 2)] * p[2] + t32[2],
             ];
             any_in_front |= q[2] >= NEAR_PLANE_M;
+            all_in_front &= q[2] >= NEAR_PLANE_M;
             camera_positions.push(q);
         }
         for n in &inst.mesh.normals {
@@ -400,6 +407,7 @@ fn prepare(scene: &Scene, camera_from_world: &Pose) -> Prepared {
         // Meshes whose normal array is short (invalid) still render, with a default normal.
         camera_normals.resize(camera_positions.len(), [0.0, 0.0, -1.0]);
         instance_visible.push(any_in_front);
+        cull_back_faces.push(inst.mesh.closed && all_in_front);
     }
     triangle_offset.push(triangles);
     let [lx, ly, lz] = scene.light_position_world;
@@ -410,6 +418,7 @@ fn prepare(scene: &Scene, camera_from_world: &Pose) -> Prepared {
         vertex_offset,
         triangle_offset,
         instance_visible,
+        cull_back_faces,
         light_camera: [l.x as f32, l.y as f32, l.z as f32],
     }
 }
@@ -419,9 +428,10 @@ fn plane_distance(plane: &[f32; 4], p: [f32; 3]) -> f32 {
     plane[0] * p[0] + plane[1] * p[1] + plane[2] * p[2] + plane[3]
 }
 
-/// Culls, clips and rasterises one camera-space triangle with id `gid` (> 0).
+/// Culls, clips and rasterises one camera-space triangle with id `gid` (> 0); `cull_back`:
+/// see [`raster_triangle_with`].
 #[inline(always)]
-fn draw_triangle(cam: &Camera, vis: &mut Visibility, v: [[f32; 3]; 3], gid: u32) {
+fn draw_triangle(cam: &Camera, vis: &mut Visibility, v: [[f32; 3]; 3], gid: u32, cull_back: bool) {
     let near = NEAR_PLANE_M;
     let all_front = v[0][2] >= near && v[1][2] >= near && v[2][2] >= near;
     if all_front {
@@ -443,6 +453,7 @@ fn draw_triangle(cam: &Camera, vis: &mut Visibility, v: [[f32; 3]; 3], gid: u32)
                 [snap(s[0]), snap(s[1]), snap(s[2])],
                 [1.0 / v[0][2], 1.0 / v[1][2], 1.0 / v[2][2]],
                 gid,
+                cull_back,
             );
             return;
         }
@@ -499,7 +510,13 @@ fn draw_triangle(cam: &Camera, vis: &mut Visibility, v: [[f32; 3]; 3], gid: u32)
         iz[i] = 1.0 / z;
     }
     for i in 1..n - 1 {
-        raster_triangle(vis, [s[0], s[i], s[i + 1]], [iz[0], iz[i], iz[i + 1]], gid);
+        raster_triangle(
+            vis,
+            [s[0], s[i], s[i + 1]],
+            [iz[0], iz[i], iz[i + 1]],
+            gid,
+            cull_back,
+        );
     }
 }
 
@@ -555,12 +572,19 @@ fn fill_bias(a: [i64; 2], b: [i64; 2]) -> i64 {
 
 /// Rasterises a fixed-point screen triangle into the visibility buffers.
 #[inline(always)]
-fn raster_triangle(vis: &mut Visibility, p: [[i64; 2]; 3], iz: [f32; 3], gid: u32) {
+fn raster_triangle(
+    vis: &mut Visibility,
+    p: [[i64; 2]; 3],
+    iz: [f32; 3],
+    gid: u32,
+    cull_back: bool,
+) {
     raster_triangle_with(
         vis.width,
         vis.height,
         p,
         iz,
+        cull_back,
         |start, count, z_start, dz_dx| {
             let depth = &mut vis.inv_z[start..start + count];
             let ids = &mut vis.id[start..start + count];
@@ -578,17 +602,28 @@ fn raster_triangle(vis: &mut Visibility, p: [[i64; 2]; 3], iz: [f32; 3], gid: u3
 
 /// The coverage loop: calls `span(first pixel index, pixel count, 1/z at the first pixel,
 /// d(1/z)/dx)` for each row's run of covered pixel centres.
+///
+/// `cull_back` skips triangles whose snapped screen triangle faces away from the camera
+/// (clockwise in pixel coordinates), for closed meshes wholly in front of the near plane
+/// ([`super::mesh::Mesh::closed`]). That changes no pixel's coverage: the drawn triangles of
+/// such a mesh pair up along shared edges (bit-identical snapped end points, clipped edges cut
+/// identically), and the fill rule is a consistent tie-break, so at every pixel centre the
+/// triangles covering it wind to zero in sum (the projection of a closed surface, whose
+/// guard-band cuts lie outside the image): for each back face there is a front face of the
+/// same mesh, and in exact arithmetic a front face is nearer (the camera is outside the
+/// solid). Only the rounding of 1/z could have let a back face win.
 #[inline(always)]
 fn raster_triangle_with(
     width: usize,
     height: usize,
     p: [[i64; 2]; 3],
     iz: [f32; 3],
+    cull_back: bool,
     mut span: impl FnMut(usize, usize, f32, f32),
 ) {
     let (mut p, mut iz) = (p, iz);
     let mut area = edge(p[0], p[1], p[2]);
-    if area == 0 {
+    if area == 0 || (cull_back && area < 0) {
         return;
     }
     if area < 0 {
@@ -1199,7 +1234,7 @@ pub fn coverage_counts(intrinsics: &Intrinsics, triangles: &[[[f32; 3]; 3]]) -> 
         }
         let s = tri.map(|p| snap(cam.project(p)));
         let iz = tri.map(|p| 1.0 / p[2]);
-        raster_triangle_with(w, h, s, iz, |start, count, _, _| {
+        raster_triangle_with(w, h, s, iz, false, |start, count, _, _| {
             for c in &mut counts[start..start + count] {
                 *c += 1;
             }
@@ -1284,6 +1319,100 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// Skipping the back faces of closed meshes changes no pixel's owner: the same scene with
+    /// `Mesh::closed` cleared (everything drawn) gives the same instances and labels
+    /// everywhere and the same depth up to the rounding that may have let a back face win.
+    #[test]
+    fn back_face_culling_of_closed_meshes_keeps_every_pixel() {
+        use super::super::mesh::{Instance, Mesh};
+        use nalgebra::{Isometry3, Vector3};
+        use rand::{Rng, SeedableRng};
+        use std::sync::Arc;
+        let k = camera(200, 150);
+        let m = Material::matte([0.7, 0.5, 0.3]);
+        let bottle = Mesh::lathe(
+            &[
+                (0.0, 0.0),
+                (0.05, 0.0),
+                (0.05, 0.1),
+                (0.02, 0.14),
+                (0.02, 0.16),
+                (0.0, 0.16),
+            ],
+            40,
+            m.clone(),
+        );
+        let block = Mesh::cuboid([0.08, 0.05, 0.03], m.clone()).with(
+            &Mesh::cuboid([0.02, 0.02, 0.1], m),
+            &Isometry3::translation(0.0, 0.0, 0.05),
+        );
+        assert!(bottle.closed && block.closed);
+        let mut rng = rand_pcg::Pcg32::seed_from_u64(7);
+        let mut differing = 0;
+        let mut covered = 0;
+        for view in 0..12 {
+            let mut place = |mesh: &Mesh, id: u16, closed: bool| {
+                let mut mesh = mesh.clone();
+                mesh.closed = closed;
+                Instance {
+                    mesh: Arc::new(mesh),
+                    world_from_object: Isometry3::new(
+                        Vector3::new(
+                            rng.random_range(-0.1..0.1),
+                            rng.random_range(-0.1..0.1),
+                            rng.random_range(-0.05..0.05),
+                        ),
+                        Vector3::new(
+                            rng.random_range(-3.0..3.0),
+                            rng.random_range(-3.0..3.0),
+                            rng.random_range(-3.0..3.0),
+                        ),
+                    ),
+                    instance_id: id,
+                    label: id as u8 * 10,
+                }
+            };
+            let culled = Scene {
+                instances: vec![place(&bottle, 1, true), place(&block, 2, true)],
+                light_position_world: [0.0, 0.0, 1.0],
+                light_intensity: 0.5,
+                ambient: 0.3,
+                background: [0, 0, 0],
+            };
+            let mut drawn = culled.clone();
+            for inst in &mut drawn.instances {
+                let mut mesh = (*inst.mesh).clone();
+                mesh.closed = false;
+                inst.mesh = Arc::new(mesh);
+            }
+            // Views from far to so close that the near plane cuts the meshes (no culling then).
+            let distance = 0.6 - 0.05 * view as f64;
+            let eye = nalgebra::Point3::new(
+                distance * (view as f64).cos(),
+                distance * (view as f64).sin(),
+                0.3 - 0.05 * view as f64,
+            );
+            let pose = crate::geometry::look_at(&eye, &nalgebra::Point3::origin(), &Vector3::z());
+            let a = render(&culled, &pose, &k);
+            let b = render(&drawn, &pose, &k);
+            assert_eq!(a.instance, b.instance, "view {view}");
+            assert_eq!(a.label, b.label, "view {view}");
+            for (da, db) in a.depth_m.iter().zip(&b.depth_m) {
+                assert_eq!(*da == 0.0, *db == 0.0);
+                if da != db {
+                    differing += 1;
+                    assert!(
+                        (da - db).abs() <= 1e-3 * da.abs(),
+                        "view {view}: {da} vs {db}"
+                    );
+                }
+            }
+            covered += a.covered_pixels();
+        }
+        assert!(covered > 20_000, "{covered}");
+        assert!(differing * 1000 <= covered, "{differing} of {covered}");
     }
 
     #[test]
