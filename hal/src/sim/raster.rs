@@ -168,6 +168,7 @@ pub fn render_into(
                 height: 0,
                 inv_z: Vec::new(),
                 id: Vec::new(),
+                clean: false,
             })
         };
     }
@@ -185,6 +186,7 @@ pub fn render_into(
                     height: 0,
                     inv_z: Vec::new(),
                     id: Vec::new(),
+                    clean: false,
                 };
                 &mut fresh
             }
@@ -239,12 +241,17 @@ fn draw_frame_generic(
 ) {
     let width = intrinsics.width as usize;
     let height = intrinsics.height as usize;
-    vis.width = width;
-    vis.height = height;
-    vis.inv_z.clear();
-    vis.inv_z.resize(width * height, 0.0);
-    vis.id.clear();
-    vis.id.resize(width * height, 0);
+    // The shading pass leaves the buffers cleared behind it; clear here only when it did not
+    // (first frame, another size).
+    if !(vis.clean && vis.width == width && vis.height == height) {
+        vis.width = width;
+        vis.height = height;
+        vis.inv_z.clear();
+        vis.inv_z.resize(width * height, 0.0);
+        vis.id.clear();
+        vis.id.resize(width * height, 0);
+    }
+    vis.clean = false;
     // Vertices are projected and snapped once (each is shared by several triangles);
     // triangles whose vertices all lie in front of the near plane and inside the guard
     // band take the fast path.
@@ -350,6 +357,9 @@ struct Visibility {
     height: usize,
     inv_z: Vec<f32>,
     id: Vec<u32>,
+    /// Both buffers are all zero at `width × height` (the shading pass clears each row after
+    /// reading it, while it is in cache), so the next frame need not clear them.
+    clean: bool,
 }
 
 /// Camera-space vertices of every instance, concatenated.
@@ -849,7 +859,7 @@ fn shade(
     scene: &Scene,
     prepared: &Prepared,
     cam: &Camera,
-    vis: &Visibility,
+    vis: &mut Visibility,
     output: &mut RenderOutput,
 ) {
     let (w, h) = (vis.width, vis.height);
@@ -949,7 +959,10 @@ fn shade(
             }
             i = end;
         }
+        vis.id[row..row + w].fill(0);
+        vis.inv_z[row..row + w].fill(0.0);
     }
+    vis.clean = vis.id.len() == n && vis.inv_z.len() == n;
     output.colour = RgbImage::from_raw(w as u32, h as u32, colour_raw)
         .unwrap_or_else(|| RgbImage::new(w as u32, h as u32));
 }
