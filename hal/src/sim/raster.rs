@@ -1428,6 +1428,38 @@ mod tests {
         assert!(differing * 1000 <= covered, "{differing} of {covered}");
     }
 
+    /// The visibility buffers the shading pass leaves cleared are really clear: a frame after
+    /// frames of other scenes and sizes equals the first one.
+    #[test]
+    fn frames_do_not_leak_into_each_other() {
+        use super::super::mesh::{Instance, Mesh};
+        use std::sync::Arc;
+        let scene = |size: f32| Scene {
+            instances: vec![Instance {
+                mesh: Arc::new(Mesh::cuboid([size; 3], Material::matte([0.8; 3]))),
+                world_from_object: nalgebra::Isometry3::translation(0.0, 0.0, 1.0),
+                instance_id: 3,
+                label: 4,
+            }],
+            light_position_world: [0.0, 0.0, 0.0],
+            light_intensity: 0.5,
+            ambient: 0.2,
+            background: [9, 9, 9],
+        };
+        let (small, big) = (scene(0.2), scene(1.5));
+        let pose = Pose::identity();
+        let first = render(&small, &pose, &camera(64, 48));
+        let mut other = RenderOutput::empty();
+        render_into(&big, &pose, &camera(80, 60), &mut other);
+        render_into(&big, &pose, &camera(64, 48), &mut other);
+        assert!(other.covered_pixels() > first.covered_pixels());
+        let again = render(&small, &pose, &camera(64, 48));
+        assert!(first.covered_pixels() > 100);
+        assert_eq!(first.instance, again.instance);
+        assert_eq!(first.depth_m, again.depth_m);
+        assert_eq!(first.colour, again.colour);
+    }
+
     #[test]
     fn srgb_tables_round_trip() {
         let lut = SrgbTables::get();
