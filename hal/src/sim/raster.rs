@@ -21,7 +21,9 @@
 //!   edge shared by two triangles belongs to exactly one of them (no cracks, no double pixels).
 //!   1/z, which is affine in screen space, is interpolated for the depth test (nearer wins; on a
 //!   tie the first drawn stays). Both faces of every triangle are drawn, so open meshes and
-//!   views from inside closed ones work. The pass stores 1/z and the triangle id per pixel.
+//!   views from inside closed ones work; only for meshes marked [`super::mesh::Mesh::closed`]
+//!   and wholly in front of the near plane are back faces skipped (provably hidden, see
+//!   `raster_triangle_with`). The pass stores 1/z and the triangle id per pixel.
 //! - **Pass 2 (deferred shading)**: each covered pixel is shaded once. Its barycentrics are
 //!   recovered by intersecting the pixel's ray with the triangle's plane in camera space —
 //!   perspective-correct by construction (the ratio of two functions linear in the ray
@@ -130,7 +132,22 @@ impl RenderOutput {
 /// Renders `scene` as seen by a pinhole camera at `camera_from_world` with `intrinsics`
 /// (distortion ignored). Deterministic: the same inputs give the same bytes.
 pub fn render(scene: &Scene, camera_from_world: &Pose, intrinsics: &Intrinsics) -> RenderOutput {
-    let mut out = RenderOutput::empty();
+    // Zeroed allocations (`vec![0; n]` is a calloc): fresh pages come zero from the OS, so
+    // the buffers are written once, by the shading pass, instead of cleared first.
+    let (w, h) = (intrinsics.width, intrinsics.height);
+    let n = w as usize * h as usize;
+    let mut out = RenderOutput {
+        width: w,
+        height: h,
+        colour: RgbImage::new(w, h),
+        depth_m: vec![0.0; n],
+        instance: vec![0; n],
+        label: vec![0; n],
+        object_coords: vec![[0.0; 3]; n],
+        shiny: vec![false; n],
+        albedo_luma: vec![0; n],
+        normal_dot_view: vec![0.0; n],
+    };
     render_into(scene, camera_from_world, intrinsics, &mut out);
     out
 }
@@ -151,11 +168,10 @@ pub fn render_into(
                 height: 0,
                 inv_z: Vec::new(),
                 id: Vec::new(),
+                clean: false,
             })
         };
     }
-    let width = intrinsics.width as usize;
-    let height = intrinsics.height as usize;
     let prepared = prepare(scene, camera_from_world);
     let cam = Camera::new(intrinsics);
     VISIBILITY.with(|cell| {
@@ -170,71 +186,127 @@ pub fn render_into(
                     height: 0,
                     inv_z: Vec::new(),
                     id: Vec::new(),
+                    clean: false,
                 };
                 &mut fresh
             }
         };
+        draw_frame(scene, &prepared, &cam, intrinsics, vis, out);
+    });
+}
+
+/// Both passes of one frame, with the fastest instruction set the CPU offers. The AVX2 build
+/// of the same code gives bit-identical results: it only widens the vectorised loops (no FMA,
+/// which would change rounding).
+fn draw_frame(
+    scene: &Scene,
+    prepared: &Prepared,
+    cam: &Camera,
+    intrinsics: &Intrinsics,
+    vis: &mut Visibility,
+    out: &mut RenderOutput,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2 (checked just above).
+        unsafe { draw_frame_avx2(scene, prepared, cam, intrinsics, vis, out) };
+        return;
+    }
+    draw_frame_generic(scene, prepared, cam, intrinsics, vis, out);
+}
+
+/// [`draw_frame_generic`] compiled for AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn draw_frame_avx2(
+    scene: &Scene,
+    prepared: &Prepared,
+    cam: &Camera,
+    intrinsics: &Intrinsics,
+    vis: &mut Visibility,
+    out: &mut RenderOutput,
+) {
+    draw_frame_generic(scene, prepared, cam, intrinsics, vis, out);
+}
+
+/// Pass 1 over every visible instance, then pass 2.
+#[inline(always)]
+fn draw_frame_generic(
+    scene: &Scene,
+    prepared: &Prepared,
+    cam: &Camera,
+    intrinsics: &Intrinsics,
+    vis: &mut Visibility,
+    out: &mut RenderOutput,
+) {
+    let width = intrinsics.width as usize;
+    let height = intrinsics.height as usize;
+    // The shading pass leaves the buffers cleared behind it; clear here only when it did not
+    // (first frame, another size).
+    if !(vis.clean && vis.width == width && vis.height == height) {
         vis.width = width;
         vis.height = height;
         vis.inv_z.clear();
         vis.inv_z.resize(width * height, 0.0);
         vis.id.clear();
         vis.id.resize(width * height, 0);
-        // Vertices are projected and snapped once (each is shared by several triangles);
-        // triangles whose vertices all lie in front of the near plane and inside the guard
-        // band take the fast path.
-        let g = GUARD_BAND_PX;
-        let mut screen: Vec<[i64; 2]> = Vec::new();
-        let mut inv_z: Vec<f32> = Vec::new();
-        let mut fast: Vec<bool> = Vec::new();
-        let (max_x, max_y) = (
-            i64::from(intrinsics.width) * SUBPIXEL_I,
-            i64::from(intrinsics.height) * SUBPIXEL_I,
-        );
-        for (ii, inst) in scene.instances.iter().enumerate() {
-            if !prepared.instance_visible[ii] {
-                continue;
-            }
-            let vo = prepared.vertex_offset[ii] as usize;
-            let to = prepared.triangle_offset[ii];
-            let pos = &prepared.camera_positions[vo..vo + inst.mesh.positions.len()];
-            screen.clear();
-            inv_z.clear();
-            fast.clear();
-            for p in pos {
-                if p[2] >= NEAR_PLANE_M {
-                    let (u, v) = cam.project(*p);
-                    fast.push(u >= -g && v >= -g && u <= cam.width + g && v <= cam.height + g);
-                    screen.push(snap((u, v)));
-                    inv_z.push(1.0 / p[2]);
-                } else {
-                    fast.push(false);
-                    screen.push([0, 0]);
-                    inv_z.push(0.0);
-                }
-            }
-            for (t, tri) in inst.mesh.triangles.iter().enumerate() {
-                let (a, b, c) = (tri[0] as usize, tri[1] as usize, tri[2] as usize);
-                if a >= pos.len() || b >= pos.len() || c >= pos.len() {
-                    continue; // invalid mesh: skip the triangle rather than panic
-                }
-                let gid = to + t as u32 + 1;
-                if fast[a] && fast[b] && fast[c] {
-                    let s = [screen[a], screen[b], screen[c]];
-                    let outside = (s[0][0] < 0 && s[1][0] < 0 && s[2][0] < 0)
-                        || (s[0][1] < 0 && s[1][1] < 0 && s[2][1] < 0)
-                        || (s[0][0] > max_x && s[1][0] > max_x && s[2][0] > max_x)
-                        || (s[0][1] > max_y && s[1][1] > max_y && s[2][1] > max_y);
-                    if !outside {
-                        raster_triangle(vis, s, [inv_z[a], inv_z[b], inv_z[c]], gid);
-                    }
-                } else {
-                    draw_triangle(&cam, vis, [pos[a], pos[b], pos[c]], gid);
-                }
+    }
+    vis.clean = false;
+    // Vertices are projected and snapped once (each is shared by several triangles);
+    // triangles whose vertices all lie in front of the near plane and inside the guard
+    // band take the fast path.
+    let g = GUARD_BAND_PX;
+    let mut screen: Vec<[i64; 2]> = Vec::new();
+    let mut inv_z: Vec<f32> = Vec::new();
+    let mut fast: Vec<bool> = Vec::new();
+    let (max_x, max_y) = (
+        i64::from(intrinsics.width) * SUBPIXEL_I,
+        i64::from(intrinsics.height) * SUBPIXEL_I,
+    );
+    for (ii, inst) in scene.instances.iter().enumerate() {
+        if !prepared.instance_visible[ii] {
+            continue;
+        }
+        let vo = prepared.vertex_offset[ii] as usize;
+        let to = prepared.triangle_offset[ii];
+        let cull = prepared.cull_back_faces[ii];
+        let pos = &prepared.camera_positions[vo..vo + inst.mesh.positions.len()];
+        screen.clear();
+        inv_z.clear();
+        fast.clear();
+        for p in pos {
+            if p[2] >= NEAR_PLANE_M {
+                let (u, v) = cam.project(*p);
+                fast.push(u >= -g && v >= -g && u <= cam.width + g && v <= cam.height + g);
+                screen.push(snap((u, v)));
+                inv_z.push(1.0 / p[2]);
+            } else {
+                fast.push(false);
+                screen.push([0, 0]);
+                inv_z.push(0.0);
             }
         }
-        shade(scene, &prepared, &cam, vis, out);
-    });
+        for (t, tri) in inst.mesh.triangles.iter().enumerate() {
+            let (a, b, c) = (tri[0] as usize, tri[1] as usize, tri[2] as usize);
+            if a >= pos.len() || b >= pos.len() || c >= pos.len() {
+                continue; // invalid mesh: skip the triangle rather than panic
+            }
+            let gid = to + t as u32 + 1;
+            if fast[a] && fast[b] && fast[c] {
+                let s = [screen[a], screen[b], screen[c]];
+                let outside = (s[0][0] < 0 && s[1][0] < 0 && s[2][0] < 0)
+                    || (s[0][1] < 0 && s[1][1] < 0 && s[2][1] < 0)
+                    || (s[0][0] > max_x && s[1][0] > max_x && s[2][0] > max_x)
+                    || (s[0][1] > max_y && s[1][1] > max_y && s[2][1] > max_y);
+                if !outside {
+                    raster_triangle(vis, s, [inv_z[a], inv_z[b], inv_z[c]], gid, cull);
+                }
+            } else {
+                draw_triangle(cam, vis, [pos[a], pos[b], pos[c]], gid, cull);
+            }
+        }
+    }
+    shade(scene, prepared, cam, vis, out);
 }
 
 /// Camera constants in `f32`, plus the clip planes.
@@ -285,6 +357,9 @@ struct Visibility {
     height: usize,
     inv_z: Vec<f32>,
     id: Vec<u32>,
+    /// Both buffers are all zero at `width × height` (the shading pass clears each row after
+    /// reading it, while it is in cache), so the next frame need not clear them.
+    clean: bool,
 }
 
 /// Camera-space vertices of every instance, concatenated.
@@ -295,6 +370,8 @@ struct Prepared {
     /// Prefix sums of triangle counts; `len = instances + 1`.
     triangle_offset: Vec<u32>,
     instance_visible: Vec<bool>,
+    /// Closed meshes wholly in front of the near plane: their back-facing triangles are hidden.
+    cull_back_faces: Vec<bool>,
     light_camera: [f32; 3],
 }
 
@@ -305,6 +382,7 @@ fn prepare(scene: &Scene, camera_from_world: &Pose) -> Prepared {
     let mut vertex_offset = Vec::with_capacity(scene.instances.len());
     let mut triangle_offset = Vec::with_capacity(scene.instances.len() + 1);
     let mut instance_visible = Vec::with_capacity(scene.instances.len());
+    let mut cull_back_faces = Vec::with_capacity(scene.instances.len());
     let mut triangles = 0u32;
     for inst in &scene.instances {
         vertex_offset.push(camera_positions.len() as u32);
@@ -318,7 +396,7 @@ fn prepare(scene: &Scene, camera_from_world: &Pose) -> Prepared {
         let t = camera_from_object.translation.vector;
         let r32 = r.map(|v| v as f32);
         let t32 = [t.x as f32, t.y as f32, t.z as f32];
-        let mut any_in_front = false;
+        let (mut any_in_front, mut all_in_front) = (false, true);
         for p in &inst.mesh.positions {
             let q = [
                 r32[(0, 0)] * p[0] + r32[(0, 1)] * p[1] + r32[(0, 2)] * p[2] + t32[0],
@@ -326,6 +404,7 @@ fn prepare(scene: &Scene, camera_from_world: &Pose) -> Prepared {
                 r32[(2, 0)] * p[0] + r32[(2, 1)] * p[1] + r32[(2, 2)] * p[2] + t32[2],
             ];
             any_in_front |= q[2] >= NEAR_PLANE_M;
+            all_in_front &= q[2] >= NEAR_PLANE_M;
             camera_positions.push(q);
         }
         for n in &inst.mesh.normals {
@@ -338,6 +417,7 @@ fn prepare(scene: &Scene, camera_from_world: &Pose) -> Prepared {
         // Meshes whose normal array is short (invalid) still render, with a default normal.
         camera_normals.resize(camera_positions.len(), [0.0, 0.0, -1.0]);
         instance_visible.push(any_in_front);
+        cull_back_faces.push(inst.mesh.closed && all_in_front);
     }
     triangle_offset.push(triangles);
     let [lx, ly, lz] = scene.light_position_world;
@@ -348,6 +428,7 @@ fn prepare(scene: &Scene, camera_from_world: &Pose) -> Prepared {
         vertex_offset,
         triangle_offset,
         instance_visible,
+        cull_back_faces,
         light_camera: [l.x as f32, l.y as f32, l.z as f32],
     }
 }
@@ -357,9 +438,10 @@ fn plane_distance(plane: &[f32; 4], p: [f32; 3]) -> f32 {
     plane[0] * p[0] + plane[1] * p[1] + plane[2] * p[2] + plane[3]
 }
 
-/// Culls, clips and rasterises one camera-space triangle with id `gid` (> 0).
-#[inline]
-fn draw_triangle(cam: &Camera, vis: &mut Visibility, v: [[f32; 3]; 3], gid: u32) {
+/// Culls, clips and rasterises one camera-space triangle with id `gid` (> 0); `cull_back`:
+/// see [`raster_triangle_with`].
+#[inline(always)]
+fn draw_triangle(cam: &Camera, vis: &mut Visibility, v: [[f32; 3]; 3], gid: u32, cull_back: bool) {
     let near = NEAR_PLANE_M;
     let all_front = v[0][2] >= near && v[1][2] >= near && v[2][2] >= near;
     if all_front {
@@ -381,6 +463,7 @@ fn draw_triangle(cam: &Camera, vis: &mut Visibility, v: [[f32; 3]; 3], gid: u32)
                 [snap(s[0]), snap(s[1]), snap(s[2])],
                 [1.0 / v[0][2], 1.0 / v[1][2], 1.0 / v[2][2]],
                 gid,
+                cull_back,
             );
             return;
         }
@@ -437,7 +520,13 @@ fn draw_triangle(cam: &Camera, vis: &mut Visibility, v: [[f32; 3]; 3], gid: u32)
         iz[i] = 1.0 / z;
     }
     for i in 1..n - 1 {
-        raster_triangle(vis, [s[0], s[i], s[i + 1]], [iz[0], iz[i], iz[i + 1]], gid);
+        raster_triangle(
+            vis,
+            [s[0], s[i], s[i + 1]],
+            [iz[0], iz[i], iz[i + 1]],
+            gid,
+            cull_back,
+        );
     }
 }
 
@@ -492,19 +581,27 @@ fn fill_bias(a: [i64; 2], b: [i64; 2]) -> i64 {
 }
 
 /// Rasterises a fixed-point screen triangle into the visibility buffers.
-#[inline]
-fn raster_triangle(vis: &mut Visibility, p: [[i64; 2]; 3], iz: [f32; 3], gid: u32) {
+#[inline(always)]
+fn raster_triangle(
+    vis: &mut Visibility,
+    p: [[i64; 2]; 3],
+    iz: [f32; 3],
+    gid: u32,
+    cull_back: bool,
+) {
     raster_triangle_with(
         vis.width,
         vis.height,
         p,
         iz,
+        cull_back,
         |start, count, z_start, dz_dx| {
             let depth = &mut vis.inv_z[start..start + count];
             let ids = &mut vis.id[start..start + count];
             // Branch-free depth test so the span loop vectorises.
             for (k, (zb, ib)) in depth.iter_mut().zip(ids.iter_mut()).enumerate() {
-                let z = z_start + k as f32 * dz_dx;
+                // `as i32` first: int → float is one instruction from i32, several from usize.
+                let z = z_start + k as i32 as f32 * dz_dx;
                 let nearer = z > *zb;
                 *zb = if nearer { z } else { *zb };
                 *ib = if nearer { gid } else { *ib };
@@ -515,17 +612,28 @@ fn raster_triangle(vis: &mut Visibility, p: [[i64; 2]; 3], iz: [f32; 3], gid: u3
 
 /// The coverage loop: calls `span(first pixel index, pixel count, 1/z at the first pixel,
 /// d(1/z)/dx)` for each row's run of covered pixel centres.
+///
+/// `cull_back` skips triangles whose snapped screen triangle faces away from the camera
+/// (clockwise in pixel coordinates), for closed meshes wholly in front of the near plane
+/// ([`super::mesh::Mesh::closed`]). That changes no pixel's coverage: the drawn triangles of
+/// such a mesh pair up along shared edges (bit-identical snapped end points, clipped edges cut
+/// identically), and the fill rule is a consistent tie-break, so at every pixel centre the
+/// triangles covering it wind to zero in sum (the projection of a closed surface, whose
+/// guard-band cuts lie outside the image): for each back face there is a front face of the
+/// same mesh, and in exact arithmetic a front face is nearer (the camera is outside the
+/// solid). Only the rounding of 1/z could have let a back face win.
 #[inline(always)]
 fn raster_triangle_with(
     width: usize,
     height: usize,
     p: [[i64; 2]; 3],
     iz: [f32; 3],
+    cull_back: bool,
     mut span: impl FnMut(usize, usize, f32, f32),
 ) {
     let (mut p, mut iz) = (p, iz);
     let mut area = edge(p[0], p[1], p[2]);
-    if area == 0 {
+    if area == 0 || (cull_back && area < 0) {
         return;
     }
     if area < 0 {
@@ -746,11 +854,12 @@ struct ShadeConstants<'a> {
 
 /// Pass 2: one shading evaluation per covered pixel, in runs of consecutive pixels on the same
 /// triangle (per-triangle constants hoisted, branch-free inner loops).
+#[inline(always)]
 fn shade(
     scene: &Scene,
     prepared: &Prepared,
     cam: &Camera,
-    vis: &Visibility,
+    vis: &mut Visibility,
     output: &mut RenderOutput,
 ) {
     let (w, h) = (vis.width, vis.height);
@@ -850,15 +959,18 @@ fn shade(
             }
             i = end;
         }
+        vis.id[row..row + w].fill(0);
+        vis.inv_z[row..row + w].fill(0.0);
     }
+    vis.clean = vis.id.len() == n && vis.inv_z.len() == n;
     output.colour = RgbImage::from_raw(w as u32, h as u32, colour_raw)
         .unwrap_or_else(|| RgbImage::new(w as u32, h as u32));
 }
 
 /// Pixels shaded together: the per-lane loops below compile to SIMD across pixels, which turns
 /// the long per-pixel dependency chain (division, square roots) from latency- into
-/// throughput-bound.
-const LANES: usize = 4;
+/// throughput-bound. Eight: one AVX2 register (two SSE2 ones).
+const LANES: usize = 8;
 
 /// Shades a run of pixels on one triangle: `rays_x[k]` is the normalised x of pixel k's ray,
 /// `ray_y` the row's.
@@ -942,7 +1054,7 @@ fn shade_run<const TEXTURED: bool, const SHINY: bool>(
         let mut code = [[0u16; LANES]; 3];
         for l in 0..LANES {
             let y = 0.2126 * albedo[0][l] + 0.7152 * albedo[1][l] + 0.0722 * albedo[2][l];
-            luma[l] = (y.max(0.0).min(1.0) * 255.0 + 0.5) as i32 as u8;
+            luma[l] = quantise_unit(y, 255.0) as u8;
             // Normal (unnormalised, turned to face the camera), view and light directions.
             let (mx, my, mz) = (nx[l] * tri.facing, ny[l] * tri.facing, nz[l] * tri.facing);
             let nn = (mx * mx + my * my + mz * mz).max(1e-30);
@@ -976,7 +1088,7 @@ fn shade_run<const TEXTURED: bool, const SHINY: bool>(
             }
             for ch in 0..3 {
                 let v = albedo[ch][l] * shade + spec;
-                code[ch][l] = (v.max(0.0).min(1.0) * 4095.0 + 0.5) as i32 as u16;
+                code[ch][l] = quantise_unit(v, 4095.0) as u16;
             }
         }
         for l in 0..n {
@@ -994,6 +1106,20 @@ fn shade_run<const TEXTURED: bool, const SHINY: bool>(
         }
         start += n;
     }
+}
+
+/// `(x.max(0.0).min(1.0) * steps + 0.5) as i32`, the nearest of `0..=steps` to `x · steps`
+/// (`x` clamped into `[0, 1]`, NaN counts as 0), for `steps` in `[0, 2^24]`.
+// `max(0).min(1)` instead of `clamp`: maps NaN to 0 instead of propagating it.
+#[allow(clippy::manual_clamp)]
+#[inline(always)]
+fn quantise_unit(x: f32, steps: f32) -> i32 {
+    let y = x.max(0.0).min(1.0) * steps + 0.5;
+    debug_assert!((0.0..=16_777_216.5).contains(&y));
+    // SAFETY: `max` returns its non-NaN operand, so `y` is finite and within
+    // `[0.5, steps + 0.5]`, which i32 represents; the plain `as i32` would add saturation
+    // checks that keep the lane loops from vectorising well.
+    unsafe { y.to_int_unchecked::<i32>() }
 }
 
 /// Lookup tables between sRGB `u8` and linear light.
@@ -1121,7 +1247,7 @@ pub fn coverage_counts(intrinsics: &Intrinsics, triangles: &[[[f32; 3]; 3]]) -> 
         }
         let s = tri.map(|p| snap(cam.project(p)));
         let iz = tri.map(|p| 1.0 / p[2]);
-        raster_triangle_with(w, h, s, iz, |start, count, _, _| {
+        raster_triangle_with(w, h, s, iz, false, |start, count, _, _| {
             for c in &mut counts[start..start + count] {
                 *c += 1;
             }
@@ -1206,6 +1332,132 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// Skipping the back faces of closed meshes changes no pixel's owner: the same scene with
+    /// `Mesh::closed` cleared (everything drawn) gives the same instances and labels
+    /// everywhere and the same depth up to the rounding that may have let a back face win.
+    #[test]
+    fn back_face_culling_of_closed_meshes_keeps_every_pixel() {
+        use super::super::mesh::{Instance, Mesh};
+        use nalgebra::{Isometry3, Vector3};
+        use rand::{Rng, SeedableRng};
+        use std::sync::Arc;
+        let k = camera(200, 150);
+        let m = Material::matte([0.7, 0.5, 0.3]);
+        let bottle = Mesh::lathe(
+            &[
+                (0.0, 0.0),
+                (0.05, 0.0),
+                (0.05, 0.1),
+                (0.02, 0.14),
+                (0.02, 0.16),
+                (0.0, 0.16),
+            ],
+            40,
+            m.clone(),
+        );
+        let block = Mesh::cuboid([0.08, 0.05, 0.03], m.clone()).with(
+            &Mesh::cuboid([0.02, 0.02, 0.1], m),
+            &Isometry3::translation(0.0, 0.0, 0.05),
+        );
+        assert!(bottle.closed && block.closed);
+        let mut rng = rand_pcg::Pcg32::seed_from_u64(7);
+        let mut differing = 0;
+        let mut covered = 0;
+        for view in 0..12 {
+            let mut place = |mesh: &Mesh, id: u16, closed: bool| {
+                let mut mesh = mesh.clone();
+                mesh.closed = closed;
+                Instance {
+                    mesh: Arc::new(mesh),
+                    world_from_object: Isometry3::new(
+                        Vector3::new(
+                            rng.random_range(-0.1..0.1),
+                            rng.random_range(-0.1..0.1),
+                            rng.random_range(-0.05..0.05),
+                        ),
+                        Vector3::new(
+                            rng.random_range(-3.0..3.0),
+                            rng.random_range(-3.0..3.0),
+                            rng.random_range(-3.0..3.0),
+                        ),
+                    ),
+                    instance_id: id,
+                    label: id as u8 * 10,
+                }
+            };
+            let culled = Scene {
+                instances: vec![place(&bottle, 1, true), place(&block, 2, true)],
+                light_position_world: [0.0, 0.0, 1.0],
+                light_intensity: 0.5,
+                ambient: 0.3,
+                background: [0, 0, 0],
+            };
+            let mut drawn = culled.clone();
+            for inst in &mut drawn.instances {
+                let mut mesh = (*inst.mesh).clone();
+                mesh.closed = false;
+                inst.mesh = Arc::new(mesh);
+            }
+            // Views from far to so close that the near plane cuts the meshes (no culling then).
+            let distance = 0.6 - 0.05 * view as f64;
+            let eye = nalgebra::Point3::new(
+                distance * (view as f64).cos(),
+                distance * (view as f64).sin(),
+                0.3 - 0.05 * view as f64,
+            );
+            let pose = crate::geometry::look_at(&eye, &nalgebra::Point3::origin(), &Vector3::z());
+            let a = render(&culled, &pose, &k);
+            let b = render(&drawn, &pose, &k);
+            assert_eq!(a.instance, b.instance, "view {view}");
+            assert_eq!(a.label, b.label, "view {view}");
+            for (da, db) in a.depth_m.iter().zip(&b.depth_m) {
+                assert_eq!(*da == 0.0, *db == 0.0);
+                if da != db {
+                    differing += 1;
+                    assert!(
+                        (da - db).abs() <= 1e-3 * da.abs(),
+                        "view {view}: {da} vs {db}"
+                    );
+                }
+            }
+            covered += a.covered_pixels();
+        }
+        assert!(covered > 20_000, "{covered}");
+        assert!(differing * 1000 <= covered, "{differing} of {covered}");
+    }
+
+    /// The visibility buffers the shading pass leaves cleared are really clear: a frame after
+    /// frames of other scenes and sizes equals the first one.
+    #[test]
+    fn frames_do_not_leak_into_each_other() {
+        use super::super::mesh::{Instance, Mesh};
+        use std::sync::Arc;
+        let scene = |size: f32| Scene {
+            instances: vec![Instance {
+                mesh: Arc::new(Mesh::cuboid([size; 3], Material::matte([0.8; 3]))),
+                world_from_object: nalgebra::Isometry3::translation(0.0, 0.0, 1.0),
+                instance_id: 3,
+                label: 4,
+            }],
+            light_position_world: [0.0, 0.0, 0.0],
+            light_intensity: 0.5,
+            ambient: 0.2,
+            background: [9, 9, 9],
+        };
+        let (small, big) = (scene(0.2), scene(1.5));
+        let pose = Pose::identity();
+        let first = render(&small, &pose, &camera(64, 48));
+        let mut other = RenderOutput::empty();
+        render_into(&big, &pose, &camera(80, 60), &mut other);
+        render_into(&big, &pose, &camera(64, 48), &mut other);
+        assert!(other.covered_pixels() > first.covered_pixels());
+        let again = render(&small, &pose, &camera(64, 48));
+        assert!(first.covered_pixels() > 100);
+        assert_eq!(first.instance, again.instance);
+        assert_eq!(first.depth_m, again.depth_m);
+        assert_eq!(first.colour, again.colour);
     }
 
     #[test]
