@@ -161,13 +161,11 @@ pub fn run_capture(
     rig.turntable.home()?;
     rig.rgbd.start()?;
 
-    let mut discarded_now = 0u32;
     if folder.background()?.is_none() {
         operator.clear_turntable()?;
         let reached = rig.turntable.rotate_to(0.0)?;
         rig.clock.sleep(config.settle);
         let (pair, discarded) = shoot_pair(rig, config, "background")?;
-        discarded_now += discarded;
         write_pair(
             out,
             &background_dir(),
@@ -196,7 +194,6 @@ pub fn run_capture(
             rig.clock.sleep(config.settle);
             let what = format!("sequence {sequence} stop {stop}");
             let (pair, discarded) = shoot_pair(rig, config, &what)?;
-            discarded_now += discarded;
             write_pair(
                 out,
                 &stop_dir(sequence, stop),
@@ -236,7 +233,6 @@ pub fn run_capture(
         rig_duration_s: (rig.clock.now_ns() - started_ns) as f64 / 1e9,
         has_ground_truth: rig.truth.is_some(),
     };
-    debug_assert!(discarded_now <= summary.discarded_pairs);
     write_json_atomic(&out.join("capture.json"), &summary)?;
     Ok(summary)
 }

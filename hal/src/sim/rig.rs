@@ -100,27 +100,39 @@ impl Shared {
         }
     }
 
-    /// Renders the rig as a camera sees it at time `at_ns`.
+    /// Renders the rig as a camera sees it at time `at_ns`, reusing `cache` when neither the
+    /// platter angle nor the placement changed since it was rendered (then it is refreshed).
     fn render_at(
         &self,
         camera_from_base: &Pose,
         intrinsics: &Intrinsics,
         at_ns: TimeNs,
+        cache: Option<&mut Option<Rendered>>,
     ) -> Rendered {
         let angle = self.firmware.actual_angle_rad(at_ns);
         let (placement, version) = self.placement();
+        let key = (angle.to_bits(), version);
+        if let Some(Some(c)) = cache.as_deref() {
+            if c.key == key {
+                return c.clone();
+            }
+        }
         let scene = self
             .assets
             .scene(angle, placement.as_ref().map(|p| (&self.object, p)));
         let output = render(&scene, camera_from_base, intrinsics);
         let camera_from_object =
             placement.map(|p| camera_from_base * base_from_turntable(angle) * p);
-        Rendered {
-            key: (angle.to_bits(), version),
+        let rendered = Rendered {
+            key,
             output: Arc::new(output),
             angle_rad: angle,
             camera_from_object,
+        };
+        if let Some(c) = cache {
+            *c = Some(rendered.clone());
         }
+        rendered
     }
 }
 
@@ -378,22 +390,12 @@ impl SimSr300 {
 
     fn make_frame(&mut self, frame: u64, exposure_ns: TimeNs) -> RgbdFrame {
         let model = self.shared.config.sr300.clone();
-        let rendered = {
-            let probe_angle = self.shared.firmware.actual_angle_rad(exposure_ns);
-            let (_, version) = self.shared.placement();
-            match &self.cache {
-                Some(c) if c.key == (probe_angle.to_bits(), version) => c.clone(),
-                _ => {
-                    let r = self.shared.render_at(
-                        &self.shared.sr300_from_base,
-                        &model.intrinsics,
-                        exposure_ns,
-                    );
-                    self.cache = Some(r.clone());
-                    r
-                }
-            }
-        };
+        let rendered = self.shared.render_at(
+            &self.shared.sr300_from_base,
+            &model.intrinsics,
+            exposure_ns,
+            Some(&mut self.cache),
+        );
         let mut rng = frame_rng(self.shared.config.seed, DEVICE_SR300, frame);
         let colour = noisy_colour(&rendered.output.colour, model.colour_noise, &mut rng);
         let depth = sr300_depth(&rendered.output, &model, &mut rng);
@@ -549,9 +551,9 @@ impl SimD3400 {
             .random_range(model.download_min.as_nanos()..=model.download_max.as_nanos())
             as TimeNs;
         let exposure = trigger + lag;
-        let rendered = self
-            .shared
-            .render_at(&self.shared.d3400_from_base, &intrinsics, exposure);
+        let rendered =
+            self.shared
+                .render_at(&self.shared.d3400_from_base, &intrinsics, exposure, None);
         let colour = noisy_colour(&rendered.output.colour, model.colour_noise, &mut rng);
         let jpeg = encode_jpeg(&colour, model.jpeg_quality)?;
         if wait {
