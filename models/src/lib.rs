@@ -1,5 +1,9 @@
 //! # kreisel-models
 //!
-//! The contract between trainer and runtime (ONNX input/output names, metadata keys,
-//! normalisation, class lists, pose encoding) and the shipped default models. Filled by the
-//! training and runtime issues; laid now so the workspace has its final shape.
+//! The contract between trainer and runtime: class lists, the pose encoding and the input
+//! encoding of the pose network's crops (what the trainer's synthetic data and the runtime's
+//! crops must agree on bit for bit), and — with the training and runtime issues — ONNX
+//! input/output names, metadata keys, normalisation and the shipped default models.
+
+pub mod classes;
+pub mod pose;

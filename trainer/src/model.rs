@@ -15,6 +15,8 @@
 //!   views/seq_SS_stop_MMM/
 //!     rgb.png             the SR300 cut-out: RGBA, alpha = mask
 //!     still.png           the DSLR cut-out: RGBA, alpha = mask
+//!     depth.png           the SR300 depth under the mask (16-bit, × `depth_scale_m` = metres,
+//!                         0 outside the mask and where the camera measured nothing)
 //!     view.json           camera_from_object of both cameras, the turntable angle, the
 //!                         mask's bounding box ([`ViewRecord`])
 //!   cloud.ply             the fused, coloured point cloud in the object frame
@@ -79,6 +81,9 @@ pub struct ViewRecord {
     pub rgbd_box_px: [u32; 4],
     /// Bounding box of the DSLR mask.
     pub still_box_px: [u32; 4],
+    /// Metres per unit of `depth.png` (absent in models written before depth cut-outs).
+    #[serde(default)]
+    pub depth_scale_m: Option<f64>,
 }
 
 /// `report.json`.
@@ -310,6 +315,13 @@ fn write_views(
         let still = mask::load_rgb(&frame.dir.join("still.jpg"))?;
         write_png_atomic(&dir.join("rgb.png"), &cut_out(&rgb, &stop.rgbd))?;
         write_png_atomic(&dir.join("still.png"), &cut_out(&still, &stop.still))?;
+        let mut depth = mask::load_depth(&frame.dir.join("depth.png"))?;
+        for (d, m) in depth.pixels_mut().zip(stop.rgbd.pixels()) {
+            if m[0] == 0 {
+                d[0] = 0;
+            }
+        }
+        write_png_atomic(&dir.join("depth.png"), &depth)?;
         let rgbd_box = mask_box(&stop.rgbd);
         let still_box = mask_box(&stop.still);
         rgbd_crop = rgbd_crop.max(rgbd_box[2].max(rgbd_box[3]));
@@ -324,6 +336,7 @@ fn write_views(
                 still_from_object: still_from_object.as_ref().map(PoseRecord::from),
                 rgbd_box_px: rgbd_box,
                 still_box_px: still_box,
+                depth_scale_m: Some(folder.session.depth_scale_m),
             },
         )?;
         views += 1;
