@@ -1,0 +1,176 @@
+//! Pose samples against their own ground truth: the model's cloud re-projected with a sample's
+//! pose and crop intrinsics lands on the pasted object's pixels; turning a sample back by its
+//! in-plane angle gives the captured view's pose; seeds decide every byte.
+
+mod common;
+
+use image::GrayImage;
+use kreisel_hal::fsutil::encode_png;
+use kreisel_hal::geometry::{quaternion_from_wxyz, Pose};
+use kreisel_models::classes::ClassList;
+use kreisel_trainer::synth::background::{BackgroundBank, BackgroundConfig};
+use kreisel_trainer::synth::pose::*;
+use kreisel_trainer::synth::source::{load_model, ObjectModel};
+use nalgebra::{Matrix3, Point3};
+
+fn setup(object: &str) -> (ObjectModel, BackgroundBank) {
+    let dir = common::model_dir(object, 8);
+    let model = load_model(&dir, 1, 11, 0.25).expect("load model");
+    let classes = ClassList::from_names(&[object]).unwrap();
+    let bank = BackgroundBank::build(
+        &BackgroundConfig {
+            bin_scenes: 2,
+            ..BackgroundConfig::default()
+        },
+        &classes,
+        11,
+    )
+    .expect("backgrounds");
+    (model, bank)
+}
+
+fn cam_k(r: &PoseSampleRecord) -> Matrix3<f64> {
+    Matrix3::from_row_slice(&r.cam_k)
+}
+
+fn pose(r: &PoseSampleRecord) -> Pose {
+    r.camera_from_object.to_pose("sample").unwrap()
+}
+
+fn dilate(mask: &GrayImage) -> GrayImage {
+    GrayImage::from_fn(mask.width(), mask.height(), |x, y| {
+        let mut v = 0;
+        for dy in -1i64..=1 {
+            for dx in -1i64..=1 {
+                let (px, py) = (x as i64 + dx, y as i64 + dy);
+                if px >= 0 && py >= 0 && (px as u32) < mask.width() && (py as u32) < mask.height()
+                {
+                    v = v.max(mask.get_pixel(px as u32, py as u32)[0]);
+                }
+            }
+        }
+        image::Luma([v])
+    })
+}
+
+#[test]
+fn reprojected_ground_truth_lands_on_the_pasted_object_and_turning_back_recovers_the_view() {
+    let (model, bank) = setup("drill_1");
+    let config = PoseConfig {
+        per_view: 12,
+        ..PoseConfig::default()
+    };
+    let mut occluded = 0;
+    for view_index in [0, 5, 11] {
+        for k in [0, 3, 7, 11] {
+            let (sample, _) =
+                generate_pose_sample(3, &config, &model, view_index, k, 0, &bank).unwrap();
+            let r = &sample.record;
+            let view = &model.views[view_index];
+            // Turning back by the in-plane angle gives the view's pose.
+            let back = in_plane_turn(-r.in_plane_deg.to_radians()) * pose(r);
+            let d = back.inverse() * view.camera_from_object;
+            assert!(d.translation.vector.norm() < 1e-9 && d.rotation.angle() < 1e-9);
+            // The target quaternion is the pose's rotation (no symmetry declared).
+            let q = quaternion_from_wxyz(r.quaternion_wxyz).unwrap();
+            assert!(q.angle_to(&pose(r).rotation) < 1e-9);
+            // The origin pixel is the projection of the pose's translation with the crop's K.
+            let t = pose(r).translation.vector;
+            let p = cam_k(r) * t;
+            assert!((p.x / p.z - r.origin_px[0]).abs() < 1e-9);
+            assert!((p.y / p.z - r.origin_px[1]).abs() < 1e-9);
+            assert!((r.origin_unit[0] - (2.0 * r.origin_px[0] / 320.0 - 1.0)).abs() < 1e-12);
+            // The model cloud, projected, lands on the object's mask.
+            let mask = dilate(&sample.mask);
+            let (mut inside_image, mut on_mask) = (0usize, 0usize);
+            for pt in model.cloud.points_m.iter().step_by(7) {
+                let c = pose(r) * Point3::from(pt.coords);
+                let h = cam_k(r) * c.coords;
+                let (u, v) = (h.x / h.z, h.y / h.z);
+                if u < 0.0 || v < 0.0 || u >= 320.0 || v >= 320.0 {
+                    continue;
+                }
+                inside_image += 1;
+                if mask.get_pixel(u as u32, v as u32)[0] != 0 {
+                    on_mask += 1;
+                }
+            }
+            let frac = on_mask as f64 / inside_image as f64;
+            assert!(inside_image > 500 && frac > 0.97, "view {view_index} k {k}: {frac}");
+            // And conversely the object's pixels are covered by projected cloud points (all of
+            // them: the cloud's spacing is about a millimetre, two crop pixels here).
+            let mut hit = GrayImage::new(320, 320);
+            for pt in &model.cloud.points_m {
+                let h = cam_k(r) * (pose(r) * Point3::from(pt.coords)).coords;
+                let (u, v) = (h.x / h.z, h.y / h.z);
+                if u >= 0.0 && v >= 0.0 && u < 320.0 && v < 320.0 {
+                    hit.put_pixel(u as u32, v as u32, image::Luma([255]));
+                }
+            }
+            let hit = dilate(&dilate(&hit));
+            let covered = sample
+                .mask
+                .enumerate_pixels()
+                .filter(|(x, y, p)| p[0] != 0 && hit.get_pixel(*x, *y)[0] != 0)
+                .count();
+            let cover = covered as f64 / r.px_count_all as f64;
+            assert!(cover > 0.95, "view {view_index} k {k}: cover {cover}");
+            // Occlusion bookkeeping.
+            assert!(r.occlusion <= config.max_occlusion + 1e-9);
+            let expect = 1.0 - r.px_count_visib as f64 / r.px_count_all as f64;
+            assert!((r.occlusion - expect).abs() < 1e-12);
+            if r.occluder_px.is_some() {
+                occluded += 1;
+            }
+            // Non-object pixels are pushed towards red: red at least half way up.
+            let near_object = dilate(&sample.mask);
+            for (x, y, px) in sample.rgb.enumerate_pixels() {
+                if near_object.get_pixel(x, y)[0] == 0 {
+                    assert!(px[0] >= 127, "({x}, {y}) = {px:?}");
+                }
+            }
+        }
+    }
+    assert!(occluded > 0, "no sample of 12 got an occluder");
+}
+
+#[test]
+fn symmetric_targets_are_canonical_and_turn_with_the_sample() {
+    let (model, bank) = setup("paper_roll");
+    assert!(!matches!(
+        model.symmetry,
+        kreisel_hal::sim::objects::Symmetry::None
+    ));
+    let config = PoseConfig {
+        per_view: 6,
+        ..PoseConfig::default()
+    };
+    for view_index in [1, 8] {
+        let view = &model.views[view_index];
+        let canonical_view = canonical_rotation(&view.camera_from_object.rotation, &model.symmetry);
+        for k in 0..6 {
+            let (sample, _) =
+                generate_pose_sample(9, &config, &model, view_index, k, 0, &bank).unwrap();
+            let r = &sample.record;
+            let q = quaternion_from_wxyz(r.quaternion_wxyz).unwrap();
+            let turn = in_plane_turn(r.in_plane_deg.to_radians()).rotation;
+            assert!(q.angle_to(&(turn * canonical_view)) < 1e-9);
+        }
+    }
+}
+
+#[test]
+fn same_seed_same_bytes_other_seed_other_bytes() {
+    let (model, bank) = setup("drill_1");
+    let config = PoseConfig::default();
+    let bytes = |seed| {
+        let (s, _) = generate_pose_sample(seed, &config, &model, 2, 5, 0, &bank).unwrap();
+        (
+            encode_png(&s.rgb).unwrap(),
+            encode_png(&s.mask_visib).unwrap(),
+            serde_json::to_string(&s.record).unwrap(),
+        )
+    };
+    assert_eq!(bytes(4), bytes(4));
+    assert_ne!(bytes(4).0, bytes(5).0);
+}
