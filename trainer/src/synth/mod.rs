@@ -43,6 +43,7 @@
 //! so output does not depend on thread scheduling: the same seed gives the same bytes.
 
 pub mod background;
+pub mod bop;
 pub mod pose;
 pub mod source;
 pub mod warp;
