@@ -247,7 +247,7 @@ fn run_checker(py: &str, root: &Path) -> (bool, String, String) {
 
 fn check_read_back(dir: &Path, records: &[PoseSampleRecord], scene: &BopScene) {
     assert_eq!(scene.images.len(), records.len());
-    assert_eq!(scene.samples, records);
+    assert_eq!(scene.samples.as_deref(), Some(records));
     for (im, r) in scene.images.iter().zip(records) {
         assert_eq!(im.image_id, r.image_id);
         assert_eq!(im.gt.len(), 1);

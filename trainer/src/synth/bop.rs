@@ -155,8 +155,9 @@ pub struct BopScene {
     pub dir: PathBuf,
     /// Ordered by image id, which runs `0..images.len()`.
     pub images: Vec<BopImage>,
-    /// `samples.json` (Kreisel's ground truth), ordered by image id.
-    pub samples: Vec<PoseSampleRecord>,
+    /// `samples.json` (Kreisel's ground truth), ordered by image id; `None` when the scene has
+    /// none (a BOP scene not written by Kreisel).
+    pub samples: Option<Vec<PoseSampleRecord>>,
 }
 
 /// `camera.json` at the dataset root.
@@ -349,8 +350,8 @@ fn read_id_keyed<T: serde::de::DeserializeOwned>(path: &Path) -> Result<BTreeMap
 
 /// Reads a BOP scene back: per image id the ground truth (`cam_R_m2c` row-major, `cam_t_m2c`
 /// in mm, `obj_id`), the camera (`cam_K` in BOP's pixel convention) and the gt info, plus
-/// `samples.json`. Errors name the file and id when the files disagree on the image ids, the
-/// ids are not `0..n`, or an image's instance lists differ in length.
+/// `samples.json` when there is one. Errors name the file and id when the files disagree on
+/// the image ids, the ids are not `0..n`, or an image's instance lists differ in length.
 pub fn read_scene(scene_dir: &Path) -> Result<BopScene> {
     let gt_path = scene_dir.join("scene_gt.json");
     let cam_path = scene_dir.join("scene_camera.json");
@@ -359,7 +360,11 @@ pub fn read_scene(scene_dir: &Path) -> Result<BopScene> {
     let gt: BTreeMap<u32, Vec<BopGt>> = read_id_keyed(&gt_path)?;
     let mut cam: BTreeMap<u32, BopCamera> = read_id_keyed(&cam_path)?;
     let mut info: BTreeMap<u32, Vec<BopGtInfo>> = read_id_keyed(&info_path)?;
-    let samples: Vec<PoseSampleRecord> = read_json(&samples_path)?;
+    let samples: Option<Vec<PoseSampleRecord>> = if samples_path.exists() {
+        Some(read_json(&samples_path)?)
+    } else {
+        None
+    };
     for (path, n, ids) in [
         (
             &cam_path,
@@ -409,20 +414,22 @@ pub fn read_scene(scene_dir: &Path) -> Result<BopScene> {
             gt_info,
         });
     }
-    if samples.len() != images.len()
-        || samples
-            .iter()
-            .enumerate()
-            .any(|(i, s)| s.image_id as usize != i)
-    {
-        return Err(HalError::bad_file(
-            &samples_path,
-            format!(
-                "{} samples, not the {} images of scene_gt.json ordered by image id",
-                samples.len(),
-                images.len()
-            ),
-        ));
+    if let Some(samples) = &samples {
+        if samples.len() != images.len()
+            || samples
+                .iter()
+                .enumerate()
+                .any(|(i, s)| s.image_id as usize != i)
+        {
+            return Err(HalError::bad_file(
+                &samples_path,
+                format!(
+                    "{} samples, not the {} images of scene_gt.json ordered by image id",
+                    samples.len(),
+                    images.len()
+                ),
+            ));
+        }
     }
     Ok(BopScene {
         dir: scene_dir.to_path_buf(),
@@ -850,7 +857,7 @@ mod tests {
         for (i, im) in scene.images.iter().enumerate() {
             let r = record(i as u32, 7);
             assert_eq!(im.image_id, i as u32);
-            assert_eq!(scene.samples[i], r);
+            assert_eq!(scene.samples.as_ref().unwrap()[i], r);
             let pose = r.camera_from_object.to_pose("t").unwrap();
             let m = pose.rotation.to_rotation_matrix();
             let g = &im.gt[0];
@@ -891,6 +898,9 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         write_scene_files(dir.path(), &[]).unwrap();
         assert!(read_scene(dir.path()).unwrap().images.is_empty());
+        // A scene without Kreisel's samples.json (any BOP scene) reads, without samples.
+        std::fs::remove_file(dir.path().join("samples.json")).unwrap();
+        assert_eq!(read_scene(dir.path()).unwrap().samples, None);
     }
 
     #[test]
