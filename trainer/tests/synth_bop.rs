@@ -4,13 +4,10 @@
 //! a Python with numpy and Pillow is available (`KREISEL_PEER_PYTHON`, else `python3`) — checked
 //! by the independent peer `tools/bop_check.py`.
 
+mod common;
+
 use image::{GrayImage, Luma, Rgb, RgbImage};
-use kreisel_hal::calibration::rotation::RotationConfig;
-use kreisel_hal::capture::{run_capture, CalibrationSource, CaptureConfig};
 use kreisel_hal::geometry::{quaternion_wxyz, PoseRecord};
-use kreisel_hal::sim::apriltag::BoardLayout;
-use kreisel_hal::sim::rig::{SimRig, SimRigConfig};
-use kreisel_trainer::model::{build_model, ModelOptions};
 use kreisel_trainer::synth::bop::{self, BopScene};
 use kreisel_trainer::synth::pose::{PoseSample, PoseSampleRecord};
 use kreisel_trainer::synth::source::{load_model, ObjectModel};
@@ -25,46 +22,11 @@ const CLASS_ID: u8 = 3;
 const SIZE_PX: u32 = 96;
 const ROTATIONS_PER_VIEW: u32 = 3;
 
-struct Fixture {
-    _dir: tempfile::TempDir,
-    model: ObjectModel,
-}
-
-/// The spray bottle captured (calibration turn, 2 sequences × 8 stops) and built into an object
-/// model, once per test binary.
-fn fixture() -> &'static Fixture {
-    static FIXTURE: OnceLock<Fixture> = OnceLock::new();
-    FIXTURE.get_or_init(|| {
-        let dir = tempfile::tempdir().expect("tempdir");
-        let cap = dir.path().join("cap");
-        let object = "spray_bottle";
-        let rig = SimRig::new(SimRigConfig {
-            object: object.into(),
-            seed: 11,
-            ..SimRigConfig::default()
-        })
-        .expect("sim rig");
-        let mut r = rig.rig().expect("rig devices");
-        let mut op = rig.operator();
-        let config = CaptureConfig {
-            object: object.into(),
-            sequences: 2,
-            stops: 8,
-            seed: Some(11),
-            calibration: CalibrationSource::Turn {
-                board: BoardLayout::default(),
-                rotation: RotationConfig {
-                    stops: 12,
-                    ..RotationConfig::default()
-                },
-            },
-            ..CaptureConfig::default()
-        };
-        run_capture(&mut r, &mut op, &config, &cap, &mut |_| {}).expect("capture");
-        let model_dir = dir.path().join("model");
-        build_model(&cap, &model_dir, &ModelOptions::default()).expect("build model");
-        let model = load_model(&model_dir, CLASS_ID, 5, 0.25).expect("load model");
-        Fixture { _dir: dir, model }
+/// The spray bottle (2 sequences × 8 stops) as class 3, loaded once per test binary.
+fn fixture() -> &'static ObjectModel {
+    static MODEL: OnceLock<ObjectModel> = OnceLock::new();
+    MODEL.get_or_init(|| {
+        load_model(&common::model_dir("spray_bottle", 8), CLASS_ID, 5, 0.25).expect("load model")
     })
 }
 
@@ -179,7 +141,7 @@ fn make_sample(model: &ObjectModel, view_index: usize, image_id: u32, rotation: 
 /// Writes a small BOP set under `out/pose` (three views per split, [`ROTATIONS_PER_VIEW`]
 /// samples each); returns the pose root and the records per split.
 fn write_dataset(out: &Path) -> (PathBuf, Vec<(Split, Vec<PoseSampleRecord>)>) {
-    let model = &fixture().model;
+    let model = fixture();
     let root = out.join("pose");
     bop::write_root(&root, std::slice::from_ref(model)).expect("write root");
     let mut scenes = Vec::new();
@@ -213,21 +175,22 @@ fn write_dataset(out: &Path) -> (PathBuf, Vec<(Split, Vec<PoseSampleRecord>)>) {
 
 /// The Python of the peer check, if one with numpy and Pillow is available.
 fn peer_python() -> Option<String> {
-    let candidates = std::env::var("KREISEL_PEER_PYTHON")
-        .ok()
-        .into_iter()
-        .chain(["python3".to_string()]);
-    for py in candidates {
-        let ok = Command::new(&py)
+    let works = |py: &str| {
+        Command::new(py)
             .args(["-c", "import numpy, PIL"])
             .output()
             .map(|o| o.status.success())
-            .unwrap_or(false);
-        if ok {
-            return Some(py);
-        }
+            .unwrap_or(false)
+    };
+    // Named explicitly (CI does): it must work, a silent skip would hide a broken set-up.
+    if let Ok(py) = std::env::var("KREISEL_PEER_PYTHON") {
+        assert!(
+            works(&py),
+            "KREISEL_PEER_PYTHON={py} cannot import numpy and PIL"
+        );
+        return Some(py);
     }
-    None
+    works("python3").then(|| "python3".to_string())
 }
 
 /// Runs `tools/bop_check.py` on `root`: (exit success, stdout, stderr).
@@ -294,7 +257,7 @@ fn check_read_back(dir: &Path, records: &[PoseSampleRecord], scene: &BopScene) {
 fn bop_export_reads_back_and_passes_the_peer_check() {
     let out = tempfile::tempdir().unwrap();
     let (root, scenes) = write_dataset(out.path());
-    let model = &fixture().model;
+    let model = fixture();
     for (split, records) in &scenes {
         let dir = bop::scene_dir(&root, *split, CLASS_ID);
         assert!(dir.ends_with(format!("{}/000003", split.name())));

@@ -43,8 +43,7 @@ fn dilate(mask: &GrayImage) -> GrayImage {
         for dy in -1i64..=1 {
             for dx in -1i64..=1 {
                 let (px, py) = (x as i64 + dx, y as i64 + dy);
-                if px >= 0 && py >= 0 && (px as u32) < mask.width() && (py as u32) < mask.height()
-                {
+                if px >= 0 && py >= 0 && (px as u32) < mask.width() && (py as u32) < mask.height() {
                     v = v.max(mask.get_pixel(px as u32, py as u32)[0]);
                 }
             }
@@ -96,7 +95,10 @@ fn reprojected_ground_truth_lands_on_the_pasted_object_and_turning_back_recovers
                 }
             }
             let frac = on_mask as f64 / inside_image as f64;
-            assert!(inside_image > 500 && frac > 0.97, "view {view_index} k {k}: {frac}");
+            assert!(
+                inside_image > 500 && frac > 0.97,
+                "view {view_index} k {k}: {frac}"
+            );
             // And conversely the object's pixels are covered by projected cloud points (all of
             // them: the cloud's spacing is about a millimetre, two crop pixels here).
             let mut hit = GrayImage::new(320, 320);

@@ -20,10 +20,19 @@ use std::path::{Path, PathBuf};
 
 /// The photos built into the binary (`trainer/data/backgrounds/`, CC0).
 pub const BUILT_IN_PHOTOS: [(&str, &[u8]); 5] = [
-    ("coffee", include_bytes!("../../data/backgrounds/coffee.png")),
-    ("chelsea", include_bytes!("../../data/backgrounds/chelsea.png")),
+    (
+        "coffee",
+        include_bytes!("../../data/backgrounds/coffee.png"),
+    ),
+    (
+        "chelsea",
+        include_bytes!("../../data/backgrounds/chelsea.png"),
+    ),
     ("brick", include_bytes!("../../data/backgrounds/brick.png")),
-    ("gravel", include_bytes!("../../data/backgrounds/gravel.png")),
+    (
+        "gravel",
+        include_bytes!("../../data/backgrounds/gravel.png"),
+    ),
     ("grass", include_bytes!("../../data/backgrounds/grass.png")),
 ];
 
@@ -130,7 +139,9 @@ impl BackgroundBank {
         if config.built_in_photos {
             for (name, bytes) in BUILT_IN_PHOTOS {
                 let rgb = image::load_from_memory(bytes)
-                    .map_err(|e| HalError::invalid(format!("built-in photo {name}"), e.to_string()))?
+                    .map_err(|e| {
+                        HalError::invalid(format!("built-in photo {name}"), e.to_string())
+                    })?
                     .into_rgb8();
                 items.push(photo(BackgroundSource::BuiltIn { name: name.into() }, rgb));
             }
@@ -188,15 +199,9 @@ impl BackgroundBank {
     pub fn patch_rgb(&self, patch: &Patch, width: u32, height: u32) -> RgbImage {
         let bg = &self.items[patch.index];
         RgbImage::from_fn(width, height, |x, y| {
-            let (bx, by) = patch
-                .to_background
-                .apply(x as f64 + 0.5, y as f64 + 0.5);
+            let (bx, by) = patch.to_background.apply(x as f64 + 0.5, y as f64 + 0.5);
             let c = sample_rgb(&bg.rgb, bx, by);
-            Rgb([
-                c[0].round() as u8,
-                c[1].round() as u8,
-                c[2].round() as u8,
-            ])
+            Rgb([c[0].round() as u8, c[1].round() as u8, c[2].round() as u8])
         })
     }
 
@@ -206,9 +211,7 @@ impl BackgroundBank {
         match &bg.labels {
             None => GrayImage::new(width, height),
             Some(labels) => GrayImage::from_fn(width, height, |x, y| {
-                let (bx, by) = patch
-                    .to_background
-                    .apply(x as f64 + 0.5, y as f64 + 0.5);
+                let (bx, by) = patch.to_background.apply(x as f64 + 0.5, y as f64 + 0.5);
                 image::Luma([sample_label(labels, bx, by).unwrap_or(BACKGROUND_ID)])
             }),
         }
@@ -221,9 +224,7 @@ impl BackgroundBank {
         let mut out = Vec::with_capacity((width * height) as usize);
         for y in 0..height {
             for x in 0..width {
-                let (bx, by) = patch
-                    .to_background
-                    .apply(x as f64 + 0.5, y as f64 + 0.5);
+                let (bx, by) = patch.to_background.apply(x as f64 + 0.5, y as f64 + 0.5);
                 out.push(bg.depth_at(bx, by).unwrap_or(0.0));
             }
         }
@@ -255,7 +256,10 @@ fn photo_files(dir: &Path) -> Result<Vec<PathBuf>> {
         .collect();
     files.sort();
     if files.is_empty() {
-        return Err(HalError::bad_file(dir, "no PNG or JPEG photos in this folder"));
+        return Err(HalError::bad_file(
+            dir,
+            "no PNG or JPEG photos in this folder",
+        ));
     }
     Ok(files)
 }

@@ -69,8 +69,8 @@ use super::warp::{sample_rgba, Affine2};
 use super::{sample_rng, Stream};
 use image::{Luma, Rgb};
 use kreisel_hal::geometry::{quaternion_wxyz, Pose};
-use kreisel_hal::{HalError, Result};
 use kreisel_hal::sim::objects::Symmetry;
+use kreisel_hal::{HalError, Result};
 use kreisel_models::pose::{push_towards_red, xy_to_unit};
 use nalgebra::{Translation3, Unit, UnitQuaternion, Vector3};
 use rand::Rng;
@@ -290,8 +290,8 @@ pub fn generate_pose_sample(
     let size = config.size_px;
     let sigma = size as f64 / crop;
     // written pixels → rotated camera pixels → cut-out pixels
-    let out_to_rotated = Affine2::translation(window[0], window[1])
-        .then_after(&Affine2::scale(1.0 / sigma));
+    let out_to_rotated =
+        Affine2::translation(window[0], window[1]).then_after(&Affine2::scale(1.0 / sigma));
     let Some(rotated_to_cutout) = to_rotated.inverse() else {
         return Err(HalError::bad_file(
             model.dir.join("model.json"),
@@ -373,7 +373,10 @@ pub fn generate_pose_sample(
         window_px: [window[0], window[1], crop],
         size_px: size,
         origin_px,
-        origin_unit: [xy_to_unit(origin_px[0], size), xy_to_unit(origin_px[1], size)],
+        origin_unit: [
+            xy_to_unit(origin_px[0], size),
+            xy_to_unit(origin_px[1], size),
+        ],
         quaternion_wxyz: quaternion_wxyz(&canonical),
         camera_from_object: PoseRecord::from(&camera_from_object),
         cam_k,
@@ -452,7 +455,9 @@ mod tests {
                 Symmetry::Continuous { axis } => (axis, vec![0.0, 0.4, 2.0, -2.9]),
                 Symmetry::Discrete { axis, .. } => (
                     axis,
-                    (0..4).map(|k| k as f64 * std::f64::consts::FRAC_PI_2).collect(),
+                    (0..4)
+                        .map(|k| k as f64 * std::f64::consts::FRAC_PI_2)
+                        .collect(),
                 ),
                 Symmetry::None => unreachable!(),
             };
@@ -470,7 +475,10 @@ mod tests {
             // The representative is one of the symmetric poses.
             let diff = base.inverse() * c0;
             let axis_v = Vector3::from(axis).normalize();
-            let (dir, angle) = diff.axis_angle().map(|(a, t)| (a.into_inner(), t)).unwrap_or((axis_v, 0.0));
+            let (dir, angle) = diff
+                .axis_angle()
+                .map(|(a, t)| (a.into_inner(), t))
+                .unwrap_or((axis_v, 0.0));
             assert!(angle < 1e-9 || dir.cross(&axis_v).norm() < 1e-9);
         }
         let plain = canonical_rotation(&base, &Symmetry::None);

@@ -148,7 +148,10 @@ pub fn load_model(dir: &Path, class_id: u8, seed: u64, val_fraction: f64) -> Res
     }
     let mut order: Vec<usize> = (0..views.len()).collect();
     order.shuffle(&mut sample_rng(seed, Stream::Split, class_id as u64));
-    for &i in order.iter().take(validation_count(views.len(), val_fraction)) {
+    for &i in order
+        .iter()
+        .take(validation_count(views.len(), val_fraction))
+    {
         views[i].split = Split::Val;
     }
     let extent = views
@@ -192,7 +195,10 @@ fn load_view(dir: &Path, name: &str, intrinsics: &Intrinsics) -> Result<View> {
     if bw == 0 || bh == 0 || bx + bw > full.width() || by + bh > full.height() {
         return Err(HalError::bad_file(
             dir.join("view.json"),
-            format!("rgbd_box_px {:?} is empty or outside the image", record.rgbd_box_px),
+            format!(
+                "rgbd_box_px {:?} is empty or outside the image",
+                record.rgbd_box_px
+            ),
         ));
     }
     let x0 = bx.saturating_sub(CUTOUT_MARGIN_PX);
@@ -231,7 +237,10 @@ fn load_view(dir: &Path, name: &str, intrinsics: &Intrinsics) -> Result<View> {
         }
     }
     if pixels.is_empty() {
-        return Err(HalError::bad_file(&rgb_path, "the cut-out's mask (alpha) is empty"));
+        return Err(HalError::bad_file(
+            &rgb_path,
+            "the cut-out's mask (alpha) is empty",
+        ));
     }
     let camera_from_object = record.rgbd_from_object.to_pose("rgbd_from_object")?;
     Ok(View {
@@ -248,7 +257,7 @@ fn load_view(dir: &Path, name: &str, intrinsics: &Intrinsics) -> Result<View> {
 }
 
 /// Largest side of the bounding box of pixel squares centred at `centres` over in-plane
-/// rotations (measured over [`EXTENT_DIRECTIONS`] directions; the pixel square adds one pixel's
+/// rotations (measured over `EXTENT_DIRECTIONS` directions; the pixel square adds one pixel's
 /// diagonal). Anisotropic focal lengths stretch the rotation: the extent is measured in the
 /// `fx` scale and converted back with the larger of the two.
 pub fn rotated_extent(centres: &[[f64; 2]], intrinsics: &Intrinsics) -> f64 {

@@ -240,7 +240,10 @@ mod tests {
             let (u, v) = intr.project(&p).unwrap();
             let (u2, v2) = intr.project(&(turn * p)).unwrap();
             let (hu, hv) = h.apply(u, v);
-            assert!((hu - u2).abs() < 1e-9 && (hv - v2).abs() < 1e-9, "{hu} {u2} {hv} {v2}");
+            assert!(
+                (hu - u2).abs() < 1e-9 && (hv - v2).abs() < 1e-9,
+                "{hu} {u2} {hv} {v2}"
+            );
         }
     }
 

@@ -17,7 +17,9 @@ static MODELS: OnceLock<Mutex<HashMap<String, PathBuf>>> = OnceLock::new();
 
 /// The model folder of `object` (2 sequences × `stops` stops, seed 5), built on first use.
 pub fn model_dir(object: &str, stops: u32) -> PathBuf {
-    let root = ROOT.get_or_init(|| tempfile::tempdir().expect("tempdir")).path();
+    let root = ROOT
+        .get_or_init(|| tempfile::tempdir().expect("tempdir"))
+        .path();
     let key = format!("{object}_{stops}");
     let models = MODELS.get_or_init(|| Mutex::new(HashMap::new()));
     // Hold the lock while building: tests of one binary run in parallel.
