@@ -11,6 +11,7 @@ use kreisel_models::classes::ClassList;
 use kreisel_trainer::synth::background::{BackgroundBank, BackgroundConfig};
 use kreisel_trainer::synth::pose::*;
 use kreisel_trainer::synth::source::{load_model, ObjectModel};
+use kreisel_trainer::synth::warp::Affine2;
 use nalgebra::{Matrix3, Point3};
 
 fn setup(object: &str) -> (ObjectModel, BackgroundBank) {
@@ -70,6 +71,31 @@ fn reprojected_ground_truth_lands_on_the_pasted_object_and_turning_back_recovers
             let back = in_plane_turn(-r.in_plane_deg.to_radians()) * pose(r);
             let d = back.inverse() * view.camera_from_object;
             assert!(d.translation.vector.norm() < 1e-9 && d.rotation.angle() < 1e-9);
+            // ... and turning the image back by the recorded angle and window lays the view's mask
+            // onto the sample's: camera pixel p ↦ σ·(K·Rz·K⁻¹·p − window).
+            let h = Affine2::in_plane(&model.intrinsics, r.in_plane_deg.to_radians());
+            let sigma = r.size_px as f64 / r.window_px[2];
+            let near = dilate(&sample.mask);
+            let (mut landed, mut on) = (0usize, 0usize);
+            for (x, y, p) in view.rgba.enumerate_pixels() {
+                if p[3] == 0 {
+                    continue;
+                }
+                let cam = (
+                    (x + view.offset_px[0]) as f64 + 0.5,
+                    (y + view.offset_px[1]) as f64 + 0.5,
+                );
+                let (u, v) = h.apply(cam.0, cam.1);
+                let (u, v) = ((u - r.window_px[0]) * sigma, (v - r.window_px[1]) * sigma);
+                if u < 0.0 || v < 0.0 || u >= 320.0 || v >= 320.0 {
+                    continue;
+                }
+                landed += 1;
+                if near.get_pixel(u as u32, v as u32)[0] != 0 {
+                    on += 1;
+                }
+            }
+            assert!(landed as f64 > 0.9 * view.mask_px as f64 && on as f64 > 0.99 * landed as f64);
             // The target quaternion is the pose's rotation (no symmetry declared).
             let q = quaternion_from_wxyz(r.quaternion_wxyz).unwrap();
             assert!(q.angle_to(&pose(r).rotation) < 1e-9);
