@@ -1,0 +1,576 @@
+//! Segmentation scenes from a real (simulated-capture) object model: labels re-derived from the
+//! scene records, determinism of the written files, the split, depth, missing views.
+
+use image::{GrayImage, RgbaImage};
+use kreisel_hal::calibration::rotation::RotationConfig;
+use kreisel_hal::capture::{run_capture, CalibrationSource, CaptureConfig};
+use kreisel_hal::sim::apriltag::BoardLayout;
+use kreisel_hal::sim::rig::{SimRig, SimRigConfig};
+use kreisel_models::classes::ClassList;
+use kreisel_trainer::model::{build_model, ModelOptions};
+use kreisel_trainer::synth::background::{BackgroundBank, BackgroundConfig, Patch};
+use kreisel_trainer::synth::seg::*;
+use kreisel_trainer::synth::source::{load_model, ObjectModel};
+use kreisel_trainer::synth::warp::{sample_rgba, Affine2};
+use kreisel_trainer::synth::Split;
+use std::path::Path;
+use std::sync::OnceLock;
+
+struct Fixture {
+    _dir: tempfile::TempDir,
+    classes: ClassList,
+    models: Vec<ObjectModel>,
+    backgrounds: BackgroundBank,
+    distractors: DistractorBank,
+}
+
+/// A simulated capture of `object` (calibration turn first) into `dir`.
+fn capture(object: &str, sequences: u32, stops: u32, seed: u64, dir: &Path) {
+    let rig = SimRig::new(SimRigConfig {
+        object: object.into(),
+        seed,
+        ..SimRigConfig::default()
+    })
+    .expect("sim rig");
+    let mut r = rig.rig().expect("rig devices");
+    let mut op = rig.operator();
+    let config = CaptureConfig {
+        object: object.into(),
+        sequences,
+        stops,
+        seed: Some(seed),
+        calibration: CalibrationSource::Turn {
+            board: BoardLayout::default(),
+            rotation: RotationConfig {
+                stops: 12,
+                ..RotationConfig::default()
+            },
+        },
+        ..CaptureConfig::default()
+    };
+    run_capture(&mut r, &mut op, &config, dir, &mut |_| {}).expect("capture");
+}
+
+/// One captured object (spray_bottle, 2 × 8 views, 25 % validation) as class 1, the same
+/// views under a second class name as class 2, and a third class whose views are all training
+/// views (no validation views: it must be skipped in validation scenes).
+fn fixture() -> &'static Fixture {
+    static F: OnceLock<Fixture> = OnceLock::new();
+    F.get_or_init(|| {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let t = std::time::Instant::now();
+        let cap = dir.path().join("cap");
+        let model_dir = dir.path().join("model");
+        capture("spray_bottle", 2, 8, 11, &cap);
+        build_model(&cap, &model_dir, &ModelOptions::default()).expect("model");
+        eprintln!("fixture model: {:.1} s", t.elapsed().as_secs_f64());
+        let first = load_model(&model_dir, 1, 5, 0.25).expect("load");
+        assert!(first.views_of(Split::Val).count() >= 2);
+        assert!(first.views.iter().any(|v| v.depth_m.is_some()));
+        let mut second = first.clone();
+        second.class_id = 2;
+        second.name = "bottle_b".into();
+        let mut third = load_model(&model_dir, 3, 5, 0.0).expect("load");
+        third.name = "train_only".into();
+        assert_eq!(third.views_of(Split::Val).count(), 0);
+        let classes = ClassList::from_names(&["spray_bottle", "bottle_b", "train_only"]).unwrap();
+        let backgrounds = BackgroundBank::build(
+            &BackgroundConfig {
+                bin_scenes: 5,
+                built_in_photos: true,
+                photo_dirs: vec![],
+            },
+            &classes,
+            9,
+        )
+        .expect("backgrounds");
+        let distractors = DistractorBank::build(&classes, &backgrounds, 9, 12).expect("bank");
+        Fixture {
+            _dir: dir,
+            classes,
+            models: vec![first, second, third],
+            backgrounds,
+            distractors,
+        }
+    })
+}
+
+fn ctx<'a>(f: &'a Fixture, config: &'a SegConfig, seed: u64) -> SegContext<'a> {
+    SegContext {
+        seed,
+        config,
+        classes: &f.classes,
+        models: &f.models,
+        backgrounds: &f.backgrounds,
+        distractors: &f.distractors,
+    }
+}
+
+/// The cut-out an instance record was pasted from.
+fn cutout_of<'a>(f: &'a Fixture, rec: &SegInstanceRecord) -> &'a RgbaImage {
+    if rec.distractor {
+        &f.distractors.items[rec.distractor_index.unwrap() as usize].rgba
+    } else {
+        let m = f
+            .models
+            .iter()
+            .find(|m| m.class_id == rec.class_id)
+            .unwrap();
+        let v = &m.views[rec.view_index.unwrap() as usize];
+        assert_eq!(Some(&v.name), rec.view.as_ref());
+        &v.rgba
+    }
+}
+
+fn patch_of(rec: &SegSceneRecord) -> Patch {
+    Patch {
+        index: rec.background_index as usize,
+        to_background: Affine2 {
+            m: rec.background_to_source,
+        },
+        zoom: rec.background_zoom,
+        flipped: rec.background_flipped,
+    }
+}
+
+/// Re-derives labels and instances of a scene from its record alone, and the whole mask of
+/// each instance (row-major, before occlusion).
+fn rederive(f: &Fixture, rec: &SegSceneRecord) -> (GrayImage, GrayImage, Vec<Vec<bool>>) {
+    let size = rec.size_px;
+    let mut labels = f.backgrounds.patch_labels(&patch_of(rec), size, size);
+    let mut instances = GrayImage::new(size, size);
+    let mut masks = Vec::new();
+    for (k, inst) in rec.instances.iter().enumerate() {
+        assert_eq!(inst.instance as usize, k + 1);
+        let mut mask = vec![false; (size * size) as usize];
+        let cut = cutout_of(f, inst);
+        let t = Affine2 { m: inst.to_source };
+        let mut pasted = 0;
+        for y in 0..size {
+            for x in 0..size {
+                let (sx, sy) = t.apply(x as f64 + 0.5, y as f64 + 0.5);
+                if sample_rgba(cut, sx, sy).1 >= 0.5 {
+                    labels.put_pixel(x, y, image::Luma([inst.class_id]));
+                    instances.put_pixel(x, y, image::Luma([inst.instance]));
+                    mask[(y * size + x) as usize] = true;
+                    pasted += 1;
+                }
+            }
+        }
+        assert_eq!(pasted, inst.pasted_px, "instance {}", k + 1);
+        masks.push(mask);
+    }
+    (labels, instances, masks)
+}
+
+/// Per pixel, the nearest (highest) instance whose blurred edge can reach it (0: none): its
+/// mask dilated by the blur radius.
+fn blur_reach(rec: &SegSceneRecord, masks: &[Vec<bool>]) -> Vec<u8> {
+    let size = rec.size_px as i64;
+    let mut reach = vec![0u8; (size * size) as usize];
+    for (inst, mask) in rec.instances.iter().zip(masks) {
+        let Blend::Gaussian { sigma_px } = inst.blend else {
+            continue;
+        };
+        let r = (3.0 * sigma_px).ceil() as i64 + 1;
+        for y in 0..size {
+            for x in 0..size {
+                if !mask[(y * size + x) as usize] {
+                    continue;
+                }
+                for yy in (y - r).max(0)..(y + r + 1).min(size) {
+                    for xx in (x - r).max(0)..(x + r + 1).min(size) {
+                        let p = &mut reach[(yy * size + xx) as usize];
+                        *p = (*p).max(inst.instance);
+                    }
+                }
+            }
+        }
+    }
+    reach
+}
+
+#[test]
+fn labels_are_the_top_most_transformed_masks() {
+    let f = fixture();
+    let config = SegConfig::default();
+    let c = ctx(f, &config, 21);
+    let mut seen_blend = [false; 2];
+    let mut seen_distractor = false;
+    let mut seen_annotated = false;
+    let mut colour_checked = 0;
+    for index in 0..12 {
+        let scene = generate_scene(&c, Split::Train, index);
+        let rec = &scene.record;
+        assert_eq!(scene.rgb.dimensions(), (320, 320));
+        let (labels, instances, masks) = rederive(f, rec);
+        let reach = blur_reach(rec, &masks);
+        assert!(labels == scene.labels, "scene {index}: labels differ");
+        assert!(
+            instances == scene.instances,
+            "scene {index}: instances differ"
+        );
+        // Depth order: farther pasted first.
+        for w in rec.instances.windows(2) {
+            assert!(w[0].distance_m >= w[1].distance_m);
+        }
+        // Pixel counts agree with the maps.
+        for inst in &rec.instances {
+            let n = scene
+                .instances
+                .pixels()
+                .filter(|p| p[0] == inst.instance)
+                .count() as u32;
+            assert_eq!(n, inst.visible_px);
+            assert!(inst.visible_px <= inst.pasted_px && inst.pasted_px > 0);
+            if inst.distractor {
+                seen_distractor = true;
+                assert_eq!(inst.class_id, 0);
+            } else {
+                assert!(inst.class_id >= 1 && inst.class_id <= 3);
+            }
+            seen_blend[matches!(inst.blend, Blend::None) as usize] = true;
+        }
+        let total: u32 = rec.class_pixels.iter().map(|c| c.1).sum();
+        assert_eq!(total, 320 * 320);
+        if rec.background_annotated
+            && scene
+                .labels
+                .pixels()
+                .zip(scene.instances.pixels())
+                .any(|(l, i)| l[0] > 0 && i[0] == 0)
+        {
+            seen_annotated = true;
+        }
+        // Colour of visible pixels of hard-pasted class instances: the jittered source colour.
+        for inst in &rec.instances {
+            if inst.blend != Blend::None || inst.distractor {
+                continue;
+            }
+            let cut = cutout_of(f, inst);
+            let t = Affine2 { m: inst.to_source };
+            for (x, y, p) in scene.instances.enumerate_pixels() {
+                if p[0] != inst.instance {
+                    continue;
+                }
+                assert_eq!(scene.labels.get_pixel(x, y)[0], inst.class_id);
+                if reach[(y * 320 + x) as usize] > inst.instance {
+                    continue; // a nearer instance's blurred edge is composited over it
+                }
+                let (sx, sy) = t.apply(x as f64 + 0.5, y as f64 + 0.5);
+                let (c, _) = sample_rgba(cut, sx, sy);
+                let want = jitter_colour(c, inst.gain, inst.saturation);
+                let got = scene.rgb.get_pixel(x, y);
+                for k in 0..3 {
+                    assert!(
+                        (got[k] as f32 - want[k]).abs() <= 1.0,
+                        "scene {index} ({x}, {y}): {got:?} vs {want:?}"
+                    );
+                }
+                colour_checked += 1;
+            }
+        }
+        // The transform: the centre lands on the cut-out's centre, scale and angle as recorded.
+        for inst in &rec.instances {
+            let t = Affine2 { m: inst.to_source };
+            let (sx, sy) = t.apply(inst.centre_px[0], inst.centre_px[1]);
+            let [w, h] = inst.source_size_px;
+            assert!((sx - w as f64 / 2.0).abs() < 1e-6 && (sy - h as f64 / 2.0).abs() < 1e-6);
+            let det = t.m[0][0] * t.m[1][1] - t.m[0][1] * t.m[1][0];
+            assert!((det * inst.scale * inst.scale - 1.0).abs() < 1e-9);
+            let a = inst.in_plane_deg.to_radians();
+            assert!((t.m[0][0] - a.cos() / inst.scale).abs() < 1e-9);
+            assert!((t.m[0][1] - a.sin() / inst.scale).abs() < 1e-9);
+            assert!((config.scale.0..=config.scale.1).contains(&inst.scale));
+        }
+        // The scale follows from the distance.
+        for inst in &rec.instances {
+            let bg = &f.backgrounds.items[rec.background_index as usize];
+            let f_view = if inst.distractor {
+                f.distractors.items[inst.distractor_index.unwrap() as usize]
+                    .intrinsics
+                    .fx
+            } else {
+                f.models[0].intrinsics.fx
+            };
+            let f_out = match bg.focal_px {
+                Some(fp) => fp / rec.background_zoom,
+                None => f_view * bg.rgb.width() as f64 / 640.0 / rec.background_zoom,
+            };
+            let s = scale_for_distance(f_out, f_view, inst.source_distance_m, inst.distance_m);
+            assert!((s - inst.scale).abs() < 1e-9 * s, "{s} {}", inst.scale);
+        }
+    }
+    assert!(seen_blend[0] && seen_blend[1], "both blend modes");
+    assert!(seen_distractor, "some distractor");
+    assert!(seen_annotated, "some background-annotated pixels survive");
+    assert!(colour_checked > 1000, "{colour_checked}");
+}
+
+fn dir_bytes(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut out = Vec::new();
+    for sub in ["rgb", "labels", "instances", "depth", "scenes"] {
+        let d = dir.join(sub);
+        if !d.is_dir() {
+            continue;
+        }
+        let mut names: Vec<_> = std::fs::read_dir(&d)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
+        names.sort();
+        for p in names {
+            out.push((
+                p.strip_prefix(dir).unwrap().display().to_string(),
+                std::fs::read(&p).unwrap(),
+            ));
+        }
+    }
+    out
+}
+
+#[test]
+fn same_seed_same_bytes_different_seed_different_data() {
+    let f = fixture();
+    let config = SegConfig::default();
+    let tmp = tempfile::tempdir().unwrap();
+    let write = |seed: u64, name: &str| {
+        let dir = tmp.path().join(name).join("seg").join("train");
+        let c = ctx(f, &config, seed);
+        for index in 0..8 {
+            write_scene(&dir, &generate_scene(&c, Split::Train, index)).unwrap();
+        }
+        dir_bytes(&dir)
+    };
+    let a = write(3, "a");
+    let b = write(3, "b");
+    let c = write(4, "c");
+    assert!(a.len() >= 8 * 4, "{}", a.len());
+    assert!(a.iter().any(|(n, _)| n.starts_with("depth")), "some depth");
+    assert!(a.iter().any(|(n, _)| n == "scenes/000005.json"));
+    assert_eq!(a, b);
+    for (n, bytes) in &c {
+        if n.starts_with("rgb") {
+            let same = a.iter().find(|x| &x.0 == n).map(|x| &x.1 == bytes);
+            assert_ne!(same, Some(true), "{n} is the same under another seed");
+        }
+    }
+    assert!(c.iter().filter(|(n, _)| n.starts_with("rgb")).count() == 8);
+    // The JSON reads back.
+    let rec: SegSceneRecord =
+        kreisel_hal::fsutil::read_json(&tmp.path().join("a/seg/train/scenes/000002.json")).unwrap();
+    assert_eq!(
+        rec,
+        generate_scene(&ctx(f, &config, 3), Split::Train, 2).record
+    );
+}
+
+#[test]
+fn validation_scenes_paste_only_validation_views_and_skip_classes_without_them() {
+    let f = fixture();
+    let config = SegConfig {
+        objects: (4, 8),
+        ..SegConfig::default()
+    };
+    let c = ctx(f, &config, 8);
+    let mut pasted = 0;
+    for index in 0..10 {
+        for split in Split::ALL {
+            let scene = generate_scene(&c, split, index);
+            assert_eq!(scene.record.split, split);
+            for inst in scene.record.instances.iter().filter(|i| !i.distractor) {
+                let m = f
+                    .models
+                    .iter()
+                    .find(|m| m.class_id == inst.class_id)
+                    .unwrap();
+                let v = &m.views[inst.view_index.unwrap() as usize];
+                assert_eq!(v.split, split, "{} {}", m.name, v.name);
+                if split == Split::Val {
+                    assert_ne!(inst.class_id, 3, "class 3 has no validation views");
+                    pasted += 1;
+                }
+            }
+        }
+    }
+    assert!(pasted > 10, "{pasted}");
+    // No class has views in the split at all: distractors only, no panic.
+    let mut none = f.models.clone();
+    for m in &mut none {
+        for v in &mut m.views {
+            v.split = Split::Train;
+        }
+    }
+    let c = SegContext {
+        models: &none,
+        ..ctx(f, &config, 8)
+    };
+    for index in 0..4 {
+        let scene = generate_scene(&c, Split::Val, index);
+        assert!(scene.record.instances.iter().all(|i| i.distractor));
+        assert!(scene.labels.pixels().all(|p| p[0] == 0) || scene.record.background_annotated);
+    }
+}
+
+#[test]
+fn pasted_depth_is_the_view_depth_moved_to_the_new_distance() {
+    let f = fixture();
+    let config = SegConfig::default();
+    let c = ctx(f, &config, 5);
+    let mut checked = 0;
+    let mut scenes_with_depth = 0;
+    for index in 0..16 {
+        let scene = generate_scene(&c, Split::Train, index);
+        let rec = &scene.record;
+        let Some(depth) = &scene.depth else {
+            assert!(rec.depth_scale_m.is_none() && !rec.background_annotated);
+            continue;
+        };
+        scenes_with_depth += 1;
+        let scale = rec.depth_scale_m.unwrap();
+        for inst in &rec.instances {
+            let (cut, dm): (&RgbaImage, &[f32]) = if inst.distractor {
+                let d = &f.distractors.items[inst.distractor_index.unwrap() as usize];
+                (&d.rgba, &d.depth_m)
+            } else {
+                let m = f
+                    .models
+                    .iter()
+                    .find(|m| m.class_id == inst.class_id)
+                    .unwrap();
+                let v = &m.views[inst.view_index.unwrap() as usize];
+                (&v.rgba, v.depth_m.as_deref().unwrap())
+            };
+            let t = Affine2 { m: inst.to_source };
+            for (x, y, p) in scene.instances.enumerate_pixels() {
+                if p[0] != inst.instance {
+                    continue;
+                }
+                let (sx, sy) = t.apply(x as f64 + 0.5, y as f64 + 0.5);
+                let (px, py) = (sx.floor() as u32, sy.floor() as u32);
+                let src = dm[(py * cut.width() + px) as usize] as f64;
+                let got = depth.get_pixel(x, y)[0] as f64 * scale;
+                if src > 0.0 {
+                    let want = src + inst.distance_m - inst.source_distance_m;
+                    assert!((got - want).abs() <= scale, "{got} vs {want}");
+                    checked += 1;
+                } else {
+                    assert_eq!(got, 0.0);
+                }
+            }
+            // Placed in front of the bin's surface at about where it went.
+            assert!(
+                inst.distance_m > 0.05 && inst.distance_m < 1.2,
+                "{}",
+                inst.distance_m
+            );
+        }
+    }
+    assert!(scenes_with_depth >= 2, "{scenes_with_depth}");
+    assert!(checked > 1000, "{checked}");
+}
+
+/// CPU time of the calling thread, seconds (robust to other processes sharing the cores).
+fn thread_cpu_s() -> f64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes one timespec through a valid pointer.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
+}
+
+/// Prints generation throughput (one thread) and, with `KREISEL_SEG_DUMP=DIR`, writes the
+/// scenes there with a colour-coded label view for a person to look at. No timed assertions.
+#[test]
+fn throughput_printout() {
+    let f = fixture();
+    let config = SegConfig::default();
+    let c = ctx(f, &config, 77);
+    let n: u32 = std::env::var("KREISEL_SEG_N")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(60);
+    let t = std::time::Instant::now();
+    let cpu = thread_cpu_s();
+    let mut instances = 0;
+    for index in 0..n {
+        let scene = generate_scene(&c, Split::Train, index);
+        instances += scene.record.instances.len();
+        std::hint::black_box(&scene);
+    }
+    let s = thread_cpu_s() - cpu;
+    let wall = t.elapsed().as_secs_f64();
+    eprintln!(
+        "generate_scene 320×320: {:.1} scenes/s per core of CPU time ({:.2} ms/scene; wall {:.2} \
+         ms/scene on a shared machine), {:.1} instances/scene",
+        n as f64 / s,
+        1e3 * s / n as f64,
+        1e3 * wall / n as f64,
+        instances as f64 / n as f64
+    );
+    if std::env::var("KREISEL_SEG_PARTS").is_ok() {
+        let t = thread_cpu_s();
+        for index in 0..n {
+            let mut rng = kreisel_trainer::synth::sample_rng(
+                1,
+                kreisel_trainer::synth::Stream::SegTrain,
+                index as u64,
+            );
+            let p = f.backgrounds.random_patch(&mut rng, 320, 320);
+            std::hint::black_box(f.backgrounds.patch_rgb(&p, 320, 320));
+        }
+        eprintln!("patch_rgb {:.2} ms", 1e3 * (thread_cpu_s() - t) / n as f64);
+        let t = thread_cpu_s();
+        for index in 0..n {
+            let mut rng = kreisel_trainer::synth::sample_rng(
+                1,
+                kreisel_trainer::synth::Stream::SegTrain,
+                index as u64,
+            );
+            let p = f.backgrounds.random_patch(&mut rng, 320, 320);
+            std::hint::black_box(f.backgrounds.patch_labels(&p, 320, 320));
+            std::hint::black_box(f.backgrounds.patch_depth(&p, 320, 320));
+        }
+        eprintln!(
+            "patch_labels+depth {:.2} ms",
+            1e3 * (thread_cpu_s() - t) / n as f64
+        );
+        let cfg = SegConfig {
+            blur_probability: 0.0,
+            ..SegConfig::default()
+        };
+        let c = ctx(f, &cfg, 77);
+        let t = thread_cpu_s();
+        for index in 0..n {
+            std::hint::black_box(generate_scene(&c, Split::Train, index));
+        }
+        eprintln!("no blur {:.2} ms", 1e3 * (thread_cpu_s() - t) / n as f64);
+    }
+    if let Ok(dir) = std::env::var("KREISEL_SEG_DUMP") {
+        let dir = Path::new(&dir);
+        for index in 0..n.min(12) {
+            let scene = generate_scene(&c, Split::Train, index);
+            write_scene(dir, &scene).unwrap();
+            let view = image::RgbImage::from_fn(320, 320, |x, y| {
+                let l = scene.labels.get_pixel(x, y)[0];
+                let i = scene.instances.get_pixel(x, y)[0];
+                let p = scene.rgb.get_pixel(x, y);
+                let tint = [[0, 0, 0], [255, 0, 0], [0, 255, 0], [0, 0, 255]][l.min(3) as usize];
+                if l > 0 || i > 0 {
+                    image::Rgb([
+                        ((p[0] as u32 + tint[0]) / 2) as u8,
+                        ((p[1] as u32 + tint[1]) / 2) as u8,
+                        ((p[2] as u32 + tint[2]) / 2
+                            + if i > 0 && l == 0 { 100 } else { 0 }.min(255))
+                            as u8,
+                    ])
+                } else {
+                    *p
+                }
+            });
+            view.save(dir.join(format!("view_{index:06}.png"))).unwrap();
+        }
+    }
+}
