@@ -604,6 +604,11 @@ struct Placement<'a> {
 }
 
 /// Generates scene `index` of `split` (see the module docs). Deterministic, no I/O.
+///
+/// Classes without views in `split` are skipped; with no usable class (or an empty distractor
+/// bank) the scene simply has no such instances. `backgrounds` must not be empty
+/// ([`BackgroundBank::build`] never makes an empty bank). A config that fails
+/// [`SegConfig::validate`] does not panic here, but empty ranges collapse to their lower end.
 pub fn generate_scene(ctx: &SegContext, split: Split, index: u32) -> SegScene {
     let cfg = ctx.config;
     let size = cfg.size_px.max(1);
@@ -968,6 +973,16 @@ fn median_positive(d: &[f32]) -> Option<f32> {
     Some(*m)
 }
 
+/// Uniform in `[lo, hi]`; `lo` when the range is empty or not finite (a config that did not
+/// pass [`SegConfig::validate`] must not panic here).
+fn uniform(rng: &mut impl Rng, (lo, hi): (f64, f64)) -> f64 {
+    if lo < hi && lo.is_finite() && hi.is_finite() {
+        rng.random_range(lo..=hi)
+    } else {
+        lo
+    }
+}
+
 /// Draws an instance's distance, scale, position, rotation, jitter and blend.
 fn place<'a>(
     ctx: &SegContext,
@@ -990,17 +1005,15 @@ fn place<'a>(
             let here = d[(py * size + px) as usize];
             let behind = if here > 0.0 { Some(here) } else { median_depth };
             match behind {
-                Some(b) => {
-                    (b as f64 - rng.random_range(cfg.in_front_m.0..=cfg.in_front_m.1)).max(0.05)
-                }
-                None => rng.random_range(cfg.distance_m.0..=cfg.distance_m.1),
+                Some(b) => (b as f64 - uniform(rng, cfg.in_front_m)).max(0.05),
+                None => uniform(rng, cfg.distance_m),
             }
         }
-        None => rng.random_range(cfg.distance_m.0..=cfg.distance_m.1),
+        None => uniform(rng, cfg.distance_m),
     };
     let f_out = output_focal_px(ctx.backgrounds, patch, cutout.intrinsics);
     let raw = scale_for_distance(f_out, cutout.intrinsics.fx, cutout.distance_m, distance);
-    let scale = raw.clamp(cfg.scale.0, cfg.scale.1);
+    let scale = raw.min(cfg.scale.1).max(cfg.scale.0);
     // A clamped scale moves the object to the distance that gives it.
     let distance = if scale != raw {
         scale_for_distance(f_out, cutout.intrinsics.fx, cutout.distance_m, 1.0) / scale
@@ -1014,17 +1027,17 @@ fn place<'a>(
         u.1 * (size as f64 + 2.0 * out) - out,
     ];
     let angle = rng.random_range(0.0..std::f64::consts::TAU);
-    let brightness = rng.random_range(cfg.gain.0..=cfg.gain.1);
-    let cj = cfg.channel_jitter;
+    let brightness = uniform(rng, (cfg.gain.0 as f64, cfg.gain.1 as f64)) as f32;
+    let cj = cfg.channel_jitter.abs() as f64;
     let mut gain = [0.0f32; 3];
     for g in &mut gain {
-        *g = brightness * (1.0 + rng.random_range(-cj..=cj));
+        *g = brightness * (1.0 + uniform(rng, (-cj, cj)) as f32);
     }
-    let sj = cfg.saturation_jitter;
-    let saturation = 1.0 + rng.random_range(-sj..=sj);
-    let blend = if rng.random_bool(cfg.blur_probability) {
+    let sj = cfg.saturation_jitter.abs() as f64;
+    let saturation = 1.0 + uniform(rng, (-sj, sj)) as f32;
+    let blend = if rng.random::<f64>() < cfg.blur_probability {
         Blend::Gaussian {
-            sigma_px: rng.random_range(cfg.blur_sigma_px.0..=cfg.blur_sigma_px.1),
+            sigma_px: uniform(rng, cfg.blur_sigma_px),
         }
     } else {
         Blend::None
