@@ -370,10 +370,12 @@ fn polygon_distractor(
 ) -> Distractor {
     let radius = rng.random_range(25.0..80.0f64);
     let n = rng.random_range(5..=9usize);
-    let mut angles: Vec<f64> = (0..n)
-        .map(|_| rng.random_range(0.0..std::f64::consts::TAU))
+    // Evenly spread directions with jitter (no slivers), at a random start.
+    let step = std::f64::consts::TAU / n as f64;
+    let start = rng.random_range(0.0..std::f64::consts::TAU);
+    let angles: Vec<f64> = (0..n)
+        .map(|k| start + step * (k as f64 + rng.random_range(-0.35..0.35)))
         .collect();
-    angles.sort_by(f64::total_cmp);
     let side = (2.0 * radius).ceil() as u32 + 2 * CUTOUT_MARGIN_PX;
     let c = side as f64 / 2.0;
     let vertices: Vec<(f64, f64)> = angles
@@ -1533,7 +1535,7 @@ mod tests {
                 x.name
             );
             let on: Vec<&Rgba<u8>> = x.rgba.pixels().filter(|p| p[3] == 255).collect();
-            assert!(on.len() > 50, "{}: {} pixels", x.name, on.len());
+            assert!(on.len() > 400, "{}: {} pixels", x.name, on.len());
             assert!(on.iter().any(|p| p.0[..3] != on[0].0[..3]));
         }
         // Same seed, same bank.
