@@ -33,7 +33,7 @@ use super::background::{BackgroundBank, Patch};
 use super::source::{ObjectModel, CUTOUT_MARGIN_PX};
 use super::warp::{sample_rgb, Affine2};
 use super::{sample_rng, Split, Stream};
-use image::{GrayImage, Luma, Rgb, RgbImage, Rgba, RgbaImage};
+use image::{GrayImage, Luma, RgbImage, Rgba, RgbaImage};
 use kreisel_hal::frame::DepthImage;
 use kreisel_hal::fsutil::{write_json_atomic, write_png_atomic};
 use kreisel_hal::geometry::{Intrinsics, Pose};
@@ -1083,8 +1083,8 @@ struct Scratch {
     alpha: Vec<f32>,
     premul: [Vec<f32>; 3],
     tmp: Vec<f32>,
-    /// Per box row, the columns `[lo, hi)` that map into the cut-out.
-    spans: Vec<(i64, i64)>,
+    /// Depth of the mask's pixels.
+    depth: Vec<f32>,
 }
 
 /// The columns `[lo, hi)` within `[x0, x1)` of the row with pixel centres at `yc` whose centres
@@ -1122,12 +1122,15 @@ fn paste(
     s: &mut Scratch,
 ) -> Option<SegInstanceRecord> {
     let rec = &p.record;
-    let (cw, ch) = (p.cutout.rgba.width(), p.cutout.rgba.height());
+    let (cw, ch) = (p.cutout.rgba.width() as f64, p.cutout.rgba.height() as f64);
     let from_source = p.to_source.inverse()?;
-    let (bx0, by0, bx1, by1) = from_source.bounds_of(0.0, 0.0, cw as f64, ch as f64);
+    let (bx0, by0, bx1, by1) = from_source.bounds_of(0.0, 0.0, cw, ch);
     let (kernel, radius) = match rec.blend {
-        Blend::None => (Vec::new(), 0i64),
-        Blend::Gaussian { sigma_px } => gaussian_kernel(sigma_px),
+        Blend::None => (None, 0i64),
+        Blend::Gaussian { sigma_px } => {
+            let (k, r) = gaussian_kernel(sigma_px);
+            (Some(k), r)
+        }
     };
     // The box (padded by the blur radius) clipped to the image widened by the radius, so the
     // blur near the border sees the mask beyond it.
@@ -1141,27 +1144,73 @@ fn paste(
         return None;
     }
     let (w, h) = ((x1 - x0) as usize, (y1 - y0) as usize);
+    let t = &p.to_source;
+    let shift = (rec.distance_m - p.cutout.distance_m) as f32;
+    let class = rec.class_id;
+    let sz = size as usize;
+    let inside = |x: i64, y: i64| x >= 0 && y >= 0 && x < size as i64 && y < size as i64;
+    let depth_of = |sx: f64, sy: f64| {
+        source_depth(&p.cutout, sx, sy)
+            .map(|v| (v + shift).max(0.0))
+            .unwrap_or(0.0)
+    };
+    let mut pasted = 0u32;
+    let Some(kernel) = kernel else {
+        // Hard paste: one pass over the rows' spans, writing where the mask is.
+        let rgb: &mut [u8] = out.rgb.as_mut();
+        let labels: &mut [u8] = out.labels.as_mut();
+        let instances: &mut [u8] = out.instances.as_mut();
+        let mut depth = out.depth_m.as_deref_mut();
+        for y in y0.max(0)..y1.min(size as i64) {
+            let (lo, hi) = row_span(t, y as f64 + 0.5, x0.max(0), x1.min(size as i64), cw, ch);
+            for x in lo..hi {
+                let (sx, sy) = t.apply(x as f64 + 0.5, y as f64 + 0.5);
+                let Some(c) = sample_masked(p.cutout.rgba, sx, sy) else {
+                    continue;
+                };
+                let c = jitter_colour(c, rec.gain, rec.saturation);
+                let k = y as usize * sz + x as usize;
+                rgb[3 * k] = to_u8(c[0]);
+                rgb[3 * k + 1] = to_u8(c[1]);
+                rgb[3 * k + 2] = to_u8(c[2]);
+                labels[k] = class;
+                instances[k] = id;
+                if let Some(d) = depth.as_deref_mut() {
+                    d[k] = depth_of(sx, sy);
+                }
+                pasted += 1;
+            }
+        }
+        return (pasted > 0).then(|| {
+            let mut rec = rec.clone();
+            rec.instance = id;
+            rec.pasted_px = pasted;
+            rec
+        });
+    };
+    // Blurred edges: the hard mask and its colour over the (padded) box first.
     let n = w * h;
     s.mask.clear();
     s.mask.resize(n, 0);
     s.colour.clear();
     s.colour.resize(n, [0.0; 3]);
-    let t = &p.to_source;
-    let mut pasted = 0u32;
-    s.spans.clear();
+    s.depth.clear();
+    s.depth.resize(n, 0.0);
+    let with_depth = out.depth_m.is_some();
     for j in 0..h {
         let y = y0 + j as i64;
-        let (lo, hi) = row_span(t, y as f64 + 0.5, x0, x1, cw as f64, ch as f64);
-        s.spans.push((lo, hi));
+        let (lo, hi) = row_span(t, y as f64 + 0.5, x0, x1, cw, ch);
         for x in lo..hi {
-            let i = (x - x0) as usize;
             let (sx, sy) = t.apply(x as f64 + 0.5, y as f64 + 0.5);
             if let Some(c) = sample_masked(p.cutout.rgba, sx, sy) {
-                let k = j * w + i;
+                let k = j * w + (x - x0) as usize;
                 s.mask[k] = 1;
                 s.colour[k] = jitter_colour(c, rec.gain, rec.saturation);
-                if x >= 0 && y >= 0 && x < size as i64 && y < size as i64 {
+                if inside(x, y) {
                     pasted += 1;
+                    if with_depth {
+                        s.depth[k] = depth_of(sx, sy);
+                    }
                 }
             }
         }
@@ -1169,87 +1218,57 @@ fn paste(
     if pasted == 0 {
         return None;
     }
-    let blurred = !kernel.is_empty();
-    if blurred {
-        s.alpha.clear();
-        s.alpha.extend(s.mask.iter().map(|&m| m as f32));
-        for c in 0..3 {
-            let premul = &mut s.premul[c];
-            premul.clear();
-            premul.extend(
-                s.mask
-                    .iter()
-                    .zip(&s.colour)
-                    .map(|(&m, col)| m as f32 * col[c]),
-            );
-        }
-        blur(&mut s.alpha, w, h, &kernel, &mut s.tmp);
-        for c in 0..3 {
-            blur(&mut s.premul[c], w, h, &kernel, &mut s.tmp);
-        }
+    s.alpha.clear();
+    s.alpha.extend(s.mask.iter().map(|&m| m as f32));
+    for c in 0..3 {
+        let premul = &mut s.premul[c];
+        premul.clear();
+        premul.extend(
+            s.mask
+                .iter()
+                .zip(&s.colour)
+                .map(|(&m, col)| m as f32 * col[c]),
+        );
     }
-    let shift = (rec.distance_m - p.cutout.distance_m) as f32;
-    let class = rec.class_id;
+    blur(&mut s.alpha, w, h, &kernel, &mut s.tmp);
+    for c in 0..3 {
+        blur(&mut s.premul[c], w, h, &kernel, &mut s.tmp);
+    }
+    let rgb: &mut [u8] = out.rgb.as_mut();
+    let labels: &mut [u8] = out.labels.as_mut();
+    let instances: &mut [u8] = out.instances.as_mut();
     let mut depth = out.depth_m.as_deref_mut();
     // Only the part inside the image.
-    let (ix0, iy0) = (x0.max(0) as usize, y0.max(0) as usize);
-    let (ix1, iy1) = (x1.min(size as i64) as usize, y1.min(size as i64) as usize);
-    for y in iy0..iy1 {
-        let j = (y as i64 - y0) as usize;
-        // Without blur nothing outside the row's span of the cut-out changes.
-        let (cx0, cx1) = if blurred {
-            (ix0, ix1)
-        } else {
-            let (lo, hi) = s.spans[j];
-            (
-                lo.max(ix0 as i64) as usize,
-                hi.min(ix1 as i64).max(0) as usize,
-            )
-        };
-        for x in cx0..cx1 {
-            let i = (x as i64 - x0) as usize;
-            let k = j * w + i;
-            let m = s.mask[k] != 0;
-            let colour = if blurred {
-                let a = s.alpha[k];
-                if a <= 1e-4 {
-                    None
+    for y in y0.max(0)..y1.min(size as i64) {
+        let j = (y - y0) as usize;
+        for x in x0.max(0)..x1.min(size as i64) {
+            let kb = j * w + (x - x0) as usize;
+            let a = s.alpha[kb].min(1.0);
+            let m = s.mask[kb] != 0;
+            let k = y as usize * sz + x as usize;
+            if a > 1e-4 {
+                // Inside the mask the object's own colour; outside, the blurred colour of the
+                // mask's edge (never the rig background the cut-out came with).
+                let src = if m {
+                    s.colour[kb]
                 } else {
-                    // Inside the mask the object's own colour; outside, the blurred colour of
-                    // the mask's edge (never the rig background the cut-out came with).
-                    let src = if m {
-                        s.colour[k]
-                    } else {
-                        [s.premul[0][k] / a, s.premul[1][k] / a, s.premul[2][k] / a]
-                    };
-                    let bg = out.rgb.get_pixel(x as u32, y as u32);
-                    let mut c = [0.0f32; 3];
-                    for q in 0..3 {
-                        c[q] = a.min(1.0) * src[q] + (1.0 - a.min(1.0)) * bg[q] as f32;
-                    }
-                    Some(c)
+                    let a = s.alpha[kb];
+                    [
+                        s.premul[0][kb] / a,
+                        s.premul[1][kb] / a,
+                        s.premul[2][kb] / a,
+                    ]
+                };
+                for q in 0..3 {
+                    let bg = rgb[3 * k + q] as f32;
+                    rgb[3 * k + q] = to_u8(a * src[q] + (1.0 - a) * bg);
                 }
-            } else if m {
-                Some(s.colour[k])
-            } else {
-                None
-            };
-            if let Some(c) = colour {
-                out.rgb.put_pixel(
-                    x as u32,
-                    y as u32,
-                    Rgb([to_u8(c[0]), to_u8(c[1]), to_u8(c[2])]),
-                );
             }
             if m {
-                out.labels.put_pixel(x as u32, y as u32, Luma([class]));
-                out.instances.put_pixel(x as u32, y as u32, Luma([id]));
+                labels[k] = class;
+                instances[k] = id;
                 if let Some(d) = depth.as_deref_mut() {
-                    let (sx, sy) = t.apply(x as f64 + 0.5, y as f64 + 0.5);
-                    d[y * size as usize + x] = source_depth(&p.cutout, sx, sy)
-                        .map(|v| v + shift)
-                        .unwrap_or(0.0)
-                        .max(0.0);
+                    d[k] = s.depth[kb];
                 }
             }
         }
