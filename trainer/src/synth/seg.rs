@@ -625,7 +625,8 @@ pub fn generate_scene(ctx: &SegContext, split: Split, index: u32) -> SegScene {
     let mut rgb = patch_colour(bank, &patch, size);
     let (mut labels, mut depth_m) = patch_labels_depth(bank, &patch, size);
     let mut instances = GrayImage::new(size, size);
-    let median_depth = depth_m.as_ref().and_then(|d| median_positive(d));
+    // The patch's median depth, for paste points on a depth hole (computed when first needed).
+    let mut median_depth: Option<Option<f32>> = None;
 
     // Classes that have views in this split (others are skipped in it).
     let usable: Vec<(&ObjectModel, Vec<usize>)> = ctx
@@ -661,7 +662,7 @@ pub fn generate_scene(ctx: &SegContext, split: Split, index: u32) -> SegScene {
                 ctx,
                 &patch,
                 depth_m.as_deref(),
-                median_depth,
+                &mut median_depth,
                 cutout,
                 record,
                 &mut rng,
@@ -686,7 +687,7 @@ pub fn generate_scene(ctx: &SegContext, split: Split, index: u32) -> SegScene {
                 ctx,
                 &patch,
                 depth_m.as_deref(),
-                median_depth,
+                &mut median_depth,
                 cutout,
                 record,
                 &mut rng,
@@ -990,7 +991,7 @@ fn place<'a>(
     ctx: &SegContext,
     patch: &Patch,
     depth_m: Option<&[f32]>,
-    median_depth: Option<f32>,
+    median_depth: &mut Option<Option<f32>>,
     cutout: Cutout<'a>,
     mut record: SegInstanceRecord,
     rng: &mut impl Rng,
@@ -1005,7 +1006,11 @@ fn place<'a>(
             let px = ((u.0 * size as f64) as u32).min(size - 1);
             let py = ((u.1 * size as f64) as u32).min(size - 1);
             let here = d[(py * size + px) as usize];
-            let behind = if here > 0.0 { Some(here) } else { median_depth };
+            let behind = if here > 0.0 {
+                Some(here)
+            } else {
+                *median_depth.get_or_insert_with(|| median_positive(d))
+            };
             match behind {
                 Some(b) => (b as f64 - uniform(rng, cfg.in_front_m)).max(0.05),
                 None => uniform(rng, cfg.distance_m),
