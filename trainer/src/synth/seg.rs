@@ -838,7 +838,7 @@ fn floor_f64(v: f64) -> f64 {
 /// [`super::warp::sample_rgba`]'s alpha and, where it is at least 0.5, its colour: the same
 /// taps and weights as [`super::warp::bilinear_taps`] and the same arithmetic in the same order
 /// (so the same bits), reading the buffer directly.
-#[inline]
+#[inline(always)]
 fn sample_masked(img: &RgbaImage, x: f64, y: f64) -> Option<[f32; 3]> {
     let (fx, fy) = (x - 0.5, y - 0.5);
     let (x0, y0) = (floor_f64(fx), floor_f64(fy));
