@@ -1,13 +1,10 @@
 //! Segmentation scenes from a real (simulated-capture) object model: labels re-derived from the
 //! scene records, determinism of the written files, the split, depth, missing views.
 
+mod common;
+
 use image::{GrayImage, RgbaImage};
-use kreisel_hal::calibration::rotation::RotationConfig;
-use kreisel_hal::capture::{run_capture, CalibrationSource, CaptureConfig};
-use kreisel_hal::sim::apriltag::BoardLayout;
-use kreisel_hal::sim::rig::{SimRig, SimRigConfig};
 use kreisel_models::classes::ClassList;
-use kreisel_trainer::model::{build_model, ModelOptions};
 use kreisel_trainer::synth::background::{BackgroundBank, BackgroundConfig, Patch};
 use kreisel_trainer::synth::seg::*;
 use kreisel_trainer::synth::source::{load_model, ObjectModel};
@@ -17,52 +14,20 @@ use std::path::Path;
 use std::sync::OnceLock;
 
 struct Fixture {
-    _dir: tempfile::TempDir,
     classes: ClassList,
     models: Vec<ObjectModel>,
     backgrounds: BackgroundBank,
     distractors: DistractorBank,
 }
 
-/// A simulated capture of `object` (calibration turn first) into `dir`.
-fn capture(object: &str, sequences: u32, stops: u32, seed: u64, dir: &Path) {
-    let rig = SimRig::new(SimRigConfig {
-        object: object.into(),
-        seed,
-        ..SimRigConfig::default()
-    })
-    .expect("sim rig");
-    let mut r = rig.rig().expect("rig devices");
-    let mut op = rig.operator();
-    let config = CaptureConfig {
-        object: object.into(),
-        sequences,
-        stops,
-        seed: Some(seed),
-        calibration: CalibrationSource::Turn {
-            board: BoardLayout::default(),
-            rotation: RotationConfig {
-                stops: 12,
-                ..RotationConfig::default()
-            },
-        },
-        ..CaptureConfig::default()
-    };
-    run_capture(&mut r, &mut op, &config, dir, &mut |_| {}).expect("capture");
-}
-
-/// One captured object (spray_bottle, 2 × 8 views, 25 % validation) as class 1, the same
+/// One captured object (spray_bottle, 2 × 8 views from the shared fixture, 25 % validation) as class 1, the same
 /// views under a second class name as class 2, and a third class whose views are all training
 /// views (no validation views: it must be skipped in validation scenes).
 fn fixture() -> &'static Fixture {
     static F: OnceLock<Fixture> = OnceLock::new();
     F.get_or_init(|| {
-        let dir = tempfile::tempdir().expect("tempdir");
         let t = std::time::Instant::now();
-        let cap = dir.path().join("cap");
-        let model_dir = dir.path().join("model");
-        capture("spray_bottle", 2, 8, 11, &cap);
-        build_model(&cap, &model_dir, &ModelOptions::default()).expect("model");
+        let model_dir = common::model_dir("spray_bottle", 8);
         eprintln!("fixture model: {:.1} s", t.elapsed().as_secs_f64());
         let first = load_model(&model_dir, 1, 5, 0.25).expect("load");
         assert!(first.views_of(Split::Val).count() >= 2);
@@ -86,7 +51,6 @@ fn fixture() -> &'static Fixture {
         .expect("backgrounds");
         let distractors = DistractorBank::build(&classes, &backgrounds, 9, 12).expect("bank");
         Fixture {
-            _dir: dir,
             classes,
             models: vec![first, second, third],
             backgrounds,
