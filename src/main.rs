@@ -47,6 +47,55 @@ enum TrainCommand {
     /// Build the object model of a capture: masks, alignment of the sequences, cut-outs,
     /// point cloud; `DIR/report.json` says how good it is.
     Model(ModelArgs),
+    /// Synthetic training data from object models: segmentation scenes, pose samples (a BOP
+    /// dataset), contact sheets; `DIR/summary.json` counts them per class and split.
+    Synth(SynthArgs),
+}
+
+#[derive(Args)]
+struct SynthArgs {
+    /// Object model folders (from `kreisel train model`), one class each, ids 1.. in this order.
+    #[arg(required = true)]
+    models: Vec<PathBuf>,
+    /// Where the dataset goes.
+    #[arg(long)]
+    out: PathBuf,
+    /// Seed of every random choice: the same seed writes the same bytes.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Segmentation scenes in all (train + validation).
+    #[arg(long, default_value_t = 1000)]
+    seg_scenes: u32,
+    /// In-plane rotations per captured view for the pose set (the thesis's K: 24, 36, 60).
+    #[arg(long, default_value_t = 60)]
+    pose_per_view: u32,
+    /// Side of the segmentation scenes, pixels.
+    #[arg(long, default_value_t = 320)]
+    size: u32,
+    /// Side of the pose crops, pixels.
+    #[arg(long, default_value_t = 320)]
+    pose_size: u32,
+    /// Share of each class's captured views held out for validation.
+    #[arg(long, default_value_t = 0.2)]
+    val_fraction: f64,
+    /// Simulated bin scenes rendered as annotated backgrounds.
+    #[arg(long, default_value_t = 12)]
+    bin_backgrounds: usize,
+    /// A folder of extra background photos (PNG/JPEG, unlabelled); may repeat.
+    #[arg(long)]
+    backgrounds: Vec<PathBuf>,
+    /// Leave out the built-in CC0 photos.
+    #[arg(long)]
+    no_built_in_photos: bool,
+    /// Chance that a pose sample gets a synthetic occluder.
+    #[arg(long, default_value_t = 0.5)]
+    occlusion: f64,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Replace a dataset already in --out.
+    #[arg(long)]
+    force: bool,
 }
 
 #[derive(Args)]
@@ -302,6 +351,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Rig(RigCommand::Turntable(a)) => turntable(a),
         Command::Rig(RigCommand::Devices(a)) => devices(a),
         Command::Train(TrainCommand::Model(a)) => train_model(a),
+        Command::Train(TrainCommand::Synth(a)) => train_synth(a),
     }
 }
 
@@ -515,6 +565,95 @@ fn train_model(a: ModelArgs) -> Result<()> {
         report.views,
         report.model_points,
         a.out.join("report.json").display()
+    );
+    Ok(())
+}
+
+/// indicatif bars for the synthetic-data stages.
+struct SynthBars {
+    bar: std::sync::Mutex<Option<ProgressBar>>,
+}
+
+impl kreisel_trainer::synth::run::Progress for SynthBars {
+    fn stage(&self, name: &str, total: u64) {
+        let mut slot = self.bar.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(old) = slot.take() {
+            old.finish();
+        }
+        let bar = ProgressBar::new(total);
+        bar.set_style(
+            ProgressStyle::with_template(&format!(
+                "{{spinner}} {name:<20} [{{bar:40}}] {{pos}}/{{len}} ({{per_sec}}, {{eta}})"
+            ))
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+        );
+        *slot = Some(bar);
+    }
+
+    fn advance(&self, n: u64) {
+        if let Some(bar) = self.bar.lock().unwrap_or_else(|e| e.into_inner()).as_ref() {
+            bar.inc(n);
+        }
+    }
+}
+
+fn train_synth(a: SynthArgs) -> Result<()> {
+    use kreisel_trainer::synth::run::{run_synth, SynthConfig};
+    if !(0.0..=1.0).contains(&a.occlusion) {
+        bail!("--occlusion {}: a probability in [0, 1]", a.occlusion);
+    }
+    let mut config = SynthConfig {
+        seed: a.seed,
+        seg_scenes: a.seg_scenes,
+        val_fraction: a.val_fraction,
+        ..SynthConfig::default()
+    };
+    config.pose.per_view = a.pose_per_view;
+    config.pose.size_px = a.pose_size;
+    config.pose.occlusion_probability = a.occlusion;
+    config.seg.size_px = a.size;
+    config.backgrounds.bin_scenes = a.bin_backgrounds;
+    config.backgrounds.built_in_photos = !a.no_built_in_photos;
+    config.backgrounds.photo_dirs = a.backgrounds.clone();
+    if a.pose_per_view == 0 {
+        bail!("--pose-per-view 0: at least one sample per view");
+    }
+    let bars = SynthBars {
+        bar: std::sync::Mutex::new(None),
+    };
+    let run = || run_synth(&a.models, &a.out, &config, a.force, &bars);
+    let (summary, timings) = match a.threads {
+        Some(n) => rayon::ThreadPoolBuilder::new()
+            .num_threads(n.max(1))
+            .build()
+            .context("--threads: starting the worker pool")?
+            .install(run),
+        None => run(),
+    }
+    .with_context(|| format!("synthetic data into {}", a.out.display()))?;
+    if let Some(bar) = bars.bar.lock().unwrap_or_else(|e| e.into_inner()).take() {
+        bar.finish();
+    }
+    for c in &summary.classes {
+        println!(
+            "class {} {}: views {}/{} (train/val), seg instances {}/{}, pose samples {}/{}",
+            c.id,
+            c.name,
+            c.views.train,
+            c.views.val,
+            c.seg_instances.train,
+            c.seg_instances.val,
+            c.pose_samples.train,
+            c.pose_samples.val
+        );
+    }
+    println!(
+        "{:.1} segmentation scenes/s, {:.1} pose samples/s on {} threads → {}",
+        timings.seg_scenes_per_s,
+        timings.pose_samples_per_s,
+        timings.threads,
+        a.out.join("summary.json").display()
     );
     Ok(())
 }

@@ -45,6 +45,7 @@
 pub mod background;
 pub mod bop;
 pub mod pose;
+pub mod run;
 pub mod seg;
 pub mod sheet;
 pub mod source;
