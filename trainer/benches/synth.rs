@@ -57,9 +57,9 @@ fn model(dir: &Path, object: &str, stops: u32) -> PathBuf {
 }
 
 /// Items per second of `f` over `0..n` on the current rayon pool.
-fn rate(n: u32, f: impl Fn(u32) + Sync) -> f64 {
+fn rate(n: u32, f: impl Fn(u32) + Sync + Send) -> f64 {
     let t = Instant::now();
-    (0..n).into_par_iter().for_each(|i| f(i));
+    (0..n).into_par_iter().for_each(f);
     n as f64 / t.elapsed().as_secs_f64()
 }
 
