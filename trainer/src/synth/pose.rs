@@ -299,14 +299,49 @@ pub fn generate_pose_sample(
         ));
     };
     let out_to_cutout = rotated_to_cutout.then_after(&out_to_rotated);
-    let mut rgb = RgbImage::new(size, size);
     let mut mask = GrayImage::new(size, size);
     let mut mask_visib = GrayImage::new(size, size);
-    for y in 0..size {
-        for x in 0..size {
+    // Every pixel starts as the background pushed towards red (through a table: the contract's
+    // function for each 8-bit value) …
+    let (mut to_red, mut to_zero) = ([0u8; 256], [0u8; 256]);
+    for c in 0..=255u8 {
+        let p = push_towards_red([c, c, c]);
+        (to_red[c as usize], to_zero[c as usize]) = (p[0], p[1]);
+    }
+    let mut rgb = RgbImage::from_fn(size, size, |x, y| {
+        let b = background.get_pixel(x, y).0;
+        Rgb([
+            to_red[b[0] as usize],
+            to_zero[b[1] as usize],
+            to_zero[b[2] as usize],
+        ])
+    });
+    // … and only the cut-out's footprint (plus a pixel) is sampled.
+    let Some(cutout_to_out) = out_to_cutout.inverse() else {
+        return Err(HalError::bad_file(
+            model.dir.join("model.json"),
+            format!("the SR300 intrinsics {:?} are degenerate", model.intrinsics),
+        ));
+    };
+    let (fx0, fy0, fx1, fy1) = cutout_to_out.bounds_of(
+        0.0,
+        0.0,
+        view.rgba.width() as f64,
+        view.rgba.height() as f64,
+    );
+    let span = |lo: f64, hi: f64| {
+        let lo = (lo.floor() - 1.0).clamp(0.0, size as f64) as u32;
+        let hi = (hi.ceil() + 1.0).clamp(0.0, size as f64) as u32;
+        lo..hi
+    };
+    for y in span(fy0, fy1) {
+        for x in span(fx0, fx1) {
             let (qx, qy) = (x as f64 + 0.5, y as f64 + 0.5);
             let (sx, sy) = out_to_cutout.apply(qx, qy);
             let (colour, alpha) = sample_rgba(&view.rgba, sx, sy);
+            if alpha <= 0.0 {
+                continue;
+            }
             let (rx, ry) = out_to_rotated.apply(qx, qy);
             let hidden = occluder.as_ref().is_some_and(|r| inside(r, rx, ry));
             if alpha >= 0.5 {
@@ -315,12 +350,13 @@ pub fn generate_pose_sample(
                     mask_visib.put_pixel(x, y, Luma([255]));
                 }
             }
-            let b = background.get_pixel(x, y).0;
-            let red = push_towards_red(b);
-            let a = if hidden { 0.0 } else { alpha };
+            if hidden {
+                continue;
+            }
+            let red = rgb.get_pixel(x, y).0;
             let px = |c: usize| {
                 let obj = (colour[c] * gain).clamp(0.0, 255.0);
-                (a * obj + (1.0 - a) * red[c] as f32).round() as u8
+                (alpha * obj + (1.0 - alpha) * red[c] as f32 + 0.5) as u8
             };
             rgb.put_pixel(x, y, Rgb([px(0), px(1), px(2)]));
         }
