@@ -4,11 +4,7 @@
 //!
 //! `cargo bench -p kreisel-trainer --bench synth` (`-- --quick` for smaller models and counts).
 
-use kreisel_hal::calibration::rotation::RotationConfig;
-use kreisel_hal::capture::{run_capture, CalibrationSource, CaptureConfig};
 use kreisel_hal::fsutil::encode_png;
-use kreisel_hal::sim::apriltag::BoardLayout;
-use kreisel_hal::sim::rig::{SimRig, SimRigConfig};
 use kreisel_models::classes::ClassList;
 use kreisel_trainer::model::{build_model, ModelOptions};
 use kreisel_trainer::synth::background::{BackgroundBank, BackgroundConfig};
@@ -21,36 +17,12 @@ use rayon::prelude::*;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+#[path = "../tests/common/mod.rs"]
+mod common;
+
 fn model(dir: &Path, object: &str, stops: u32) -> PathBuf {
     let cap = dir.join(format!("cap_{object}"));
-    let rig = SimRig::new(SimRigConfig {
-        object: object.into(),
-        seed: 2,
-        ..SimRigConfig::default()
-    })
-    .expect("rig");
-    let mut devices = rig.rig().expect("devices");
-    let config = CaptureConfig {
-        object: object.into(),
-        sequences: 2,
-        stops,
-        calibration: CalibrationSource::Turn {
-            board: BoardLayout::default(),
-            rotation: RotationConfig {
-                stops: 12,
-                ..RotationConfig::default()
-            },
-        },
-        ..CaptureConfig::default()
-    };
-    run_capture(
-        &mut devices,
-        &mut rig.operator(),
-        &config,
-        &cap,
-        &mut |_| {},
-    )
-    .expect("capture");
+    common::simulated_capture(object, 2, stops, 2, &cap);
     let out = dir.join(format!("model_{object}"));
     build_model(&cap, &out, &ModelOptions::default()).expect("model");
     out

@@ -4,43 +4,17 @@
 //! `truth.json`. Targets of the issue: ≤ 1° and ≤ 2 mm for asymmetric objects, symmetric ones
 //! up to their symmetry; failures reported as failed with their residual.
 
-use kreisel_hal::calibration::rotation::RotationConfig;
-use kreisel_hal::capture::{run_capture, CalibrationSource, CaptureConfig, CaptureFolder};
+mod common;
+
+use kreisel_hal::capture::CaptureFolder;
 use kreisel_hal::geometry::{Pose, PoseRecord};
-use kreisel_hal::sim::apriltag::BoardLayout;
 use kreisel_hal::sim::objects::load_object;
-use kreisel_hal::sim::rig::{SimRig, SimRigConfig};
 use kreisel_trainer::align::*;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use std::path::Path;
 use std::time::Instant;
 
-/// A simulated capture of `object` (calibration turn first) into `dir`.
-fn capture(object: &str, sequences: u32, stops: u32, seed: u64, dir: &Path) {
-    let rig = SimRig::new(SimRigConfig {
-        object: object.into(),
-        seed,
-        ..SimRigConfig::default()
-    })
-    .expect("sim rig");
-    let mut r = rig.rig().expect("rig devices");
-    let mut op = rig.operator();
-    let config = CaptureConfig {
-        object: object.into(),
-        sequences,
-        stops,
-        seed: Some(seed),
-        calibration: CalibrationSource::Turn {
-            board: BoardLayout::default(),
-            rotation: RotationConfig {
-                stops: 12,
-                ..RotationConfig::default()
-            },
-        },
-        ..CaptureConfig::default()
-    };
-    run_capture(&mut r, &mut op, &config, dir, &mut |_| {}).expect("capture");
-}
+use common::simulated_capture as capture;
 
 struct Measured {
     aligned: AlignedCapture,

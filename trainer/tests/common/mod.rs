@@ -35,7 +35,8 @@ pub fn model_dir(object: &str, stops: u32) -> PathBuf {
     model
 }
 
-fn simulated_capture(object: &str, sequences: u32, stops: u32, seed: u64, dir: &Path) {
+/// A simulated capture of `object` (calibration turn of 12 stops first) into `dir`.
+pub fn simulated_capture(object: &str, sequences: u32, stops: u32, seed: u64, dir: &Path) {
     let rig = SimRig::new(SimRigConfig {
         object: object.into(),
         seed,
