@@ -2,8 +2,9 @@
 //!
 //! Input: a square crop of `crop_px × crop_px` pixels of the camera image, centred on the
 //! centre of the object's (visible) mask box, `crop_px` fixed per class so that the object's
-//! largest view under any in-plane rotation fits ("expected size of the object"), resized to
-//! the network's input size. Pixels outside the object's mask are pushed towards red
+//! largest view under any in-plane rotation fits ("expected size of the object") at the class's
+//! reference distance (the captured views' median; a runtime seeing the object at depth `z`
+//! scales the crop by `reference / z`), resized to the network's input size. Pixels outside the object's mask are pushed towards red
 //! ([`push_towards_red`]) so the network sees which pixels the segmentation gave it.
 //!
 //! Target: the pixel of the object origin in the resized crop, scaled to `[-1, 1]`

@@ -92,8 +92,10 @@ pub struct ClassSummary {
     pub name: String,
     pub model_dir: PathBuf,
     pub symmetry: Symmetry,
-    /// Side of the class's pose crop in camera pixels.
+    /// Side of the class's pose crop in camera pixels …
     pub pose_crop_px: u32,
+    /// … at this distance of the object origin (the views' median), metres.
+    pub pose_reference_distance_m: f64,
     /// Captured views per split.
     pub views: PerSplit,
     /// Pasted instances in segmentation scenes.
@@ -227,6 +229,7 @@ pub fn run_synth(
                 model_dir: m.dir.clone(),
                 symmetry: m.symmetry,
                 pose_crop_px: m.pose_crop_px,
+                pose_reference_distance_m: m.reference_distance_m,
                 views,
                 seg_instances: PerSplit::default(),
                 seg_pixels: PerSplit::default(),

@@ -68,6 +68,10 @@ pub struct ObjectModel {
     /// Side of the square pose crop in camera pixels: the largest rotated extent of any view
     /// plus 10 %, so every view fits under every in-plane rotation (thesis ch. 5).
     pub pose_crop_px: u32,
+    /// Median distance of the object origin from the camera over the views, metres: the
+    /// distance at which `pose_crop_px` holds (a runtime seeing the object at depth `z` scales
+    /// its crop by `reference_distance_m / z` to give the network the same scale).
+    pub reference_distance_m: f64,
 }
 
 impl ObjectModel {
@@ -158,6 +162,9 @@ pub fn load_model(dir: &Path, class_id: u8, seed: u64, val_fraction: f64) -> Res
         .iter()
         .map(|v| v.rotated_extent_px)
         .fold(0.0f64, f64::max);
+    let mut distances: Vec<f64> = views.iter().map(|v| v.distance_m()).collect();
+    distances.sort_by(|a, b| a.total_cmp(b));
+    let reference_distance_m = distances[distances.len() / 2];
     let cloud_path = dir.join("cloud.ply");
     let cloud = read_ply(&cloud_path)?;
     Ok(ObjectModel {
@@ -169,6 +176,7 @@ pub fn load_model(dir: &Path, class_id: u8, seed: u64, val_fraction: f64) -> Res
         views,
         cloud,
         pose_crop_px: (extent * 1.1).ceil().max(8.0) as u32,
+        reference_distance_m,
         record,
     })
 }
