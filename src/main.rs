@@ -81,7 +81,9 @@ struct SynthArgs {
     /// Simulated bin scenes rendered as annotated backgrounds.
     #[arg(long, default_value_t = 12)]
     bin_backgrounds: usize,
-    /// A folder of extra background photos (PNG/JPEG, unlabelled); may repeat.
+    /// A folder of extra background photos (PNG/JPEG; may repeat). A photo NAME.png with a
+    /// label map NAME.labels.png beside it (8-bit, values named in the folder's labels.json,
+    /// e.g. {"1": "drill_1"}) is an annotated scene: its class objects keep their labels.
     #[arg(long)]
     backgrounds: Vec<PathBuf>,
     /// Leave out the built-in CC0 photos.

@@ -5,6 +5,7 @@
 use super::warp::{sample_label, sample_rgb, Affine2};
 use super::{sample_rng, Stream};
 use image::{GrayImage, Rgb, RgbImage};
+use kreisel_hal::fsutil::read_json;
 use kreisel_hal::geometry::{look_at, Intrinsics};
 use kreisel_hal::sim::objects::{load_object, procedural_names};
 use kreisel_hal::sim::raster::render;
@@ -16,6 +17,7 @@ use nalgebra::{Point3, Vector3};
 use rand::Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// The photos built into the binary (`trainer/data/backgrounds/`, CC0).
@@ -44,8 +46,13 @@ pub enum BackgroundSource {
     BinScene { seed: u64, objects: usize },
     /// A built-in photo (unlabelled).
     BuiltIn { name: String },
-    /// A photo from the operator's `--backgrounds` folder (unlabelled).
-    Photo { path: PathBuf },
+    /// A photo from the operator's `--backgrounds` folder; annotated when a label map
+    /// `NAME.labels.png` lies beside it (see [`LABELS_FILE`]).
+    Photo {
+        path: PathBuf,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        labels: Option<PathBuf>,
+    },
 }
 
 /// One background image.
@@ -75,7 +82,7 @@ impl Background {
         match &self.source {
             BackgroundSource::BinScene { seed, .. } => format!("bin_{seed}"),
             BackgroundSource::BuiltIn { name } => name.clone(),
-            BackgroundSource::Photo { path } => path.display().to_string(),
+            BackgroundSource::Photo { path, .. } => path.display().to_string(),
         }
     }
 }
@@ -147,15 +154,7 @@ impl BackgroundBank {
             }
         }
         for dir in &config.photo_dirs {
-            for path in photo_files(dir)? {
-                let rgb = image::open(&path)
-                    .map_err(|e| HalError::bad_file(&path, e.to_string()))?
-                    .into_rgb8();
-                if rgb.width() < 32 || rgb.height() < 32 {
-                    return Err(HalError::bad_file(&path, "smaller than 32 × 32 pixels"));
-                }
-                items.push(photo(BackgroundSource::Photo { path }, rgb));
-            }
+            items.extend(load_photo_dir(dir, classes)?);
         }
         if items.is_empty() {
             return Err(HalError::invalid(
@@ -242,7 +241,116 @@ fn photo(source: BackgroundSource, rgb: RgbImage) -> Background {
     }
 }
 
-/// PNG and JPEG files of `dir`, sorted (so the bank's order is deterministic).
+/// In a `--backgrounds` folder: the names of the label values of its annotated photos, a JSON
+/// object `{"1": "drill_1", "2": "brush"}` (value → object name). Objects that are not classes
+/// of the dataset become background (clutter); value 0 is always background.
+pub const LABELS_FILE: &str = "labels.json";
+
+/// The label map of photo `NAME.png` / `NAME.jpg`: `NAME` + this (8-bit, same size).
+pub const LABEL_MAP_SUFFIX: &str = ".labels.png";
+
+/// The photos of an operator's folder (sorted by name), annotated where a label map lies
+/// beside them (hand-annotated real scenes, as in the thesis).
+fn load_photo_dir(dir: &Path, classes: &ClassList) -> Result<Vec<Background>> {
+    let names_path = dir.join(LABELS_FILE);
+    let names: Option<BTreeMap<u8, String>> = if names_path.is_file() {
+        Some(read_json(&names_path)?)
+    } else {
+        None
+    };
+    let mut out = Vec::new();
+    for path in photo_files(dir)? {
+        let rgb = image::open(&path)
+            .map_err(|e| HalError::bad_file(&path, e.to_string()))?
+            .into_rgb8();
+        if rgb.width() < 32 || rgb.height() < 32 {
+            return Err(HalError::bad_file(&path, "smaller than 32 × 32 pixels"));
+        }
+        let stem = path
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let label_path = dir.join(format!("{stem}{LABEL_MAP_SUFFIX}"));
+        let labels = if label_path.is_file() {
+            let Some(names) = &names else {
+                return Err(HalError::bad_file(
+                    &label_path,
+                    format!(
+                        "a label map needs {} in its folder naming its values",
+                        names_path.display()
+                    ),
+                ));
+            };
+            Some(class_labels(&label_path, &rgb, names, classes)?)
+        } else {
+            None
+        };
+        out.push(Background {
+            source: BackgroundSource::Photo {
+                path,
+                labels: labels.as_ref().map(|_| label_path),
+            },
+            rgb,
+            labels,
+            depth_m: None,
+            focal_px: None,
+        });
+    }
+    Ok(out)
+}
+
+/// Reads a photo's label map and maps its values to the dataset's class ids.
+fn class_labels(
+    path: &Path,
+    rgb: &RgbImage,
+    names: &BTreeMap<u8, String>,
+    classes: &ClassList,
+) -> Result<GrayImage> {
+    let img = image::open(path).map_err(|e| HalError::bad_file(path, e.to_string()))?;
+    let labels = match img {
+        image::DynamicImage::ImageLuma8(l) => l,
+        other => {
+            return Err(HalError::bad_file(
+                path,
+                format!("a label map must be 8-bit grey, found {:?}", other.color()),
+            ))
+        }
+    };
+    if labels.dimensions() != rgb.dimensions() {
+        return Err(HalError::bad_file(
+            path,
+            format!(
+                "{:?} pixels, its photo has {:?}",
+                labels.dimensions(),
+                rgb.dimensions()
+            ),
+        ));
+    }
+    let mut table = [None; 256];
+    table[BACKGROUND_ID as usize] = Some(BACKGROUND_ID);
+    for (value, name) in names {
+        table[*value as usize] = Some(classes.id_of(name).unwrap_or(BACKGROUND_ID));
+    }
+    let mut out = GrayImage::new(labels.width(), labels.height());
+    for (o, (x, y, p)) in out.pixels_mut().zip(labels.enumerate_pixels()) {
+        match table[p[0] as usize] {
+            Some(id) => o[0] = id,
+            None => {
+                return Err(HalError::bad_file(
+                    path,
+                    format!(
+                        "pixel ({x}, {y}) has label {} which {LABELS_FILE} does not name",
+                        p[0]
+                    ),
+                ))
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// PNG and JPEG files of `dir` (label maps left out), sorted (so the bank's order is
+/// deterministic).
 fn photo_files(dir: &Path) -> Result<Vec<PathBuf>> {
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
         .map_err(|e| HalError::file("list", dir, e))?
@@ -252,6 +360,7 @@ fn photo_files(dir: &Path) -> Result<Vec<PathBuf>> {
                 .and_then(|e| e.to_str())
                 .map(|e| matches!(e.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg"))
                 .unwrap_or(false)
+                && !p.to_string_lossy().ends_with(LABEL_MAP_SUFFIX)
         })
         .collect();
     files.sort();
@@ -320,6 +429,58 @@ fn render_bin_background(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn annotated_photos_map_their_names_to_classes_and_bad_maps_are_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let rgb = RgbImage::from_pixel(40, 36, Rgb([10, 20, 30]));
+        rgb.save(dir.path().join("shelf.png")).unwrap();
+        rgb.save(dir.path().join("plain.jpg")).unwrap();
+        let mut labels = GrayImage::new(40, 36);
+        labels.put_pixel(3, 4, image::Luma([7])); // drill_1
+        labels.put_pixel(5, 4, image::Luma([9])); // a mug: not a class
+        labels.save(dir.path().join("shelf.labels.png")).unwrap();
+        std::fs::write(
+            dir.path().join(LABELS_FILE),
+            r#"{"7": "drill_1", "9": "mug"}"#,
+        )
+        .unwrap();
+        let classes = ClassList::from_names(&["brush", "drill_1"]).unwrap();
+        let bank = load_photo_dir(dir.path(), &classes).unwrap();
+        assert_eq!(bank.len(), 2);
+        assert!(
+            bank[0].labels.is_none(),
+            "plain.jpg sorts first and has no map"
+        );
+        let l = bank[1].labels.as_ref().unwrap();
+        assert_eq!(l.get_pixel(3, 4)[0], 2);
+        assert_eq!(l.get_pixel(5, 4)[0], 0);
+        assert_eq!(l.pixels().filter(|p| p[0] != 0).count(), 1);
+        // A value the names file does not know is an error naming the file and the pixel.
+        labels.put_pixel(6, 6, image::Luma([8]));
+        labels.save(dir.path().join("shelf.labels.png")).unwrap();
+        let err = load_photo_dir(dir.path(), &classes)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("shelf.labels.png") && err.contains("(6, 6)"),
+            "{err}"
+        );
+        // A map of another size too.
+        GrayImage::new(10, 10)
+            .save(dir.path().join("shelf.labels.png"))
+            .unwrap();
+        let err = load_photo_dir(dir.path(), &classes)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("shelf.labels.png"), "{err}");
+        // A map without names.
+        std::fs::remove_file(dir.path().join(LABELS_FILE)).unwrap();
+        let err = load_photo_dir(dir.path(), &classes)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("labels.json"), "{err}");
+    }
 
     #[test]
     fn bin_backgrounds_label_class_objects_and_nothing_else() {
