@@ -200,7 +200,8 @@ impl BackgroundBank {
         RgbImage::from_fn(width, height, |x, y| {
             let (bx, by) = patch.to_background.apply(x as f64 + 0.5, y as f64 + 0.5);
             let c = sample_rgb(&bg.rgb, bx, by);
-            Rgb([c[0].round() as u8, c[1].round() as u8, c[2].round() as u8])
+            // Non-negative: + 0.5 and truncation round to nearest, without the libm call.
+            Rgb([(c[0] + 0.5) as u8, (c[1] + 0.5) as u8, (c[2] + 0.5) as u8])
         })
     }
 
