@@ -177,6 +177,21 @@ pub fn run_synth(
             "images must be at least 16 pixels wide",
         ));
     }
+    if config.pose.size_px > 4096 {
+        return Err(HalError::invalid("pose.size_px", "at most 4096 pixels"));
+    }
+    if config.pose.per_view == 0 || config.pose.per_view >= 1 << 24 {
+        return Err(HalError::invalid("pose.per_view", "must be 1 ..= 16777215"));
+    }
+    if !(0.0..=1.0).contains(&config.pose.occlusion_probability)
+        || !(0.0..=1.0).contains(&config.pose.max_occlusion)
+    {
+        return Err(HalError::invalid(
+            "pose.occlusion_probability / pose.max_occlusion",
+            "must be in [0, 1]",
+        ));
+    }
+    config.seg.validate()?;
     prepare_out(out, force)?;
     let mut timings = Timings {
         threads: rayon::current_num_threads(),
