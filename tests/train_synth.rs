@@ -234,4 +234,24 @@ fn bad_model_folders_are_named() {
     ]);
     assert!(err.contains("model.json"), "{err}");
     assert!(err.contains(not_a_model.to_str().unwrap()), "{err}");
+    // Bad settings are refused before anything is written, naming the option.
+    let out = dir.path().join("out2");
+    for (flag, value, named) in [
+        ("--size", "8", "size"),
+        ("--pose-per-view", "0", "--pose-per-view"),
+        ("--occlusion", "1.5", "--occlusion"),
+        ("--val-fraction", "1", "val_fraction"),
+    ] {
+        let err = run_err(&[
+            "train",
+            "synth",
+            not_a_model.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            flag,
+            value,
+        ]);
+        assert!(err.contains(named), "{flag} {value}: {err}");
+        assert!(!out.exists(), "{flag} {value} wrote {}", out.display());
+    }
 }
