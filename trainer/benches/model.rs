@@ -4,49 +4,22 @@
 //! `cargo bench -p kreisel-trainer --bench model` (`-- --quick` for a smaller capture).
 
 use kreisel_hal::calibration::format::Calibration;
-use kreisel_hal::calibration::rotation::RotationConfig;
-use kreisel_hal::capture::{run_capture, CalibrationSource, CaptureConfig, CaptureFolder};
-use kreisel_hal::sim::apriltag::BoardLayout;
-use kreisel_hal::sim::rig::{SimRig, SimRigConfig};
+use kreisel_hal::capture::CaptureFolder;
 use kreisel_trainer::align::{align_capture, AlignConfig, MaskDir};
 use kreisel_trainer::mask::{
     load_background, load_stop, mask_capture, write_capture_masks, MaskSettings, Masker,
 };
 use std::time::Instant;
 
+#[path = "../tests/common/mod.rs"]
+mod common;
+
 fn main() {
     let quick = std::env::args().any(|a| a == "--quick");
     let stops = if quick { 6 } else { 12 };
     let dir = tempfile::tempdir().expect("tempdir");
     let cap = dir.path().join("cap");
-    let rig = SimRig::new(SimRigConfig {
-        object: "drill_1".into(),
-        seed: 1,
-        ..SimRigConfig::default()
-    })
-    .expect("rig");
-    let mut devices = rig.rig().expect("devices");
-    let config = CaptureConfig {
-        object: "drill_1".into(),
-        sequences: 3,
-        stops,
-        calibration: CalibrationSource::Turn {
-            board: BoardLayout::default(),
-            rotation: RotationConfig {
-                stops: 12,
-                ..RotationConfig::default()
-            },
-        },
-        ..CaptureConfig::default()
-    };
-    run_capture(
-        &mut devices,
-        &mut rig.operator(),
-        &config,
-        &cap,
-        &mut |_| {},
-    )
-    .expect("capture");
+    common::simulated_capture("drill_1", 3, stops, 1, &cap);
     let folder = CaptureFolder::open(&cap).expect("folder");
     let calibration =
         Calibration::load(&cap.join("calibration/calibration.json")).expect("calibration");
