@@ -8,6 +8,7 @@ use image::GrayImage;
 use kreisel_hal::fsutil::encode_png;
 use kreisel_hal::geometry::{quaternion_from_wxyz, Pose};
 use kreisel_models::classes::ClassList;
+use kreisel_trainer::mask::dilate_square;
 use kreisel_trainer::synth::background::{BackgroundBank, BackgroundConfig};
 use kreisel_trainer::synth::pose::*;
 use kreisel_trainer::synth::source::{load_model, ObjectModel};
@@ -38,19 +39,9 @@ fn pose(r: &PoseSampleRecord) -> Pose {
     r.camera_from_object.to_pose("sample").unwrap()
 }
 
+/// The 3 × 3 dilation of a mask (one pixel of tolerance).
 fn dilate(mask: &GrayImage) -> GrayImage {
-    GrayImage::from_fn(mask.width(), mask.height(), |x, y| {
-        let mut v = 0;
-        for dy in -1i64..=1 {
-            for dx in -1i64..=1 {
-                let (px, py) = (x as i64 + dx, y as i64 + dy);
-                if px >= 0 && py >= 0 && (px as u32) < mask.width() && (py as u32) < mask.height() {
-                    v = v.max(mask.get_pixel(px as u32, py as u32)[0]);
-                }
-            }
-        }
-        image::Luma([v])
-    })
+    dilate_square(mask, 1)
 }
 
 #[test]

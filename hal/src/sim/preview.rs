@@ -159,14 +159,7 @@ pub fn write_bin_preview(count: usize, seed: u64, out: &Path) -> Result<Vec<Path
         if id == 0 || id as usize > bin.placements.len() {
             return Rgb([0, 0, 0]);
         }
-        // Well-separated hues per instance id.
-        let h = (id as f64 * 0.618_034).fract() * 6.0;
-        let f = |o: f64| ((((h + o) % 6.0) - 3.0).abs() - 1.0).clamp(0.0, 1.0);
-        Rgb([
-            (f(0.0) * 255.0) as u8,
-            (f(4.0) * 255.0) as u8,
-            (f(2.0) * 255.0) as u8,
-        ])
+        Rgb(id_colour(id as u64))
     });
     let labels = render.label_image();
     let mut written = Vec::new();
@@ -205,4 +198,16 @@ pub fn write_bin_preview(count: usize, seed: u64, out: &Path) -> Result<Vec<Path
     };
     write_json_atomic(&put("bin.json"), &record)?;
     Ok(written)
+}
+
+/// A saturated colour per id with well-separated hues (golden-ratio steps), for instance and
+/// label previews.
+pub fn id_colour(id: u64) -> [u8; 3] {
+    let h = (id as f64 * 0.618_034).fract() * 6.0;
+    let f = |o: f64| ((((h + o) % 6.0) - 3.0).abs() - 1.0).clamp(0.0, 1.0);
+    [
+        (f(0.0) * 255.0) as u8,
+        (f(4.0) * 255.0) as u8,
+        (f(2.0) * 255.0) as u8,
+    ]
 }

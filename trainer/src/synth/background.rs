@@ -194,15 +194,114 @@ impl BackgroundBank {
         }
     }
 
-    /// The patch's colour, bilinear.
+    /// The patch's colour, bilinear (clamped to the border). The axis-aligned windows
+    /// [`Self::random_patch`] makes take their taps once per row and column; any other window
+    /// is sampled pixel by pixel ([`Self::patch_rgb_per_pixel`]), with the same result.
     pub fn patch_rgb(&self, patch: &Patch, width: u32, height: u32) -> RgbImage {
+        let m = &patch.to_background.m;
+        if m[0][1] != 0.0 || m[1][0] != 0.0 {
+            return self.patch_rgb_per_pixel(patch, width, height);
+        }
+        let bg = &self.items[patch.index].rgb;
+        let (bw, bh) = (bg.width(), bg.height());
+        // Taps along one axis: (index, index + 1, weight of the second) for output pixel centres.
+        let taps = |scale: f64, offset: f64, count: u32, n: u32| -> Vec<(usize, usize, f32)> {
+            (0..count)
+                .map(|i| {
+                    let v = (scale * (i as f64 + 0.5) + offset).clamp(0.5, n as f64 - 0.5) - 0.5;
+                    let i0 = (v.floor() as usize).min(n as usize - 1);
+                    let i1 = (i0 + 1).min(n as usize - 1);
+                    (i0, i1, (v - i0 as f64) as f32)
+                })
+                .collect()
+        };
+        let xs = taps(m[0][0], m[0][2], width, bw);
+        let ys = taps(m[1][1], m[1][2], height, bh);
+        let raw = bg.as_raw();
+        let stride = bw as usize * 3;
+        let mut out = vec![0u8; width as usize * height as usize * 3];
+        for (row, &(y0, y1, ty)) in out.chunks_exact_mut(width as usize * 3).zip(&ys) {
+            let (r0, r1) = (&raw[y0 * stride..], &raw[y1 * stride..]);
+            for (px, &(x0, x1, tx)) in row.chunks_exact_mut(3).zip(&xs) {
+                let w00 = (1.0 - tx) * (1.0 - ty);
+                let w10 = tx * (1.0 - ty);
+                let w01 = (1.0 - tx) * ty;
+                let w11 = tx * ty;
+                for c in 0..3 {
+                    let v = w00 * r0[x0 * 3 + c] as f32
+                        + w10 * r0[x1 * 3 + c] as f32
+                        + w01 * r1[x0 * 3 + c] as f32
+                        + w11 * r1[x1 * 3 + c] as f32;
+                    // Non-negative: + 0.5 and truncation round to nearest, no libm call.
+                    px[c] = (v.clamp(0.0, 255.0) + 0.5) as u8;
+                }
+            }
+        }
+        RgbImage::from_raw(width, height, out)
+            .unwrap_or_else(|| self.patch_rgb_per_pixel(patch, width, height))
+    }
+
+    /// [`Self::patch_rgb`] for any window, one bilinear sample per pixel.
+    pub fn patch_rgb_per_pixel(&self, patch: &Patch, width: u32, height: u32) -> RgbImage {
         let bg = &self.items[patch.index];
         RgbImage::from_fn(width, height, |x, y| {
             let (bx, by) = patch.to_background.apply(x as f64 + 0.5, y as f64 + 0.5);
             let c = sample_rgb(&bg.rgb, bx, by);
-            // Non-negative: + 0.5 and truncation round to nearest, without the libm call.
             Rgb([(c[0] + 0.5) as u8, (c[1] + 0.5) as u8, (c[2] + 0.5) as u8])
         })
+    }
+
+    /// The patch's class labels and depth in metres (nearest pixel; labels all background for
+    /// unlabelled sources, depth `None` where the source has none). Axis-aligned windows look
+    /// their coordinates up once per row and column, others go through [`Self::patch_labels`]
+    /// and [`Self::patch_depth`] — the same coordinates bit for bit.
+    pub fn patch_labels_depth(
+        &self,
+        patch: &Patch,
+        width: u32,
+        height: u32,
+    ) -> (GrayImage, Option<Vec<f32>>) {
+        let m = &patch.to_background.m;
+        let bg = &self.items[patch.index];
+        if m[0][1] != 0.0 || m[1][0] != 0.0 || (bg.labels.is_none() && bg.depth_m.is_none()) {
+            return (
+                self.patch_labels(patch, width, height),
+                self.patch_depth(patch, width, height),
+            );
+        }
+        let (bw, bh) = (bg.rgb.width(), bg.rgb.height());
+        // Index of the background pixel containing each output pixel centre's image (None outside).
+        let axis = |scale: f64, offset: f64, count: u32, n: u32| -> Vec<Option<usize>> {
+            (0..count)
+                .map(|i| {
+                    let v = scale * (i as f64 + 0.5) + offset;
+                    (v >= 0.0 && v < n as f64).then_some(v as usize)
+                })
+                .collect()
+        };
+        let xs = axis(m[0][0], m[0][2], width, bw);
+        let ys = axis(m[1][1], m[1][2], height, bh);
+        let n = width as usize * height as usize;
+        let mut labels = vec![BACKGROUND_ID; n];
+        let mut depth = bg.depth_m.as_ref().map(|_| vec![0.0f32; n]);
+        for (j, y) in ys.iter().enumerate() {
+            let Some(y) = *y else { continue };
+            for (i, x) in xs.iter().enumerate() {
+                let Some(x) = *x else { continue };
+                let src = y * bw as usize + x;
+                let k = j * width as usize + i;
+                if let Some(l) = &bg.labels {
+                    labels[k] = l.as_raw()[src];
+                }
+                if let (Some(d), Some(out)) = (&bg.depth_m, depth.as_mut()) {
+                    let v = d[src];
+                    out[k] = if v > 0.0 { v } else { 0.0 };
+                }
+            }
+        }
+        let labels = GrayImage::from_raw(width, height, labels)
+            .unwrap_or_else(|| self.patch_labels(patch, width, height));
+        (labels, depth)
     }
 
     /// The patch's class labels (nearest pixel; all background for unlabelled sources).
@@ -481,6 +580,34 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("labels.json"), "{err}");
+    }
+
+    #[test]
+    fn fast_patch_lookups_match_the_per_pixel_ones() {
+        let bank = BackgroundBank::build(
+            &BackgroundConfig {
+                bin_scenes: 1,
+                built_in_photos: true,
+                photo_dirs: vec![],
+            },
+            &ClassList::from_names(&["drill_1"]).unwrap(),
+            2,
+        )
+        .unwrap();
+        let mut rng = sample_rng(4, Stream::SegTrain, 0);
+        for _ in 0..12 {
+            let p = bank.random_patch(&mut rng, 64, 64);
+            let (labels, depth) = bank.patch_labels_depth(&p, 64, 64);
+            assert_eq!(labels, bank.patch_labels(&p, 64, 64));
+            assert_eq!(depth, bank.patch_depth(&p, 64, 64));
+            let fast = bank.patch_rgb(&p, 64, 64);
+            let slow = bank.patch_rgb_per_pixel(&p, 64, 64);
+            for (a, b) in fast.pixels().zip(slow.pixels()) {
+                for c in 0..3 {
+                    assert!((a[c] as i32 - b[c] as i32).abs() <= 1, "{a:?} {b:?}");
+                }
+            }
+        }
     }
 
     #[test]

@@ -218,21 +218,13 @@ fn occluder_near_side(rng: &mut impl Rng, b: &Rect) -> Rect {
     }
 }
 
+/// BOP-style box `[x, y, w, h]` (w, h counting pixels; `[-1; 4]` when empty) and pixel count.
 fn mask_box_i32(mask: &GrayImage) -> ([i32; 4], u32) {
-    let (mut x0, mut y0, mut x1, mut y1, mut n) = (i32::MAX, i32::MAX, -1, -1, 0u32);
-    for (x, y, p) in mask.enumerate_pixels() {
-        if p[0] != 0 {
-            n += 1;
-            x0 = x0.min(x as i32);
-            y0 = y0.min(y as i32);
-            x1 = x1.max(x as i32);
-            y1 = y1.max(y as i32);
-        }
-    }
+    let n = mask.pixels().filter(|p| p[0] != 0).count() as u32;
     if n == 0 {
         return ([-1; 4], 0);
     }
-    ([x0, y0, x1 - x0 + 1, y1 - y0 + 1], n)
+    (crate::model::mask_box(mask).map(|v| v as i32), n)
 }
 
 /// Makes one pose sample (thesis fig. 3.5): the view turned by a random in-plane angle (the

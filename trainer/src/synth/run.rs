@@ -80,6 +80,13 @@ impl PerSplit {
         }
     }
 
+    pub fn get(&self, split: Split) -> u64 {
+        match split {
+            Split::Train => self.train,
+            Split::Val => self.val,
+        }
+    }
+
     pub fn total(&self) -> u64 {
         self.train + self.val
     }
@@ -259,13 +266,7 @@ pub fn run_synth(
         let entry = splits.entry(s.name().into()).or_default();
         entry.insert(
             "views".into(),
-            class_summaries
-                .iter()
-                .map(|c| match s {
-                    Split::Train => c.views.train,
-                    Split::Val => c.views.val,
-                })
-                .sum(),
+            class_summaries.iter().map(|c| c.views.get(s)).sum(),
         );
     }
 
@@ -377,20 +378,12 @@ pub fn run_synth(
             .or_default()
             .push(record);
     }
-    for ((class_id, split), mut records) in
-        by_scene.iter_mut().map(|(k, v)| (*k, std::mem::take(v)))
-    {
+    for ((class_id, split), mut records) in by_scene {
         records.sort_by_key(|r| r.image_id);
         bop::write_scene_files(&bop::scene_dir(&pose_root, split, class_id), &records)?;
     }
     for s in Split::ALL {
-        let n = class_summaries
-            .iter()
-            .map(|c| match s {
-                Split::Train => c.pose_samples.train,
-                Split::Val => c.pose_samples.val,
-            })
-            .sum();
+        let n = class_summaries.iter().map(|c| c.pose_samples.get(s)).sum();
         splits
             .entry(s.name().into())
             .or_default()

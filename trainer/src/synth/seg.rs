@@ -623,8 +623,8 @@ pub fn generate_scene(ctx: &SegContext, split: Split, index: u32) -> SegScene {
     let bank = ctx.backgrounds;
     let patch = bank.random_patch(&mut rng, size, size);
     let bg = &bank.items[patch.index];
-    let mut rgb = patch_colour(bank, &patch, size);
-    let (mut labels, mut depth_m) = patch_labels_depth(bank, &patch, size);
+    let mut rgb = bank.patch_rgb(&patch, size, size);
+    let (mut labels, mut depth_m) = bank.patch_labels_depth(&patch, size, size);
     let mut instances = GrayImage::new(size, size);
     // The patch's median depth, for paste points on a depth hole (computed when first needed).
     let mut median_depth: Option<Option<f32>> = None;
@@ -774,51 +774,6 @@ pub fn generate_scene(ctx: &SegContext, split: Split, index: u32) -> SegScene {
     }
 }
 
-/// The patch's colour: the same bilinear sampling as [`BackgroundBank::patch_rgb`] (clamped
-/// to the border), with the taps of the axis-aligned windows `random_patch` makes computed once
-/// per row and column instead of once per pixel.
-fn patch_colour(bank: &BackgroundBank, patch: &Patch, size: u32) -> RgbImage {
-    let m = &patch.to_background.m;
-    if m[0][1] != 0.0 || m[1][0] != 0.0 {
-        return bank.patch_rgb(patch, size, size);
-    }
-    let bg = &bank.items[patch.index].rgb;
-    let (bw, bh) = (bg.width(), bg.height());
-    // Taps along one axis: (index, index + 1, weight of the second) for output pixel centres.
-    let taps = |scale: f64, offset: f64, n: u32| -> Vec<(usize, usize, f32)> {
-        (0..size)
-            .map(|i| {
-                let v = (scale * (i as f64 + 0.5) + offset).clamp(0.5, n as f64 - 0.5) - 0.5;
-                let i0 = (v.floor() as usize).min(n as usize - 1);
-                let i1 = (i0 + 1).min(n as usize - 1);
-                (i0, i1, (v - i0 as f64) as f32)
-            })
-            .collect()
-    };
-    let xs = taps(m[0][0], m[0][2], bw);
-    let ys = taps(m[1][1], m[1][2], bh);
-    let raw = bg.as_raw();
-    let stride = bw as usize * 3;
-    let mut out = vec![0u8; size as usize * size as usize * 3];
-    for (row, &(y0, y1, ty)) in out.chunks_exact_mut(size as usize * 3).zip(&ys) {
-        let (r0, r1) = (&raw[y0 * stride..], &raw[y1 * stride..]);
-        for (px, &(x0, x1, tx)) in row.chunks_exact_mut(3).zip(&xs) {
-            let w00 = (1.0 - tx) * (1.0 - ty);
-            let w10 = tx * (1.0 - ty);
-            let w01 = (1.0 - tx) * ty;
-            let w11 = tx * ty;
-            for c in 0..3 {
-                let v = w00 * r0[x0 * 3 + c] as f32
-                    + w10 * r0[x1 * 3 + c] as f32
-                    + w01 * r1[x0 * 3 + c] as f32
-                    + w11 * r1[x1 * 3 + c] as f32;
-                px[c] = to_u8(v);
-            }
-        }
-    }
-    RgbImage::from_raw(size, size, out).unwrap_or_else(|| bank.patch_rgb(patch, size, size))
-}
-
 /// Rounds a colour value to 8 bits (clamped; `+ 0.5` and truncation: no libm call).
 #[inline]
 fn to_u8(v: f32) -> u8 {
@@ -888,57 +843,6 @@ fn sample_masked(img: &RgbaImage, x: f64, y: f64) -> Option<[f32; 3]> {
         }
     }
     Some([acc[0] / alpha, acc[1] / alpha, acc[2] / alpha])
-}
-
-/// The patch's labels and depth: the same nearest-pixel lookups as
-/// [`BackgroundBank::patch_labels`] and [`BackgroundBank::patch_depth`] (the same coordinates
-/// bit for bit: an axis-aligned window's coordinates are computed once per row and column).
-fn patch_labels_depth(
-    bank: &BackgroundBank,
-    patch: &Patch,
-    size: u32,
-) -> (GrayImage, Option<Vec<f32>>) {
-    let m = &patch.to_background.m;
-    let bg = &bank.items[patch.index];
-    if m[0][1] != 0.0 || m[1][0] != 0.0 || (bg.labels.is_none() && bg.depth_m.is_none()) {
-        return (
-            bank.patch_labels(patch, size, size),
-            bank.patch_depth(patch, size, size),
-        );
-    }
-    let (bw, bh) = (bg.rgb.width(), bg.rgb.height());
-    // Index of the background pixel containing each output pixel centre's image (None outside).
-    let axis = |scale: f64, offset: f64, n: u32| -> Vec<Option<usize>> {
-        (0..size)
-            .map(|i| {
-                let v = scale * (i as f64 + 0.5) + offset;
-                (v >= 0.0 && v < n as f64).then_some(v as usize)
-            })
-            .collect()
-    };
-    let xs = axis(m[0][0], m[0][2], bw);
-    let ys = axis(m[1][1], m[1][2], bh);
-    let n = size as usize * size as usize;
-    let mut labels = vec![BACKGROUND_ID; n];
-    let mut depth = bg.depth_m.as_ref().map(|_| vec![0.0f32; n]);
-    for (j, y) in ys.iter().enumerate() {
-        let Some(y) = *y else { continue };
-        for (i, x) in xs.iter().enumerate() {
-            let Some(x) = *x else { continue };
-            let src = y * bw as usize + x;
-            let k = j * size as usize + i;
-            if let Some(l) = &bg.labels {
-                labels[k] = l.as_raw()[src];
-            }
-            if let (Some(d), Some(out)) = (&bg.depth_m, depth.as_mut()) {
-                let v = d[src];
-                out[k] = if v > 0.0 { v } else { 0.0 };
-            }
-        }
-    }
-    let labels = GrayImage::from_raw(size, size, labels)
-        .unwrap_or_else(|| bank.patch_labels(patch, size, size));
-    (labels, depth)
 }
 
 fn blank_record(class_id: u8, object: &str, distractor: bool) -> SegInstanceRecord {
@@ -1433,25 +1337,6 @@ mod tests {
                     if sample_rgba(&img, sx, sy).1 > 0.0 {
                         prop_assert!(x >= lo && x < hi, "({x}, {y}) outside [{lo}, {hi})");
                     }
-                }
-            }
-        }
-    }
-
-    #[test]
-    fn fast_patch_lookups_match_the_background_bank() {
-        let bank = photo_bank();
-        let mut rng = sample_rng(4, Stream::SegTrain, 0);
-        for _ in 0..12 {
-            let p = bank.random_patch(&mut rng, 64, 64);
-            let (labels, depth) = patch_labels_depth(&bank, &p, 64);
-            assert_eq!(labels, bank.patch_labels(&p, 64, 64));
-            assert_eq!(depth, bank.patch_depth(&p, 64, 64));
-            let fast = patch_colour(&bank, &p, 64);
-            let slow = bank.patch_rgb(&p, 64, 64);
-            for (a, b) in fast.pixels().zip(slow.pixels()) {
-                for c in 0..3 {
-                    assert!((a[c] as i32 - b[c] as i32).abs() <= 1, "{a:?} {b:?}");
                 }
             }
         }

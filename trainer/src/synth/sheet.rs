@@ -16,18 +16,12 @@ use std::path::Path;
 /// Side of one cell, pixels.
 const CELL_PX: u32 = 160;
 
-/// A distinct colour per class id (golden-ratio hues; id 0 black).
+/// A distinct colour per class id (id 0 black).
 pub fn class_colour(id: u8) -> [u8; 3] {
     if id == 0 {
         return [0, 0, 0];
     }
-    let h = (id as f64 * 0.618_034).fract() * 6.0;
-    let f = |o: f64| ((((h + o) % 6.0) - 3.0).abs() - 1.0).clamp(0.0, 1.0);
-    [
-        (f(0.0) * 255.0) as u8,
-        (f(4.0) * 255.0) as u8,
-        (f(2.0) * 255.0) as u8,
-    ]
+    kreisel_hal::sim::preview::id_colour(id as u64)
 }
 
 fn open_rgb(path: &Path) -> Result<RgbImage> {
