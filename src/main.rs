@@ -4,18 +4,18 @@
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
-use kreisel_hal::calibration::rotation::{
+use kreisel_capture::calibration::rotation::{
     board_from_layout, calibrate_frames, capture_rotation, rotation_from_capture,
     write_calibration, RotationConfig,
 };
-use kreisel_hal::calibration::AxisCheckConfig;
-use kreisel_hal::capture::{
-    run_capture, CalibrationSource, CaptureConfig, CaptureFolder, Operator, Progress, Rig,
-};
+use kreisel_capture::calibration::AxisCheckConfig;
+use kreisel_capture::session::{run_capture, CalibrationSource, CaptureConfig, Progress};
+use kreisel_hal::board::BoardLayout;
+use kreisel_hal::capture::CaptureFolder;
 use kreisel_hal::clock::{Clock, SystemClock};
 use kreisel_hal::device::{self, Turntable};
-use kreisel_hal::sim::apriltag::BoardLayout;
-use kreisel_hal::sim::rig::{SimRig, SimRigConfig};
+use kreisel_hal::rig::{Operator, Rig};
+use kreisel_sim::rig::{SimRig, SimRigConfig};
 use std::io::{BufRead, IsTerminal, Write};
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -487,12 +487,12 @@ fn render(a: RenderArgs) -> Result<()> {
     tt.rotate_to(a.angle_deg.to_radians())?;
     sim.clock().sleep(Duration::from_millis(500));
     sim.place_object(a.sequence);
-    let mut written = kreisel_hal::sim::preview::write_preview(&sim, &a.out)?;
+    let mut written = kreisel_sim::preview::write_preview(&sim, &a.out)?;
     if let Some(count) = a.bin {
         if !(1..=60).contains(&count) {
             bail!("--bin {count} is not in 1..=60");
         }
-        written.extend(kreisel_hal::sim::preview::write_bin_preview(
+        written.extend(kreisel_sim::preview::write_bin_preview(
             count, a.sim.seed, &a.out,
         )?);
     }
@@ -703,7 +703,7 @@ fn calibrate(a: CalibrateArgs) -> Result<()> {
     )
     .context("calibration")?;
     let (calibration, written) = write_calibration(&a.out, &run, truth.as_ref())?;
-    let report = |name: &str, fit: &kreisel_hal::calibration::AxisFit| {
+    let report = |name: &str, fit: &kreisel_capture::calibration::AxisFit| {
         println!(
             "{name}: turntable radius {:.1} mm seen from the camera, circle residual {:.2} mm RMS \
              (grid search {:.2} mm)",

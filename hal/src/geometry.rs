@@ -230,6 +230,13 @@ pub fn look_at(eye: &Point3<f64>, target: &Point3<f64>, up: &Vector3<f64>) -> Po
     world_from_camera.inverse()
 }
 
+/// `base_from_turntable` for a platter angle: a rotation about the base's `z` axis (the
+/// turntable axis, up), positive counter-clockwise seen from above; at angle 0 the turntable
+/// frame coincides with the base frame.
+pub fn base_from_turntable(angle_rad: f64) -> Pose {
+    Isometry3::rotation(Vector3::z() * angle_rad)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -1,22 +1,25 @@
 //! # kreisel-hal
 //!
-//! The hardware abstraction layer of Kreisel: everything that touches the capture rig.
+//! The hardware abstraction layer of Kreisel: the types and devices every other crate shares,
+//! and nothing heavier. The robot's runtime links it, so it holds no renderer, no tag detector
+//! and no solver.
 //!
 //! - [`geometry`]: pinhole intrinsics, poses and the frame conventions every crate shares.
 //! - [`clock`]: wall-clock and simulated clocks, so the simulated rig runs faster than real time.
 //! - [`frame`]: what the cameras deliver ([`frame::RgbdFrame`], [`frame::StillFrame`]).
 //! - [`device`]: the device traits ([`device::RgbdCamera`], [`device::StillCamera`],
-//!   [`device::Turntable`]) and opening a device from a URI.
-//! - [`turntable`]: the serial turntable protocol, its driver and the simulated firmware that
-//!   runs behind a real pseudo-terminal.
-//! - [`sim`]: the simulated rig: rasteriser, procedural objects, rig and bin scenes, sensor models.
-//! - [`capture`]: capture sessions (background frame, sequences × turntable stops, timestamp
-//!   matching) and the capture folder format.
+//!   [`device::Turntable`]) and opening a real device from a URI.
+//! - [`rig`]: [`rig::Rig`] (the three devices of a capture rig) and [`rig::Operator`].
+//! - [`board`]: AprilTag 36h11 patterns and the tag board lying on the turntable.
+//! - [`turntable`]: the serial turntable protocol and its host driver.
+//! - [`capture`]: the capture folder format every later stage reads.
+//! - [`sync`]: timestamp matching of RGB-D frames and stills.
 //!
 //! Real camera backends live behind cargo features: `gphoto2` (Nikon D3400 through libgphoto2)
-//! and `realsense` (RGB-D cameras through librealsense2).
+//! and `realsense` (RGB-D cameras through librealsense2). The simulated twin of every device is
+//! the `kreisel-sim` crate; capture sessions and calibration are `kreisel-capture`.
 
-pub mod calibration;
+pub mod board;
 pub mod capture;
 pub mod clock;
 pub mod device;
@@ -24,7 +27,7 @@ pub mod error;
 pub mod frame;
 pub mod fsutil;
 pub mod geometry;
-pub mod sim;
+pub mod rig;
 pub mod sync;
 pub mod turntable;
 

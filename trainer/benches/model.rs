@@ -3,7 +3,7 @@
 //!
 //! `cargo bench -p kreisel-trainer --bench model` (`-- --quick` for a smaller capture).
 
-use kreisel_hal::calibration::format::Calibration;
+use kreisel_capture::calibration::format::Calibration;
 use kreisel_hal::capture::CaptureFolder;
 use kreisel_trainer::align::{align_capture, AlignConfig, MaskDir};
 use kreisel_trainer::mask::{

@@ -32,7 +32,7 @@ pub use sheet::*;
 pub use subtract::*;
 pub use threshold::*;
 
-use kreisel_hal::calibration::format::Calibration;
+use kreisel_capture::calibration::format::Calibration;
 use kreisel_hal::capture::CaptureFolder;
 use kreisel_hal::{HalError, Result};
 use std::path::Path;

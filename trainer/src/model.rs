@@ -33,13 +33,13 @@
 use crate::align::{self, AlignConfig, AlignmentStatus, MaskDir};
 use crate::mask::{self, CaptureMasks, MaskSettings};
 use image::{GrayImage, Rgba, RgbaImage};
-use kreisel_hal::calibration::format::Calibration;
+use kreisel_capture::calibration::format::Calibration;
 use kreisel_hal::capture::CaptureFolder;
 use kreisel_hal::fsutil::{write_json_atomic, write_png_atomic};
+use kreisel_hal::geometry::base_from_turntable;
 use kreisel_hal::geometry::{Pose, PoseRecord};
-use kreisel_hal::sim::objects::{load_object, Symmetry};
-use kreisel_hal::sim::rig::base_from_turntable;
 use kreisel_hal::{HalError, Result};
+use kreisel_sim::objects::{load_object, Symmetry};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 

@@ -8,7 +8,7 @@ mod common;
 
 use kreisel_hal::capture::CaptureFolder;
 use kreisel_hal::geometry::{Pose, PoseRecord};
-use kreisel_hal::sim::objects::load_object;
+use kreisel_sim::objects::load_object;
 use kreisel_trainer::align::*;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use std::path::Path;
@@ -206,7 +206,7 @@ fn drill_1_end_to_end_model_overrides_and_failures() {
         m.aligned.report.object_from_seq0,
         PoseRecord::from(&Pose::identity())
     );
-    let calibration = kreisel_hal::calibration::Calibration::load(
+    let calibration = kreisel_capture::calibration::Calibration::load(
         &dir.path().join("calibration").join("calibration.json"),
     )
     .expect("calibration");

@@ -6,14 +6,13 @@
 //! `KREISEL_MASK_STOPS=N` captures N stops per placement instead of 2.
 
 use image::GrayImage;
-use kreisel_hal::calibration::format::Calibration;
-use kreisel_hal::calibration::rotation::RotationConfig;
-use kreisel_hal::capture::{
-    run_capture, stop_dir, CalibrationSource, CaptureConfig, CaptureFolder,
-};
-use kreisel_hal::sim::apriltag::BoardLayout;
-use kreisel_hal::sim::objects::procedural_names;
-use kreisel_hal::sim::rig::{SimRig, SimRigConfig};
+use kreisel_capture::calibration::format::Calibration;
+use kreisel_capture::calibration::rotation::RotationConfig;
+use kreisel_capture::session::{run_capture, CalibrationSource, CaptureConfig};
+use kreisel_hal::board::BoardLayout;
+use kreisel_hal::capture::{stop_dir, CaptureFolder};
+use kreisel_sim::objects::procedural_names;
+use kreisel_sim::rig::{SimRig, SimRigConfig};
 use kreisel_trainer::mask::*;
 use std::path::{Path, PathBuf};
 use std::time::Instant;

@@ -158,7 +158,7 @@ fn symmetric_targets_are_canonical_and_turn_with_the_sample() {
     let (model, bank) = setup("paper_roll");
     assert!(!matches!(
         model.symmetry,
-        kreisel_hal::sim::objects::Symmetry::None
+        kreisel_sim::objects::Symmetry::None
     ));
     let config = PoseConfig {
         per_view: 6,

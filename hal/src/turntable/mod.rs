@@ -1,5 +1,5 @@
-//! The serial turntable: the wire protocol ([`protocol`]), the host driver ([`driver`]) and a
-//! simulated firmware behind a real pseudo-terminal ([`firmware`]).
+//! The serial turntable: the wire protocol ([`protocol`]) and the host driver ([`driver`]). Its
+//! simulated firmware, behind a real pseudo-terminal, is `kreisel_sim::firmware`.
 //!
 //! The protocol is specified in `firmware-notes/turntable-protocol.md`; the driver and the
 //! simulator share [`protocol`]'s encoder and decoder so they cannot drift apart, and the
@@ -7,8 +7,6 @@
 //! `/dev/ttyACM0`.
 
 pub mod driver;
-pub mod firmware;
 pub mod protocol;
 
 pub use driver::{DriverConfig, SerialTurntable};
-pub use firmware::{FirmwareConfig, FirmwareStats, SimFirmware};

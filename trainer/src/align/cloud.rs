@@ -3,8 +3,8 @@
 //! neighbours and statistical outlier removal.
 
 use super::kdtree::PointIndex;
+use kreisel_hal::geometry::base_from_turntable;
 use kreisel_hal::geometry::{Intrinsics, Pose};
-use kreisel_hal::sim::rig::base_from_turntable;
 use kreisel_hal::{HalError, Result};
 use nalgebra::{Matrix3, Point3, SymmetricEigen, Vector3};
 use std::collections::HashMap;

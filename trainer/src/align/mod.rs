@@ -49,13 +49,13 @@ pub use icp::{
 pub use ply::{decode_ply, encode_ply, read_ply, write_ply};
 pub use truth::{alignment_error, TruthError};
 
-use kreisel_hal::calibration::format::Calibration;
+use kreisel_capture::calibration::format::Calibration;
 use kreisel_hal::capture::{stop_dir, CaptureFolder};
 use kreisel_hal::fsutil::{read_json, write_json_atomic};
+use kreisel_hal::geometry::base_from_turntable;
 use kreisel_hal::geometry::{Intrinsics, Pose, PoseRecord};
-use kreisel_hal::sim::objects::Symmetry;
-use kreisel_hal::sim::rig::base_from_turntable;
 use kreisel_hal::{HalError, Result};
+use kreisel_sim::objects::Symmetry;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

@@ -19,7 +19,7 @@
 //!   rotations about the axis equals the angle between the mapped axes).
 
 use kreisel_hal::geometry::{rotation_angle_between, Pose};
-use kreisel_hal::sim::objects::Symmetry;
+use kreisel_sim::objects::Symmetry;
 use nalgebra::{Unit, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 

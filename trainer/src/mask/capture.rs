@@ -5,7 +5,7 @@ use super::pipeline::*;
 use super::settings::{MaskRecord, MaskSettings, ThresholdChoice};
 use super::threshold::automatic_threshold;
 use image::{GrayImage, RgbImage};
-use kreisel_hal::calibration::format::Calibration;
+use kreisel_capture::calibration::format::Calibration;
 use kreisel_hal::capture::{stop_dir, CaptureFolder, StoredFrame};
 use kreisel_hal::frame::DepthImage;
 use kreisel_hal::fsutil::write_png_atomic;

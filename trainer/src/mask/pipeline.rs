@@ -6,7 +6,7 @@ use super::settings::MaskSettings;
 use super::subtract::*;
 use super::threshold::Histogram;
 use image::{GrayImage, Luma, RgbImage};
-use kreisel_hal::calibration::format::Calibration;
+use kreisel_capture::calibration::format::Calibration;
 use kreisel_hal::frame::DepthImage;
 use kreisel_hal::geometry::Pose;
 use kreisel_hal::{HalError, Result};

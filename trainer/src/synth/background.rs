@@ -7,12 +7,12 @@ use super::{sample_rng, Stream};
 use image::{GrayImage, Rgb, RgbImage};
 use kreisel_hal::fsutil::read_json;
 use kreisel_hal::geometry::{look_at, Intrinsics};
-use kreisel_hal::sim::objects::{load_object, procedural_names};
-use kreisel_hal::sim::raster::render;
-use kreisel_hal::sim::scene::bin_scene;
-use kreisel_hal::sim::sensors::{noisy_colour, sr300_depth, Sr300Model};
 use kreisel_hal::{HalError, Result};
 use kreisel_models::classes::{ClassList, BACKGROUND_ID};
+use kreisel_sim::objects::{load_object, procedural_names};
+use kreisel_sim::raster::render;
+use kreisel_sim::scene::bin_scene;
+use kreisel_sim::sensors::{noisy_colour, sr300_depth, Sr300Model};
 use nalgebra::{Point3, Vector3};
 use rand::Rng;
 use rayon::prelude::*;
@@ -476,7 +476,7 @@ fn photo_files(dir: &Path) -> Result<Vec<PathBuf>> {
 /// Bin scene `index`: 6–18 procedural objects in the tote, seen by the simulated SR300 from
 /// 0.7–1.05 m above at a random tilt, with its colour noise and depth holes.
 fn render_bin_background(
-    objects: &[kreisel_hal::sim::objects::SimObject],
+    objects: &[kreisel_sim::objects::SimObject],
     class_of: &[u8],
     seed: u64,
     index: u64,

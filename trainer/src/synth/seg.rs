@@ -38,12 +38,12 @@ use image::{GrayImage, Luma, RgbImage, Rgba, RgbaImage};
 use kreisel_hal::frame::DepthImage;
 use kreisel_hal::fsutil::{write_json_atomic, write_png_atomic};
 use kreisel_hal::geometry::{Intrinsics, Pose};
-use kreisel_hal::sim::mesh::{Instance, Scene};
-use kreisel_hal::sim::objects::{load_object, procedural_names};
-use kreisel_hal::sim::raster::render;
-use kreisel_hal::sim::sensors::Sr300Model;
 use kreisel_hal::{HalError, Result};
 use kreisel_models::classes::{ClassList, BACKGROUND_ID};
+use kreisel_sim::mesh::{Instance, Scene};
+use kreisel_sim::objects::{load_object, procedural_names};
+use kreisel_sim::raster::render;
+use kreisel_sim::sensors::Sr300Model;
 use nalgebra::{Quaternion, Translation3, UnitQuaternion};
 use rand::Rng;
 use rand_distr::StandardNormal;
@@ -296,7 +296,7 @@ fn random_rotation(rng: &mut impl Rng) -> UnitQuaternion<f64> {
 }
 
 fn render_distractor(
-    obj: &kreisel_hal::sim::objects::SimObject,
+    obj: &kreisel_sim::objects::SimObject,
     intrinsics: &Intrinsics,
     i: usize,
     rng: &mut impl Rng,

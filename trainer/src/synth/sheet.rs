@@ -21,7 +21,7 @@ pub fn class_colour(id: u8) -> [u8; 3] {
     if id == 0 {
         return [0, 0, 0];
     }
-    kreisel_hal::sim::preview::id_colour(id as u64)
+    kreisel_sim::preview::id_colour(id as u64)
 }
 
 fn open_rgb(path: &Path) -> Result<RgbImage> {

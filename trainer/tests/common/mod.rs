@@ -3,10 +3,10 @@
 
 #![allow(dead_code)]
 
-use kreisel_hal::calibration::rotation::RotationConfig;
-use kreisel_hal::capture::{run_capture, CalibrationSource, CaptureConfig};
-use kreisel_hal::sim::apriltag::BoardLayout;
-use kreisel_hal::sim::rig::{SimRig, SimRigConfig};
+use kreisel_capture::calibration::rotation::RotationConfig;
+use kreisel_capture::session::{run_capture, CalibrationSource, CaptureConfig};
+use kreisel_hal::board::BoardLayout;
+use kreisel_sim::rig::{SimRig, SimRigConfig};
 use kreisel_trainer::model::{build_model, ModelOptions};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};

@@ -1,0 +1,511 @@
+//! Running a capture session.
+
+use crate::calibration::format::Calibration;
+use crate::calibration::rotation::{
+    board_from_layout, calibrate_frames, capture_rotation, write_calibration, RotationConfig,
+};
+use crate::calibration::AxisCheckConfig;
+use kreisel_hal::board::BoardLayout;
+use kreisel_hal::capture::{
+    background_dir, stop_dir, CameraRecord, CaptureFolder, CaptureSummary, FrameRecord, RgbdTimes,
+    SessionRecord, StillTimes, TruthRecord, CAPTURE_FORMAT_VERSION,
+};
+use kreisel_hal::clock::TimeNs;
+use kreisel_hal::error::{HalError, Result};
+use kreisel_hal::frame::{FrameTruth, RgbdFrame, StillFrame};
+use kreisel_hal::fsutil::{write_atomic, write_json_atomic, write_png_atomic};
+use kreisel_hal::geometry::PoseRecord;
+use kreisel_hal::rig::{Operator, Rig};
+use kreisel_hal::sync::match_greedy;
+use std::f64::consts::TAU;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+/// What a capture is asked to do.
+#[derive(Debug, Clone)]
+pub struct CaptureConfig {
+    /// Object name (or OBJ path) recorded in the folder.
+    pub object: String,
+    /// Placements of the object (faces up).
+    pub sequences: u32,
+    /// Turntable stops per placement, evenly spaced over a full turn.
+    pub stops: u32,
+    /// Pairs further apart than this are discarded.
+    pub max_dt: Duration,
+    /// Wait after the turntable reports standing still, before shooting.
+    pub settle: Duration,
+    /// Shots per stop before giving up on a stop whose stills never match.
+    pub attempts_per_stop: u32,
+    /// Overwrite an existing capture.
+    pub force: bool,
+    /// Seed of the simulated rig (recorded), if simulated.
+    pub seed: Option<u64>,
+    /// Where the calibration the poses come from is taken from.
+    pub calibration: CalibrationSource,
+}
+
+/// Where a capture's calibration comes from. Whichever it is, the capture folder keeps a copy
+/// (`calibration/calibration.json`), so every capture carries the calibration of its poses.
+#[derive(Debug, Clone, Default)]
+pub enum CalibrationSource {
+    /// None: the capture has no calibration (later stages refuse to make poses from it).
+    #[default]
+    None,
+    /// A file written by `kreisel rig calibrate`.
+    File(PathBuf),
+    /// Calibrate first: one turn of the empty turntable, the tags of `board` detected.
+    Turn {
+        board: BoardLayout,
+        rotation: RotationConfig,
+    },
+}
+
+impl Default for CaptureConfig {
+    fn default() -> Self {
+        CaptureConfig {
+            object: String::new(),
+            sequences: 2,
+            stops: 20,
+            max_dt: Duration::from_millis(20),
+            settle: Duration::from_millis(300),
+            attempts_per_stop: 4,
+            force: false,
+            seed: None,
+            calibration: CalibrationSource::None,
+        }
+    }
+}
+
+/// What a running capture reports.
+#[derive(Debug, Clone)]
+pub enum Progress {
+    /// The calibration turn: `done` of `total` stops.
+    Calibrating { done: u32, total: u32 },
+    /// The capture starts: `done` of `total` stops are already on disk.
+    Started { total: u32, done: u32 },
+    /// A sequence starts (the operator has placed the object).
+    Sequence { sequence: u32 },
+    /// A stop was captured.
+    Stop {
+        sequence: u32,
+        stop: u32,
+        dt_ms: f64,
+        discarded: u32,
+    },
+}
+
+/// Runs a capture into `out` (see the module docs for the folder), resuming one that was
+/// interrupted.
+pub fn run_capture(
+    rig: &mut Rig,
+    operator: &mut dyn Operator,
+    config: &CaptureConfig,
+    out: &Path,
+    progress: &mut dyn FnMut(&Progress),
+) -> Result<CaptureSummary> {
+    validate(config)?;
+    let session = SessionRecord {
+        format_version: CAPTURE_FORMAT_VERSION,
+        object: config.object.clone(),
+        sequences: config.sequences,
+        stops: config.stops,
+        max_dt_ms: config.max_dt.as_secs_f64() * 1e3,
+        seed: config.seed,
+        simulated: rig.truth.is_some(),
+        rgbd: CameraRecord {
+            device: rig.rgbd.info(),
+            intrinsics: rig.rgbd.intrinsics(),
+        },
+        still: CameraRecord {
+            device: rig.still.info(),
+            intrinsics: rig.still.intrinsics(),
+        },
+        turntable: rig.turntable.info(),
+        depth_scale_m: rig.depth_scale_m,
+    };
+    prepare_folder(out, &session, config.force)?;
+
+    let folder = CaptureFolder::open(out)?;
+    let total = config.sequences * config.stops;
+    let done_before = folder.frames()?.len() as u32;
+    progress(&Progress::Started {
+        total,
+        done: done_before,
+    });
+    if let Some(truth) = &rig.truth {
+        write_json_atomic(&out.join("ground_truth").join("rig.json"), truth)?;
+    }
+
+    let started_ns = rig.clock.now_ns();
+    ensure_calibration(rig, operator, config, out, progress)?;
+    rig.turntable.home()?;
+    rig.rgbd.start()?;
+
+    if folder.background()?.is_none() {
+        operator.clear_turntable()?;
+        let reached = rig.turntable.rotate_to(0.0)?;
+        rig.clock.sleep(config.settle);
+        let (pair, discarded) = shoot_pair(rig, config, "background")?;
+        write_pair(
+            out,
+            &background_dir(),
+            None,
+            0,
+            0.0,
+            reached,
+            &pair,
+            discarded,
+        )?;
+    }
+
+    for sequence in 0..config.sequences {
+        let missing: Vec<u32> = (0..config.stops)
+            .filter(|&m| !out.join(stop_dir(sequence, m)).join("frame.json").exists())
+            .collect();
+        if missing.is_empty() {
+            continue;
+        }
+        let resuming = missing.len() < config.stops as usize;
+        operator.place_object(sequence, resuming)?;
+        progress(&Progress::Sequence { sequence });
+        for stop in missing {
+            let commanded = TAU * stop as f64 / config.stops as f64;
+            let reached = rig.turntable.rotate_to(commanded)?;
+            rig.clock.sleep(config.settle);
+            let what = format!("sequence {sequence} stop {stop}");
+            let (pair, discarded) = shoot_pair(rig, config, &what)?;
+            write_pair(
+                out,
+                &stop_dir(sequence, stop),
+                Some(sequence),
+                stop,
+                commanded,
+                reached,
+                &pair,
+                discarded,
+            )?;
+            progress(&Progress::Stop {
+                sequence,
+                stop,
+                dt_ms: pair.dt_ns as f64 / 1e6,
+                discarded,
+            });
+        }
+    }
+    rig.rgbd.stop()?;
+
+    // The summary is recomputed from what is on disk, so a resumed capture counts everything.
+    let folder = CaptureFolder::open(out)?;
+    let mut records: Vec<FrameRecord> = folder.frames()?.into_iter().map(|f| f.record).collect();
+    if let Some(bg) = folder.background()? {
+        records.push(bg.record);
+    }
+    let summary = CaptureSummary {
+        format_version: CAPTURE_FORMAT_VERSION,
+        object: config.object.clone(),
+        sequences: config.sequences,
+        stops: config.stops,
+        matched_pairs: records.len() as u32,
+        discarded_pairs: records.iter().map(|r| r.discarded_before).sum(),
+        max_dt_ms: session.max_dt_ms,
+        max_kept_dt_ms: records.iter().map(|r| r.dt_ms.abs()).fold(0.0, f64::max),
+        resumed_stops: done_before,
+        rig_duration_s: (rig.clock.now_ns() - started_ns) as f64 / 1e9,
+        has_ground_truth: rig.truth.is_some(),
+    };
+    write_json_atomic(&out.join("capture.json"), &summary)?;
+    Ok(summary)
+}
+
+/// Puts the capture's calibration into `out/calibration/` unless it is there already (a
+/// resumed capture keeps the calibration it started with).
+fn ensure_calibration(
+    rig: &mut Rig,
+    operator: &mut dyn Operator,
+    config: &CaptureConfig,
+    out: &Path,
+    progress: &mut dyn FnMut(&Progress),
+) -> Result<()> {
+    let dir = out.join("calibration");
+    let path = dir.join("calibration.json");
+    if path.exists() {
+        Calibration::load(&path)?;
+        return Ok(());
+    }
+    match &config.calibration {
+        CalibrationSource::None => Ok(()),
+        CalibrationSource::File(source) => {
+            let calibration = Calibration::load(source)?;
+            let rgbd = rig.rgbd.intrinsics();
+            if calibration.rgbd.intrinsics.width != rgbd.width
+                || calibration.rgbd.intrinsics.height != rgbd.height
+            {
+                return Err(HalError::bad_file(
+                    source,
+                    format!(
+                        "rgbd.intrinsics are for {}×{} images, the camera delivers {}×{}",
+                        calibration.rgbd.intrinsics.width,
+                        calibration.rgbd.intrinsics.height,
+                        rgbd.width,
+                        rgbd.height
+                    ),
+                ));
+            }
+            calibration.save(&path)
+        }
+        CalibrationSource::Turn { board, rotation } => {
+            let board = board_from_layout(board)?;
+            let frames = capture_rotation(rig, operator, rotation, &mut |done, total| {
+                progress(&Progress::Calibrating { done, total })
+            })?;
+            let run = calibrate_frames(
+                &board,
+                &rig.rgbd.intrinsics(),
+                Some(&rig.still.intrinsics()),
+                &frames,
+                &AxisCheckConfig::default(),
+            )?;
+            write_calibration(&dir, &run, rig.truth.as_ref())?;
+            Ok(())
+        }
+    }
+}
+
+fn validate(config: &CaptureConfig) -> Result<()> {
+    if config.sequences == 0 || config.sequences > 99 {
+        return Err(HalError::invalid(
+            "sequences",
+            format!("{} is not in 1..=99", config.sequences),
+        ));
+    }
+    if config.stops == 0 || config.stops > 999 {
+        return Err(HalError::invalid(
+            "stops",
+            format!("{} is not in 1..=999", config.stops),
+        ));
+    }
+    if config.attempts_per_stop == 0 {
+        return Err(HalError::invalid("attempts_per_stop", "must be at least 1"));
+    }
+    if config.max_dt.is_zero() {
+        return Err(HalError::invalid("max_dt", "must be positive"));
+    }
+    Ok(())
+}
+
+/// Makes `out` ready: new, resumable (same settings, unfinished), or refused.
+fn prepare_folder(out: &Path, session: &SessionRecord, force: bool) -> Result<()> {
+    let session_path = out.join("session.json");
+    let capture_err = |reason: String| HalError::Capture {
+        path: out.to_path_buf(),
+        reason,
+    };
+    if out.exists() && !out.is_dir() {
+        return Err(capture_err("exists and is not a folder".into()));
+    }
+    let non_empty = out.is_dir()
+        && std::fs::read_dir(out)
+            .map_err(|e| HalError::file("read folder", out, e))?
+            .next()
+            .is_some();
+    if non_empty && force {
+        std::fs::remove_dir_all(out).map_err(|e| HalError::file("remove (--force)", out, e))?;
+    } else if non_empty {
+        if !session_path.exists() {
+            return Err(capture_err(
+                "folder is not empty and holds no capture; choose another folder or pass --force"
+                    .into(),
+            ));
+        }
+        let existing = CaptureFolder::open(out)?;
+        if existing.is_complete() {
+            return Err(capture_err(
+                "a finished capture is already here; pass --force to overwrite it".into(),
+            ));
+        }
+        if let Some(field) = differing_field(&existing.session, session) {
+            return Err(capture_err(format!(
+                "an unfinished capture with a different `{field}` is here; run it with the same \
+                 settings to resume, or pass --force to start over"
+            )));
+        }
+        remove_temp_files(out)?;
+        return Ok(());
+    }
+    std::fs::create_dir_all(out).map_err(|e| HalError::file("create folder", out, e))?;
+    write_json_atomic(&session_path, session)
+}
+
+/// The first field of `session.json` that a resume would change.
+fn differing_field(old: &SessionRecord, new: &SessionRecord) -> Option<&'static str> {
+    let checks: [(&'static str, bool); 9] = [
+        ("object", old.object == new.object),
+        ("sequences", old.sequences == new.sequences),
+        ("stops", old.stops == new.stops),
+        ("max_dt_ms", old.max_dt_ms == new.max_dt_ms),
+        ("seed", old.seed == new.seed),
+        ("simulated", old.simulated == new.simulated),
+        (
+            "rgbd.intrinsics",
+            old.rgbd.intrinsics == new.rgbd.intrinsics,
+        ),
+        (
+            "still.intrinsics",
+            old.still.intrinsics == new.still.intrinsics,
+        ),
+        ("depth_scale_m", old.depth_scale_m == new.depth_scale_m),
+    ];
+    checks.iter().find(|(_, same)| !same).map(|(f, _)| *f)
+}
+
+/// Removes temp files an interrupted atomic write may have left (`.name.PID.tmp`).
+fn remove_temp_files(dir: &Path) -> Result<()> {
+    let entries = std::fs::read_dir(dir).map_err(|e| HalError::file("read folder", dir, e))?;
+    for entry in entries {
+        let entry = entry.map_err(|e| HalError::file("read folder", dir, e))?;
+        let path = entry.path();
+        let name = entry.file_name().to_string_lossy().to_string();
+        if path.is_dir() {
+            remove_temp_files(&path)?;
+        } else if name.starts_with('.') && name.ends_with(".tmp") {
+            std::fs::remove_file(&path)
+                .map_err(|e| HalError::file("remove temp file", &path, e))?;
+        }
+    }
+    Ok(())
+}
+
+/// A matched pair.
+pub(crate) struct Pair {
+    pub(crate) rgbd: RgbdFrame,
+    pub(crate) still: StillFrame,
+    pub(crate) dt_ns: TimeNs,
+}
+
+/// Shoots stills until one matches an RGB-D frame; returns it and how many were discarded.
+pub(crate) fn shoot_pair(rig: &mut Rig, config: &CaptureConfig, what: &str) -> Result<(Pair, u32)> {
+    let max_dt_ns = config.max_dt.as_nanos() as TimeNs;
+    let mut nearest_ms = f64::INFINITY;
+    for attempt in 0..config.attempts_per_stop {
+        rig.rgbd.flush()?;
+        let still = rig.still.capture()?;
+        // Frames further than max dt can never match; twice the window keeps the nearest
+        // neighbours for the log line below.
+        let frames = rig.rgbd.frames_near(still.host_time_ns, 2 * max_dt_ns)?;
+        let times: Vec<TimeNs> = frames.iter().map(|f| f.host_time_ns).collect();
+        let result = match_greedy(&[still.host_time_ns], &times, max_dt_ns);
+        if let Some(p) = result.pairs.first() {
+            let (rgbd_index, dt_ns) = (p.rgbd, p.dt_ns);
+            let rgbd = frames
+                .into_iter()
+                .nth(rgbd_index)
+                .ok_or_else(|| HalError::invalid("match", "matched frame index out of range"))?;
+            return Ok((Pair { rgbd, still, dt_ns }, attempt));
+        }
+        let nearest = times
+            .iter()
+            .map(|t| (t - still.host_time_ns).abs() as f64 / 1e6)
+            .fold(f64::INFINITY, f64::min);
+        nearest_ms = nearest_ms.min(nearest);
+        if frames.is_empty() {
+            tracing::warn!(
+                "{what}: still {} discarded, no RGB-D frame within {:.0} ms (frames dropped)",
+                still.file_name,
+                2.0 * config.max_dt.as_secs_f64() * 1e3
+            );
+        } else {
+            tracing::warn!(
+                "{what}: still {} discarded, nearest RGB-D frame {nearest:.1} ms away",
+                still.file_name
+            );
+        }
+    }
+    Err(HalError::DeviceError {
+        device: rig.rgbd.info().uri,
+        command: format!("capture {what}"),
+        reason: format!(
+            "no RGB-D frame within {:.1} ms of any of {} stills (nearest: {}); \
+             is the camera streaming?",
+            config.max_dt.as_secs_f64() * 1e3,
+            config.attempts_per_stop,
+            if nearest_ms.is_finite() {
+                format!("{nearest_ms:.1} ms")
+            } else {
+                "none at all".to_string()
+            }
+        ),
+    })
+}
+
+#[allow(clippy::too_many_arguments)]
+fn write_pair(
+    out: &Path,
+    rel: &Path,
+    sequence: Option<u32>,
+    stop: u32,
+    commanded_rad: f64,
+    reached_rad: f64,
+    pair: &Pair,
+    discarded: u32,
+) -> Result<()> {
+    let dir = out.join(rel);
+    write_png_atomic(&dir.join("rgb.png"), &pair.rgbd.colour)?;
+    write_png_atomic(&dir.join("depth.png"), &pair.rgbd.depth)?;
+    write_atomic(&dir.join("still.jpg"), &pair.still.jpeg)?;
+    if let Some(truth) = &pair.rgbd.truth {
+        let truth_dir = out.join("ground_truth").join(rel);
+        write_truth(&truth_dir, truth, pair.still.truth.as_deref())?;
+    }
+    let record = FrameRecord {
+        sequence,
+        stop,
+        commanded_angle_deg: commanded_rad.to_degrees(),
+        turntable_angle_deg: reached_rad.to_degrees(),
+        rgbd: RgbdTimes {
+            frame_number: pair.rgbd.frame_number,
+            device_time_ns: pair.rgbd.device_time_ns,
+            host_time_ns: pair.rgbd.host_time_ns,
+        },
+        still: StillTimes {
+            file_name: pair.still.file_name.clone(),
+            width: pair.still.width,
+            height: pair.still.height,
+            device_time_ns: pair.still.device_time_ns,
+            host_trigger_ns: pair.still.host_trigger_ns,
+            host_downloaded_ns: pair.still.host_downloaded_ns,
+            host_time_ns: pair.still.host_time_ns,
+        },
+        dt_ms: pair.dt_ns as f64 / 1e6,
+        discarded_before: discarded,
+    };
+    // Last: its presence marks the stop as captured.
+    write_json_atomic(&dir.join("frame.json"), &record)
+}
+
+fn write_truth(dir: &Path, rgbd: &FrameTruth, still: Option<&FrameTruth>) -> Result<()> {
+    write_png_atomic(&dir.join("mask.png"), &rgbd.mask)?;
+    write_png_atomic(&dir.join("labels.png"), &rgbd.labels)?;
+    if let Some(s) = still {
+        write_png_atomic(&dir.join("still_mask.png"), &s.mask)?;
+        write_png_atomic(&dir.join("still_labels.png"), &s.labels)?;
+    }
+    let record = TruthRecord {
+        turntable_angle_deg: rgbd.turntable_angle_rad.to_degrees(),
+        rgbd_from_object: rgbd.camera_from_object.as_ref().map(PoseRecord::from),
+        still_from_object: still
+            .and_then(|s| s.camera_from_object.as_ref())
+            .map(PoseRecord::from),
+        turntable_from_object: rgbd
+            .camera_from_object
+            .as_ref()
+            .map(|c| {
+                let turntable_from_base = nalgebra::Isometry3::rotation(
+                    nalgebra::Vector3::z() * -rgbd.turntable_angle_rad,
+                );
+                turntable_from_base * rgbd.camera_from_base.inverse() * c
+            })
+            .as_ref()
+            .map(PoseRecord::from),
+    };
+    write_json_atomic(&dir.join("truth.json"), &record)
+}
