@@ -2,23 +2,18 @@
 //! prints. Nothing a test needs lives here.
 
 use anyhow::{bail, Context, Result};
-use clap::{Args, Parser, Subcommand};
+use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
-use kreisel_capture::calibration::rotation::{
-    board_from_layout, calibrate_frames, capture_rotation, rotation_from_capture,
-    write_calibration, RotationConfig,
-};
-use kreisel_capture::calibration::AxisCheckConfig;
+use kreisel::workstation::RigChoice;
+use kreisel_capture::calibration::rotation::{calibrate_capture, calibrate_rig, RotationConfig};
 use kreisel_capture::session::{run_capture, CalibrationSource, CaptureConfig, Progress};
 use kreisel_hal::board::BoardLayout;
 use kreisel_hal::capture::CaptureFolder;
-use kreisel_hal::clock::{Clock, SystemClock};
+use kreisel_hal::clock::Clock;
 use kreisel_hal::device::{self, Turntable};
-use kreisel_hal::rig::{Operator, Rig};
 use kreisel_sim::rig::{SimRig, SimRigConfig};
-use std::io::{BufRead, IsTerminal, Write};
+use std::io::IsTerminal;
 use std::path::PathBuf;
-use std::sync::Arc;
 use std::time::Duration;
 
 #[derive(Parser)]
@@ -113,13 +108,31 @@ struct ModelArgs {
     /// The operator's SR300 threshold (instead of the automatic one).
     #[arg(long)]
     threshold: Option<f32>,
-    /// Object shape for the masks: holes (keep holes), convex (convex hull), fill.
-    #[arg(long)]
-    shape: Option<String>,
+    /// Object shape for the masks: holes (keep holes), convex (convex hull), fill (fill holes).
+    #[arg(long, value_enum)]
+    shape: Option<ShapeArg>,
     /// The operator's transforms between sequences (JSON: {"seq0_from_seq": {"1": pose}}),
     /// which win over the automatic alignment.
     #[arg(long)]
     alignment: Option<PathBuf>,
+}
+
+/// `--shape`: how background subtraction shapes an object's mask.
+#[derive(Clone, Copy, ValueEnum)]
+enum ShapeArg {
+    Holes,
+    Convex,
+    Fill,
+}
+
+impl From<ShapeArg> for kreisel_trainer::mask::MaskShape {
+    fn from(s: ShapeArg) -> Self {
+        match s {
+            ShapeArg::Holes => Self::Holes,
+            ShapeArg::Convex => Self::Convex,
+            ShapeArg::Fill => Self::Fill,
+        }
+    }
 }
 
 #[derive(Subcommand)]
@@ -141,9 +154,10 @@ struct SimArgs {
     /// Use the simulated rig (SR300, D3400 and turntable firmware on a pseudo-terminal).
     #[arg(long)]
     sim: bool,
-    /// Object on the simulated turntable: a procedural name, an object file (.toml) or an OBJ.
-    #[arg(long, default_value = "epsom_salts")]
-    object: String,
+    /// The object: on the simulated rig a procedural name, an object file (.toml) or an OBJ
+    /// (default `epsom_salts`); on a real rig its name, recorded with the capture (required).
+    #[arg(long)]
+    object: Option<String>,
     /// Seed of the simulated rig.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -155,11 +169,14 @@ struct SimArgs {
     sim_speed: Option<f64>,
 }
 
+/// The object a simulated rig shows when `--object` is not given.
+const DEFAULT_SIM_OBJECT: &str = "epsom_salts";
+
 impl SimArgs {
-    fn rig(&self) -> Result<SimRig> {
+    fn config(&self) -> Result<SimRigConfig> {
         let mut config = SimRigConfig {
             seed: self.seed,
-            object: self.object.clone(),
+            object: self.object_name(),
             clock_speed: self.sim_speed,
             ..SimRigConfig::default()
         };
@@ -167,7 +184,30 @@ impl SimArgs {
             bail!("--still-width {} is not in 64..=6000", self.still_width);
         }
         config.d3400.width = self.still_width;
-        SimRig::new(config).context("starting the simulated rig")
+        Ok(config)
+    }
+
+    fn object_name(&self) -> String {
+        self.object
+            .clone()
+            .unwrap_or_else(|| DEFAULT_SIM_OBJECT.to_string())
+    }
+
+    fn rig(&self) -> Result<SimRig> {
+        SimRig::new(self.config()?).context("starting the simulated rig")
+    }
+
+    /// The simulated rig with `--sim`, else the real devices.
+    fn choice(&self, devices: &RealRigArgs) -> Result<RigChoice> {
+        Ok(if self.sim {
+            RigChoice::Sim(self.config()?)
+        } else {
+            RigChoice::Real {
+                rgbd: devices.rgbd.clone(),
+                still: devices.still.clone(),
+                turntable: devices.turntable.clone(),
+            }
+        })
     }
 }
 
@@ -184,6 +224,10 @@ struct CaptureArgs {
     /// The capture folder.
     #[arg(long)]
     out: PathBuf,
+    /// The object's name recorded with the capture (its class name later on). Default: the
+    /// object file's `name`, the mesh file's stem, or --object.
+    #[arg(long)]
+    name: Option<String>,
     /// Overwrite an existing capture in --out.
     #[arg(long)]
     force: bool,
@@ -215,19 +259,6 @@ struct RealRigArgs {
     /// Turntable of a real rig.
     #[arg(long, default_value = "serial:/dev/ttyUSB0")]
     turntable: String,
-}
-
-impl RealRigArgs {
-    fn open(&self) -> Result<Rig> {
-        Ok(Rig {
-            rgbd: device::open_rgbd_camera(&self.rgbd)?,
-            still: device::open_still_camera(&self.still)?,
-            turntable: device::open_turntable(&self.turntable)?,
-            clock: Arc::new(SystemClock::new()),
-            depth_scale_m: 1.0 / 8000.0,
-            truth: None,
-        })
-    }
 }
 
 #[derive(Args, Clone)]
@@ -312,14 +343,17 @@ struct TurntableArgs {
 
 #[derive(Subcommand)]
 enum TurntableAction {
-    /// Find the home position.
+    /// Find the home position (waits for a motion under way first).
     Home,
-    /// Turn to an absolute angle.
+    /// Turn the shortest way to an absolute angle (homes first if needed).
     Goto {
-        /// Degrees.
+        /// Degrees; negative values are allowed (`goto -10` is 350°).
+        #[arg(allow_negative_numbers = true)]
         angle_deg: f64,
     },
-    /// Print where it is and what it does.
+    /// Stop any motion; clears the FAULT state.
+    Stop,
+    /// Print the state, fault flags, angles and speed.
     Status,
 }
 
@@ -357,48 +391,16 @@ fn run(cli: Cli) -> Result<()> {
     }
 }
 
-/// Asks the person at the rig, on the terminal.
-struct TerminalOperator;
-
-impl TerminalOperator {
-    fn ask(&self, what: &str) -> kreisel_hal::Result<()> {
-        if !std::io::stdin().is_terminal() {
-            return Err(kreisel_hal::HalError::invalid(
-                "operator",
-                format!("{what}: needs a person at the terminal (stdin is not a terminal)"),
-            ));
-        }
-        eprint!("{what} Press Enter when done. ");
-        let _ = std::io::stderr().flush();
-        let mut line = String::new();
-        std::io::stdin()
-            .lock()
-            .read_line(&mut line)
-            .map_err(|e| kreisel_hal::HalError::invalid("operator", e.to_string()))?;
-        Ok(())
-    }
-}
-
-impl Operator for TerminalOperator {
-    fn clear_turntable(&mut self) -> kreisel_hal::Result<()> {
-        self.ask("Take everything off the turntable for the background frame.")
-    }
-    fn place_object(&mut self, sequence: u32, resuming: bool) -> kreisel_hal::Result<()> {
-        if resuming {
-            self.ask(&format!(
-                "Resuming sequence {sequence}: leave the object as it stands (or put it back exactly)."
-            ))
-        } else {
-            self.ask(&format!(
-                "Sequence {sequence}: put the object on the turntable with a new face up."
-            ))
-        }
-    }
-}
-
 fn capture(a: CaptureArgs) -> Result<()> {
-    let config = CaptureConfig {
-        object: a.sim.object.clone(),
+    let object = match (&a.sim.object, a.sim.sim) {
+        (Some(name), _) => name.clone(),
+        (None, true) => DEFAULT_SIM_OBJECT.to_string(),
+        (None, false) => bail!(
+            "a real rig needs --object NAME: the object's name is recorded with the capture and becomes its class name"
+        ),
+    };
+    let mut config = CaptureConfig {
+        object,
         sequences: a.sequences,
         stops: a.stops,
         max_dt: duration_ms(a.max_dt_ms, "--max-dt-ms")?,
@@ -417,13 +419,18 @@ fn capture(a: CaptureArgs) -> Result<()> {
         },
         ..CaptureConfig::default()
     };
-    let sim;
-    let (mut rig, mut operator): (Rig, Box<dyn Operator>) = if a.sim.sim {
-        sim = a.sim.rig()?;
-        (sim.rig()?, Box::new(sim.operator()))
-    } else {
-        (a.devices.open()?, Box::new(TerminalOperator))
-    };
+    let mut open = a.sim.choice(&a.devices)?.open()?;
+    // The recorded name is the object's (file stem or object file name), never a path; the
+    // path and what loading the object warned about are recorded beside it.
+    if let Some(sim) = &open.sim {
+        let object = sim.object();
+        config.object = object.name.clone();
+        config.object_source = object.source.as_ref().map(|p| p.display().to_string());
+        config.warnings = object.warnings.clone();
+    }
+    if let Some(name) = &a.name {
+        config.object = name.clone();
+    }
     let bar = ProgressBar::new(u64::from(a.sequences * a.stops));
     bar.set_style(
         ProgressStyle::with_template(
@@ -459,8 +466,8 @@ fn capture(a: CaptureArgs) -> Result<()> {
         }
     };
     let summary = run_capture(
-        &mut rig,
-        operator.as_mut(),
+        &mut open.rig,
+        open.operator.as_mut(),
         &config,
         &a.out,
         &mut on_progress,
@@ -503,7 +510,7 @@ fn render(a: RenderArgs) -> Result<()> {
 }
 
 fn train_model(a: ModelArgs) -> Result<()> {
-    use kreisel_trainer::mask::{MaskSettings, MaskShape};
+    use kreisel_trainer::mask::MaskSettings;
     let mut masks = match &a.mask_settings {
         Some(p) => {
             let bytes = std::fs::read(p).with_context(|| format!("reading {}", p.display()))?;
@@ -515,13 +522,8 @@ fn train_model(a: ModelArgs) -> Result<()> {
     if let Some(t) = a.threshold {
         masks.threshold = Some(t);
     }
-    if let Some(shape) = &a.shape {
-        masks.shape = match shape.as_str() {
-            "holes" => MaskShape::Holes,
-            "convex" => MaskShape::Convex,
-            "fill" => MaskShape::Fill,
-            other => bail!("--shape {other}: expected holes, convex or fill"),
-        };
+    if let Some(shape) = a.shape {
+        masks.shape = shape.into();
     }
     let options = kreisel_trainer::model::ModelOptions {
         masks,
@@ -661,48 +663,28 @@ fn train_synth(a: SynthArgs) -> Result<()> {
 }
 
 fn calibrate(a: CalibrateArgs) -> Result<()> {
-    let board_layout = a.turn.board()?;
-    let board = board_from_layout(&board_layout).context("the tag board")?;
-    let sim;
-    let (frames, rgbd_k, still_k, truth) = if let Some(from) = &a.from {
+    let board = a.turn.board()?;
+    let done = if let Some(from) = &a.from {
         let folder = CaptureFolder::open(from)?;
-        let frames = rotation_from_capture(&folder)?;
-        let truth = folder.rig_truth()?;
-        (
-            frames,
-            folder.session.rgbd.intrinsics,
-            folder.session.still.intrinsics,
-            truth,
-        )
+        calibrate_capture(&folder, &board, &a.out)
+            .with_context(|| format!("calibration from {}", from.display()))?
     } else {
-        let (mut rig, mut operator): (Rig, Box<dyn Operator>) = if a.sim.sim {
-            sim = a.sim.rig()?;
-            (sim.rig()?, Box::new(sim.operator()))
-        } else {
-            (a.devices.open()?, Box::new(TerminalOperator))
-        };
+        let mut open = a.sim.choice(&a.devices)?.open()?;
         let bar = ProgressBar::new(u64::from(a.turn.calibration_stops));
         let rotation = a.turn.rotation(a.settle_ms, a.max_dt_ms)?;
-        let frames = capture_rotation(&mut rig, operator.as_mut(), &rotation, &mut |done, _| {
-            bar.set_position(u64::from(done))
-        })?;
-        bar.finish_and_clear();
-        (
-            frames,
-            rig.rgbd.intrinsics(),
-            rig.still.intrinsics(),
-            rig.truth.clone(),
+        let done = calibrate_rig(
+            &mut open.rig,
+            open.operator.as_mut(),
+            &board,
+            &rotation,
+            &a.out,
+            &mut |done, _| bar.set_position(u64::from(done)),
         )
+        .context("calibration turn")?;
+        bar.finish_and_clear();
+        done
     };
-    let run = calibrate_frames(
-        &board,
-        &rgbd_k,
-        Some(&still_k),
-        &frames,
-        &AxisCheckConfig::default(),
-    )
-    .context("calibration")?;
-    let (calibration, written) = write_calibration(&a.out, &run, truth.as_ref())?;
+    let (run, calibration, written) = (&done.run, &done.calibration, &done.written);
     let report = |name: &str, fit: &kreisel_capture::calibration::AxisFit| {
         println!(
             "{name}: turntable radius {:.1} mm seen from the camera, circle residual {:.2} mm RMS \
@@ -732,65 +714,38 @@ fn calibrate(a: CalibrateArgs) -> Result<()> {
 }
 
 fn turntable(a: TurntableArgs) -> Result<()> {
-    let sim;
-    let mut tt: Box<dyn Turntable> = if a.device == "sim:turntable" {
-        sim = SimRig::new(SimRigConfig::default())?;
-        Box::new(sim.open_turntable()?)
-    } else {
-        device::open_turntable(&a.device)?
+    use kreisel_hal::turntable::command::{self, Action};
+    let action = match a.action {
+        TurntableAction::Home => Action::Home,
+        TurntableAction::Goto { angle_deg } => Action::Goto { angle_deg },
+        TurntableAction::Stop => Action::Stop,
+        TurntableAction::Status => Action::Status,
     };
-    match a.action {
-        TurntableAction::Home => {
-            tt.home()?;
-            println!("homed");
-        }
-        TurntableAction::Goto { angle_deg } => {
-            if !angle_deg.is_finite() {
-                bail!("angle {angle_deg} is not a number of degrees");
-            }
-            if !tt.status()?.homed {
-                println!("not homed: homing first");
-                tt.home()?;
-            }
-            let reached = tt.rotate_to(angle_deg.to_radians())?;
-            println!("at {:.3}°", reached.to_degrees());
-        }
-        TurntableAction::Status => {
-            let s = tt.status()?;
-            let info = tt.info();
-            println!(
-                "{} ({}{}): {}, {}, at {:.3}°, target {:.3}°, speed {:.1}°/s",
-                info.model,
-                info.uri,
-                info.firmware
-                    .map(|f| format!(", firmware {f}"))
-                    .unwrap_or_default(),
-                if s.homed { "homed" } else { "not homed" },
-                if s.moving { "moving" } else { "standing" },
-                s.angle_rad.to_degrees(),
-                s.target_rad.to_degrees(),
-                s.speed_rad_s.to_degrees()
-            );
-        }
-    }
+    // A HalError's message is complete (it includes its I/O cause), so it is printed as one
+    // message, not as a chain that would repeat the cause.
+    let flat = |e: kreisel_hal::HalError| anyhow::anyhow!("{e}");
+    let sim;
+    let mut tt = if a.device == "sim:turntable" {
+        sim = SimRig::new(SimRigConfig::default())?;
+        sim.open_turntable().map_err(flat)?
+    } else {
+        command::open(&a.device).map_err(flat)?
+    };
+    println!("{}", command::run(&mut tt, action).map_err(flat)?);
     Ok(())
 }
 
 fn devices(a: DevicesArgs) -> Result<()> {
     println!("serial ports (turntables, serial:<path>):");
-    match serial_ports() {
-        Ok(ports) if ports.is_empty() => println!("  none"),
-        Ok(ports) => ports.iter().for_each(|p| println!("  serial:{p}")),
-        Err(e) => println!("  cannot list: {e}"),
-    }
+    print_devices(device::list_serial_ports());
     println!("still cameras (gphoto2:):");
     #[cfg(feature = "gphoto2")]
-    print_cameras(kreisel_hal::gphoto::list_cameras());
+    print_devices(kreisel_hal::gphoto::list_cameras());
     #[cfg(not(feature = "gphoto2"))]
     println!("  (this build has no gphoto2 support: build with --features gphoto2)");
     println!("RGB-D cameras (realsense:):");
     #[cfg(feature = "realsense")]
-    print_cameras(kreisel_hal::realsense::list_devices());
+    print_devices(kreisel_hal::realsense::list_devices());
     #[cfg(not(feature = "realsense"))]
     println!("  (this build has no librealsense support: build with --features realsense)");
     if a.sim {
@@ -814,8 +769,7 @@ fn devices(a: DevicesArgs) -> Result<()> {
     Ok(())
 }
 
-#[cfg(any(feature = "gphoto2", feature = "realsense"))]
-fn print_cameras(found: kreisel_hal::Result<Vec<kreisel_hal::device::DeviceInfo>>) {
+fn print_devices(found: kreisel_hal::Result<Vec<kreisel_hal::device::DeviceInfo>>) {
     match found {
         Ok(cams) if cams.is_empty() => println!("  none found"),
         Ok(cams) => cams
@@ -823,25 +777,4 @@ fn print_cameras(found: kreisel_hal::Result<Vec<kreisel_hal::device::DeviceInfo>
             .for_each(|c| println!("  {} ({})", c.uri, c.model)),
         Err(e) => println!("  cannot list: {e}"),
     }
-}
-
-/// Serial ports from /sys/class/tty that have a real device behind them.
-fn serial_ports() -> Result<Vec<String>> {
-    let mut out = Vec::new();
-    let dir = std::path::Path::new("/sys/class/tty");
-    let Ok(entries) = std::fs::read_dir(dir) else {
-        return Ok(out);
-    };
-    for e in entries.flatten() {
-        // Ports with a driver behind them (USB adapters, on-board UARTs) have a `device` link.
-        if e.path().join("device").exists() {
-            let name = e.file_name().to_string_lossy().to_string();
-            if name.starts_with("ttyUSB") || name.starts_with("ttyACM") || name.starts_with("ttyS")
-            {
-                out.push(format!("/dev/{name}"));
-            }
-        }
-    }
-    out.sort();
-    Ok(out)
 }

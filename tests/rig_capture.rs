@@ -4,9 +4,140 @@
 mod common;
 
 use common::{json, kreisel, run_err, run_ok};
+use kreisel_hal::fsutil::{is_temp_file_name, PAUSE_BEFORE_RENAME_ENV};
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
+
+/// Files of a stop's recording folder and of its ground-truth folder (simulated rig).
+const STOP_FILES: [&str; 4] = ["rgb.png", "depth.png", "still.jpg", "frame.json"];
+const TRUTH_FILES: [&str; 5] = [
+    "mask.png",
+    "labels.png",
+    "still_mask.png",
+    "still_labels.png",
+    "truth.json",
+];
+
+/// Every file under `dir`, recursively, sorted.
+fn files_under(dir: &Path) -> Vec<PathBuf> {
+    let mut v = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(p) = stack.pop() {
+        let Ok(entries) = std::fs::read_dir(&p) else {
+            continue;
+        };
+        for e in entries {
+            let path = e.unwrap().path();
+            if path.is_dir() {
+                stack.push(path);
+            } else {
+                v.push(path);
+            }
+        }
+    }
+    v.sort();
+    v
+}
+
+/// Temp files of interrupted atomic writes under `dir`.
+fn temp_files(dir: &Path) -> Vec<PathBuf> {
+    files_under(dir)
+        .into_iter()
+        .filter(|p| is_temp_file_name(&p.file_name().unwrap().to_string_lossy()))
+        .collect()
+}
+
+/// The bytes of everything a capture folder holds as finished: `session.json`, the
+/// calibration (once its `calibration.json` is there), and the recording and ground-truth
+/// folders of the background and of every stop with a `frame.json`; relative paths. Each
+/// finished stop must hold all its files.
+fn finished_files(out: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
+    let mut dirs = vec![];
+    if out.join("calibration").join("calibration.json").is_file() {
+        dirs.push(out.join("calibration"));
+    }
+    let mut stops = vec![PathBuf::from("background")];
+    for seq in std::fs::read_dir(out).unwrap() {
+        let seq = seq.unwrap().path();
+        let name = seq.file_name().unwrap().to_string_lossy().to_string();
+        if !name.starts_with("seq_") {
+            continue;
+        }
+        for stop in std::fs::read_dir(&seq).unwrap() {
+            stops.push(
+                stop.unwrap()
+                    .path()
+                    .strip_prefix(out)
+                    .unwrap()
+                    .to_path_buf(),
+            );
+        }
+    }
+    for rel in stops {
+        if !out.join(&rel).join("frame.json").is_file() {
+            continue;
+        }
+        for f in STOP_FILES {
+            assert!(
+                out.join(&rel).join(f).is_file(),
+                "{} lacks {f}",
+                rel.display()
+            );
+        }
+        for f in TRUTH_FILES {
+            let truth = out.join("ground_truth").join(&rel);
+            // The background has no still ground truth of its own to miss: it has what the rig
+            // rendered, and at least the RGB-D mask.
+            if rel != Path::new("background") || f == "mask.png" {
+                assert!(truth.join(f).is_file(), "{} lacks {f}", truth.display());
+            }
+        }
+        dirs.push(out.join(&rel));
+        dirs.push(out.join("ground_truth").join(&rel));
+    }
+    let mut files = BTreeMap::new();
+    files.insert(
+        PathBuf::from("session.json"),
+        std::fs::read(out.join("session.json")).unwrap(),
+    );
+    for d in dirs {
+        for f in files_under(&d) {
+            let rel = f.strip_prefix(out).unwrap().to_path_buf();
+            files.insert(rel, std::fs::read(&f).unwrap());
+        }
+    }
+    files
+}
+
+/// Every file of `before` is in `out` with the same bytes.
+fn assert_unchanged(before: &BTreeMap<PathBuf, Vec<u8>>, out: &Path, when: &str) {
+    for (rel, bytes) in before {
+        let now = std::fs::read(out.join(rel))
+            .unwrap_or_else(|e| panic!("{when}: {} gone: {e}", rel.display()));
+        assert!(&now == bytes, "{when}: {} rewritten", rel.display());
+    }
+}
+
+/// Every file under `out` other than temp files reads whole: images decode, JSON parses.
+fn assert_nothing_half_written(out: &Path) {
+    for f in files_under(out) {
+        let name = f.file_name().unwrap().to_string_lossy().to_string();
+        if is_temp_file_name(&name) {
+            continue;
+        }
+        match f.extension().and_then(|e| e.to_str()) {
+            Some("png" | "jpg") => {
+                image::open(&f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
+            }
+            Some("json") => {
+                json(&f);
+            }
+            _ => {}
+        }
+    }
+}
 
 fn frame_dirs(root: &Path, sequences: u32, stops: u32) -> Vec<PathBuf> {
     let mut v = Vec::new();
@@ -184,99 +315,133 @@ fn existing_captures_are_protected() {
 }
 
 #[test]
-fn a_killed_capture_resumes_without_losing_or_duplicating_frames() {
+fn killed_captures_resume_keeping_every_file_and_nothing_half_written() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("cap");
     let out_s = out.to_str().unwrap();
-    let mut args = capture_args(out_s, "spray_bottle", "3");
-    args.extend(["--sim-speed", "15"]);
-    let mut child = kreisel()
-        .args(&args)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let dirs = frame_dirs(&out, 2, 20);
-    let t0 = Instant::now();
-    loop {
-        let done = dirs
-            .iter()
+    let (sequences, stops) = (2u32, 6u32);
+    let args = [
+        "rig",
+        "capture",
+        "--sim",
+        "--object",
+        "spray_bottle",
+        "--sequences",
+        "2",
+        "--stops",
+        "6",
+        "--calibration-stops",
+        "12",
+        "--out",
+        out_s,
+        "--seed",
+        "3",
+    ];
+    let dirs = frame_dirs(&out, sequences, stops);
+    let done = || {
+        dirs.iter()
             .filter(|d| d.join("frame.json").exists())
-            .count();
-        if done >= 6 {
-            break;
-        }
+            .count()
+    };
+    // Killed (SIGKILL) four times, each time inside an atomic write on purpose: every write
+    // pauses between its temp file and the rename, and the kill comes once the temp file of
+    // the named file is seen after so many finished stops. Each resume runs the same command.
+    let kills = [
+        (1, "rgb.png"),
+        (3, "still.jpg"),
+        (6, "truth.json"),
+        (8, "frame.json"),
+    ];
+    let mut before = BTreeMap::new();
+    for (after, target) in kills {
+        let mut child = kreisel()
+            .args(args)
+            .env(PAUSE_BEFORE_RENAME_ENV, "80")
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        let t0 = Instant::now();
+        // This writer's temp files are named by its process id (a killed writer's are
+        // removed by the resume, but maybe not yet).
+        let wanted = format!(".{target}.{}.tmp", child.id());
+        let tmp = loop {
+            if done() >= after {
+                let hit = temp_files(&out)
+                    .into_iter()
+                    .find(|p| p.file_name().unwrap().to_string_lossy() == wanted);
+                if let Some(tmp) = hit {
+                    child.kill().unwrap(); // SIGKILL: no chance to clean up
+                    break tmp;
+                }
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(120),
+                "no write of {target} after {after} stops ({} done)",
+                done()
+            );
+            assert!(
+                child.try_wait().unwrap().is_none(),
+                "capture ended before it was killed in a write of {target}"
+            );
+            std::thread::sleep(Duration::from_millis(1));
+        };
+        child.wait().unwrap();
+        let n = done();
+        // The kill landed inside the write: its temp file is still there, the file it was
+        // to become is not (yet) replaced by it, and no file under a real name is partial.
         assert!(
-            t0.elapsed() < Duration::from_secs(120),
-            "capture made no progress"
+            tmp.exists(),
+            "{} vanished: not killed inside the write",
+            tmp.display()
         );
+        assert!(n >= after && n < (sequences * stops) as usize, "{n} stops");
+        assert!(!out.join("capture.json").exists());
+        assert_nothing_half_written(&out);
+        // Nothing finished before an earlier kill was changed by the resume since.
+        assert_unchanged(
+            &before,
+            &out,
+            &format!("after the kill in {}", tmp.display()),
+        );
+        let now = finished_files(&out);
         assert!(
-            child.try_wait().unwrap().is_none(),
-            "capture ended before it was killed"
+            now.len() > before.len(),
+            "no progress before the kill in {target}"
         );
-        std::thread::sleep(Duration::from_millis(20));
+        eprintln!(
+            "killed in {} after {n} stops, {:.1} s",
+            tmp.strip_prefix(&out).unwrap().display(),
+            t0.elapsed().as_secs_f64()
+        );
+        before = now;
     }
-    child.kill().unwrap(); // SIGKILL: no chance to clean up
-    child.wait().unwrap();
-    let kept: Vec<(PathBuf, Vec<u8>, Vec<u8>)> = dirs
-        .iter()
-        .filter(|d| d.join("frame.json").exists())
-        .map(|d| {
-            (
-                d.clone(),
-                std::fs::read(d.join("frame.json")).unwrap(),
-                std::fs::read(d.join("rgb.png")).unwrap(),
-            )
-        })
-        .collect();
-    assert!(
-        kept.len() >= 6 && kept.len() < 40,
-        "killed after {} stops",
-        kept.len()
-    );
-    assert!(!out.join("capture.json").exists());
+    let resumed = done();
 
-    // The same command resumes.
-    let args = capture_args(out_s, "spray_bottle", "3");
+    // The same command, without the pause, resumes and finishes.
     run_ok(&args);
     let summary = json(&out.join("capture.json"));
-    assert_eq!(summary["matched_pairs"], 41, "{summary}");
-    assert_eq!(
-        summary["resumed_stops"].as_u64().unwrap() as usize,
-        kept.len()
-    );
-    for (d, frame, rgb) in &kept {
-        assert_eq!(
-            &std::fs::read(d.join("frame.json")).unwrap(),
-            frame,
-            "{} rewritten",
-            d.display()
-        );
-        assert_eq!(&std::fs::read(d.join("rgb.png")).unwrap(), rgb);
-    }
+    assert_eq!(summary["matched_pairs"], 13, "{summary}");
+    assert_eq!(summary["resumed_stops"].as_u64().unwrap() as usize, resumed);
+    assert_unchanged(&before, &out, "after the last resume");
+    let stop_files = before
+        .keys()
+        .filter(|p| p.starts_with("seq_00") || p.starts_with("ground_truth/seq_00"))
+        .count();
+    assert!(stop_files >= 9, "{:?}", before.keys().collect::<Vec<_>>());
     let mut angles = std::collections::BTreeSet::new();
     for d in &dirs {
         let f = json(&d.join("frame.json"));
         let key = (f["sequence"].as_u64().unwrap(), f["stop"].as_u64().unwrap());
         assert!(angles.insert(key), "duplicate stop {key:?}");
     }
-    assert_eq!(angles.len(), 40);
-    // No temp file from the killed writer survives.
-    let mut stack = vec![out.clone()];
-    while let Some(p) = stack.pop() {
-        for e in std::fs::read_dir(&p).unwrap() {
-            let e = e.unwrap();
-            let name = e.file_name().to_string_lossy().to_string();
-            assert!(
-                !name.ends_with(".tmp"),
-                "temp file {name} left in {}",
-                p.display()
-            );
-            if e.path().is_dir() {
-                stack.push(e.path());
-            }
-        }
-    }
+    assert_eq!(angles.len(), (sequences * stops) as usize);
+    // The resume removed the killed writers' temp files; everything reads whole.
+    assert_eq!(temp_files(&out), Vec::<PathBuf>::new());
+    assert_nothing_half_written(&out);
+    // Every stop finished since the last kill adds its nine files.
+    let added = ((sequences * stops) as usize - resumed) * (STOP_FILES.len() + TRUTH_FILES.len());
+    assert_eq!(finished_files(&out).len(), before.len() + added);
 }
 
 #[test]
@@ -366,30 +531,77 @@ fn turntable_commands_drive_the_simulated_turntable() {
     );
 }
 
-/// Mounts a small tmpfs (needs root, as in CI); `None` where mounting is not allowed.
-fn small_disk(dir: &Path, size: &str) -> Option<PathBuf> {
-    let mnt = dir.join("small-disk");
-    std::fs::create_dir_all(&mnt).ok()?;
-    let ok = Command::new("mount")
-        .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
-        .arg(&mnt)
-        .stderr(Stdio::null())
-        .status()
-        .ok()?
-        .success();
-    ok.then_some(mnt)
+/// A tmpfs mounted at `DIR/small-disk` while the value lives (mounting needs root, as in CI).
+struct SmallDisk {
+    mnt: PathBuf,
+}
+
+/// Runs `mount args…`; the error says why it did not work.
+fn mount(args: &[&str], mnt: &Path) -> Result<(), String> {
+    let out = Command::new("mount")
+        .args(args)
+        .arg(mnt)
+        .output()
+        .map_err(|e| format!("cannot run `mount`: {e}"))?;
+    if out.status.success() {
+        Ok(())
+    } else {
+        Err(format!(
+            "`mount {} {}` failed ({}): {}",
+            args.join(" "),
+            mnt.display(),
+            out.status,
+            String::from_utf8_lossy(&out.stderr).trim()
+        ))
+    }
+}
+
+impl SmallDisk {
+    fn mount(dir: &Path, size: &str) -> Result<Self, String> {
+        let mnt = dir.join("small-disk");
+        std::fs::create_dir_all(&mnt).map_err(|e| format!("{}: {e}", mnt.display()))?;
+        mount(
+            &["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"],
+            &mnt,
+        )?;
+        Ok(SmallDisk { mnt })
+    }
+
+    /// Grows (or shrinks) the tmpfs in place, keeping its files.
+    fn resize(&self, size: &str) -> Result<(), String> {
+        mount(&["-o", &format!("remount,size={size}")], &self.mnt)
+    }
+}
+
+impl Drop for SmallDisk {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg(&self.mnt).status();
+    }
+}
+
+/// The paths between backticks in an error message.
+fn quoted_paths(message: &str) -> Vec<PathBuf> {
+    message
+        .split('`')
+        .skip(1)
+        .step_by(2)
+        .map(PathBuf::from)
+        .collect()
 }
 
 #[test]
 fn a_full_disk_is_reported_and_loses_nothing() {
     let dir = tempfile::tempdir().unwrap();
-    let Some(mnt) = small_disk(dir.path(), "3m") else {
-        eprintln!("SKIPPED: cannot mount a tmpfs here (not root); CI runs this as root");
-        return;
-    };
-    let out = mnt.join("cap");
+    let disk = SmallDisk::mount(dir.path(), FULL_DISK_SIZE).unwrap_or_else(|e| {
+        panic!(
+            "this test fills a small tmpfs and needs the rights to mount one (root, as in \
+             CI): {e}"
+        )
+    });
+    let out = disk.mnt.join("cap");
     let out_s = out.to_str().unwrap().to_string();
-    let e = run_err(&[
+    let stops = 10;
+    let args = [
         "rig",
         "capture",
         "--sim",
@@ -397,46 +609,63 @@ fn a_full_disk_is_reported_and_loses_nothing() {
         "1",
         "--stops",
         "10",
+        "--calibration-stops",
+        "12",
         "--out",
         &out_s,
-    ]);
-    let copy = dir.path().join("copy");
-    let status = Command::new("cp")
-        .arg("-a")
-        .arg(&out)
-        .arg(&copy)
-        .status()
-        .unwrap();
-    let _ = Command::new("umount").arg(&mnt).status();
-    assert!(status.success());
-    assert!(e.contains("No space left") && e.contains("cap"), "{e}");
-    // What was captured is intact, and the capture resumes elsewhere.
-    let done: Vec<_> = frame_dirs(&copy, 1, 10)
-        .into_iter()
+    ];
+    let e = run_err(&args);
+    assert!(e.contains("No space left"), "{e}");
+    let dirs = frame_dirs(&out, 1, stops);
+    let done = dirs
+        .iter()
         .filter(|d| d.join("frame.json").exists())
-        .collect();
-    for d in &done {
-        image::open(d.join("rgb.png")).unwrap();
-        image::open(d.join("depth.png")).unwrap();
-    }
-    run_ok(&[
-        "rig",
-        "capture",
-        "--sim",
-        "--sequences",
-        "1",
-        "--stops",
-        "10",
-        "--out",
-        copy.to_str().unwrap(),
-    ]);
-    let summary = json(&copy.join("capture.json"));
-    assert_eq!(summary["matched_pairs"], 11);
-    assert_eq!(
-        summary["resumed_stops"].as_u64().unwrap() as usize,
-        done.len()
+        .count();
+    // Frames were captured before the disk filled, and it filled before the end.
+    assert!(
+        done >= 2 && done < stops as usize,
+        "{done} stops before the disk filled: {e}"
     );
+    // The error names the file that did not fit: one of the first unfinished stop (stops are
+    // shot in order), which the failed write left absent, without a temp file.
+    let first_unfinished = PathBuf::from(format!("seq_00/stop_{done:03}"));
+    let named: Vec<PathBuf> = quoted_paths(&e)
+        .into_iter()
+        .filter(|p| p.starts_with(&out))
+        .collect();
+    assert_eq!(named.len(), 1, "{e}");
+    let rel = named[0].strip_prefix(&out).unwrap();
+    let parent = rel.parent().unwrap();
+    let name = rel.file_name().unwrap().to_string_lossy().to_string();
+    assert!(
+        (parent == first_unfinished && STOP_FILES.contains(&name.as_str()))
+            || (parent == Path::new("ground_truth").join(&first_unfinished)
+                && TRUTH_FILES.contains(&name.as_str())),
+        "{e}"
+    );
+    assert!(!named[0].exists(), "{} exists: {e}", named[0].display());
+    eprintln!(
+        "{FULL_DISK_SIZE} full after {done} stops, in the write of {}",
+        rel.display()
+    );
+    assert_eq!(temp_files(&out), Vec::<PathBuf>::new());
+    assert_nothing_half_written(&out);
+    let before = finished_files(&out);
+    assert!(before.len() >= 1 + done * (STOP_FILES.len() + TRUTH_FILES.len()));
+
+    // More room, the same command: the capture resumes in place and keeps every byte.
+    disk.resize("64m").unwrap_or_else(|e| panic!("{e}"));
+    run_ok(&args);
+    let summary = json(&out.join("capture.json"));
+    assert_eq!(summary["matched_pairs"], stops + 1, "{summary}");
+    assert_eq!(summary["resumed_stops"].as_u64().unwrap() as usize, done);
+    assert_unchanged(&before, &out, "after resuming on the bigger disk");
+    assert_nothing_half_written(&out);
+    assert_eq!(temp_files(&out), Vec::<PathBuf>::new());
 }
+
+/// The tmpfs of the full-disk test: room for the calibration, the background and a few stops.
+const FULL_DISK_SIZE: &str = "5m";
 
 #[test]
 fn a_corrupt_capture_folder_is_named_not_overwritten() {
@@ -467,4 +696,78 @@ fn a_corrupt_capture_folder_is_named_not_overwritten() {
         out.join("seq_00/stop_003/rgb.png").exists(),
         "nothing may be deleted"
     );
+}
+
+/// A box as a Wavefront OBJ whose material library is missing.
+const BOX_OBJ: &str = "mtllib mug.mtl\n\
+    v -1 -0.6 -0.4\nv 1 -0.6 -0.4\nv 1 0.6 -0.4\nv -1 0.6 -0.4\n\
+    v -1 -0.6 0.4\nv 1 -0.6 0.4\nv 1 0.6 0.4\nv -1 0.6 0.4\n\
+    usemtl glaze\n\
+    f 1 3 2\nf 1 4 3\nf 5 6 7\nf 5 7 8\nf 1 2 6\nf 1 6 5\n\
+    f 4 8 7\nf 4 7 3\nf 1 5 8\nf 1 8 4\nf 2 3 7\nf 2 7 6\n";
+
+/// A capture of a mesh file records the file's stem as the object (the class name later on),
+/// never its path; the path goes to `object_source`, and what loading it warned about (here the
+/// missing material library) to `warnings`. `--name` names it explicitly.
+#[test]
+fn a_mesh_capture_is_named_by_the_file_stem_and_records_its_warnings() {
+    let dir = tempfile::tempdir().unwrap();
+    let nested = dir.path().join("some").join("folder");
+    std::fs::create_dir_all(&nested).unwrap();
+    let mesh = nested.join("mug.obj");
+    std::fs::write(&mesh, BOX_OBJ).unwrap();
+    let mesh_s = mesh.to_str().unwrap();
+    let capture = |out: &Path, name: Option<&str>| {
+        let out_s = out.to_str().unwrap();
+        let mut args = vec![
+            "rig",
+            "capture",
+            "--sim",
+            "--object",
+            mesh_s,
+            "--sequences",
+            "1",
+            "--stops",
+            "2",
+            "--out",
+            out_s,
+        ];
+        if let Some(n) = name {
+            args.extend(["--name", n]);
+        }
+        run_ok(&args);
+        json(&out.join("session.json"))
+    };
+    let session = capture(&dir.path().join("cap"), None);
+    assert_eq!(session["object"], "mug", "{session}");
+    assert_eq!(session["object_source"], mesh_s, "{session}");
+    let warnings = session["warnings"].as_array().expect("warnings");
+    assert_eq!(warnings.len(), 1, "{session}");
+    let w = warnings[0].as_str().unwrap();
+    assert!(w.contains("mug.obj") && w.contains("mug.mtl"), "{w}");
+    let summary = json(&dir.path().join("cap").join("capture.json"));
+    assert_eq!(summary["object"], "mug", "{summary}");
+
+    let session = capture(&dir.path().join("named"), Some("coffee_mug"));
+    assert_eq!(session["object"], "coffee_mug", "{session}");
+    assert_eq!(session["object_source"], mesh_s, "{session}");
+
+    // A procedural object records neither a source nor warnings.
+    let out = dir.path().join("procedural");
+    run_ok(&[
+        "rig",
+        "capture",
+        "--sim",
+        "--object",
+        "brush",
+        "--sequences",
+        "1",
+        "--stops",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let session = json(&out.join("session.json"));
+    assert_eq!(session["object"], "brush");
+    assert!(session.get("object_source").is_none() && session.get("warnings").is_none());
 }

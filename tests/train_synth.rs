@@ -99,7 +99,11 @@ fn synthetic_dataset_from_two_object_models() {
     assert_eq!(classes.len(), 2);
     assert_eq!(classes[0]["name"], "drill_1");
     assert_eq!(classes[1]["name"], "paper_roll");
-    assert_eq!(classes[1]["symmetry"]["kind"], "continuous");
+    assert_eq!(
+        classes[1]["symmetry"]["continuous_axis"],
+        serde_json::json!([0.0, 0.0, 1.0])
+    );
+    assert_eq!(classes[1]["symmetry"]["discrete"][0]["order"], 2);
     let class_list = json(&out.join("classes.json"));
     assert_eq!(class_list["classes"][1]["id"], 2);
     for (i, c) in classes.iter().enumerate() {

@@ -171,9 +171,18 @@ def check_models(root, problems):
                     or np.abs(t[3] - [0, 0, 0, 1]).max() > 1e-9
                 ):
                     problems.add(where, None, "a discrete symmetry is not a rigid transform")
+            axes = []
             for s in m.get("symmetries_continuous", []):
                 if abs(np.linalg.norm(s["axis"]) - 1) > 1e-6 or len(s["offset"]) != 3:
                     problems.add(where, None, "a continuous symmetry axis is not a unit vector")
+                axes.append(np.array(s["axis"], dtype=np.float64))
+            # Together (BOP combines every discrete symmetry with every continuous rotation),
+            # a discrete symmetry must map each continuous axis onto itself or its reverse.
+            for s in m.get("symmetries_discrete", []):
+                r = np.array(s, dtype=np.float64).reshape(4, 4)[:3, :3]
+                for a in axes:
+                    if abs(abs(float(np.dot(r @ a, a))) - 1) > 1e-6:
+                        problems.add(where, None, "a discrete symmetry moves the continuous symmetry axis")
         except (KeyError, TypeError, ValueError) as e:
             problems.add(where, None, f"malformed entry: {e!r}")
     return models

@@ -1,10 +1,7 @@
 //! Running a capture session.
 
 use crate::calibration::format::Calibration;
-use crate::calibration::rotation::{
-    board_from_layout, calibrate_frames, capture_rotation, write_calibration, RotationConfig,
-};
-use crate::calibration::AxisCheckConfig;
+use crate::calibration::rotation::{calibrate_rig, RotationConfig};
 use kreisel_hal::board::BoardLayout;
 use kreisel_hal::capture::{
     background_dir, stop_dir, CameraRecord, CaptureFolder, CaptureSummary, FrameRecord, RgbdTimes,
@@ -24,8 +21,14 @@ use std::time::Duration;
 /// What a capture is asked to do.
 #[derive(Debug, Clone)]
 pub struct CaptureConfig {
-    /// Object name (or OBJ path) recorded in the folder.
+    /// Object name recorded in the folder (the class name later stages use).
     pub object: String,
+    /// What the simulated object was loaded from (object file or mesh path), recorded as
+    /// `object_source`; `None` for a procedural object or a real rig.
+    pub object_source: Option<String>,
+    /// Problems met loading the object that did not stop the capture, recorded in
+    /// `session.json`.
+    pub warnings: Vec<String>,
     /// Placements of the object (faces up).
     pub sequences: u32,
     /// Turntable stops per placement, evenly spaced over a full turn.
@@ -64,6 +67,8 @@ impl Default for CaptureConfig {
     fn default() -> Self {
         CaptureConfig {
             object: String::new(),
+            object_source: None,
+            warnings: Vec::new(),
             sequences: 2,
             stops: 20,
             max_dt: Duration::from_millis(20),
@@ -107,6 +112,8 @@ pub fn run_capture(
     let session = SessionRecord {
         format_version: CAPTURE_FORMAT_VERSION,
         object: config.object.clone(),
+        object_source: config.object_source.clone(),
+        warnings: config.warnings.clone(),
         sequences: config.sequences,
         stops: config.stops,
         max_dt_ms: config.max_dt.as_secs_f64() * 1e3,
@@ -121,7 +128,7 @@ pub fn run_capture(
             intrinsics: rig.still.intrinsics(),
         },
         turntable: rig.turntable.info(),
-        depth_scale_m: rig.depth_scale_m,
+        depth_scale_m: rig.rgbd.depth_scale_m(),
     };
     prepare_folder(out, &session, config.force)?;
 
@@ -254,18 +261,9 @@ fn ensure_calibration(
             calibration.save(&path)
         }
         CalibrationSource::Turn { board, rotation } => {
-            let board = board_from_layout(board)?;
-            let frames = capture_rotation(rig, operator, rotation, &mut |done, total| {
+            calibrate_rig(rig, operator, board, rotation, &dir, &mut |done, total| {
                 progress(&Progress::Calibrating { done, total })
             })?;
-            let run = calibrate_frames(
-                &board,
-                &rig.rgbd.intrinsics(),
-                Some(&rig.still.intrinsics()),
-                &frames,
-                &AxisCheckConfig::default(),
-            )?;
-            write_calibration(&dir, &run, rig.truth.as_ref())?;
             Ok(())
         }
     }
@@ -338,8 +336,9 @@ fn prepare_folder(out: &Path, session: &SessionRecord, force: bool) -> Result<()
 
 /// The first field of `session.json` that a resume would change.
 fn differing_field(old: &SessionRecord, new: &SessionRecord) -> Option<&'static str> {
-    let checks: [(&'static str, bool); 9] = [
+    let checks: [(&'static str, bool); 10] = [
         ("object", old.object == new.object),
+        ("object_source", old.object_source == new.object_source),
         ("sequences", old.sequences == new.sequences),
         ("stops", old.stops == new.stops),
         ("max_dt_ms", old.max_dt_ms == new.max_dt_ms),

@@ -47,8 +47,17 @@ pub const CAPTURE_FORMAT_VERSION: u32 = 1;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SessionRecord {
     pub format_version: u32,
-    /// The object's name (or OBJ path) as the operator gave it.
+    /// The object's name: the class name later stages use (`--name`, else the object file's
+    /// `name` or the mesh file's stem, else the name the operator gave).
     pub object: String,
+    /// What the simulated object was loaded from (an object file or mesh path), when not a
+    /// procedural name.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub object_source: Option<String>,
+    /// Problems met loading the object that did not stop the capture (a missing material
+    /// library or texture: rendered with the material's colour or a default one).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub warnings: Vec<String>,
     pub sequences: u32,
     pub stops: u32,
     /// Pairs further apart than this are discarded, milliseconds.

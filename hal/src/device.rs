@@ -33,6 +33,9 @@ pub trait RgbdCamera: Send {
     fn info(&self) -> DeviceInfo;
     /// Colour intrinsics (depth is registered to colour).
     fn intrinsics(&self) -> Intrinsics;
+    /// Metres per depth unit, as the camera reports it (SR300: 1/8000 m by default; D400
+    /// series: 1/1000 m).
+    fn depth_scale_m(&self) -> f64;
     /// Starts streaming.
     fn start(&mut self) -> Result<()>;
     /// Stops streaming.
@@ -224,6 +227,33 @@ pub fn open_rgbd_camera(uri: &str) -> Result<Box<dyn RgbdCamera>> {
                 .into(),
         }),
     }
+}
+
+/// Serial ports that may hold a turntable: `/dev/ttyUSB*`, `/dev/ttyACM*` and `/dev/ttyS*` with a
+/// driver behind them (a `device` link in `/sys/class/tty`), as `serial:` URIs. Pseudo-terminals
+/// are never listed. A machine without `/sys/class/tty` has none.
+pub fn list_serial_ports() -> Result<Vec<DeviceInfo>> {
+    let dir = std::path::Path::new("/sys/class/tty");
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return Ok(Vec::new());
+    };
+    let mut out = Vec::new();
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().to_string();
+        let kind = ["ttyUSB", "ttyACM", "ttyS"]
+            .iter()
+            .any(|prefix| name.starts_with(prefix));
+        if kind && e.path().join("device").exists() {
+            out.push(DeviceInfo {
+                uri: format!("serial:/dev/{name}"),
+                model: "serial port".into(),
+                serial: None,
+                firmware: None,
+            });
+        }
+    }
+    out.sort_by(|a, b| a.uri.cmp(&b.uri));
+    Ok(out)
 }
 
 #[cfg(test)]

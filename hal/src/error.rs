@@ -37,6 +37,15 @@ pub enum HalError {
         command: String,
         reason: String,
     },
+    /// The device accepted a command but it did not do what was asked (lost steps, homing
+    /// found no home, a move that did not end, a fault while moving), or it answered something
+    /// this driver cannot read.
+    #[error("device `{device}`: `{command}` failed: {reason}")]
+    DeviceFailed {
+        device: String,
+        command: String,
+        reason: String,
+    },
     /// Input/output on a device failed.
     #[error("I/O on device `{device}`: {source}")]
     DeviceIo {

@@ -2,13 +2,42 @@
 //!
 //! A write goes to a temporary file in the same folder, is flushed to disk, and is renamed over
 //! the destination: a reader (or a resumed capture) sees either the old file or the new one,
-//! never half of one, even if the process is killed or the disk fills up mid-way.
+//! never half of one, even if the process is killed or the disk fills up mid-way. The folder is
+//! fsynced after the rename, so that the new name itself survives a power cut.
+//!
+//! Tests can widen the window between the temp file and the rename: with
+//! `KREISEL_TEST_PAUSE_BEFORE_RENAME_MS=N` in the environment every write sleeps N ms after the
+//! temp file is on disk and before it is renamed, so that a kill lands inside a write on
+//! purpose (see the kill-and-resume tests).
 
 use crate::error::{HalError, Result};
 use std::io::Write;
 use std::path::Path;
+use std::sync::OnceLock;
+use std::time::Duration;
 
-/// Writes `bytes` to `path` atomically (temp file in the same folder + fsync + rename).
+/// The environment variable of the test pause (see the module docs).
+pub const PAUSE_BEFORE_RENAME_ENV: &str = "KREISEL_TEST_PAUSE_BEFORE_RENAME_MS";
+
+/// The test pause, read once per process.
+fn pause_before_rename() -> Option<Duration> {
+    static PAUSE: OnceLock<Option<Duration>> = OnceLock::new();
+    *PAUSE.get_or_init(|| {
+        std::env::var(PAUSE_BEFORE_RENAME_ENV)
+            .ok()
+            .and_then(|v| v.trim().parse::<u64>().ok())
+            .filter(|&ms| ms > 0)
+            .map(Duration::from_millis)
+    })
+}
+
+/// Whether `name` is a temp file of [`write_atomic`] (`.NAME.PID.tmp`).
+pub fn is_temp_file_name(name: &str) -> bool {
+    name.starts_with('.') && name.ends_with(".tmp")
+}
+
+/// Writes `bytes` to `path` atomically (temp file in the same folder + fsync + rename + fsync
+/// of the folder).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let dir = match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d,
@@ -33,10 +62,26 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         let _ = std::fs::remove_file(&tmp);
         return Err(HalError::file("write", path, e));
     }
+    if let Some(pause) = pause_before_rename() {
+        std::thread::sleep(pause);
+    }
     std::fs::rename(&tmp, path).map_err(|e| {
         let _ = std::fs::remove_file(&tmp);
         HalError::file("rename into place", path, e)
-    })
+    })?;
+    sync_dir(dir).map_err(|e| HalError::file("sync folder", dir, e))
+}
+
+/// Flushes a folder's entries (a rename into it) to disk.
+#[cfg(unix)]
+fn sync_dir(dir: &Path) -> std::io::Result<()> {
+    std::fs::File::open(dir)?.sync_all()
+}
+
+/// Folders cannot be opened as files here; the rename is as durable as the platform makes it.
+#[cfg(not(unix))]
+fn sync_dir(_dir: &Path) -> std::io::Result<()> {
+    Ok(())
 }
 
 /// Serialises `value` as pretty JSON and writes it atomically.

@@ -264,13 +264,24 @@ pub fn exif_time_ns(
     {
         return None;
     }
+    // Years 0000–9999 fit in i64 seconds, but nanoseconds only reach 1677–2262: a time
+    // outside that range is out of range, never a wrapped or panicking product.
     let days = days_from_civil(i64::from(dt.year), month, day);
     let seconds = days * 86_400
         + i64::from(dt.hour) * 3600
         + i64::from(dt.minute) * 60
         + i64::from(dt.second)
         - i64::from(dt.offset.unwrap_or(0)) * 60;
-    Some(seconds * 1_000_000_000 + i64::from(dt.nanosecond.unwrap_or(0)))
+    let nanos = seconds
+        .checked_mul(1_000_000_000)?
+        .checked_add(i64::from(dt.nanosecond.unwrap_or(0)));
+    if nanos.is_none() {
+        tracing::debug!(
+            "EXIF time {:?} is outside the range of i64 nanoseconds",
+            String::from_utf8_lossy(date_time)
+        );
+    }
+    nanos
 }
 
 fn is_leap_year(year: i64) -> bool {
@@ -666,6 +677,45 @@ mod tests {
                 String::from_utf8_lossy(bad)
             );
         }
+    }
+
+    #[test]
+    fn exif_years_outside_i64_nanoseconds_are_none() {
+        // i64 nanoseconds since 1970 span 1677-09-21 00:12:43.145224192 to
+        // 2262-04-11 23:47:16.854775807; EXIF years go from 0000 to 9999.
+        for bad in [
+            &b"9999:12:31 23:59:59"[..],
+            b"2262:04:12 00:00:00",
+            b"2263:01:01 00:00:00",
+            b"0000:01:01 00:00:00",
+            b"1677:09:21 00:12:43",
+            b"1000:06:15 12:00:00",
+        ] {
+            assert_eq!(
+                exif_time_ns(bad, Some(b"999999999"), None),
+                None,
+                "{}",
+                String::from_utf8_lossy(bad)
+            );
+        }
+        // The last whole second that fits, with and without sub-seconds.
+        assert_eq!(
+            exif_time_ns(b"2262:04:11 23:47:16", None, None),
+            Some(9_223_372_036_000_000_000)
+        );
+        assert_eq!(
+            exif_time_ns(b"2262:04:11 23:47:16", Some(b"854775807"), None),
+            Some(i64::MAX)
+        );
+        assert_eq!(
+            exif_time_ns(b"2262:04:11 23:47:16", Some(b"854775808"), None),
+            None
+        );
+        // The first whole second after the lower end that fits.
+        assert_eq!(
+            exif_time_ns(b"1677:09:21 00:12:44", None, None),
+            Some(-9_223_372_036_000_000_000)
+        );
     }
 
     #[test]

@@ -14,6 +14,7 @@
 //! - [`turntable`]: the serial turntable protocol and its host driver.
 //! - [`capture`]: the capture folder format every later stage reads.
 //! - [`sync`]: timestamp matching of RGB-D frames and stills.
+//! - [`draw`]: the one small drawing and text helper of every plot, contact sheet and overlay.
 //!
 //! Real camera backends live behind cargo features: `gphoto2` (Nikon D3400 through libgphoto2)
 //! and `realsense` (RGB-D cameras through librealsense2). The simulated twin of every device is
@@ -23,6 +24,7 @@ pub mod board;
 pub mod capture;
 pub mod clock;
 pub mod device;
+pub mod draw;
 pub mod error;
 pub mod frame;
 pub mod fsutil;

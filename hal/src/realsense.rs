@@ -541,11 +541,6 @@ impl RealsenseCamera {
         self
     }
 
-    /// Metres per depth unit, from the depth sensor.
-    pub fn depth_scale_m(&self) -> f64 {
-        self.depth_scale_m
-    }
-
     /// Frames the ring dropped because nobody polled in time.
     pub fn dropped_frames(&self) -> u64 {
         self.shared.ring().dropped()
@@ -670,6 +665,10 @@ impl RgbdCamera for RealsenseCamera {
 
     fn intrinsics(&self) -> Intrinsics {
         self.intrinsics
+    }
+
+    fn depth_scale_m(&self) -> f64 {
+        self.depth_scale_m
     }
 
     fn start(&mut self) -> Result<()> {

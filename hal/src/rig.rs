@@ -26,8 +26,6 @@ pub struct Rig {
     pub still: Box<dyn StillCamera>,
     pub turntable: Box<dyn Turntable>,
     pub clock: Arc<dyn Clock>,
-    /// Metres per depth unit of the RGB-D camera.
-    pub depth_scale_m: f64,
     /// The simulated rig's true camera placement (written to `ground_truth/rig.json`).
     pub truth: Option<RigTruth>,
 }

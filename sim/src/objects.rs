@@ -15,41 +15,24 @@
 use super::mesh::{Material, Mesh};
 use kreisel_hal::geometry::Pose;
 use kreisel_hal::{HalError, Result};
+use kreisel_models::symmetry::{DiscreteGenerator, Symmetry};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 use std::f64::consts::{FRAC_PI_2, PI};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-/// The symmetry of an object, for pose losses and evaluation.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
-#[serde(tag = "kind", rename_all = "snake_case")]
-pub enum Symmetry {
-    /// No symmetry: every rotation is distinguishable.
-    #[default]
-    None,
-    /// Rotations about `axis` (object frame, through the origin) leave the object unchanged.
-    Continuous {
-        /// Unit axis in the object frame.
-        axis: [f64; 3],
-    },
-    /// Rotations by multiples of `2π / order` about `axis` leave the object unchanged.
-    Discrete {
-        /// Unit axis in the object frame.
-        axis: [f64; 3],
-        /// Number of indistinguishable rotations per turn.
-        order: u32,
-    },
-}
-
 /// An object file (TOML): a name, the object's extent, its symmetry and an optional OBJ mesh.
 ///
 /// ```toml
 /// name = "mug"
 /// size_m = [0.12, 0.09, 0.1]
-/// symmetry = { kind = "none" }
+/// symmetry = { continuous_axis = [0, 0, 1] }   # omit for none
 /// mesh = "mug.obj"   # relative to this file; omit for a procedural object named `name`
 /// ```
+/// The symmetry is a continuous axis and/or discrete rotations
+/// ([`kreisel_models::symmetry`]); the older `{ kind = "none" | "continuous" | "discrete" }`
+/// form is read too.
 /// The mesh is scaled uniformly so that its largest extent equals the largest of `size_m`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -80,6 +63,12 @@ pub struct SimObject {
     /// `turntable_from_object` poses resting on `z = 0`, one per face it can lie on (≥ 2),
     /// centred on the origin in xy.
     pub resting_poses: Vec<Pose>,
+    /// The object file or mesh it was loaded from, as given; `None` for a procedural object.
+    pub source: Option<PathBuf>,
+    /// Problems met loading it that did not stop it (a missing material library or texture:
+    /// rendered with the material's colour or a default one), each naming the file; also
+    /// logged as warnings. A capture records them.
+    pub warnings: Vec<String>,
 }
 
 const PROCEDURAL: [&str; 10] = [
@@ -101,8 +90,10 @@ pub fn procedural_names() -> &'static [&'static str] {
 }
 
 /// Loads an object: a procedural name (see [`procedural_names`]), an object file (`.toml`) or
-/// a Wavefront OBJ (`.obj`, with its MTL and textures). A bare OBJ is scaled so that its
-/// largest extent is 0.15 m and treated as asymmetric.
+/// a Wavefront OBJ (`.obj`, with its MTL and textures). A bare OBJ is named by its file stem,
+/// scaled so that its largest extent is 0.15 m and treated as asymmetric; an object file's
+/// object is named by its `name`. A missing material library or texture is a warning
+/// ([`SimObject::warnings`]), a mesh that cannot be rendered an error.
 pub fn load_object(name_or_path: &str) -> Result<SimObject> {
     if let Some(obj) = procedural(name_or_path) {
         return Ok(obj);
@@ -115,14 +106,17 @@ pub fn load_object(name_or_path: &str) -> Result<SimObject> {
     match ext.as_deref() {
         Some("toml") => load_object_file(path),
         Some("obj") => {
-            let mut mesh = load_obj_mesh(path)?;
+            let (mut mesh, warnings) = load_obj_mesh(path)?;
             scale_to_largest_extent(&mut mesh, 0.15);
             let name = path
                 .file_stem()
                 .and_then(|s| s.to_str())
                 .unwrap_or("object")
                 .to_string();
-            Ok(finish(name, mesh, Symmetry::None, &all_faces()))
+            let mut object = finish(name, mesh, Symmetry::none(), &all_faces());
+            object.source = Some(path.to_path_buf());
+            object.warnings = warnings;
+            Ok(object)
         }
         _ => Err(HalError::invalid(
             "object",
@@ -144,43 +138,14 @@ fn load_object_file(path: &Path) -> Result<SimObject> {
             format!("size_m {:?} must be three positive lengths", file.size_m),
         ));
     }
-    let axis = match file.symmetry {
-        Symmetry::None => None,
-        Symmetry::Continuous { axis } => Some(axis),
-        Symmetry::Discrete { axis, order } => {
-            if order < 2 {
-                return Err(HalError::bad_file(
-                    path,
-                    format!("symmetry.order {order} must be at least 2"),
-                ));
-            }
-            Some(axis)
-        }
-    };
-    let mut symmetry = file.symmetry;
-    if let Some(a) = axis {
-        let n = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
-        if !(n.is_finite() && n > 1e-9) {
-            return Err(HalError::bad_file(
-                path,
-                format!("symmetry.axis {a:?} is not a direction"),
-            ));
-        }
-        let unit = [a[0] / n, a[1] / n, a[2] / n];
-        symmetry = match symmetry {
-            Symmetry::Continuous { .. } => Symmetry::Continuous { axis: unit },
-            Symmetry::Discrete { order, .. } => Symmetry::Discrete { axis: unit, order },
-            Symmetry::None => Symmetry::None,
-        };
-    }
     let largest = file.size_m.iter().cloned().fold(0.0, f64::max) as f32;
-    let mut mesh = match &file.mesh {
+    let (mut mesh, warnings) = match &file.mesh {
         Some(rel) => {
             let dir = path.parent().unwrap_or(Path::new("."));
             load_obj_mesh(&dir.join(rel))?
         }
         None => match procedural(&file.name) {
-            Some(p) => (*p.mesh).clone(),
+            Some(p) => ((*p.mesh).clone(), Vec::new()),
             None => {
                 return Err(HalError::bad_file(
                     path,
@@ -193,7 +158,10 @@ fn load_object_file(path: &Path) -> Result<SimObject> {
         },
     };
     scale_to_largest_extent(&mut mesh, largest);
-    Ok(finish(file.name, mesh, symmetry, &all_faces()))
+    let mut object = finish(file.name, mesh, file.symmetry, &all_faces());
+    object.source = Some(path.to_path_buf());
+    object.warnings = warnings;
+    Ok(object)
 }
 
 fn scale_to_largest_extent(mesh: &mut Mesh, extent_m: f32) {
@@ -207,35 +175,69 @@ fn scale_to_largest_extent(mesh: &mut Mesh, extent_m: f32) {
 
 /// Loads a Wavefront OBJ (triangulated) with its materials: diffuse colour `Kd` and diffuse
 /// texture `map_Kd`; a material with `illum >= 3` or `Ns >= 200` counts as shiny. Missing
-/// normals are computed. Errors name the file and the fault.
-pub fn load_obj_mesh(path: &Path) -> Result<Mesh> {
-    std::fs::metadata(path).map_err(|e| HalError::file("read", path, e))?;
+/// normals are computed.
+///
+/// As Blender, MeshLab and trimesh do, a material library (`mtllib`) that cannot be read
+/// leaves its materials at a default grey, and a texture that cannot be read leaves its
+/// material at its colour (`Kd`): each is logged as a warning and returned, naming the OBJ and
+/// the missing file. What cannot be rendered is an error naming the file and the fault: no
+/// faces, non-finite vertices, all vertices at one point, faces referring to missing vertices.
+pub fn load_obj_mesh(path: &Path) -> Result<(Mesh, Vec<String>)> {
+    let file = std::fs::File::open(path).map_err(|e| HalError::file("read", path, e))?;
     let options = tobj::LoadOptions {
         triangulate: true,
         single_index: true,
         ..Default::default()
     };
-    let (models, materials) = tobj::load_obj(path, &options)
-        .map_err(|e| HalError::bad_file(path, format!("OBJ: {e}")))?;
+    let dir = path.parent().unwrap_or(Path::new("."));
+    let warnings = std::cell::RefCell::new(Vec::new());
+    let warn = |message: String| {
+        tracing::warn!("{message}");
+        warnings.borrow_mut().push(message);
+    };
+    let (models, materials) = tobj::load_obj_buf(
+        &mut std::io::BufReader::new(file),
+        &options,
+        |library: &Path| {
+            let library_path = dir.join(library);
+            let loaded = std::fs::metadata(&library_path)
+                .map_err(|e| e.to_string())
+                .and_then(|_| tobj::load_mtl(&library_path).map_err(|e| e.to_string()));
+            match loaded {
+                Ok(materials) => Ok(materials),
+                Err(e) => {
+                    warn(format!(
+                        "{}: material library (mtllib) `{}` cannot be read ({e}): its materials \
+                         are rendered in a default grey",
+                        path.display(),
+                        library_path.display()
+                    ));
+                    Ok(Default::default())
+                }
+            }
+        },
+    )
+    .map_err(|e| HalError::bad_file(path, format!("OBJ: {e}")))?;
     let materials = materials
         .map_err(|e| HalError::bad_file(path, format!("material library (mtllib): {e}")))?;
-    let dir = path.parent().unwrap_or(Path::new("."));
     let mut mesh = Mesh::new();
     for m in &materials {
         let texture = match &m.diffuse_texture {
             Some(t) if !t.trim().is_empty() => {
                 let tex_path: PathBuf = dir.join(t.trim());
-                let img = image::open(&tex_path).map_err(|e| {
-                    HalError::bad_file(
-                        path,
-                        format!(
-                            "material `{}`: texture `{}` cannot be read: {e}",
+                match image::open(&tex_path) {
+                    Ok(img) => Some(Arc::new(img.to_rgb8())),
+                    Err(e) => {
+                        warn(format!(
+                            "{}: material `{}`: texture (map_Kd) `{}` cannot be read ({e}): \
+                             rendered in the material's colour",
+                            path.display(),
                             m.name,
                             tex_path.display()
-                        ),
-                    )
-                })?;
-                Some(Arc::new(img.to_rgb8()))
+                        ));
+                        None
+                    }
+                }
             }
             _ => None,
         };
@@ -333,7 +335,18 @@ pub fn load_obj_mesh(path: &Path) -> Result<Mesh> {
     }
     mesh.validate(&path.display().to_string())
         .map_err(|e| HalError::bad_file(path, e.to_string()))?;
-    Ok(mesh)
+    let extent = mesh
+        .bounding_box()
+        .map(|(lo, hi)| (hi[0] - lo[0]).max(hi[1] - lo[1]).max(hi[2] - lo[2]))
+        .unwrap_or(0.0);
+    if extent <= 0.0 {
+        return Err(HalError::bad_file(
+            path,
+            "zero extent: every vertex is at the same point, nothing to scale or render",
+        ));
+    }
+    let warnings = warnings.into_inner();
+    Ok((mesh, warnings))
 }
 
 /// Downward directions (object frame) of the six bounding-box faces.
@@ -392,6 +405,8 @@ fn finish(name: String, mut mesh: Mesh, symmetry: Symmetry, downs: &[[f64; 3]]) 
         size_m,
         symmetry,
         resting_poses,
+        source: None,
+        warnings: Vec::new(),
     }
 }
 
@@ -447,7 +462,7 @@ fn epsom_salts() -> SimObject {
         [0.6, 0.0, 1.0, 0.25],
     ];
     let mesh = Mesh::cuboid_with_uv_rects([0.15, 0.055, 0.095], Material::textured(texture), rects);
-    finish("epsom_salts".into(), mesh, Symmetry::None, &all_faces())
+    finish("epsom_salts".into(), mesh, Symmetry::none(), &all_faces())
 }
 
 const EPSOM_TEXTURE_PX: u32 = 1024;
@@ -535,53 +550,32 @@ fn epsom_texture() -> image::RgbImage {
     img
 }
 
-/// 5×7 block letters (rows top to bottom, 5 bits each, MSB = leftmost column) for the letters
-/// the labels use.
-fn glyph(c: char) -> Option<[u8; 7]> {
-    Some(match c {
-        'A' => [0x0E, 0x11, 0x11, 0x1F, 0x11, 0x11, 0x11],
-        'E' => [0x1F, 0x10, 0x10, 0x1E, 0x10, 0x10, 0x1F],
-        'L' => [0x10, 0x10, 0x10, 0x10, 0x10, 0x10, 0x1F],
-        'M' => [0x11, 0x1B, 0x15, 0x15, 0x11, 0x11, 0x11],
-        'O' => [0x0E, 0x11, 0x11, 0x11, 0x11, 0x11, 0x0E],
-        'P' => [0x1E, 0x11, 0x11, 0x1E, 0x10, 0x10, 0x10],
-        'S' => [0x0F, 0x10, 0x10, 0x0E, 0x01, 0x01, 0x1E],
-        'T' => [0x1F, 0x04, 0x04, 0x04, 0x04, 0x04, 0x04],
-        ' ' => [0; 7],
-        _ => return None,
-    })
-}
-
 /// Draws `text` in block letters starting at `(x, y)` (top-left), scaled to `width` pixels.
 fn draw_text(img: &mut image::RgbImage, text: &str, x: u32, y: u32, width: u32, colour: [u8; 3]) {
     let n = text.chars().count() as u32;
     if n == 0 {
         return;
     }
-    // Each glyph is 5 columns plus 1 column of spacing.
-    let cell = (width / (6 * n)).max(1);
-    for (k, c) in text.chars().enumerate() {
-        let Some(g) = glyph(c) else { continue };
-        let gx = x + k as u32 * 6 * cell;
-        for (row, bits) in g.iter().enumerate() {
-            for col in 0..5u32 {
-                if bits & (0x10 >> col) != 0 {
-                    for dy in 0..cell {
-                        for dx in 0..cell {
-                            let (px, py) = (gx + col * cell + dx, y + row as u32 * cell + dy);
-                            if px < img.width() && py < img.height() {
-                                img.put_pixel(px, py, image::Rgb(colour));
-                            }
-                        }
-                    }
-                }
-            }
-        }
-    }
+    let cell = (width / (kreisel_hal::draw::GLYPH_ADVANCE * n)).max(1);
+    kreisel_hal::draw::text(img, i64::from(x), i64::from(y), text, colour, cell);
+}
+
+/// The symmetry of a shape that is round about z and the same end over end (a lathe profile
+/// mirrored in z): every turn about z, and the flip about x.
+fn rod_symmetry() -> Symmetry {
+    Symmetry::new(
+        Some([0.0, 0.0, 1.0]),
+        &[DiscreteGenerator {
+            axis: [1.0, 0.0, 0.0],
+            order: 2,
+        }],
+    )
+    .unwrap_or_default()
 }
 
 /// A paper towel roll: a tube with a hole (outer radius 0.06 m, core 0.022 m, 0.11 m tall),
-/// white paper outside and a brown cardboard core.
+/// white paper outside and a brown cardboard core; round about its axis (z) and the same end
+/// over end.
 fn paper_roll() -> SimObject {
     let (ro, ri, h) = (0.06f32, 0.022f32, 0.055f32);
     let paper = Mesh::lathe(
@@ -594,9 +588,7 @@ fn paper_roll() -> SimObject {
     finish(
         "paper_roll".into(),
         mesh,
-        Symmetry::Continuous {
-            axis: [0.0, 0.0, 1.0],
-        },
+        rod_symmetry(),
         &[[0.0, 0.0, -1.0], [1.0, 0.0, 0.0]],
     )
 }
@@ -629,12 +621,13 @@ fn spray_bottle() -> SimObject {
     finish(
         "spray_bottle".into(),
         mesh,
-        Symmetry::None,
+        Symmetry::none(),
         &[[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [0.0, -1.0, 0.0]],
     )
 }
 
-/// A dumbbell: chrome bar and two rubber plates, rotationally symmetric about its bar (z).
+/// A dumbbell: chrome bar and two equal rubber plates, rotationally symmetric about its bar
+/// (z) and the same end over end.
 fn dumbbell() -> SimObject {
     let plate_profile = |z0: f32, z1: f32| {
         vec![
@@ -660,9 +653,7 @@ fn dumbbell() -> SimObject {
     finish(
         "dumbbell".into(),
         mesh,
-        Symmetry::Continuous {
-            axis: [0.0, 0.0, 1.0],
-        },
+        rod_symmetry(),
         &[[1.0, 0.0, 0.0], [0.0, 0.0, -1.0]],
     )
 }
@@ -678,7 +669,7 @@ fn brush() -> SimObject {
     finish(
         "brush".into(),
         mesh,
-        Symmetry::None,
+        Symmetry::none(),
         &[[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
     )
 }
@@ -831,7 +822,7 @@ fn drill(spec: &DrillSpec) -> SimObject {
     finish(
         spec.name.into(),
         drill,
-        Symmetry::None,
+        Symmetry::none(),
         &[[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [0.0, -1.0, 0.0]],
     )
 }
@@ -913,6 +904,40 @@ mod tests {
         }
     }
 
+    /// The declared discrete symmetries of the procedural objects really map their meshes onto
+    /// themselves (every vertex lands on a vertex).
+    #[test]
+    fn declared_flips_map_the_meshes_onto_themselves() {
+        let mut checked = 0;
+        for name in procedural_names() {
+            let o = load_object(name).unwrap();
+            for s in o.symmetry.discrete_elements() {
+                let points: Vec<Vector3<f64>> = o
+                    .mesh
+                    .positions
+                    .iter()
+                    .map(|p| Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+                    .collect();
+                for p in &points {
+                    let q = s * p;
+                    let nearest = points
+                        .iter()
+                        .map(|v| (v - q).norm())
+                        .fold(f64::INFINITY, f64::min);
+                    assert!(
+                        nearest < 1e-6,
+                        "{name}: {p:?} maps to {q:?}, {nearest} m off"
+                    );
+                }
+                checked += 1;
+            }
+        }
+        assert_eq!(
+            checked, 2,
+            "the paper roll and the dumbbell flip end over end"
+        );
+    }
+
     #[test]
     fn unknown_names_are_errors() {
         let e = load_object("not_an_object").unwrap_err().to_string();
@@ -924,17 +949,14 @@ mod tests {
         let f = ObjectFile {
             name: "paper_roll".into(),
             size_m: [0.12, 0.12, 0.11],
-            symmetry: Symmetry::Discrete {
-                axis: [0.0, 0.0, 1.0],
-                order: 4,
-            },
+            symmetry: rod_symmetry(),
             mesh: None,
         };
         let text = toml::to_string(&f).unwrap();
         let back: ObjectFile = toml::from_str(&text).unwrap();
         assert_eq!(back, f);
         let none: ObjectFile = toml::from_str("name = \"x\"\nsize_m = [0.1, 0.1, 0.1]\n").unwrap();
-        assert_eq!(none.symmetry, Symmetry::None);
+        assert_eq!(none.symmetry, Symmetry::none());
     }
 
     #[test]

@@ -273,7 +273,6 @@ impl SimRig {
             still: Box::new(self.open_still()),
             turntable: Box::new(self.open_turntable()?),
             clock: self.shared.clock.clone(),
-            depth_scale_m: self.shared.config.sr300.depth_scale_m,
             truth: Some(self.truth()),
         })
     }
@@ -459,6 +458,9 @@ impl RgbdCamera for SimSr300 {
     }
     fn intrinsics(&self) -> Intrinsics {
         self.model().intrinsics
+    }
+    fn depth_scale_m(&self) -> f64 {
+        self.model().depth_scale_m
     }
     fn start(&mut self) -> Result<()> {
         if !self.streaming {

@@ -3,8 +3,9 @@
 
 use kreisel_hal::board::{self as apriltag, BoardLayout};
 use kreisel_hal::geometry::{look_at, Intrinsics, Pose};
+use kreisel_models::symmetry::Symmetry;
 use kreisel_sim::mesh::{Instance, Material, Mesh, Scene};
-use kreisel_sim::objects::{self, load_object, Symmetry};
+use kreisel_sim::objects::{self, load_object};
 use kreisel_sim::raster::{render, RenderOutput, NEAR_PLANE_M};
 use kreisel_sim::scene::{self, bin_scene, rig_scene, RigAssets, RigGeometry};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
@@ -421,7 +422,12 @@ fn rendered_tags_read_back_through_their_corners() {
 fn obj_files_load_with_materials_and_textures() {
     let obj = load_object(data("tests/data/crate.obj").to_str().unwrap()).unwrap();
     assert_eq!(obj.name, "crate");
-    assert_eq!(obj.symmetry, Symmetry::None);
+    assert_eq!(obj.symmetry, Symmetry::none());
+    assert!(obj.warnings.is_empty(), "{:?}", obj.warnings);
+    assert!(obj
+        .source
+        .as_ref()
+        .is_some_and(|p| p.ends_with("crate.obj")));
     assert!((obj.size_m[0] - 0.15).abs() < 1e-6 && (obj.size_m[1] - 0.075).abs() < 1e-6);
     assert_eq!(obj.mesh.triangle_count(), 12);
     assert!(obj.mesh.materials.iter().any(|m| m.texture.is_some()));
@@ -429,13 +435,9 @@ fn obj_files_load_with_materials_and_textures() {
     assert!(obj.resting_poses.len() >= 2);
     let file = load_object(data("tests/data/crate.toml").to_str().unwrap()).unwrap();
     assert!((file.size_m[0] - 0.3).abs() < 1e-6);
-    assert_eq!(
-        file.symmetry,
-        Symmetry::Discrete {
-            axis: [0.0, 0.0, 1.0],
-            order: 2
-        }
-    );
+    // The older `kind = "discrete"` form still reads.
+    assert_eq!(file.symmetry, Symmetry::cyclic([0.0, 0.0, 1.0], 2).unwrap());
+    assert_eq!(file.name, "crate");
     // It renders, texture and all.
     let out = render(
         &scene_of(vec![instance(
@@ -458,22 +460,28 @@ fn bad_object_files_are_errors_naming_file_and_fault() {
         p
     };
     let quad = "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0 0\n";
-    write("m.mtl", "newmtl a\nKd 1 1 1\nmap_Kd missing_texture.png\n");
-    let p = write(
-        "tex.obj",
-        &format!("mtllib m.mtl\n{quad}usemtl a\nf 1/1 2/1 3/1\n"),
-    );
-    let e = load_object(p.to_str().unwrap()).unwrap_err().to_string();
-    assert!(
-        e.contains("tex.obj") && e.contains("missing_texture.png"),
-        "{e}"
-    );
     let p = write("index.obj", &format!("{quad}f 1 2 99\n"));
     let e = load_object(p.to_str().unwrap()).unwrap_err().to_string();
     assert!(e.contains("index.obj"), "{e}");
     let p = write("empty.obj", quad);
     let e = load_object(p.to_str().unwrap()).unwrap_err().to_string();
     assert!(e.contains("empty.obj") && e.contains("empty mesh"), "{e}");
+    let p = write("nan.obj", "v 0 0 0\nv 1 0 0\nv nan 1 0\nf 1 2 3\n");
+    let e = load_object(p.to_str().unwrap()).unwrap_err().to_string();
+    assert!(e.contains("nan.obj") && e.contains("non-finite"), "{e}");
+    let p = write(
+        "point.obj",
+        "v 0.5 0.5 0.5\nv 0.5 0.5 0.5\nv 0.5 0.5 0.5\nf 1 2 3\n",
+    );
+    let e = load_object(p.to_str().unwrap()).unwrap_err().to_string();
+    assert!(e.contains("point.obj") && e.contains("zero extent"), "{e}");
+    // Also through an object file: the error names the mesh.
+    let p = write(
+        "point.toml",
+        "name = \"speck\"\nsize_m = [0.1, 0.1, 0.1]\nmesh = \"point.obj\"\n",
+    );
+    let e = load_object(p.to_str().unwrap()).unwrap_err().to_string();
+    assert!(e.contains("point.obj") && e.contains("zero extent"), "{e}");
     let e = load_object(dir.path().join("absent.obj").to_str().unwrap())
         .unwrap_err()
         .to_string();
@@ -489,7 +497,98 @@ fn bad_object_files_are_errors_naming_file_and_fault() {
     assert!(e.contains("nomesh.toml") && e.contains("mesh"), "{e}");
     let p = write("sym.toml", "name = \"dumbbell\"\nsize_m = [0.1, 0.1, 0.2]\nsymmetry = { kind = \"discrete\", axis = [0, 0, 0], order = 3 }\n");
     let e = load_object(p.to_str().unwrap()).unwrap_err().to_string();
-    assert!(e.contains("sym.toml") && e.contains("axis"), "{e}");
+    assert!(e.contains("sym.toml") && e.contains("symmetry.axis"), "{e}");
+    let p = write("flip.toml", "name = \"dumbbell\"\nsize_m = [0.1, 0.1, 0.2]\nsymmetry = { continuous_axis = [0, 0, 1], discrete = [{ axis = [1, 0, 0], order = 2 }, { axis = [0, 1, 0], order = 1 }] }\n");
+    let e = load_object(p.to_str().unwrap()).unwrap_err().to_string();
+    assert!(
+        e.contains("flip.toml") && e.contains("symmetry.discrete[1].order"),
+        "{e}"
+    );
+}
+
+/// A quad (two triangles, facing −z: towards a camera at the origin) with UVs, using material
+/// `a`, after `header`.
+fn red_quad_obj(header: &str) -> String {
+    format!(
+        "{header}v -1 -1 0\nv 1 -1 0\nv 1 1 0\nv -1 1 0\nvt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\n\
+         usemtl a\nf 1/1 3/3 2/2\nf 1/1 4/4 3/3\n"
+    )
+}
+
+/// Renders `obj` facing the camera, returns the mean colour of the covered pixels.
+fn mean_covered_colour(obj: &objects::SimObject) -> [f64; 3] {
+    let out = render(
+        &scene_of(vec![instance(
+            (*obj.mesh).clone(),
+            Isometry3::translation(0.0, 0.0, 0.4),
+            1,
+        )]),
+        &Pose::identity(),
+        &sr300(),
+    );
+    assert!(out.covered_pixels() > 1000, "{}", out.covered_pixels());
+    let (mut sum, mut n) = ([0.0; 3], 0.0);
+    for (p, &i) in out.colour.pixels().zip(&out.instance) {
+        if i != 0 {
+            for (total, &v) in sum.iter_mut().zip(&p.0) {
+                *total += f64::from(v);
+            }
+            n += 1.0;
+        }
+    }
+    sum.map(|s| s / n)
+}
+
+#[test]
+fn missing_materials_and_textures_are_warnings_and_the_mesh_renders() {
+    let dir = tempfile::tempdir().unwrap();
+    let write = |name: &str, text: &str| {
+        let p = dir.path().join(name);
+        std::fs::write(&p, text).unwrap();
+        p
+    };
+    // The material library is there, its texture is not: the material's red colour is used.
+    write(
+        "m.mtl",
+        "newmtl a\nKd 0.9 0.05 0.05\nmap_Kd missing_texture.png\n",
+    );
+    let p = write("tex.obj", &red_quad_obj("mtllib m.mtl\n"));
+    let obj = load_object(p.to_str().unwrap()).expect("a missing texture is no error");
+    assert_eq!(obj.name, "tex");
+    assert_eq!(obj.warnings.len(), 1, "{:?}", obj.warnings);
+    let w = &obj.warnings[0];
+    assert!(
+        w.contains("tex.obj") && w.contains("missing_texture.png") && w.contains("`a`"),
+        "{w}"
+    );
+    assert!(obj.mesh.materials.iter().all(|m| m.texture.is_none()));
+    let [r, g, b] = mean_covered_colour(&obj);
+    assert!(r > 2.0 * g && r > 2.0 * b && r > 40.0, "{r} {g} {b}");
+
+    // No material library at all: a default grey, and the warning names the library.
+    let p = write("nolib.obj", &red_quad_obj("mtllib absent.mtl\n"));
+    let obj = load_object(p.to_str().unwrap()).expect("a missing mtllib is no error");
+    assert_eq!(obj.warnings.len(), 1, "{:?}", obj.warnings);
+    let w = &obj.warnings[0];
+    assert!(w.contains("nolib.obj") && w.contains("absent.mtl"), "{w}");
+    let [r, g, b] = mean_covered_colour(&obj);
+    assert!(
+        (r - g).abs() < 0.1 * r && (r - b).abs() < 0.1 * r && r > 20.0,
+        "{r} {g} {b}"
+    );
+
+    // Through an object file the warnings come along.
+    let p = write(
+        "nolib.toml",
+        "name = \"plate\"\nsize_m = [0.1, 0.1, 0.01]\nmesh = \"nolib.obj\"\n",
+    );
+    let obj = load_object(p.to_str().unwrap()).unwrap();
+    assert_eq!(obj.name, "plate");
+    assert!(obj.warnings.iter().any(|w| w.contains("absent.mtl")));
+    assert!(obj
+        .source
+        .as_ref()
+        .is_some_and(|s| s.ends_with("nolib.toml")));
 }
 
 #[test]
@@ -510,6 +609,12 @@ fn shipped_data_files_are_valid() {
         let path = entry.unwrap().path();
         let obj = load_object(path.to_str().unwrap()).unwrap();
         let procedural = load_object(&obj.name).unwrap();
+        assert_eq!(
+            obj.symmetry,
+            procedural.symmetry,
+            "{} symmetry disagrees with the procedural object",
+            path.display()
+        );
         for a in 0..3 {
             assert!(
                 (obj.size_m[a] - procedural.size_m[a]).abs() < 1e-3,

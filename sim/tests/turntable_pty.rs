@@ -448,3 +448,183 @@ fn turntable_firmware_speaks_the_documented_protocol_on_the_wire() {
         "{st}"
     );
 }
+
+/// The answer of the fake turntable below to every command but HELLO, given the seq.
+static FAKE_ANSWER: std::sync::Mutex<Option<fn(u16) -> String>> = std::sync::Mutex::new(None);
+
+/// A fake turntable that answers HELLO like a KREISEL-TT and every other command with
+/// [`FAKE_ANSWER`], with correct checksums. Tests using it hold [`FAKE_LOCK`].
+fn fake_turntable(answer: fn(u16) -> String) -> FakeDevice {
+    fn respond(rx: &[u8]) -> Vec<u8> {
+        use kreisel_hal::turntable::protocol::{decode_request, Command};
+        let mut out = Vec::new();
+        for line in rx.split(|&b| b == b'\n') {
+            let Ok(req) = decode_request(line) else {
+                continue;
+            };
+            let body = match *FAKE_ANSWER.lock().unwrap() {
+                Some(answer) if req.command != Command::Hello => answer(req.seq),
+                _ => format!(
+                    "!{} OK HELLO model=KREISEL-TT fw=9.9.9 spr=57600 sn=FAKE1 proto=1",
+                    req.seq
+                ),
+            };
+            out.extend(frame(&body));
+        }
+        out
+    }
+    *FAKE_ANSWER.lock().unwrap() = Some(answer);
+    FakeDevice::spawn(respond)
+}
+
+static FAKE_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+#[test]
+fn turntable_answers_it_cannot_read_are_reported_not_timed_out() {
+    let _serial = FAKE_LOCK.lock().unwrap_or_else(|p| p.into_inner());
+    let cases: [(fn(u16) -> String, &str, &str); 3] = [
+        // An error code protocol 1 does not define.
+        (
+            |seq| format!("!{seq} ERR JAMMED platter blocked"),
+            "unknown error code `JAMMED`",
+            "JAMMED platter blocked",
+        ),
+        // A state protocol 1 does not define.
+        (
+            |seq| {
+                format!(
+                    "!{seq} OK STATUS state=BRAKING homed=1 pos=0 target=0 speed=30000 faults=00"
+                )
+            },
+            "unknown state `BRAKING`",
+            "state=BRAKING",
+        ),
+        // ERR CRC to every attempt: the device answered, it did not stay silent.
+        (
+            |seq| format!("!{seq} ERR CRC checksum 00 received"),
+            "4 × `ERR CRC",
+            "received the command damaged",
+        ),
+    ];
+    for (answer, needle, quoted) in cases {
+        let fake = fake_turntable(answer);
+        let mut tt =
+            SerialTurntable::open(&fake.path, fast_config(), SimClock::new(0, None)).unwrap();
+        let t = Instant::now();
+        let e = tt.status().unwrap_err();
+        assert!(
+            matches!(e, HalError::DeviceFailed { .. }),
+            "expected DeviceFailed, got {e}"
+        );
+        let msg = e.to_string();
+        assert!(!msg.contains("did not answer"), "{msg}");
+        assert!(
+            msg.contains(needle) && msg.contains(quoted) && msg.contains("STATUS"),
+            "{msg}"
+        );
+        if !needle.contains("CRC") {
+            // Reported at the first answer, not after the retries' timeouts.
+            assert!(
+                t.elapsed() < Duration::from_millis(100),
+                "{:?}",
+                t.elapsed()
+            );
+        }
+    }
+}
+
+#[test]
+fn turntable_failures_after_acceptance_say_what_happened() {
+    let (_clock, fw, mut tt) = rig(7);
+    // Homing that finds no sensor.
+    fw.set_home_sensor_missing(true);
+    let e = tt.home().unwrap_err();
+    let msg = e.to_string();
+    assert!(matches!(e, HalError::DeviceFailed { .. }), "{msg}");
+    assert!(
+        msg.contains("`HOME` failed") && msg.contains("HOME_SENSOR") && !msg.contains("refused"),
+        "{msg}"
+    );
+    fw.set_home_sensor_missing(false);
+    tt.home().unwrap();
+    // A driver fault mid-way: FAULT with its flags, cleared by STOP.
+    fw.inject_driver_fault();
+    let e = tt.rotate_to(1.0).unwrap_err().to_string();
+    assert!(
+        e.contains("`GOTO` failed")
+            && e.contains("FAULT")
+            && e.contains("DRIVER")
+            && e.contains("STOP clears"),
+        "{e}"
+    );
+    let e = tt.home().unwrap_err().to_string();
+    assert!(e.contains("FAULT") && e.contains("DRIVER"), "{e}");
+    tt.stop().unwrap();
+    let st = fw.status_now();
+    assert_eq!(st.faults.0, 0, "{st:?}");
+    assert!(
+        st.homed,
+        "a driver fault keeps the home (the encoder kept counting)"
+    );
+    let reached = tt.rotate_to(PI).unwrap();
+    assert!(angle_diff(reached, PI) <= STEP_RAD);
+}
+
+#[test]
+fn turntable_move_timeout_stops_the_platter_and_home_waits_for_it() {
+    let clock = SimClock::new(0, None);
+    let fw = SimFirmware::spawn(
+        FirmwareConfig {
+            initial_angle_mdeg: Some(350_000),
+            homing_speed_mdeg_s: 180_000,
+            acceleration_mdeg_s2: 360_000,
+            ..FirmwareConfig::default()
+        },
+        clock.clone(),
+    )
+    .unwrap();
+    let config = DriverConfig {
+        move_timeout: Duration::from_secs(1),
+        ..fast_config()
+    };
+    let mut tt = SerialTurntable::open(fw.path().to_str().unwrap(), config, clock.clone()).unwrap();
+    tt.home().unwrap();
+    // 90° backwards at 30°/s takes 3 s: longer than the move timeout.
+    let e = tt.rotate_to(270f64.to_radians()).unwrap_err().to_string();
+    assert!(
+        e.contains("`GOTO -90000` failed")
+            && e.contains("still MOVING after 1000 ms")
+            && e.contains("sent STOP"),
+        "{e}"
+    );
+    // The platter decelerates to a stop about 30° back instead of going on to -90° (-14400).
+    let st = fw.status_now();
+    assert!(
+        st.target_steps > -6_000 && st.target_steps < -4_000,
+        "not stopped: {st:?}"
+    );
+    assert_ne!(
+        st.state,
+        kreisel_hal::turntable::protocol::MotionState::Idle
+    );
+    // HOME now waits for the deceleration instead of being refused BUSY.
+    tt.home().unwrap();
+    assert_eq!(fw.status_now().position_steps, 0);
+}
+
+#[test]
+fn turntable_homed_by_an_earlier_run_is_rehomed_after_a_repower() {
+    let (clock, fw, mut tt) = rig(8);
+    tt.home().unwrap();
+    drop(tt);
+    // A later run that did not home: it relies on the earlier run's home all the same.
+    let path = fw.path().to_str().unwrap().to_string();
+    let mut tt = SerialTurntable::open(&path, fast_config(), clock.clone()).unwrap();
+    // STATUS, GOTO and one poll get through; the cable is pulled at the second poll.
+    fw.schedule_cable_pull(4, Duration::from_millis(50));
+    let reached = tt.rotate_to(60f64.to_radians()).unwrap();
+    assert!((deg(reached) - 60.0).abs() < 0.01, "{}", deg(reached));
+    assert_eq!(fw.stats().power_ons, 2);
+    assert!(fw.status_now().homed, "re-homed after the re-power");
+    assert!(angle_diff(fw.actual_angle_rad(clock.now_ns()), reached) <= STEP_RAD);
+}

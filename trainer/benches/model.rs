@@ -6,9 +6,9 @@
 use kreisel_capture::calibration::format::Calibration;
 use kreisel_hal::capture::CaptureFolder;
 use kreisel_trainer::align::{align_capture, AlignConfig, MaskDir};
-use kreisel_trainer::mask::{
-    load_background, load_stop, mask_capture, write_capture_masks, MaskSettings, Masker,
-};
+use kreisel_trainer::mask::capture::{load_background, load_stop};
+use kreisel_trainer::mask::pipeline::Masker;
+use kreisel_trainer::mask::{mask_capture, write_capture_masks, MaskSettings};
 use std::time::Instant;
 
 #[path = "../tests/common/mod.rs"]

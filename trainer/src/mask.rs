@@ -16,29 +16,31 @@
 //! files only at the edges ([`mask_capture`], [`write_capture_masks`], [`capture_contact_sheet`]).
 //! Ground truth is never read here.
 
-mod capture;
-mod morph;
-mod pipeline;
-mod settings;
-mod sheet;
-mod subtract;
-mod threshold;
+pub mod capture;
+pub mod morph;
+pub mod pipeline;
+pub mod settings;
+pub mod sheet;
+pub mod subtract;
+pub mod threshold;
 
-pub use capture::*;
-pub use morph::*;
-pub use pipeline::*;
-pub use settings::*;
-pub use sheet::*;
-pub use subtract::*;
-pub use threshold::*;
+// The entry points most callers need; everything else by its module's path.
+pub use capture::{
+    load_depth, load_rgb, mask_capture, mask_iou, write_capture_masks, CaptureMasks, StopMasks,
+    MASKS_DIR,
+};
+pub use settings::{MaskRecord, MaskSettings, MaskShape};
 
+use capture::{load_background, load_stop};
 use kreisel_capture::calibration::format::Calibration;
 use kreisel_hal::capture::CaptureFolder;
 use kreisel_hal::{HalError, Result};
+use pipeline::Masker;
+use sheet::{contact_sheet, write_contact_sheet, SHEET_FACTORS};
 use std::path::Path;
 
 /// Writes the contact sheet of the SR300 frame of one stop (the masks at
-/// [`SHEET_FACTORS`] × the threshold in `record`, the chosen one framed) to `out`.
+/// [`sheet::SHEET_FACTORS`] × the threshold in `record`, the chosen one framed) to `out`.
 pub fn capture_contact_sheet(
     folder: &CaptureFolder,
     calibration: &Calibration,

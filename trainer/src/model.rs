@@ -39,7 +39,8 @@ use kreisel_hal::fsutil::{write_json_atomic, write_png_atomic};
 use kreisel_hal::geometry::base_from_turntable;
 use kreisel_hal::geometry::{Pose, PoseRecord};
 use kreisel_hal::{HalError, Result};
-use kreisel_sim::objects::{load_object, Symmetry};
+use kreisel_models::symmetry::Symmetry;
+use kreisel_sim::objects::load_object;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -141,6 +142,16 @@ pub struct ModelOptions {
     pub symmetry: Option<Symmetry>,
 }
 
+/// What the capture's object was loaded from: its recorded source (an object file or mesh),
+/// else its name (a procedural object).
+fn object_source(folder: &CaptureFolder) -> &str {
+    folder
+        .session
+        .object_source
+        .as_deref()
+        .unwrap_or(&folder.session.object)
+}
+
 /// Builds the object model of `capture_dir` into `out` (see the module docs).
 pub fn build_model(capture_dir: &Path, out: &Path, options: &ModelOptions) -> Result<ModelReport> {
     let folder = CaptureFolder::open(capture_dir)?;
@@ -186,8 +197,9 @@ pub fn build_model(capture_dir: &Path, out: &Path, options: &ModelOptions) -> Re
     let t = std::time::Instant::now();
     let declared = options
         .symmetry
-        .or_else(|| load_object(&folder.session.object).ok().map(|o| o.symmetry))
-        .unwrap_or(Symmetry::None);
+        .clone()
+        .or_else(|| load_object(object_source(&folder)).ok().map(|o| o.symmetry))
+        .unwrap_or_default();
     let (views, rgbd_crop, still_crop) =
         write_views(&folder, &calibration, &masks, &aligned.report, out)?;
     align::write_ply(&out.join("cloud.ply"), &aligned.model)?;
@@ -426,9 +438,9 @@ fn report(
     }
     // The yardstick's symmetry is the simulator's own object definition.
     let truth = if has_truth {
-        let symmetry = load_object(&folder.session.object)
+        let symmetry = load_object(object_source(folder))
             .map(|o| o.symmetry)
-            .unwrap_or(Symmetry::None);
+            .unwrap_or_default();
         align::truth_errors(folder, &alignment.sequences, &symmetry).ok()
     } else {
         None

@@ -1,33 +1,59 @@
 //! Alignment of simulated capture sequences against the simulator's ground truth: small
-//! captures made through the library (calibration turn first), the simulator's exact masks as
-//! the masks (the stand-in for background subtraction), errors measured against
-//! `truth.json`. Targets of the issue: ≤ 1° and ≤ 2 mm for asymmetric objects, symmetric ones
-//! up to their symmetry; failures reported as failed with their residual.
+//! captures made through the library (with the rig's calibration turn, made once, or a turn
+//! of their own), masked by background
+//! subtraction exactly as `kreisel train model` does it (`mask_capture`, `write_capture_masks`
+//! into the model folder, read back through [`MaskDir`]), errors measured against
+//! `truth.json`. The simulator's exact masks are never an input here. Targets: ≤ 1° and ≤ 2 mm
+//! for every procedural object, symmetric ones up to their declared symmetry; failures
+//! reported as failed with their residual.
 
 mod common;
 
+use kreisel_capture::calibration::format::Calibration;
 use kreisel_hal::capture::CaptureFolder;
 use kreisel_hal::geometry::{Pose, PoseRecord};
-use kreisel_sim::objects::load_object;
+use kreisel_sim::objects::{load_object, procedural_names};
 use kreisel_trainer::align::*;
+use kreisel_trainer::mask::{mask_capture, write_capture_masks, MaskSettings, MASKS_DIR};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use rayon::prelude::*;
 use std::path::Path;
 use std::time::Instant;
 
 use common::simulated_capture as capture;
+
+/// Stops per sequence of the captures here.
+const STOPS: u32 = 8;
 
 struct Measured {
     aligned: AlignedCapture,
     errors: Vec<TruthError>,
 }
 
+/// The masks of a capture by background subtraction, as `kreisel train model` makes them:
+/// [`mask_capture`] with the default settings, written with [`write_capture_masks`] into
+/// `out` (a model folder), read back by the alignment through [`MaskDir`].
+fn subtracted_masks(folder: &CaptureFolder, out: &Path) -> (MaskDir, f64) {
+    let calibration = Calibration::load(&folder.root.join("calibration").join("calibration.json"))
+        .expect("calibration");
+    let t = Instant::now();
+    let masks = mask_capture(folder, &calibration, &MaskSettings::default()).expect("masks");
+    write_capture_masks(out, &masks).expect("write masks");
+    let dir = MaskDir {
+        root: out.join(MASKS_DIR),
+    };
+    (dir, t.elapsed().as_secs_f64())
+}
+
 fn align_object(object: &str, sequences: u32, stops: u32, seed: u64) -> Measured {
     let dir = tempfile::tempdir().expect("tempdir");
     let t = Instant::now();
-    capture(object, sequences, stops, seed, dir.path());
+    common::simulated_capture_calibrated(object, sequences, stops, seed, dir.path());
     let capture_s = t.elapsed().as_secs_f64();
     let folder = CaptureFolder::open(dir.path()).expect("open");
-    let masks = MaskDir::ground_truth(&folder);
+    let model = tempfile::tempdir().expect("tempdir");
+    let (masks, masks_s) = subtracted_masks(&folder, model.path());
+    eprintln!("{object}: masks {masks_s:.1} s");
     align_and_measure(object, capture_s, &folder, &masks, None)
 }
 
@@ -44,100 +70,116 @@ fn align_and_measure(
     let align_s = t.elapsed().as_secs_f64();
     let symmetry = load_object(object).expect("object").symmetry;
     let errors = truth_errors(folder, &aligned.report.sequences, &symmetry).expect("truth");
-    eprintln!("{object}: capture {capture_s:.1} s, align {align_s:.1} s");
+    let mut log = format!("{object}: capture {capture_s:.1} s, align {align_s:.1} s\n");
     for a in &aligned.report.sequences {
-        eprintln!(
-            "  seq {} {:?} rms {:?} mm overlap {:.2} points {} time {:.2} s {:?}",
+        log += &format!(
+            "  seq {} {:?} rms {:?} mm overlap {:.2} points {} time {:.2} s {:?}\n",
             a.sequence, a.status, a.residual_rms_mm, a.overlap, a.points, a.time_s, a.reason
         );
     }
     for e in &errors {
-        eprintln!(
-            "  seq {}: rotation {:.3} deg translation {:.3} mm axis {:?}",
+        log += &format!(
+            "  seq {}: rotation {:.3} deg translation {:.3} mm axis {:?}\n",
             e.sequence, e.rotation_error_deg, e.translation_error_mm, e.axis_error_deg
         );
     }
+    eprint!("{log}");
     Measured { aligned, errors }
 }
 
-/// Every sequence of an asymmetric object aligned, within 1° and 2 mm.
-fn assert_asymmetric(object: &str, sequences: u32, seed: u64) {
-    let m = align_object(object, sequences, 8, seed);
-    assert_eq!(m.aligned.report.sequences.len(), sequences as usize);
-    assert_eq!(m.errors.len(), sequences as usize - 1);
-    for a in &m.aligned.report.sequences[1..] {
-        assert_eq!(a.status, AlignmentStatus::Aligned, "{object}: {a:?}");
-        let rms = a.residual_rms_mm.expect("residual");
-        assert!(rms < 1.0, "{object} seq {}: residual {rms} mm", a.sequence);
-        assert!(
-            a.overlap > 0.6,
-            "{object} seq {}: overlap {}",
-            a.sequence,
-            a.overlap
-        );
+/// Sequences captured of `object`: the box three times (geometrically it has four equally
+/// good fits per pair, only its print tells them apart), every other object twice.
+fn sequences_of(object: &str) -> u32 {
+    if object == "epsom_salts" {
+        3
+    } else {
+        2
+    }
+}
+
+/// What is wrong with the alignment of `object` (empty: within every target). The rotation
+/// error is the minimum over the object's declared symmetry ([`alignment_error`]), the axis
+/// error (objects with a symmetry axis) compares the axes as the symmetry says.
+fn misses(object: &str, sequences: u32, m: &Measured) -> Vec<String> {
+    let mut v = Vec::new();
+    if m.aligned.report.sequences.len() != sequences as usize {
+        v.push(format!(
+            "{} sequences aligned, {sequences} captured",
+            m.aligned.report.sequences.len()
+        ));
+    }
+    if m.errors.len() != sequences as usize - 1 {
+        v.push(format!("{} truth errors", m.errors.len()));
+    }
+    for a in m.aligned.report.sequences.iter().skip(1) {
+        if a.status != AlignmentStatus::Aligned {
+            v.push(format!("seq {}: {:?} {:?}", a.sequence, a.status, a.reason));
+        }
+        match a.residual_rms_mm {
+            Some(rms) if rms < 1.0 => {}
+            r => v.push(format!("seq {}: residual {r:?} mm", a.sequence)),
+        }
+        if a.overlap <= 0.6 {
+            v.push(format!("seq {}: overlap {:.3}", a.sequence, a.overlap));
+        }
     }
     for e in &m.errors {
-        assert!(e.rotation_error_deg <= 1.0, "{object}: {e:?}");
-        assert!(e.translation_error_mm <= 2.0, "{object}: {e:?}");
-        assert!(e.axis_error_deg.is_none());
+        if e.rotation_error_deg > 1.0 || e.translation_error_mm > 2.0 {
+            v.push(format!(
+                "seq {}: rotation {:.3}° translation {:.3} mm",
+                e.sequence, e.rotation_error_deg, e.translation_error_mm
+            ));
+        }
+        if let Some(axis) = e.axis_error_deg {
+            if axis > 1.0 {
+                v.push(format!("seq {}: axis {axis:.3}°", e.sequence));
+            }
+        }
     }
-    assert!(m.aligned.model.len() > m.aligned.sequence_clouds[0].len());
-}
-
-#[test]
-fn epsom_salts_box_is_aligned_by_its_print() {
-    // Geometrically a box (four equally good fits per pair); only colour tells them apart.
-    assert_asymmetric("epsom_salts", 3, 5);
-}
-
-#[test]
-fn spray_bottle_is_aligned() {
-    assert_asymmetric("spray_bottle", 2, 5);
-}
-
-#[test]
-fn drill_4_is_aligned() {
-    assert_asymmetric("drill_4", 2, 5);
-}
-
-#[test]
-fn brush_is_aligned() {
-    assert_asymmetric("brush", 2, 5);
-}
-
-/// A rotationally symmetric object: aligned up to rotation about its axis. These two shapes
-/// are also symmetric end over end (a flip about a perpendicular axis), which their object
-/// files do not declare: the axis is compared as a line (0° or 180°).
-fn assert_symmetric(object: &str, seed: u64) {
-    let m = align_object(object, 2, 8, seed);
-    for a in &m.aligned.report.sequences[1..] {
-        assert_eq!(a.status, AlignmentStatus::Aligned, "{object}: {a:?}");
+    if m.aligned.model.len() <= m.aligned.sequence_clouds[0].len() {
+        v.push("the model has no more points than sequence 0".into());
     }
-    for e in &m.errors {
-        let axis = e
-            .axis_error_deg
-            .expect("symmetric object has an axis error");
-        let line = axis.min(180.0 - axis);
-        assert!(line <= 1.0, "{object}: {e:?}");
-        if axis < 90.0 {
-            // Same direction: the minimum over the symmetry is the axis angle.
-            assert!(
-                (e.rotation_error_deg - axis).abs() < 1e-3,
-                "{object}: {e:?}"
+    v
+}
+
+/// Every procedural object, captured, masked by background subtraction and aligned: within
+/// 1° and 2 mm of the truth (up to its symmetry), each sequence reported aligned.
+#[test]
+fn every_procedural_object_is_aligned_on_subtracted_masks() {
+    let t = Instant::now();
+    let rows: Vec<(&str, Vec<TruthError>, Vec<String>)> = procedural_names()
+        .par_iter()
+        .map(|&object| {
+            let sequences = sequences_of(object);
+            let m = align_object(object, sequences, STOPS, 5);
+            let misses = misses(object, sequences, &m);
+            (object, m.errors, misses)
+        })
+        .collect();
+    let mut table = String::new();
+    let (mut worst_deg, mut worst_mm) = (0.0f64, 0.0f64);
+    for (object, errors, _) in &rows {
+        for e in errors {
+            worst_deg = worst_deg.max(e.rotation_error_deg);
+            worst_mm = worst_mm.max(e.translation_error_mm);
+            table += &format!(
+                "{object:>13} seq {}: rotation {:.3}° translation {:.3} mm axis {:?}\n",
+                e.sequence, e.rotation_error_deg, e.translation_error_mm, e.axis_error_deg
             );
         }
-        assert!(e.translation_error_mm <= 2.0, "{object}: {e:?}");
     }
-}
-
-#[test]
-fn dumbbell_is_aligned_up_to_its_axis() {
-    assert_symmetric("dumbbell", 5);
-}
-
-#[test]
-fn paper_roll_is_aligned_up_to_its_axis() {
-    assert_symmetric("paper_roll", 5);
+    println!(
+        "{table}worst: rotation {worst_deg:.3}° translation {worst_mm:.3} mm ({} objects, {:.1} s)",
+        rows.len(),
+        t.elapsed().as_secs_f64()
+    );
+    assert_eq!(rows.len(), procedural_names().len());
+    let failed: Vec<String> = rows
+        .iter()
+        .filter(|(_, _, m)| !m.is_empty())
+        .map(|(o, _, m)| format!("{o}: {}", m.join("; ")))
+        .collect();
+    assert!(failed.is_empty(), "{}\n{table}", failed.join("\n"));
 }
 
 /// Masks of sequence `bogus` replaced: empty (nothing found), or with `swapped` the mask of
@@ -170,10 +212,11 @@ impl MaskSource for Sabotaged {
 fn drill_1_end_to_end_model_overrides_and_failures() {
     let dir = tempfile::tempdir().expect("tempdir");
     let t = Instant::now();
-    capture("drill_1", 3, 8, 7, dir.path());
+    capture("drill_1", 3, STOPS, 7, dir.path());
     let capture_s = t.elapsed().as_secs_f64();
     let folder = CaptureFolder::open(dir.path()).expect("open");
-    let masks = MaskDir::ground_truth(&folder);
+    let model = tempfile::tempdir().expect("tempdir");
+    let (masks, _) = subtracted_masks(&folder, model.path());
     let m = align_and_measure("drill_1", capture_s, &folder, &masks, None);
     for e in &m.errors {
         assert!(e.rotation_error_deg <= 1.0, "{e:?}");
@@ -297,10 +340,10 @@ fn drill_1_end_to_end_model_overrides_and_failures() {
 
     // Sequence 1 with empty masks: failed, with the reason, and left out of the model.
     let empty = Sabotaged {
-        inner: MaskDir::ground_truth(&folder),
+        inner: masks.clone(),
         bogus: 1,
         swapped: false,
-        stops: 8,
+        stops: STOPS,
     };
     let f = align_and_measure("drill_1", 0.0, &folder, &empty, Some(&ofile));
     let s1 = &f.aligned.report.sequences[1];
@@ -319,10 +362,10 @@ fn drill_1_end_to_end_model_overrides_and_failures() {
     // Sequence 1 with a wrong segmentation (a bogus sequence): failed with its residual and
     // overlap, never reported as good, and left out of the model.
     let swapped = Sabotaged {
-        inner: MaskDir::ground_truth(&folder),
+        inner: masks.clone(),
         bogus: 1,
         swapped: true,
-        stops: 8,
+        stops: STOPS,
     };
     let b = align_and_measure("drill_1", 0.0, &folder, &swapped, Some(&ofile));
     let s1 = &b.aligned.report.sequences[1];

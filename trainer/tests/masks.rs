@@ -13,6 +13,10 @@ use kreisel_hal::board::BoardLayout;
 use kreisel_hal::capture::{stop_dir, CaptureFolder};
 use kreisel_sim::objects::procedural_names;
 use kreisel_sim::rig::{SimRig, SimRigConfig};
+use kreisel_trainer::mask::capture::{load_background, load_stop};
+use kreisel_trainer::mask::morph::convex_hull_mask;
+use kreisel_trainer::mask::pipeline::{Masker, StopImages};
+use kreisel_trainer::mask::settings::ThresholdChoice;
 use kreisel_trainer::mask::*;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -72,7 +76,13 @@ fn median(v: &mut [f64]) -> f64 {
 struct Figures {
     rgbd: Vec<f64>,
     still: Vec<f64>,
+    /// `(sequence, stop)` of each view, in the order of `rgbd` and `still`.
+    views: Vec<(u32, u32)>,
 }
+
+/// Per-view floors, every view of every object: SR300 masks and DSLR still masks.
+const MIN_VIEW_IOU_RGBD: f64 = 0.95;
+const MIN_VIEW_IOU_STILL: f64 = 0.93;
 
 fn captures_dir() -> (Option<tempfile::TempDir>, PathBuf) {
     match std::env::var_os("KREISEL_MASK_CAPTURES") {
@@ -95,8 +105,10 @@ fn measure(root: &Path, settings: &MaskSettings) -> (Figures, CaptureMasks, f64)
     let mut f = Figures {
         rgbd: Vec::new(),
         still: Vec::new(),
+        views: Vec::new(),
     };
     for s in &masks.stops {
+        f.views.push((s.sequence, s.stop));
         f.rgbd.push(mask_iou(
             &s.rgbd,
             &truth_mask(root, s.sequence, s.stop, "mask.png"),
@@ -125,11 +137,26 @@ fn automatic_masks_of_every_object_match_the_simulator() {
     let settings = MaskSettings::default();
     let mut medians = (Vec::new(), Vec::new());
     let mut report = String::new();
+    let mut below = Vec::new();
+    let (mut views, mut worst_r, mut worst_s) = (0, 1.0f64, 1.0f64);
     for name in names {
         let root = dir.join(name);
         capture(name, &root, stops, Some(&cal));
         let (mut f, masks, secs) = measure(&root, &settings);
         assert_eq!(masks.stops.len(), 2 * stops as usize);
+        assert_eq!(f.views.len(), masks.stops.len());
+        views += f.views.len();
+        for (i, &(sq, st)) in f.views.iter().enumerate() {
+            let (r, s) = (f.rgbd[i], f.still[i]);
+            worst_r = worst_r.min(r);
+            worst_s = worst_s.min(s);
+            if r < MIN_VIEW_IOU_RGBD {
+                below.push(format!("{name} seq {sq} stop {st}: SR300 IoU {r:.4}"));
+            }
+            if s < MIN_VIEW_IOU_STILL {
+                below.push(format!("{name} seq {sq} stop {st}: still IoU {s:.4}"));
+            }
+        }
         let (rmin, smin) = (
             f.rgbd.iter().cloned().fold(1.0, f64::min),
             f.still.iter().cloned().fold(1.0, f64::min),
@@ -156,7 +183,16 @@ fn automatic_masks_of_every_object_match_the_simulator() {
             masks.record.turntable_radius_m
         );
     }
-    println!("{report}");
+    println!(
+        "{report}worst view of {views}: SR300 {worst_r:.4} (floor {MIN_VIEW_IOU_RGBD}), \
+         still {worst_s:.4} (floor {MIN_VIEW_IOU_STILL})"
+    );
+    assert_eq!(views, names.len() * 2 * stops as usize);
+    assert!(
+        below.is_empty(),
+        "views below the floor:\n{}\n{report}",
+        below.join("\n")
+    );
     let worst = |v: &[f64]| v.iter().cloned().fold(1.0, f64::min);
     let mut all_r = medians.0.clone();
     let mut all_s = medians.1.clone();

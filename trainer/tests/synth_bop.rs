@@ -379,3 +379,57 @@ fn peer_check_names_a_corrupted_pose_and_gt_info() {
         "{stderr}"
     );
 }
+
+/// A roll's symmetry (continuous axis plus the end-over-end flip) is written as both
+/// `symmetries_continuous` and `symmetries_discrete`, and the peer check reads both: it accepts
+/// them, and refuses a discrete symmetry that moves the continuous axis.
+#[test]
+fn continuous_and_discrete_symmetries_are_written_together() {
+    use kreisel_models::symmetry::{DiscreteGenerator, Symmetry};
+    let out = tempfile::tempdir().unwrap();
+    let (root, _) = write_dataset(out.path());
+    let mut model = fixture().clone();
+    let flip = DiscreteGenerator {
+        axis: [1.0, 0.0, 0.0],
+        order: 2,
+    };
+    model.symmetry = Symmetry::new(Some([0.0, 0.0, 1.0]), &[flip]).unwrap();
+    bop::write_root(&root, std::slice::from_ref(&model)).expect("write root");
+    let info = bop::read_models_info(&root).unwrap();
+    let mi = &info[&(CLASS_ID as u32)];
+    assert_eq!(mi.symmetries_continuous.len(), 1);
+    assert_eq!(mi.symmetries_continuous[0].axis, [0.0, 0.0, 1.0]);
+    assert_eq!(mi.symmetries_discrete.len(), 1);
+    let d = mi.symmetries_discrete[0];
+    // The flip about x: diag(1, -1, -1), translation 0.
+    let expected = [
+        1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+    ];
+    assert!(
+        d.iter().zip(expected).all(|(a, b)| (a - b).abs() < 1e-12),
+        "{d:?}"
+    );
+    let Some(py) = peer_python() else {
+        eprintln!("SKIPPED the Python peer check: no python with numpy and Pillow");
+        return;
+    };
+    let (ok, stdout, stderr) = run_checker(&py, &root);
+    assert!(ok && stdout.contains("0 problems"), "{stdout}\n{stderr}");
+    // A quarter turn about x moves the axis: not a symmetry of a roll.
+    let path = root.join("models/models_info.json");
+    let mut json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    json[CLASS_ID.to_string()]["symmetries_discrete"][0] = serde_json::json!([
+        1.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0
+    ]);
+    std::fs::write(&path, serde_json::to_vec(&json).unwrap()).unwrap();
+    let (ok, stdout, stderr) = run_checker(&py, &root);
+    assert!(
+        !ok,
+        "the checker accepted a discrete symmetry moving the axis:\n{stdout}"
+    );
+    assert!(
+        stderr.contains("moves the continuous symmetry axis"),
+        "{stderr}"
+    );
+}

@@ -8,7 +8,7 @@ use image::GrayImage;
 use kreisel_hal::fsutil::encode_png;
 use kreisel_hal::geometry::{quaternion_from_wxyz, Pose};
 use kreisel_models::classes::ClassList;
-use kreisel_trainer::mask::dilate_square;
+use kreisel_trainer::mask::morph::dilate_square;
 use kreisel_trainer::synth::background::{BackgroundBank, BackgroundConfig};
 use kreisel_trainer::synth::pose::*;
 use kreisel_trainer::synth::source::{load_model, ObjectModel};
@@ -156,10 +156,7 @@ fn reprojected_ground_truth_lands_on_the_pasted_object_and_turning_back_recovers
 #[test]
 fn symmetric_targets_are_canonical_and_turn_with_the_sample() {
     let (model, bank) = setup("paper_roll");
-    assert!(!matches!(
-        model.symmetry,
-        kreisel_sim::objects::Symmetry::None
-    ));
+    assert!(model.symmetry.continuous_axis().is_some() && model.symmetry.flips_axis());
     let config = PoseConfig {
         per_view: 6,
         ..PoseConfig::default()

@@ -1,6 +1,6 @@
 //! AprilTag 36h11 detection through the AprilTag C library (`apriltag` crate 0.4, which
-//! compiles the library's bundled source: see `.cargo/config.toml` and FIELD-NOTES
-//! "AprilTags").
+//! compiles the library's bundled source: see `.cargo/config.toml`; Debian's libapriltag 3.3
+//! cannot be linked by the crate, some symbols it needs being unexported).
 //!
 //! Why a wrapper: the library's detector is expensive to create (it builds the family's
 //! decoding table), so [`TagDetector`] keeps one for a whole calibration run; detections come

@@ -1,13 +1,14 @@
 //! The calibration plot (thesis figure 3.7): camera centres in the plane of the turn, the fitted
 //! circle, the centroid, the least-squares centre and the grid-search centre.
 //!
-//! Drawn with `image` directly (lines, discs and a built-in 5 × 7 pixel font for the legend):
+//! Drawn with [`kreisel_hal::draw`] (lines, discs and its 5 × 7 pixel font for the legend):
 //! plotters would need a font file or system fonts for any text, which a headless rig lacks.
 //! The left panel shows the whole turn; the right panel zooms onto the centres, which lie
 //! millimetres apart on a circle of tens of centimetres.
 
 use super::axis::AxisFit;
 use image::{Rgb, RgbImage};
+use kreisel_hal::draw;
 use kreisel_hal::error::Result;
 use kreisel_hal::fsutil::write_png_atomic;
 use std::path::Path;
@@ -29,7 +30,7 @@ const HEIGHT: u32 = 600;
 /// and `-_.:()/%+` are drawn, anything else as a space).
 pub fn render_axis_plot(fit: &AxisFit, title: &str) -> RgbImage {
     let mut img = RgbImage::from_pixel(WIDTH, HEIGHT, BG);
-    text(&mut img, 20, 12, title, FG, 2);
+    draw::text(&mut img, 20, 12, title, FG.0, 2);
     let ls = fit.least_squares.centre_plane_m;
     let r = fit.least_squares.radius_m.max(1e-6);
 
@@ -44,18 +45,18 @@ pub fn render_axis_plot(fit: &AxisFit, title: &str) -> RgbImage {
     left.frame(&mut img);
     circle(&mut img, &left, ls, r, CIRCLE);
     for p in &fit.points_plane_m {
-        disc(&mut img, left.to_px(*p), 4, POINTS);
+        draw::disc(&mut img, left.to_px(*p), 4, POINTS.0);
     }
     mark(&mut img, &left, fit.centroid_plane_m, CENTROID);
     mark(&mut img, &left, fit.grid_search.centre_plane_m, GRID_SEARCH);
     mark(&mut img, &left, ls, LEAST_SQUARES);
     let half_mm = (1.2 * r * 1e3).round();
-    text(
+    draw::text(
         &mut img,
         20,
         578,
         &format!("PLANE OF THE TURN +-{half_mm} MM"),
-        FG,
+        FG.0,
         1,
     );
 
@@ -75,7 +76,7 @@ pub fn render_axis_plot(fit: &AxisFit, title: &str) -> RgbImage {
     right.frame(&mut img);
     circle(&mut img, &right, ls, r, CIRCLE);
     for p in &fit.points_plane_m {
-        disc(&mut img, right.to_px(*p), 3, POINTS);
+        draw::disc(&mut img, right.to_px(*p), 3, POINTS.0);
     }
     mark(&mut img, &right, fit.centroid_plane_m, CENTROID);
     mark(
@@ -85,12 +86,12 @@ pub fn render_axis_plot(fit: &AxisFit, title: &str) -> RgbImage {
         GRID_SEARCH,
     );
     mark(&mut img, &right, ls, LEAST_SQUARES);
-    text(
+    draw::text(
         &mut img,
         570,
         358,
         &format!("ZOOM +-{:.1} MM", zoom_half * 1e3),
-        FG,
+        FG.0,
         1,
     );
 
@@ -123,15 +124,15 @@ pub fn render_axis_plot(fit: &AxisFit, title: &str) -> RgbImage {
     ];
     for (k, (colour, label)) in entries.iter().enumerate() {
         let y = 390 + 24 * k as i64;
-        disc(&mut img, (580.0, y as f64 + 7.0), 6, *colour);
-        text(&mut img, 596, y, label, FG, 2);
+        draw::disc(&mut img, (580.0, y as f64 + 7.0), 6, colour.0);
+        draw::text(&mut img, 596, y, label, FG.0, 2);
     }
-    text(
+    draw::text(
         &mut img,
         570,
         520,
         &format!("COVERAGE {:.0} DEG", fit.coverage_rad.to_degrees()),
-        FG,
+        FG.0,
         2,
     );
     img
@@ -175,24 +176,7 @@ impl Panel {
                 (a, b + t, FG),
                 (a + s, b + t, FG),
             ] {
-                put(img, x, y, c);
-            }
-        }
-    }
-}
-
-fn put(img: &mut RgbImage, x: i64, y: i64, c: Rgb<u8>) {
-    if x >= 0 && y >= 0 && (x as u32) < img.width() && (y as u32) < img.height() {
-        img.put_pixel(x as u32, y as u32, c);
-    }
-}
-
-fn disc(img: &mut RgbImage, (cx, cy): (f64, f64), r: i64, c: Rgb<u8>) {
-    let (x0, y0) = (cx.round() as i64, cy.round() as i64);
-    for dy in -r..=r {
-        for dx in -r..=r {
-            if dx * dx + dy * dy <= r * r {
-                put(img, x0 + dx, y0 + dy, c);
+                draw::put(img, x, y, c.0);
             }
         }
     }
@@ -204,10 +188,10 @@ fn mark(img: &mut RgbImage, panel: &Panel, p: [f64; 2], c: Rgb<u8>) {
     if !panel.contains(x as i64, y as i64) {
         return;
     }
-    disc(img, (x, y), 5, c);
+    draw::disc(img, (x, y), 5, c.0);
     for t in -10..=10 {
-        put(img, x as i64 + t, y as i64, c);
-        put(img, x as i64, y as i64 + t, c);
+        draw::put(img, x as i64 + t, y as i64, c.0);
+        draw::put(img, x as i64, y as i64 + t, c.0);
     }
 }
 
@@ -218,79 +202,8 @@ fn circle(img: &mut RgbImage, panel: &Panel, c: [f64; 2], r: f64, colour: Rgb<u8
         let (x, y) = panel.to_px([c[0] + r * a.cos(), c[1] + r * a.sin()]);
         let (xi, yi) = (x.round() as i64, y.round() as i64);
         if panel.contains(xi, yi) {
-            put(img, xi, yi, colour);
-            put(img, xi + 1, yi, colour);
+            draw::put(img, xi, yi, colour.0);
+            draw::put(img, xi + 1, yi, colour.0);
         }
-    }
-}
-
-/// Draws `s` with the 5 × 7 font at `scale` pixels per font pixel.
-fn text(img: &mut RgbImage, x: i64, y: i64, s: &str, c: Rgb<u8>, scale: i64) {
-    for (k, ch) in s.chars().enumerate() {
-        let rows = glyph(ch.to_ascii_uppercase());
-        let gx = x + k as i64 * 6 * scale;
-        for (row, bits) in rows.iter().enumerate() {
-            for col in 0..5 {
-                if bits & (0x10 >> col) != 0 {
-                    for sy in 0..scale {
-                        for sx in 0..scale {
-                            put(img, gx + col * scale + sx, y + row as i64 * scale + sy, c);
-                        }
-                    }
-                }
-            }
-        }
-    }
-}
-
-/// 5 × 7 glyphs, one byte per row, bit 4 = leftmost column.
-fn glyph(c: char) -> [u8; 7] {
-    match c {
-        'A' => [0x0E, 0x11, 0x11, 0x1F, 0x11, 0x11, 0x11],
-        'B' => [0x1E, 0x11, 0x11, 0x1E, 0x11, 0x11, 0x1E],
-        'C' => [0x0E, 0x11, 0x10, 0x10, 0x10, 0x11, 0x0E],
-        'D' => [0x1E, 0x11, 0x11, 0x11, 0x11, 0x11, 0x1E],
-        'E' => [0x1F, 0x10, 0x10, 0x1E, 0x10, 0x10, 0x1F],
-        'F' => [0x1F, 0x10, 0x10, 0x1E, 0x10, 0x10, 0x10],
-        'G' => [0x0E, 0x11, 0x10, 0x17, 0x11, 0x11, 0x0F],
-        'H' => [0x11, 0x11, 0x11, 0x1F, 0x11, 0x11, 0x11],
-        'I' => [0x0E, 0x04, 0x04, 0x04, 0x04, 0x04, 0x0E],
-        'J' => [0x07, 0x02, 0x02, 0x02, 0x02, 0x12, 0x0C],
-        'K' => [0x11, 0x12, 0x14, 0x18, 0x14, 0x12, 0x11],
-        'L' => [0x10, 0x10, 0x10, 0x10, 0x10, 0x10, 0x1F],
-        'M' => [0x11, 0x1B, 0x15, 0x15, 0x11, 0x11, 0x11],
-        'N' => [0x11, 0x11, 0x19, 0x15, 0x13, 0x11, 0x11],
-        'O' => [0x0E, 0x11, 0x11, 0x11, 0x11, 0x11, 0x0E],
-        'P' => [0x1E, 0x11, 0x11, 0x1E, 0x10, 0x10, 0x10],
-        'Q' => [0x0E, 0x11, 0x11, 0x11, 0x15, 0x12, 0x0D],
-        'R' => [0x1E, 0x11, 0x11, 0x1E, 0x14, 0x12, 0x11],
-        'S' => [0x0F, 0x10, 0x10, 0x0E, 0x01, 0x01, 0x1E],
-        'T' => [0x1F, 0x04, 0x04, 0x04, 0x04, 0x04, 0x04],
-        'U' => [0x11, 0x11, 0x11, 0x11, 0x11, 0x11, 0x0E],
-        'V' => [0x11, 0x11, 0x11, 0x11, 0x11, 0x0A, 0x04],
-        'W' => [0x11, 0x11, 0x11, 0x15, 0x15, 0x15, 0x0A],
-        'X' => [0x11, 0x11, 0x0A, 0x04, 0x0A, 0x11, 0x11],
-        'Y' => [0x11, 0x11, 0x0A, 0x04, 0x04, 0x04, 0x04],
-        'Z' => [0x1F, 0x01, 0x02, 0x04, 0x08, 0x10, 0x1F],
-        '0' => [0x0E, 0x11, 0x13, 0x15, 0x19, 0x11, 0x0E],
-        '1' => [0x04, 0x0C, 0x04, 0x04, 0x04, 0x04, 0x0E],
-        '2' => [0x0E, 0x11, 0x01, 0x02, 0x04, 0x08, 0x1F],
-        '3' => [0x1F, 0x02, 0x04, 0x02, 0x01, 0x11, 0x0E],
-        '4' => [0x02, 0x06, 0x0A, 0x12, 0x1F, 0x02, 0x02],
-        '5' => [0x1F, 0x10, 0x1E, 0x01, 0x01, 0x11, 0x0E],
-        '6' => [0x06, 0x08, 0x10, 0x1E, 0x11, 0x11, 0x0E],
-        '7' => [0x1F, 0x01, 0x02, 0x04, 0x08, 0x08, 0x08],
-        '8' => [0x0E, 0x11, 0x11, 0x0E, 0x11, 0x11, 0x0E],
-        '9' => [0x0E, 0x11, 0x11, 0x0F, 0x01, 0x02, 0x0C],
-        '-' => [0x00, 0x00, 0x00, 0x1F, 0x00, 0x00, 0x00],
-        '+' => [0x00, 0x04, 0x04, 0x1F, 0x04, 0x04, 0x00],
-        '_' => [0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x1F],
-        '.' => [0x00, 0x00, 0x00, 0x00, 0x00, 0x0C, 0x0C],
-        ':' => [0x00, 0x0C, 0x0C, 0x00, 0x0C, 0x0C, 0x00],
-        '(' => [0x02, 0x04, 0x08, 0x08, 0x08, 0x04, 0x02],
-        ')' => [0x08, 0x04, 0x02, 0x02, 0x02, 0x04, 0x08],
-        '/' => [0x00, 0x01, 0x02, 0x04, 0x08, 0x10, 0x00],
-        '%' => [0x18, 0x19, 0x02, 0x04, 0x08, 0x13, 0x03],
-        _ => [0; 7],
     }
 }

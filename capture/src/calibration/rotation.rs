@@ -222,3 +222,67 @@ pub fn write_calibration(
     }
     Ok((calibration, written))
 }
+
+/// A calibration made and written: the run (fits, extrinsics), `calibration.json` as written
+/// (with `error_vs_ground_truth` on a simulated rig) and the files written.
+#[derive(Debug, Clone)]
+pub struct Calibrated {
+    /// The fits and the extrinsics.
+    pub run: CalibrationRun,
+    /// `calibration.json` as written.
+    pub calibration: Calibration,
+    /// The files written: `calibration.json` and the axis plots.
+    pub written: Vec<PathBuf>,
+}
+
+/// The whole calibration on a rig: one turn of the empty turntable, tag detection, the axis
+/// fits and extrinsics, `out/calibration.json` and the plots. `progress(done, total)` after
+/// each stop.
+pub fn calibrate_rig(
+    rig: &mut Rig,
+    operator: &mut dyn Operator,
+    board: &BoardLayout,
+    rotation: &RotationConfig,
+    out: &Path,
+    progress: &mut dyn FnMut(u32, u32),
+) -> Result<Calibrated> {
+    let board = board_from_layout(board)?;
+    let frames = capture_rotation(rig, operator, rotation, progress)?;
+    let run = calibrate_frames(
+        &board,
+        &rig.rgbd.intrinsics(),
+        Some(&rig.still.intrinsics()),
+        &frames,
+        &AxisCheckConfig::default(),
+    )?;
+    let truth = rig.truth.clone();
+    finish(out, run, truth.as_ref())
+}
+
+/// The same from the stops of a capture folder (the board lay on the turntable during it).
+pub fn calibrate_capture(
+    folder: &CaptureFolder,
+    board: &BoardLayout,
+    out: &Path,
+) -> Result<Calibrated> {
+    let board = board_from_layout(board)?;
+    let frames = rotation_from_capture(folder)?;
+    let run = calibrate_frames(
+        &board,
+        &folder.session.rgbd.intrinsics,
+        Some(&folder.session.still.intrinsics),
+        &frames,
+        &AxisCheckConfig::default(),
+    )?;
+    let truth = folder.rig_truth()?;
+    finish(out, run, truth.as_ref())
+}
+
+fn finish(out: &Path, run: CalibrationRun, truth: Option<&RigTruth>) -> Result<Calibrated> {
+    let (calibration, written) = write_calibration(out, &run, truth)?;
+    Ok(Calibrated {
+        run,
+        calibration,
+        written,
+    })
+}

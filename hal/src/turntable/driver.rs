@@ -18,8 +18,8 @@
 
 use super::protocol::{
     decode_reply, encode_request, mdeg_to_steps, steps_to_mdeg, Command, DecodeError, ErrorCode,
-    FaultFlags, HelloReport, LineEvent, LineReader, MotionState, Outcome, ReplyBody, Request,
-    StatusReport, BAUD_RATE, MAX_STEPS_PER_REV, MODEL, PROTOCOL_VERSION,
+    FaultFlags, HelloReport, LineEvent, LineReader, MotionState, Outcome, Reply, ReplyBody,
+    Request, StatusReport, BAUD_RATE, MAX_STEPS_PER_REV, MODEL, PROTOCOL_VERSION,
 };
 use crate::clock::Clock;
 use crate::device::{DeviceInfo, Turntable, TurntableStatus};
@@ -91,10 +91,33 @@ type LinkResult<T> = std::result::Result<T, LinkError>;
 
 /// What came back for one attempt.
 enum Heard {
+    /// The reply to this seq (never `ERR CRC`/`TOOLONG`).
     Reply(Outcome),
-    /// A damaged frame: resend at once.
-    Corrupt,
+    /// `ERR CRC` or `ERR TOOLONG` (any seq: a damaged frame's seq cannot be trusted): the
+    /// turntable received the command damaged; resend at once.
+    Rejected {
+        code: ErrorCode,
+        text: String,
+    },
+    /// A reply with a bad checksum: resend at once.
+    Corrupt(Vec<u8>),
+    /// A reply with this seq and a good checksum that does not decode (an unknown error code
+    /// or state, a malformed field): the turntable answered, but not in protocol 1.
+    Unreadable {
+        line: Vec<u8>,
+        reason: String,
+    },
     Timeout,
+}
+
+/// Fault flags for messages: `DRIVER, STALL` or `none`.
+fn fault_list(faults: FaultFlags) -> String {
+    let names = faults.names();
+    if names.is_empty() {
+        "none".to_string()
+    } else {
+        names.join(", ")
+    }
 }
 
 /// A move in progress, as far as it is known (survives a reconnect).
@@ -282,6 +305,11 @@ impl SerialTurntable {
         Ok(self.steps_to_rad(st.position_steps as i64))
     }
 
+    /// The full `STATUS` report: state, fault flags, steps (for an operator's status line).
+    pub fn report(&mut self) -> Result<StatusReport> {
+        self.with_recovery(|tt| tt.status_report())
+    }
+
     /// How many times the port was reopened after it went away.
     pub fn reconnect_count(&self) -> u64 {
         self.reconnects
@@ -338,25 +366,26 @@ impl SerialTurntable {
                     LineEvent::Line(l) => l,
                 };
                 match decode_reply(&line) {
+                    Ok(Reply {
+                        outcome:
+                            Outcome::Err {
+                                code: code @ (ErrorCode::Crc | ErrorCode::TooLong),
+                                text,
+                            },
+                        ..
+                    }) => return Ok(Heard::Rejected { code, text }),
                     Ok(r) if r.seq == seq => return Ok(Heard::Reply(r.outcome)),
                     Ok(r) => {
-                        if r.seq == 0
-                            && matches!(
-                                r.outcome,
-                                Outcome::Err {
-                                    code: ErrorCode::Crc | ErrorCode::TooLong,
-                                    ..
-                                }
-                            )
-                        {
-                            return Ok(Heard::Corrupt);
-                        }
                         tracing::debug!(device = %self.device, seq = r.seq, "stale reply skipped");
                     }
                     Err(e @ DecodeError::Checksum { .. }) => {
                         tracing::warn!(device = %self.device, "damaged reply ({e})");
-                        return Ok(Heard::Corrupt);
+                        return Ok(Heard::Corrupt(line));
                     }
+                    Err(DecodeError::Syntax {
+                        seq: Some(s),
+                        reason,
+                    }) if s == seq => return Ok(Heard::Unreadable { line, reason }),
                     Err(e) => {
                         tracing::debug!(device = %self.device, "noise skipped ({e}): {}", escape(&line));
                         if !line.is_empty() {
@@ -393,6 +422,9 @@ impl SerialTurntable {
         let seq = self.take_seq();
         let frame = encode_request(&Request { seq, command });
         let attempts = self.config.retries + 1;
+        // What the attempts that got no usable reply heard instead, for the final error.
+        let mut rejected: Option<(u32, String)> = None;
+        let mut damaged: Option<(u32, Vec<u8>)> = None;
         for attempt in 1..=attempts {
             if attempt > 1 {
                 tracing::warn!(
@@ -405,25 +437,68 @@ impl SerialTurntable {
                 continue;
             }
             match self.listen(seq, deadline)? {
-                Heard::Reply(Outcome::Err {
-                    code: ErrorCode::Crc | ErrorCode::TooLong,
-                    text,
-                }) => {
-                    tracing::warn!(device = %self.device, "turntable received `{command}` damaged: {text}");
-                }
                 Heard::Reply(outcome) => return Ok(outcome),
-                Heard::Corrupt => {
+                Heard::Rejected { code, text } => {
+                    tracing::warn!(device = %self.device, "turntable received `{command}` damaged: {} {text}", code.name());
+                    let n = rejected.as_ref().map_or(0, |(n, _)| *n);
+                    rejected = Some((n + 1, format!("{} {text}", code.name()).trim().to_string()));
+                }
+                Heard::Corrupt(line) => {
+                    let n = damaged.as_ref().map_or(0, |(n, _)| *n);
+                    damaged = Some((n + 1, line));
                     // Give the rest of a damaged burst a moment to arrive, then resend.
                     std::thread::sleep(Duration::from_millis(2));
+                }
+                Heard::Unreadable { line, reason } => {
+                    return Err(LinkError::Hal(HalError::DeviceFailed {
+                        device: self.device.clone(),
+                        command: command.to_string(),
+                        reason: format!(
+                            "it answered `{}`, which this driver (protocol {PROTOCOL_VERSION}) cannot read: {reason}",
+                            escape(&line)
+                        ),
+                    }))
                 }
                 Heard::Timeout => {}
             }
         }
-        Err(LinkError::Hal(HalError::Timeout {
+        if rejected.is_none() && damaged.is_none() {
+            return Err(LinkError::Hal(HalError::Timeout {
+                device: self.device.clone(),
+                command: command.to_string(),
+                timeout_ms: self.config.reply_timeout.as_millis() as u64,
+                attempts,
+            }));
+        }
+        // It answered, but never usably: say what it answered.
+        let mut heard = Vec::new();
+        if let Some((n, last)) = &rejected {
+            heard.push(format!(
+                "{n} × `ERR {last}` (it received the command damaged)"
+            ));
+        }
+        if let Some((n, line)) = &damaged {
+            heard.push(format!(
+                "{n} × a reply with a bad checksum (last `{}`)",
+                escape(line)
+            ));
+        }
+        let answered =
+            rejected.as_ref().map_or(0, |(n, _)| *n) + damaged.as_ref().map_or(0, |(n, _)| *n);
+        if answered < attempts {
+            heard.push(format!(
+                "{} × no reply within {} ms",
+                attempts - answered,
+                self.config.reply_timeout.as_millis()
+            ));
+        }
+        Err(LinkError::Hal(HalError::DeviceFailed {
             device: self.device.clone(),
             command: command.to_string(),
-            timeout_ms: self.config.reply_timeout.as_millis() as u64,
-            attempts,
+            reason: format!(
+                "no usable reply in {attempts} attempts: {}; is the line noisy?",
+                heard.join(", ")
+            ),
         }))
     }
 
@@ -431,11 +506,7 @@ impl SerialTurntable {
     fn request(&mut self, command: Command) -> LinkResult<ReplyBody> {
         match self.transact(command)? {
             Outcome::Ok(body) if body.name() == command.name() => Ok(body),
-            Outcome::Ok(body) => Err(LinkError::Hal(HalError::DeviceError {
-                device: self.device.clone(),
-                command: command.to_string(),
-                reason: format!("answered as if to {}", body.name()),
-            })),
+            Outcome::Ok(body) => Err(self.mismatch(&command.to_string(), &body)),
             Outcome::Err { code, text } => Err(LinkError::Hal(HalError::DeviceError {
                 device: self.device.clone(),
                 command: command.to_string(),
@@ -445,7 +516,7 @@ impl SerialTurntable {
     }
 
     fn mismatch(&self, command: &str, body: &ReplyBody) -> LinkError {
-        LinkError::Hal(HalError::DeviceError {
+        LinkError::Hal(HalError::DeviceFailed {
             device: self.device.clone(),
             command: command.to_string(),
             reason: format!("answered as if to {}", body.name()),
@@ -460,7 +531,17 @@ impl SerialTurntable {
                 reason,
             })
         };
-        let hello = match self.transact(Command::Hello)? {
+        let hello = match self.transact(Command::Hello).map_err(|e| match e {
+            // It answered HELLO, but nothing a KREISEL-TT answers.
+            LinkError::Hal(HalError::DeviceFailed { reason, .. }) => {
+                LinkError::Hal(HalError::WrongDevice {
+                    device: self.device.clone(),
+                    expected: EXPECTED,
+                    reason,
+                })
+            }
+            other => other,
+        })? {
             Outcome::Ok(ReplyBody::Hello(h)) => h,
             Outcome::Ok(other) => {
                 return Err(wrong(
@@ -507,6 +588,9 @@ impl SerialTurntable {
             ReplyBody::Status(s) => {
                 if s.homed {
                     self.last_position_steps = Some(s.position_steps as i64);
+                    // This session relies on the home from now on (whoever homed it): after a
+                    // re-power it homes again before redoing a move.
+                    self.session_homed = true;
                 }
                 Ok(s)
             }
@@ -522,22 +606,28 @@ impl SerialTurntable {
             match st.state {
                 MotionState::Idle => return Ok(st),
                 MotionState::Fault => {
-                    return Err(LinkError::Hal(HalError::DeviceError {
+                    return Err(LinkError::Hal(HalError::DeviceFailed {
                         device: self.device.clone(),
                         command: what.to_string(),
                         reason: format!(
-                            "turntable in FAULT state (faults {:?})",
-                            st.faults.names()
+                            "the turntable is in FAULT (faults: {}); STOP clears it",
+                            fault_list(st.faults)
                         ),
                     }))
                 }
                 state => {
                     if self.clock.now_ns() > deadline {
-                        return Err(LinkError::Hal(HalError::DeviceError {
+                        // Do not leave the platter turning: stop it (best effort, no wait).
+                        let stopped = match self.request(Command::Stop) {
+                            Ok(_) => "sent STOP".to_string(),
+                            Err(LinkError::Hal(e)) => format!("STOP failed too: {e}"),
+                            Err(LinkError::Lost(why)) => format!("STOP failed too: {why}"),
+                        };
+                        return Err(LinkError::Hal(HalError::DeviceFailed {
                             device: self.device.clone(),
                             command: what.to_string(),
                             reason: format!(
-                                "still {} after {} ms",
+                                "still {} after {} ms; {stopped}",
                                 state.name(),
                                 self.config.move_timeout.as_millis()
                             ),
@@ -549,26 +639,30 @@ impl SerialTurntable {
         }
     }
 
-    /// `STATUS`, first waiting for a motion left over from an earlier, failed call.
-    fn idle_status(&mut self) -> LinkResult<StatusReport> {
+    /// `STATUS` before the motion command `what`, first waiting for a motion left over from an
+    /// earlier, failed call.
+    fn idle_status(&mut self, what: &str) -> LinkResult<StatusReport> {
         let st = self.status_report()?;
-        if st.state == MotionState::Idle {
-            Ok(st)
-        } else {
-            self.wait_idle("STATUS (waiting for an earlier motion to end)")
+        match st.state {
+            MotionState::Idle => Ok(st),
+            MotionState::Fault => self.wait_idle(what),
+            _ => self.wait_idle(&format!("{what} (waiting for an earlier motion to end)")),
         }
     }
 
     fn home_link(&mut self) -> LinkResult<()> {
+        // Like a move, homing first waits for a motion left over from an earlier call, instead
+        // of being refused with BUSY.
+        self.idle_status("HOME")?;
         self.request(Command::Home)?;
         let st = self.wait_idle("HOME")?;
         if !st.homed {
-            return Err(LinkError::Hal(HalError::DeviceError {
+            return Err(LinkError::Hal(HalError::DeviceFailed {
                 device: self.device.clone(),
                 command: "HOME".into(),
                 reason: format!(
-                    "homing ended without a home (faults {:?})",
-                    st.faults.names()
+                    "homing ended without finding the home sensor (faults: {})",
+                    fault_list(st.faults)
                 ),
             }));
         }
@@ -591,7 +685,9 @@ impl SerialTurntable {
                     return Ok(());
                 }
                 Err(LinkError::Hal(e @ HalError::WrongDevice { .. })) => return Err(e),
-                Err(LinkError::Hal(e @ HalError::DeviceError { .. })) => return Err(e),
+                Err(LinkError::Hal(
+                    e @ (HalError::DeviceError { .. } | HalError::DeviceFailed { .. }),
+                )) => return Err(e),
                 Err(LinkError::Hal(e)) => last = e.to_string(),
                 Err(LinkError::Lost(w)) => last = w,
             }
@@ -718,20 +814,20 @@ impl SerialTurntable {
             }
             let lost_deg = error as f64 * 360.0 / self.hello.steps_per_rev as f64;
             if corrections == self.config.max_corrections {
-                return Err(LinkError::Hal(HalError::DeviceError {
+                return Err(LinkError::Hal(HalError::DeviceFailed {
                     device: self.device.clone(),
                     command: what,
                     reason: format!(
-                        "lost steps: stopped {lost_deg:.3}° short of the target after {corrections} corrective GOTOs (faults {:?})",
-                        st.faults.names()
+                        "lost steps: stopped {lost_deg:.3}° short of the target after {corrections} corrective GOTOs (faults: {})",
+                        fault_list(st.faults)
                     ),
                 }));
             }
             corrections += 1;
             tracing::warn!(
                 device = %self.device,
-                "`{what}` lost {lost_deg:.3}° (faults {:?}), corrective GOTO {corrections} of {}",
-                st.faults.names(),
+                "`{what}` lost {lost_deg:.3}° (faults: {}), corrective GOTO {corrections} of {}",
+                fault_list(st.faults),
                 self.config.max_corrections
             );
             let goto = self.goto_command(target_steps)?;
@@ -798,7 +894,9 @@ impl Turntable for SerialTurntable {
         let spr = self.hello.steps_per_rev as i64;
         let wanted =
             ((angle_rad.rem_euclid(TAU) / TAU * spr as f64).round() as i64).rem_euclid(spr);
-        let here = self.with_recovery(|tt| tt.idle_status())?.position_steps as i64;
+        let here = self
+            .with_recovery(|tt| tt.idle_status("GOTO"))?
+            .position_steps as i64;
         let target_steps = here + shortest_delta(wanted - here, spr);
         self.run_move(Plan::Goto { target_steps })
     }
@@ -814,7 +912,9 @@ impl Turntable for SerialTurntable {
         let delta_mdeg = mdeg as i32;
         let known_before = self.last_position_steps;
         let reconnects_before = self.reconnects;
-        let here = self.with_recovery(|tt| tt.idle_status())?.position_steps as i64;
+        let here = self
+            .with_recovery(|tt| tt.idle_status("MOVE"))?
+            .position_steps as i64;
         let delta_steps = mdeg_to_steps(delta_mdeg as i64, self.hello.steps_per_rev);
         let plan = match known_before {
             // Re-powered before the move was sent: move relative to where it stood before.

@@ -275,6 +275,8 @@ pub enum ErrorCode {
     NotHomed,
     /// A motion command arrived while moving, settling or homing.
     Busy,
+    /// A motion command arrived in the `FAULT` state (`STOP` clears it).
+    Fault,
     /// `MOVE` refused because the last move lost steps (use `GOTO` or `HOME`).
     Stall,
     /// The line exceeded [`MAX_LINE_LEN`]; it was discarded.
@@ -290,6 +292,7 @@ impl ErrorCode {
             ErrorCode::BadArg => "BADARG",
             ErrorCode::NotHomed => "NOTHOMED",
             ErrorCode::Busy => "BUSY",
+            ErrorCode::Fault => "FAULT",
             ErrorCode::Stall => "STALL",
             ErrorCode::TooLong => "TOOLONG",
         }
@@ -302,6 +305,7 @@ impl ErrorCode {
             "BADARG" => ErrorCode::BadArg,
             "NOTHOMED" => ErrorCode::NotHomed,
             "BUSY" => ErrorCode::Busy,
+            "FAULT" => ErrorCode::Fault,
             "STALL" => ErrorCode::Stall,
             "TOOLONG" => ErrorCode::TooLong,
             _ => return None,
@@ -681,7 +685,9 @@ impl<'a> Fields<'a> {
 }
 
 /// Decodes one line (with or without its newline) as a reply. Unknown `key=value` fields are
-/// ignored, so a newer firmware may add fields.
+/// ignored in every reply (`HOME` and `STOP` included), so a newer firmware may add fields;
+/// duplicate keys, an unknown error code or an unknown state are [`DecodeError::Syntax`] with
+/// the frame's seq, so the host can report what the device answered.
 pub fn decode_reply(line: &[u8]) -> Result<Reply, DecodeError> {
     let body = unframe(line, REPLY_START)?;
     let tokens: Vec<&str> = body.split(' ').collect();
@@ -700,13 +706,6 @@ pub fn decode_reply(line: &[u8]) -> Result<Reply, DecodeError> {
                 .copied()
                 .ok_or_else(|| syntax("OK without command name".into()))?;
             let fields = Fields::parse(&tokens[3..]).map_err(&syntax)?;
-            let bare = |b: ReplyBody| {
-                if fields.pairs.is_empty() {
-                    Ok(b)
-                } else {
-                    Err(format!("{name} reply has no fields"))
-                }
-            };
             let body: Result<ReplyBody, String> = match name {
                 "HELLO" => (|| {
                     Ok(ReplyBody::Hello(HelloReport {
@@ -717,8 +716,9 @@ pub fn decode_reply(line: &[u8]) -> Result<Reply, DecodeError> {
                         protocol: fields.u32("proto")?,
                     }))
                 })(),
-                "HOME" => bare(ReplyBody::Home),
-                "STOP" => bare(ReplyBody::Stop),
+                // No fields defined; unknown ones are ignored as for every reply.
+                "HOME" => Ok(ReplyBody::Home),
+                "STOP" => Ok(ReplyBody::Stop),
                 "GOTO" => fields
                     .i32("target")
                     .map(|target_steps| ReplyBody::Goto { target_steps }),
@@ -916,12 +916,33 @@ mod tests {
                     state: MotionState::Homing,
                     homed: false,
                     position_steps: 12_000,
-                    target_steps: 55_680,
+                    // While homing: the end of the 1.5-turn search.
+                    target_steps: 86_400,
                     speed_mdeg_s: 30_000,
                     faults: FaultFlags::default(),
                 }))
             ),
-            "!3 OK STATUS state=HOMING homed=0 pos=12000 target=55680 speed=30000 faults=00*F7\n"
+            "!3 OK STATUS state=HOMING homed=0 pos=12000 target=86400 speed=30000 faults=00*65\n"
+        );
+        assert_eq!(
+            rep(
+                0,
+                Outcome::Err {
+                    code: ErrorCode::TooLong,
+                    text: format!("line exceeds {MAX_LINE_LEN} bytes"),
+                }
+            ),
+            "!0 ERR TOOLONG line exceeds 128 bytes*C1\n"
+        );
+        assert_eq!(
+            rep(
+                8,
+                Outcome::Err {
+                    code: ErrorCode::Fault,
+                    text: "faults 04, STOP clears".into()
+                }
+            ),
+            "!8 ERR FAULT faults 04, STOP clears*8D\n"
         );
         assert_eq!(
             rep(
@@ -942,6 +963,40 @@ mod tests {
             ),
             "!6 ERR BUSY state MOVING*2C\n"
         );
+    }
+
+    fn framed(body: &str) -> Vec<u8> {
+        format!("{body}*{:02X}", crc8(body.as_bytes())).into_bytes()
+    }
+
+    #[test]
+    fn unknown_fields_are_ignored_in_every_reply_but_unknown_codes_and_states_are_not() {
+        // HOME and STOP define no fields; a newer firmware's extra ones are ignored there too.
+        let r = decode_reply(&framed("!4 OK HOME eta=3000")).unwrap();
+        assert_eq!(r.outcome, Outcome::Ok(ReplyBody::Home));
+        let r = decode_reply(&framed("!5 OK STOP decel=90000")).unwrap();
+        assert_eq!(r.outcome, Outcome::Ok(ReplyBody::Stop));
+        assert!(decode_reply(&framed("!5 OK STOP a=1 a=2")).is_err());
+        // What the host cannot read is a syntax error carrying the frame's seq.
+        for (line, why) in [
+            ("!6 ERR JAMMED blocked", "unknown error code `JAMMED`"),
+            (
+                "!7 OK STATUS state=BRAKING homed=1 pos=0 target=0 speed=1 faults=00",
+                "unknown state `BRAKING`",
+            ),
+            (
+                "!8 OK HELLO model=KREISEL-TT fw=1.3.0-with-a-long-tail spr=57600 sn=X proto=1",
+                "field `fw`",
+            ),
+        ] {
+            match decode_reply(&framed(line)) {
+                Err(DecodeError::Syntax {
+                    seq: Some(_),
+                    reason,
+                }) => assert!(reason.contains(why), "{reason}"),
+                other => panic!("{line}: {other:?}"),
+            }
+        }
     }
 
     #[test]
@@ -1045,6 +1100,7 @@ mod tests {
             Just(ErrorCode::BadArg),
             Just(ErrorCode::NotHomed),
             Just(ErrorCode::Busy),
+            Just(ErrorCode::Fault),
             Just(ErrorCode::Stall),
             Just(ErrorCode::TooLong),
         ]

@@ -55,7 +55,7 @@ use kreisel_hal::fsutil::{read_json, write_json_atomic};
 use kreisel_hal::geometry::base_from_turntable;
 use kreisel_hal::geometry::{Intrinsics, Pose, PoseRecord};
 use kreisel_hal::{HalError, Result};
-use kreisel_sim::objects::Symmetry;
+use kreisel_models::symmetry::Symmetry;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

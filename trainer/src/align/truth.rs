@@ -11,16 +11,17 @@
 //!   this is the same for every equivalent truth.
 //! - **rotation error** (deg): the angle of `E_R⁻¹ · R_0 · R_s⁻¹`; for an object with a
 //!   symmetry the minimum over the symmetry rotations `S` of the object
-//!   (`E_R⁻¹ · R_0 · S · R_s⁻¹`): all `k·2π/order` for a discrete symmetry, a scan of the
-//!   angle about the axis (0.05° steps, then refined) for a continuous one.
-//! - **axis error** (deg, symmetric objects only): the angle between the symmetry axis of
-//!   sequence `s` mapped by the estimate (`E_R·R_s·a`) and by the truth (`R_0·a`), as
-//!   directions. For a continuous symmetry this is the rotation error (the minimum over the
-//!   rotations about the axis equals the angle between the mapped axes).
+//!   (`E_R⁻¹ · R_0 · S · R_s⁻¹`, [`Symmetry::angle_between`]: in closed form over a
+//!   continuous axis, over every element of the discrete group).
+//! - **axis error** (deg, objects with a continuous symmetry axis only): the angle between
+//!   the axis of sequence `s` mapped by the estimate (`E_R·R_s·a`) and by the truth (`R_0·a`),
+//!   as directions, or as lines (at most 90°) when the symmetry flips the axis end over end.
+//!   For a continuous symmetry this is the rotation error (the minimum over the rotations
+//!   about the axis, and the flips, equals the angle between the mapped axes).
 
-use kreisel_hal::geometry::{rotation_angle_between, Pose};
-use kreisel_sim::objects::Symmetry;
-use nalgebra::{Unit, UnitQuaternion, Vector3};
+use kreisel_hal::geometry::Pose;
+use kreisel_models::symmetry::Symmetry;
+use nalgebra::{Unit, Vector3};
 use serde::{Deserialize, Serialize};
 
 /// The error of one `seq0_from_seq_s` against the truth.
@@ -49,53 +50,16 @@ pub fn alignment_error(
     let o_0 = t0.translation.vector;
     let mapped = estimate * nalgebra::Point3::from(o_s);
     let translation_error_mm = (mapped.coords - o_0).norm() * 1e3;
-    let truth = |s: &UnitQuaternion<f64>| t0.rotation * s * ts.rotation.inverse();
-    let angle_to = |s: &UnitQuaternion<f64>| rotation_angle_between(&estimate.rotation, &truth(s));
-    let (rotation_rad, axis_error_deg) = match symmetry {
-        Symmetry::None => (angle_to(&UnitQuaternion::identity()), None),
-        Symmetry::Discrete { axis, order } => {
-            let a = Unit::new_normalize(Vector3::from(*axis));
-            let order = (*order).max(1);
-            let best = (0..order)
-                .map(|k| {
-                    angle_to(&UnitQuaternion::from_axis_angle(
-                        &a,
-                        k as f64 * std::f64::consts::TAU / order as f64,
-                    ))
-                })
-                .fold(f64::INFINITY, f64::min);
-            (best, Some(axis_angle_deg(estimate, t0, ts, &a)))
+    // min_S angle(E_R⁻¹·R_0·S·R_s⁻¹) = min_S angle((R_0·S)⁻¹·E_R·R_s).
+    let rotation_rad = symmetry.angle_between(&t0.rotation, &(estimate.rotation * ts.rotation));
+    let axis_error_deg = symmetry.continuous_axis().map(|a| {
+        let deg = axis_angle_deg(estimate, t0, ts, &a);
+        if symmetry.flips_axis() {
+            deg.min(180.0 - deg)
+        } else {
+            deg
         }
-        Symmetry::Continuous { axis } => {
-            let a = Unit::new_normalize(Vector3::from(*axis));
-            let f = |phi: f64| angle_to(&UnitQuaternion::from_axis_angle(&a, phi));
-            let steps = 7200;
-            let step = std::f64::consts::TAU / steps as f64;
-            let (mut best_phi, mut best) = (0.0, f64::INFINITY);
-            for k in 0..steps {
-                let phi = k as f64 * step;
-                let v = f(phi);
-                if v < best {
-                    best = v;
-                    best_phi = phi;
-                }
-            }
-            // Golden-section refinement within one step either side.
-            let (mut lo, mut hi) = (best_phi - step, best_phi + step);
-            let g = 0.5 * (5f64.sqrt() - 1.0);
-            for _ in 0..60 {
-                let m1 = hi - g * (hi - lo);
-                let m2 = lo + g * (hi - lo);
-                if f(m1) < f(m2) {
-                    hi = m2;
-                } else {
-                    lo = m1;
-                }
-            }
-            let best = best.min(f(0.5 * (lo + hi)));
-            (best, Some(axis_angle_deg(estimate, t0, ts, &a)))
-        }
-    };
+    });
     TruthError {
         sequence,
         rotation_error_deg: rotation_rad.to_degrees(),
@@ -113,7 +77,8 @@ fn axis_angle_deg(estimate: &Pose, t0: &Pose, ts: &Pose, a: &Unit<Vector3<f64>>)
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::{Isometry3, Translation3};
+    use kreisel_models::symmetry::DiscreteGenerator;
+    use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 
     fn pose(axis: [f64; 3], angle_deg: f64, t: [f64; 3]) -> Pose {
         Isometry3::from_parts(
@@ -130,14 +95,14 @@ mod tests {
         let t0 = pose([0.0, 0.0, 1.0], 30.0, [0.01, -0.01, 0.05]);
         let ts = pose([1.0, 0.0, 0.2], 80.0, [-0.01, 0.005, 0.03]);
         let truth = t0 * ts.inverse();
-        let e = alignment_error(1, &truth, &t0, &ts, &Symmetry::None);
+        let e = alignment_error(1, &truth, &t0, &ts, &Symmetry::none());
         assert!(
             e.rotation_error_deg < 1e-4 && e.translation_error_mm < 1e-9,
             "{e:?}"
         );
         // The other direction (Ts · T0⁻¹) is wrong.
         let wrong = ts * t0.inverse();
-        let e = alignment_error(1, &wrong, &t0, &ts, &Symmetry::None);
+        let e = alignment_error(1, &wrong, &t0, &ts, &Symmetry::none());
         assert!(e.rotation_error_deg > 10.0, "{e:?}");
     }
 
@@ -151,7 +116,7 @@ mod tests {
             * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), 3f64.to_radians())
             * Translation3::from(-o0);
         let estimate = turn * (t0 * ts.inverse());
-        let e = alignment_error(2, &estimate, &t0, &ts, &Symmetry::None);
+        let e = alignment_error(2, &estimate, &t0, &ts, &Symmetry::none());
         assert!((e.rotation_error_deg - 3.0).abs() < 1e-9, "{e:?}");
         assert!((e.translation_error_mm - 1.5).abs() < 1e-9, "{e:?}");
     }
@@ -163,26 +128,44 @@ mod tests {
         let axis = [0.0, 0.0, 1.0];
         let spin = pose(axis, 77.0, [0.0, 0.0, 0.0]);
         let estimate = t0 * spin * ts.inverse();
-        let asym = alignment_error(1, &estimate, &t0, &ts, &Symmetry::None);
+        let asym = alignment_error(1, &estimate, &t0, &ts, &Symmetry::none());
         assert!((asym.rotation_error_deg - 77.0).abs() < 1e-6, "{asym:?}");
-        let sym = alignment_error(1, &estimate, &t0, &ts, &Symmetry::Continuous { axis });
+        let sym = alignment_error(1, &estimate, &t0, &ts, &Symmetry::continuous(axis).unwrap());
         assert!(sym.rotation_error_deg < 1e-4, "{sym:?}");
         assert!(sym.axis_error_deg.unwrap() < 1e-6);
         assert!(sym.translation_error_mm < 1e-9);
         // A tilt of the axis is not hidden by the symmetry.
         let tilt = pose([1.0, 0.0, 0.0], 2.0, [0.0, 0.0, 0.0]);
         let estimate = t0 * tilt * spin * ts.inverse();
-        let e = alignment_error(1, &estimate, &t0, &ts, &Symmetry::Continuous { axis });
+        let e = alignment_error(1, &estimate, &t0, &ts, &Symmetry::continuous(axis).unwrap());
         assert!((e.rotation_error_deg - 2.0).abs() < 1e-4, "{e:?}");
         assert!((e.axis_error_deg.unwrap() - 2.0).abs() < 1e-6, "{e:?}");
         // A discrete symmetry forgives only its own steps.
         let quarter = pose(axis, 90.0, [0.0, 0.0, 0.0]);
         let estimate = t0 * quarter * ts.inverse();
-        let d4 = Symmetry::Discrete { axis, order: 4 };
-        let d3 = Symmetry::Discrete { axis, order: 3 };
+        let d4 = Symmetry::cyclic(axis, 4).unwrap();
+        let d3 = Symmetry::cyclic(axis, 3).unwrap();
         assert!(alignment_error(1, &estimate, &t0, &ts, &d4).rotation_error_deg < 1e-4);
         assert!(
             (alignment_error(1, &estimate, &t0, &ts, &d3).rotation_error_deg - 30.0).abs() < 1e-6
         );
+        assert!(alignment_error(1, &estimate, &t0, &ts, &d4)
+            .axis_error_deg
+            .is_none());
+        // End over end: a roll turned upside down (and spun) is no error, and its axis
+        // compares as a line; without the flip it is half a turn off.
+        let upside_down = pose([1.0, 1.0, 0.0], 180.0, [0.0, 0.0, 0.0]);
+        let estimate = t0 * spin * upside_down * ts.inverse();
+        let flip = DiscreteGenerator {
+            axis: [1.0, 0.0, 0.0],
+            order: 2,
+        };
+        let roll = Symmetry::new(Some(axis), &[flip]).unwrap();
+        let e = alignment_error(1, &estimate, &t0, &ts, &roll);
+        assert!(e.rotation_error_deg < 1e-4, "{e:?}");
+        assert!(e.axis_error_deg.unwrap() < 1e-6, "{e:?}");
+        let e = alignment_error(1, &estimate, &t0, &ts, &Symmetry::continuous(axis).unwrap());
+        assert!((e.rotation_error_deg - 180.0).abs() < 1e-4, "{e:?}");
+        assert!((e.axis_error_deg.unwrap() - 180.0).abs() < 1e-6, "{e:?}");
     }
 }

@@ -4,6 +4,7 @@
 
 use super::morph::OBJECT;
 use image::{imageops, GrayImage, Rgb, RgbImage};
+use kreisel_hal::draw;
 use kreisel_hal::fsutil::write_png_atomic;
 use kreisel_hal::Result;
 use std::path::Path;
@@ -72,7 +73,15 @@ pub fn contact_sheet(
         imageops::overlay(&mut sheet, &small, x as i64, y as i64);
         let mask_index = i.checked_sub(2);
         if let Some((t, _)) = mask_index.and_then(|j| masks.get(j)) {
-            draw_number(&mut sheet, x + 4, y + 4, *t, 3);
+            draw::label(
+                &mut sheet,
+                i64::from(x) + 4,
+                i64::from(y) + 4,
+                &format!("{t:.1}"),
+                [255, 230, 0],
+                [0, 0, 0],
+                2,
+            );
             if mask_index == Some(chosen) {
                 frame_rect(&mut sheet, x, y, tw, th, Rgb([0, 220, 0]));
             }
@@ -99,61 +108,6 @@ fn frame_rect(img: &mut RgbImage, x: u32, y: u32, w: u32, h: u32, c: Rgb<u8>) {
             for xx in [x + k, (x + w).saturating_sub(1 + k)] {
                 if xx < img.width() && y + j < img.height() {
                     img.put_pixel(xx, y + j, c);
-                }
-            }
-        }
-    }
-}
-
-/// 3×5 glyphs of `0–9` and `.`, one row per `u8` (bits 2..0 = columns left to right).
-const GLYPHS: [[u8; 5]; 11] = [
-    [7, 5, 5, 5, 7],
-    [2, 6, 2, 2, 7],
-    [7, 1, 7, 4, 7],
-    [7, 1, 7, 1, 7],
-    [5, 5, 7, 1, 1],
-    [7, 4, 7, 1, 7],
-    [7, 4, 7, 5, 7],
-    [7, 1, 1, 1, 1],
-    [7, 5, 7, 5, 7],
-    [7, 5, 7, 1, 7],
-    [0, 0, 0, 0, 2],
-];
-
-/// Writes `value` with one decimal in yellow on a dark box.
-fn draw_number(img: &mut RgbImage, x: u32, y: u32, value: f32, scale: u32) {
-    let text = format!("{value:.1}");
-    let glyphs: Vec<usize> = text
-        .chars()
-        .filter_map(|c| {
-            if c == '.' {
-                Some(10)
-            } else {
-                c.to_digit(10).map(|d| d as usize)
-            }
-        })
-        .collect();
-    let (gw, gh) = (4 * scale, 6 * scale);
-    for j in 0..gh + scale {
-        for i in 0..gw * glyphs.len() as u32 + scale {
-            if x + i < img.width() && y + j < img.height() {
-                img.put_pixel(x + i, y + j, Rgb([0, 0, 0]));
-            }
-        }
-    }
-    for (k, g) in glyphs.iter().enumerate() {
-        for (row, bits) in GLYPHS[*g].iter().enumerate() {
-            for col in 0..3u32 {
-                if bits & (4 >> col) != 0 {
-                    for dy in 0..scale {
-                        for dx in 0..scale {
-                            let px = x + scale + k as u32 * gw + col * scale + dx;
-                            let py = y + scale / 2 + row as u32 * scale + dy;
-                            if px < img.width() && py < img.height() {
-                                img.put_pixel(px, py, Rgb([255, 230, 0]));
-                            }
-                        }
-                    }
                 }
             }
         }

@@ -39,8 +39,8 @@ use crate::align::PointCloud;
 use kreisel_hal::fsutil::{read_json, write_atomic, write_json_atomic, write_png_atomic};
 use kreisel_hal::geometry::Intrinsics;
 use kreisel_hal::{HalError, Result};
-use kreisel_sim::objects::Symmetry;
-use nalgebra::{Point3, Unit, UnitQuaternion, Vector3};
+use kreisel_models::symmetry::Symmetry;
+use nalgebra::{Point3, UnitQuaternion, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -603,16 +603,17 @@ fn model_files(
         symmetries_continuous: Vec::new(),
         symmetries_discrete: Vec::new(),
     };
-    match symmetry {
-        Symmetry::None => {}
-        Symmetry::Continuous { axis } => info.symmetries_continuous.push(BopContinuousSymmetry {
-            axis: unit_axis(field, axis)?.into_inner().into(),
+    if let Some(axis) = symmetry.continuous_axis() {
+        info.symmetries_continuous.push(BopContinuousSymmetry {
+            axis: axis.into_inner().into(),
             offset: [0.0; 3],
-        }),
-        Symmetry::Discrete { axis, order } => {
-            info.symmetries_discrete = discrete_symmetries(&unit_axis(field, axis)?, *order)
-        }
+        });
     }
+    info.symmetries_discrete = symmetry
+        .discrete_elements()
+        .iter()
+        .map(transform_rows)
+        .collect();
     Ok((s.into_bytes(), info))
 }
 
@@ -623,32 +624,18 @@ fn tidy(v: f64) -> f64 {
     (v * per_mm).round() / per_mm
 }
 
-fn unit_axis(field: &str, axis: &[f64; 3]) -> Result<Unit<Vector3<f64>>> {
-    let v = Vector3::from(*axis);
-    if !v.iter().all(|c| c.is_finite()) {
-        return Err(HalError::invalid(field, "symmetry axis is not finite"));
+/// A rotation about the object origin as BOP's 4 × 4 row-major transform, translation 0 mm.
+pub fn transform_rows(rotation: &UnitQuaternion<f64>) -> [f64; 16] {
+    let r = rotation.to_rotation_matrix();
+    let m = r.matrix();
+    let mut out = [0.0; 16];
+    for row in 0..3 {
+        for col in 0..3 {
+            out[row * 4 + col] = m[(row, col)];
+        }
     }
-    Unit::try_new(v, 1e-9).ok_or_else(|| HalError::invalid(field, "symmetry axis has zero length"))
-}
-
-/// The `order − 1` non-identity rotations by `2πk / order` about `axis` (through the object
-/// origin) as 4 × 4 row-major transforms, translation 0 mm. None for `order` 0 or 1.
-pub fn discrete_symmetries(axis: &Unit<Vector3<f64>>, order: u32) -> Vec<[f64; 16]> {
-    (1..order.max(1))
-        .map(|k| {
-            let angle = std::f64::consts::TAU * k as f64 / order as f64;
-            let r = UnitQuaternion::from_axis_angle(axis, angle).to_rotation_matrix();
-            let m = r.matrix();
-            let mut out = [0.0; 16];
-            for row in 0..3 {
-                for col in 0..3 {
-                    out[row * 4 + col] = m[(row, col)];
-                }
-            }
-            out[15] = 1.0;
-            out
-        })
-        .collect()
+    out[15] = 1.0;
+    out
 }
 
 /// The largest distance between two of `points` (0 for fewer than two), **exact** up to
@@ -788,21 +775,48 @@ mod tests {
 
     #[test]
     fn discrete_symmetries_are_the_nontrivial_turns() {
-        let z = Vector3::z_axis();
-        assert!(discrete_symmetries(&z, 1).is_empty());
-        assert!(discrete_symmetries(&z, 0).is_empty());
-        let m = discrete_symmetries(&z, 4);
+        let info = |sym: &Symmetry| {
+            let mut cloud = PointCloud::default();
+            cloud.points_m.push(Point3::new(0.01, 0.0, 0.0));
+            let points = model_points_mm(&cloud);
+            model_files("m", &cloud, &points, sym).unwrap().1
+        };
+        assert!(info(&Symmetry::none()).symmetries_discrete.is_empty());
+        let m = info(&Symmetry::cyclic([0.0, 0.0, 1.0], 4).unwrap()).symmetries_discrete;
         assert_eq!(m.len(), 3);
         // 90° about z: x → y.
         let quarter = [
             0.0, -1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
         ];
-        for (a, b) in m[0].iter().zip(quarter) {
-            assert!((a - b).abs() < 1e-12, "{:?}", m[0]);
-        }
+        assert!(
+            m.iter()
+                .any(|t| t.iter().zip(quarter).all(|(a, b)| (a - b).abs() < 1e-12)),
+            "{m:?}"
+        );
         // 180°: diag(-1, -1, 1).
-        assert!((m[1][0] + 1.0).abs() < 1e-12 && (m[1][5] + 1.0).abs() < 1e-12);
-        assert!((m[1][10] - 1.0).abs() < 1e-12);
+        assert!(m
+            .iter()
+            .any(|t| (t[0] + 1.0).abs() < 1e-12 && (t[5] + 1.0).abs() < 1e-12 && t[10] == 1.0));
+        // A roll: its axis as the continuous symmetry and the end-over-end flip (about x:
+        // diag(1, -1, -1)) as the discrete one, both written.
+        let flip = kreisel_models::symmetry::DiscreteGenerator {
+            axis: [1.0, 0.0, 0.0],
+            order: 2,
+        };
+        let roll = info(&Symmetry::new(Some([0.0, 0.0, 3.0]), &[flip]).unwrap());
+        assert_eq!(roll.symmetries_continuous.len(), 1);
+        assert_eq!(roll.symmetries_continuous[0].axis, [0.0, 0.0, 1.0]);
+        assert_eq!(roll.symmetries_discrete.len(), 1);
+        let d = roll.symmetries_discrete[0];
+        let expected = [
+            1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+        ];
+        assert!(
+            d.iter().zip(expected).all(|(a, b)| (a - b).abs() < 1e-12),
+            "{d:?}"
+        );
+        let json = serde_json::to_value(&roll).unwrap();
+        assert!(json["symmetries_continuous"].is_array() && json["symmetries_discrete"].is_array());
     }
 
     #[test]
@@ -955,11 +969,8 @@ mod tests {
             cloud.colours_rgb.push([i as u8, 10, 20]);
         }
         let intr = Intrinsics::from_hfov(640, 480, 1.0);
-        let sym = Symmetry::Discrete {
-            axis: [0.0, 0.0, 2.0],
-            order: 2,
-        };
-        let none = Symmetry::None;
+        let sym = Symmetry::cyclic([0.0, 0.0, 2.0], 2).unwrap();
+        let none = Symmetry::none();
         let objects = [
             RootObject {
                 obj_id: 3,
@@ -1013,20 +1024,18 @@ mod tests {
             },
         ];
         assert!(write_root_parts(dir.path(), &intr, &dup).is_err());
-        let cont = Symmetry::Continuous {
-            axis: [0.0, 0.0, 0.0],
-        };
+        let empty = PointCloud::default();
         let bad = [RootObject {
             obj_id: 1,
             name: "a",
-            cloud: &cloud,
-            symmetry: &cont,
+            cloud: &empty,
+            symmetry: &none,
         }];
         let err = write_root_parts(dir.path(), &intr, &bad)
             .unwrap_err()
             .to_string();
         assert!(
-            err.contains("zero length") && err.contains("model a"),
+            err.contains("no points") && err.contains("model a"),
             "{err}"
         );
     }

@@ -71,8 +71,8 @@ use image::{Luma, Rgb};
 use kreisel_hal::geometry::{quaternion_wxyz, Pose};
 use kreisel_hal::{HalError, Result};
 use kreisel_models::pose::{push_towards_red, xy_to_unit};
-use kreisel_sim::objects::Symmetry;
-use nalgebra::{Translation3, Unit, UnitQuaternion, Vector3};
+use kreisel_models::symmetry::Symmetry;
+use nalgebra::{Translation3, UnitQuaternion, Vector3};
 use rand::Rng;
 use rand_pcg::Pcg64Mcg;
 
@@ -107,61 +107,11 @@ impl Default for PoseConfig {
 pub const MAX_DRAWS: u32 = 8;
 
 /// The canonical representative of `camera_from_object`'s rotation over the object's symmetry
-/// (thesis 7.1.7: indistinguishable poses get one ground truth).
-///
-/// Of all rotations `R·S` (`S` a symmetry), the one whose reference direction `e` (a fixed
-/// object-frame vector perpendicular to the symmetry axis) points most towards the camera: the
-/// target is `−z` projected onto the plane perpendicular to the axis in camera coordinates
-/// (`+x` projected when the axis looks straight at the camera). Continuous symmetries reach the
-/// target exactly, discrete ones take the nearest of their `order` rotations. The choice
+/// (thesis 7.1.7: indistinguishable poses get one ground truth): [`Symmetry::canonical`], which
 /// commutes with turns about the optical axis (`canonical(Rz·R) = Rz·canonical(R)`), so an
 /// in-plane rotated sample and its view have consistent targets.
 pub fn canonical_rotation(r: &UnitQuaternion<f64>, symmetry: &Symmetry) -> UnitQuaternion<f64> {
-    let (axis, order) = match symmetry {
-        Symmetry::None => return *r,
-        Symmetry::Continuous { axis } => (axis, None),
-        Symmetry::Discrete { axis, order } => (axis, Some((*order).max(1))),
-    };
-    let a = Vector3::from(*axis);
-    if a.norm() < 1e-12 {
-        return *r;
-    }
-    let a = a.normalize();
-    let helper = if a.x.abs() < 0.9 {
-        Vector3::x()
-    } else {
-        Vector3::y()
-    };
-    let e = a.cross(&helper).normalize();
-    let a_cam = r * a;
-    let mut target = -Vector3::z() + a_cam * a_cam.z;
-    if target.norm() < 1e-9 {
-        target = Vector3::x() - a_cam * a_cam.x;
-    }
-    let target = target.normalize();
-    let axis_unit = Unit::new_normalize(a);
-    match order {
-        None => {
-            let e_cam = r * e;
-            let phi = e_cam.cross(&target).dot(&a_cam).atan2(e_cam.dot(&target));
-            r * UnitQuaternion::from_axis_angle(&axis_unit, phi)
-        }
-        Some(n) => {
-            let mut best = (*r, f64::MIN);
-            for k in 0..n {
-                let s = UnitQuaternion::from_axis_angle(
-                    &axis_unit,
-                    std::f64::consts::TAU * k as f64 / n as f64,
-                );
-                let candidate = r * s;
-                let score = (candidate * e).dot(&target);
-                if score > best.1 + 1e-12 {
-                    best = (candidate, score);
-                }
-            }
-            best.0
-        }
-    }
+    symmetry.canonical(r)
 }
 
 /// The turn about the camera's optical axis by `angle` (radians) as a pose.
@@ -462,6 +412,7 @@ fn box_of(centres: &[[f64; 2]], hidden: Option<&Rect>) -> Rect {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::Unit;
 
     fn q(axis: [f64; 3], angle: f64) -> UnitQuaternion<f64> {
         UnitQuaternion::from_axis_angle(&Unit::new_normalize(Vector3::from(axis)), angle)
@@ -469,47 +420,49 @@ mod tests {
 
     #[test]
     fn canonical_rotation_is_the_same_for_symmetric_poses_and_commutes_with_in_plane_turns() {
+        use kreisel_models::symmetry::DiscreteGenerator;
         let base = q([0.3, -0.5, 0.8], 1.1);
-        for symmetry in [
-            Symmetry::Continuous {
-                axis: [0.0, 0.0, 1.0],
-            },
-            Symmetry::Discrete {
-                axis: [0.0, 1.0, 0.0],
-                order: 4,
-            },
-        ] {
-            let (axis, steps): ([f64; 3], Vec<f64>) = match symmetry {
-                Symmetry::Continuous { axis } => (axis, vec![0.0, 0.4, 2.0, -2.9]),
-                Symmetry::Discrete { axis, .. } => (
-                    axis,
-                    (0..4)
-                        .map(|k| k as f64 * std::f64::consts::FRAC_PI_2)
-                        .collect(),
-                ),
-                Symmetry::None => unreachable!(),
-            };
+        let z = [0.0, 0.0, 1.0];
+        let flip = DiscreteGenerator {
+            axis: [1.0, 0.0, 0.0],
+            order: 2,
+        };
+        let cases: [(Symmetry, Vec<UnitQuaternion<f64>>); 3] = [
+            (
+                Symmetry::continuous(z).unwrap(),
+                [0.0, 0.4, 2.0, -2.9].iter().map(|&s| q(z, s)).collect(),
+            ),
+            (
+                Symmetry::cyclic([0.0, 1.0, 0.0], 4).unwrap(),
+                (0..4)
+                    .map(|k| q([0.0, 1.0, 0.0], k as f64 * std::f64::consts::FRAC_PI_2))
+                    .collect(),
+            ),
+            // A roll: any turn about its axis, also after the end-over-end flip.
+            (
+                Symmetry::new(Some(z), &[flip]).unwrap(),
+                [0.0, 0.4, 2.0, -2.9]
+                    .iter()
+                    .flat_map(|&s| [q(z, s), q([1.0, 0.0, 0.0], std::f64::consts::PI) * q(z, s)])
+                    .collect(),
+            ),
+        ];
+        for (symmetry, equivalents) in cases {
             let c0 = canonical_rotation(&base, &symmetry);
-            for s in steps {
-                let equivalent = base * q(axis, s);
+            // The representative is one of the symmetric poses.
+            assert!(symmetry.angle_between(&base, &c0) < 1e-9, "{symmetry:?}");
+            for s in equivalents {
+                let equivalent = base * s;
                 let c = canonical_rotation(&equivalent, &symmetry);
-                assert!(c.angle_to(&c0) < 1e-9, "{symmetry:?} step {s}");
+                assert!(c.angle_to(&c0) < 1e-9, "{symmetry:?} {s:?}");
                 for turn in [0.3, -2.0, 3.0] {
-                    let rz = q([0.0, 0.0, 1.0], turn);
+                    let rz = q(z, turn);
                     let lhs = canonical_rotation(&(rz * equivalent), &symmetry);
                     assert!(lhs.angle_to(&(rz * c0)) < 1e-9);
                 }
             }
-            // The representative is one of the symmetric poses.
-            let diff = base.inverse() * c0;
-            let axis_v = Vector3::from(axis).normalize();
-            let (dir, angle) = diff
-                .axis_angle()
-                .map(|(a, t)| (a.into_inner(), t))
-                .unwrap_or((axis_v, 0.0));
-            assert!(angle < 1e-9 || dir.cross(&axis_v).norm() < 1e-9);
         }
-        let plain = canonical_rotation(&base, &Symmetry::None);
+        let plain = canonical_rotation(&base, &Symmetry::none());
         assert_eq!(plain, base);
     }
 

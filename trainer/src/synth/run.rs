@@ -4,16 +4,15 @@
 use super::background::{BackgroundBank, BackgroundConfig};
 use super::bop;
 use super::pose::{generate_pose_sample, PoseConfig, PoseSampleRecord};
-use super::seg::{
-    generate_scene, write_scene, DistractorBank, SegConfig, SegContext, SegSceneRecord,
-};
+use super::seg::distractors::DistractorBank;
+use super::seg::{generate_scene, write_scene, SegConfig, SegContext, SegSceneRecord};
 use super::sheet;
 use super::source::{load_model, ObjectModel, SplitRecord};
 use super::{Split, SYNTH_FORMAT_VERSION};
 use kreisel_hal::fsutil::write_json_atomic;
 use kreisel_hal::{HalError, Result};
 use kreisel_models::classes::ClassList;
-use kreisel_sim::objects::Symmetry;
+use kreisel_models::symmetry::Symmetry;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -249,7 +248,7 @@ pub fn run_synth(
                 id: m.class_id,
                 name: m.name.clone(),
                 model_dir: m.dir.clone(),
-                symmetry: m.symmetry,
+                symmetry: m.symmetry.clone(),
                 pose_crop_px: m.pose_crop_px,
                 pose_reference_distance_m: m.reference_distance_m,
                 views,

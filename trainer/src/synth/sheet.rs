@@ -8,6 +8,7 @@ use super::source::ObjectModel;
 use super::Split;
 use image::imageops::{resize, FilterType};
 use image::{Rgb, RgbImage};
+use kreisel_hal::draw;
 use kreisel_hal::fsutil::write_png_atomic;
 use kreisel_hal::{HalError, Result};
 use nalgebra::{Matrix3, Point3};
@@ -142,18 +143,20 @@ pub fn draw_ground_truth(img: &mut RgbImage, s: &PoseSampleRecord, axis_m: f64) 
             (Point3::new(0.0, 0.0, axis_m), [60, 120, 255]),
         ] {
             if let Some(e) = project(axis) {
-                draw_line(img, o, e, colour, width);
+                draw::line(img, o, e, colour, width);
             }
         }
         for a in 0..48 {
             let t = a as f64 / 48.0 * std::f64::consts::TAU;
             let r = 3.0 * width as f64;
-            put(
+            let (x, y) = (o.0 + r * t.cos(), o.1 + r * t.sin());
+            draw::fill_rect(
                 img,
-                o.0 + r * t.cos(),
-                o.1 + r * t.sin(),
+                x.floor() as i64,
+                y.floor() as i64,
+                x.floor() as i64 + width,
+                y.floor() as i64 + width,
                 [255, 255, 255],
-                width,
             );
         }
     }
@@ -165,32 +168,7 @@ pub fn draw_ground_truth(img: &mut RgbImage, s: &PoseSampleRecord, axis_m: f64) 
             ((x1, y1), (x0, y1)),
             ((x0, y1), (x0, y0)),
         ] {
-            draw_line(img, a, b, [255, 230, 0], width);
+            draw::line(img, a, b, [255, 230, 0], width);
         }
-    }
-}
-
-fn put(img: &mut RgbImage, x: f64, y: f64, colour: [u8; 3], width: i64) {
-    for dy in 0..width {
-        for dx in 0..width {
-            let (px, py) = (x.floor() as i64 + dx, y.floor() as i64 + dy);
-            if px >= 0 && py >= 0 && (px as u32) < img.width() && (py as u32) < img.height() {
-                img.put_pixel(px as u32, py as u32, Rgb(colour));
-            }
-        }
-    }
-}
-
-fn draw_line(img: &mut RgbImage, a: (f64, f64), b: (f64, f64), colour: [u8; 3], width: i64) {
-    let steps = ((b.0 - a.0).abs().max((b.1 - a.1).abs()).ceil() as usize).clamp(1, 4096);
-    for i in 0..=steps {
-        let t = i as f64 / steps as f64;
-        put(
-            img,
-            a.0 + t * (b.0 - a.0),
-            a.1 + t * (b.1 - a.1),
-            colour,
-            width,
-        );
     }
 }

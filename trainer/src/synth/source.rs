@@ -8,7 +8,7 @@ use image::RgbaImage;
 use kreisel_hal::fsutil::read_json;
 use kreisel_hal::geometry::{Intrinsics, Pose};
 use kreisel_hal::{HalError, Result};
-use kreisel_sim::objects::Symmetry;
+use kreisel_models::symmetry::Symmetry;
 use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -171,7 +171,7 @@ pub fn load_model(dir: &Path, class_id: u8, seed: u64, val_fraction: f64) -> Res
         class_id,
         name: record.name.clone(),
         dir: dir.to_path_buf(),
-        symmetry: record.symmetry,
+        symmetry: record.symmetry.clone(),
         intrinsics,
         views,
         cloud,
@@ -200,7 +200,11 @@ fn load_view(dir: &Path, name: &str, intrinsics: &Intrinsics) -> Result<View> {
         ));
     }
     let [bx, by, bw, bh] = record.rgbd_box_px;
-    if bw == 0 || bh == 0 || bx + bw > full.width() || by + bh > full.height() {
+    // Checked: the box is read from a file, and a wrapped `bx + bw` (release builds) would
+    // pass the bounds check.
+    let inside =
+        |start: u32, len: u32, size: u32| start.checked_add(len).is_some_and(|e| e <= size);
+    if bw == 0 || bh == 0 || !inside(bx, bw, full.width()) || !inside(by, bh, full.height()) {
         return Err(HalError::bad_file(
             dir.join("view.json"),
             format!(
@@ -211,8 +215,11 @@ fn load_view(dir: &Path, name: &str, intrinsics: &Intrinsics) -> Result<View> {
     }
     let x0 = bx.saturating_sub(CUTOUT_MARGIN_PX);
     let y0 = by.saturating_sub(CUTOUT_MARGIN_PX);
-    let x1 = (bx + bw + CUTOUT_MARGIN_PX).min(full.width());
-    let y1 = (by + bh + CUTOUT_MARGIN_PX).min(full.height());
+    // Inside the image (checked above), so `bx + bw` fits; the margin saturates.
+    let x1 = (bx + bw).saturating_add(CUTOUT_MARGIN_PX).min(full.width());
+    let y1 = (by + bh)
+        .saturating_add(CUTOUT_MARGIN_PX)
+        .min(full.height());
     let rgba = image::imageops::crop_imm(&full, x0, y0, x1 - x0, y1 - y0).to_image();
     let depth_path = dir.join("depth.png");
     let depth_m = match record.depth_scale_m {
@@ -304,6 +311,58 @@ mod tests {
         assert_eq!(validation_count(40, 0.2), 8);
         assert_eq!(validation_count(40, 0.0), 0);
         assert_eq!(validation_count(3, 1.0), 2);
+    }
+
+    /// A view folder with a 64 × 48 cut-out (object in the bottom-right 10 × 10 corner) and
+    /// `rgbd_box_px = box_px`.
+    fn view_dir(dir: &Path, box_px: [u32; 4]) -> Intrinsics {
+        let intr = Intrinsics::from_hfov(64, 48, 1.0);
+        let rgba = RgbaImage::from_fn(64, 48, |x, y| {
+            let a = if x >= 54 && y >= 38 { 255 } else { 0 };
+            image::Rgba([10, 20, 30, a])
+        });
+        kreisel_hal::fsutil::write_png_atomic(&dir.join("rgb.png"), &rgba).unwrap();
+        let record = ViewRecord {
+            sequence: 0,
+            stop: 0,
+            turntable_angle_deg: 0.0,
+            rgbd_from_object: kreisel_hal::geometry::PoseRecord::from(&Pose::identity()),
+            still_from_object: None,
+            rgbd_box_px: box_px,
+            still_box_px: [0; 4],
+            depth_scale_m: None,
+        };
+        kreisel_hal::fsutil::write_json_atomic(&dir.join("view.json"), &record).unwrap();
+        intr
+    }
+
+    #[test]
+    fn view_boxes_near_u32_max_are_refused_not_wrapped() {
+        let tmp = tempfile::tempdir().unwrap();
+        // The box that fits exactly at the image's corner loads.
+        let intr = view_dir(tmp.path(), [54, 38, 10, 10]);
+        let v = load_view(tmp.path(), "v", &intr).unwrap();
+        assert_eq!(v.offset_px, [52, 36]);
+        assert_eq!(v.rgba.dimensions(), (12, 12));
+        assert_eq!(v.mask_px, 100);
+        // `x + w` wraps to 4 (or `y + h` to 2) in u32: inside the image if added unchecked.
+        for bad in [
+            [u32::MAX - 5, 0, 10, 10],
+            [0, u32::MAX - 7, 10, 10],
+            [u32::MAX, u32::MAX, u32::MAX, u32::MAX],
+            [1, 1, u32::MAX, 5],
+            [55, 38, 10, 10],
+            [54, 38, 0, 10],
+        ] {
+            let intr = view_dir(tmp.path(), bad);
+            let err = load_view(tmp.path(), "v", &intr)
+                .expect_err("box outside the image")
+                .to_string();
+            assert!(
+                err.contains("rgbd_box_px") && err.contains("view.json"),
+                "{bad:?}: {err}"
+            );
+        }
     }
 
     #[test]

@@ -1,9 +1,10 @@
-//! Object model fixtures for the synthetic-data tests: small simulated captures (calibration
-//! turn first) turned into object model folders with the real pipeline, once per test binary.
+//! Fixtures: small simulated captures (calibration turn first, or the rig's calibration made
+//! once per test binary) and object model folders built from them with the real pipeline,
+//! once per test binary.
 
 #![allow(dead_code)]
 
-use kreisel_capture::calibration::rotation::RotationConfig;
+use kreisel_capture::calibration::rotation::{calibrate_rig, RotationConfig};
 use kreisel_capture::session::{run_capture, CalibrationSource, CaptureConfig};
 use kreisel_hal::board::BoardLayout;
 use kreisel_sim::rig::{SimRig, SimRigConfig};
@@ -37,6 +38,75 @@ pub fn model_dir(object: &str, stops: u32) -> PathBuf {
 
 /// A simulated capture of `object` (calibration turn of 12 stops first) into `dir`.
 pub fn simulated_capture(object: &str, sequences: u32, stops: u32, seed: u64, dir: &Path) {
+    let calibration = CalibrationSource::Turn {
+        board: BoardLayout::default(),
+        rotation: RotationConfig {
+            stops: 12,
+            ..RotationConfig::default()
+        },
+    };
+    capture_with(object, sequences, stops, seed, dir, calibration);
+}
+
+/// The calibration (`calibration.json`) of the simulated rig of `seed`: one turn of 12 stops
+/// of the empty turntable, made on first use once per test binary and seed.
+pub fn rig_calibration(seed: u64) -> PathBuf {
+    static CALIBRATIONS: OnceLock<Mutex<HashMap<u64, PathBuf>>> = OnceLock::new();
+    let root = ROOT
+        .get_or_init(|| tempfile::tempdir().expect("tempdir"))
+        .path();
+    let all = CALIBRATIONS.get_or_init(|| Mutex::new(HashMap::new()));
+    let mut made = all.lock().unwrap_or_else(|e| e.into_inner());
+    if let Some(p) = made.get(&seed) {
+        return p.clone();
+    }
+    let rig = SimRig::new(SimRigConfig {
+        seed,
+        ..SimRigConfig::default()
+    })
+    .expect("sim rig");
+    let mut r = rig.rig().expect("rig devices");
+    let mut op = rig.operator();
+    let out = root.join(format!("calibration_{seed}"));
+    let rotation = RotationConfig {
+        stops: 12,
+        ..RotationConfig::default()
+    };
+    calibrate_rig(
+        &mut r,
+        &mut op,
+        &BoardLayout::default(),
+        &rotation,
+        &out,
+        &mut |_, _| {},
+    )
+    .expect("calibration turn");
+    let path = out.join("calibration.json");
+    made.insert(seed, path.clone());
+    path
+}
+
+/// A simulated capture of `object` into `dir` that takes the calibration of its rig
+/// ([`rig_calibration`] of the same seed) instead of turning again.
+pub fn simulated_capture_calibrated(
+    object: &str,
+    sequences: u32,
+    stops: u32,
+    seed: u64,
+    dir: &Path,
+) {
+    let calibration = CalibrationSource::File(rig_calibration(seed));
+    capture_with(object, sequences, stops, seed, dir, calibration);
+}
+
+fn capture_with(
+    object: &str,
+    sequences: u32,
+    stops: u32,
+    seed: u64,
+    dir: &Path,
+    calibration: CalibrationSource,
+) {
     let rig = SimRig::new(SimRigConfig {
         object: object.into(),
         seed,
@@ -50,13 +120,7 @@ pub fn simulated_capture(object: &str, sequences: u32, stops: u32, seed: u64, di
         sequences,
         stops,
         seed: Some(seed),
-        calibration: CalibrationSource::Turn {
-            board: BoardLayout::default(),
-            rotation: RotationConfig {
-                stops: 12,
-                ..RotationConfig::default()
-            },
-        },
+        calibration,
         ..CaptureConfig::default()
     };
     run_capture(&mut r, &mut op, &config, dir, &mut |_| {}).expect("capture");
