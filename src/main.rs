@@ -10,7 +10,7 @@ use kreisel_capture::session::{run_capture, CalibrationSource, CaptureConfig, Pr
 use kreisel_hal::board::BoardLayout;
 use kreisel_hal::capture::CaptureFolder;
 use kreisel_hal::clock::Clock;
-use kreisel_hal::device::{self, Turntable};
+use kreisel_hal::device::Turntable;
 use kreisel_sim::rig::{SimRig, SimRigConfig};
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -737,7 +737,7 @@ fn turntable(a: TurntableArgs) -> Result<()> {
 
 fn devices(a: DevicesArgs) -> Result<()> {
     println!("serial ports (turntables, serial:<path>):");
-    print_devices(device::list_serial_ports());
+    print_devices(kreisel_hal::uri::list_serial_ports());
     println!("still cameras (gphoto2:):");
     #[cfg(feature = "gphoto2")]
     print_devices(kreisel_hal::gphoto::list_cameras());

@@ -3,8 +3,8 @@
 //! the terminal).
 
 use kreisel_hal::clock::SystemClock;
-use kreisel_hal::device;
 use kreisel_hal::rig::{Operator, Rig};
+use kreisel_hal::uri;
 use kreisel_hal::{HalError, Result};
 use kreisel_sim::rig::{SimRig, SimRigConfig};
 use std::io::{BufRead, IsTerminal, Write};
@@ -52,9 +52,9 @@ impl RigChoice {
                 turntable,
             } => Ok(OpenRig {
                 rig: Rig {
-                    rgbd: device::open_rgbd_camera(rgbd)?,
-                    still: device::open_still_camera(still)?,
-                    turntable: device::open_turntable(turntable)?,
+                    rgbd: uri::open_rgbd_camera(rgbd)?,
+                    still: uri::open_still_camera(still)?,
+                    turntable: uri::open_turntable(turntable)?,
                     clock: Arc::new(SystemClock::new()),
                     truth: None,
                 },

@@ -16,3 +16,4 @@
 
 pub mod calibration;
 pub mod session;
+pub mod shoot;

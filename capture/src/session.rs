@@ -2,18 +2,17 @@
 
 use crate::calibration::format::Calibration;
 use crate::calibration::rotation::{calibrate_rig, RotationConfig};
+use crate::shoot::{shoot_pair, Pair, Shooting, DEFAULT_ATTEMPTS};
 use kreisel_hal::board::BoardLayout;
 use kreisel_hal::capture::{
     background_dir, stop_dir, CameraRecord, CaptureFolder, CaptureSummary, FrameRecord, RgbdTimes,
     SessionRecord, StillTimes, TruthRecord, CAPTURE_FORMAT_VERSION,
 };
-use kreisel_hal::clock::TimeNs;
 use kreisel_hal::error::{HalError, Result};
-use kreisel_hal::frame::{FrameTruth, RgbdFrame, StillFrame};
+use kreisel_hal::frame::FrameTruth;
 use kreisel_hal::fsutil::{write_atomic, write_json_atomic, write_png_atomic};
 use kreisel_hal::geometry::PoseRecord;
 use kreisel_hal::rig::{Operator, Rig};
-use kreisel_hal::sync::match_greedy;
 use std::f64::consts::TAU;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -73,10 +72,20 @@ impl Default for CaptureConfig {
             stops: 20,
             max_dt: Duration::from_millis(20),
             settle: Duration::from_millis(300),
-            attempts_per_stop: 4,
+            attempts_per_stop: DEFAULT_ATTEMPTS,
             force: false,
             seed: None,
             calibration: CalibrationSource::None,
+        }
+    }
+}
+
+impl CaptureConfig {
+    /// How each stop's pair is shot.
+    pub fn shooting(&self) -> Shooting {
+        Shooting {
+            max_dt: self.max_dt,
+            attempts: self.attempts_per_stop,
         }
     }
 }
@@ -152,7 +161,7 @@ pub fn run_capture(
         operator.clear_turntable()?;
         let reached = rig.turntable.rotate_to(0.0)?;
         rig.clock.sleep(config.settle);
-        let (pair, discarded) = shoot_pair(rig, config, "background")?;
+        let (pair, discarded) = shoot_pair(rig, &config.shooting(), "background")?;
         write_pair(
             out,
             &background_dir(),
@@ -180,7 +189,7 @@ pub fn run_capture(
             let reached = rig.turntable.rotate_to(commanded)?;
             rig.clock.sleep(config.settle);
             let what = format!("sequence {sequence} stop {stop}");
-            let (pair, discarded) = shoot_pair(rig, config, &what)?;
+            let (pair, discarded) = shoot_pair(rig, &config.shooting(), &what)?;
             write_pair(
                 out,
                 &stop_dir(sequence, stop),
@@ -372,68 +381,6 @@ fn remove_temp_files(dir: &Path) -> Result<()> {
         }
     }
     Ok(())
-}
-
-/// A matched pair.
-pub(crate) struct Pair {
-    pub(crate) rgbd: RgbdFrame,
-    pub(crate) still: StillFrame,
-    pub(crate) dt_ns: TimeNs,
-}
-
-/// Shoots stills until one matches an RGB-D frame; returns it and how many were discarded.
-pub(crate) fn shoot_pair(rig: &mut Rig, config: &CaptureConfig, what: &str) -> Result<(Pair, u32)> {
-    let max_dt_ns = config.max_dt.as_nanos() as TimeNs;
-    let mut nearest_ms = f64::INFINITY;
-    for attempt in 0..config.attempts_per_stop {
-        rig.rgbd.flush()?;
-        let still = rig.still.capture()?;
-        // Frames further than max dt can never match; twice the window keeps the nearest
-        // neighbours for the log line below.
-        let frames = rig.rgbd.frames_near(still.host_time_ns, 2 * max_dt_ns)?;
-        let times: Vec<TimeNs> = frames.iter().map(|f| f.host_time_ns).collect();
-        let result = match_greedy(&[still.host_time_ns], &times, max_dt_ns);
-        if let Some(p) = result.pairs.first() {
-            let (rgbd_index, dt_ns) = (p.rgbd, p.dt_ns);
-            let rgbd = frames
-                .into_iter()
-                .nth(rgbd_index)
-                .ok_or_else(|| HalError::invalid("match", "matched frame index out of range"))?;
-            return Ok((Pair { rgbd, still, dt_ns }, attempt));
-        }
-        let nearest = times
-            .iter()
-            .map(|t| (t - still.host_time_ns).abs() as f64 / 1e6)
-            .fold(f64::INFINITY, f64::min);
-        nearest_ms = nearest_ms.min(nearest);
-        if frames.is_empty() {
-            tracing::warn!(
-                "{what}: still {} discarded, no RGB-D frame within {:.0} ms (frames dropped)",
-                still.file_name,
-                2.0 * config.max_dt.as_secs_f64() * 1e3
-            );
-        } else {
-            tracing::warn!(
-                "{what}: still {} discarded, nearest RGB-D frame {nearest:.1} ms away",
-                still.file_name
-            );
-        }
-    }
-    Err(HalError::DeviceError {
-        device: rig.rgbd.info().uri,
-        command: format!("capture {what}"),
-        reason: format!(
-            "no RGB-D frame within {:.1} ms of any of {} stills (nearest: {}); \
-             is the camera streaming?",
-            config.max_dt.as_secs_f64() * 1e3,
-            config.attempts_per_stop,
-            if nearest_ms.is_finite() {
-                format!("{nearest_ms:.1} ms")
-            } else {
-                "none at all".to_string()
-            }
-        ),
-    })
 }
 
 #[allow(clippy::too_many_arguments)]

@@ -8,7 +8,8 @@
 //! - [`clock`]: wall-clock and simulated clocks, so the simulated rig runs faster than real time.
 //! - [`frame`]: what the cameras deliver ([`frame::RgbdFrame`], [`frame::StillFrame`]).
 //! - [`device`]: the device traits ([`device::RgbdCamera`], [`device::StillCamera`],
-//!   [`device::Turntable`]) and opening a real device from a URI.
+//!   [`device::Turntable`]).
+//! - [`uri`]: opening a real device from a URI, listing the devices this build can open.
 //! - [`rig`]: [`rig::Rig`] (the three devices of a capture rig) and [`rig::Operator`].
 //! - [`board`]: AprilTag 36h11 patterns and the tag board lying on the turntable.
 //! - [`turntable`]: the serial turntable protocol and its host driver.
@@ -32,6 +33,7 @@ pub mod geometry;
 pub mod rig;
 pub mod sync;
 pub mod turntable;
+pub mod uri;
 
 #[cfg(feature = "gphoto2")]
 pub mod gphoto;

@@ -269,7 +269,7 @@ fn missing_ports_are_not_found() {
         }
     }
     // Through the URI front door too.
-    let e = kreisel_hal::device::open_still_camera("gphoto2:usb:099,099")
+    let e = kreisel_hal::uri::open_still_camera("gphoto2:usb:099,099")
         .err()
         .unwrap();
     assert!(

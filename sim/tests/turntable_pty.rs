@@ -449,12 +449,15 @@ fn turntable_firmware_speaks_the_documented_protocol_on_the_wire() {
     );
 }
 
-/// The answer of the fake turntable below to every command but HELLO, given the seq.
-static FAKE_ANSWER: std::sync::Mutex<Option<fn(u16) -> String>> = std::sync::Mutex::new(None);
+/// How the fake turntable answers a command, given its seq.
+type Answer = fn(u16) -> String;
+
+/// The fake turntable's answer to every command but HELLO.
+static FAKE_ANSWER: std::sync::Mutex<Option<Answer>> = std::sync::Mutex::new(None);
 
 /// A fake turntable that answers HELLO like a KREISEL-TT and every other command with
 /// [`FAKE_ANSWER`], with correct checksums. Tests using it hold [`FAKE_LOCK`].
-fn fake_turntable(answer: fn(u16) -> String) -> FakeDevice {
+fn fake_turntable(answer: Answer) -> FakeDevice {
     fn respond(rx: &[u8]) -> Vec<u8> {
         use kreisel_hal::turntable::protocol::{decode_request, Command};
         let mut out = Vec::new();
@@ -482,7 +485,7 @@ static FAKE_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
 #[test]
 fn turntable_answers_it_cannot_read_are_reported_not_timed_out() {
     let _serial = FAKE_LOCK.lock().unwrap_or_else(|p| p.into_inner());
-    let cases: [(fn(u16) -> String, &str, &str); 3] = [
+    let cases: [(Answer, &str, &str); 3] = [
         // An error code protocol 1 does not define.
         (
             |seq| format!("!{seq} ERR JAMMED platter blocked"),

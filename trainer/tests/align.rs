@@ -100,7 +100,7 @@ fn sequences_of(object: &str) -> u32 {
 /// What is wrong with the alignment of `object` (empty: within every target). The rotation
 /// error is the minimum over the object's declared symmetry ([`alignment_error`]), the axis
 /// error (objects with a symmetry axis) compares the axes as the symmetry says.
-fn misses(object: &str, sequences: u32, m: &Measured) -> Vec<String> {
+fn misses(sequences: u32, m: &Measured) -> Vec<String> {
     let mut v = Vec::new();
     if m.aligned.report.sequences.len() != sequences as usize {
         v.push(format!(
@@ -152,7 +152,7 @@ fn every_procedural_object_is_aligned_on_subtracted_masks() {
         .map(|&object| {
             let sequences = sequences_of(object);
             let m = align_object(object, sequences, STOPS, 5);
-            let misses = misses(object, sequences, &m);
+            let misses = misses(sequences, &m);
             (object, m.errors, misses)
         })
         .collect();

@@ -8,8 +8,7 @@ use super::{
     calibrate, AxisCheckConfig, Board, CalibrationRun, DetectorConfig, ExtrinsicsConfig,
     FrameDetections, TagDetector,
 };
-use crate::session::shoot_pair;
-use crate::session::CaptureConfig;
+use crate::shoot::{shoot_pair, Shooting, DEFAULT_ATTEMPTS};
 use image::GrayImage;
 use kreisel_hal::board::BoardLayout;
 use kreisel_hal::capture::{CaptureFolder, RigTruth};
@@ -85,9 +84,9 @@ pub fn capture_rotation(
     operator.clear_turntable()?;
     rig.turntable.home()?;
     rig.rgbd.start()?;
-    let shoot = CaptureConfig {
+    let shoot = Shooting {
         max_dt: config.max_dt,
-        ..CaptureConfig::default()
+        attempts: DEFAULT_ATTEMPTS,
     };
     let mut frames = Vec::new();
     for stop in 0..config.stops {

@@ -5,8 +5,9 @@
 use super::driver::{DriverConfig, SerialTurntable};
 use super::protocol::{MotionState, StatusReport};
 use crate::clock::SystemClock;
-use crate::device::{DeviceUri, Turntable};
+use crate::device::Turntable;
 use crate::error::{HalError, Result};
+use crate::uri::DeviceUri;
 use std::sync::Arc;
 
 /// What the operator asked for.
