@@ -200,7 +200,7 @@ impl SimArgs {
     /// The simulated rig with `--sim`, else the real devices.
     fn choice(&self, devices: &RealRigArgs) -> Result<RigChoice> {
         Ok(if self.sim {
-            RigChoice::Sim(self.config()?)
+            RigChoice::Sim(Box::new(self.config()?))
         } else {
             RigChoice::Real {
                 rgbd: devices.rgbd.clone(),
@@ -525,13 +525,13 @@ fn train_model(a: ModelArgs) -> Result<()> {
     if let Some(shape) = a.shape {
         masks.shape = shape.into();
     }
-    let options = kreisel_trainer::model::ModelOptions {
+    let options = kreisel_trainer::object_model::ObjectModelOptions {
         masks,
         alignment_overrides: a.alignment.clone(),
         symmetry: None,
     };
     eprintln!("building the object model of {} …", a.capture.display());
-    let report = kreisel_trainer::model::build_model(&a.capture, &a.out, &options)
+    let report = kreisel_trainer::object_model::build_object_model(&a.capture, &a.out, &options)
         .with_context(|| format!("object model of {}", a.capture.display()))?;
     if let Some(m) = &report.mask_iou {
         println!(
@@ -721,17 +721,14 @@ fn turntable(a: TurntableArgs) -> Result<()> {
         TurntableAction::Stop => Action::Stop,
         TurntableAction::Status => Action::Status,
     };
-    // A HalError's message is complete (it includes its I/O cause), so it is printed as one
-    // message, not as a chain that would repeat the cause.
-    let flat = |e: kreisel_hal::HalError| anyhow::anyhow!("{e}");
     let sim;
     let mut tt = if a.device == "sim:turntable" {
         sim = SimRig::new(SimRigConfig::default())?;
-        sim.open_turntable().map_err(flat)?
+        sim.open_turntable()?
     } else {
-        command::open(&a.device).map_err(flat)?
+        command::open(&a.device)?
     };
-    println!("{}", command::run(&mut tt, action).map_err(flat)?);
+    println!("{}", command::run(&mut tt, action)?);
     Ok(())
 }
 

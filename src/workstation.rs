@@ -14,7 +14,7 @@ use std::sync::Arc;
 #[derive(Debug, Clone)]
 pub enum RigChoice {
     /// The simulated rig: SR300, D3400 and the turntable firmware on a pseudo-terminal.
-    Sim(SimRigConfig),
+    Sim(Box<SimRigConfig>),
     /// Real devices, by URI (`realsense:auto`, `gphoto2:auto`, `serial:/dev/ttyUSB0`).
     Real {
         rgbd: String,
@@ -39,7 +39,7 @@ impl RigChoice {
     pub fn open(&self) -> Result<OpenRig> {
         match self {
             RigChoice::Sim(config) => {
-                let sim = SimRig::new(config.clone())?;
+                let sim = SimRig::new(config.as_ref().clone())?;
                 Ok(OpenRig {
                     rig: sim.rig()?,
                     operator: Box::new(sim.operator()),

@@ -6,37 +6,81 @@ mod common;
 use common::{json, run as kreisel};
 use serde_json::Value;
 
+/// Guards near what the simulated rig achieves (worst of the seeds below, measured: centre
+/// 0.047 mm, axis 0.0018°, extrinsics 0.032 mm and 0.0029°), about twice that.
+const CENTRE_MM: f64 = 0.1;
+const AXIS_DEG: f64 = 0.005;
+const EXTRINSICS_MM: f64 = 0.1;
+const EXTRINSICS_DEG: f64 = 0.01;
+
 #[test]
 fn calibration_on_the_simulated_rig_meets_the_accuracy_targets() {
     let dir = tempfile::tempdir().unwrap();
-    let out = dir.path().join("cal");
-    let o = kreisel(&[
-        "rig",
-        "calibrate",
-        "--sim",
-        "--seed",
-        "11",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let c = json(&out.join("calibration.json"));
-    let e = &c["error_vs_ground_truth"];
-    let centre_mm = e["centre_mm"].as_f64().unwrap();
-    let axis_deg = e["axis_deg"].as_f64().unwrap();
-    let ext_mm = e["extrinsics_mm"].as_f64().unwrap();
-    let ext_deg = e["extrinsics_deg"].as_f64().unwrap();
-    assert!(centre_mm <= 1.0, "centre {centre_mm} mm");
-    assert!(axis_deg <= 0.2, "axis {axis_deg}°");
-    assert!(ext_mm <= 2.0, "extrinsics {ext_mm} mm");
-    assert!(ext_deg <= 0.3, "extrinsics {ext_deg}°");
-    // Both methods are reported, so the thesis's grid search is measured against least squares.
-    assert!(e["rgbd"]["grid_search_centre_mm"].as_f64().is_some());
-    assert!(c["rgbd"]["axis_fit"]["grid_search"]["residual_rms_mm"]
-        .as_f64()
-        .is_some());
+    let seeds = ["11", "3", "7"];
+    // One calibration per seed (rig noise, board placement), side by side.
+    let results: Vec<(String, Value)> = std::thread::scope(|scope| {
+        let runs: Vec<_> = seeds
+            .iter()
+            .map(|&seed| {
+                let out = dir.path().join(format!("cal_{seed}"));
+                scope.spawn(move || {
+                    let o = kreisel(&[
+                        "rig",
+                        "calibrate",
+                        "--sim",
+                        "--seed",
+                        seed,
+                        "--out",
+                        out.to_str().unwrap(),
+                    ]);
+                    assert!(
+                        o.status.success(),
+                        "seed {seed}: {}",
+                        String::from_utf8_lossy(&o.stderr)
+                    );
+                    (seed.to_string(), json(&out.join("calibration.json")))
+                })
+            })
+            .collect();
+        runs.into_iter().map(|r| r.join().unwrap()).collect()
+    });
+    let mut table = String::new();
+    let mut worst = [0.0f64; 4];
+    for (seed, c) in &results {
+        let e = &c["error_vs_ground_truth"];
+        let row = [
+            e["centre_mm"].as_f64().unwrap(),
+            e["axis_deg"].as_f64().unwrap(),
+            e["extrinsics_mm"].as_f64().unwrap(),
+            e["extrinsics_deg"].as_f64().unwrap(),
+        ];
+        table += &format!(
+            "seed {seed}: centre {:.4} mm, axis {:.5}°, extrinsics {:.4} mm {:.5}°\n",
+            row[0], row[1], row[2], row[3]
+        );
+        for (w, v) in worst.iter_mut().zip(row) {
+            *w = w.max(v);
+        }
+        // Both methods are reported, so the thesis's grid search is measured against least
+        // squares.
+        assert!(e["rgbd"]["grid_search_centre_mm"].as_f64().is_some());
+        assert!(c["rgbd"]["axis_fit"]["grid_search"]["residual_rms_mm"]
+            .as_f64()
+            .is_some());
+    }
+    eprint!("{table}");
+    assert!(worst[0] <= CENTRE_MM, "centre (≤ {CENTRE_MM} mm):\n{table}");
+    assert!(worst[1] <= AXIS_DEG, "axis (≤ {AXIS_DEG}°):\n{table}");
+    assert!(
+        worst[2] <= EXTRINSICS_MM,
+        "extrinsics (≤ {EXTRINSICS_MM} mm):\n{table}"
+    );
+    assert!(
+        worst[3] <= EXTRINSICS_DEG,
+        "extrinsics (≤ {EXTRINSICS_DEG}°):\n{table}"
+    );
     for png in ["rgbd_axis.png", "still_axis.png"] {
-        let img = image::open(out.join(png)).unwrap();
+        let img = image::open(dir.path().join("cal_11").join(png)).unwrap();
         assert!(img.width() > 400, "{png}");
     }
 }

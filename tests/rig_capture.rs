@@ -651,7 +651,7 @@ fn a_full_disk_is_reported_and_loses_nothing() {
     assert_eq!(temp_files(&out), Vec::<PathBuf>::new());
     assert_nothing_half_written(&out);
     let before = finished_files(&out);
-    assert!(before.len() >= 1 + done * (STOP_FILES.len() + TRUTH_FILES.len()));
+    assert!(before.len() > done * (STOP_FILES.len() + TRUTH_FILES.len()));
 
     // More room, the same command: the capture resumes in place and keeps every byte.
     disk.resize("64m").unwrap_or_else(|e| panic!("{e}"));

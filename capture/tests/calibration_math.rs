@@ -544,3 +544,181 @@ proptest::proptest! {
         proptest::prop_assert!(rot < 1e-6, "rotation {}", rot);
     }
 }
+
+/// Guards of the synthetic full turn (36 stops, 0.3 px corner noise), near what it achieves
+/// on every noise seed below (the worst seen is printed): centre of either camera, axis of
+/// either camera, `still_from_rgbd`.
+const SEED_CENTRE_MM: f64 = 0.2;
+const SEED_AXIS_DEG: f64 = 0.02;
+const SEED_EXTRINSICS_MM: f64 = 0.3;
+const SEED_EXTRINSICS_DEG: f64 = 0.03;
+
+#[test]
+fn full_turns_on_several_noise_seeds_meet_tight_guards() {
+    let rig = rig();
+    let board = ring_board(1.0);
+    let true_extr = rig.still_from_base * rig.rgbd_from_base.inverse();
+    let mut worst = [0.0f64; 4];
+    let mut table = String::new();
+    for seed in 0..6u64 {
+        let rgbd_frames = frames(
+            &rig,
+            &board,
+            &rig.rgbd,
+            &rig.rgbd_from_base,
+            36,
+            10.0,
+            100 + 2 * seed,
+        );
+        let still_frames = frames(
+            &rig,
+            &board,
+            &rig.still,
+            &rig.still_from_base,
+            36,
+            10.0,
+            101 + 2 * seed,
+        );
+        let run = calibrate(
+            &board,
+            &rig.rgbd,
+            &rgbd_frames,
+            Some((&rig.still, &still_frames)),
+            &AxisCheckConfig::default(),
+            &ExtrinsicsConfig::default(),
+        )
+        .unwrap();
+        let gt = ground_truth_errors(
+            &run.calibration,
+            &rig.rgbd_from_base,
+            Some(&rig.still_from_base),
+            Some(&true_extr),
+        )
+        .unwrap();
+        let row = [
+            gt.centre_mm,
+            gt.axis_deg,
+            gt.extrinsics_mm.unwrap(),
+            gt.extrinsics_deg.unwrap(),
+        ];
+        for (w, v) in worst.iter_mut().zip(row) {
+            *w = w.max(v);
+        }
+        table += &format!(
+            "seed {seed}: centre {:.4} mm (rgbd {:.4}, still {:.4}), axis {:.5}° (rgbd {:.5}, \
+             still {:.5}), extrinsics {:.4} mm {:.5}°\n",
+            row[0],
+            gt.rgbd.centre_mm,
+            gt.still.unwrap().centre_mm,
+            row[1],
+            gt.rgbd.axis_deg,
+            gt.still.unwrap().axis_deg,
+            row[2],
+            row[3]
+        );
+    }
+    eprintln!(
+        "{table}worst: centre {:.4} mm, axis {:.5}°, extrinsics {:.4} mm {:.5}°",
+        worst[0], worst[1], worst[2], worst[3]
+    );
+    assert!(worst[0] <= SEED_CENTRE_MM, "centre\n{table}");
+    assert!(worst[1] <= SEED_AXIS_DEG, "axis\n{table}");
+    assert!(worst[2] <= SEED_EXTRINSICS_MM, "extrinsics mm\n{table}");
+    assert!(worst[3] <= SEED_EXTRINSICS_DEG, "extrinsics deg\n{table}");
+}
+
+/// The yardstick itself: a calibration set to the truth measures zero, and the same moved by a
+/// known offset (base origin, axis tilt, extrinsics) measures exactly that offset; a solved
+/// calibration moved by 5 mm measures 5 mm give or take its own error.
+#[test]
+fn ground_truth_errors_report_a_known_offset() {
+    let rig = rig();
+    let board = ring_board(1.0);
+    let true_extr = rig.still_from_base * rig.rgbd_from_base.inverse();
+    let rgbd_frames = frames(&rig, &board, &rig.rgbd, &rig.rgbd_from_base, 36, 10.0, 1);
+    let still_frames = frames(&rig, &board, &rig.still, &rig.still_from_base, 36, 10.0, 2);
+    let run = calibrate(
+        &board,
+        &rig.rgbd,
+        &rgbd_frames,
+        Some((&rig.still, &still_frames)),
+        &AxisCheckConfig::default(),
+        &ExtrinsicsConfig::default(),
+    )
+    .unwrap();
+    let errors = |c: &Calibration| {
+        ground_truth_errors(
+            c,
+            &rig.rgbd_from_base,
+            Some(&rig.still_from_base),
+            Some(&true_extr),
+        )
+        .unwrap()
+    };
+    let set = |c: &mut Calibration, rgbd: &Pose, still: &Pose, extr: &Pose| {
+        c.rgbd.camera_from_base = rgbd.into();
+        c.still.as_mut().unwrap().camera_from_base = still.into();
+        c.still_from_rgbd.as_mut().unwrap().pose = extr.into();
+    };
+
+    let mut exact = run.calibration.clone();
+    set(
+        &mut exact,
+        &rig.rgbd_from_base,
+        &rig.still_from_base,
+        &true_extr,
+    );
+    let e = errors(&exact);
+    assert!(e.centre_mm < 1e-9 && e.axis_deg < 1e-6, "{e:?}");
+    assert!(
+        e.extrinsics_mm.unwrap() < 1e-9 && e.extrinsics_deg.unwrap() < 1e-6,
+        "{e:?}"
+    );
+
+    // The base origin 3 mm off (in the base's own frame, so every camera sees 3 mm) and its
+    // axis tilted 0.5° for the SR300; 1.5 mm and 0.25° for the still camera; the extrinsics
+    // 2 mm and 0.1° off.
+    let shift = |mm: f64, dir: Vector3<f64>, deg: f64, about: Vector3<f64>| -> Pose {
+        Isometry3::from_parts(
+            Translation3::from(dir.normalize() * mm * 1e-3),
+            UnitQuaternion::from_scaled_axis(about.normalize() * deg.to_radians()),
+        )
+    };
+    let rgbd_off = rig.rgbd_from_base * shift(3.0, Vector3::new(1.0, 2.0, -0.5), 0.5, Vector3::x());
+    let still_off =
+        rig.still_from_base * shift(1.5, Vector3::new(-1.0, 0.3, 0.2), 0.25, Vector3::y());
+    // The metric compares `still_from_rgbd`'s translations and rotations: 2 mm added to the
+    // translation, 0.1° composed onto the rotation.
+    let extr_off = shift(2.0, Vector3::new(0.2, -0.4, 1.0), 0.0, Vector3::z())
+        * true_extr
+        * shift(0.0, Vector3::x(), 0.1, Vector3::new(1.0, 1.0, 0.0));
+    set(&mut exact, &rgbd_off, &still_off, &extr_off);
+    let e = errors(&exact);
+    let close = |a: f64, b: f64| (a - b).abs() < 1e-6;
+    assert!(
+        close(e.rgbd.centre_mm, 3.0) && close(e.rgbd.axis_deg, 0.5),
+        "{e:?}"
+    );
+    let s = e.still.unwrap();
+    assert!(close(s.centre_mm, 1.5) && close(s.axis_deg, 0.25), "{e:?}");
+    assert!(
+        close(e.centre_mm, 3.0) && close(e.axis_deg, 0.5),
+        "worse camera: {e:?}"
+    );
+    assert!(close(e.extrinsics_mm.unwrap(), 2.0), "{e:?}");
+    assert!(close(e.extrinsics_deg.unwrap(), 0.1), "{e:?}");
+
+    // The solved calibration, its SR300 base origin moved 5 mm along base x.
+    let solved = errors(&run.calibration);
+    let mut moved = run.calibration.clone();
+    let p = run.rgbd_fit.camera_from_base * shift(5.0, Vector3::x(), 0.0, Vector3::z());
+    moved.rgbd.camera_from_base = (&p).into();
+    let m = errors(&moved);
+    assert!(
+        (m.rgbd.centre_mm - 5.0).abs() <= solved.rgbd.centre_mm + 1e-9,
+        "{solved:?} → {m:?}"
+    );
+    assert!(m.rgbd.centre_mm > 4.5, "{m:?}");
+    assert!((m.rgbd.axis_deg - solved.rgbd.axis_deg).abs() < 1e-9);
+    assert_eq!(m.still, solved.still);
+}

@@ -197,6 +197,7 @@ mod tests {
         let mut img = RgbImage::new(40, 20);
         label(&mut img, 0, 0, "1", [255, 255, 255], [10, 20, 30], 1);
         assert_eq!(img.get_pixel(0, 0).0, [10, 20, 30]);
-        assert_eq!(img.get_pixel(7, 8).0, [10, 20, 30]);
+        assert_eq!(img.get_pixel(6, 8).0, [10, 20, 30]);
+        assert_eq!(img.get_pixel(7, 9).0, [0, 0, 0]);
     }
 }

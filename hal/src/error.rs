@@ -47,14 +47,14 @@ pub enum HalError {
         reason: String,
     },
     /// Input/output on a device failed.
-    #[error("I/O on device `{device}`: {source}")]
+    #[error("I/O on device `{device}`")]
     DeviceIo {
         device: String,
         #[source]
         source: std::io::Error,
     },
     /// A file could not be read or written.
-    #[error("{action} `{}`: {source}", path.display())]
+    #[error("{action} `{}`", path.display())]
     File {
         action: &'static str,
         path: PathBuf,
@@ -70,6 +70,19 @@ pub enum HalError {
     /// A capture folder that cannot be written or resumed as asked.
     #[error("capture `{}`: {reason}", path.display())]
     Capture { path: PathBuf, reason: String },
+}
+
+/// An error and its causes as one line, `outer: cause: cause` (what `{e:#}` prints at the
+/// command line). Messages never repeat their cause, so each part appears once.
+pub fn chain(e: &(dyn std::error::Error + 'static)) -> String {
+    let mut out = e.to_string();
+    let mut next = e.source();
+    while let Some(cause) = next {
+        out.push_str(": ");
+        out.push_str(&cause.to_string());
+        next = cause.source();
+    }
+    out
 }
 
 /// Result with [`HalError`].

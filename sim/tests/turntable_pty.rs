@@ -221,7 +221,7 @@ fn turntable_cable_pulled_mid_move_rehomes_and_completes() {
     // Pulled for good: a clear error once the reconnect timeout has passed.
     fw.unplug().unwrap();
     let t = Instant::now();
-    let e = tt.rotate_by(0.1).unwrap_err().to_string();
+    let e = kreisel_hal::error::chain(&tt.rotate_by(0.1).unwrap_err());
     assert!(t.elapsed() >= Duration::from_secs(1) && t.elapsed() < Duration::from_secs(3));
     assert!(
         e.contains("did not come back within 1000 ms") && e.contains("ttyKREISEL0"),
@@ -360,7 +360,8 @@ fn turntable_missing_port_is_not_found_and_open_is_exclusive() {
     let path = fw.path().to_str().unwrap();
     // A second program cannot open the port while the driver holds it (flock, even as root).
     let e = SerialTurntable::open(path, fast_config(), clock.clone()).unwrap_err();
-    assert!(e.to_string().contains("another program"), "{e}");
+    let e = kreisel_hal::error::chain(&e);
+    assert!(e.contains("another program"), "{e}");
     assert!(tt.status().is_ok());
     drop(tt);
     // Released on drop.

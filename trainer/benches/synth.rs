@@ -6,7 +6,7 @@
 
 use kreisel_hal::fsutil::encode_png;
 use kreisel_models::classes::ClassList;
-use kreisel_trainer::model::{build_model, ModelOptions};
+use kreisel_trainer::object_model::{build_object_model, ObjectModelOptions};
 use kreisel_trainer::synth::background::{BackgroundBank, BackgroundConfig};
 use kreisel_trainer::synth::pose::{generate_pose_sample, PoseConfig};
 use kreisel_trainer::synth::run::{run_synth, Quiet, SynthConfig};
@@ -25,7 +25,7 @@ fn model(dir: &Path, object: &str, stops: u32) -> PathBuf {
     let cap = dir.join(format!("cap_{object}"));
     common::simulated_capture(object, 2, stops, 2, &cap);
     let out = dir.join(format!("model_{object}"));
-    build_model(&cap, &out, &ModelOptions::default()).expect("model");
+    build_object_model(&cap, &out, &ObjectModelOptions::default()).expect("model");
     out
 }
 

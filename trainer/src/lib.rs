@@ -7,11 +7,12 @@
 //!   rotation handled (thesis 3.1.2).
 //! - [`align`]: the views of a capture in one object frame: kinematics within a sequence,
 //!   global registration + point-to-plane ICP between sequences (thesis 3.1.3).
-//! - [`model`]: the object model folder built from one capture.
+//! - [`object_model`]: the object model folder built from one capture.
 //! - [`synth`]: synthetic segmentation scenes and pose samples from object models (thesis
 //!   3.1.4).
 
 pub mod align;
+pub mod error;
 pub mod mask;
-pub mod model;
+pub mod object_model;
 pub mod synth;

@@ -31,10 +31,10 @@ pub use capture::{
 };
 pub use settings::{MaskRecord, MaskSettings, MaskShape};
 
+use crate::error::{Result, TrainError};
 use capture::{load_background, load_stop};
 use kreisel_capture::calibration::format::Calibration;
 use kreisel_hal::capture::CaptureFolder;
-use kreisel_hal::{HalError, Result};
 use pipeline::Masker;
 use sheet::{contact_sheet, write_contact_sheet, SHEET_FACTORS};
 use std::path::Path;
@@ -51,7 +51,7 @@ pub fn capture_contact_sheet(
 ) -> Result<()> {
     let frame = folder
         .frame(sequence, stop)?
-        .ok_or_else(|| HalError::Capture {
+        .ok_or_else(|| TrainError::Capture {
             path: folder.root.clone(),
             reason: format!("no stop {stop} in sequence {sequence}"),
         })?;

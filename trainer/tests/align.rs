@@ -193,7 +193,7 @@ struct Sabotaged {
 }
 
 impl MaskSource for Sabotaged {
-    fn mask(&self, sequence: u32, stop: u32) -> kreisel_hal::Result<image::GrayImage> {
+    fn mask(&self, sequence: u32, stop: u32) -> kreisel_trainer::error::Result<image::GrayImage> {
         let m = self.inner.mask(sequence, stop)?;
         if sequence != self.bogus {
             return Ok(m);
@@ -328,7 +328,8 @@ fn drill_1_end_to_end_model_overrides_and_failures() {
     kreisel_hal::fsutil::write_json_atomic(&ofile, &overrides).expect("overrides");
     let err = align_capture(dir.path(), &masks, Some(&ofile), &AlignConfig::default())
         .expect_err("sequence 9 does not exist");
-    assert!(err.to_string().contains("seq0_from_seq.9"), "{err}");
+    let err = kreisel_trainer::error::chain(&err);
+    assert!(err.contains("seq0_from_seq.9"), "{err}");
 
     // The failure cases keep sequence 2 as found (given as an override, so it is not
     // searched again).

@@ -3,9 +3,9 @@
 //! neighbours and statistical outlier removal.
 
 use super::kdtree::PointIndex;
+use crate::error::{Result, TrainError};
 use kreisel_hal::geometry::base_from_turntable;
 use kreisel_hal::geometry::{Intrinsics, Pose};
-use kreisel_hal::{HalError, Result};
 use nalgebra::{Matrix3, Point3, SymmetricEigen, Vector3};
 use std::collections::HashMap;
 
@@ -77,7 +77,7 @@ impl PointCloud {
     /// Checks the arrays agree and every number is finite; `what` names the cloud in the error.
     pub fn validate(&self, what: &str) -> Result<()> {
         if self.colours_rgb.len() != self.points_m.len() {
-            return Err(HalError::invalid(
+            return Err(TrainError::invalid(
                 format!("{what}.colours_rgb"),
                 format!(
                     "{} colours for {} points",
@@ -87,7 +87,7 @@ impl PointCloud {
             ));
         }
         if !self.normals.is_empty() && self.normals.len() != self.points_m.len() {
-            return Err(HalError::invalid(
+            return Err(TrainError::invalid(
                 format!("{what}.normals"),
                 format!(
                     "{} normals for {} points",
@@ -101,7 +101,7 @@ impl PointCloud {
             .iter()
             .position(|p| !p.coords.iter().all(|v| v.is_finite()))
         {
-            return Err(HalError::invalid(
+            return Err(TrainError::invalid(
                 format!("{what}.points_m[{i}]"),
                 "not finite",
             ));
@@ -179,20 +179,23 @@ pub fn backproject_view(
         ("mask", view.mask.dimensions()),
     ] {
         if dims != (w, h) {
-            return Err(HalError::invalid(
+            return Err(TrainError::invalid(
                 format!("view.{name}"),
                 format!("image is {}×{}, the intrinsics say {w}×{h}", dims.0, dims.1),
             ));
         }
     }
     if !(depth_scale_m.is_finite() && depth_scale_m > 0.0) {
-        return Err(HalError::invalid(
+        return Err(TrainError::invalid(
             "depth_scale_m",
             format!("{depth_scale_m} is not a positive scale"),
         ));
     }
     if !view.turntable_angle_rad.is_finite() {
-        return Err(HalError::invalid("view.turntable_angle_rad", "not finite"));
+        return Err(TrainError::invalid(
+            "view.turntable_angle_rad",
+            "not finite",
+        ));
     }
     let turntable_from_camera =
         base_from_turntable(view.turntable_angle_rad).inverse() * camera_from_base.inverse();
@@ -269,13 +272,13 @@ fn eroded_mask(mask: &image::GrayImage, radius_px: u32) -> Vec<bool> {
 /// PCA of the `config.neighbours` nearest points, oriented towards the cameras that saw them.
 pub fn fuse_views(views: &[ViewCloud], config: &CloudConfig) -> Result<PointCloud> {
     if !(config.voxel_m.is_finite() && config.voxel_m > 0.0) {
-        return Err(HalError::invalid(
+        return Err(TrainError::invalid(
             "cloud.voxel_m",
             format!("{} is not a positive length", config.voxel_m),
         ));
     }
     if config.neighbours < 3 {
-        return Err(HalError::invalid(
+        return Err(TrainError::invalid(
             "cloud.neighbours",
             format!(
                 "{} neighbours cannot give a plane (at least 3)",

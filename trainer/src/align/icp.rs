@@ -5,8 +5,8 @@
 
 use super::cloud::{voxel_downsample, PointCloud};
 use super::kdtree::PointIndex;
+use crate::error::{Result, TrainError};
 use kreisel_hal::geometry::Pose;
-use kreisel_hal::{HalError, Result};
 use nalgebra::{
     Isometry3, Matrix3, Matrix6, Point3, Rotation3, SymmetricEigen, Translation3, UnitQuaternion,
     Vector3, Vector6,
@@ -26,7 +26,7 @@ impl IcpTarget {
     pub fn new(cloud: PointCloud) -> Result<Self> {
         cloud.validate("target")?;
         if !cloud.has_normals() {
-            return Err(HalError::invalid(
+            return Err(TrainError::invalid(
                 "target.normals",
                 "point-to-plane ICP needs a target with normals",
             ));
@@ -152,7 +152,7 @@ pub fn icp_point_to_plane(
 ) -> Result<IcpResult> {
     source.validate("source")?;
     if source.is_empty() {
-        return Err(HalError::invalid("source", "the cloud is empty"));
+        return Err(TrainError::invalid("source", "the cloud is empty"));
     }
     let use_normals = source.has_normals();
     let cos_gate = config.max_normal_angle_rad.cos();
@@ -570,10 +570,10 @@ pub fn register(
     config: &RegisterConfig,
 ) -> Result<Registration> {
     if source.is_empty() {
-        return Err(HalError::invalid("source", "the cloud is empty"));
+        return Err(TrainError::invalid("source", "the cloud is empty"));
     }
     if target.is_empty() {
-        return Err(HalError::invalid("target", "the cloud is empty"));
+        return Err(TrainError::invalid("target", "the cloud is empty"));
     }
     let coarse_source = thin(
         &voxel_downsample(source, config.coarse_voxel_m),
@@ -643,7 +643,7 @@ pub fn register(
         None => None,
     };
     let (target_from_source, quality) = best.ok_or_else(|| {
-        HalError::invalid("register", "no candidate survived (no correspondences)")
+        TrainError::invalid("register", "no candidate survived (no correspondences)")
     })?;
     Ok(Registration {
         target_from_source,

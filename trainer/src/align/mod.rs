@@ -49,12 +49,12 @@ pub use icp::{
 pub use ply::{decode_ply, encode_ply, read_ply, write_ply};
 pub use truth::{alignment_error, TruthError};
 
+use crate::error::{Result, TrainError};
 use kreisel_capture::calibration::format::Calibration;
 use kreisel_hal::capture::{stop_dir, CaptureFolder};
 use kreisel_hal::fsutil::{read_json, write_json_atomic};
 use kreisel_hal::geometry::base_from_turntable;
 use kreisel_hal::geometry::{Intrinsics, Pose, PoseRecord};
-use kreisel_hal::{HalError, Result};
 use kreisel_models::symmetry::Symmetry;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -88,9 +88,9 @@ impl MaskSource for MaskDir {
     fn mask(&self, sequence: u32, stop: u32) -> Result<image::GrayImage> {
         let path = self.root.join(stop_dir(sequence, stop)).join("mask.png");
         let img = image::ImageReader::open(&path)
-            .map_err(|e| HalError::file("open", &path, e))?
+            .map_err(|e| TrainError::file("open", &path, e))?
             .decode()
-            .map_err(|e| HalError::bad_file(&path, format!("mask: {e}")))?;
+            .map_err(|e| TrainError::bad_file(&path, format!("mask: {e}")))?;
         Ok(img.into_luma8())
     }
 }
@@ -139,19 +139,19 @@ pub fn load_sequence_views(
         };
         let rgb_path = frame.dir.join("rgb.png");
         let rgb = image::ImageReader::open(&rgb_path)
-            .map_err(|e| HalError::file("open", &rgb_path, e))?
+            .map_err(|e| TrainError::file("open", &rgb_path, e))?
             .decode()
-            .map_err(|e| HalError::bad_file(&rgb_path, format!("colour image: {e}")))?
+            .map_err(|e| TrainError::bad_file(&rgb_path, format!("colour image: {e}")))?
             .into_rgb8();
         let depth_path = frame.dir.join("depth.png");
         let depth = match image::ImageReader::open(&depth_path)
-            .map_err(|e| HalError::file("open", &depth_path, e))?
+            .map_err(|e| TrainError::file("open", &depth_path, e))?
             .decode()
-            .map_err(|e| HalError::bad_file(&depth_path, format!("depth image: {e}")))?
+            .map_err(|e| TrainError::bad_file(&depth_path, format!("depth image: {e}")))?
         {
             image::DynamicImage::ImageLuma16(d) => d,
             other => {
-                return Err(HalError::bad_file(
+                return Err(TrainError::bad_file(
                     &depth_path,
                     format!("depth must be 16-bit grey, is {:?}", other.color()),
                 ))
@@ -159,7 +159,7 @@ pub fn load_sequence_views(
         };
         let mask = masks.mask(sequence, stop)?;
         if mask.dimensions() != rgb.dimensions() {
-            return Err(HalError::invalid(
+            return Err(TrainError::invalid(
                 format!("mask of sequence {sequence} stop {stop}"),
                 format!(
                     "{}×{} does not match the colour image {}×{} of {}",
@@ -239,8 +239,9 @@ pub struct SequenceAlignment {
 impl SequenceAlignment {
     /// The transform as a pose (checked).
     pub fn pose(&self) -> Result<Pose> {
-        self.seq0_from_seq
-            .to_pose(&format!("sequences[{}].seq0_from_seq", self.sequence))
+        Ok(self
+            .seq0_from_seq
+            .to_pose(&format!("sequences[{}].seq0_from_seq", self.sequence))?)
     }
 
     /// Whether the sequence goes into the object model.
@@ -400,7 +401,7 @@ impl Overrides {
         let o: Overrides = read_json(path)?;
         for (s, p) in &o.seq0_from_seq {
             p.to_pose(&format!("seq0_from_seq.{s}"))
-                .map_err(|e| HalError::bad_file(path, e.to_string()))?;
+                .map_err(|e| TrainError::within(path, e))?;
         }
         Ok(o)
     }
@@ -425,7 +426,7 @@ pub fn apply_overrides(
             alignments.iter_mut().find(|a| a.sequence == *s),
             clouds.get(*s as usize),
         ) else {
-            return Err(HalError::invalid(
+            return Err(TrainError::invalid(
                 format!("seq0_from_seq.{s}"),
                 format!(
                     "the capture has no sequence {s} ({} sequences)",
@@ -481,7 +482,7 @@ pub struct AlignmentReport {
 impl AlignmentReport {
     /// Writes the report as JSON, atomically.
     pub fn save(&self, path: &Path) -> Result<()> {
-        write_json_atomic(path, self)
+        Ok(write_json_atomic(path, self)?)
     }
 }
 
@@ -517,7 +518,7 @@ pub fn align_capture(
     let capture = CaptureFolder::open(capture_dir)?;
     let calibration_path = capture_dir.join("calibration").join("calibration.json");
     if !calibration_path.is_file() {
-        return Err(HalError::Capture {
+        return Err(TrainError::Capture {
             path: capture_dir.to_path_buf(),
             reason: "no calibration/calibration.json: poses cannot be made without one".into(),
         });
@@ -526,7 +527,7 @@ pub fn align_capture(
     let camera_from_base = calibration
         .rgbd
         .camera_from_base()
-        .map_err(|e| HalError::bad_file(&calibration_path, e.to_string()))?;
+        .map_err(|e| TrainError::within(&calibration_path, e))?;
     let intrinsics = calibration.rgbd.intrinsics;
     let mut clouds = Vec::new();
     for s in 0..capture.session.sequences {
@@ -549,7 +550,7 @@ pub fn align_capture(
     let mut alignments = align_sequences(&clouds, &skip, config);
     if let Some((path, o)) = &overrides {
         apply_overrides(&mut alignments, &clouds, o, config)
-            .map_err(|e| HalError::bad_file(path, e.to_string()))?;
+            .map_err(|e| TrainError::within(path, e))?;
     }
     let first_angle_deg = (0..capture.session.stops)
         .find_map(|m| capture.frame(0, m).ok().flatten())
@@ -593,8 +594,8 @@ pub fn truth_errors(
     let camera_from_base = Calibration::load(&calibration_path)?
         .rgbd
         .camera_from_base()
-        .map_err(|e| HalError::bad_file(&calibration_path, e.to_string()))?;
-    let rig = capture.rig_truth()?.ok_or_else(|| HalError::Capture {
+        .map_err(|e| TrainError::within(&calibration_path, e))?;
+    let rig = capture.rig_truth()?.ok_or_else(|| TrainError::Capture {
         path: capture.root.clone(),
         reason: "no ground_truth/rig.json: not a simulated capture".into(),
     })?;
@@ -608,7 +609,7 @@ pub fn truth_errors(
             .find_map(|m| capture.truth(s, m).transpose())
             .transpose()?
             .and_then(|t| t.turntable_from_object)
-            .ok_or_else(|| HalError::invalid(&field, "no truth.json with a placement"))?;
+            .ok_or_else(|| TrainError::invalid(&field, "no truth.json with a placement"))?;
         Ok(y * record.to_pose(&field)?)
     };
     let t0 = placement(0)?;

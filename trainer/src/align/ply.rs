@@ -3,8 +3,8 @@
 //! uchar colours), atomically; read back from binary little-endian or ASCII.
 
 use super::cloud::PointCloud;
+use crate::error::{Result, TrainError};
 use kreisel_hal::fsutil::write_atomic;
-use kreisel_hal::{HalError, Result};
 use nalgebra::{Point3, Vector3};
 use std::path::Path;
 
@@ -33,13 +33,13 @@ pub fn encode_ply(cloud: &PointCloud) -> Result<Vec<u8>> {
 
 /// Writes `cloud` to `path` as binary little-endian PLY, atomically.
 pub fn write_ply(path: &Path, cloud: &PointCloud) -> Result<()> {
-    write_atomic(path, &encode_ply(cloud)?)
+    Ok(write_atomic(path, &encode_ply(cloud)?)?)
 }
 
 /// Reads a PLY file (see [`decode_ply`]).
 pub fn read_ply(path: &Path) -> Result<PointCloud> {
-    let bytes = std::fs::read(path).map_err(|e| HalError::file("read", path, e))?;
-    decode_ply(&bytes).map_err(|reason| HalError::bad_file(path, reason))
+    let bytes = std::fs::read(path).map_err(|e| TrainError::file("read", path, e))?;
+    decode_ply(&bytes).map_err(|reason| TrainError::bad_file(path, reason))
 }
 
 #[derive(Clone, Copy, PartialEq)]

@@ -4,12 +4,12 @@
 use super::pipeline::*;
 use super::settings::{MaskRecord, MaskSettings, ThresholdChoice};
 use super::threshold::automatic_threshold;
+use crate::error::{Result, TrainError};
 use image::{GrayImage, RgbImage};
 use kreisel_capture::calibration::format::Calibration;
 use kreisel_hal::capture::{stop_dir, CaptureFolder, StoredFrame};
 use kreisel_hal::frame::DepthImage;
 use kreisel_hal::fsutil::write_png_atomic;
-use kreisel_hal::{HalError, Result};
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
 
@@ -40,16 +40,16 @@ pub const MASKS_DIR: &str = "masks";
 
 /// Reads an 8-bit RGB image, naming the file on failure.
 pub fn load_rgb(path: &Path) -> Result<RgbImage> {
-    let img = image::open(path).map_err(|e| HalError::bad_file(path, e.to_string()))?;
+    let img = image::open(path).map_err(|e| TrainError::image(path, e))?;
     Ok(img.into_rgb8())
 }
 
 /// Reads a 16-bit depth PNG, naming the file on failure (an 8-bit file is refused).
 pub fn load_depth(path: &Path) -> Result<DepthImage> {
-    let img = image::open(path).map_err(|e| HalError::bad_file(path, e.to_string()))?;
+    let img = image::open(path).map_err(|e| TrainError::image(path, e))?;
     match img {
         image::DynamicImage::ImageLuma16(d) => Ok(d),
-        other => Err(HalError::bad_file(
+        other => Err(TrainError::bad_file(
             path,
             format!("depth must be 16-bit grey, found {:?}", other.color()),
         )),
@@ -68,7 +68,7 @@ pub fn load_stop(frame: &StoredFrame) -> Result<StopImages> {
 
 /// Reads the capture's background frame.
 pub fn load_background(folder: &CaptureFolder) -> Result<Background> {
-    let bg = folder.background()?.ok_or_else(|| HalError::Capture {
+    let bg = folder.background()?.ok_or_else(|| TrainError::Capture {
         path: folder.root.clone(),
         reason: "no background frame (background/frame.json)".into(),
     })?;
@@ -104,15 +104,9 @@ pub fn mask_capture(
         folder.session.depth_scale_m,
         settings,
     )
-    .map_err(|e| HalError::Capture {
-        path: folder.root.clone(),
-        reason: e.to_string(),
-    })?;
+    .map_err(|e| TrainError::within(&folder.root, e))?;
     let frames = folder.frames()?;
-    let in_frame = |f: &StoredFrame, e: HalError| HalError::Capture {
-        path: f.dir.clone(),
-        reason: e.to_string(),
-    };
+    let in_frame = |f: &StoredFrame, e: TrainError| TrainError::within(&f.dir, e);
 
     // The sample the automatic thresholds come from.
     let n = frames.len();

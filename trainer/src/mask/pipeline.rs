@@ -5,11 +5,11 @@ use super::morph::{clean_mask, dilate_diamond, dilate_square, erode_diamond, OBJ
 use super::settings::MaskSettings;
 use super::subtract::*;
 use super::threshold::Histogram;
+use crate::error::{Result, TrainError};
 use image::{GrayImage, Luma, RgbImage};
 use kreisel_capture::calibration::format::Calibration;
 use kreisel_hal::frame::DepthImage;
 use kreisel_hal::geometry::Pose;
-use kreisel_hal::{HalError, Result};
 
 /// The background frame of a capture: turntable empty.
 #[derive(Debug, Clone)]
@@ -99,7 +99,7 @@ impl Masker {
         settings.validate()?;
         let rgbd = &calibration.rgbd;
         let still = calibration.still.as_ref().ok_or_else(|| {
-            HalError::invalid(
+            TrainError::invalid(
                 "calibration.still",
                 "no still camera: cannot mask the stills",
             )
@@ -129,7 +129,7 @@ impl Masker {
             still.intrinsics.height,
         )?;
         if !(depth_scale_m.is_finite() && depth_scale_m > 0.0) {
-            return Err(HalError::invalid(
+            return Err(TrainError::invalid(
                 "depth_scale_m",
                 format!("{depth_scale_m} is not a scale"),
             ));
@@ -145,7 +145,7 @@ impl Masker {
                     PLANE_TOL_M,
                 )
                 .ok_or_else(|| {
-                    HalError::invalid(
+                    TrainError::invalid(
                         "turntable_radius_m",
                         "the background depth shows no platter around the calibrated axis; give the radius",
                     )
@@ -173,7 +173,7 @@ impl Masker {
         check_size("depth", &stop.depth, ri.width, ri.height)?;
         check_size("still", &stop.still, si.width, si.height)?;
         if !stop.turntable_angle_rad.is_finite() {
-            return Err(HalError::invalid("turntable_angle", "not finite"));
+            return Err(TrainError::invalid("turntable_angle", "not finite"));
         }
         Ok(())
     }
@@ -210,7 +210,10 @@ impl Masker {
     ) -> Result<StillAnalysis> {
         self.check_stop(stop)?;
         if rgbd_mask.dimensions() != rgbd.depth.dimensions() {
-            return Err(HalError::invalid("rgbd_mask", "not the SR300 frame's size"));
+            return Err(TrainError::invalid(
+                "rgbd_mask",
+                "not the SR300 frame's size",
+            ));
         }
         let si = &self.still_view.intrinsics;
         let ri = &self.rgbd_view.intrinsics;
@@ -288,12 +291,15 @@ impl Masker {
     pub fn still_mask(&self, a: &StillAnalysis, threshold: f32) -> GrayImage {
         let seed = erode_diamond(&dilate_diamond(&a.seed_object, 2), 2);
         let mut raw = GrayImage::new(a.difference.width(), a.difference.height());
-        for ((o, d), sd) in raw
+        for (((o, d), sd), bg) in raw
             .pixels_mut()
             .zip(a.difference.pixels())
             .zip(seed.pixels())
+            .zip(a.seed_background.pixels())
         {
-            if d[0] as f32 > threshold || sd[0] != 0 {
+            let d = d[0] as f32;
+            let vetoed = bg[0] != 0 && d < VETO_FACTOR * threshold;
+            if (d > threshold && !vetoed) || sd[0] != 0 {
                 o[0] = OBJECT;
             }
         }
@@ -365,7 +371,7 @@ fn check_size<P: image::Pixel>(
     height: u32,
 ) -> Result<()> {
     if img.dimensions() != (width, height) {
-        return Err(HalError::invalid(
+        return Err(TrainError::invalid(
             what,
             format!(
                 "{}×{} image, the calibration's camera is {width}×{height}",

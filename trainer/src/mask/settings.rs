@@ -1,7 +1,7 @@
 //! What the operator may set about masking, and the record of what a run chose.
 
+use crate::error::{Result, TrainError};
 use kreisel_hal::fsutil::{read_json, write_json_atomic};
-use kreisel_hal::{HalError, Result};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -81,13 +81,13 @@ impl MaskSettings {
         ] {
             if let Some(t) = t {
                 if !(t.is_finite() && (0.0..=255.0).contains(&t)) {
-                    return Err(HalError::invalid(name, format!("{t} is not in 0..=255")));
+                    return Err(TrainError::invalid(name, format!("{t} is not in 0..=255")));
                 }
             }
         }
         if let Some(r) = self.turntable_radius_m {
             if !(r.is_finite() && r > 0.0 && r < 5.0) {
-                return Err(HalError::invalid(
+                return Err(TrainError::invalid(
                     "turntable_radius_m",
                     format!("{r} is not a radius in metres"),
                 ));
@@ -98,19 +98,19 @@ impl MaskSettings {
             ("depth_noise_per_m2", self.depth_noise_per_m2),
         ] {
             if !(v.is_finite() && (0.0..1.0).contains(&v)) {
-                return Err(HalError::invalid(name, format!("{v} is out of range")));
+                return Err(TrainError::invalid(name, format!("{v} is out of range")));
             }
         }
         if !(self.max_false_positive_rate.is_finite()
             && (0.0..1.0).contains(&self.max_false_positive_rate))
         {
-            return Err(HalError::invalid(
+            return Err(TrainError::invalid(
                 "max_false_positive_rate",
                 format!("{} is not a rate", self.max_false_positive_rate),
             ));
         }
         if self.sample_frames == 0 {
-            return Err(HalError::invalid("sample_frames", "must be at least 1"));
+            return Err(TrainError::invalid("sample_frames", "must be at least 1"));
         }
         Ok(())
     }
@@ -118,15 +118,14 @@ impl MaskSettings {
     /// Reads and validates a settings file; errors name the file and the field.
     pub fn load(path: &Path) -> Result<Self> {
         let s: MaskSettings = read_json(path)?;
-        s.validate()
-            .map_err(|e| HalError::bad_file(path, e.to_string()))?;
+        s.validate().map_err(|e| TrainError::within(path, e))?;
         Ok(s)
     }
 
     /// Validates and writes the settings atomically.
     pub fn save(&self, path: &Path) -> Result<()> {
         self.validate()?;
-        write_json_atomic(path, self)
+        Ok(write_json_atomic(path, self)?)
     }
 }
 
@@ -201,13 +200,13 @@ impl MaskRecord {
         let r: MaskRecord = read_json(path)?;
         r.settings
             .validate()
-            .map_err(|e| HalError::bad_file(path, format!("settings: {e}")))?;
+            .map_err(|e| TrainError::bad_file(path, format!("settings: {e}")))?;
         Ok(r)
     }
 
     /// Writes the record atomically.
     pub fn save(&self, path: &Path) -> Result<()> {
-        write_json_atomic(path, self)
+        Ok(write_json_atomic(path, self)?)
     }
 }
 
@@ -230,22 +229,22 @@ mod tests {
         std::fs::write(&p, b"{}").unwrap();
         assert_eq!(MaskSettings::load(&p).unwrap(), MaskSettings::default());
         std::fs::write(&p, br#"{"threshold": 300}"#).unwrap();
-        let e = MaskSettings::load(&p).unwrap_err().to_string();
+        let e = crate::error::chain(&MaskSettings::load(&p).unwrap_err());
         assert!(
             e.contains("mask_settings.json") && e.contains("threshold"),
             "{e}"
         );
         std::fs::write(&p, br#"{"shape": "round"}"#).unwrap();
-        let e = MaskSettings::load(&p).unwrap_err().to_string();
+        let e = crate::error::chain(&MaskSettings::load(&p).unwrap_err());
         assert!(
             e.contains("mask_settings.json") && e.contains("round"),
             "{e}"
         );
         std::fs::write(&p, br#"{"treshold": 3}"#).unwrap();
-        let e = MaskSettings::load(&p).unwrap_err().to_string();
+        let e = crate::error::chain(&MaskSettings::load(&p).unwrap_err());
         assert!(e.contains("treshold"), "{e}");
         std::fs::write(&p, br#"{"turntable_radius_m": -1}"#).unwrap();
-        let e = MaskSettings::load(&p).unwrap_err().to_string();
+        let e = crate::error::chain(&MaskSettings::load(&p).unwrap_err());
         assert!(e.contains("turntable_radius_m"), "{e}");
     }
 }

@@ -3,10 +3,10 @@
 //! with its threshold, so an operator can see whether the automatic choice is sane.
 
 use super::morph::OBJECT;
+use crate::error::Result;
 use image::{imageops, GrayImage, Rgb, RgbImage};
 use kreisel_hal::draw;
 use kreisel_hal::fsutil::write_png_atomic;
-use kreisel_hal::Result;
 use std::path::Path;
 
 /// Multiples of the chosen threshold shown on a sheet.
@@ -92,7 +92,7 @@ pub fn contact_sheet(
 
 /// Writes a sheet atomically as PNG.
 pub fn write_contact_sheet(path: &Path, sheet: &RgbImage) -> Result<()> {
-    write_png_atomic(path, sheet)
+    Ok(write_png_atomic(path, sheet)?)
 }
 
 fn frame_rect(img: &mut RgbImage, x: u32, y: u32, w: u32, h: u32, c: Rgb<u8>) {

@@ -14,10 +14,10 @@
 //! turntable's cylinder, or in front of the background's depth, is object; a point on the
 //! platter plane or on the background's depth is background. Colour decides the rest.
 
+use crate::error::{Result, TrainError};
 use image::{GrayImage, Luma, RgbImage};
 use kreisel_hal::frame::DepthImage;
 use kreisel_hal::geometry::{Intrinsics, Pose};
-use kreisel_hal::{HalError, Result};
 use nalgebra::{Point3, Rotation3, Vector3};
 
 /// Depth label: no depth or undecided.
@@ -289,7 +289,7 @@ impl PlatterGain {
 fn check_view_size(what: &str, width: u32, height: u32, view: &PlatterView) -> Result<()> {
     let (w, h) = (view.intrinsics.width, view.intrinsics.height);
     if (width, height) != (w, h) {
-        return Err(HalError::invalid(
+        return Err(TrainError::invalid(
             what,
             format!("{width}×{height} image, the camera is {w}×{h}"),
         ));
@@ -313,7 +313,7 @@ pub fn colour_difference(
     let (w, h) = frame.dimensions();
     check_view_size("frame", w, h, view)?;
     if warped.value.len() != (w * h) as usize {
-        return Err(HalError::invalid(
+        return Err(TrainError::invalid(
             "warped background",
             "not the frame's size",
         ));

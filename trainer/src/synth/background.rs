@@ -4,10 +4,10 @@
 
 use super::warp::{sample_label, sample_rgb, Affine2};
 use super::{sample_rng, Stream};
+use crate::error::{Result, TrainError};
 use image::{GrayImage, Rgb, RgbImage};
 use kreisel_hal::fsutil::read_json;
 use kreisel_hal::geometry::{look_at, Intrinsics};
-use kreisel_hal::{HalError, Result};
 use kreisel_models::classes::{ClassList, BACKGROUND_ID};
 use kreisel_sim::objects::{load_object, procedural_names};
 use kreisel_sim::raster::render;
@@ -133,7 +133,7 @@ impl BackgroundBank {
     pub fn build(config: &BackgroundConfig, classes: &ClassList, seed: u64) -> Result<Self> {
         let objects = procedural_names()
             .iter()
-            .map(|n| load_object(n))
+            .map(|n| load_object(n).map_err(TrainError::from))
             .collect::<Result<Vec<_>>>()?;
         let class_of: Vec<u8> = objects
             .iter()
@@ -146,9 +146,7 @@ impl BackgroundBank {
         if config.built_in_photos {
             for (name, bytes) in BUILT_IN_PHOTOS {
                 let rgb = image::load_from_memory(bytes)
-                    .map_err(|e| {
-                        HalError::invalid(format!("built-in photo {name}"), e.to_string())
-                    })?
+                    .map_err(|e| TrainError::image(format!("built-in photo {name}"), e))?
                     .into_rgb8();
                 items.push(photo(BackgroundSource::BuiltIn { name: name.into() }, rgb));
             }
@@ -157,7 +155,7 @@ impl BackgroundBank {
             items.extend(load_photo_dir(dir, classes)?);
         }
         if items.is_empty() {
-            return Err(HalError::invalid(
+            return Err(TrainError::invalid(
                 "backgrounds",
                 "no backgrounds: ask for bin scenes, the built-in photos or a photo folder",
             ));
@@ -361,10 +359,10 @@ fn load_photo_dir(dir: &Path, classes: &ClassList) -> Result<Vec<Background>> {
     let mut out = Vec::new();
     for path in photo_files(dir)? {
         let rgb = image::open(&path)
-            .map_err(|e| HalError::bad_file(&path, e.to_string()))?
+            .map_err(|e| TrainError::image(&path, e))?
             .into_rgb8();
         if rgb.width() < 32 || rgb.height() < 32 {
-            return Err(HalError::bad_file(&path, "smaller than 32 × 32 pixels"));
+            return Err(TrainError::bad_file(&path, "smaller than 32 × 32 pixels"));
         }
         let stem = path
             .file_stem()
@@ -373,7 +371,7 @@ fn load_photo_dir(dir: &Path, classes: &ClassList) -> Result<Vec<Background>> {
         let label_path = dir.join(format!("{stem}{LABEL_MAP_SUFFIX}"));
         let labels = if label_path.is_file() {
             let Some(names) = &names else {
-                return Err(HalError::bad_file(
+                return Err(TrainError::bad_file(
                     &label_path,
                     format!(
                         "a label map needs {} in its folder naming its values",
@@ -406,18 +404,18 @@ fn class_labels(
     names: &BTreeMap<u8, String>,
     classes: &ClassList,
 ) -> Result<GrayImage> {
-    let img = image::open(path).map_err(|e| HalError::bad_file(path, e.to_string()))?;
+    let img = image::open(path).map_err(|e| TrainError::image(path, e))?;
     let labels = match img {
         image::DynamicImage::ImageLuma8(l) => l,
         other => {
-            return Err(HalError::bad_file(
+            return Err(TrainError::bad_file(
                 path,
                 format!("a label map must be 8-bit grey, found {:?}", other.color()),
             ))
         }
     };
     if labels.dimensions() != rgb.dimensions() {
-        return Err(HalError::bad_file(
+        return Err(TrainError::bad_file(
             path,
             format!(
                 "{:?} pixels, its photo has {:?}",
@@ -436,7 +434,7 @@ fn class_labels(
         match table[p[0] as usize] {
             Some(id) => o[0] = id,
             None => {
-                return Err(HalError::bad_file(
+                return Err(TrainError::bad_file(
                     path,
                     format!(
                         "pixel ({x}, {y}) has label {} which {LABELS_FILE} does not name",
@@ -453,7 +451,7 @@ fn class_labels(
 /// deterministic).
 fn photo_files(dir: &Path) -> Result<Vec<PathBuf>> {
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
-        .map_err(|e| HalError::file("list", dir, e))?
+        .map_err(|e| TrainError::file("list", dir, e))?
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| {
             p.extension()
@@ -465,7 +463,7 @@ fn photo_files(dir: &Path) -> Result<Vec<PathBuf>> {
         .collect();
     files.sort();
     if files.is_empty() {
-        return Err(HalError::bad_file(
+        return Err(TrainError::bad_file(
             dir,
             "no PNG or JPEG photos in this folder",
         ));

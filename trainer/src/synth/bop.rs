@@ -36,9 +36,9 @@ use super::pose::{PoseSample, PoseSampleRecord};
 use super::source::ObjectModel;
 use super::Split;
 use crate::align::PointCloud;
+use crate::error::{Result, TrainError};
 use kreisel_hal::fsutil::{read_json, write_atomic, write_json_atomic, write_png_atomic};
 use kreisel_hal::geometry::Intrinsics;
-use kreisel_hal::{HalError, Result};
 use kreisel_models::symmetry::Symmetry;
 use nalgebra::{Point3, UnitQuaternion, Vector3};
 use rayon::prelude::*;
@@ -77,7 +77,7 @@ pub fn write_sample(scene_dir: &Path, sample: &PoseSample) -> Result<()> {
     let dims = sample.rgb.dimensions();
     let field = |name: &str| format!("pose sample {id} ({}).{name}", scene_dir.display());
     if sample.mask.dimensions() != dims || sample.mask_visib.dimensions() != dims {
-        return Err(HalError::invalid(
+        return Err(TrainError::invalid(
             field("mask"),
             format!(
                 "rgb is {dims:?} pixels, mask {:?}, mask_visib {:?}",
@@ -87,14 +87,17 @@ pub fn write_sample(scene_dir: &Path, sample: &PoseSample) -> Result<()> {
         ));
     }
     if dims != (sample.record.size_px, sample.record.size_px) {
-        return Err(HalError::invalid(
+        return Err(TrainError::invalid(
             field("size_px"),
             format!("{} but the image is {dims:?} pixels", sample.record.size_px),
         ));
     }
     write_png_atomic(&rgb_path(scene_dir, id), &sample.rgb)?;
     write_png_atomic(&mask_path(scene_dir, id, false), &sample.mask)?;
-    write_png_atomic(&mask_path(scene_dir, id, true), &sample.mask_visib)
+    Ok(write_png_atomic(
+        &mask_path(scene_dir, id, true),
+        &sample.mask_visib,
+    )?)
 }
 
 /// One ground-truth instance of `scene_gt.json`.
@@ -270,7 +273,7 @@ fn id_keyed_json<T: Serialize>(path: &Path, entries: &[(u32, T)]) -> Result<Vec<
     let mut s = String::from("{");
     for (i, (id, value)) in entries.iter().enumerate() {
         let v = serde_json::to_string(value)
-            .map_err(|e| HalError::invalid("json", format!("{}: {e}", path.display())))?;
+            .map_err(|e| TrainError::invalid("json", format!("{}: {e}", path.display())))?;
         let sep = if i + 1 < entries.len() { "," } else { "" };
         let _ = write!(s, "\n  \"{id}\": {v}{sep}");
     }
@@ -286,7 +289,7 @@ pub fn write_scene_files(scene_dir: &Path, records: &[PoseSampleRecord]) -> Resu
     sorted.sort_by_key(|r| r.image_id);
     for (i, r) in sorted.iter().enumerate() {
         if r.image_id as usize != i {
-            return Err(HalError::invalid(
+            return Err(TrainError::invalid(
                 format!("pose samples of {}", scene_dir.display()),
                 format!(
                     "image ids must run 0..{} without gaps or repeats; position {i} has id {}",
@@ -296,7 +299,7 @@ pub fn write_scene_files(scene_dir: &Path, records: &[PoseSampleRecord]) -> Resu
             ));
         }
         if r.class_id != sorted[0].class_id || r.split != sorted[0].split {
-            return Err(HalError::invalid(
+            return Err(TrainError::invalid(
                 format!("pose samples of {}", scene_dir.display()),
                 format!(
                     "one scene is one class and split: image {} is class {} ({}), image 0 class {} ({})",
@@ -330,7 +333,10 @@ pub fn write_scene_files(scene_dir: &Path, records: &[PoseSampleRecord]) -> Resu
     let path = scene_dir.join("scene_gt_info.json");
     write_atomic(&path, &id_keyed_json(&path, &info)?)?;
     let samples: Vec<&PoseSampleRecord> = sorted;
-    write_json_atomic(&scene_dir.join("samples.json"), &samples)
+    Ok(write_json_atomic(
+        &scene_dir.join("samples.json"),
+        &samples,
+    )?)
 }
 
 /// Reads an id-keyed BOP JSON file: keys must be decimal integers.
@@ -339,10 +345,10 @@ fn read_id_keyed<T: serde::de::DeserializeOwned>(path: &Path) -> Result<BTreeMap
     let mut out = BTreeMap::new();
     for (k, v) in raw {
         let id: u32 = k.parse().map_err(|_| {
-            HalError::bad_file(path, format!("key `{k}` is not an image / object id"))
+            TrainError::bad_file(path, format!("key `{k}` is not an image / object id"))
         })?;
         if out.insert(id, v).is_some() {
-            return Err(HalError::bad_file(path, format!("id {id} appears twice")));
+            return Err(TrainError::bad_file(path, format!("id {id} appears twice")));
         }
     }
     Ok(out)
@@ -374,7 +380,7 @@ pub fn read_scene(scene_dir: &Path) -> Result<BopScene> {
         (&info_path, info.len(), info.keys().copied().collect()),
     ] {
         if n != gt.len() || !ids.iter().zip(gt.keys()).all(|(a, b)| a == b) {
-            return Err(HalError::bad_file(
+            return Err(TrainError::bad_file(
                 path,
                 format!(
                     "its image ids differ from scene_gt.json's ({n} ids, scene_gt.json has {})",
@@ -386,19 +392,19 @@ pub fn read_scene(scene_dir: &Path) -> Result<BopScene> {
     let mut images = Vec::with_capacity(gt.len());
     for (i, (id, instances)) in gt.into_iter().enumerate() {
         if id as usize != i {
-            return Err(HalError::bad_file(
+            return Err(TrainError::bad_file(
                 &gt_path,
                 format!("image ids must run 0..n without gaps: id {id} at position {i}"),
             ));
         }
         let camera = cam
             .remove(&id)
-            .ok_or_else(|| HalError::bad_file(&cam_path, format!("no entry for image {id}")))?;
+            .ok_or_else(|| TrainError::bad_file(&cam_path, format!("no entry for image {id}")))?;
         let gt_info = info
             .remove(&id)
-            .ok_or_else(|| HalError::bad_file(&info_path, format!("no entry for image {id}")))?;
+            .ok_or_else(|| TrainError::bad_file(&info_path, format!("no entry for image {id}")))?;
         if gt_info.len() != instances.len() {
-            return Err(HalError::bad_file(
+            return Err(TrainError::bad_file(
                 &info_path,
                 format!(
                     "image {id} has {} instances, scene_gt.json {}",
@@ -421,7 +427,7 @@ pub fn read_scene(scene_dir: &Path) -> Result<BopScene> {
                 .enumerate()
                 .any(|(i, s)| s.image_id as usize != i)
         {
-            return Err(HalError::bad_file(
+            return Err(TrainError::bad_file(
                 &samples_path,
                 format!(
                     "{} samples, not the {} images of scene_gt.json ordered by image id",
@@ -453,7 +459,7 @@ pub fn write_root(pose_root: &Path, models: &[ObjectModel]) -> Result<()> {
     let camera = models
         .first()
         .map(|m| &m.intrinsics)
-        .ok_or_else(|| HalError::invalid("models", "no object models for the BOP export"))?;
+        .ok_or_else(|| TrainError::invalid("models", "no object models for the BOP export"))?;
     write_root_parts(pose_root, camera, &objects)
 }
 
@@ -485,7 +491,7 @@ fn write_root_parts(pose_root: &Path, camera: &Intrinsics, objects: &[RootObject
     let mut infos = Vec::with_capacity(objects.len());
     for o in objects {
         if infos.iter().any(|(id, _)| *id == o.obj_id) {
-            return Err(HalError::invalid(
+            return Err(TrainError::invalid(
                 "models",
                 format!("two models have class id {}", o.obj_id),
             ));
@@ -498,7 +504,7 @@ fn write_root_parts(pose_root: &Path, camera: &Intrinsics, objects: &[RootObject
     }
     infos.sort_by_key(|(id, _)| *id);
     let path = models_dir.join("models_info.json");
-    write_atomic(&path, &id_keyed_json(&path, &infos)?)
+    Ok(write_atomic(&path, &id_keyed_json(&path, &infos)?)?)
 }
 
 /// Reads `models/models_info.json`.
@@ -508,7 +514,7 @@ pub fn read_models_info(pose_root: &Path) -> Result<BTreeMap<u32, BopModelInfo>>
 
 /// Reads `camera.json`.
 pub fn read_camera(pose_root: &Path) -> Result<BopCameraFile> {
-    read_json(&pose_root.join("camera.json"))
+    Ok(read_json(&pose_root.join("camera.json"))?)
 }
 
 /// The cloud's points in millimetres, rounded to [`MODEL_RESOLUTION_MM`].
@@ -532,25 +538,25 @@ fn model_files(
     symmetry: &Symmetry,
 ) -> Result<(Vec<u8>, BopModelInfo)> {
     if points_mm.is_empty() {
-        return Err(HalError::invalid(field, "the cloud has no points"));
+        return Err(TrainError::invalid(field, "the cloud has no points"));
     }
     if points_mm
         .iter()
         .any(|p| !p.coords.iter().all(|v| v.is_finite()))
     {
-        return Err(HalError::invalid(field, "a point is not finite"));
+        return Err(TrainError::invalid(field, "a point is not finite"));
     }
     let n = points_mm.len();
     let normals = cloud.has_normals();
     if !cloud.normals.is_empty() && !normals {
-        return Err(HalError::invalid(
+        return Err(TrainError::invalid(
             field,
             format!("{} normals for {n} points", cloud.normals.len()),
         ));
     }
     let colours = !cloud.colours_rgb.is_empty();
     if colours && cloud.colours_rgb.len() != n {
-        return Err(HalError::invalid(
+        return Err(TrainError::invalid(
             field,
             format!("{} colours for {n} points", cloud.colours_rgb.len()),
         ));

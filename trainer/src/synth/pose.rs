@@ -67,9 +67,9 @@ use super::background::BackgroundBank;
 use super::source::{ObjectModel, View};
 use super::warp::{sample_rgba, Affine2};
 use super::{sample_rng, Stream};
+use crate::error::{Result, TrainError};
 use image::{Luma, Rgb};
 use kreisel_hal::geometry::{quaternion_wxyz, Pose};
-use kreisel_hal::{HalError, Result};
 use kreisel_models::pose::{push_towards_red, xy_to_unit};
 use kreisel_models::symmetry::Symmetry;
 use nalgebra::{Translation3, UnitQuaternion, Vector3};
@@ -174,7 +174,7 @@ fn mask_box_i32(mask: &GrayImage) -> ([i32; 4], u32) {
     if n == 0 {
         return ([-1; 4], 0);
     }
-    (crate::model::mask_box(mask).map(|v| v as i32), n)
+    (crate::object_model::mask_box(mask).map(|v| v as i32), n)
 }
 
 /// Makes one pose sample (thesis fig. 3.5): the view turned by a random in-plane angle (the
@@ -235,7 +235,7 @@ pub fn generate_pose_sample(
     let out_to_rotated =
         Affine2::translation(window[0], window[1]).then_after(&Affine2::scale(1.0 / sigma));
     let Some(rotated_to_cutout) = to_rotated.inverse() else {
-        return Err(HalError::bad_file(
+        return Err(TrainError::bad_file(
             model.dir.join("model.json"),
             format!("the SR300 intrinsics {:?} are degenerate", model.intrinsics),
         ));
@@ -260,7 +260,7 @@ pub fn generate_pose_sample(
     });
     // … and only the cut-out's footprint (plus a pixel) is sampled.
     let Some(cutout_to_out) = out_to_cutout.inverse() else {
-        return Err(HalError::bad_file(
+        return Err(TrainError::bad_file(
             model.dir.join("model.json"),
             format!("the SR300 intrinsics {:?} are degenerate", model.intrinsics),
         ));

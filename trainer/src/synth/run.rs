@@ -9,8 +9,8 @@ use super::seg::{generate_scene, write_scene, SegConfig, SegContext, SegSceneRec
 use super::sheet;
 use super::source::{load_model, ObjectModel, SplitRecord};
 use super::{Split, SYNTH_FORMAT_VERSION};
+use crate::error::{Result, TrainError};
 use kreisel_hal::fsutil::write_json_atomic;
-use kreisel_hal::{HalError, Result};
 use kreisel_models::classes::ClassList;
 use kreisel_models::symmetry::Symmetry;
 use rayon::prelude::*;
@@ -166,33 +166,36 @@ pub fn run_synth(
     progress: &dyn Progress,
 ) -> Result<(Summary, Timings)> {
     if model_dirs.is_empty() {
-        return Err(HalError::invalid(
+        return Err(TrainError::invalid(
             "MODEL_DIR",
             "give at least one object model folder",
         ));
     }
     if !(0.0..1.0).contains(&config.val_fraction) {
-        return Err(HalError::invalid(
+        return Err(TrainError::invalid(
             "val_fraction",
             format!("{} is not in [0, 1)", config.val_fraction),
         ));
     }
     if config.pose.size_px < 16 || config.seg.size_px < 16 {
-        return Err(HalError::invalid(
+        return Err(TrainError::invalid(
             "size",
             "images must be at least 16 pixels wide",
         ));
     }
     if config.pose.size_px > 4096 {
-        return Err(HalError::invalid("pose.size_px", "at most 4096 pixels"));
+        return Err(TrainError::invalid("pose.size_px", "at most 4096 pixels"));
     }
     if config.pose.per_view == 0 || config.pose.per_view >= 1 << 24 {
-        return Err(HalError::invalid("pose.per_view", "must be 1 ..= 16777215"));
+        return Err(TrainError::invalid(
+            "pose.per_view",
+            "must be 1 ..= 16777215",
+        ));
     }
     if !(0.0..=1.0).contains(&config.pose.occlusion_probability)
         || !(0.0..=1.0).contains(&config.pose.max_occlusion)
     {
-        return Err(HalError::invalid(
+        return Err(TrainError::invalid(
             "pose.occlusion_probability / pose.max_occlusion",
             "must be in [0, 1]",
         ));
@@ -217,7 +220,7 @@ pub fn run_synth(
         .collect::<Result<_>>()?;
     let names: Vec<&str> = models.iter().map(|m| m.name.as_str()).collect();
     let classes = ClassList::from_names(&names).ok_or_else(|| {
-        HalError::invalid(
+        TrainError::invalid(
             "MODEL_DIR",
             format!("object names must be unique and at most 254: {names:?}"),
         )
@@ -433,15 +436,15 @@ fn rate(n: usize, seconds: f64) -> f64 {
 /// removes only this command's entries.
 fn prepare_out(out: &Path, force: bool) -> Result<()> {
     if out.exists() && !out.is_dir() {
-        return Err(HalError::bad_file(out, "exists and is not a folder"));
+        return Err(TrainError::bad_file(out, "exists and is not a folder"));
     }
     if out.is_dir() {
         let entries: Vec<PathBuf> = std::fs::read_dir(out)
-            .map_err(|e| HalError::file("list", out, e))?
+            .map_err(|e| TrainError::file("list", out, e))?
             .filter_map(|e| e.ok().map(|e| e.path()))
             .collect();
         if !entries.is_empty() && !force {
-            return Err(HalError::bad_file(
+            return Err(TrainError::bad_file(
                 out,
                 "is not empty: pass --force to replace the dataset there",
             ));
@@ -455,8 +458,8 @@ fn prepare_out(out: &Path, force: bool) -> Result<()> {
             } else {
                 Ok(())
             };
-            removed.map_err(|e| HalError::file("remove", &p, e))?;
+            removed.map_err(|e| TrainError::file("remove", &p, e))?;
         }
     }
-    std::fs::create_dir_all(out).map_err(|e| HalError::file("create", out, e))
+    std::fs::create_dir_all(out).map_err(|e| TrainError::file("create", out, e))
 }

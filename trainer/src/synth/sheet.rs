@@ -6,11 +6,11 @@ use super::bop;
 use super::pose::PoseSampleRecord;
 use super::source::ObjectModel;
 use super::Split;
+use crate::error::{Result, TrainError};
 use image::imageops::{resize, FilterType};
 use image::{Rgb, RgbImage};
 use kreisel_hal::draw;
 use kreisel_hal::fsutil::write_png_atomic;
-use kreisel_hal::{HalError, Result};
 use nalgebra::{Matrix3, Point3};
 use std::path::Path;
 
@@ -27,13 +27,13 @@ pub fn class_colour(id: u8) -> [u8; 3] {
 
 fn open_rgb(path: &Path) -> Result<RgbImage> {
     Ok(image::open(path)
-        .map_err(|e| HalError::bad_file(path, e.to_string()))?
+        .map_err(|e| TrainError::image(path, e))?
         .into_rgb8())
 }
 
 fn open_grey(path: &Path) -> Result<image::GrayImage> {
     Ok(image::open(path)
-        .map_err(|e| HalError::bad_file(path, e.to_string()))?
+        .map_err(|e| TrainError::image(path, e))?
         .into_luma8())
 }
 
@@ -83,7 +83,7 @@ pub fn seg_contact_sheet(out: &Path, scenes: &[(Split, u32)], path: &Path) -> Re
             row + 1,
         );
     }
-    write_png_atomic(path, &sheet)
+    Ok(write_png_atomic(path, &sheet)?)
 }
 
 /// `pose_contact_sheet.png`: 4 training samples of each class (up to 6 classes), one row per
@@ -121,7 +121,7 @@ pub fn pose_contact_sheet(out: &Path, models: &[ObjectModel], path: &Path) -> Re
             paste(&mut sheet, cell, c as u32, r as u32);
         }
     }
-    write_png_atomic(path, &sheet)
+    Ok(write_png_atomic(path, &sheet)?)
 }
 
 /// Draws a sample's ground truth on its image: axes of `axis_m` metres, the origin, the

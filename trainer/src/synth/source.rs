@@ -3,11 +3,11 @@
 
 use super::{sample_rng, Split, Stream};
 use crate::align::{read_ply, PointCloud};
-use crate::model::{ModelRecord, ViewRecord};
+use crate::error::{Result, TrainError};
+use crate::object_model::{ObjectModelRecord, ViewRecord};
 use image::RgbaImage;
 use kreisel_hal::fsutil::read_json;
 use kreisel_hal::geometry::{Intrinsics, Pose};
-use kreisel_hal::{HalError, Result};
 use kreisel_models::symmetry::Symmetry;
 use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
@@ -58,7 +58,7 @@ pub struct ObjectModel {
     pub class_id: u8,
     pub name: String,
     pub dir: PathBuf,
-    pub record: ModelRecord,
+    pub record: ObjectModelRecord,
     /// The SR300 colour camera the views were taken with.
     pub intrinsics: Intrinsics,
     pub symmetry: Symmetry,
@@ -130,18 +130,18 @@ pub fn validation_count(n: usize, fraction: f64) -> usize {
 /// Loads the model folder `dir` as class `class_id`, assigning its views to splits (a seeded
 /// shuffle per class).
 pub fn load_model(dir: &Path, class_id: u8, seed: u64, val_fraction: f64) -> Result<ObjectModel> {
-    let record: ModelRecord = read_json(&dir.join("model.json"))?;
+    let record: ObjectModelRecord = read_json(&dir.join("model.json"))?;
     let intrinsics = record.calibration.rgbd.intrinsics;
     let views_dir = dir.join("views");
     let mut names: Vec<String> = std::fs::read_dir(&views_dir)
-        .map_err(|e| HalError::file("list", &views_dir, e))?
+        .map_err(|e| TrainError::file("list", &views_dir, e))?
         .filter_map(|e| e.ok())
         .filter(|e| e.path().join("view.json").is_file())
         .map(|e| e.file_name().to_string_lossy().into_owned())
         .collect();
     names.sort();
     if names.is_empty() {
-        return Err(HalError::bad_file(
+        return Err(TrainError::bad_file(
             &views_dir,
             "no views (folders with a view.json): is this an object model folder (kreisel train model)?",
         ));
@@ -185,10 +185,10 @@ fn load_view(dir: &Path, name: &str, intrinsics: &Intrinsics) -> Result<View> {
     let record: ViewRecord = read_json(&dir.join("view.json"))?;
     let rgb_path = dir.join("rgb.png");
     let full = image::open(&rgb_path)
-        .map_err(|e| HalError::bad_file(&rgb_path, e.to_string()))?
+        .map_err(|e| TrainError::image(&rgb_path, e))?
         .into_rgba8();
     if full.width() != intrinsics.width || full.height() != intrinsics.height {
-        return Err(HalError::bad_file(
+        return Err(TrainError::bad_file(
             &rgb_path,
             format!(
                 "{}×{} pixels, but the model's SR300 intrinsics are {}×{}",
@@ -205,7 +205,7 @@ fn load_view(dir: &Path, name: &str, intrinsics: &Intrinsics) -> Result<View> {
     let inside =
         |start: u32, len: u32, size: u32| start.checked_add(len).is_some_and(|e| e <= size);
     if bw == 0 || bh == 0 || !inside(bx, bw, full.width()) || !inside(by, bh, full.height()) {
-        return Err(HalError::bad_file(
+        return Err(TrainError::bad_file(
             dir.join("view.json"),
             format!(
                 "rgbd_box_px {:?} is empty or outside the image",
@@ -226,7 +226,7 @@ fn load_view(dir: &Path, name: &str, intrinsics: &Intrinsics) -> Result<View> {
         Some(scale) if depth_path.is_file() => {
             let depth = crate::mask::load_depth(&depth_path)?;
             if depth.dimensions() != full.dimensions() {
-                return Err(HalError::bad_file(
+                return Err(TrainError::bad_file(
                     &depth_path,
                     format!(
                         "{:?} pixels, rgb.png has {:?}",
@@ -252,7 +252,7 @@ fn load_view(dir: &Path, name: &str, intrinsics: &Intrinsics) -> Result<View> {
         }
     }
     if pixels.is_empty() {
-        return Err(HalError::bad_file(
+        return Err(TrainError::bad_file(
             &rgb_path,
             "the cut-out's mask (alpha) is empty",
         ));

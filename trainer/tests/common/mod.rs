@@ -8,7 +8,7 @@ use kreisel_capture::calibration::rotation::{calibrate_rig, RotationConfig};
 use kreisel_capture::session::{run_capture, CalibrationSource, CaptureConfig};
 use kreisel_hal::board::BoardLayout;
 use kreisel_sim::rig::{SimRig, SimRigConfig};
-use kreisel_trainer::model::{build_model, ModelOptions};
+use kreisel_trainer::object_model::{build_object_model, ObjectModelOptions};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Mutex, OnceLock};
@@ -31,7 +31,7 @@ pub fn model_dir(object: &str, stops: u32) -> PathBuf {
     let capture = root.join(format!("capture_{key}"));
     let model = root.join(format!("model_{key}"));
     simulated_capture(object, 2, stops, 5, &capture);
-    build_model(&capture, &model, &ModelOptions::default()).expect("build model");
+    build_object_model(&capture, &model, &ObjectModelOptions::default()).expect("build model");
     built.insert(key, model.clone());
     model
 }

@@ -1,13 +1,13 @@
 //! The distractors of the segmentation scenes: objects that are not classes, pasted like the
 //! class cut-outs so the network learns to label them background.
 
+use crate::error::{Result, TrainError};
 use crate::synth::background::BackgroundBank;
 use crate::synth::source::CUTOUT_MARGIN_PX;
 use crate::synth::warp::sample_rgb;
 use crate::synth::{sample_rng, Stream};
 use image::{RgbImage, Rgba, RgbaImage};
 use kreisel_hal::geometry::{Intrinsics, Pose};
-use kreisel_hal::Result;
 use kreisel_models::classes::ClassList;
 use kreisel_sim::mesh::{Instance, Scene};
 use kreisel_sim::objects::{load_object, procedural_names};
@@ -82,7 +82,7 @@ impl DistractorBank {
         let objects = procedural_names()
             .iter()
             .filter(|n| classes.id_of(n).is_none())
-            .map(|n| load_object(n))
+            .map(|n| load_object(n).map_err(TrainError::from))
             .collect::<Result<Vec<_>>>()?;
         let photos: Vec<usize> = {
             let p: Vec<usize> = (0..backgrounds.items.len())
@@ -177,7 +177,7 @@ pub(crate) fn render_distractor(
     // The world is the camera frame.
     let out = render(&scene, &Pose::identity(), intrinsics);
     let mask = out.instance_mask(1);
-    let [bx, by, bw, bh] = crate::model::mask_box(&mask);
+    let [bx, by, bw, bh] = crate::object_model::mask_box(&mask);
     if bw == 0 || bh == 0 {
         return None;
     }

@@ -41,12 +41,12 @@ use super::background::BackgroundBank;
 use super::source::ObjectModel;
 use super::warp::Affine2;
 use super::{sample_rng, Split, Stream};
+use crate::error::{Result, TrainError};
 use composite::{paste, Layers, Scratch};
 use distractors::DistractorBank;
 use image::{GrayImage, Luma, RgbImage};
 use kreisel_hal::frame::DepthImage;
 use kreisel_hal::fsutil::{write_json_atomic, write_png_atomic};
-use kreisel_hal::{HalError, Result};
 use kreisel_models::classes::{ClassList, BACKGROUND_ID};
 use kreisel_sim::sensors::Sr300Model;
 use placement::{place, Cutout, Placement};
@@ -106,7 +106,7 @@ impl Default for SegConfig {
 impl SegConfig {
     /// Checks the ranges (named by field on failure).
     pub fn validate(&self) -> Result<()> {
-        let bad = |field: &str, reason: &str| Err(HalError::invalid(field, reason.to_string()));
+        let bad = |field: &str, reason: &str| Err(TrainError::invalid(field, reason.to_string()));
         if self.size_px < 8 || self.size_px > 8192 {
             return bad("seg.size_px", "must be 8–8192 pixels");
         }
@@ -489,10 +489,10 @@ pub fn write_scene(split_dir: &Path, scene: &SegScene) -> Result<()> {
     if let Some(depth) = &scene.depth {
         write_png_atomic(&split_dir.join("depth").join(format!("{name}.png")), depth)?;
     }
-    write_json_atomic(
+    Ok(write_json_atomic(
         &split_dir.join("scenes").join(format!("{name}.json")),
         &scene.record,
-    )
+    )?)
 }
 
 #[cfg(test)]

@@ -7,7 +7,7 @@
 //! ```text
 //! DIR/
 //!   model.json            name, size (m, in the object frame), symmetry, crop sizes, the
-//!                         capture and calibration it came from, the alignment ([`ModelRecord`])
+//!                         capture and calibration it came from, the alignment ([`ObjectModelRecord`])
 //!   masks/                masks of every stop: seq_SS/stop_MMM/{mask,still_mask}.png, and
 //!                         settings.json (the mask settings and the thresholds chosen)
 //!   contact_sheet.png     one frame under several thresholds, the chosen one framed
@@ -21,7 +21,7 @@
 //!                         mask's bounding box ([`ViewRecord`])
 //!   cloud.ply             the fused, coloured point cloud in the object frame
 //!   preview.png           cut-outs of a dozen views for a person to look at
-//!   report.json           how good it is ([`ModelReport`]; against the simulator's ground truth
+//!   report.json           how good it is ([`ObjectModelReport`]; against the simulator's ground truth
 //!                         where the capture has it)
 //! ```
 //!
@@ -31,6 +31,7 @@
 //! Views of a sequence whose alignment failed are left out (and listed in the report).
 
 use crate::align::{self, AlignConfig, AlignmentStatus, MaskDir};
+use crate::error::{Result, TrainError};
 use crate::mask::{self, CaptureMasks, MaskSettings};
 use image::{GrayImage, Rgba, RgbaImage};
 use kreisel_capture::calibration::format::Calibration;
@@ -38,18 +39,17 @@ use kreisel_hal::capture::CaptureFolder;
 use kreisel_hal::fsutil::{write_json_atomic, write_png_atomic};
 use kreisel_hal::geometry::base_from_turntable;
 use kreisel_hal::geometry::{Pose, PoseRecord};
-use kreisel_hal::{HalError, Result};
 use kreisel_models::symmetry::Symmetry;
 use kreisel_sim::objects::load_object;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
 /// Version of the object model folder format.
-pub const MODEL_FORMAT_VERSION: u32 = 1;
+pub const OBJECT_MODEL_FORMAT_VERSION: u32 = 1;
 
 /// `model.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ModelRecord {
+pub struct ObjectModelRecord {
     pub format_version: u32,
     pub name: String,
     /// Extent of the fused cloud along the object frame's axes, metres.
@@ -89,7 +89,7 @@ pub struct ViewRecord {
 
 /// `report.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ModelReport {
+pub struct ObjectModelReport {
     pub object: String,
     pub views: u32,
     /// Against the simulator's exact masks (simulated captures only).
@@ -131,9 +131,9 @@ pub struct Timings {
     pub writing: f64,
 }
 
-/// What `build_model` can be told.
+/// What `build_object_model` can be told.
 #[derive(Debug, Clone, Default)]
-pub struct ModelOptions {
+pub struct ObjectModelOptions {
     pub masks: MaskSettings,
     /// Operator transforms per sequence (file of [`align::Overrides`]).
     pub alignment_overrides: Option<PathBuf>,
@@ -153,11 +153,15 @@ fn object_source(folder: &CaptureFolder) -> &str {
 }
 
 /// Builds the object model of `capture_dir` into `out` (see the module docs).
-pub fn build_model(capture_dir: &Path, out: &Path, options: &ModelOptions) -> Result<ModelReport> {
+pub fn build_object_model(
+    capture_dir: &Path,
+    out: &Path,
+    options: &ObjectModelOptions,
+) -> Result<ObjectModelReport> {
     let folder = CaptureFolder::open(capture_dir)?;
     let calibration_path = capture_dir.join("calibration").join("calibration.json");
     if !calibration_path.is_file() {
-        return Err(HalError::Capture {
+        return Err(TrainError::Capture {
             path: capture_dir.to_path_buf(),
             reason: "no calibration/calibration.json: capture with --calibration, or calibrate \
                      from it first (kreisel rig calibrate --from)"
@@ -204,8 +208,8 @@ pub fn build_model(capture_dir: &Path, out: &Path, options: &ModelOptions) -> Re
         write_views(&folder, &calibration, &masks, &aligned.report, out)?;
     align::write_ply(&out.join("cloud.ply"), &aligned.model)?;
     let (lo, hi) = cloud_bounds(&aligned.model);
-    let record = ModelRecord {
-        format_version: MODEL_FORMAT_VERSION,
+    let record = ObjectModelRecord {
+        format_version: OBJECT_MODEL_FORMAT_VERSION,
         name: folder.session.object.clone(),
         size_m: [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]],
         centre_m: [
@@ -359,7 +363,7 @@ fn write_views(
 }
 
 /// `preview.png`: up to 12 SR300 cut-outs on grey, 4 across, each cropped to the model's crop.
-fn write_preview(out: &Path, record: &ModelRecord) -> Result<()> {
+fn write_preview(out: &Path, record: &ObjectModelRecord) -> Result<()> {
     let dir = out.join("views");
     let mut names: Vec<PathBuf> = match std::fs::read_dir(&dir) {
         Ok(entries) => entries.filter_map(|e| e.ok().map(|e| e.path())).collect(),
@@ -376,7 +380,7 @@ fn write_preview(out: &Path, record: &ModelRecord) -> Result<()> {
         let view: ViewRecord = kreisel_hal::fsutil::read_json(&view_dir.join("view.json"))?;
         let path = view_dir.join("rgb.png");
         let img = image::open(&path)
-            .map_err(|e| HalError::bad_file(&path, e.to_string()))?
+            .map_err(|e| TrainError::image(&path, e))?
             .into_rgba8();
         let [bx, by, bw, bh] = view.rgbd_box_px;
         let (cx, cy) = (bx + bw / 2, by + bh / 2);
@@ -395,7 +399,7 @@ fn write_preview(out: &Path, record: &ModelRecord) -> Result<()> {
             }
         }
     }
-    write_png_atomic(&out.join("preview.png"), &sheet)
+    Ok(write_png_atomic(&out.join("preview.png"), &sheet)?)
 }
 
 fn summary(mut v: Vec<f64>) -> Option<IouSummary> {
@@ -417,7 +421,7 @@ fn report(
     views: u32,
     model_points: usize,
     timings_s: Timings,
-) -> Result<ModelReport> {
+) -> Result<ObjectModelReport> {
     let has_truth = folder.has_ground_truth();
     let (mut rgbd_iou, mut still_iou) = (Vec::new(), Vec::new());
     if has_truth {
@@ -429,7 +433,7 @@ fn report(
             let load = |name: &str| -> Result<GrayImage> {
                 let p = dir.join(name);
                 Ok(image::open(&p)
-                    .map_err(|e| HalError::bad_file(&p, e.to_string()))?
+                    .map_err(|e| TrainError::image(&p, e))?
                     .into_luma8())
             };
             rgbd_iou.push(mask::mask_iou(&s.rgbd, &load("mask.png")?));
@@ -465,7 +469,7 @@ fn report(
             }
         })
         .collect();
-    Ok(ModelReport {
+    Ok(ObjectModelReport {
         object: folder.session.object.clone(),
         views,
         mask_iou: summary(rgbd_iou),
