@@ -61,7 +61,7 @@ impl DeviceUri {
 }
 
 /// Opens a turntable from a non-simulated URI (`serial:…`). Simulated devices are opened from a
-/// [`crate::sim::rig::SimRig`].
+/// `kreisel_sim::rig::SimRig`.
 pub fn open_turntable(uri: &str) -> Result<Box<dyn Turntable>> {
     match DeviceUri::parse(uri)? {
         DeviceUri::Serial(path) => Ok(Box::new(crate::turntable::SerialTurntable::open(

@@ -12,7 +12,7 @@
 //! component, the shape option), and masks the DSLR stills the same way in colour, seeded by the
 //! SR300's depth points mapped through the calibration.
 //!
-//! Pure functions over typed images ([`Masker`], [`clean_mask`], [`otsu_threshold`], …);
+//! Pure functions over typed images ([`pipeline::Masker`], [`morph::clean_mask`], [`threshold::otsu_threshold`], …);
 //! files only at the edges ([`mask_capture`], [`write_capture_masks`], [`capture_contact_sheet`]).
 //! Ground truth is never read here.
 

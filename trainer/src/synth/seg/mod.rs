@@ -18,7 +18,7 @@
 //! 2. 2–6 class instances (a uniformly drawn class, a uniformly drawn view *of the scene's split*)
 //!    and 0–3 distractors ([`DistractorBank`]) each get a new distance `d_new` (just in front of
 //!    the background's depth at the paste point where it has depth, uniform 0.45–1.2 m
-//!    otherwise), the scale that distance implies ([`scale_for_distance`]), a centre, an
+//!    otherwise), the scale that distance implies ([`placement::scale_for_distance`]), a centre, an
 //!    in-plane angle, a colour jitter and a blend mode;
 //! 3. they are pasted farthest first; each nearer one covers what lies below it. The label and
 //!    instance maps take the hard geometric mask (bilinear alpha of the cut-out ≥ 0.5 at the
@@ -197,7 +197,7 @@ pub struct SegSceneRecord {
     pub background_index: u32,
     /// Whether the background carries class labels (a bin scene).
     pub background_annotated: bool,
-    /// The background window: output px → background px ([`Patch::to_background`]).
+    /// The background window: output px → background px ([`crate::synth::background::Patch::to_background`]).
     pub background_to_source: [[f64; 3]; 2],
     /// Background pixels per output pixel.
     pub background_zoom: f64,
