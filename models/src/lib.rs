@@ -1,11 +1,16 @@
 //! # kreisel-models
 //!
-//! The contract between trainer and runtime: class lists, the pose encoding and the input
-//! encoding of the pose network's crops (what the trainer's synthetic data and the runtime's
-//! crops must agree on bit for bit), and — once the networks land — ONNX
-//! input/output names, metadata keys, normalisation and the shipped default models; and the
-//! object symmetry both sides canonicalise poses over ([`symmetry`]).
+//! The contract between trainer and runtime:
+//!
+//! - [`classes`]: class lists (`classes.json`, label values);
+//! - [`symmetry`]: object symmetry and the canonical pose targets over it;
+//! - [`pose`]: the pose network's crop encoding and targets (what the trainer's synthetic data
+//!   and the runtime's crops must agree on bit for bit);
+//! - [`onnx`]: the network files' tensor names, metadata keys and input normalisation.
+//!
+//! The shipped default networks (`models/zoo/`) arrive with the training.
 
 pub mod classes;
+pub mod onnx;
 pub mod pose;
 pub mod symmetry;

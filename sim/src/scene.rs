@@ -226,12 +226,10 @@ impl RigAssets {
     }
 }
 
-/// `world_from_turntable` (base from turntable) at a turntable angle: a rotation about base z.
+/// `world_from_turntable` at a turntable angle: the world is the base frame, so this is
+/// [`kreisel_hal::geometry::base_from_turntable`].
 pub fn world_from_turntable(turntable_angle_rad: f64) -> Pose {
-    Isometry3::from_parts(
-        Translation3::identity(),
-        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), turntable_angle_rad),
-    )
+    kreisel_hal::geometry::base_from_turntable(turntable_angle_rad)
 }
 
 /// The capture rig with the turntable at `turntable_angle_rad` and optionally an object at

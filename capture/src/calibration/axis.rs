@@ -543,12 +543,12 @@ pub fn fit_axis(frames: &[AxisFrame], config: &AxisCheckConfig) -> Result<AxisFi
         .iter()
         .zip(&thetas)
         .map(|(f, th)| {
-            let base_from_turntable = Isometry3::rotation(Vector3::z() * *th);
+            let base_from_turntable = kreisel_hal::geometry::base_from_turntable(*th);
             f.camera_from_board * board_from_turntable * base_from_turntable.inverse()
         })
         .collect();
     let camera_from_base = average_poses(&estimates);
-    let base_from_turntable0 = Isometry3::rotation(Vector3::z() * thetas[0]);
+    let base_from_turntable0 = kreisel_hal::geometry::base_from_turntable(thetas[0]);
     let camera_from_board0 = camera_from_base * base_from_turntable0 * turntable_from_board;
     let circle = |c: [f64; 2], o: Vector3<f64>, r: f64, rms_mm: f64| CircleFit {
         centre_plane_m: c,
