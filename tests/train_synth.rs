@@ -178,9 +178,16 @@ fn synthetic_dataset_from_two_object_models() {
                 String::from_utf8_lossy(&o.stderr)
             );
         }
-        Err(_) => eprintln!(
-            "SKIPPED the BOP peer check: KREISEL_PEER_PYTHON is not set (.ci/peer-venv.sh)"
-        ),
+        Err(_) => {
+            // In CI the peer must run: a skip there would pass quietly.
+            assert!(
+                std::env::var_os("CI").is_none(),
+                "CI is set but KREISEL_PEER_PYTHON is not (.ci/peer-venv.sh makes the venv)"
+            );
+            eprintln!(
+                "SKIPPED the BOP peer check: KREISEL_PEER_PYTHON is not set (.ci/peer-venv.sh)"
+            )
+        }
     }
 
     // Same seed, same bytes (with another thread count too); another seed, other data.

@@ -190,6 +190,11 @@ fn peer_python() -> Option<String> {
         );
         return Some(py);
     }
+    // In CI the peer must run: a skip there would pass quietly.
+    assert!(
+        std::env::var_os("CI").is_none(),
+        "CI is set but KREISEL_PEER_PYTHON is not (.ci/peer-venv.sh makes the venv)"
+    );
     works("python3").then(|| "python3".to_string())
 }
 
@@ -301,13 +306,18 @@ fn bop_export_reads_back_and_passes_the_peer_check() {
             let (ok, stdout, stderr) = run_checker(&py, &root);
             eprintln!("bop_check.py:\n{stdout}{stderr}");
             assert!(ok, "peer check failed:\n{stdout}\n{stderr}");
-            assert!(stdout.contains("train/000003:") && stdout.contains("val/000003:"), "{stdout}");
+            assert!(
+                stdout.contains("train/000003:") && stdout.contains("val/000003:"),
+                "{stdout}"
+            );
             assert!(stdout.contains("0 problems"), "{stdout}");
         }
-        None => eprintln!(
-            "SKIPPED the Python peer check (tools/bop_check.py): no KREISEL_PEER_PYTHON and no \
-             python3 with numpy and Pillow (.ci/peer-venv.sh makes one); the Rust read-back was checked"
-        ),
+        None => {
+            eprintln!(
+                "SKIPPED the Python peer check (tools/bop_check.py): no KREISEL_PEER_PYTHON and no \
+                 python3 with numpy and Pillow (.ci/peer-venv.sh makes one); the Rust read-back was checked"
+            )
+        }
     }
 }
 
