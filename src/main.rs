@@ -64,9 +64,10 @@ struct SynthArgs {
     /// In-plane rotations per captured view for the pose set (the thesis's K: 24, 36, 60).
     #[arg(long, default_value_t = 60)]
     pose_per_view: u32,
-    /// Side of the segmentation scenes, pixels.
-    #[arg(long, default_value_t = 320)]
-    size: u32,
+    /// Size of the segmentation scenes, `WIDTHxHEIGHT` pixels: the segmentation net's input, a
+    /// whole SR300 frame scaled down (a bare `WIDTH` keeps the SR300's 4:3).
+    #[arg(long, default_value = "320x240", value_parser = parse_scene_size)]
+    size: (u32, u32),
     /// Side of the pose crops, pixels.
     #[arg(long, default_value_t = 320)]
     pose_size: u32,
@@ -284,6 +285,22 @@ impl TurnArgs {
             settle: Duration::from_millis(settle_ms),
             max_dt: duration_ms(max_dt_ms, "--max-dt-ms")?,
         })
+    }
+}
+
+/// `--size`: `320x240`, or `320` for the SR300's 4:3.
+fn parse_scene_size(s: &str) -> std::result::Result<(u32, u32), String> {
+    let number = |t: &str| {
+        t.trim()
+            .parse::<u32>()
+            .map_err(|_| format!("`{s}`: expected WIDTHxHEIGHT (e.g. 320x240) or WIDTH"))
+    };
+    match s.split_once(['x', 'X']) {
+        Some((w, h)) => Ok((number(w)?, number(h)?)),
+        None => {
+            let w = number(s)?;
+            Ok((w, ((u64::from(w) * 3 + 2) / 4) as u32))
+        }
     }
 }
 
@@ -616,7 +633,7 @@ fn train_synth(a: SynthArgs) -> Result<()> {
     config.pose.per_view = a.pose_per_view;
     config.pose.size_px = a.pose_size;
     config.pose.occlusion_probability = a.occlusion;
-    config.seg.size_px = a.size;
+    (config.seg.width_px, config.seg.height_px) = a.size;
     config.backgrounds.bin_scenes = a.bin_backgrounds;
     config.backgrounds.built_in_photos = !a.no_built_in_photos;
     config.backgrounds.photo_dirs = a.backgrounds.clone();

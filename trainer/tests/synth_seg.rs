@@ -103,23 +103,23 @@ fn patch_of(rec: &SegSceneRecord) -> Patch {
 /// Re-derives labels and instances of a scene from its record alone, and the whole mask of
 /// each instance (row-major, before occlusion).
 fn rederive(f: &Fixture, rec: &SegSceneRecord) -> (GrayImage, GrayImage, Vec<Vec<bool>>) {
-    let size = rec.size_px;
-    let mut labels = f.backgrounds.patch_labels(&patch_of(rec), size, size);
-    let mut instances = GrayImage::new(size, size);
+    let (width, height) = (rec.width_px, rec.height_px);
+    let mut labels = f.backgrounds.patch_labels(&patch_of(rec), width, height);
+    let mut instances = GrayImage::new(width, height);
     let mut masks = Vec::new();
     for (k, inst) in rec.instances.iter().enumerate() {
         assert_eq!(inst.instance as usize, k + 1);
-        let mut mask = vec![false; (size * size) as usize];
+        let mut mask = vec![false; (width * height) as usize];
         let cut = cutout_of(f, inst);
         let t = Affine2 { m: inst.to_source };
         let mut pasted = 0;
-        for y in 0..size {
-            for x in 0..size {
+        for y in 0..height {
+            for x in 0..width {
                 let (sx, sy) = t.apply(x as f64 + 0.5, y as f64 + 0.5);
                 if sample_rgba(cut, sx, sy).1 >= 0.5 {
                     labels.put_pixel(x, y, image::Luma([inst.class_id]));
                     instances.put_pixel(x, y, image::Luma([inst.instance]));
-                    mask[(y * size + x) as usize] = true;
+                    mask[(y * width + x) as usize] = true;
                     pasted += 1;
                 }
             }
@@ -133,21 +133,21 @@ fn rederive(f: &Fixture, rec: &SegSceneRecord) -> (GrayImage, GrayImage, Vec<Vec
 /// Per pixel, the nearest (highest) instance whose blurred edge can reach it (0: none): its
 /// mask dilated by the blur radius.
 fn blur_reach(rec: &SegSceneRecord, masks: &[Vec<bool>]) -> Vec<u8> {
-    let size = rec.size_px as i64;
-    let mut reach = vec![0u8; (size * size) as usize];
+    let (width, height) = (rec.width_px as i64, rec.height_px as i64);
+    let mut reach = vec![0u8; (width * height) as usize];
     for (inst, mask) in rec.instances.iter().zip(masks) {
         let Blend::Gaussian { sigma_px } = inst.blend else {
             continue;
         };
         let r = (3.0 * sigma_px).ceil() as i64 + 1;
-        for y in 0..size {
-            for x in 0..size {
-                if !mask[(y * size + x) as usize] {
+        for y in 0..height {
+            for x in 0..width {
+                if !mask[(y * width + x) as usize] {
                     continue;
                 }
-                for yy in (y - r).max(0)..(y + r + 1).min(size) {
-                    for xx in (x - r).max(0)..(x + r + 1).min(size) {
-                        let p = &mut reach[(yy * size + xx) as usize];
+                for yy in (y - r).max(0)..(y + r + 1).min(height) {
+                    for xx in (x - r).max(0)..(x + r + 1).min(width) {
+                        let p = &mut reach[(yy * width + xx) as usize];
                         *p = (*p).max(inst.instance);
                     }
                 }
@@ -169,7 +169,7 @@ fn labels_are_the_top_most_transformed_masks() {
     for index in 0..12 {
         let scene = generate_scene(&c, Split::Train, index);
         let rec = &scene.record;
-        assert_eq!(scene.rgb.dimensions(), (320, 320));
+        assert_eq!(scene.rgb.dimensions(), (320, 240));
         let (labels, instances, masks) = rederive(f, rec);
         let reach = blur_reach(rec, &masks);
         assert!(labels == scene.labels, "scene {index}: labels differ");
@@ -199,7 +199,7 @@ fn labels_are_the_top_most_transformed_masks() {
             seen_blend[matches!(inst.blend, Blend::None) as usize] = true;
         }
         let total: u32 = rec.class_pixels.iter().map(|c| c.1).sum();
-        assert_eq!(total, 320 * 320);
+        assert_eq!(total, 320 * 240);
         if rec.background_annotated
             && scene
                 .labels
@@ -221,7 +221,7 @@ fn labels_are_the_top_most_transformed_masks() {
                     continue;
                 }
                 assert_eq!(scene.labels.get_pixel(x, y)[0], inst.class_id);
-                if reach[(y * 320 + x) as usize] > inst.instance {
+                if reach[(y * rec.width_px + x) as usize] > inst.instance {
                     continue; // a nearer instance's blurred edge is composited over it
                 }
                 let (sx, sy) = t.apply(x as f64 + 0.5, y as f64 + 0.5);
@@ -262,8 +262,19 @@ fn labels_are_the_top_most_transformed_masks() {
             };
             let f_out = match bg.focal_px {
                 Some(fp) => fp / rec.background_zoom,
-                None => f_view * bg.rgb.width() as f64 / 640.0 / rec.background_zoom,
+                None => f_view * 320.0 / 640.0,
             };
+            // Objects appear at the size the network sees them on the robot: a whole SR300
+            // frame (f = fx at 640 wide) scaled to the scene's 320 pixels, bin scenes (laid
+            // whole) and photos alike.
+            let robot_f = f.models[0].intrinsics.fx * 320.0 / 640.0;
+            assert!(
+                (f_out - robot_f).abs() < 1e-6 * robot_f,
+                "{f_out} vs {robot_f}"
+            );
+            if bg.focal_px.is_some() {
+                assert!((rec.background_zoom - bg.rgb.width() as f64 / 320.0).abs() < 1e-9);
+            }
             let s = scale_for_distance(f_out, f_view, inst.source_distance_m, inst.distance_m);
             assert!((s - inst.scale).abs() < 1e-9 * s, "{s} {}", inst.scale);
         }

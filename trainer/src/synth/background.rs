@@ -163,17 +163,32 @@ impl BackgroundBank {
         Ok(Self { items })
     }
 
-    /// A random window of a random background for an output of `width × height`: zoomed so the
-    /// window covers 35–100 % of the largest window that fits, anywhere, mirrored half the time.
+    /// A random window of a random background for an output of `width × height`, mirrored half
+    /// the time. A background whose camera is known (a bin scene) is laid whole — the largest
+    /// window of the output's aspect, centred — so that its objects and the pasted ones appear
+    /// at the size the network sees in a whole camera frame on the robot; a photo is zoomed so
+    /// the window covers 35–100 % of the largest that fits, anywhere.
     pub fn random_patch(&self, rng: &mut impl Rng, width: u32, height: u32) -> Patch {
         let index = rng.random_range(0..self.items.len());
         let bg = &self.items[index];
         let (bw, bh) = (bg.rgb.width() as f64, bg.rgb.height() as f64);
         let fit = (bw / width as f64).min(bh / height as f64);
-        let zoom = fit * rng.random_range(0.35..=1.0);
+        let whole = bg.focal_px.is_some();
+        // Drawn in both cases, so that a bank's other draws do not depend on its kind.
+        let share: f64 = rng.random_range(0.35..=1.0);
+        let zoom = if whole { fit } else { fit * share };
         let (ww, wh) = (width as f64 * zoom, height as f64 * zoom);
-        let x0 = rng.random_range(0.0..=(bw - ww).max(0.0));
-        let y0 = rng.random_range(0.0..=(bh - wh).max(0.0));
+        let (x0, y0) = {
+            let (x, y) = (
+                rng.random_range(0.0..=(bw - ww).max(0.0)),
+                rng.random_range(0.0..=(bh - wh).max(0.0)),
+            );
+            if whole {
+                (((bw - ww) / 2.0).max(0.0), ((bh - wh) / 2.0).max(0.0))
+            } else {
+                (x, y)
+            }
+        };
         let flipped = rng.random_bool(0.5);
         let to_background = if flipped {
             Affine2 {

@@ -14,7 +14,9 @@
 //!   seg_contact_sheet.png   segmentation scenes with their labels, for a person to look at
 //!   pose_contact_sheet.png  pose samples with their ground truth drawn on them
 //!   seg/{train,val}/
-//!     rgb/NNNNNN.png        the scene, size × size, 8-bit RGB
+//!     rgb/NNNNNN.png        the scene, width × height (default 320 × 240: a whole SR300 frame
+//!                           at the segmentation net's input, objects at the size it sees
+//!                           them on the robot), 8-bit RGB
 //!     labels/NNNNNN.png     class id per pixel (8-bit; 0 background, distractors and clutter)
 //!     instances/NNNNNN.png  pasted instance per pixel (8-bit; 0 none, k = instances[k-1] in
 //!                           the scene JSON)
@@ -55,8 +57,9 @@ use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
 use serde::{Deserialize, Serialize};
 
-/// Version of the dataset folder format.
-pub const SYNTH_FORMAT_VERSION: u32 = 1;
+/// Version of the dataset folder format (2: segmentation scenes are `width × height`, scene
+/// records have `width_px` / `height_px` instead of `size_px`).
+pub const SYNTH_FORMAT_VERSION: u32 = 2;
 
 /// Train or validation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]

@@ -177,7 +177,7 @@ pub fn run_synth(
             format!("{} is not in [0, 1)", config.val_fraction),
         ));
     }
-    if config.pose.size_px < 16 || config.seg.size_px < 16 {
+    if config.pose.size_px < 16 || config.seg.width_px < 16 || config.seg.height_px < 16 {
         return Err(TrainError::invalid(
             "size",
             "images must be at least 16 pixels wide",

@@ -37,6 +37,17 @@ fn open_grey(path: &Path) -> Result<image::GrayImage> {
         .into_luma8())
 }
 
+/// `img` scaled to fit a cell with its aspect kept (a 4:3 scene fills the cell's width).
+fn fit_cell(img: &RgbImage, filter: FilterType) -> RgbImage {
+    let (w, h) = (img.width().max(1), img.height().max(1));
+    let scale = (CELL_PX as f64 / w as f64).min(CELL_PX as f64 / h as f64);
+    let (cw, ch) = (
+        ((w as f64 * scale).round() as u32).clamp(1, CELL_PX),
+        ((h as f64 * scale).round() as u32).clamp(1, CELL_PX),
+    );
+    resize(img, cw, ch, filter)
+}
+
 fn paste(sheet: &mut RgbImage, cell: &RgbImage, col: u32, row: u32) {
     image::imageops::replace(sheet, cell, (col * CELL_PX) as i64, (row * CELL_PX) as i64);
 }
@@ -70,15 +81,10 @@ pub fn seg_contact_sheet(out: &Path, scenes: &[(Split, u32)], path: &Path) -> Re
             ])
         });
         let (col, row) = (i as u32 % 4, 2 * (i as u32 / 4));
+        paste(&mut sheet, &fit_cell(&rgb, FilterType::Triangle), col, row);
         paste(
             &mut sheet,
-            &resize(&rgb, CELL_PX, CELL_PX, FilterType::Triangle),
-            col,
-            row,
-        );
-        paste(
-            &mut sheet,
-            &resize(&overlay, CELL_PX, CELL_PX, FilterType::Nearest),
+            &fit_cell(&overlay, FilterType::Nearest),
             col,
             row + 1,
         );

@@ -135,14 +135,18 @@ pub(crate) fn row_span(t: &Affine2, yc: f64, x0: i64, x1: i64, cw: f64, ch: f64)
     (first, last.max(first))
 }
 
-/// Pastes one instance as `id`; `None` when none of its mask falls inside the image.
+/// Pastes one instance as `id` into the layers (of the scene's size); `None` when none of its
+/// mask falls inside the image.
 pub(crate) fn paste(
     p: &Placement,
     id: u8,
-    size: u32,
     out: &mut Layers,
     s: &mut Scratch,
 ) -> Option<SegInstanceRecord> {
+    let (width, height) = (
+        i64::from(out.labels.width()),
+        i64::from(out.labels.height()),
+    );
     let rec = &p.record;
     let (cw, ch) = (p.cutout.rgba.width() as f64, p.cutout.rgba.height() as f64);
     let from_source = p.to_source.inverse()?;
@@ -157,11 +161,10 @@ pub(crate) fn paste(
     // The box (padded by the blur radius) clipped to the image widened by the radius, so the
     // blur near the border sees the mask beyond it.
     let lo = -radius;
-    let hi = size as i64 + radius;
     let x0 = ((bx0.floor() as i64) - radius - 1).max(lo);
     let y0 = ((by0.floor() as i64) - radius - 1).max(lo);
-    let x1 = ((bx1.ceil() as i64) + radius + 1).min(hi);
-    let y1 = ((by1.ceil() as i64) + radius + 1).min(hi);
+    let x1 = ((bx1.ceil() as i64) + radius + 1).min(width + radius);
+    let y1 = ((by1.ceil() as i64) + radius + 1).min(height + radius);
     if x1 <= x0 || y1 <= y0 {
         return None;
     }
@@ -169,8 +172,8 @@ pub(crate) fn paste(
     let t = &p.to_source;
     let shift = (rec.distance_m - p.cutout.distance_m) as f32;
     let class = rec.class_id;
-    let sz = size as usize;
-    let inside = |x: i64, y: i64| x >= 0 && y >= 0 && x < size as i64 && y < size as i64;
+    let sz = width as usize;
+    let inside = |x: i64, y: i64| x >= 0 && y >= 0 && x < width && y < height;
     let depth_of = |sx: f64, sy: f64| {
         source_depth(&p.cutout, sx, sy)
             .map(|v| (v + shift).max(0.0))
@@ -183,8 +186,8 @@ pub(crate) fn paste(
         let labels: &mut [u8] = out.labels.as_mut();
         let instances: &mut [u8] = out.instances.as_mut();
         let mut depth = out.depth_m.as_deref_mut();
-        for y in y0.max(0)..y1.min(size as i64) {
-            let (lo, hi) = row_span(t, y as f64 + 0.5, x0.max(0), x1.min(size as i64), cw, ch);
+        for y in y0.max(0)..y1.min(height) {
+            let (lo, hi) = row_span(t, y as f64 + 0.5, x0.max(0), x1.min(width), cw, ch);
             for x in lo..hi {
                 let (sx, sy) = t.apply(x as f64 + 0.5, y as f64 + 0.5);
                 let Some(c) = sample_masked(p.cutout.rgba, sx, sy) else {
@@ -261,9 +264,9 @@ pub(crate) fn paste(
     let instances: &mut [u8] = out.instances.as_mut();
     let mut depth = out.depth_m.as_deref_mut();
     // Only the part inside the image.
-    for y in y0.max(0)..y1.min(size as i64) {
+    for y in y0.max(0)..y1.min(height) {
         let j = (y - y0) as usize;
-        for x in x0.max(0)..x1.min(size as i64) {
+        for x in x0.max(0)..x1.min(width) {
             let kb = j * w + (x - x0) as usize;
             let a = s.alpha[kb].min(1.0);
             let m = s.mask[kb] != 0;

@@ -57,8 +57,11 @@ use std::path::Path;
 /// What the segmentation scenes look like.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SegConfig {
-    /// Side of the square output, pixels.
-    pub size_px: u32,
+    /// Scene width, pixels: the segmentation network's input width.
+    pub width_px: u32,
+    /// Scene height, pixels: the network's input height (the camera frame's aspect kept, so
+    /// 240 for the SR300's 640 × 480 at 320 wide).
+    pub height_px: u32,
     /// Class instances per scene, inclusive range.
     pub objects: (u32, u32),
     /// Distractor instances per scene, inclusive range.
@@ -87,7 +90,8 @@ pub struct SegConfig {
 impl Default for SegConfig {
     fn default() -> Self {
         Self {
-            size_px: 320,
+            width_px: 320,
+            height_px: 240,
             objects: (2, 6),
             distractors: (0, 3),
             distance_m: (0.45, 1.2),
@@ -107,8 +111,8 @@ impl SegConfig {
     /// Checks the ranges (named by field on failure).
     pub fn validate(&self) -> Result<()> {
         let bad = |field: &str, reason: &str| Err(TrainError::invalid(field, reason.to_string()));
-        if self.size_px < 8 || self.size_px > 8192 {
-            return bad("seg.size_px", "must be 8–8192 pixels");
+        if !(8..=8192).contains(&self.width_px) || !(8..=8192).contains(&self.height_px) {
+            return bad("seg.width_px / seg.height_px", "must be 8–8192 pixels");
         }
         if self.objects.0 > self.objects.1 || self.distractors.0 > self.distractors.1 {
             return bad("seg.objects / seg.distractors", "min > max");
@@ -189,8 +193,10 @@ pub struct SegSceneRecord {
     pub index: u32,
     /// The split whose views it pastes.
     pub split: Split,
-    /// Side of the square scene, pixels.
-    pub size_px: u32,
+    /// Scene width, pixels.
+    pub width_px: u32,
+    /// Scene height, pixels.
+    pub height_px: u32,
     /// [`super::background::Background::name`].
     pub background: String,
     /// Index into the dataset's background bank.
@@ -285,18 +291,18 @@ pub struct SegScene {
 /// [`SegConfig::validate`] does not panic here, but empty ranges collapse to their lower end.
 pub fn generate_scene(ctx: &SegContext, split: Split, index: u32) -> SegScene {
     let cfg = ctx.config;
-    let size = cfg.size_px.max(1);
+    let (width, height) = (cfg.width_px.max(1), cfg.height_px.max(1));
     let stream = match split {
         Split::Train => Stream::SegTrain,
         Split::Val => Stream::SegVal,
     };
     let mut rng = sample_rng(ctx.seed, stream, index as u64);
     let bank = ctx.backgrounds;
-    let patch = bank.random_patch(&mut rng, size, size);
+    let patch = bank.random_patch(&mut rng, width, height);
     let bg = &bank.items[patch.index];
-    let mut rgb = bank.patch_rgb(&patch, size, size);
-    let (mut labels, mut depth_m) = bank.patch_labels_depth(&patch, size, size);
-    let mut instances = GrayImage::new(size, size);
+    let mut rgb = bank.patch_rgb(&patch, width, height);
+    let (mut labels, mut depth_m) = bank.patch_labels_depth(&patch, width, height);
+    let mut instances = GrayImage::new(width, height);
     // The patch's median depth, for paste points on a depth hole (computed when first needed).
     let mut median_depth: Option<Option<f32>> = None;
 
@@ -380,7 +386,7 @@ pub fn generate_scene(ctx: &SegContext, split: Split, index: u32) -> SegScene {
             instances: &mut instances,
             depth_m: depth_m.as_deref_mut(),
         };
-        if let Some(rec) = paste(&p, id, size, &mut layers, &mut scratch) {
+        if let Some(rec) = paste(&p, id, &mut layers, &mut scratch) {
             records.push(rec);
         }
     }
@@ -412,15 +418,16 @@ pub fn generate_scene(ctx: &SegContext, split: Split, index: u32) -> SegScene {
     }
     let depth_scale_m = Sr300Model::default().depth_scale_m;
     let depth = depth_m.map(|d| {
-        DepthImage::from_fn(size, size, |x, y| {
-            let v = d[(y * size + x) as usize] as f64 / depth_scale_m;
+        DepthImage::from_fn(width, height, |x, y| {
+            let v = d[(y * width + x) as usize] as f64 / depth_scale_m;
             Luma([(v.clamp(0.0, u16::MAX as f64) + 0.5).min(u16::MAX as f64) as u16])
         })
     });
     let record = SegSceneRecord {
         index,
         split,
-        size_px: size,
+        width_px: width,
+        height_px: height,
         background: bg.name(),
         background_index: patch.index as u32,
         background_annotated: bg.labels.is_some(),
@@ -625,12 +632,14 @@ mod tests {
             flipped: false,
         };
         let f = bank.items[0].focal_px.unwrap();
-        assert!((output_focal_px(&bank, &p, &intr) - f / 2.0).abs() < 1e-9);
-        // A photo: the source camera's field of view over the photo's width.
+        assert!((output_focal_px(&bank, &p, &intr, 320) - f / 2.0).abs() < 1e-9);
+        // A photo, whatever its window: the focal of a whole camera frame at the output width,
+        // the size the network sees objects at on the robot.
         let p = Patch { index: 1, ..p };
-        let w = bank.items[1].rgb.width() as f64;
-        let want = intr.fx * w / intr.width as f64 / 2.0;
-        assert!((output_focal_px(&bank, &p, &intr) - want).abs() < 1e-9);
+        let want = intr.fx * 320.0 / intr.width as f64;
+        assert!((output_focal_px(&bank, &p, &intr, 320) - want).abs() < 1e-9);
+        let zoomed = Patch { zoom: 0.4, ..p };
+        assert!((output_focal_px(&bank, &zoomed, &intr, 320) - want).abs() < 1e-9);
     }
 
     #[test]

@@ -19,22 +19,23 @@ pub fn scale_for_distance(
     (output_focal_px / view_focal_px) * (view_distance_m / distance_m)
 }
 
-/// The output image's focal length for a source camera of `view_intrinsics`: the background's
-/// focal over the patch's zoom where the background's camera is known (bin scenes); for photos
-/// (camera unknown) the photo is taken to have the source camera's horizontal field of view,
-/// i.e. a focal of `fx · photo_width / camera_width`, again over the zoom.
+/// The output image's focal length, so that objects appear at the size the network will see
+/// them on the robot: there it segments the camera's whole frame scaled to the input width, a
+/// focal of `fx · output_width / camera_width`. Bin scenes (camera known) are laid as whole
+/// frames ([`BackgroundBank::random_patch`]), so their focal over the patch's zoom is exactly
+/// that; photos (camera unknown, any window of them) get that focal directly.
 pub fn output_focal_px(
     backgrounds: &BackgroundBank,
     patch: &Patch,
     view_intrinsics: &Intrinsics,
+    output_width_px: u32,
 ) -> f64 {
     let bg = &backgrounds.items[patch.index];
     match bg.focal_px {
         Some(f) => f / patch.zoom,
         None => {
-            view_intrinsics.fx * bg.rgb.width() as f64
-                / view_intrinsics.width.max(1) as f64
-                / patch.zoom
+            view_intrinsics.fx * f64::from(output_width_px)
+                / f64::from(view_intrinsics.width.max(1))
         }
     }
 }
@@ -86,15 +87,15 @@ pub(crate) fn place<'a>(
     rng: &mut impl Rng,
 ) -> Placement<'a> {
     let cfg = ctx.config;
-    let size = cfg.size_px.max(1);
+    let (width, height) = (cfg.width_px.max(1), cfg.height_px.max(1));
     let (w, h) = (cutout.rgba.width() as f64, cutout.rgba.height() as f64);
     // Where it goes (in [0, 1]²); the background depth is read there.
     let u: (f64, f64) = (rng.random(), rng.random());
     let distance = match depth_m {
         Some(d) => {
-            let px = ((u.0 * size as f64) as u32).min(size - 1);
-            let py = ((u.1 * size as f64) as u32).min(size - 1);
-            let here = d[(py * size + px) as usize];
+            let px = ((u.0 * width as f64) as u32).min(width - 1);
+            let py = ((u.1 * height as f64) as u32).min(height - 1);
+            let here = d[(py * width + px) as usize];
             let behind = if here > 0.0 {
                 Some(here)
             } else {
@@ -107,7 +108,7 @@ pub(crate) fn place<'a>(
         }
         None => uniform(rng, cfg.distance_m),
     };
-    let f_out = output_focal_px(ctx.backgrounds, patch, cutout.intrinsics);
+    let f_out = output_focal_px(ctx.backgrounds, patch, cutout.intrinsics, width);
     let raw = scale_for_distance(f_out, cutout.intrinsics.fx, cutout.distance_m, distance);
     let scale = raw.min(cfg.scale.1).max(cfg.scale.0);
     // A clamped scale moves the object to the distance that gives it.
@@ -119,8 +120,8 @@ pub(crate) fn place<'a>(
     let radius = 0.5 * w.max(h) * scale;
     let out = cfg.outside_fraction * radius;
     let centre = [
-        u.0 * (size as f64 + 2.0 * out) - out,
-        u.1 * (size as f64 + 2.0 * out) - out,
+        u.0 * (width as f64 + 2.0 * out) - out,
+        u.1 * (height as f64 + 2.0 * out) - out,
     ];
     let angle = rng.random_range(0.0..std::f64::consts::TAU);
     let brightness = uniform(rng, (cfg.gain.0 as f64, cfg.gain.1 as f64)) as f32;
