@@ -1,4 +1,4 @@
-//! Synthetic-data throughput: segmentation scenes/s and pose samples/s at 320×320, generation
+//! Synthetic-data throughput: segmentation scenes/s (320×240) and pose samples/s (320×320), generation
 //! alone and with PNG encoding, on one thread and on all cores, plus a whole `run_synth` to
 //! disk; object models built from simulated captures first.
 //!
@@ -73,7 +73,7 @@ fn main() {
     };
     let cores = rayon::current_num_threads();
     println!(
-        "# kreisel synthetic-data benchmark: 3 classes ({} views each), 320×320, {} backgrounds \
+        "# kreisel synthetic-data benchmark: 3 classes ({} views each), scenes 320×240, crops 320×320, {} backgrounds \
          + {} distractors built in {bank_s:.2} s",
         models[0].views.len(),
         backgrounds.items.len(),
