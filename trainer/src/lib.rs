@@ -8,11 +8,13 @@
 //! - [`align`]: the views of a capture in one object frame: kinematics within a sequence,
 //!   global registration + point-to-plane ICP between sequences (thesis 3.1.3).
 //! - [`object_model`]: the object model folder built from one capture.
+//! - [`nets`]: the networks; so far the ONNX writer they export with.
 //! - [`synth`]: synthetic segmentation scenes and pose samples from object models (thesis
 //!   3.1.4).
 
 pub mod align;
 pub mod error;
 pub mod mask;
+pub mod nets;
 pub mod object_model;
 pub mod synth;
