@@ -298,8 +298,10 @@ fn parse_scene_size(s: &str) -> std::result::Result<(u32, u32), String> {
     match s.split_once(['x', 'X']) {
         Some((w, h)) => Ok((number(w)?, number(h)?)),
         None => {
-            let w = number(s)?;
-            Ok((w, ((u64::from(w) * 3 + 2) / 4) as u32))
+            // The contract's aspect-kept input of an SR300 frame (640 × 480).
+            let spec = kreisel_models::onnx::InputSpec::for_frame(640, 480, number(s)?)
+                .map_err(|e| format!("`{s}`: {e}"))?;
+            Ok((spec.width, spec.height))
         }
     }
 }

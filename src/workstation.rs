@@ -63,11 +63,6 @@ impl RigChoice {
             }),
         }
     }
-
-    /// Whether this is the simulated rig.
-    pub fn is_sim(&self) -> bool {
-        matches!(self, RigChoice::Sim(_))
-    }
 }
 
 /// Asks the person at the rig, on the terminal (stdin must be one: a capture cannot run

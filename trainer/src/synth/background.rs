@@ -174,20 +174,19 @@ impl BackgroundBank {
         let (bw, bh) = (bg.rgb.width() as f64, bg.rgb.height() as f64);
         let fit = (bw / width as f64).min(bh / height as f64);
         let whole = bg.focal_px.is_some();
-        // Drawn in both cases, so that a bank's other draws do not depend on its kind.
-        let share: f64 = rng.random_range(0.35..=1.0);
-        let zoom = if whole { fit } else { fit * share };
+        let zoom = if whole {
+            fit
+        } else {
+            fit * rng.random_range(0.35..=1.0)
+        };
         let (ww, wh) = (width as f64 * zoom, height as f64 * zoom);
-        let (x0, y0) = {
-            let (x, y) = (
+        let (x0, y0) = if whole {
+            (((bw - ww) / 2.0).max(0.0), ((bh - wh) / 2.0).max(0.0))
+        } else {
+            (
                 rng.random_range(0.0..=(bw - ww).max(0.0)),
                 rng.random_range(0.0..=(bh - wh).max(0.0)),
-            );
-            if whole {
-                (((bw - ww) / 2.0).max(0.0), ((bh - wh) / 2.0).max(0.0))
-            } else {
-                (x, y)
-            }
+            )
         };
         let flipped = rng.random_bool(0.5);
         let to_background = if flipped {
