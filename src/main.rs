@@ -45,6 +45,55 @@ enum TrainCommand {
     /// Synthetic training data from object models: segmentation scenes, pose samples (a BOP
     /// dataset), contact sheets; `DIR/summary.json` counts them per class and split.
     Synth(SynthArgs),
+    /// Train the segmentation net (RefineNet) on a dataset of `train synth`; writes
+    /// `NETS_DIR/seg.onnx`, `seg_report.json`, `seg_curves.png` and a checkpoint. Rerun the same
+    /// command to resume a killed training or to train on to a larger budget.
+    Seg(SegArgs),
+}
+
+#[derive(Args)]
+struct SegArgs {
+    /// The dataset folder (from `kreisel train synth`).
+    dataset: PathBuf,
+    /// Where the nets go.
+    #[arg(long)]
+    out: PathBuf,
+    /// Train for at most this many minutes (validation included; default 15 when --epochs is
+    /// not given either).
+    #[arg(long)]
+    minutes: Option<f64>,
+    /// Train for at most this many epochs.
+    #[arg(long)]
+    epochs: Option<u32>,
+    /// Grow the segmentation net in this nets folder for the dataset's new classes (its classes
+    /// must be the dataset's first ones) instead of starting from nothing.
+    #[arg(long)]
+    from: Option<PathBuf>,
+    /// With --from: share of the scenes without a new class used per epoch.
+    #[arg(long, default_value_t = 0.25)]
+    old_share: f64,
+    /// Seed of the initialisation, the order and the augmentation.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Images per step.
+    #[arg(long, default_value_t = 8)]
+    batch: usize,
+    /// Adam's learning rate (decayed over the budget).
+    #[arg(long, default_value_t = 2e-3)]
+    learning_rate: f64,
+    /// Backbone weights in torchvision's ResNet layout (.pth or .safetensors); needs
+    /// --backbone resnet18.
+    #[arg(long)]
+    backbone_weights: Option<PathBuf>,
+    /// Backbone: `light` (the default for two cores) or `resnet18`.
+    #[arg(long, default_value = "light")]
+    backbone: String,
+    /// Validate on at most this many scenes.
+    #[arg(long)]
+    val_limit: Option<usize>,
+    /// Compute threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
 }
 
 #[derive(Args)]
@@ -407,6 +456,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Rig(RigCommand::Devices(a)) => devices(a),
         Command::Train(TrainCommand::Model(a)) => train_model(a),
         Command::Train(TrainCommand::Synth(a)) => train_synth(a),
+        Command::Train(TrainCommand::Seg(a)) => train_seg(a),
     }
 }
 
@@ -619,6 +669,65 @@ impl kreisel_trainer::synth::run::Progress for SynthBars {
             bar.inc(n);
         }
     }
+
+    fn note(&self, line: &str) {
+        match self.bar.lock().unwrap_or_else(|e| e.into_inner()).as_ref() {
+            Some(bar) => bar.println(line),
+            None => eprintln!("{line}"),
+        }
+    }
+}
+
+fn train_seg(a: SegArgs) -> Result<()> {
+    use kreisel_trainer::nets::backbone::BackboneConfig;
+    use kreisel_trainer::train::seg::{train_seg, SegTrainConfig};
+    let backbone = match a.backbone.as_str() {
+        "light" => BackboneConfig::light(),
+        "resnet18" => BackboneConfig::resnet18(),
+        other => bail!("--backbone {other}: `light` or `resnet18`"),
+    };
+    let config = SegTrainConfig {
+        seed: a.seed,
+        epochs: a.epochs,
+        minutes: a.minutes,
+        batch: a.batch,
+        learning_rate: a.learning_rate,
+        from: a.from.clone(),
+        old_share: a.old_share,
+        backbone,
+        backbone_weights: a.backbone_weights.clone(),
+        val_limit: a.val_limit,
+        ..SegTrainConfig::default()
+    };
+    let bars = SynthBars {
+        bar: std::sync::Mutex::new(None),
+    };
+    if let Some(n) = a.threads {
+        // burn's CPU backend computes on rayon's global pool.
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(n.max(1))
+            .build_global()
+            .context("--threads: starting the compute pool")?;
+    }
+    let report = train_seg(&a.dataset, &a.out, &config, &bars)
+        .with_context(|| format!("training the segmentation net into {}", a.out.display()))?;
+    if let Some(bar) = bars.bar.lock().unwrap_or_else(|e| e.into_inner()).take() {
+        bar.finish();
+    }
+    for (name, iou) in &report.per_class_iou {
+        println!("{name:<24} IoU {iou:.4}");
+    }
+    println!(
+        "val mIoU {:.4} (informed {:.4}) after {:.2} epochs, {:.0} s, {:.1} images/s; export: tract within {:.1e} of burn → {}",
+        report.val_miou,
+        report.val_miou_informed,
+        report.epochs,
+        report.train_seconds,
+        report.images_per_s,
+        report.export.max_abs_diff,
+        a.out.join("seg.onnx").display()
+    );
+    Ok(())
 }
 
 fn train_synth(a: SynthArgs) -> Result<()> {

@@ -18,3 +18,4 @@ pub mod mask;
 pub mod nets;
 pub mod object_model;
 pub mod synth;
+pub mod train;

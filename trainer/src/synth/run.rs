@@ -54,6 +54,8 @@ pub trait Progress: Sync {
     fn stage(&self, name: &str, total: u64);
     /// `n` more items of the current stage are done.
     fn advance(&self, n: u64);
+    /// A line worth showing a person (a validation result, a resumed run).
+    fn note(&self, _line: &str) {}
 }
 
 /// Progress reported nowhere.

@@ -1,0 +1,275 @@
+//! The segmentation network (thesis chapter 4): the residual [`super::backbone`] and a cascade
+//! of four [`super::refine`] blocks from 1/32 up to 1/4 of the input, a residual unit, a 1 × 1
+//! classifier and a bilinear resize back to the input size. Its output is per-pixel class
+//! logits (no softmax or argmax: the runtime does those in plain Rust).
+//!
+//! [`SegNet::forward`] is what burn trains; [`SegNet::export`] writes the same computation as an
+//! ONNX graph from the same module, block by block, so the two cannot drift apart.
+
+use super::backbone::{Backbone, BackboneConfig};
+use super::layers::{conv, conv_onnx, relu_onnx, replace_param, resize, resize_onnx, Value};
+use super::onnx::GraphBuilder;
+use super::rcu::Rcu;
+use super::refine::RefineBlock;
+use crate::error::{Result, TrainError};
+use burn::module::Module;
+use burn::nn::conv::Conv2d;
+use burn::tensor::activation::relu;
+use burn::tensor::{Device, Tensor};
+use kreisel_models::onnx::{InputSpec, NetKind, NetMetadata, INPUT_NAME, SEG_OUTPUT_NAME};
+use serde::{Deserialize, Serialize};
+use tract_onnx::pb;
+
+/// The network's shape (`seg_net.json` beside its weights).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SegNetConfig {
+    /// Class names, index = class id, `background` at 0.
+    pub classes: Vec<String>,
+    /// Input size and normalisation.
+    pub input: InputSpec,
+    pub backbone: BackboneConfig,
+    /// Widths of the refine blocks at 1/4, 1/8, 1/16 and 1/32.
+    pub refine_widths: [usize; 4],
+    /// Residual units per refine-block input path.
+    pub rcus_per_path: usize,
+    /// Stages of chained residual pooling per refine block.
+    pub crp_stages: usize,
+}
+
+impl SegNetConfig {
+    /// The light default for `classes` (background first) at `input`.
+    pub fn light(classes: Vec<String>, input: InputSpec) -> Self {
+        Self {
+            classes,
+            input,
+            backbone: BackboneConfig::light(),
+            refine_widths: [32, 32, 48, 64],
+            rcus_per_path: 1,
+            crp_stages: 2,
+        }
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        self.backbone.validate()?;
+        self.input
+            .validate()
+            .map_err(|e| TrainError::invalid("input", e))?;
+        if self.classes.len() < 2 || self.classes.len() > 255 {
+            return Err(TrainError::invalid(
+                "classes",
+                "2 ..= 255 classes (background included)",
+            ));
+        }
+        if self.refine_widths.iter().any(|&w| w == 0 || w > 1024)
+            || self.rcus_per_path > 8
+            || self.crp_stages > 8
+        {
+            return Err(TrainError::invalid(
+                "refine",
+                "widths 1 ..= 1024, at most 8 residual units and 8 pooling stages",
+            ));
+        }
+        Ok(())
+    }
+
+    /// The file's metadata.
+    pub fn metadata(&self) -> NetMetadata {
+        NetMetadata {
+            kind: NetKind::Segmentation,
+            classes: self.classes.clone(),
+            input: self.input.clone(),
+        }
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct SegNet {
+    pub backbone: Backbone,
+    /// At 1/32, 1/16, 1/8, 1/4.
+    pub refine4: RefineBlock,
+    pub refine3: RefineBlock,
+    pub refine2: RefineBlock,
+    pub refine1: RefineBlock,
+    pub head: Rcu,
+    pub classifier: Conv2d,
+}
+
+impl SegNet {
+    pub fn new(config: &SegNetConfig, device: &Device) -> Self {
+        let [w1, w2, w3, w4] = config.backbone.widths;
+        let [r1, r2, r3, r4] = config.refine_widths;
+        let (n, p) = (config.rcus_per_path, config.crp_stages);
+        Self {
+            backbone: Backbone::new(&config.backbone, device),
+            refine4: RefineBlock::new(&[w4], r4, n, p, device),
+            refine3: RefineBlock::new(&[w3, r4], r3, n, p, device),
+            refine2: RefineBlock::new(&[w2, r3], r2, n, p, device),
+            refine1: RefineBlock::new(&[w1, r2], r1, n, p, device),
+            head: Rcu::new(r1, device),
+            classifier: conv(r1, config.classes.len(), 1, 1, true, device),
+        }
+    }
+
+    /// The refined feature maps at 1/4 of the input (what the pose network reads).
+    pub fn features(&self, x: Tensor<4>) -> Tensor<4> {
+        let [f1, f2, f3, f4] = self.backbone.forward(x);
+        let y = self.refine4.forward(vec![f4]);
+        let y = self.refine3.forward(vec![f3, y]);
+        let y = self.refine2.forward(vec![f2, y]);
+        self.refine1.forward(vec![f1, y])
+    }
+
+    /// Logits at 1/4 of the input.
+    pub fn coarse_logits(&self, x: Tensor<4>) -> Tensor<4> {
+        let y = self.head.forward(self.features(x));
+        self.classifier.forward(relu(y))
+    }
+
+    /// Per-pixel class logits `[batch, classes, height, width]` at the input's size.
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let [_, _, h, w] = x.dims();
+        resize(self.coarse_logits(x), [h, w])
+    }
+
+    fn features_onnx(&self, g: &mut GraphBuilder, x: &Value) -> Result<Value> {
+        let [f1, f2, f3, f4] = self.backbone.onnx(g, x)?;
+        let y = self.refine4.onnx(g, &[f4])?;
+        let y = self.refine3.onnx(g, &[f3, y])?;
+        let y = self.refine2.onnx(g, &[f2, y])?;
+        self.refine1.onnx(g, &[f1, y])
+    }
+
+    /// The nodes of [`SegNet::forward`] on `x`.
+    pub fn onnx(&self, g: &mut GraphBuilder, x: &Value) -> Result<Value> {
+        let y = self.features_onnx(g, x)?;
+        let y = self.head.onnx(g, &y)?;
+        let y = relu_onnx(g, &y);
+        let y = conv_onnx(g, &self.classifier, &y)?;
+        Ok(resize_onnx(g, &y, x.size()))
+    }
+
+    /// The ONNX model: input [`INPUT_NAME`] `[1, 3, height, width]` (normalised as
+    /// `config.input` says), output [`SEG_OUTPUT_NAME`] `[1, classes, height, width]`, the
+    /// metadata of `config`. Call on the inference copy ([`Module::valid`]).
+    pub fn export(&self, config: &SegNetConfig) -> Result<pb::ModelProto> {
+        let (w, h) = (config.input.width as usize, config.input.height as usize);
+        let mut g = GraphBuilder::new();
+        let input = Value::new(
+            g.input(INPUT_NAME, &[1, 3, h as i64, w as i64]),
+            [1, 3, h, w],
+        );
+        let out = self.onnx(&mut g, &input)?;
+        if out.dims != [1, config.classes.len(), h, w] {
+            return Err(TrainError::invalid(
+                "segmentation net",
+                format!("writes {:?} for {} classes", out.dims, config.classes.len()),
+            ));
+        }
+        g.rename(&out.name, SEG_OUTPUT_NAME);
+        g.output(
+            SEG_OUTPUT_NAME,
+            &[1, config.classes.len() as i64, h as i64, w as i64],
+        );
+        Ok(g.finish("kreisel_segmentation", &config.metadata()))
+    }
+
+    /// The classes this net tells apart (the classifier's outputs).
+    pub fn num_classes(&self) -> usize {
+        self.classifier.weight.dims()[0]
+    }
+
+    /// Grows the classifier to `classes` outputs (thesis 7.2.1): the existing classes keep
+    /// their weights, the new ones start from a fresh initialisation; every other weight is
+    /// kept.
+    pub fn grow_classes(mut self, classes: usize, device: &Device) -> Result<Self> {
+        let old = self.num_classes();
+        if classes < old {
+            return Err(TrainError::invalid(
+                "classes",
+                format!("cannot shrink the classifier from {old} to {classes} classes"),
+            ));
+        }
+        if classes == old {
+            return Ok(self);
+        }
+        let [_, width, _, _] = self.classifier.weight.dims();
+        let fresh = conv(width, classes, 1, 1, true, device);
+        let weight = fresh.weight.val().slice_assign(
+            [0..old, 0..width, 0..1, 0..1],
+            self.classifier.weight.val().detach(),
+        );
+        let bias = match (&fresh.bias, &self.classifier.bias) {
+            (Some(nb), Some(ob)) => Some(replace_param(
+                nb,
+                nb.val().slice_assign([0..old], ob.val().detach()),
+            )),
+            (nb, _) => nb.clone(),
+        };
+        self.classifier = Conv2d {
+            weight: replace_param(&fresh.weight, weight),
+            bias,
+            ..fresh
+        };
+        Ok(self)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::parity::{assert_parity, random_input};
+    use super::*;
+
+    fn tiny(classes: usize) -> SegNetConfig {
+        let names = (0..classes).map(|i| format!("c{i}")).collect();
+        SegNetConfig {
+            classes: names,
+            input: InputSpec {
+                width: 40,
+                height: 30,
+                ..InputSpec::default()
+            },
+            backbone: BackboneConfig {
+                stem_kernel: 3,
+                widths: [4, 6, 8, 8],
+                depths: [1, 1, 1, 1],
+            },
+            refine_widths: [4, 4, 6, 6],
+            rcus_per_path: 1,
+            crp_stages: 1,
+        }
+    }
+
+    #[test]
+    fn whole_net_burn_and_tract_agree_at_a_non_integer_scale() {
+        let device = Device::flex();
+        let net = SegNet::new(&tiny(3), &device);
+        let x = random_input([1, 3, 30, 40], 11, &device);
+        let out = net.forward(x.clone());
+        assert_eq!(out.dims(), [1, 3, 30, 40]);
+        assert_parity(&[x], out, |g, xs| net.onnx(g, &xs[0]));
+    }
+
+    #[test]
+    fn growing_keeps_the_old_classes_logits() {
+        let device = Device::flex();
+        let net = SegNet::new(&tiny(3), &device);
+        let x = random_input([1, 3, 30, 40], 12, &device);
+        let before = net.forward(x.clone());
+        let grown = net.grow_classes(5, &device).unwrap();
+        assert_eq!(grown.num_classes(), 5);
+        let after = grown.forward(x);
+        assert_eq!(after.dims(), [1, 5, 30, 40]);
+        let old = super::super::layers::values(before, "before").unwrap();
+        let kept =
+            super::super::layers::values(after.slice([0..1, 0..3, 0..30, 0..40]), "after").unwrap();
+        assert!(super::super::parity::max_abs_diff(&old, &kept) < 1e-6);
+        assert!(grown_refuses_to_shrink());
+    }
+
+    fn grown_refuses_to_shrink() -> bool {
+        let device = Device::flex();
+        SegNet::new(&tiny(3), &device)
+            .grow_classes(2, &device)
+            .is_err()
+    }
+}

@@ -1,0 +1,438 @@
+//! The segmentation scenes of a dataset folder (`kreisel train synth`, see [`crate::synth`]) and
+//! the loader threads that feed the training thread (thesis figure 6.2).
+//!
+//! Loader threads decode the PNGs, augment and normalise; each sends its samples through its own
+//! bounded queue, and the consumer takes them round-robin, so the order is fixed by the epoch's
+//! shuffle (the same seed gives the same batches whatever the thread timing) while decoding
+//! runs ahead of training by at most the queues' depth.
+
+use crate::error::{Result, TrainError};
+use crate::synth::run::Summary;
+use crate::synth::seg::SegSceneRecord;
+use crate::synth::{Split, SYNTH_FORMAT_VERSION};
+use image::{GrayImage, RgbImage};
+use kreisel_hal::fsutil::read_json;
+use kreisel_models::classes::{ClassList, BACKGROUND_ID, IGNORE_ID};
+use kreisel_models::onnx::{InputSpec, BACKGROUND_NAME};
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64Mcg;
+use std::path::{Path, PathBuf};
+use std::sync::mpsc::{sync_channel, Receiver};
+use std::sync::Arc;
+
+/// One scene's files and the classes it holds.
+#[derive(Debug, Clone)]
+pub struct SceneFiles {
+    pub rgb: PathBuf,
+    pub labels: PathBuf,
+    /// Class ids present in the scene (its record's `class_pixels`): what an informed
+    /// evaluation is told, as the robot is told which objects a bin holds.
+    pub present: Vec<u8>,
+}
+
+/// The segmentation part of a dataset folder.
+#[derive(Debug, Clone)]
+pub struct SegDataset {
+    pub root: PathBuf,
+    /// Class names, index = id, background at 0.
+    pub classes: Vec<String>,
+    pub width: u32,
+    pub height: u32,
+    pub train: Vec<SceneFiles>,
+    pub val: Vec<SceneFiles>,
+}
+
+fn scenes_of(root: &Path, split: Split, expected: u64) -> Result<Vec<SceneFiles>> {
+    let dir = root.join("seg").join(split.name());
+    let mut out = Vec::with_capacity(expected as usize);
+    for i in 0..expected {
+        let name = format!("{i:06}");
+        let record_path = dir.join("scenes").join(format!("{name}.json"));
+        let record: SegSceneRecord = read_json(&record_path)?;
+        let files = SceneFiles {
+            rgb: dir.join("rgb").join(format!("{name}.png")),
+            labels: dir.join("labels").join(format!("{name}.png")),
+            present: record.class_pixels.iter().map(|&(c, _)| c).collect(),
+        };
+        for p in [&files.rgb, &files.labels] {
+            if !p.is_file() {
+                return Err(TrainError::bad_file(
+                    p,
+                    "missing: the dataset is incomplete (rerun `kreisel train synth`)",
+                ));
+            }
+        }
+        out.push(files);
+    }
+    Ok(out)
+}
+
+impl SegDataset {
+    /// Opens the dataset at `root`: `summary.json` must be there (it is written last) and of
+    /// this format version; `classes.json` gives the classes.
+    pub fn open(root: &Path) -> Result<Self> {
+        let summary_path = root.join("summary.json");
+        if !summary_path.is_file() {
+            return Err(TrainError::bad_file(
+                &summary_path,
+                "missing: not a finished dataset of `kreisel train synth`",
+            ));
+        }
+        let summary: Summary = read_json(&summary_path)?;
+        if summary.format_version != SYNTH_FORMAT_VERSION {
+            return Err(TrainError::bad_file(
+                &summary_path,
+                format!(
+                    "format version {} (this trainer reads version {SYNTH_FORMAT_VERSION}): rebuild it with `kreisel train synth`",
+                    summary.format_version
+                ),
+            ));
+        }
+        let classes_path = root.join("classes.json");
+        let list: ClassList = read_json(&classes_path)?;
+        let mut classes = vec![BACKGROUND_NAME.to_string()];
+        for (i, c) in list.classes.iter().enumerate() {
+            if usize::from(c.id) != i + 1 {
+                return Err(TrainError::bad_file(
+                    &classes_path,
+                    format!("class `{}` has id {}, expected {}", c.name, c.id, i + 1),
+                ));
+            }
+            classes.push(c.name.clone());
+        }
+        if classes.len() < 2 {
+            return Err(TrainError::bad_file(&classes_path, "no classes"));
+        }
+        let count = |split: Split| {
+            summary
+                .splits
+                .get(split.name())
+                .and_then(|m| m.get("seg_scenes"))
+                .copied()
+                .unwrap_or(0)
+        };
+        let train = scenes_of(root, Split::Train, count(Split::Train))?;
+        let val = scenes_of(root, Split::Val, count(Split::Val))?;
+        if train.is_empty() {
+            return Err(TrainError::bad_file(
+                &summary_path,
+                "no training scenes (seg_scenes of the train split is 0)",
+            ));
+        }
+        Ok(Self {
+            root: root.to_path_buf(),
+            classes,
+            width: summary.config.seg.width_px,
+            height: summary.config.seg.height_px,
+            train,
+            val,
+        })
+    }
+}
+
+/// How training samples are varied (validation samples are not).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Augment {
+    /// Probability of a left–right mirror.
+    pub flip: f64,
+    /// Brightness gain range (uniform).
+    pub gain: (f32, f32),
+    /// Per-channel extra gain `1 ± channel`.
+    pub channel: f32,
+    /// Contrast about the image mean `1 ± contrast`.
+    pub contrast: f32,
+}
+
+impl Default for Augment {
+    fn default() -> Self {
+        Self {
+            flip: 0.5,
+            gain: (0.75, 1.25),
+            channel: 0.08,
+            contrast: 0.2,
+        }
+    }
+}
+
+/// A decoded, normalised sample.
+#[derive(Debug, Clone)]
+pub struct Sample {
+    /// Index in its split.
+    pub index: usize,
+    /// `3 × height × width`, normalised as the net's input spec says.
+    pub image: Vec<f32>,
+    /// `height × width` class ids.
+    pub labels: Vec<u8>,
+}
+
+fn read_rgb(path: &Path) -> Result<RgbImage> {
+    Ok(image::open(path)
+        .map_err(|e| TrainError::image(path, e))?
+        .to_rgb8())
+}
+
+fn read_labels(path: &Path) -> Result<GrayImage> {
+    let img = image::open(path).map_err(|e| TrainError::image(path, e))?;
+    match img {
+        image::DynamicImage::ImageLuma8(g) => Ok(g),
+        _ => Err(TrainError::bad_file(
+            path,
+            "labels must be an 8-bit grey PNG",
+        )),
+    }
+}
+
+/// Decodes scene `index` of `scenes`; with `augment`, varies it with `rng`.
+pub fn load_sample(
+    scenes: &[SceneFiles],
+    index: usize,
+    input: &InputSpec,
+    classes: usize,
+    augment: Option<(&Augment, &mut Pcg64Mcg)>,
+) -> Result<Sample> {
+    let files = &scenes[index];
+    let rgb = read_rgb(&files.rgb)?;
+    let labels = read_labels(&files.labels)?;
+    let (w, h) = (input.width, input.height);
+    if rgb.dimensions() != (w, h) || labels.dimensions() != (w, h) {
+        return Err(TrainError::bad_file(
+            &files.rgb,
+            format!(
+                "{}×{} image / {}×{} labels, the net takes {w}×{h}",
+                rgb.width(),
+                rgb.height(),
+                labels.width(),
+                labels.height()
+            ),
+        ));
+    }
+    let (flip, gains, contrast) = match augment {
+        Some((a, rng)) => {
+            let flip = rng.random_bool(a.flip.clamp(0.0, 1.0));
+            let g = rng.random_range(a.gain.0..=a.gain.1.max(a.gain.0));
+            let mut gains = [g; 3];
+            for c in &mut gains {
+                *c *= 1.0 + rng.random_range(-a.channel..=a.channel);
+            }
+            let contrast = 1.0 + rng.random_range(-a.contrast..=a.contrast);
+            (flip, gains, contrast)
+        }
+        None => (false, [1.0; 3], 1.0),
+    };
+    let n = (w * h) as usize;
+    let mut image = vec![0f32; 3 * n];
+    let mut out_labels = vec![0u8; n];
+    let raw = rgb.as_raw();
+    let mean: [f32; 3] = if contrast != 1.0 {
+        let mut s = [0f64; 3];
+        for p in raw.chunks_exact(3) {
+            for c in 0..3 {
+                s[c] += f64::from(p[c]);
+            }
+        }
+        s.map(|v| (v / n as f64) as f32)
+    } else {
+        [0.0; 3]
+    };
+    for y in 0..h as usize {
+        for x in 0..w as usize {
+            let sx = if flip { w as usize - 1 - x } else { x };
+            let src = y * w as usize + sx;
+            let dst = y * w as usize + x;
+            let l = labels.as_raw()[src];
+            out_labels[dst] = if usize::from(l) < classes || l == IGNORE_ID {
+                l
+            } else {
+                return Err(TrainError::bad_file(
+                    &files.labels,
+                    format!("label {l} at ({sx}, {y}): the dataset has {classes} classes"),
+                ));
+            };
+            let p = &raw[src * 3..src * 3 + 3];
+            let mut v = [0u8; 3];
+            for c in 0..3 {
+                let f = f32::from(p[c]);
+                let f = if contrast != 1.0 {
+                    mean[c] + (f - mean[c]) * contrast
+                } else {
+                    f
+                };
+                v[c] = (f * gains[c]).round().clamp(0.0, 255.0) as u8;
+            }
+            let nv = input.normalise(v);
+            for c in 0..3 {
+                image[c * n + dst] = nv[c];
+            }
+        }
+    }
+    debug_assert!(out_labels
+        .iter()
+        .all(|&l| l == BACKGROUND_ID || usize::from(l) < classes || l == IGNORE_ID));
+    Ok(Sample {
+        index,
+        image,
+        labels: out_labels,
+    })
+}
+
+/// Samples of `order` (indices into `scenes`) decoded by `threads` loader threads.
+pub struct Loader {
+    receivers: Vec<Receiver<Result<Sample>>>,
+    next: usize,
+    total: usize,
+}
+
+/// What the loader threads need.
+#[derive(Clone)]
+pub struct LoaderSpec {
+    pub scenes: Arc<Vec<SceneFiles>>,
+    pub input: InputSpec,
+    pub classes: usize,
+    /// `(augmentation, seed)`: scene `i` is varied with a generator of `(seed, i)` (the
+    /// trainer mixes the epoch into the seed, so a resumed epoch sees the same variations).
+    pub augment: Option<(Augment, u64)>,
+    pub threads: usize,
+    /// Samples each thread may have decoded ahead.
+    pub depth: usize,
+}
+
+impl Loader {
+    pub fn spawn(spec: &LoaderSpec, order: Vec<usize>) -> Self {
+        let threads = spec.threads.max(1);
+        let total = order.len();
+        let order = Arc::new(order);
+        let mut receivers = Vec::with_capacity(threads);
+        for t in 0..threads {
+            let (tx, rx) = sync_channel(spec.depth.max(1));
+            receivers.push(rx);
+            let spec = spec.clone();
+            let order = order.clone();
+            std::thread::Builder::new()
+                .name(format!("seg-loader-{t}"))
+                .spawn(move || {
+                    let mut p = t;
+                    while p < order.len() {
+                        let sample = match &spec.augment {
+                            Some((a, seed)) => {
+                                let mut rng = Pcg64Mcg::seed_from_u64(
+                                    seed ^ (order[p] as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+                                );
+                                load_sample(
+                                    &spec.scenes,
+                                    order[p],
+                                    &spec.input,
+                                    spec.classes,
+                                    Some((a, &mut rng)),
+                                )
+                            }
+                            None => {
+                                load_sample(&spec.scenes, order[p], &spec.input, spec.classes, None)
+                            }
+                        };
+                        if tx.send(sample).is_err() {
+                            return; // the consumer stopped early
+                        }
+                        p += threads;
+                    }
+                })
+                .expect("spawning a loader thread");
+        }
+        Self {
+            receivers,
+            next: 0,
+            total,
+        }
+    }
+}
+
+impl Iterator for Loader {
+    type Item = Result<Sample>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        if self.next >= self.total {
+            return None;
+        }
+        let rx = &self.receivers[self.next % self.receivers.len()];
+        self.next += 1;
+        Some(
+            rx.recv()
+                .unwrap_or_else(|_| Err(TrainError::invalid("loader", "a loader thread stopped"))),
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn augmentation_flips_labels_with_the_image() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut rgb = RgbImage::new(4, 2);
+        rgb.put_pixel(0, 0, image::Rgb([200, 10, 10]));
+        let mut labels = GrayImage::new(4, 2);
+        labels.put_pixel(0, 0, image::Luma([1]));
+        rgb.save(dir.path().join("r.png")).unwrap();
+        labels.save(dir.path().join("l.png")).unwrap();
+        let scenes = vec![SceneFiles {
+            rgb: dir.path().join("r.png"),
+            labels: dir.path().join("l.png"),
+            present: vec![0, 1],
+        }];
+        let input = InputSpec {
+            width: 4,
+            height: 2,
+            ..InputSpec::default()
+        };
+        let always = Augment {
+            flip: 1.0,
+            gain: (1.0, 1.0),
+            channel: 0.0,
+            contrast: 0.0,
+        };
+        let mut rng = Pcg64Mcg::seed_from_u64(1);
+        let s = load_sample(&scenes, 0, &input, 2, Some((&always, &mut rng))).unwrap();
+        assert_eq!(s.labels, vec![0, 0, 0, 1, 0, 0, 0, 0]);
+        assert_eq!(s.image[3], input.normalise([200, 10, 10])[0]);
+        // A label beyond the class list names the file.
+        let e = load_sample(&scenes, 0, &input, 1, None)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("l.png") && e.contains("label 1"), "{e}");
+    }
+
+    #[test]
+    fn the_loader_keeps_the_order_whatever_the_threads() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut scenes = Vec::new();
+        for i in 0..7u8 {
+            let rgb = RgbImage::from_pixel(8, 8, image::Rgb([i * 30, 0, 0]));
+            let r = dir.path().join(format!("{i}.png"));
+            let l = dir.path().join(format!("{i}l.png"));
+            rgb.save(&r).unwrap();
+            GrayImage::new(8, 8).save(&l).unwrap();
+            scenes.push(SceneFiles {
+                rgb: r,
+                labels: l,
+                present: vec![0],
+            });
+        }
+        let spec = LoaderSpec {
+            scenes: Arc::new(scenes),
+            input: InputSpec {
+                width: 8,
+                height: 8,
+                ..InputSpec::default()
+            },
+            classes: 2,
+            augment: None,
+            threads: 3,
+            depth: 1,
+        };
+        let order = vec![6, 2, 0, 5, 1, 4, 3];
+        let got: Vec<usize> = Loader::spawn(&spec, order.clone())
+            .map(|s| s.unwrap().index)
+            .collect();
+        assert_eq!(got, order);
+    }
+}

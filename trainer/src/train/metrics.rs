@@ -1,0 +1,119 @@
+//! Segmentation metrics: per-pixel argmax over the logits — uninformed (all classes) or
+//! informed (only the classes known to be present, thesis 7.2) — and intersection over union
+//! per class accumulated over a whole split.
+
+use kreisel_models::classes::IGNORE_ID;
+use serde::{Deserialize, Serialize};
+
+/// Class per pixel of `logits` (`classes × pixels`, channel-major as the net writes them);
+/// with `allowed`, only the classes marked there compete.
+pub fn argmax(logits: &[f32], classes: usize, allowed: Option<&[bool]>, out: &mut Vec<u8>) {
+    let pixels = logits.len() / classes.max(1);
+    out.clear();
+    out.resize(pixels, 0);
+    let mut best = vec![f32::NEG_INFINITY; pixels];
+    for c in 0..classes {
+        if allowed.is_some_and(|a| !a.get(c).copied().unwrap_or(false)) {
+            continue;
+        }
+        let row = &logits[c * pixels..(c + 1) * pixels];
+        for (p, &v) in row.iter().enumerate() {
+            if v > best[p] {
+                best[p] = v;
+                out[p] = c as u8;
+            }
+        }
+    }
+}
+
+/// True positives, false positives and false negatives per class.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Confusion {
+    pub tp: Vec<u64>,
+    pub fp: Vec<u64>,
+    pub fn_: Vec<u64>,
+}
+
+impl Confusion {
+    pub fn new(classes: usize) -> Self {
+        Self {
+            tp: vec![0; classes],
+            fp: vec![0; classes],
+            fn_: vec![0; classes],
+        }
+    }
+
+    /// Adds one image (`IGNORE_ID` truth pixels are skipped).
+    pub fn add(&mut self, predicted: &[u8], truth: &[u8]) {
+        for (&p, &t) in predicted.iter().zip(truth) {
+            if t == IGNORE_ID {
+                continue;
+            }
+            let (p, t) = (usize::from(p), usize::from(t));
+            if p == t {
+                self.tp[t] += 1;
+            } else {
+                if let Some(f) = self.fp.get_mut(p) {
+                    *f += 1;
+                }
+                if let Some(f) = self.fn_.get_mut(t) {
+                    *f += 1;
+                }
+            }
+        }
+    }
+
+    /// IoU of class `c`; `None` if it was neither in the truth nor predicted.
+    pub fn iou(&self, c: usize) -> Option<f64> {
+        let union = self.tp[c] + self.fp[c] + self.fn_[c];
+        (union > 0).then(|| self.tp[c] as f64 / union as f64)
+    }
+
+    /// Mean IoU over the classes that occur (background included).
+    pub fn miou(&self) -> f64 {
+        let ious: Vec<f64> = (0..self.tp.len()).filter_map(|c| self.iou(c)).collect();
+        if ious.is_empty() {
+            0.0
+        } else {
+            ious.iter().sum::<f64>() / ious.len() as f64
+        }
+    }
+
+    /// Share of labelled pixels classified right.
+    pub fn pixel_accuracy(&self) -> f64 {
+        let right: u64 = self.tp.iter().sum();
+        let all: u64 = right + self.fn_.iter().sum::<u64>();
+        if all == 0 {
+            0.0
+        } else {
+            right as f64 / all as f64
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn informed_argmax_only_lets_present_classes_win() {
+        // 3 classes × 2 pixels: class 2 wins both uninformed.
+        let logits = [0.0, 1.0, 0.5, 0.0, 2.0, 3.0];
+        let mut out = Vec::new();
+        argmax(&logits, 3, None, &mut out);
+        assert_eq!(out, vec![2, 2]);
+        argmax(&logits, 3, Some(&[true, true, false]), &mut out);
+        assert_eq!(out, vec![1, 0]);
+    }
+
+    #[test]
+    fn iou_counts_both_kinds_of_error_and_skips_ignored_pixels() {
+        let mut c = Confusion::new(3);
+        c.add(&[0, 1, 1, 2, 0], &[0, 1, 0, IGNORE_ID, 1]);
+        assert_eq!(c.iou(0), Some(1.0 / 3.0));
+        assert_eq!(c.iou(1), Some(1.0 / 3.0));
+        assert_eq!(c.iou(2), None);
+        assert!((c.miou() - 1.0 / 3.0).abs() < 1e-12);
+        assert!((c.pixel_accuracy() - 0.5).abs() < 1e-12);
+    }
+}

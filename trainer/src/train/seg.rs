@@ -1,0 +1,860 @@
+//! `kreisel train seg`: the segmentation net ([`crate::nets::seg`]) trained on the synthetic
+//! scenes of a dataset folder, exported as ONNX.
+//!
+//! Pixelwise cross-entropy, Adam with a short warm-up and a cosine decay over the budget
+//! (`--epochs`, `--minutes`, whichever ends first), augmentation in the loader threads
+//! ([`super::data`]), validation every epoch on the held-out split, uninformed and informed
+//! ([`super::metrics`]). A rerun of the same command resumes from the checkpoint
+//! ([`super::checkpoint`]) and trains on until the (possibly larger) budget is spent.
+//!
+//! `--from NETS_DIR` (thesis 7.2.1) starts from a trained net whose classes are the first
+//! classes of the dataset: the classifier grows for the new ones, every other weight is kept,
+//! and each epoch takes every scene holding a new class plus `old_share` of the others.
+//!
+//! # The nets folder
+//!
+//! ```text
+//! NETS_DIR/
+//!   seg.onnx            the net: input `image` [1, 3, H, W] normalised as `kreisel.input`
+//!                       says, output `logits` [1, classes, H, W]; metadata `kreisel.kind`,
+//!                       `kreisel.classes`, `kreisel.input` (kreisel_models::onnx)
+//!   seg_report.json     [`SegReport`]: validation mIoU (uninformed and informed), IoU per
+//!                       class, training time and speed, the export check, the curve
+//!   seg_curves.png      training loss and validation mIoU against training time
+//!   seg_net.json        the architecture and classes ([`SegNetConfig`])
+//!   seg.safetensors     the trained weights (burn module paths), for `--from` and the pose net
+//!   checkpoint/         the run's checkpoint ([`super::checkpoint`])
+//! ```
+
+use super::checkpoint::{ids_from_paths, load_weights, save_weights, weights_bytes};
+use super::curves::{render, Panel, Series};
+use super::data::{Augment, Loader, LoaderSpec, Sample, SceneFiles, SegDataset};
+use super::metrics::{argmax, Confusion};
+use crate::error::{Result, TrainError};
+use crate::nets::backbone::BackboneConfig;
+use crate::nets::onnx::encode;
+use crate::nets::parity::{max_abs_diff, run_tract, TOLERANCE};
+use crate::nets::seg::{SegNet, SegNetConfig};
+use crate::synth::run::Progress;
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::activation::log_softmax;
+use burn::tensor::{Bytes, Device, Int, Tensor, TensorData};
+use kreisel_hal::fsutil::{read_json, write_atomic, write_json_atomic, write_png_atomic};
+use kreisel_models::classes::IGNORE_ID;
+use kreisel_models::onnx::InputSpec;
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_pcg::Pcg64Mcg;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+/// Version of `checkpoint/state.json`.
+pub const STATE_VERSION: u32 = 1;
+
+/// Everything `kreisel train seg` can be told.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SegTrainConfig {
+    pub seed: u64,
+    /// Stop after this many epochs …
+    pub epochs: Option<u32>,
+    /// … or this many minutes of training (validation included), whichever comes first.
+    pub minutes: Option<f64>,
+    pub batch: usize,
+    pub learning_rate: f64,
+    pub augment: Augment,
+    /// Loader threads decoding PNGs ahead of the training thread.
+    pub loader_threads: usize,
+    /// Start from the net in this folder and grow it for the dataset's new classes.
+    pub from: Option<PathBuf>,
+    /// With `from`: share of the scenes without a new class used in each epoch.
+    pub old_share: f64,
+    pub backbone: BackboneConfig,
+    pub refine_widths: [usize; 4],
+    pub rcus_per_path: usize,
+    pub crp_stages: usize,
+    /// Initial backbone weights in torchvision's ResNet layout (`.pth` or `.safetensors`).
+    pub backbone_weights: Option<PathBuf>,
+    /// Seconds between checkpoints within an epoch (one is always written at its end).
+    pub checkpoint_every_s: f64,
+    /// Validate on at most this many scenes (all when `None`).
+    pub val_limit: Option<usize>,
+}
+
+impl Default for SegTrainConfig {
+    fn default() -> Self {
+        let light = SegNetConfig::light(vec![], InputSpec::default());
+        Self {
+            seed: 0,
+            epochs: None,
+            minutes: None,
+            batch: 8,
+            learning_rate: 2e-3,
+            augment: Augment::default(),
+            loader_threads: 2,
+            from: None,
+            old_share: 0.25,
+            backbone: light.backbone,
+            refine_widths: light.refine_widths,
+            rcus_per_path: light.rcus_per_path,
+            crp_stages: light.crp_stages,
+            backbone_weights: None,
+            checkpoint_every_s: 120.0,
+            val_limit: None,
+        }
+    }
+}
+
+/// Default budget when neither `epochs` nor `minutes` is given.
+pub const DEFAULT_MINUTES: f64 = 15.0;
+
+/// One validation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpochPoint {
+    /// Epochs completed (fractional when the budget ended one early).
+    pub epoch: f64,
+    pub steps: u64,
+    /// Training seconds so far.
+    pub seconds: f64,
+    /// Mean training loss since the previous point.
+    pub train_loss: Option<f64>,
+    pub val_miou: f64,
+    pub val_miou_informed: f64,
+}
+
+/// The learning curve.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Curve {
+    /// `(training seconds, mean loss of the last steps)`.
+    pub loss: Vec<(f64, f64)>,
+    pub validations: Vec<EpochPoint>,
+}
+
+/// What must be the same for a checkpoint to be resumed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunIdentity {
+    pub dataset: PathBuf,
+    pub net: SegNetConfig,
+    pub seed: u64,
+    pub batch: usize,
+    pub learning_rate: f64,
+    pub augment: Augment,
+    pub from: Option<PathBuf>,
+    pub old_share: f64,
+    pub backbone_weights: Option<PathBuf>,
+}
+
+/// `checkpoint/state.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainState {
+    pub version: u32,
+    pub identity: RunIdentity,
+    /// Epochs completed.
+    pub epoch: u32,
+    /// Batches of epoch `epoch` completed.
+    pub batch_in_epoch: usize,
+    pub steps: u64,
+    pub images: u64,
+    /// Seconds in training steps (loader waits included).
+    pub step_seconds: f64,
+    /// Seconds of training in all (steps and validation), over every session.
+    pub train_seconds: f64,
+    pub curve: Curve,
+    /// Files of this checkpoint, relative to the checkpoint folder.
+    pub model_file: String,
+    pub optimizer_file: String,
+}
+
+/// How the exported file compares with burn on a validation scene.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ExportCheck {
+    /// Largest |burn − tract| over the logits.
+    pub max_abs_diff: f32,
+    /// Share of pixels whose argmax agrees.
+    pub argmax_agreement: f64,
+}
+
+/// `seg_report.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SegReport {
+    /// Mean IoU over the classes (background included) on the validation split, argmax over
+    /// all classes.
+    pub val_miou: f64,
+    /// The same, argmax only over the classes present in each scene.
+    pub val_miou_informed: f64,
+    /// Class name → IoU (uninformed), validation split.
+    pub per_class_iou: BTreeMap<String, f64>,
+    pub per_class_iou_informed: BTreeMap<String, f64>,
+    /// Classes with no pixel in the validation split (no IoU).
+    pub absent_classes: Vec<String>,
+    pub val_pixel_accuracy: f64,
+    pub val_scenes: usize,
+    /// Seconds of training (steps and validation, every session of a resumed run).
+    pub train_seconds: f64,
+    /// Training images per second of step time.
+    pub images_per_s: f64,
+    pub epochs: f64,
+    pub steps: u64,
+    pub images: u64,
+    /// Classes added to `from`'s net (empty without `--from`).
+    pub new_classes: Vec<String>,
+    pub from: Option<PathBuf>,
+    pub train_scenes_per_epoch: usize,
+    pub parameters: usize,
+    pub export: ExportCheck,
+    pub config: SegTrainConfig,
+    pub net: SegNetConfig,
+    pub curve: Curve,
+}
+
+/// The devices: training (autodiff) and inference.
+fn devices() -> (Device, Device) {
+    let inference = Device::flex();
+    (inference.clone().autodiff(), inference)
+}
+
+/// Pixelwise cross-entropy over the pixels where `valid` is 1.
+fn cross_entropy(logits: Tensor<4>, labels: Tensor<4, Int>, valid: Tensor<4>) -> Tensor<1> {
+    let logp = log_softmax(logits, 1);
+    let picked = logp.gather(1, labels);
+    let n = valid.clone().sum().clamp_min(1.0);
+    (picked * valid).sum().neg() / n
+}
+
+/// A batch as tensors: images, labels (ignored pixels as 0) and the valid-pixel mask.
+fn batch_tensors(
+    samples: &[Sample],
+    input: &InputSpec,
+    device: &Device,
+) -> (Tensor<4>, Tensor<4, Int>, Tensor<4>) {
+    let (w, h) = (input.width as usize, input.height as usize);
+    let b = samples.len();
+    let mut images = Vec::with_capacity(b * 3 * w * h);
+    let mut labels = Vec::with_capacity(b * w * h);
+    let mut valid = Vec::with_capacity(b * w * h);
+    for s in samples {
+        images.extend_from_slice(&s.image);
+        for &l in &s.labels {
+            let ignore = l == IGNORE_ID;
+            labels.push(if ignore { 0i64 } else { i64::from(l) });
+            valid.push(if ignore { 0f32 } else { 1.0 });
+        }
+    }
+    (
+        Tensor::from_data(TensorData::new(images, [b, 3, h, w]), device),
+        Tensor::from_data(TensorData::new(labels, [b, 1, h, w]), device),
+        Tensor::from_data(TensorData::new(valid, [b, 1, h, w]), device),
+    )
+}
+
+/// Validation result.
+pub struct Evaluation {
+    pub uninformed: Confusion,
+    pub informed: Confusion,
+    pub scenes: usize,
+}
+
+/// Evaluates the inference copy `net` on `scenes` (all, or the first `limit`).
+pub fn evaluate(
+    net: &SegNet,
+    scenes: &Arc<Vec<SceneFiles>>,
+    input: &InputSpec,
+    classes: usize,
+    threads: usize,
+    limit: Option<usize>,
+    device: &Device,
+) -> Result<Evaluation> {
+    let n = limit.map_or(scenes.len(), |l| l.min(scenes.len()));
+    let spec = LoaderSpec {
+        scenes: scenes.clone(),
+        input: input.clone(),
+        classes,
+        augment: None,
+        threads,
+        depth: 4,
+    };
+    let mut uninformed = Confusion::new(classes);
+    let mut informed = Confusion::new(classes);
+    let mut loader = Loader::spawn(&spec, (0..n).collect());
+    let mut pred = Vec::new();
+    let pixels = (input.width * input.height) as usize;
+    loop {
+        let mut batch = Vec::new();
+        for s in loader.by_ref().take(4) {
+            batch.push(s?);
+        }
+        if batch.is_empty() {
+            break;
+        }
+        let (x, _, _) = batch_tensors(&batch, input, device);
+        let logits = crate::nets::layers::values(net.forward(x), "logits")?;
+        for (k, s) in batch.iter().enumerate() {
+            let l = &logits[k * classes * pixels..(k + 1) * classes * pixels];
+            argmax(l, classes, None, &mut pred);
+            uninformed.add(&pred, &s.labels);
+            let mut allowed = vec![false; classes];
+            allowed[0] = true;
+            for &c in &scenes[s.index].present {
+                if let Some(a) = allowed.get_mut(usize::from(c)) {
+                    *a = true;
+                }
+            }
+            argmax(l, classes, Some(&allowed), &mut pred);
+            informed.add(&pred, &s.labels);
+        }
+    }
+    Ok(Evaluation {
+        uninformed,
+        informed,
+        scenes: n,
+    })
+}
+
+fn per_class(c: &Confusion, names: &[String]) -> BTreeMap<String, f64> {
+    names
+        .iter()
+        .enumerate()
+        .filter_map(|(i, n)| c.iou(i).map(|v| (n.clone(), v)))
+        .collect()
+}
+
+/// The scenes of one epoch, in order.
+fn epoch_order(train: &[usize], seed: u64, epoch: u32) -> Vec<usize> {
+    let mut order = train.to_vec();
+    let mut rng = Pcg64Mcg::seed_from_u64(seed ^ 0x5e9_0000 ^ (u64::from(epoch) << 32));
+    order.shuffle(&mut rng);
+    order
+}
+
+/// A deterministic number in [0, 1) from `(seed, index)`.
+fn unit_hash(seed: u64, index: usize) -> f64 {
+    let mut h = seed ^ (index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    h ^= h >> 33;
+    h = h.wrapping_mul(0xff51_afd7_ed55_8ccd);
+    h ^= h >> 33;
+    (h >> 11) as f64 / (1u64 << 53) as f64
+}
+
+fn learning_rate(base: f64, steps: u64, progress: f64) -> f64 {
+    let warm = ((steps + 1) as f64 / 20.0).min(1.0);
+    let p = progress.clamp(0.0, 1.0);
+    base * warm * (0.02 + 0.98 * 0.5 * (1.0 + (std::f64::consts::PI * p).cos()))
+}
+
+fn read_bytes(path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).map_err(|e| TrainError::file("read", path, e))
+}
+
+/// Saves a checkpoint of step `state.steps` into `dir`.
+fn save_checkpoint(
+    dir: &Path,
+    state: &mut TrainState,
+    model: &SegNet,
+    optim: &ModuleOptimizer,
+) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| TrainError::file("create", dir, e))?;
+    let model_file = format!("model_{:08}.safetensors", state.steps);
+    let optimizer_file = format!("optimizer_{:08}.bpk", state.steps);
+    write_atomic(&dir.join(&model_file), &weights_bytes(model)?)?;
+    let optim_bytes = optim
+        .into_bytes()
+        .map_err(|e| TrainError::invalid("optimizer", format!("cannot serialise: {e:?}")))?;
+    write_atomic(&dir.join(&optimizer_file), &optim_bytes)?;
+    state.model_file = model_file;
+    state.optimizer_file = optimizer_file;
+    write_json_atomic(&dir.join("state.json"), state)?;
+    // Older files are garbage now that the state names the new ones.
+    if let Ok(entries) = std::fs::read_dir(dir) {
+        for e in entries.flatten() {
+            let name = e.file_name().to_string_lossy().to_string();
+            let ours = name.starts_with("model_") || name.starts_with("optimizer_");
+            if ours && name != state.model_file && name != state.optimizer_file {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The net to start from and its configuration.
+fn initial_net(
+    dataset: &SegDataset,
+    config: &SegTrainConfig,
+    device: &Device,
+) -> Result<(SegNet, SegNetConfig, Vec<String>)> {
+    let input = InputSpec {
+        width: dataset.width,
+        height: dataset.height,
+        ..InputSpec::default()
+    };
+    device.seed(config.seed);
+    match &config.from {
+        None => {
+            let net_config = SegNetConfig {
+                classes: dataset.classes.clone(),
+                input,
+                backbone: config.backbone.clone(),
+                refine_widths: config.refine_widths,
+                rcus_per_path: config.rcus_per_path,
+                crp_stages: config.crp_stages,
+            };
+            net_config.validate()?;
+            let mut net = SegNet::new(&net_config, device);
+            if let Some(w) = &config.backbone_weights {
+                net.backbone.load_torchvision(w)?;
+            }
+            Ok((ids_from_paths(net), net_config, vec![]))
+        }
+        Some(from) => {
+            let cfg_path = from.join("seg_net.json");
+            let old: SegNetConfig = read_json(&cfg_path)?;
+            old.validate()
+                .map_err(|e| TrainError::within(&cfg_path, e))?;
+            let n_old = old.classes.len();
+            if dataset.classes.len() < n_old || dataset.classes[..n_old] != old.classes[..] {
+                return Err(TrainError::bad_file(
+                    dataset.root.join("classes.json"),
+                    format!(
+                        "its classes {:?} must begin with the classes of `{}` {:?}, in that order",
+                        &dataset.classes[1..],
+                        cfg_path.display(),
+                        &old.classes[1..]
+                    ),
+                ));
+            }
+            if old.input.width != input.width || old.input.height != input.height {
+                return Err(TrainError::bad_file(
+                    &cfg_path,
+                    format!(
+                        "the net takes {}×{}, the dataset's scenes are {}×{}",
+                        old.input.width, old.input.height, input.width, input.height
+                    ),
+                ));
+            }
+            let mut net = ids_from_paths(SegNet::new(&old, device));
+            load_weights(&mut net, &from.join("seg.safetensors"))?;
+            let net = ids_from_paths(net.grow_classes(dataset.classes.len(), device)?);
+            let new_classes = dataset.classes[n_old..].to_vec();
+            let net_config = SegNetConfig {
+                classes: dataset.classes.clone(),
+                ..old
+            };
+            Ok((net, net_config, new_classes))
+        }
+    }
+}
+
+/// Trains on the dataset at `dataset_dir` into `out` (see the module docs).
+pub fn train_seg(
+    dataset_dir: &Path,
+    out: &Path,
+    config: &SegTrainConfig,
+    progress: &dyn Progress,
+) -> Result<SegReport> {
+    if config.batch == 0 || config.batch > 256 {
+        return Err(TrainError::invalid("batch", "must be 1 ..= 256"));
+    }
+    if !(config.learning_rate > 0.0 && config.learning_rate < 1.0) {
+        return Err(TrainError::invalid("learning_rate", "must be in (0, 1)"));
+    }
+    if config.epochs == Some(0) || config.minutes.is_some_and(|m| !(m > 0.0)) {
+        return Err(TrainError::invalid("epochs / minutes", "must be positive"));
+    }
+    if !(0.0..=1.0).contains(&config.old_share) {
+        return Err(TrainError::invalid("old_share", "must be in [0, 1]"));
+    }
+    let dataset = SegDataset::open(dataset_dir)?;
+    let dataset_abs = std::fs::canonicalize(dataset_dir)
+        .map_err(|e| TrainError::file("resolve", dataset_dir, e))?;
+    let (device, infer_device) = devices();
+    let (mut model, net_config, new_classes) = initial_net(&dataset, config, &device)?;
+    let classes = net_config.classes.len();
+    let input = net_config.input.clone();
+
+    // The scenes of every epoch.
+    let train_indices: Vec<usize> = (0..dataset.train.len())
+        .filter(|&i| {
+            if config.from.is_none() {
+                return true;
+            }
+            let new_from = classes - new_classes.len();
+            let has_new = dataset.train[i]
+                .present
+                .iter()
+                .any(|&c| usize::from(c) >= new_from);
+            has_new || unit_hash(config.seed, i) < config.old_share
+        })
+        .collect();
+    if train_indices.len() < config.batch {
+        return Err(TrainError::invalid(
+            "batch",
+            format!(
+                "{} training scenes for batches of {}",
+                train_indices.len(),
+                config.batch
+            ),
+        ));
+    }
+    let batches_per_epoch = train_indices.len() / config.batch;
+    let (max_epochs, max_seconds) = match (config.epochs, config.minutes) {
+        (None, None) => (None, Some(DEFAULT_MINUTES * 60.0)),
+        (e, m) => (e, m.map(|m| m * 60.0)),
+    };
+
+    std::fs::create_dir_all(out).map_err(|e| TrainError::file("create", out, e))?;
+    let ckpt_dir = out.join("checkpoint");
+    let identity = RunIdentity {
+        dataset: dataset_abs,
+        net: net_config.clone(),
+        seed: config.seed,
+        batch: config.batch,
+        learning_rate: config.learning_rate,
+        augment: config.augment.clone(),
+        from: config
+            .from
+            .as_ref()
+            .map(|p| std::fs::canonicalize(p).unwrap_or_else(|_| p.clone())),
+        old_share: config.old_share,
+        backbone_weights: config.backbone_weights.clone(),
+    };
+    let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
+    let state_path = ckpt_dir.join("state.json");
+    let mut state = if state_path.is_file() {
+        let state: TrainState = read_json(&state_path)?;
+        if state.version != STATE_VERSION {
+            return Err(TrainError::bad_file(
+                &state_path,
+                format!(
+                    "checkpoint version {}, expected {STATE_VERSION}",
+                    state.version
+                ),
+            ));
+        }
+        if state.identity != identity {
+            return Err(TrainError::bad_file(
+                &state_path,
+                "a checkpoint of another training (dataset, classes, architecture, seed or options differ): choose another --out or remove the checkpoint",
+            ));
+        }
+        load_weights(&mut model, &ckpt_dir.join(&state.model_file))?;
+        let opt_path = ckpt_dir.join(&state.optimizer_file);
+        optim = optim
+            .from_bytes(Bytes::from_bytes_vec(read_bytes(&opt_path)?))
+            .map_err(|e| {
+                TrainError::bad_file(&opt_path, format!("not an optimizer state: {e:?}"))
+            })?;
+        progress.note(&format!(
+            "resuming from {} (epoch {}, step {}, {:.0} s trained)",
+            state_path.display(),
+            state.epoch,
+            state.steps,
+            state.train_seconds
+        ));
+        state
+    } else {
+        TrainState {
+            version: STATE_VERSION,
+            identity,
+            epoch: 0,
+            batch_in_epoch: 0,
+            steps: 0,
+            images: 0,
+            step_seconds: 0.0,
+            train_seconds: 0.0,
+            curve: Curve::default(),
+            model_file: String::new(),
+            optimizer_file: String::new(),
+        }
+    };
+
+    let train_scenes = Arc::new(dataset.train.clone());
+    let val_scenes = Arc::new(dataset.val.clone());
+    let budget_spent = |s: &TrainState| {
+        max_epochs.is_some_and(|e| s.epoch >= e)
+            || max_seconds.is_some_and(|m| s.train_seconds >= m)
+    };
+    let progress_of = |s: &TrainState| {
+        let by_epochs = max_epochs.map_or(0.0, |e| {
+            (s.epoch as f64 + s.batch_in_epoch as f64 / batches_per_epoch as f64) / e as f64
+        });
+        let by_time = max_seconds.map_or(0.0, |m| s.train_seconds / m);
+        by_epochs.max(by_time)
+    };
+    let validate = |model: &SegNet| -> Result<Evaluation> {
+        if val_scenes.is_empty() {
+            return Err(TrainError::bad_file(
+                dataset.root.join("summary.json"),
+                "no validation scenes",
+            ));
+        }
+        let valid = model.valid();
+        evaluate(
+            &valid,
+            &val_scenes,
+            &input,
+            classes,
+            config.loader_threads,
+            config.val_limit,
+            &infer_device,
+        )
+        .map_err(|e| TrainError::within(dataset.root.join("seg").join("val"), e))
+    };
+
+    let mut last_eval: Option<(u64, Evaluation)> = None;
+    if state.steps == 0 && state.curve.validations.is_empty() {
+        // Where the net starts (for `--from`: what it already knows).
+        let t = Instant::now();
+        let eval = validate(&model)?;
+        state.train_seconds += t.elapsed().as_secs_f64();
+        state.curve.validations.push(EpochPoint {
+            epoch: 0.0,
+            steps: 0,
+            seconds: state.train_seconds,
+            train_loss: None,
+            val_miou: eval.uninformed.miou(),
+            val_miou_informed: eval.informed.miou(),
+        });
+        progress.note(&format!(
+            "before training: val mIoU {:.4} (informed {:.4})",
+            eval.uninformed.miou(),
+            eval.informed.miou()
+        ));
+        last_eval = Some((0, eval));
+    }
+    let mut loss_since = (0.0f64, 0u64);
+    let mut loss_window = (0.0f64, 0u64);
+    let mut since_checkpoint = Instant::now();
+    while !budget_spent(&state) {
+        let epoch = state.epoch;
+        let order = epoch_order(&train_indices, config.seed, epoch);
+        let skip = state.batch_in_epoch * config.batch;
+        let spec = LoaderSpec {
+            scenes: train_scenes.clone(),
+            input: input.clone(),
+            classes,
+            augment: Some((
+                config.augment.clone(),
+                config.seed ^ (u64::from(epoch) << 40),
+            )),
+            threads: config.loader_threads,
+            depth: config.batch,
+        };
+        let mut loader = Loader::spawn(
+            &spec,
+            order[skip..batches_per_epoch * config.batch].to_vec(),
+        );
+        progress.stage(
+            &format!("epoch {}", epoch + 1),
+            (batches_per_epoch - state.batch_in_epoch) as u64,
+        );
+        let mut stopped_early = false;
+        while state.batch_in_epoch < batches_per_epoch {
+            let t = Instant::now();
+            let mut batch = Vec::with_capacity(config.batch);
+            for s in loader.by_ref().take(config.batch) {
+                batch.push(s?);
+            }
+            let (x, y, valid) = batch_tensors(&batch, &input, &device);
+            let loss = cross_entropy(model.forward(x), y, valid);
+            let loss_value = f64::from(loss.clone().into_scalar::<f32>());
+            if !loss_value.is_finite() {
+                return Err(TrainError::invalid(
+                    "training",
+                    format!(
+                        "the loss became {loss_value} at step {} (lower --learning-rate?)",
+                        state.steps
+                    ),
+                ));
+            }
+            let grads = GradientsParams::from_grads(loss.backward(), &model);
+            let lr = learning_rate(config.learning_rate, state.steps, progress_of(&state));
+            model = optim.step(lr, model, grads);
+            let dt = t.elapsed().as_secs_f64();
+            state.steps += 1;
+            state.images += batch.len() as u64;
+            state.batch_in_epoch += 1;
+            state.step_seconds += dt;
+            state.train_seconds += dt;
+            loss_since.0 += loss_value;
+            loss_since.1 += 1;
+            loss_window.0 += loss_value;
+            loss_window.1 += 1;
+            if loss_window.1 >= 10 || state.batch_in_epoch == batches_per_epoch {
+                state
+                    .curve
+                    .loss
+                    .push((state.train_seconds, loss_window.0 / loss_window.1 as f64));
+                loss_window = (0.0, 0);
+            }
+            progress.advance(1);
+            if budget_spent(&state) {
+                stopped_early = state.batch_in_epoch < batches_per_epoch;
+                break;
+            }
+            if since_checkpoint.elapsed().as_secs_f64() >= config.checkpoint_every_s {
+                save_checkpoint(&ckpt_dir, &mut state, &model, &optim)?;
+                since_checkpoint = Instant::now();
+            }
+        }
+        drop(loader);
+        if state.batch_in_epoch >= batches_per_epoch {
+            state.epoch += 1;
+            state.batch_in_epoch = 0;
+        }
+        let t = Instant::now();
+        let eval = validate(&model)?;
+        state.train_seconds += t.elapsed().as_secs_f64();
+        let point = EpochPoint {
+            epoch: state.epoch as f64 + state.batch_in_epoch as f64 / batches_per_epoch as f64,
+            steps: state.steps,
+            seconds: state.train_seconds,
+            train_loss: (loss_since.1 > 0).then(|| loss_since.0 / loss_since.1 as f64),
+            val_miou: eval.uninformed.miou(),
+            val_miou_informed: eval.informed.miou(),
+        };
+        progress.note(&format!(
+            "epoch {:.2}: loss {:.4}, val mIoU {:.4} (informed {:.4}), {:.0} s",
+            point.epoch,
+            point.train_loss.unwrap_or(f64::NAN),
+            point.val_miou,
+            point.val_miou_informed,
+            point.seconds
+        ));
+        state.curve.validations.push(point);
+        loss_since = (0.0, 0);
+        save_checkpoint(&ckpt_dir, &mut state, &model, &optim)?;
+        since_checkpoint = Instant::now();
+        last_eval = Some((state.steps, eval));
+        if stopped_early {
+            break;
+        }
+    }
+
+    // The final net: evaluated (again only if the checkpoint's step was not), exported, checked.
+    let eval = match last_eval {
+        Some((steps, e)) if steps == state.steps => e,
+        _ => validate(&model)?,
+    };
+    let valid = model.valid();
+    let onnx = encode(&valid.export(&net_config)?);
+    let export = check_export(&valid, &onnx, &val_scenes, &input, classes, &infer_device)?;
+    if export.max_abs_diff > TOLERANCE {
+        return Err(TrainError::invalid(
+            "export",
+            format!(
+                "tract and burn differ by {} on the exported net (bug)",
+                export.max_abs_diff
+            ),
+        ));
+    }
+    write_atomic(&out.join("seg.onnx"), &onnx)?;
+    save_weights(&valid, &out.join("seg.safetensors"))?;
+    write_json_atomic(&out.join("seg_net.json"), &net_config)?;
+    let report = SegReport {
+        val_miou: eval.uninformed.miou(),
+        val_miou_informed: eval.informed.miou(),
+        per_class_iou: per_class(&eval.uninformed, &net_config.classes),
+        per_class_iou_informed: per_class(&eval.informed, &net_config.classes),
+        absent_classes: (0..classes)
+            .filter(|&c| eval.uninformed.iou(c).is_none())
+            .map(|c| net_config.classes[c].clone())
+            .collect(),
+        val_pixel_accuracy: eval.uninformed.pixel_accuracy(),
+        val_scenes: eval.scenes,
+        train_seconds: state.train_seconds,
+        images_per_s: if state.step_seconds > 0.0 {
+            state.images as f64 / state.step_seconds
+        } else {
+            0.0
+        },
+        epochs: state.epoch as f64 + state.batch_in_epoch as f64 / batches_per_epoch as f64,
+        steps: state.steps,
+        images: state.images,
+        new_classes,
+        from: config.from.clone(),
+        train_scenes_per_epoch: batches_per_epoch * config.batch,
+        parameters: valid.num_params(),
+        export,
+        config: config.clone(),
+        net: net_config,
+        curve: state.curve.clone(),
+    };
+    write_png_atomic(&out.join("seg_curves.png"), &curves_image(&report.curve))?;
+    write_json_atomic(&out.join("seg_report.json"), &report)?;
+    Ok(report)
+}
+
+/// burn against tract on the exported bytes, on the first validation scene.
+fn check_export(
+    net: &SegNet,
+    onnx: &[u8],
+    scenes: &Arc<Vec<SceneFiles>>,
+    input: &InputSpec,
+    classes: usize,
+    device: &Device,
+) -> Result<ExportCheck> {
+    let sample = super::data::load_sample(scenes, 0, input, classes, None)?;
+    let (x, _, _) = batch_tensors(std::slice::from_ref(&sample), input, device);
+    let burn = crate::nets::layers::values(net.forward(x), "logits")?;
+    let (tract, _) = run_tract(
+        onnx,
+        &[(
+            &sample.image,
+            [1, 3, input.height as usize, input.width as usize],
+        )],
+    )?;
+    let (mut a, mut b) = (Vec::new(), Vec::new());
+    argmax(&burn, classes, None, &mut a);
+    argmax(&tract, classes, None, &mut b);
+    let agree = a.iter().zip(&b).filter(|(x, y)| x == y).count();
+    Ok(ExportCheck {
+        max_abs_diff: max_abs_diff(&burn, &tract),
+        argmax_agreement: agree as f64 / a.len().max(1) as f64,
+    })
+}
+
+/// The learning-curve PNG of `curve`.
+pub fn curves_image(curve: &Curve) -> image::RgbImage {
+    let val: Vec<(f64, f64)> = curve
+        .validations
+        .iter()
+        .map(|p| (p.seconds, p.val_miou))
+        .collect();
+    let informed: Vec<(f64, f64)> = curve
+        .validations
+        .iter()
+        .map(|p| (p.seconds, p.val_miou_informed))
+        .collect();
+    render(&[
+        Panel {
+            title: "training loss",
+            x_label: "training seconds",
+            y_range: None,
+            series: vec![Series {
+                name: "cross-entropy",
+                colour: [200, 40, 40],
+                points: &curve.loss,
+            }],
+        },
+        Panel {
+            title: "validation mean IoU",
+            x_label: "training seconds",
+            y_range: Some((0.0, 1.0)),
+            series: vec![
+                Series {
+                    name: "uninformed",
+                    colour: [30, 90, 200],
+                    points: &val,
+                },
+                Series {
+                    name: "informed",
+                    colour: [30, 160, 60],
+                    points: &informed,
+                },
+            ],
+        },
+    ])
+}
