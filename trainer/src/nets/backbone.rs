@@ -44,10 +44,12 @@ impl BackboneConfig {
         }
     }
 
-    /// The light default for two CPU cores.
+    /// The light default for two CPU cores: a 3 × 3 stem (burn's CPU convolution with three
+    /// input channels costs in proportion to the kernel area, and the 7 × 7 stem alone took
+    /// 14 % of a training step).
     pub fn light() -> Self {
         Self {
-            stem_kernel: 7,
+            stem_kernel: 3,
             widths: [16, 32, 64, 128],
             depths: [1, 1, 1, 1],
         }

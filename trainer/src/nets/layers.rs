@@ -70,7 +70,8 @@ pub fn conv_residual(channels_in: usize, channels_out: usize, device: &Device) -
     conv_with_gain(channels_in, channels_out, 3, 1, false, 0.2, device)
 }
 
-fn conv_with_gain(
+/// [`conv`] with He's scale times `gain`.
+pub fn conv_with_gain(
     channels_in: usize,
     channels_out: usize,
     kernel: usize,
@@ -200,21 +201,31 @@ pub fn resize_onnx(g: &mut GraphBuilder, x: &Value, size: [usize; 2]) -> Value {
 }
 
 /// Max pool over `kernel × kernel` (odd) windows with stride 1, padded to keep the size:
-/// chained residual pooling's pooling.
+/// chained residual pooling's pooling. A square max is the max of row maxima, so it runs as a
+/// `1 × kernel` then a `kernel × 1` pool: the same values for `2k` instead of `k²` comparisons
+/// (burn's CPU pooling, backward included, costs in proportion to the window).
 pub fn pool_same(x: Tensor<4>, kernel: usize) -> Tensor<4> {
     let p = kernel / 2;
-    max_pool2d(
+    let rows = max_pool2d(
         x,
-        MaxPoolOptions::new([kernel, kernel])
+        MaxPoolOptions::new([1, kernel])
             .with_stride([1, 1])
-            .with_padding([p, p]),
+            .with_padding_pairs([(0, 0), (p, p)]),
+    );
+    max_pool2d(
+        rows,
+        MaxPoolOptions::new([kernel, 1])
+            .with_stride([1, 1])
+            .with_padding_pairs([(p, p), (0, 0)]),
     )
 }
 
-/// The `MaxPool` node of [`pool_same`].
+/// The two `MaxPool` nodes of [`pool_same`].
 pub fn pool_same_onnx(g: &mut GraphBuilder, x: &Value, kernel: usize) -> Value {
     let p = (kernel / 2) as i64;
-    x.with(g.max_pool(&x.name, kernel as i64, 1, [p, p, p, p]), x.dims)
+    let k = kernel as i64;
+    let rows = g.max_pool_rect(&x.name, [1, k], [0, p, 0, p]);
+    x.with(g.max_pool_rect(&rows, [k, 1], [p, 0, p, 0]), x.dims)
 }
 
 /// Max pool `kernel`, `stride`, symmetric `pad` (the ResNet stem's 3 / 2 / 1).

@@ -263,6 +263,19 @@ impl GraphBuilder {
         )
     }
 
+    /// `MaxPool` with a `[kh, kw]` kernel, stride 1 and `pads` (`[top, left, bottom, right]`).
+    pub fn max_pool_rect(&mut self, x: &str, kernel: [i64; 2], pads: [i64; 4]) -> String {
+        self.node(
+            "MaxPool",
+            &[x],
+            vec![
+                attr_ints("kernel_shape", &kernel),
+                attr_ints("strides", &[1, 1]),
+                attr_ints("pads", &pads),
+            ],
+        )
+    }
+
     /// `Resize` to the full output shape `sizes` (`[n, c, h, w]`).
     pub fn resize(&mut self, x: &str, sizes: [i64; 4], mode: ResizeMode) -> String {
         let sizes = self.ints("resize_sizes", &sizes);

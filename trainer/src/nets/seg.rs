@@ -7,7 +7,9 @@
 //! ONNX graph from the same module, block by block, so the two cannot drift apart.
 
 use super::backbone::{Backbone, BackboneConfig};
-use super::layers::{conv, conv_onnx, relu_onnx, replace_param, resize, resize_onnx, Value};
+use super::layers::{
+    conv_onnx, conv_with_gain, relu_onnx, replace_param, resize, resize_onnx, Value,
+};
 use super::onnx::GraphBuilder;
 use super::rcu::Rcu;
 use super::refine::RefineBlock;
@@ -37,13 +39,15 @@ pub struct SegNetConfig {
 }
 
 impl SegNetConfig {
-    /// The light default for `classes` (background first) at `input`.
+    /// The light default for `classes` (background first) at `input`: narrow at 1/4 of the
+    /// input, where a 3 × 3 convolution costs 16 times what it costs at 1/16 (32 channels there
+    /// made a training step 1.5 times longer on burn's CPU backend: `benches/seg_ops.rs`).
     pub fn light(classes: Vec<String>, input: InputSpec) -> Self {
         Self {
             classes,
             input,
             backbone: BackboneConfig::light(),
-            refine_widths: [32, 32, 48, 64],
+            refine_widths: [16, 32, 48, 64],
             rcus_per_path: 1,
             crp_stages: 2,
         }
@@ -106,7 +110,9 @@ impl SegNet {
             refine2: RefineBlock::new(&[w2, r3], r2, n, p, device),
             refine1: RefineBlock::new(&[w1, r2], r1, n, p, device),
             head: Rcu::new(r1, device),
-            classifier: conv(r1, config.classes.len(), 1, 1, true, device),
+            // Small logits at the start: the loss starts near ln(classes), not at the large
+            // values the un-normalised refine sums would give through a full-scale classifier.
+            classifier: conv_with_gain(r1, config.classes.len(), 1, 1, true, 0.05, device),
         }
     }
 
@@ -193,7 +199,7 @@ impl SegNet {
             return Ok(self);
         }
         let [_, width, _, _] = self.classifier.weight.dims();
-        let fresh = conv(width, classes, 1, 1, true, device);
+        let fresh = conv_with_gain(width, classes, 1, 1, true, 0.05, device);
         let weight = fresh.weight.val().slice_assign(
             [0..old, 0..width, 0..1, 0..1],
             self.classifier.weight.val().detach(),

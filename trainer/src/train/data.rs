@@ -40,6 +40,9 @@ pub struct SegDataset {
     pub height: u32,
     pub train: Vec<SceneFiles>,
     pub val: Vec<SceneFiles>,
+    /// Labelled pixels per class id in the training scenes (`summary.json`; the background's
+    /// is what the classes leave of the scenes' pixels).
+    pub train_pixels: Vec<u64>,
 }
 
 fn scenes_of(root: &Path, split: Split, expected: u64) -> Result<Vec<SceneFiles>> {
@@ -119,9 +122,20 @@ impl SegDataset {
                 "no training scenes (seg_scenes of the train split is 0)",
             ));
         }
+        let total = train.len() as u64
+            * u64::from(summary.config.seg.width_px)
+            * u64::from(summary.config.seg.height_px);
+        let mut train_pixels = vec![0u64; classes.len()];
+        for c in &summary.classes {
+            if let Some(n) = train_pixels.get_mut(usize::from(c.id)) {
+                *n = c.seg_pixels.train;
+            }
+        }
+        train_pixels[0] = total.saturating_sub(train_pixels[1..].iter().sum());
         Ok(Self {
             root: root.to_path_buf(),
             classes,
+            train_pixels,
             width: summary.config.seg.width_px,
             height: summary.config.seg.height_px,
             train,

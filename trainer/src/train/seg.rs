@@ -1,7 +1,7 @@
 //! `kreisel train seg`: the segmentation net ([`crate::nets::seg`]) trained on the synthetic
 //! scenes of a dataset folder, exported as ONNX.
 //!
-//! Pixelwise cross-entropy, Adam with a short warm-up and a cosine decay over the budget
+//! Pixelwise cross-entropy on the 1/4-resolution logits ([`coarse_labels`]), Adam with a short warm-up and a cosine decay over the budget
 //! (`--epochs`, `--minutes`, whichever ends first), augmentation in the loader threads
 //! ([`super::data`]), validation every epoch on the held-out split, uninformed and informed
 //! ([`super::metrics`]). A rerun of the same command resumes from the checkpoint
@@ -216,37 +216,114 @@ fn devices() -> (Device, Device) {
     (inference.clone().autodiff(), inference)
 }
 
-/// Pixelwise cross-entropy over the pixels where `valid` is 1.
-fn cross_entropy(logits: Tensor<4>, labels: Tensor<4, Int>, valid: Tensor<4>) -> Tensor<1> {
+/// Pixelwise cross-entropy, each pixel weighted by `weight` (its class's weight; 0 where
+/// ignored), normalised by the weights' sum.
+fn cross_entropy(logits: Tensor<4>, labels: Tensor<4, Int>, weight: Tensor<4>) -> Tensor<1> {
     let logp = log_softmax(logits, 1);
     let picked = logp.gather(1, labels);
-    let n = valid.clone().sum().clamp_min(1.0);
-    (picked * valid).sum().neg() / n
+    let n = weight.clone().sum().clamp_min(1e-6);
+    (picked * weight).sum().neg() / n
 }
 
-/// A batch as tensors: images, labels (ignored pixels as 0) and the valid-pixel mask.
+/// Class weights of the loss: `sqrt(median frequency / frequency)`, clamped to [0.05, 20]
+/// (a softened median-frequency balancing, Eigen & Fergus 2015). The background covers most
+/// pixels of a scene; unweighted, a net first learns to call everything background and takes
+/// epochs to find the objects, while mean IoU weighs every class alike.
+pub fn class_weights(pixels: &[u64]) -> Vec<f32> {
+    let total: u64 = pixels.iter().sum();
+    let freq: Vec<f64> = pixels
+        .iter()
+        .map(|&n| n as f64 / total.max(1) as f64)
+        .collect();
+    let mut present: Vec<f64> = freq.iter().copied().filter(|&f| f > 0.0).collect();
+    present.sort_by(|a, b| a.total_cmp(b));
+    let median = present.get(present.len() / 2).copied().unwrap_or(1.0);
+    freq.iter()
+        .map(|&f| {
+            if f > 0.0 {
+                (median / f).sqrt().clamp(0.05, 20.0) as f32
+            } else {
+                1.0
+            }
+        })
+        .collect()
+}
+
+/// The size of the net's coarse logits (1/4 of the input, rounded up as the strided stem and
+/// pool round).
+pub fn coarse_size(input: &InputSpec) -> [usize; 2] {
+    let quarter = |n: u32| (n as usize).div_ceil(2).div_ceil(2);
+    [quarter(input.height), quarter(input.width)]
+}
+
+/// Labels of `width × height` reduced to `size` (`[height, width]`): each coarse pixel takes
+/// the most frequent label of the 4 × 4 block it covers (ignored pixels do not vote; a block
+/// of ignored pixels is ignored). The loss is taken on the 1/4-resolution logits, as
+/// RefineNet's is: the final bilinear resize and a full-resolution softmax would cost a
+/// quarter of a training step and teach nothing the resize does not give.
+pub fn coarse_labels(labels: &[u8], width: usize, height: usize, size: [usize; 2]) -> Vec<u8> {
+    let [ch, cw] = size;
+    let mut out = vec![IGNORE_ID; ch * cw];
+    let mut votes = [0u16; 256];
+    for cy in 0..ch {
+        for cx in 0..cw {
+            votes.iter_mut().for_each(|v| *v = 0);
+            for y in cy * 4..((cy + 1) * 4).min(height) {
+                for x in cx * 4..((cx + 1) * 4).min(width) {
+                    votes[usize::from(labels[y * width + x])] += 1;
+                }
+            }
+            votes[usize::from(IGNORE_ID)] = 0;
+            let (best, n) = votes
+                .iter()
+                .enumerate()
+                .max_by_key(|(i, &n)| (n, std::cmp::Reverse(*i)))
+                .expect("256 entries");
+            if *n > 0 {
+                out[cy * cw + cx] = best as u8;
+            }
+        }
+    }
+    out
+}
+
+/// A batch as tensors: images, labels (ignored pixels as 0) and each pixel's loss weight
+/// (`weights[label]`, 0 where ignored; 1 without weights); with `coarse`, the labels at that
+/// size ([`coarse_labels`]).
 fn batch_tensors(
     samples: &[Sample],
     input: &InputSpec,
+    coarse: Option<[usize; 2]>,
+    weights: Option<&[f32]>,
     device: &Device,
 ) -> (Tensor<4>, Tensor<4, Int>, Tensor<4>) {
     let (w, h) = (input.width as usize, input.height as usize);
+    let [lh, lw] = coarse.unwrap_or([h, w]);
     let b = samples.len();
     let mut images = Vec::with_capacity(b * 3 * w * h);
-    let mut labels = Vec::with_capacity(b * w * h);
-    let mut valid = Vec::with_capacity(b * w * h);
+    let mut labels = Vec::with_capacity(b * lw * lh);
+    let mut valid = Vec::with_capacity(b * lw * lh);
     for s in samples {
         images.extend_from_slice(&s.image);
-        for &l in &s.labels {
+        let reduced;
+        let ls: &[u8] = match coarse {
+            Some(size) => {
+                reduced = coarse_labels(&s.labels, w, h, size);
+                &reduced
+            }
+            None => &s.labels,
+        };
+        for &l in ls {
             let ignore = l == IGNORE_ID;
             labels.push(if ignore { 0i64 } else { i64::from(l) });
-            valid.push(if ignore { 0f32 } else { 1.0 });
+            let w = weights.map_or(1.0, |w| w.get(usize::from(l)).copied().unwrap_or(1.0));
+            valid.push(if ignore { 0f32 } else { w });
         }
     }
     (
         Tensor::from_data(TensorData::new(images, [b, 3, h, w]), device),
-        Tensor::from_data(TensorData::new(labels, [b, 1, h, w]), device),
-        Tensor::from_data(TensorData::new(valid, [b, 1, h, w]), device),
+        Tensor::from_data(TensorData::new(labels, [b, 1, lh, lw]), device),
+        Tensor::from_data(TensorData::new(valid, [b, 1, lh, lw]), device),
     )
 }
 
@@ -289,7 +366,7 @@ pub fn evaluate(
         if batch.is_empty() {
             break;
         }
-        let (x, _, _) = batch_tensors(&batch, input, device);
+        let (x, _, _) = batch_tensors(&batch, input, None, None, device);
         let logits = crate::nets::layers::values(net.forward(x), "logits")?;
         for (k, s) in batch.iter().enumerate() {
             let l = &logits[k * classes * pixels..(k + 1) * classes * pixels];
@@ -570,6 +647,9 @@ pub fn train_seg(
         }
     };
 
+    let coarse = coarse_size(&input);
+    let weights = class_weights(&dataset.train_pixels);
+    progress.note(&format!("class weights of the loss: {weights:.2?}"));
     let train_scenes = Arc::new(dataset.train.clone());
     let val_scenes = Arc::new(dataset.val.clone());
     let budget_spent = |s: &TrainState| {
@@ -657,8 +737,9 @@ pub fn train_seg(
             for s in loader.by_ref().take(config.batch) {
                 batch.push(s?);
             }
-            let (x, y, valid) = batch_tensors(&batch, &input, &device);
-            let loss = cross_entropy(model.forward(x), y, valid);
+            let (x, y, valid) =
+                batch_tensors(&batch, &input, Some(coarse), Some(&weights), &device);
+            let loss = cross_entropy(model.coarse_logits(x), y, valid);
             let loss_value = f64::from(loss.clone().into_scalar::<f32>());
             if !loss_value.is_finite() {
                 return Err(TrainError::invalid(
@@ -797,7 +878,7 @@ fn check_export(
     device: &Device,
 ) -> Result<ExportCheck> {
     let sample = super::data::load_sample(scenes, 0, input, classes, None)?;
-    let (x, _, _) = batch_tensors(std::slice::from_ref(&sample), input, device);
+    let (x, _, _) = batch_tensors(std::slice::from_ref(&sample), input, None, None, device);
     let burn = crate::nets::layers::values(net.forward(x), "logits")?;
     let (tract, _) = run_tract(
         onnx,
@@ -857,4 +938,42 @@ pub fn curves_image(curve: &Curve) -> image::RgbImage {
             ],
         },
     ])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rare_classes_weigh_more_and_absent_ones_are_neutral() {
+        let w = class_weights(&[900, 50, 25, 25, 0]);
+        assert!(w[0] < 0.3 && w[0] >= 0.05, "{w:?}");
+        assert!((w[2] - 1.0).abs() < 1e-6 && w[1] < w[2]);
+        assert_eq!(w[4], 1.0);
+    }
+
+    #[test]
+    fn coarse_labels_take_the_majority_and_round_up_the_size() {
+        let input = InputSpec {
+            width: 10,
+            height: 6,
+            ..InputSpec::default()
+        };
+        assert_eq!(coarse_size(&input), [2, 3]);
+        // 10 × 6: left block mostly 1, right edge block (2 columns) all 2, bottom row ignored.
+        let mut l = vec![0u8; 60];
+        for y in 0..4 {
+            for x in 0..3 {
+                l[y * 10 + x] = 1;
+            }
+            l[y * 10 + 8] = 2;
+            l[y * 10 + 9] = 2;
+        }
+        for x in 0..10 {
+            l[4 * 10 + x] = IGNORE_ID;
+            l[5 * 10 + x] = IGNORE_ID;
+        }
+        let c = coarse_labels(&l, 10, 6, [2, 3]);
+        assert_eq!(c, vec![1, 0, 2, IGNORE_ID, IGNORE_ID, IGNORE_ID]);
+    }
 }

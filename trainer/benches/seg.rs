@@ -1,0 +1,186 @@
+//! Segmentation training on the ten procedural objects, 2 cores: time to validation mIoU 0.9,
+//! the mIoU after the budget, training images/s at the default input (320 × 240), peak memory,
+//! and `--from` growth by two objects against a full retrain.
+//!
+//! `cargo bench -p kreisel-trainer --bench seg -- [--minutes M] [--objects N] [--scenes S]
+//! [--work DIR] [--grow] [--stops K]`
+//!
+//! Object models are built from simulated captures (2 sequences × `--stops` stops) into
+//! `--work` (kept between runs when given), a dataset is synthesised (`run_synth`, default
+//! options at 320 × 240), and `train_seg` runs with the CLI's defaults; its report lands in
+//! `WORK/nets*/seg_report.json`. With `--grow`, the last two objects are left out of a first
+//! training and added with `--from` (time and mIoU against the full training).
+
+use kreisel_trainer::object_model::{build_object_model, ObjectModelOptions};
+use kreisel_trainer::synth::run::{run_synth, Progress, SynthConfig};
+use kreisel_trainer::train::seg::{train_seg, SegReport, SegTrainConfig};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+#[path = "../tests/common/mod.rs"]
+mod common;
+
+const OBJECTS: [&str; 10] = [
+    "drill_1",
+    "drill_2",
+    "drill_3",
+    "drill_4",
+    "drill_5",
+    "epsom_salts",
+    "paper_roll",
+    "spray_bottle",
+    "dumbbell",
+    "brush",
+];
+
+struct Log;
+impl Progress for Log {
+    fn stage(&self, _: &str, _: u64) {}
+    fn advance(&self, _: u64) {}
+    fn note(&self, line: &str) {
+        println!("  {line}");
+    }
+}
+
+fn arg<T: std::str::FromStr>(name: &str) -> Option<T> {
+    let args: Vec<String> = std::env::args().collect();
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1))
+        .and_then(|v| v.parse().ok())
+}
+
+fn model(work: &Path, object: &str, stops: u32) -> PathBuf {
+    let out = work.join(format!("model_{object}"));
+    if out.join("model.json").is_file() {
+        return out;
+    }
+    let cap = work.join(format!("cap_{object}"));
+    let _ = std::fs::remove_dir_all(&cap);
+    common::simulated_capture(object, 2, stops, 2, &cap);
+    build_object_model(&cap, &out, &ObjectModelOptions::default()).expect("model");
+    out
+}
+
+fn dataset(work: &Path, name: &str, models: &[PathBuf], scenes: u32) -> PathBuf {
+    let dir = work.join(name);
+    if dir.join("summary.json").is_file() {
+        return dir;
+    }
+    let config = SynthConfig {
+        seed: 1,
+        seg_scenes: scenes,
+        ..SynthConfig::default()
+    };
+    let t = Instant::now();
+    run_synth(models, &dir, &config, true, &Log).expect("synth");
+    println!(
+        "dataset {name}: {scenes} scenes in {:.0} s",
+        t.elapsed().as_secs_f64()
+    );
+    dir
+}
+
+fn peak_rss_mb() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .map(|l| l.to_string())
+        })
+        .and_then(|l| {
+            l.split_whitespace()
+                .nth(1)
+                .and_then(|v| v.parse::<f64>().ok())
+        })
+        .map_or(0.0, |kb| kb / 1024.0)
+}
+
+fn time_to(report: &SegReport, target: f64) -> Option<f64> {
+    report
+        .curve
+        .validations
+        .iter()
+        .find(|p| p.val_miou >= target)
+        .map(|p| p.seconds)
+}
+
+fn show(name: &str, r: &SegReport) {
+    println!(
+        "{name}: val mIoU {:.4} (informed {:.4}), {:.2} epochs, {:.0} s, {:.2} train images/s, time to mIoU 0.9: {}",
+        r.val_miou,
+        r.val_miou_informed,
+        r.epochs,
+        r.train_seconds,
+        r.images_per_s,
+        time_to(r, 0.9).map_or("not reached".into(), |s| format!("{s:.0} s"))
+    );
+    for (c, iou) in &r.per_class_iou {
+        println!("    {c:<14} {iou:.3}");
+    }
+}
+
+fn main() {
+    if std::env::args().any(|a| a == "--bench") && std::env::args().count() == 2 {
+        // `cargo bench` without arguments: the defaults below.
+    }
+    let minutes: f64 = arg("--minutes").unwrap_or(15.0);
+    let n: usize = arg::<usize>("--objects").unwrap_or(10).clamp(1, 10);
+    let scenes: u32 = arg("--scenes").unwrap_or(1000);
+    let stops: u32 = arg("--stops").unwrap_or(12);
+    let grow = std::env::args().any(|a| a == "--grow");
+    let tmp;
+    let work = match arg::<PathBuf>("--work") {
+        Some(w) => w,
+        None => {
+            tmp = tempfile::tempdir().expect("tempdir");
+            tmp.path().to_path_buf()
+        }
+    };
+    std::fs::create_dir_all(&work).unwrap();
+    println!(
+        "# kreisel segmentation training benchmark: {n} objects, {scenes} scenes 320×240, {minutes} min, {} threads",
+        rayon::current_num_threads()
+    );
+    let t = Instant::now();
+    let models: Vec<PathBuf> = OBJECTS[..n]
+        .iter()
+        .map(|o| model(&work, o, stops))
+        .collect();
+    println!("object models in {:.0} s", t.elapsed().as_secs_f64());
+    let all = dataset(&work, &format!("data_{n}"), &models, scenes);
+    let config = SegTrainConfig {
+        minutes: Some(minutes),
+        ..SegTrainConfig::default()
+    };
+    let full = train_seg(&all, &work.join(format!("nets_{n}")), &config, &Log).expect("training");
+    show("full training", &full);
+    println!("peak RSS {:.0} MB", peak_rss_mb());
+    if grow && n > 2 {
+        let old = dataset(&work, &format!("data_{}", n - 2), &models[..n - 2], scenes);
+        let base =
+            train_seg(&old, &work.join(format!("nets_{}", n - 2)), &config, &Log).expect("base");
+        show("without the last two", &base);
+        let grow_config = SegTrainConfig {
+            minutes: Some(minutes * 0.25),
+            from: Some(work.join(format!("nets_{}", n - 2))),
+            ..SegTrainConfig::default()
+        };
+        let grown = train_seg(
+            &all,
+            &work.join(format!("nets_{n}_grown")),
+            &grow_config,
+            &Log,
+        )
+        .expect("grown");
+        show("grown by two with --from", &grown);
+        println!(
+            "grown / full mIoU: {:.3} in {:.0} s / {:.0} s of training ({:.0} %)",
+            grown.val_miou / full.val_miou,
+            grown.train_seconds,
+            full.train_seconds,
+            100.0 * grown.train_seconds / full.train_seconds
+        );
+    }
+}
