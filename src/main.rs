@@ -134,6 +134,10 @@ struct SynthArgs {
     /// Leave out the built-in CC0 photos.
     #[arg(long)]
     no_built_in_photos: bool,
+    /// Procedural objects kept out of the bin-scene backgrounds (comma-separated): classes
+    /// among them are only pasted, as a newly captured object is.
+    #[arg(long, value_delimiter = ',')]
+    bin_exclude: Vec<String>,
     /// Chance that a pose sample gets a synthetic occluder.
     #[arg(long, default_value_t = 0.5)]
     occlusion: f64,
@@ -747,6 +751,7 @@ fn train_synth(a: SynthArgs) -> Result<()> {
     (config.seg.width_px, config.seg.height_px) = a.size;
     config.backgrounds.bin_scenes = a.bin_backgrounds;
     config.backgrounds.built_in_photos = !a.no_built_in_photos;
+    config.backgrounds.bin_exclude = a.bin_exclude.clone();
     config.backgrounds.photo_dirs = a.backgrounds.clone();
     if a.pose_per_view == 0 {
         bail!("--pose-per-view 0: at least one sample per view");

@@ -4,40 +4,10 @@
 
 mod common;
 
-use common::{json, run_err, run_ok};
+use common::{json, object_model as model, run_err, run_ok};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
-
-fn model(dir: &Path, object: &str) -> PathBuf {
-    let cap = dir.join(format!("cap_{object}"));
-    let model = dir.join(format!("model_{object}"));
-    run_ok(&[
-        "rig",
-        "capture",
-        "--sim",
-        "--object",
-        object,
-        "--sequences",
-        "2",
-        "--stops",
-        "6",
-        "--seed",
-        "3",
-        "--calibration-stops",
-        "12",
-        "--out",
-        cap.to_str().unwrap(),
-    ]);
-    run_ok(&[
-        "train",
-        "model",
-        cap.to_str().unwrap(),
-        "--out",
-        model.to_str().unwrap(),
-    ]);
-    model
-}
 
 fn synth(models: &[&Path], out: &Path, seed: u64, extra: &[&str]) -> String {
     let seed = seed.to_string();

@@ -10,8 +10,10 @@ The architecture mirrors `trainer/src/nets/`: a torchvision-layout ResNet of bas
 (stem conv 7x7/2 + BN + ReLU + max pool 3/2/1), four RefineNet blocks (adapting 3x3 conv and
 residual conv units per path, multi-resolution fusion by 3x3 convs and bilinear resizing with
 half-pixel centres, chained residual pooling with 5x5 stride-1 max pools), a residual unit,
-ReLU, a 1x1 classifier and a bilinear resize to the input. Scenes are decoded once before the
-timing (the Kreisel figure includes its loader threads; they are not its bottleneck).
+ReLU, a 1x1 classifier (and, at inference, a bilinear resize to the input). As in Kreisel's
+trainer, the loss is taken on the 1/4-resolution logits against majority-vote labels. Scenes
+are decoded once before the timing (the Kreisel figure includes its loader threads; they are
+not its bottleneck). Kreisel's trainer also weights classes; that costs nothing measurable.
 """
 import argparse
 import json
@@ -117,6 +119,10 @@ class SegNet(nn.Module):
 
     def forward(self, x):
         size = x.shape[2:]
+        return F.interpolate(self.coarse(x), size=size, mode="bilinear", align_corners=False)
+
+    def coarse(self, x):
+        """Logits at 1/4 of the input: what Kreisel's trainer takes the loss on."""
         y = F.max_pool2d(F.relu(self.bn1(self.conv1(x))), 3, 2, 1)
         f = []
         for l in self.layers:
@@ -126,8 +132,21 @@ class SegNet(nn.Module):
         y = self.r3([f[2], y])
         y = self.r2([f[1], y])
         y = self.r1([f[0], y])
-        y = self.classifier(F.relu(self.head(y)))
-        return F.interpolate(y, size=size, mode="bilinear", align_corners=False)
+        return self.classifier(F.relu(self.head(y)))
+
+
+def coarse_labels(lab, classes):
+    """Most frequent label of every 4x4 block (255 = ignored does not vote), as Kreisel's
+    `train::seg::coarse_labels`; the size rounds up."""
+    h, w = lab.shape
+    ch, cw = -(-(-(-h // 2)) // 2), -(-(-(-w // 2)) // 2)
+    pad = np.full((ch * 4, cw * 4), 255, np.int64)
+    pad[:h, :w] = lab
+    blocks = pad.reshape(ch, 4, cw, 4).transpose(0, 2, 1, 3).reshape(ch, cw, 16)
+    counts = np.stack([(blocks == c).sum(-1) for c in range(classes)], -1)
+    out = counts.argmax(-1)
+    out[counts.max(-1) == 0] = 255
+    return out
 
 
 def main():
@@ -152,7 +171,7 @@ def main():
         rgb = np.asarray(Image.open(os.path.join(root, "rgb", f"{i:06}.png")).convert("RGB"), np.float32)
         lab = np.asarray(Image.open(os.path.join(root, "labels", f"{i:06}.png")), np.int64)
         xs.append(((rgb * scale - mean) / std).transpose(2, 0, 1))
-        ys.append(lab)
+        ys.append(coarse_labels(lab, len(cfg["classes"])))
     xs = torch.from_numpy(np.stack(xs))
     ys = torch.from_numpy(np.stack(ys))
     net = SegNet(cfg)
@@ -163,7 +182,7 @@ def main():
     def step(k):
         idx = [(k * a.batch + j) % n for j in range(a.batch)]
         x, y = xs[idx], ys[idx]
-        loss = F.cross_entropy(net(x), y, ignore_index=255)
+        loss = F.cross_entropy(net.coarse(x), y, ignore_index=255)
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -3,7 +3,7 @@
 #![allow(dead_code)]
 
 use serde_json::Value;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 
 /// The `kreisel` binary, with no standard input (as in CI).
@@ -40,4 +40,36 @@ pub fn run_err(args: &[&str]) -> String {
 pub fn json(path: &Path) -> Value {
     let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     serde_json::from_slice(&bytes).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// A simulated capture of `object` (2 placements × 6 stops, seed 3, a 12-stop calibration turn)
+/// and its object model, both through the CLI, in `dir`; returns the model folder.
+pub fn object_model(dir: &Path, object: &str) -> PathBuf {
+    let cap = dir.join(format!("cap_{object}"));
+    let model = dir.join(format!("model_{object}"));
+    run_ok(&[
+        "rig",
+        "capture",
+        "--sim",
+        "--object",
+        object,
+        "--sequences",
+        "2",
+        "--stops",
+        "6",
+        "--seed",
+        "3",
+        "--calibration-stops",
+        "12",
+        "--out",
+        cap.to_str().unwrap(),
+    ]);
+    run_ok(&[
+        "train",
+        "model",
+        cap.to_str().unwrap(),
+        "--out",
+        model.to_str().unwrap(),
+    ]);
+    model
 }

@@ -3,16 +3,21 @@
 //! and `--from` growth by two objects against a full retrain.
 //!
 //! `cargo bench -p kreisel-trainer --bench seg -- [--minutes M] [--objects N] [--scenes S]
-//! [--work DIR] [--grow] [--stops K]`
+//! [--work DIR] [--grow] [--stops K] [--bin-exclude NAME,...] [--bins B]`
 //!
 //! Object models are built from simulated captures (2 sequences × `--stops` stops) into
 //! `--work` (kept between runs when given), a dataset is synthesised (`run_synth`, default
 //! options at 320 × 240), and `train_seg` runs with the CLI's defaults; its report lands in
 //! `WORK/nets*/seg_report.json`. With `--grow`, the last two objects are left out of a first
 //! training and added with `--from` (time and mIoU against the full training).
+//!
+//! Afterwards the exported `seg.onnx` runs in tract on `--bins` (default 24) freshly rendered
+//! bin scenes of new seeds (`train::bins`); classes named in `--bin-exclude` are kept out of
+//! the training backgrounds, so they were only ever pasted, and are reported apart.
 
 use kreisel_trainer::object_model::{build_object_model, ObjectModelOptions};
 use kreisel_trainer::synth::run::{run_synth, Progress, SynthConfig};
+use kreisel_trainer::train::bins::eval_bins;
 use kreisel_trainer::train::seg::{train_seg, SegReport, SegTrainConfig};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -62,16 +67,23 @@ fn model(work: &Path, object: &str, stops: u32) -> PathBuf {
     out
 }
 
-fn dataset(work: &Path, name: &str, models: &[PathBuf], scenes: u32) -> PathBuf {
+fn dataset(
+    work: &Path,
+    name: &str,
+    models: &[PathBuf],
+    scenes: u32,
+    exclude: &[String],
+) -> PathBuf {
     let dir = work.join(name);
     if dir.join("summary.json").is_file() {
         return dir;
     }
-    let config = SynthConfig {
+    let mut config = SynthConfig {
         seed: 1,
         seg_scenes: scenes,
         ..SynthConfig::default()
     };
+    config.backgrounds.bin_exclude = exclude.to_vec();
     let t = Instant::now();
     run_synth(models, &dir, &config, true, &Log).expect("synth");
     println!(
@@ -122,9 +134,6 @@ fn show(name: &str, r: &SegReport) {
 }
 
 fn main() {
-    if std::env::args().any(|a| a == "--bench") && std::env::args().count() == 2 {
-        // `cargo bench` without arguments: the defaults below.
-    }
     let minutes: f64 = arg("--minutes").unwrap_or(15.0);
     let n: usize = arg::<usize>("--objects").unwrap_or(10).clamp(1, 10);
     let scenes: u32 = arg("--scenes").unwrap_or(1000);
@@ -149,27 +158,83 @@ fn main() {
         .map(|o| model(&work, o, stops))
         .collect();
     println!("object models in {:.0} s", t.elapsed().as_secs_f64());
-    let all = dataset(&work, &format!("data_{n}"), &models, scenes);
+    let exclude: Vec<String> = arg::<String>("--bin-exclude")
+        .map(|s| {
+            s.split(',')
+                .map(|x| x.trim().to_string())
+                .filter(|x| !x.is_empty())
+                .collect()
+        })
+        .unwrap_or_default();
+    let bins: usize = arg("--bins").unwrap_or(24);
+    let tag = if exclude.is_empty() {
+        String::new()
+    } else {
+        format!("_x{}", exclude.len())
+    };
+    let all = dataset(&work, &format!("data_{n}{tag}"), &models, scenes, &exclude);
     let config = SegTrainConfig {
         minutes: Some(minutes),
         ..SegTrainConfig::default()
     };
-    let full = train_seg(&all, &work.join(format!("nets_{n}")), &config, &Log).expect("training");
+    let nets = work.join(format!("nets_{n}{tag}"));
+    let full = train_seg(&all, &nets, &config, &Log).expect("training");
     show("full training", &full);
     println!("peak RSS {:.0} MB", peak_rss_mb());
+    let in_bg: Vec<String> = OBJECTS[..n]
+        .iter()
+        .map(|s| s.to_string())
+        .filter(|o| !exclude.contains(o))
+        .collect();
+    let groups = vec![
+        ("in training backgrounds".to_string(), in_bg),
+        ("only pasted".to_string(), exclude.clone()),
+    ];
+    let t = Instant::now();
+    let eval = eval_bins(&nets.join("seg.onnx"), bins, 0xB1_2026, &groups).expect("bin scenes");
+    println!(
+        "fresh bin scenes ({} scenes, tract {:.1} ms each, {:.0} s): mIoU {:.4} (informed {:.4})",
+        eval.scenes,
+        eval.tract_ms,
+        t.elapsed().as_secs_f64(),
+        eval.miou,
+        eval.miou_informed
+    );
+    for (g, f) in &eval.groups {
+        println!(
+            "    {g:<24} mIoU {:.4} (informed {:.4}) over {:?}",
+            f.miou, f.miou_informed, f.classes
+        );
+    }
+    for (c, iou) in &eval.per_class_iou {
+        println!("    {c:<14} {iou:.3}");
+    }
+    kreisel_hal::fsutil::write_json_atomic(&nets.join("bin_eval.json"), &eval)
+        .expect("bin_eval.json");
     if grow && n > 2 {
-        let old = dataset(&work, &format!("data_{}", n - 2), &models[..n - 2], scenes);
-        let base =
-            train_seg(&old, &work.join(format!("nets_{}", n - 2)), &config, &Log).expect("base");
+        let old = dataset(
+            &work,
+            &format!("data_{}{tag}", n - 2),
+            &models[..n - 2],
+            scenes,
+            &exclude,
+        );
+        let base = train_seg(
+            &old,
+            &work.join(format!("nets_{}{tag}", n - 2)),
+            &config,
+            &Log,
+        )
+        .expect("base");
         show("without the last two", &base);
         let grow_config = SegTrainConfig {
             minutes: Some(minutes * 0.25),
-            from: Some(work.join(format!("nets_{}", n - 2))),
+            from: Some(work.join(format!("nets_{}{tag}", n - 2))),
             ..SegTrainConfig::default()
         };
         let grown = train_seg(
             &all,
-            &work.join(format!("nets_{n}_grown")),
+            &work.join(format!("nets_{n}{tag}_grown")),
             &grow_config,
             &Log,
         )

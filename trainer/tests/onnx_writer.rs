@@ -8,8 +8,8 @@
 
 use kreisel_models::onnx::{InputSpec, NetKind, NetMetadata, INPUT_NAME, SEG_OUTPUT_NAME};
 use kreisel_trainer::nets::onnx::{encode, GraphBuilder, ResizeMode};
+use kreisel_trainer::nets::parity;
 use std::collections::BTreeMap;
-use tract_onnx::prelude::*;
 
 mod peer;
 use peer::peer_check;
@@ -42,43 +42,20 @@ impl T4 {
     }
 }
 
+/// tract on the file: the output, its shape, and the metadata it reads back.
 fn run_tract(
     bytes: &[u8],
     input: &[f32],
     shape: &[usize],
 ) -> (Vec<f32>, Vec<usize>, BTreeMap<String, String>) {
-    let model = tract_onnx::onnx()
-        .model_for_read(&mut std::io::Cursor::new(bytes))
-        .expect("tract reads the file");
-    let props: BTreeMap<String, String> = model
-        .properties
-        .iter()
-        .filter_map(|(k, v)| {
-            let key = k.strip_prefix("onnx.metadata_props.")?;
-            let value = v
-                .try_as_plain_ram()
-                .ok()?
-                .to_scalar::<String>()
-                .ok()?
-                .clone();
-            Some((key.to_string(), value))
-        })
-        .collect();
-    let plan = model
-        .into_optimized()
-        .expect("optimises")
-        .into_runnable()
-        .expect("runnable");
-    let x = Tensor::from_shape(shape, input).unwrap();
-    let out = plan.run(tvec!(x.into())).expect("runs");
-    let t = out[0].clone().into_tensor();
-    let data = t
-        .try_as_plain_ram()
-        .unwrap()
-        .as_slice::<f32>()
-        .unwrap()
-        .to_vec();
-    (data, t.shape().to_vec(), props)
+    let dims: [usize; 4] = shape.try_into().expect("NCHW");
+    let (data, out_shape) =
+        parity::run_tract(bytes, &[(input, dims)]).expect("tract runs the file");
+    (
+        data,
+        out_shape,
+        parity::metadata_props(bytes).expect("metadata"),
+    )
 }
 
 fn meta(classes: usize) -> NetMetadata {

@@ -12,12 +12,10 @@ use burn::tensor::{Device, Tensor, TensorData};
 use kreisel_models::onnx::{InputSpec, NetKind, NetMetadata, BACKGROUND_NAME};
 use kreisel_trainer::nets::layers::values;
 use kreisel_trainer::nets::onnx::encode;
-use kreisel_trainer::nets::parity::{max_abs_diff, run_tract};
+use kreisel_trainer::nets::parity::{max_abs_diff, metadata_props, run_tract};
 use kreisel_trainer::nets::seg::{SegNet, SegNetConfig};
 use kreisel_trainer::synth::background::BUILT_IN_PHOTOS;
 use kreisel_trainer::train::metrics::argmax;
-use std::collections::BTreeMap;
-use tract_onnx::prelude::*;
 
 fn classes() -> Vec<String> {
     let mut c = vec![BACKGROUND_NAME.to_string()];
@@ -92,24 +90,7 @@ fn default_net_burn_tract_and_onnxruntime_agree() {
     assert!(winners.len() >= 2, "{winners:?}");
 
     // The metadata reads back through tract into the contract.
-    let read = tract_onnx::onnx()
-        .model_for_read(&mut std::io::Cursor::new(&bytes))
-        .unwrap();
-    let props: BTreeMap<String, String> = read
-        .properties
-        .iter()
-        .filter_map(|(k, v)| {
-            let key = k.strip_prefix("onnx.metadata_props.")?;
-            Some((
-                key.to_string(),
-                v.try_as_plain_ram()
-                    .ok()?
-                    .to_scalar::<String>()
-                    .ok()?
-                    .clone(),
-            ))
-        })
-        .collect();
+    let props = metadata_props(&bytes).unwrap();
     let meta = NetMetadata::from_props("seg.onnx", &props).unwrap();
     assert_eq!(meta.kind, NetKind::Segmentation);
     assert_eq!(meta.classes, classes());

@@ -47,6 +47,7 @@ fn fixture() -> &'static Fixture {
                 bin_scenes: 5,
                 built_in_photos: true,
                 photo_dirs: vec![],
+                bin_exclude: vec![],
             },
             &classes,
             9,

@@ -56,7 +56,7 @@ impl BackboneConfig {
     }
 
     pub fn validate(&self) -> Result<()> {
-        if self.stem_kernel % 2 == 0 || self.stem_kernel > 11 {
+        if self.stem_kernel.is_multiple_of(2) || self.stem_kernel > 11 {
             return Err(TrainError::invalid(
                 "backbone.stem_kernel",
                 "must be odd and at most 11",
@@ -297,7 +297,8 @@ mod tests {
         let device = Device::flex();
         let block = BasicBlock::new(4, 6, 2, &device);
         let x = random_input([2, 4, 15, 10], 8, &device);
-        assert_parity(&[x.clone()], block.forward(x), |g, xs| {
+        let y = block.forward(x.clone());
+        assert_parity(std::slice::from_ref(&x), y, |g, xs| {
             block.onnx(g, xs.first().unwrap())
         });
     }

@@ -63,6 +63,7 @@ mod tests {
         let crp = Crp::new(6, 2, &device);
         // Negative values too: the ReLU and the pooling's padding must agree.
         let x = random_input([1, 6, 11, 7], 2, &device);
-        assert_parity(&[x.clone()], crp.forward(x), |g, xs| crp.onnx(g, &xs[0]));
+        let y = crp.forward(x.clone());
+        assert_parity(std::slice::from_ref(&x), y, |g, xs| crp.onnx(g, &xs[0]));
     }
 }

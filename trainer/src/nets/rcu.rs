@@ -49,6 +49,7 @@ mod tests {
         let device = Device::flex();
         let rcu = Rcu::new(8, &device);
         let x = random_input([2, 8, 9, 13], 1, &device);
-        assert_parity(&[x.clone()], rcu.forward(x), |g, xs| rcu.onnx(g, &xs[0]));
+        let y = rcu.forward(x.clone());
+        assert_parity(std::slice::from_ref(&x), y, |g, xs| rcu.onnx(g, &xs[0]));
     }
 }

@@ -130,8 +130,7 @@ mod tests {
         let device = Device::flex();
         let block = RefineBlock::new(&[9], 4, 1, 1, &device);
         let x = random_input([2, 9, 5, 7], 7, &device);
-        assert_parity(&[x.clone()], block.forward(vec![x]), |g, xs| {
-            block.onnx(g, xs)
-        });
+        let y = block.forward(vec![x.clone()]);
+        assert_parity(std::slice::from_ref(&x), y, |g, xs| block.onnx(g, xs));
     }
 }

@@ -187,6 +187,7 @@ impl SegNet {
     /// Grows the classifier to `classes` outputs (thesis 7.2.1): the existing classes keep
     /// their weights, the new ones start from a fresh initialisation; every other weight is
     /// kept.
+    #[allow(clippy::single_range_in_vec_init)] // burn's slices are arrays of ranges
     pub fn grow_classes(mut self, classes: usize, device: &Device) -> Result<Self> {
         let old = self.num_classes();
         if classes < old {

@@ -96,6 +96,11 @@ pub struct BackgroundConfig {
     pub built_in_photos: bool,
     /// Folders of extra photos (PNG / JPEG; unlabelled).
     pub photo_dirs: Vec<PathBuf>,
+    /// Procedural objects left out of the bin scenes (by name): classes among them are then
+    /// only ever pasted, never rendered into a training background — what a newly captured
+    /// object is, and the honest test of the segmentation net.
+    #[serde(default)]
+    pub bin_exclude: Vec<String>,
 }
 
 impl Default for BackgroundConfig {
@@ -104,6 +109,7 @@ impl Default for BackgroundConfig {
             bin_scenes: 12,
             built_in_photos: true,
             photo_dirs: Vec::new(),
+            bin_exclude: Vec::new(),
         }
     }
 }
@@ -131,8 +137,20 @@ impl BackgroundBank {
     /// a bin scene (same name as a class) are labelled with their class id; the other objects
     /// there are clutter (label 0).
     pub fn build(config: &BackgroundConfig, classes: &ClassList, seed: u64) -> Result<Self> {
+        for name in &config.bin_exclude {
+            if !procedural_names().contains(&name.as_str()) {
+                return Err(TrainError::invalid(
+                    "bin_exclude",
+                    format!(
+                        "`{name}` is not a procedural object ({})",
+                        procedural_names().join(", ")
+                    ),
+                ));
+            }
+        }
         let objects = procedural_names()
             .iter()
+            .filter(|n| !config.bin_exclude.iter().any(|e| e == *n))
             .map(|n| load_object(n).map_err(TrainError::from))
             .collect::<Result<Vec<_>>>()?;
         let class_of: Vec<u8> = objects
@@ -487,7 +505,10 @@ fn photo_files(dir: &Path) -> Result<Vec<PathBuf>> {
 
 /// Bin scene `index`: 6–18 procedural objects in the tote, seen by the simulated SR300 from
 /// 0.7–1.05 m above at a random tilt, with its colour noise and depth holes.
-fn render_bin_background(
+/// One simulated bin scene as the SR300 sees it (6–18 of `objects`, a random viewpoint above
+/// the bin, the sensor's colour noise and depth model), labelled by `class_of` (the class id of
+/// each object; 0: clutter); scene `index` of stream `seed`.
+pub fn render_bin_background(
     objects: &[kreisel_sim::objects::SimObject],
     class_of: &[u8],
     seed: u64,
@@ -601,6 +622,7 @@ mod tests {
                 bin_scenes: 1,
                 built_in_photos: true,
                 photo_dirs: vec![],
+                bin_exclude: vec![],
             },
             &ClassList::from_names(&["drill_1"]).unwrap(),
             2,
@@ -629,6 +651,7 @@ mod tests {
             bin_scenes: 2,
             built_in_photos: true,
             photo_dirs: vec![],
+            bin_exclude: vec![],
         };
         let bank = BackgroundBank::build(&config, &classes, 3).unwrap();
         assert_eq!(bank.items.len(), 2 + BUILT_IN_PHOTOS.len());

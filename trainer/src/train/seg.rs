@@ -537,7 +537,7 @@ pub fn train_seg(
     if !(config.learning_rate > 0.0 && config.learning_rate < 1.0) {
         return Err(TrainError::invalid("learning_rate", "must be in (0, 1)"));
     }
-    if config.epochs == Some(0) || config.minutes.is_some_and(|m| !(m > 0.0)) {
+    if config.epochs == Some(0) || config.minutes.is_some_and(|m| m.is_nan() || m <= 0.0) {
         return Err(TrainError::invalid("epochs / minutes", "must be positive"));
     }
     if !(0.0..=1.0).contains(&config.old_share) {
@@ -948,7 +948,8 @@ mod tests {
     fn rare_classes_weigh_more_and_absent_ones_are_neutral() {
         let w = class_weights(&[900, 50, 25, 25, 0]);
         assert!(w[0] < 0.3 && w[0] >= 0.05, "{w:?}");
-        assert!((w[2] - 1.0).abs() < 1e-6 && w[1] < w[2]);
+        // The median frequency (0.05, class 1) weighs 1; rarer classes more.
+        assert!((w[1] - 1.0).abs() < 1e-6 && w[2] > w[1], "{w:?}");
         assert_eq!(w[4], 1.0);
     }
 

@@ -56,7 +56,13 @@ pub fn peer_check_within(
     std::fs::write(&m, model).unwrap();
     write_npy(&i, x, x_shape);
     write_npy(&o, y, y_shape);
-    let tool = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../tools/onnx_check.py");
+    // This file serves the trainer's tests and the workspace's end-to-end tests alike.
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let tool = if root.join("tools/onnx_check.py").is_file() {
+        root.join("tools/onnx_check.py")
+    } else {
+        root.join("../tools/onnx_check.py")
+    };
     let out = std::process::Command::new(&py)
         .arg(tool)
         .args([&m, &i, &o])

@@ -521,6 +521,7 @@ mod tests {
                 bin_scenes: 1,
                 built_in_photos: true,
                 photo_dirs: vec![],
+                bin_exclude: vec![],
             },
             &ClassList::from_names(&["drill_1"]).unwrap(),
             2,

@@ -1,0 +1,134 @@
+//! End to end: two simulated captures → `kreisel train model` → `kreisel train synth` →
+//! `kreisel train seg` (the command outside checks run). A training killed with SIGKILL after
+//! its first checkpoint resumes when the command is run again, and the finished folder holds
+//! `seg.onnx` (checked by tract inside the trainer, and by `onnx.checker` + onnxruntime here),
+//! `seg_report.json` with the fields the issue names, and the curves PNG. Bad input is
+//! refused naming the file.
+
+mod common;
+#[path = "../trainer/tests/peer/mod.rs"]
+mod peer;
+
+use common::{json, kreisel, object_model as model, run_err, run_ok};
+use kreisel_trainer::nets::parity::run_tract;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+#[test]
+fn train_seg_resumes_after_a_kill_and_writes_the_nets_folder() {
+    let tmp = tempfile::tempdir().unwrap();
+    let a = model(tmp.path(), "spray_bottle");
+    let b = model(tmp.path(), "brush");
+    let data = tmp.path().join("data");
+    run_ok(&[
+        "train",
+        "synth",
+        a.to_str().unwrap(),
+        b.to_str().unwrap(),
+        "--out",
+        data.to_str().unwrap(),
+        "--seed",
+        "2",
+        "--seg-scenes",
+        "40",
+        "--pose-per-view",
+        "1",
+        "--pose-size",
+        "32",
+        "--bin-backgrounds",
+        "2",
+        "--size",
+        "160x120",
+    ]);
+    let nets = tmp.path().join("nets");
+    let (d, n) = (data.to_str().unwrap(), nets.to_str().unwrap());
+
+    // Killed after its first checkpoint, long before the 40 epochs.
+    let mut child = kreisel()
+        .args([
+            "train", "seg", d, "--out", n, "--epochs", "40", "--batch", "4", "--seed", "1",
+        ])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let state = nets.join("checkpoint/state.json");
+    let t = Instant::now();
+    while !state.is_file() {
+        assert!(
+            t.elapsed() < Duration::from_secs(300),
+            "no checkpoint after 300 s"
+        );
+        assert!(child.try_wait().unwrap().is_none(), "training ended early");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let killed = json(&state);
+    let done_epochs = killed["epoch"].as_u64().unwrap();
+    assert!((1..40).contains(&done_epochs), "{killed}");
+    assert!(
+        !nets.join("seg.onnx").exists(),
+        "a killed training exports nothing"
+    );
+
+    // The same command with a budget of two epochs more resumes.
+    let epochs = (done_epochs + 2).to_string();
+    let out = kreisel()
+        .args([
+            "train", "seg", d, "--out", n, "--epochs", &epochs, "--batch", "4", "--seed", "1",
+        ])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("resuming from"), "{stderr}");
+    let report = json(&nets.join("seg_report.json"));
+    let per_epoch = killed["steps"].as_u64().unwrap() / done_epochs;
+    assert_eq!(
+        report["steps"].as_u64().unwrap(),
+        per_epoch * (done_epochs + 2),
+        "{report}"
+    );
+    for key in ["val_miou", "train_seconds", "images_per_s"] {
+        assert!(report[key].as_f64().unwrap() > 0.0, "{key}: {report}");
+    }
+    let per_class = report["per_class_iou"].as_object().unwrap();
+    assert!(per_class.contains_key("background"), "{report}");
+    assert!(
+        report["export"]["max_abs_diff"].as_f64().unwrap() <= 1e-4,
+        "{report}"
+    );
+    let png = image::open(nets.join("seg_curves.png")).unwrap();
+    assert!(png.width() >= 200 && png.height() >= 200);
+    // History from before the kill is kept: the untrained point, then one per epoch.
+    assert_eq!(
+        report["curve"]["validations"].as_array().unwrap().len() as u64,
+        done_epochs + 3
+    );
+    onnx_peer_check(&nets.join("seg.onnx"));
+
+    // A dataset folder without summary.json is refused, naming it.
+    std::fs::remove_file(data.join("summary.json")).unwrap();
+    let e = run_err(&[
+        "train",
+        "seg",
+        d,
+        "--out",
+        tmp.path().join("n2").to_str().unwrap(),
+        "--epochs",
+        "1",
+    ]);
+    assert!(e.contains("summary.json"), "{e}");
+}
+
+/// `onnx.checker` (full check) and onnxruntime on the trained file, on a synthetic input,
+/// against tract (`tools/onnx_check.py`).
+fn onnx_peer_check(model: &Path) {
+    let bytes = std::fs::read(model).unwrap();
+    let x: Vec<f32> = (0..3 * 120 * 160)
+        .map(|i| ((i * 7919) % 255) as f32 / 64.0 - 2.0)
+        .collect();
+    let (y, shape) = run_tract(&bytes, &[(&x, [1, 3, 120, 160])]).unwrap();
+    peer::peer_check(&bytes, &x, &[1, 3, 120, 160], &y, &shape);
+}
