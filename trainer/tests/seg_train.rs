@@ -96,6 +96,7 @@ fn training_learns_resumes_and_grows() {
         "seg.onnx",
         "seg_report.json",
         "seg_curves.png",
+        "seg_examples.png",
         "seg_net.json",
         "seg.safetensors",
     ] {

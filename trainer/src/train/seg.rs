@@ -21,6 +21,7 @@
 //!   seg_report.json     [`SegReport`]: validation mIoU (uninformed and informed), IoU per
 //!                       class, training time and speed, the export check, the curve
 //!   seg_curves.png      training loss and validation mIoU against training time
+//!   seg_examples.png    the first validation scenes: image, the net's labels, the true labels
 //!   seg_net.json        the architecture and classes ([`SegNetConfig`])
 //!   seg.safetensors     the trained weights (burn module paths), for `--from` and the pose net
 //!   checkpoint/         the run's checkpoint ([`super::checkpoint`])
@@ -864,6 +865,14 @@ pub fn train_seg(
         curve: state.curve.clone(),
     };
     write_png_atomic(&out.join("seg_curves.png"), &curves_image(&report.curve))?;
+    let examples = examples_image(
+        &valid,
+        &val_scenes,
+        &input,
+        &report.net.classes,
+        &infer_device,
+    )?;
+    write_png_atomic(&out.join("seg_examples.png"), &examples)?;
     write_json_atomic(&out.join("seg_report.json"), &report)?;
     Ok(report)
 }
@@ -895,6 +904,82 @@ fn check_export(
         max_abs_diff: max_abs_diff(&burn, &tract),
         argmax_agreement: agree as f64 / a.len().max(1) as f64,
     })
+}
+
+/// A colour per class id (0, the background, black).
+pub fn class_colour(id: u8) -> [u8; 3] {
+    if id == 0 {
+        return [0, 0, 0];
+    }
+    let h = (f64::from(id) * 0.618_034) % 1.0 * 6.0;
+    let x = (1.0 - (h % 2.0 - 1.0).abs()) * 255.0;
+    let (r, g, b) = match h as u32 {
+        0 => (255.0, x, 0.0),
+        1 => (x, 255.0, 0.0),
+        2 => (0.0, 255.0, x),
+        3 => (0.0, x, 255.0),
+        4 => (x, 0.0, 255.0),
+        _ => (255.0, 0.0, x),
+    };
+    [r as u8, g as u8, b as u8]
+}
+
+/// `seg_examples.png`: the first validation scenes, each as its image, the net's labels
+/// over it and the true labels over it, the classes named in a legend.
+fn examples_image(
+    net: &SegNet,
+    scenes: &Arc<Vec<SceneFiles>>,
+    input: &InputSpec,
+    classes: &[String],
+    device: &Device,
+) -> Result<image::RgbImage> {
+    let (w, h) = (input.width, input.height);
+    let n = scenes.len().min(4);
+    let legend_h = 12 * classes.len().div_ceil(4) as u32 + 4;
+    let mut sheet =
+        image::RgbImage::from_pixel(3 * w, n as u32 * h + legend_h, image::Rgb([255, 255, 255]));
+    let mut pred = Vec::new();
+    for i in 0..n {
+        let sample = super::data::load_sample(scenes, i, input, classes.len(), None)?;
+        let rgb = image::open(&scenes[i].rgb)
+            .map_err(|e| TrainError::image(&scenes[i].rgb, e))?
+            .to_rgb8();
+        let (x, _, _) = batch_tensors(std::slice::from_ref(&sample), input, None, None, device);
+        let logits = crate::nets::layers::values(net.forward(x), "logits")?;
+        argmax(&logits, classes.len(), None, &mut pred);
+        for (col, labels) in [(0u32, None), (1, Some(&pred)), (2, Some(&sample.labels))] {
+            for y in 0..h {
+                for xx in 0..w {
+                    let p = rgb.get_pixel(xx, y).0;
+                    let v = match labels {
+                        Some(l) if l[(y * w + xx) as usize] != 0 => {
+                            let c = class_colour(l[(y * w + xx) as usize]);
+                            [0, 1, 2].map(|k| ((u16::from(p[k]) + 2 * u16::from(c[k])) / 3) as u8)
+                        }
+                        Some(_) => p.map(|v| v / 2),
+                        None => p,
+                    };
+                    sheet.put_pixel(col * w + xx, i as u32 * h + y, image::Rgb(v));
+                }
+            }
+        }
+    }
+    for (k, name) in classes.iter().enumerate().skip(1) {
+        let (cx, cy) = (
+            ((k - 1) % 4) as i64 * (3 * w as i64 / 4),
+            (n as u32 * h) as i64 + 4 + ((k - 1) / 4) as i64 * 12,
+        );
+        kreisel_hal::draw::fill_rect(
+            &mut sheet,
+            cx + 2,
+            cy,
+            cx + 10,
+            cy + 8,
+            class_colour(k as u8),
+        );
+        kreisel_hal::draw::text(&mut sheet, cx + 14, cy + 1, name, [0, 0, 0], 1);
+    }
+    Ok(sheet)
 }
 
 /// The learning-curve PNG of `curve`.
