@@ -35,6 +35,29 @@ enum Command {
     /// The offline trainer: object models, (later) synthetic data and networks.
     #[command(subcommand)]
     Train(TrainCommand),
+    /// Score the runtime (`kreisel-perceive`'s pipeline) on freshly rendered bin scenes
+    /// holding the given objects: `DIR/eval.json` (mIoU uninformed and informed, per class IoU,
+    /// instance recall, pose figures) and `DIR/eval_examples.png`.
+    Eval(EvalArgs),
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    /// The nets folder (`seg.onnx`, and `pose.onnx` when trained).
+    #[arg(long)]
+    models: PathBuf,
+    /// The objects to heap in the bins: procedural names or OBJ / object files, each a class
+    /// of the nets.
+    #[arg(long, value_delimiter = ',', required = true)]
+    objects: Vec<String>,
+    /// Number of scenes.
+    #[arg(long, default_value_t = 20)]
+    bins: usize,
+    /// Scene stream (use one no training used).
+    #[arg(long, default_value_t = 0xE7A1)]
+    seed: u64,
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(Subcommand)]
@@ -461,6 +484,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Train(TrainCommand::Model(a)) => train_model(a),
         Command::Train(TrainCommand::Synth(a)) => train_synth(a),
         Command::Train(TrainCommand::Seg(a)) => train_seg(a),
+        Command::Eval(a) => eval(a),
     }
 }
 
@@ -907,4 +931,54 @@ fn print_devices(found: kreisel_hal::Result<Vec<kreisel_hal::device::DeviceInfo>
             .for_each(|c| println!("  {} ({})", c.uri, c.model)),
         Err(e) => println!("  cannot list: {e}"),
     }
+}
+
+fn eval(a: EvalArgs) -> Result<()> {
+    let objects = a
+        .objects
+        .iter()
+        .map(|o| kreisel_sim::objects::load_object(o).with_context(|| format!("--objects `{o}`")))
+        .collect::<Result<Vec<_>>>()?;
+    std::fs::create_dir_all(&a.out).with_context(|| format!("create `{}`", a.out.display()))?;
+    let bar = ProgressBar::new(a.bins as u64);
+    let (report, sheet) = kreisel_trainer::eval::evaluate(
+        &a.models,
+        &objects,
+        a.bins,
+        a.seed,
+        &[],
+        3,
+        &mut |i, _| bar.set_position(i as u64 + 1),
+    )?;
+    bar.finish_and_clear();
+    if let Some(sheet) = sheet {
+        kreisel_hal::fsutil::write_png_atomic(&a.out.join("eval_examples.png"), &sheet)?;
+    }
+    kreisel_hal::fsutil::write_json_atomic(&a.out.join("eval.json"), &report)?;
+    println!(
+        "{} bin scenes: mIoU {:.3} (informed {:.3}), {:.1} ms per frame (segmentation {:.1} ms)",
+        report.scenes,
+        report.miou,
+        report.miou_informed,
+        report.runtime_ms.total_ms,
+        report.runtime_ms.segmentation_ms
+    );
+    for (name, c) in &report.per_class {
+        println!(
+            "  {name:<14} IoU {}  informed {}  instances {:>3}  recall {}",
+            fmt_opt(c.iou),
+            fmt_opt(c.iou_informed),
+            c.instances,
+            fmt_opt(c.instance_recall)
+        );
+    }
+    for (status, n) in &report.pose_status {
+        println!("  pose: {n} instances {status}");
+    }
+    println!("wrote {}/eval.json, eval_examples.png", a.out.display());
+    Ok(())
+}
+
+fn fmt_opt(v: Option<f64>) -> String {
+    v.map_or("  -  ".to_string(), |v| format!("{v:.3}"))
 }

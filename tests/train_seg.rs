@@ -108,6 +108,64 @@ fn train_seg_resumes_after_a_kill_and_writes_the_nets_folder() {
     );
     onnx_peer_check(&nets.join("seg.onnx"));
 
+    // The trained nets through the robot's pipeline on fresh bin scenes (`kreisel eval`).
+    let eval = tmp.path().join("eval");
+    run_ok(&[
+        "eval",
+        "--models",
+        n,
+        "--objects",
+        "spray_bottle,brush",
+        "--bins",
+        "2",
+        "--seed",
+        "5",
+        "--out",
+        eval.to_str().unwrap(),
+    ]);
+    let e = json(&eval.join("eval.json"));
+    for key in ["miou", "miou_informed"] {
+        let v = e[key].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&v), "{key}: {e}");
+    }
+    assert!(
+        e["per_class_iou"]["background"].as_f64().unwrap() > 0.5,
+        "{e}"
+    );
+    assert!(
+        e["per_class"]["spray_bottle"]["instances"]
+            .as_u64()
+            .unwrap()
+            > 0,
+        "{e}"
+    );
+    assert!(
+        e["per_class"]["brush"]["median_translation_mm"].is_null(),
+        "{e}"
+    );
+    assert!(
+        e["runtime_ms"]["segmentation_ms"].as_f64().unwrap() > 0.0,
+        "{e}"
+    );
+    let sheet = image::open(eval.join("eval_examples.png")).unwrap();
+    assert_eq!((sheet.width(), sheet.height()), (1280, 960));
+    // An object the nets do not know is refused, naming it and the classes.
+    let err = run_err(&[
+        "eval",
+        "--models",
+        n,
+        "--objects",
+        "drill_1",
+        "--bins",
+        "1",
+        "--out",
+        eval.to_str().unwrap(),
+    ]);
+    assert!(
+        err.contains("drill_1") && err.contains("spray_bottle"),
+        "{err}"
+    );
+
     // A dataset folder without summary.json is refused, naming it.
     std::fs::remove_file(data.join("summary.json")).unwrap();
     let e = run_err(&[

@@ -15,9 +15,9 @@
 //! bin scenes of new seeds (`train::bins`); classes named in `--bin-exclude` are kept out of
 //! the training backgrounds, so they were only ever pasted, and are reported apart.
 
+use kreisel_trainer::eval::evaluate;
 use kreisel_trainer::object_model::{build_object_model, ObjectModelOptions};
 use kreisel_trainer::synth::run::{run_synth, Progress, SynthConfig};
-use kreisel_trainer::train::bins::eval_bins;
 use kreisel_trainer::train::seg::{train_seg, SegReport, SegTrainConfig};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -191,19 +191,30 @@ fn main() {
         ("only pasted".to_string(), exclude.clone()),
     ];
     let t = Instant::now();
-    let eval = eval_bins(&nets.join("seg.onnx"), bins, 0xB1_2026, &groups).expect("bin scenes");
+    let objects: Vec<_> = OBJECTS[..n]
+        .iter()
+        .map(|o| kreisel_sim::objects::load_object(o).expect("procedural object"))
+        .collect();
+    let (eval, sheet) =
+        evaluate(&nets, &objects, bins, 0xB1_2026, &groups, 3, &mut |_, _| {}).expect("bin scenes");
+    if let Some(sheet) = sheet {
+        kreisel_hal::fsutil::write_png_atomic(&nets.join("bin_examples.png"), &sheet)
+            .expect("bin_examples.png");
+    }
     println!(
-        "fresh bin scenes ({} scenes, tract {:.1} ms each, {:.0} s): mIoU {:.4} (informed {:.4})",
+        "fresh bin scenes ({} scenes, runtime {:.1} ms each, segmentation {:.1} ms, {:.0} s): \
+         mIoU {:.4} (informed {:.4})",
         eval.scenes,
-        eval.tract_ms,
+        eval.runtime_ms.total_ms,
+        eval.runtime_ms.segmentation_ms,
         t.elapsed().as_secs_f64(),
         eval.miou,
         eval.miou_informed
     );
     for (g, f) in &eval.groups {
         println!(
-            "    {g:<24} mIoU {:.4} (informed {:.4}) over {:?}",
-            f.miou, f.miou_informed, f.classes
+            "    {g:<24} mIoU {:.4} (informed {:.4}), instance recall {:?} over {:?}",
+            f.miou, f.miou_informed, f.instance_recall, f.classes
         );
     }
     for (c, iou) in &eval.per_class_iou {

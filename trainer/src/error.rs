@@ -10,6 +10,9 @@ pub enum TrainError {
     /// From reading a capture folder or a calibration, or from the simulator.
     #[error(transparent)]
     Hal(#[from] HalError),
+    /// From the runtime (loading or running a network file).
+    #[error(transparent)]
+    Runtime(#[from] kreisel_runtime::RuntimeError),
     /// A file could not be read or written.
     #[error("{action} `{}`", path.display())]
     File {

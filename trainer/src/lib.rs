@@ -11,9 +11,12 @@
 //! - [`nets`]: the networks; so far the ONNX writer they export with.
 //! - [`synth`]: synthetic segmentation scenes and pose samples from object models (thesis
 //!   3.1.4).
+//! - [`train`]: training the segmentation net on them.
+//! - [`eval`]: the runtime scored on freshly rendered bin scenes (`kreisel eval`).
 
 pub mod align;
 pub mod error;
+pub mod eval;
 pub mod mask;
 pub mod nets;
 pub mod object_model;

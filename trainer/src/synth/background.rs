@@ -503,17 +503,44 @@ fn photo_files(dir: &Path) -> Result<Vec<PathBuf>> {
     Ok(files)
 }
 
-/// Bin scene `index`: 6–18 procedural objects in the tote, seen by the simulated SR300 from
-/// 0.7–1.05 m above at a random tilt, with its colour noise and depth holes.
-/// One simulated bin scene as the SR300 sees it (6–18 of `objects`, a random viewpoint above
-/// the bin, the sensor's colour noise and depth model), labelled by `class_of` (the class id of
-/// each object; 0: clutter); scene `index` of stream `seed`.
-pub fn render_bin_background(
+/// One object of a rendered bin scene, as ground truth.
+#[derive(Debug, Clone)]
+pub struct BinInstance {
+    /// Index into the objects the scene was made of.
+    pub object: usize,
+    /// Its class id (`class_of[object]`).
+    pub class_id: u8,
+    /// Its true pose in the camera.
+    pub camera_from_object: kreisel_hal::geometry::Pose,
+    /// Pixels where it is visible.
+    pub visible_pixels: u64,
+}
+
+/// A rendered bin scene as the SR300 delivers it, with its ground truth apart.
+#[derive(Debug, Clone)]
+pub struct BinFrame {
+    /// Colour with the sensor's noise, depth with its holes, the SR300's intrinsics.
+    pub frame: kreisel_hal::frame::RgbdFrame,
+    /// Class id per pixel (0: tote, clutter and objects without a class).
+    pub labels: GrayImage,
+    /// Instance per pixel: index + 1 into `instances` (0: none).
+    pub instance_map: Vec<u32>,
+    pub instances: Vec<BinInstance>,
+    /// The scene's own seed.
+    pub scene_seed: u64,
+    /// How many objects the scene asked for (`instances` has those that could be placed).
+    pub scene_objects: usize,
+}
+
+/// Bin scene `index` of stream `seed`: 6–18 of `objects` heaped in the tote, seen by the
+/// simulated SR300 from 0.7–1.05 m above at a random tilt, with its colour noise and depth
+/// model; labelled by `class_of` (the class id of each object; 0: clutter).
+pub fn render_bin_frame(
     objects: &[kreisel_sim::objects::SimObject],
     class_of: &[u8],
     seed: u64,
     index: u64,
-) -> Background {
+) -> BinFrame {
     let mut rng = sample_rng(seed, Stream::Backgrounds, index);
     let count = rng.random_range(6..=18);
     let scene_seed: u64 = rng.random();
@@ -534,28 +561,92 @@ pub fn render_bin_background(
     let out = render(&bin.scene, &camera_from_world, &intrinsics);
     let colour = noisy_colour(&out.colour, model.colour_noise, &mut rng);
     let depth = sr300_depth(&out, &model, &mut rng);
-    let labels = GrayImage::from_fn(out.width, out.height, |x, y| {
-        let id = out.instance[(y * out.width + x) as usize] as usize;
-        let class = if id >= 1 && id <= bin.placements.len() {
-            class_of[bin.placements[id - 1].0]
+    let placed = bin.placements.len();
+    let class_at = |id: usize| {
+        if id >= 1 && id <= placed {
+            class_of
+                .get(bin.placements[id - 1].0)
+                .copied()
+                .unwrap_or(BACKGROUND_ID)
         } else {
             BACKGROUND_ID
-        };
-        image::Luma([class])
+        }
+    };
+    let labels = GrayImage::from_fn(out.width, out.height, |x, y| {
+        image::Luma([class_at(
+            out.instance[(y * out.width + x) as usize] as usize,
+        )])
     });
-    let depth_m = depth
+    let mut visible = vec![0u64; placed];
+    let instance_map: Vec<u32> = out
+        .instance
+        .iter()
+        .map(|&id| {
+            let id = id as usize;
+            if id >= 1 && id <= placed {
+                visible[id - 1] += 1;
+                id as u32
+            } else {
+                0
+            }
+        })
+        .collect();
+    let instances = bin
+        .placements
+        .iter()
+        .zip(visible)
+        .map(
+            |((object, world_from_object), visible_pixels)| BinInstance {
+                object: *object,
+                class_id: class_of.get(*object).copied().unwrap_or(BACKGROUND_ID),
+                camera_from_object: camera_from_world * world_from_object,
+                visible_pixels,
+            },
+        )
+        .collect();
+    BinFrame {
+        frame: kreisel_hal::frame::RgbdFrame {
+            frame_number: index,
+            colour,
+            depth,
+            depth_scale_m: model.depth_scale_m,
+            intrinsics,
+            device_time_ns: 0,
+            host_time_ns: 0,
+            truth: None,
+        },
+        labels,
+        instance_map,
+        instances,
+        scene_seed,
+        scene_objects: count,
+    }
+}
+
+/// Bin scene `index` of stream `seed` ([`render_bin_frame`]) as a training background.
+pub fn render_bin_background(
+    objects: &[kreisel_sim::objects::SimObject],
+    class_of: &[u8],
+    seed: u64,
+    index: u64,
+) -> Background {
+    let bin = render_bin_frame(objects, class_of, seed, index);
+    let scale = bin.frame.depth_scale_m;
+    let depth_m = bin
+        .frame
+        .depth
         .pixels()
-        .map(|p| (p[0] as f64 * model.depth_scale_m) as f32)
+        .map(|p| (p[0] as f64 * scale) as f32)
         .collect();
     Background {
         source: BackgroundSource::BinScene {
-            seed: scene_seed,
-            objects: count,
+            seed: bin.scene_seed,
+            objects: bin.scene_objects,
         },
-        rgb: colour,
-        labels: Some(labels),
+        focal_px: Some(bin.frame.intrinsics.fx),
+        rgb: bin.frame.colour,
+        labels: Some(bin.labels),
         depth_m: Some(depth_m),
-        focal_px: Some(intrinsics.fx),
     }
 }
 

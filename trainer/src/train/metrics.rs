@@ -6,24 +6,14 @@ use kreisel_models::classes::IGNORE_ID;
 use serde::{Deserialize, Serialize};
 
 /// Class per pixel of `logits` (`classes × pixels`, channel-major as the net writes them);
-/// with `allowed`, only the classes marked there compete.
+/// with `allowed`, only the classes marked there compete: the runtime's own argmax
+/// (`kreisel_runtime::labels::argmax`), so validation scores what the robot will compute.
 pub fn argmax(logits: &[f32], classes: usize, allowed: Option<&[bool]>, out: &mut Vec<u8>) {
     let pixels = logits.len() / classes.max(1);
     out.clear();
     out.resize(pixels, 0);
     let mut best = vec![f32::NEG_INFINITY; pixels];
-    for c in 0..classes {
-        if allowed.is_some_and(|a| !a.get(c).copied().unwrap_or(false)) {
-            continue;
-        }
-        let row = &logits[c * pixels..(c + 1) * pixels];
-        for (p, &v) in row.iter().enumerate() {
-            if v > best[p] {
-                best[p] = v;
-                out[p] = c as u8;
-            }
-        }
-    }
+    kreisel_runtime::labels::argmax(logits, classes, allowed, out, &mut best);
 }
 
 /// True positives, false positives and false negatives per class.

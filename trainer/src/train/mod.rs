@@ -1,9 +1,8 @@
 //! Training the networks on a dataset folder of `kreisel train synth`: the data loader
 //! ([`data`]), metrics ([`metrics`]), checkpoints ([`checkpoint`]), the learning-curve PNG
-//! ([`curves`]), the segmentation trainer ([`seg`]) and its evaluation on freshly rendered bin
-//! scenes ([`bins`]).
+//! ([`curves`]) and the segmentation trainer ([`seg`]); `crate::eval` scores the exported nets
+//! through the runtime on freshly rendered bin scenes.
 
-pub mod bins;
 pub mod checkpoint;
 pub mod curves;
 pub mod data;

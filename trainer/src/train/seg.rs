@@ -44,6 +44,7 @@ use burn::tensor::{Bytes, Device, Int, Tensor, TensorData};
 use kreisel_hal::fsutil::{read_json, write_atomic, write_json_atomic, write_png_atomic};
 use kreisel_models::classes::IGNORE_ID;
 use kreisel_models::onnx::InputSpec;
+use kreisel_runtime::overlay::class_colour;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
@@ -911,24 +912,6 @@ fn check_export(
         max_abs_diff: max_abs_diff(&burn, &tract),
         argmax_agreement: agree as f64 / a.len().max(1) as f64,
     })
-}
-
-/// A colour per class id (0, the background, black).
-pub fn class_colour(id: u8) -> [u8; 3] {
-    if id == 0 {
-        return [0, 0, 0];
-    }
-    let h = (f64::from(id) * 0.618_034) % 1.0 * 6.0;
-    let x = (1.0 - (h % 2.0 - 1.0).abs()) * 255.0;
-    let (r, g, b) = match h as u32 {
-        0 => (255.0, x, 0.0),
-        1 => (x, 255.0, 0.0),
-        2 => (0.0, 255.0, x),
-        3 => (0.0, x, 255.0),
-        4 => (x, 0.0, 255.0),
-        _ => (255.0, 0.0, x),
-    };
-    [r as u8, g as u8, b as u8]
 }
 
 /// `seg_examples.png`: the first validation scenes, each as its image, the net's labels

@@ -1,0 +1,124 @@
+//! Latency of the runtime per stage on one SR300-sized frame, with onnxruntime on the same
+//! segmentation file in the same run as the peer (1 and 2 threads), and the ratio.
+//!
+//! `cargo bench -p kreisel-runtime --bench latency -- [--models NETS_DIR] [--frames N]
+//! [--rgb RGB.png --depth DEPTH.png --camera CAMERA.json]`
+//!
+//! `--models` defaults to `models/zoo`. The peer is `tools/seg_latency_peer.py`, run with
+//! `KREISEL_PEER_PYTHON` (a Python with numpy, onnx and onnxruntime; `.ci/peer-venv.sh` makes
+//! one). Without files the frame is a deterministic 640 × 480 pattern: the nets' cost does
+//! not depend on the pixels, the instance stage does (give a real frame to measure it).
+
+use kreisel_runtime::input::{read_frame, CameraFile};
+use kreisel_runtime::{Perception, RunOptions, StageTimes};
+use std::path::PathBuf;
+use std::process::Command;
+
+fn arg(name: &str) -> Option<String> {
+    let args: Vec<String> = std::env::args().collect();
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1))
+        .cloned()
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
+fn pattern_frame() -> kreisel_hal::frame::RgbdFrame {
+    let (w, h) = (640, 480);
+    kreisel_hal::frame::RgbdFrame {
+        frame_number: 0,
+        colour: image::RgbImage::from_fn(w, h, |x, y| {
+            let v = (x * 7 + y * 13) ^ (x * y / 5);
+            image::Rgb([
+                (v % 256) as u8,
+                ((v / 3) % 256) as u8,
+                ((x + y) % 256) as u8,
+            ])
+        }),
+        depth: kreisel_hal::frame::DepthImage::from_fn(w, h, |_, y| image::Luma([6400 + y as u16])),
+        depth_scale_m: 1.0 / 8000.0,
+        intrinsics: kreisel_hal::geometry::Intrinsics::from_hfov(w, h, 68f64.to_radians()),
+        device_time_ns: 0,
+        host_time_ns: 0,
+        truth: None,
+    }
+}
+
+fn main() {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
+    let models = arg("--models").map_or(root.join("models/zoo"), PathBuf::from);
+    let frames: usize = arg("--frames").and_then(|v| v.parse().ok()).unwrap_or(100);
+    let frame = match (arg("--rgb"), arg("--depth"), arg("--camera")) {
+        (Some(r), Some(d), Some(c)) => {
+            let cam = CameraFile::read(c.as_ref()).expect("camera file");
+            read_frame(r.as_ref(), d.as_ref(), &cam).expect("frame files")
+        }
+        _ => pattern_frame(),
+    };
+    let mut p = Perception::load(&models).expect("nets");
+    let meta = p.seg().metadata().clone();
+    for _ in 0..5 {
+        p.run(&frame, &RunOptions::default()).expect("run");
+    }
+    let mut times: Vec<StageTimes> = Vec::with_capacity(frames);
+    let mut instances = 0;
+    for _ in 0..frames {
+        let d = p.run(&frame, &RunOptions::default()).expect("run");
+        instances = d.instances.len();
+        times.push(d.times);
+    }
+    let m = |f: fn(&StageTimes) -> f64| median(times.iter().map(f).collect());
+    println!(
+        "kreisel-runtime (tract 0.23.10, 1 thread), {}×{} frame → {}×{} net, {} classes, {} \
+         instances, median of {frames} frames:",
+        frame.colour.width(),
+        frame.colour.height(),
+        meta.input.width,
+        meta.input.height,
+        meta.classes.len(),
+        instances
+    );
+    let seg = m(|t| t.segmentation_ms);
+    for (name, v) in [
+        ("resize + normalise", m(|t| t.resize_ms)),
+        ("segmentation (tract)", seg),
+        ("argmax + labels", m(|t| t.labels_ms)),
+        ("instances + depth", m(|t| t.instances_ms)),
+        ("pose", m(|t| t.pose_ms)),
+        ("whole frame", m(|t| t.total_ms)),
+    ] {
+        println!("  {name:<22} {v:>8.2} ms");
+    }
+    let python = std::env::var("KREISEL_PEER_PYTHON").unwrap_or_else(|_| "python3".into());
+    let script = root.join("tools/seg_latency_peer.py");
+    let out = Command::new(&python)
+        .arg(&script)
+        .arg(models.join("seg.onnx"))
+        .args(["--frames", &frames.to_string(), "--threads", "1,2"])
+        .output();
+    match out {
+        Ok(o) if o.status.success() => {
+            let v: serde_json::Value = serde_json::from_slice(&o.stdout).expect("peer prints JSON");
+            for t in ["1", "2"] {
+                let ort = v["threads"][t]["median_ms"].as_f64().unwrap_or(f64::NAN);
+                println!(
+                    "  onnxruntime {} ({t} thread{}) segmentation {ort:>8.2} ms → tract / \
+                     onnxruntime = {:.2}×",
+                    v["onnxruntime"].as_str().unwrap_or("?"),
+                    if t == "1" { "" } else { "s" },
+                    seg / ort
+                );
+            }
+        }
+        Ok(o) => panic!(
+            "peer {} failed: {}",
+            script.display(),
+            String::from_utf8_lossy(&o.stderr)
+        ),
+        Err(e) => panic!("cannot run `{python}` for the peer: {e}"),
+    }
+}

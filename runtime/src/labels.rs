@@ -1,0 +1,210 @@
+//! From logits to a class per pixel of the whole frame.
+//!
+//! The argmax runs at the net's resolution, over every class (uninformed) or only over the
+//! classes the caller says are present plus the background (informed, thesis 7.2). The frame's
+//! labels then come from the net's by nearest neighbour wherever the four net pixels around a
+//! frame pixel agree, and, on class boundaries only, from the argmax of the bilinearly
+//! interpolated logits (half-pixel centres, as the trainer's `Resize`) of the classes those
+//! four pixels hold: the full-resolution argmax at a fraction of its cost.
+
+/// Class per pixel of `logits` (`classes × pixels`, channel-major as the net writes them);
+/// with `allowed`, only the classes marked there compete (class 0 always does). `best` is
+/// scratch of `pixels` values.
+pub fn argmax(
+    logits: &[f32],
+    classes: usize,
+    allowed: Option<&[bool]>,
+    out: &mut [u8],
+    best: &mut [f32],
+) {
+    let pixels = out.len().min(best.len());
+    out.iter_mut().for_each(|v| *v = 0);
+    best.iter_mut().for_each(|v| *v = f32::NEG_INFINITY);
+    for c in 0..classes.min(256) {
+        if c > 0 && allowed.is_some_and(|a| !a.get(c).copied().unwrap_or(false)) {
+            continue;
+        }
+        let Some(row) = logits.get(c * pixels..(c + 1) * pixels) else {
+            break;
+        };
+        for ((b, o), &v) in best.iter_mut().zip(out.iter_mut()).zip(row) {
+            // NaN never wins: a broken logit leaves the pixel to the classes before it.
+            if v > *b {
+                *b = v;
+                *o = c as u8;
+            }
+        }
+    }
+}
+
+/// One axis of the upsampling: for each frame coordinate the two net coordinates around it
+/// and the weight of the second.
+#[derive(Debug, Clone)]
+struct Axis {
+    lo: Vec<u32>,
+    hi: Vec<u32>,
+    t: Vec<f32>,
+}
+
+impl Axis {
+    fn new(net: u32, frame: u32) -> Self {
+        let scale = net as f32 / frame as f32;
+        let last = net.saturating_sub(1) as f32;
+        let mut axis = Axis {
+            lo: Vec::with_capacity(frame as usize),
+            hi: Vec::with_capacity(frame as usize),
+            t: Vec::with_capacity(frame as usize),
+        };
+        for i in 0..frame {
+            let u = ((i as f32 + 0.5) * scale - 0.5).clamp(0.0, last);
+            let lo = u.floor();
+            axis.lo.push(lo as u32);
+            axis.hi.push((lo as u32 + 1).min(net.saturating_sub(1)));
+            axis.t.push(u - lo);
+        }
+        axis
+    }
+}
+
+/// Scales a net-resolution label map to the frame, refining class boundaries.
+#[derive(Debug, Clone)]
+pub struct Upsampler {
+    net: (u32, u32),
+    frame: (u32, u32),
+    x: Axis,
+    y: Axis,
+}
+
+impl Upsampler {
+    /// For nets of `net` (width, height) and frames of `frame`.
+    pub fn new(net: (u32, u32), frame: (u32, u32)) -> Self {
+        let net = (net.0.max(1), net.1.max(1));
+        let frame = (frame.0.max(1), frame.1.max(1));
+        Upsampler {
+            net,
+            frame,
+            x: Axis::new(net.0, frame.0),
+            y: Axis::new(net.1, frame.1),
+        }
+    }
+
+    /// The frame size it was made for.
+    pub fn frame_size(&self) -> (u32, u32) {
+        self.frame
+    }
+
+    /// Writes the frame's labels into `out` (`frame width × height`); returns how many pixels
+    /// were on a boundary (decided from the interpolated logits).
+    pub fn run(&self, logits: &[f32], net_labels: &[u8], out: &mut [u8]) -> usize {
+        let (nw, nh) = (self.net.0 as usize, self.net.1 as usize);
+        let (fw, fh) = (self.frame.0 as usize, self.frame.1 as usize);
+        let plane = nw * nh;
+        if net_labels.len() != plane || out.len() != fw * fh || logits.len() < plane {
+            return 0;
+        }
+        let classes = logits.len() / plane;
+        let mut boundary = 0;
+        for fy in 0..fh {
+            let (y0, y1, ty) = (self.y.lo[fy] as usize, self.y.hi[fy] as usize, self.y.t[fy]);
+            let row = &mut out[fy * fw..(fy + 1) * fw];
+            for (fx, o) in row.iter_mut().enumerate() {
+                let (x0, x1, tx) = (self.x.lo[fx] as usize, self.x.hi[fx] as usize, self.x.t[fx]);
+                let idx = [y0 * nw + x0, y0 * nw + x1, y1 * nw + x0, y1 * nw + x1];
+                let l = idx.map(|i| net_labels[i]);
+                if l[0] == l[1] && l[0] == l[2] && l[0] == l[3] {
+                    *o = l[0];
+                    continue;
+                }
+                boundary += 1;
+                let w = [
+                    (1.0 - tx) * (1.0 - ty),
+                    tx * (1.0 - ty),
+                    (1.0 - tx) * ty,
+                    tx * ty,
+                ];
+                // The nearest net pixel's class unless an interpolated logit beats it.
+                let nearest = l[usize::from(tx >= 0.5) + 2 * usize::from(ty >= 0.5)];
+                let (mut best_c, mut best_v) = (nearest, f32::NEG_INFINITY);
+                for (k, &c) in l.iter().enumerate() {
+                    if l[..k].contains(&c) || usize::from(c) >= classes {
+                        continue;
+                    }
+                    let base = usize::from(c) * plane;
+                    let v: f32 = idx
+                        .iter()
+                        .zip(&w)
+                        .map(|(&i, &wi)| wi * logits[base + i])
+                        .sum();
+                    if v > best_v {
+                        best_v = v;
+                        best_c = c;
+                    }
+                }
+                *o = best_c;
+            }
+        }
+        boundary
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn informed_argmax_only_lets_present_classes_compete() {
+        // 3 classes × 2 pixels: class 2 wins both uninformed.
+        let logits = [0.0, 0.0, 1.0, 5.0, 9.0, 9.0];
+        let (mut out, mut best) = ([0u8; 2], [0f32; 2]);
+        argmax(&logits, 3, None, &mut out, &mut best);
+        assert_eq!(out, [2, 2]);
+        argmax(&logits, 3, Some(&[false, true, false]), &mut out, &mut best);
+        assert_eq!(out, [1, 1]);
+        // A NaN logit never wins.
+        let logits = [0.0, 0.0, f32::NAN, 1.0];
+        argmax(&logits, 2, None, &mut out, &mut best);
+        assert_eq!(out, [0, 1]);
+    }
+
+    #[test]
+    fn upsampling_matches_full_resolution_argmax_of_interpolated_logits() {
+        // Two classes whose logits are smooth ramps: the boundary lies between net pixels.
+        let (nw, nh, fw, fh) = (8usize, 6usize, 16usize, 12usize);
+        let mut logits = vec![0f32; 2 * nw * nh];
+        for y in 0..nh {
+            for x in 0..nw {
+                logits[y * nw + x] = 3.3 - x as f32 + 0.3 * y as f32;
+                logits[nw * nh + y * nw + x] = 0.0;
+            }
+        }
+        let (mut net, mut best) = (vec![0u8; nw * nh], vec![0f32; nw * nh]);
+        argmax(&logits, 2, None, &mut net, &mut best);
+        let up = Upsampler::new((nw as u32, nh as u32), (fw as u32, fh as u32));
+        let mut out = vec![0u8; fw * fh];
+        let boundary = up.run(&logits, &net, &mut out);
+        assert!(boundary > 0 && boundary < fw * fh / 2, "{boundary}");
+        // Reference: interpolate every class everywhere, then argmax.
+        for fy in 0..fh {
+            for fx in 0..fw {
+                let u = ((fx as f32 + 0.5) * 0.5 - 0.5).clamp(0.0, (nw - 1) as f32);
+                let v = ((fy as f32 + 0.5) * 0.5 - 0.5).clamp(0.0, (nh - 1) as f32);
+                let ramp = 3.3 - u + 0.3 * v;
+                let want = u8::from(ramp < 0.0);
+                assert_eq!(out[fy * fw + fx], want, "pixel ({fx}, {fy}) ramp {ramp}");
+            }
+        }
+    }
+
+    #[test]
+    fn refuses_mismatched_buffers_without_panicking() {
+        let up = Upsampler::new((4, 4), (8, 8));
+        let mut out = vec![7u8; 64];
+        assert_eq!(up.run(&[0.0; 16], &[0; 15], &mut out), 0);
+        assert_eq!(up.run(&[0.0; 3], &[0; 16], &mut out), 0);
+        // A one-pixel net and a one-pixel frame work.
+        let up = Upsampler::new((1, 1), (1, 1));
+        let mut one = [9u8];
+        up.run(&[0.5, 1.0], &[1], &mut one);
+        assert_eq!(one, [1]);
+    }
+}

@@ -1,0 +1,236 @@
+//! Loading a Kreisel network file into tract, checked against the `kreisel-models` contract.
+//!
+//! The file's `kreisel.*` metadata is read first (kind, classes, input normalisation); then its
+//! tensors are checked by name — one input `image`, one output `logits` for a segmentation
+//! net — and the input shape is fixed to `1 × 3 × height × width` from `kreisel.input` before
+//! tract optimises the graph (a symbolic batch dimension doubles tract's latency). The
+//! optimised graph's output must be `1 × classes × height × width`. Every error names the file
+//! and the key or tensor at fault.
+
+use crate::error::{Result, RuntimeError};
+use kreisel_models::onnx::{NetKind, NetMetadata, INPUT_NAME, SEG_OUTPUT_NAME};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use tract_onnx::prelude::*;
+
+/// A segmentation network, optimised and ready to run.
+#[derive(Debug, Clone)]
+pub struct SegNet {
+    path: PathBuf,
+    meta: NetMetadata,
+    plan: Arc<TypedRunnableModel>,
+}
+
+/// The `metadata_props` of an ONNX model as tract read them (`kreisel.kind`, …).
+fn metadata_props(model: &InferenceModel) -> BTreeMap<String, String> {
+    model
+        .properties
+        .iter()
+        .filter_map(|(k, v)| {
+            let key = k.strip_prefix("onnx.metadata_props.")?;
+            let value = v
+                .try_as_plain_ram()
+                .ok()?
+                .to_scalar::<String>()
+                .ok()?
+                .clone();
+            Some((key.to_string(), value))
+        })
+        .collect()
+}
+
+/// Reads the `kreisel.*` metadata of the ONNX `bytes` (for a file called `path`).
+pub fn read_metadata(path: &Path, bytes: &[u8]) -> Result<NetMetadata> {
+    let model = parse(path, bytes)?;
+    Ok(NetMetadata::from_props(
+        &path.display().to_string(),
+        &metadata_props(&model),
+    )?)
+}
+
+fn parse(path: &Path, bytes: &[u8]) -> Result<InferenceModel> {
+    tract_onnx::onnx()
+        .model_for_read(&mut std::io::Cursor::new(bytes))
+        .map_err(|e| RuntimeError::bad_file(path, format!("not a readable ONNX model: {e:#}")))
+}
+
+impl SegNet {
+    /// Loads and checks the segmentation net `path`.
+    pub fn load(path: &Path) -> Result<Self> {
+        let bytes = std::fs::read(path).map_err(|e| RuntimeError::file("read", path, e))?;
+        Self::from_bytes(path, &bytes)
+    }
+
+    /// Loads and checks a segmentation net from its bytes; `path` names it in errors.
+    pub fn from_bytes(path: &Path, bytes: &[u8]) -> Result<Self> {
+        let model = parse(path, bytes)?;
+        let file = path.display().to_string();
+        let meta = NetMetadata::from_props(&file, &metadata_props(&model))?;
+        if meta.kind != NetKind::Segmentation {
+            return Err(kreisel_models::onnx::MetadataError {
+                file,
+                key: kreisel_models::onnx::KEY_KIND.into(),
+                reason: format!("`{}`: expected `segmentation`", meta.kind.as_str()),
+            }
+            .into());
+        }
+        let bad = |reason: String| RuntimeError::bad_file(path, reason);
+        let inputs = model.input_outlets().map_err(|e| bad(format!("{e:#}")))?;
+        let input_names: Vec<&str> = inputs
+            .iter()
+            .map(|o| model.node(o.node).name.as_str())
+            .collect();
+        if input_names != [INPUT_NAME] {
+            return Err(bad(format!(
+                "inputs {input_names:?}: a segmentation net has one input `{INPUT_NAME}`"
+            )));
+        }
+        let outputs = model.output_outlets().map_err(|e| bad(format!("{e:#}")))?;
+        let output_names: Vec<&str> = outputs
+            .iter()
+            .map(|o| {
+                model
+                    .outlet_label(*o)
+                    .unwrap_or(model.node(o.node).name.as_str())
+            })
+            .collect();
+        if output_names != [SEG_OUTPUT_NAME] {
+            return Err(bad(format!(
+                "outputs {output_names:?}: a segmentation net has one output `{SEG_OUTPUT_NAME}` \
+                 (logits; no softmax or argmax in the graph)"
+            )));
+        }
+        let (w, h) = (meta.input.width as usize, meta.input.height as usize);
+        let fact = InferenceFact::dt_shape(f32::datum_type(), tvec!(1, 3, h, w));
+        let typed = model
+            .with_input_fact(0, fact)
+            .and_then(|m| m.into_optimized())
+            .map_err(|e| {
+                bad(format!(
+                    "tract cannot run it with input `{INPUT_NAME}` 1×3×{h}×{w} (from \
+                     `kreisel.input`): {e:#}"
+                ))
+            })?;
+        let classes = meta.classes.len();
+        let out_shape = typed
+            .output_fact(0)
+            .ok()
+            .and_then(|f| f.shape.as_concrete().map(<[usize]>::to_vec));
+        if out_shape.as_deref() != Some(&[1, classes, h, w][..]) {
+            return Err(bad(format!(
+                "output `{SEG_OUTPUT_NAME}` has shape {out_shape:?}, expected [1, {classes}, \
+                 {h}, {w}] (`kreisel.classes` has {classes} entries)"
+            )));
+        }
+        let plan = typed.into_runnable().map_err(|e| bad(format!("{e:#}")))?;
+        Ok(SegNet {
+            path: path.to_path_buf(),
+            meta,
+            plan,
+        })
+    }
+
+    /// The file it came from.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Its `kreisel.*` metadata.
+    pub fn metadata(&self) -> &NetMetadata {
+        &self.meta
+    }
+
+    /// Class names, index = class id, `background` at 0.
+    pub fn classes(&self) -> &[String] {
+        &self.meta.classes
+    }
+
+    /// A running state of the plan: holds tract's per-run buffers between frames. One per
+    /// thread; the plan itself is shared.
+    pub fn session(&self) -> Result<SegSession> {
+        let state = self.plan.spawn().map_err(|e| self.inference_error(e))?;
+        let (w, h) = (
+            self.meta.input.width as usize,
+            self.meta.input.height as usize,
+        );
+        let input =
+            Arc::new(Tensor::zero::<f32>(&[1, 3, h, w]).map_err(|e| self.inference_error(e))?);
+        Ok(SegSession {
+            path: self.path.clone(),
+            state,
+            input,
+            classes: self.meta.classes.len(),
+            pixels: w * h,
+        })
+    }
+
+    fn inference_error(&self, e: TractError) -> RuntimeError {
+        RuntimeError::Inference {
+            path: self.path.clone(),
+            reason: format!("{e:#}"),
+        }
+    }
+}
+
+/// One thread's way of running a [`SegNet`]: the input tensor and tract's state, reused per
+/// frame.
+#[derive(Debug)]
+pub struct SegSession {
+    path: PathBuf,
+    state: TypedSimpleState,
+    input: Arc<Tensor>,
+    classes: usize,
+    pixels: usize,
+}
+
+impl SegSession {
+    /// Fills the input tensor (`3 × height × width` values, channel-major) in place.
+    pub fn fill_input<T>(&mut self, fill: impl FnOnce(&mut [f32]) -> T) -> Result<T> {
+        // tract hands the input back after a run; should it still hold it, the tensor is
+        // copied once.
+        let t = Arc::make_mut(&mut self.input);
+        let mut view = t
+            .try_as_plain_ram_mut()
+            .map_err(|e| RuntimeError::Inference {
+                path: self.path.clone(),
+                reason: format!("{e:#}"),
+            })?;
+        let values = view
+            .as_slice_mut::<f32>()
+            .map_err(|e| RuntimeError::Inference {
+                path: self.path.clone(),
+                reason: format!("{e:#}"),
+            })?;
+        Ok(fill(values))
+    }
+
+    /// Runs the net on the current input and hands its logits (`classes × height × width`)
+    /// to `read`.
+    pub fn run<T>(&mut self, read: impl FnOnce(&[f32]) -> T) -> Result<T> {
+        let err = |reason: String| RuntimeError::Inference {
+            path: self.path.clone(),
+            reason,
+        };
+        let out = self
+            .state
+            .run(tvec!(TValue::from_const(self.input.clone())))
+            .map_err(|e| err(format!("{e:#}")))?;
+        let logits = out
+            .first()
+            .ok_or_else(|| err("no output".into()))?
+            .try_as_plain_ram()
+            .map_err(|e| err(format!("{e:#}")))?
+            .as_slice::<f32>()
+            .map_err(|e| err(format!("{e:#}")))?;
+        if logits.len() != self.classes * self.pixels {
+            return Err(err(format!(
+                "{} logits, expected {} classes × {} pixels",
+                logits.len(),
+                self.classes,
+                self.pixels
+            )));
+        }
+        Ok(read(logits))
+    }
+}

@@ -1,0 +1,417 @@
+//! The pipeline of one RGB-D frame (thesis figure 6.1): resize + normalise → segmentation
+//! logits (tract) → argmax, uninformed or informed → labels at the frame's size → connected
+//! components per class into instances → observed depth over each → the pose stage.
+//!
+//! Every buffer is allocated when the first frame of a size arrives and reused for the next
+//! frames (tract allocates its own intermediate tensors inside a run).
+//!
+//! The pose stage needs the pose network (`pose.onnx`, the pose trainer's file); without it
+//! every instance says so in its `pose_status`, and still carries its observed depth and the
+//! 3D point of its centroid.
+
+use crate::error::{Result, RuntimeError};
+use crate::instances::{median_depths, Component, Components, DepthRule};
+use crate::labels::{argmax, Upsampler};
+use crate::net::{SegNet, SegSession};
+use crate::resample::Resampler;
+use image::GrayImage;
+use kreisel_hal::frame::RgbdFrame;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use std::time::Instant;
+
+/// The segmentation file's name in a nets folder.
+pub const SEG_FILE: &str = "seg.onnx";
+/// The pose file's name in a nets folder.
+pub const POSE_FILE: &str = "pose.onnx";
+
+/// What the caller tells the pipeline about a frame.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct RunOptions {
+    /// Informed segmentation: the class ids known to be in the scene (the background always
+    /// is). `None`: every class competes.
+    pub present: Option<Vec<u8>>,
+    /// Components smaller than this are not instances (default [`DEFAULT_MIN_PIXELS`]).
+    pub min_pixels: Option<u64>,
+}
+
+/// Components below this many frame pixels are noise, not objects (an object 0.7 m from the
+/// SR300 covering 12 × 12 pixels is under 2 cm across).
+pub const DEFAULT_MIN_PIXELS: u64 = 150;
+
+/// Why an instance has, or has no, pose.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PoseStatus {
+    /// No pose network was loaded (the nets folder has no `pose.onnx`).
+    NoPoseNet,
+}
+
+impl PoseStatus {
+    /// The reason in words.
+    pub fn reason(self) -> &'static str {
+        match self {
+            PoseStatus::NoPoseNet => "no pose network loaded (no pose.onnx beside seg.onnx)",
+        }
+    }
+}
+
+/// One detected object instance.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Detection {
+    /// Class name.
+    pub class: String,
+    pub class_id: u8,
+    /// Frame pixels labelled with it.
+    pub pixels: u64,
+    /// `[x_min, y_min, x_max, y_max]`, inclusive pixel coordinates in the frame.
+    #[serde(rename = "box")]
+    pub bbox: [u32; 4],
+    /// Mean pixel position, `(x, y)`.
+    pub centroid_px: [f64; 2],
+    /// It touches the frame border, so it may be cut off.
+    pub touches_border: bool,
+    /// Median observed depth over its pixels, metres (`None`: no valid reading).
+    pub depth_m: Option<f64>,
+    /// Share of its pixels with a valid depth reading.
+    pub depth_coverage: f64,
+    /// The centroid's ray at the median depth, camera frame, metres.
+    pub position_m: Option<[f64; 3]>,
+    pub pose_status: PoseStatus,
+    /// `pose_status` in words.
+    pub pose_reason: String,
+    /// The full 6D pose when posed: 4 × 4 row-major, metres.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub camera_from_object: Option<[[f64; 4]; 4]>,
+}
+
+/// Milliseconds spent per stage on one frame.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct StageTimes {
+    /// Scaling and normalising the colour frame into the input tensor.
+    pub resize_ms: f64,
+    /// tract on the segmentation net.
+    pub segmentation_ms: f64,
+    /// Argmax and labels at the frame's size.
+    pub labels_ms: f64,
+    /// Connected components and depth per instance.
+    pub instances_ms: f64,
+    /// The pose network and the 6D poses.
+    pub pose_ms: f64,
+    pub total_ms: f64,
+}
+
+/// What one frame gave.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Detections {
+    pub width: u32,
+    pub height: u32,
+    /// The segmentation net's classes, index = class id.
+    pub classes: Vec<String>,
+    /// The classes the caller said are present (informed segmentation), if any.
+    pub present: Option<Vec<String>>,
+    pub instances: Vec<Detection>,
+    /// Frame pixels whose label came from interpolated logits (class boundaries).
+    pub boundary_pixels: usize,
+    /// Problems with the frame that did not stop it (no depth, intrinsics of another size).
+    pub warnings: Vec<String>,
+    pub times: StageTimes,
+}
+
+/// Buffers for one frame size.
+#[derive(Debug)]
+struct FrameBuffers {
+    resampler: Resampler,
+    upsampler: Upsampler,
+    labels: GrayImage,
+}
+
+/// The robot's perception: the nets and every buffer a frame needs.
+#[derive(Debug)]
+pub struct Perception {
+    seg: SegNet,
+    session: SegSession,
+    net_labels: Vec<u8>,
+    best: Vec<f32>,
+    allowed: Vec<bool>,
+    frame: Option<FrameBuffers>,
+    components: Components,
+    depth_scratch: Vec<Vec<f64>>,
+}
+
+impl Perception {
+    /// Loads the nets of `dir`: `seg.onnx` (required) and `pose.onnx` (when there).
+    pub fn load(dir: &Path) -> Result<Self> {
+        let seg_path = dir.join(SEG_FILE);
+        if !seg_path.is_file() {
+            return Err(RuntimeError::bad_file(
+                dir,
+                format!("no {SEG_FILE}: not a nets folder of `kreisel train seg`"),
+            ));
+        }
+        Self::new(SegNet::load(&seg_path)?)
+    }
+
+    /// Perception with the segmentation net `seg`.
+    pub fn new(seg: SegNet) -> Result<Self> {
+        let session = seg.session()?;
+        let m = seg.metadata();
+        let n = (m.input.width * m.input.height) as usize;
+        let classes = m.classes.len();
+        Ok(Perception {
+            seg,
+            session,
+            net_labels: vec![0; n],
+            best: vec![0.0; n],
+            allowed: vec![false; classes],
+            frame: None,
+            components: Components::default(),
+            depth_scratch: Vec::new(),
+        })
+    }
+
+    /// The segmentation net.
+    pub fn seg(&self) -> &SegNet {
+        &self.seg
+    }
+
+    /// Class names, index = id.
+    pub fn classes(&self) -> &[String] {
+        self.seg.classes()
+    }
+
+    /// The ids of the named classes; the error names the first unknown one and lists the
+    /// known ones.
+    pub fn class_ids<S: AsRef<str>>(&self, names: &[S]) -> Result<Vec<u8>> {
+        names
+            .iter()
+            .map(|n| {
+                let n = n.as_ref();
+                self.classes()
+                    .iter()
+                    .position(|c| c == n)
+                    .filter(|&i| i > 0)
+                    .map(|i| i as u8)
+                    .ok_or_else(|| {
+                        RuntimeError::invalid(
+                            "present",
+                            format!(
+                                "`{n}` is not a class of `{}` (its classes: {})",
+                                self.seg.path().display(),
+                                self.classes()[1..].join(", ")
+                            ),
+                        )
+                    })
+            })
+            .collect()
+    }
+
+    /// The labels of the last frame (class id per pixel, the frame's size).
+    pub fn labels(&self) -> Option<&GrayImage> {
+        self.frame.as_ref().map(|f| &f.labels)
+    }
+
+    /// The last frame's instance map: per pixel the index + 1 of its instance in
+    /// [`Detections::instances`] (0: none).
+    pub fn instance_map(&self) -> &[u32] {
+        self.components.map()
+    }
+
+    /// Runs the pipeline on `frame`.
+    pub fn run(&mut self, frame: &RgbdFrame, options: &RunOptions) -> Result<Detections> {
+        let start = Instant::now();
+        let (fw, fh) = frame.colour.dimensions();
+        if fw == 0 || fh == 0 {
+            return Err(RuntimeError::invalid(
+                "frame.colour",
+                format!("the colour image is {fw}×{fh}: empty"),
+            ));
+        }
+        let meta = self.seg.metadata().clone();
+        let (nw, nh) = (meta.input.width, meta.input.height);
+        let mut warnings = Vec::new();
+        let aspect = |w: u32, h: u32| f64::from(w) / f64::from(h);
+        if (aspect(fw, fh) / aspect(nw, nh) - 1.0).abs() > 0.02 {
+            warnings.push(format!(
+                "the frame is {fw}×{fh} but the net's input is {nw}×{nh}: the image is \
+                 stretched to fit"
+            ));
+        }
+        let present = match &options.present {
+            None => None,
+            Some(ids) => {
+                self.allowed.iter_mut().for_each(|a| *a = false);
+                self.allowed[0] = true;
+                for &id in ids {
+                    match self.allowed.get_mut(usize::from(id)) {
+                        Some(a) => *a = true,
+                        None => {
+                            return Err(RuntimeError::invalid(
+                                "present",
+                                format!(
+                                    "class id {id}: the net has {} classes",
+                                    meta.classes.len()
+                                ),
+                            ))
+                        }
+                    }
+                }
+                Some(
+                    ids.iter()
+                        .map(|&i| meta.classes[usize::from(i)].clone())
+                        .collect::<Vec<_>>(),
+                )
+            }
+        };
+        if self
+            .frame
+            .as_ref()
+            .is_none_or(|f| f.resampler.source_size() != (fw, fh))
+        {
+            self.frame = Some(FrameBuffers {
+                resampler: Resampler::new((fw, fh), (nw, nh)),
+                upsampler: Upsampler::new((nw, nh), (fw, fh)),
+                labels: GrayImage::new(fw, fh),
+            });
+        }
+        let Some(buffers) = self.frame.as_mut() else {
+            return Err(RuntimeError::invalid("frame", "no buffers"));
+        };
+        let mut times = StageTimes::default();
+        let t = Instant::now();
+        let ok = self
+            .session
+            .fill_input(|input| buffers.resampler.run(&frame.colour, &meta.input, input))?;
+        if !ok {
+            return Err(RuntimeError::invalid(
+                "frame.colour",
+                format!("{fw}×{fh} does not fit the resampler"),
+            ));
+        }
+        times.resize_ms = ms(t);
+        let t = Instant::now();
+        let classes = meta.classes.len();
+        let allowed = present.as_ref().map(|_| self.allowed.as_slice());
+        let (net_labels, best) = (&mut self.net_labels, &mut self.best);
+        let mut seg_ms = 0.0;
+        let boundary = self.session.run(|logits| {
+            seg_ms = ms(t);
+            argmax(logits, classes, allowed, net_labels, best);
+            buffers
+                .upsampler
+                .run(logits, net_labels, &mut buffers.labels)
+        })?;
+        times.segmentation_ms = seg_ms;
+        times.labels_ms = ms(t) - seg_ms;
+        let t = Instant::now();
+        let min_pixels = options.min_pixels.unwrap_or(DEFAULT_MIN_PIXELS);
+        let found = self
+            .components
+            .find(buffers.labels.as_raw(), fw, fh, min_pixels);
+        let rule = DepthRule::new(frame.depth_scale_m);
+        if rule.is_none() {
+            warnings.push(format!(
+                "depth_scale_m {} is not a positive scale: no depth used",
+                frame.depth_scale_m
+            ));
+        }
+        let depth_fits = frame.depth.dimensions() == (fw, fh);
+        if !depth_fits {
+            warnings.push(format!(
+                "the depth image is {}×{}, the colour image {fw}×{fh}: no depth used",
+                frame.depth.width(),
+                frame.depth.height()
+            ));
+        }
+        let depths = median_depths(
+            self.components.map(),
+            found.len(),
+            &frame.depth,
+            rule.filter(|_| depth_fits),
+            &mut self.depth_scratch,
+        );
+        let intrinsics = usable_intrinsics(frame, &mut warnings);
+        let instances = found
+            .iter()
+            .zip(depths)
+            .map(|(c, (depth_m, coverage))| {
+                detection(c, &meta.classes, depth_m, coverage, &intrinsics)
+            })
+            .collect();
+        times.instances_ms = ms(t);
+        times.total_ms = ms(start);
+        Ok(Detections {
+            width: fw,
+            height: fh,
+            classes: meta.classes,
+            present,
+            instances,
+            boundary_pixels: boundary,
+            warnings,
+            times,
+        })
+    }
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+/// The frame's intrinsics scaled to its colour image, or `None` (with a warning) when they
+/// cannot be used.
+fn usable_intrinsics(
+    frame: &RgbdFrame,
+    warnings: &mut Vec<String>,
+) -> Option<kreisel_hal::geometry::Intrinsics> {
+    let k = frame.intrinsics;
+    if let Err(e) = k.validate() {
+        warnings.push(format!("{e}: no 3D positions"));
+        return None;
+    }
+    let (fw, fh) = frame.colour.dimensions();
+    if (k.width, k.height) != (fw, fh) {
+        warnings.push(format!(
+            "intrinsics are for {}×{}, the frame is {fw}×{fh}: scaled to the frame",
+            k.width, k.height
+        ));
+        return Some(k.scaled_to(fw, fh));
+    }
+    Some(k)
+}
+
+fn detection(
+    c: &Component,
+    classes: &[String],
+    depth_m: Option<f64>,
+    coverage: f64,
+    intrinsics: &Option<kreisel_hal::geometry::Intrinsics>,
+) -> Detection {
+    let position_m = match (depth_m, intrinsics) {
+        (Some(z), Some(k)) => {
+            let p = k.backproject(c.centroid_px[0], c.centroid_px[1], z);
+            [p.x, p.y, p.z]
+                .iter()
+                .all(|v| v.is_finite())
+                .then_some([p.x, p.y, p.z])
+        }
+        _ => None,
+    };
+    let status = PoseStatus::NoPoseNet;
+    Detection {
+        class: classes
+            .get(usize::from(c.class_id))
+            .cloned()
+            .unwrap_or_else(|| format!("class_{}", c.class_id)),
+        class_id: c.class_id,
+        pixels: c.pixels,
+        bbox: c.bbox,
+        centroid_px: c.centroid_px,
+        touches_border: c.touches_border,
+        depth_m,
+        depth_coverage: coverage,
+        position_m,
+        pose_status: status,
+        pose_reason: status.reason().to_string(),
+        camera_from_object: None,
+    }
+}

@@ -1,0 +1,195 @@
+//! `kreisel-perceive image` and `bench` as a user runs them: the files they write, and the
+//! errors for bad inputs, each naming the file and the field at fault.
+
+mod common;
+
+use common::{colour_net, scene, Tweak};
+use std::path::Path;
+use std::process::Command;
+
+fn perceive(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_kreisel-perceive"))
+        .args(args)
+        .output()
+        .expect("kreisel-perceive runs")
+}
+
+fn setup(dir: &Path) {
+    std::fs::create_dir_all(dir.join("nets")).unwrap();
+    std::fs::write(
+        dir.join("nets/seg.onnx"),
+        colour_net(320, 240, &Tweak::default()),
+    )
+    .unwrap();
+    let frame = scene();
+    frame.colour.save(dir.join("rgb.png")).unwrap();
+    frame.depth.save(dir.join("depth.png")).unwrap();
+    std::fs::write(
+        dir.join("camera.json"),
+        r#"{"fx": 600, "fy": 600, "cx": 320, "cy": 240, "width": 640, "height": 480, "depth_scale_m": 0.000125}"#,
+    )
+    .unwrap();
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+#[test]
+fn image_writes_detections_labels_and_overlay() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    setup(d);
+    let out = d.join("out");
+    let o = perceive(&[
+        "image",
+        "--models",
+        s(&d.join("nets")),
+        "--rgb",
+        s(&d.join("rgb.png")),
+        "--depth",
+        s(&d.join("depth.png")),
+        "--camera",
+        s(&d.join("camera.json")),
+        "--out",
+        s(&out),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("detections.json")).unwrap()).unwrap();
+    let instances = json["instances"].as_array().unwrap();
+    assert_eq!(instances.len(), 2, "{json:#}");
+    for i in instances {
+        for key in ["class", "pixels", "box", "pose_status"] {
+            assert!(!i[key].is_null(), "{key} missing in {i}");
+        }
+        assert_eq!(i["pose_status"], "no_pose_net");
+        assert!(i.get("camera_from_object").is_none());
+    }
+    let labels = image::open(out.join("labels.png")).unwrap();
+    assert_eq!(labels.color(), image::ColorType::L8);
+    assert_eq!((labels.width(), labels.height()), (640, 480));
+    assert_eq!(labels.to_luma8().get_pixel(150, 130)[0], 1);
+    let overlay = image::open(out.join("overlay.png")).unwrap();
+    assert_eq!((overlay.width(), overlay.height()), (640, 480));
+    // Informed: only the disc is present.
+    let o = perceive(&[
+        "image",
+        "--models",
+        s(&d.join("nets")),
+        "--rgb",
+        s(&d.join("rgb.png")),
+        "--depth",
+        s(&d.join("depth.png")),
+        "--camera",
+        s(&d.join("camera.json")),
+        "--out",
+        s(&d.join("informed")),
+        "--present",
+        "green_disc",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(d.join("informed/detections.json")).unwrap())
+            .unwrap();
+    assert_eq!(json["instances"].as_array().unwrap().len(), 1);
+    assert_eq!(json["instances"][0]["class"], "green_disc");
+}
+
+#[test]
+fn bad_inputs_are_named() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    setup(d);
+    let run = |camera: &Path, depth: &Path, present: Option<&str>| {
+        let mut args = vec![
+            "image".to_string(),
+            "--models".into(),
+            s(&d.join("nets")).into(),
+            "--rgb".into(),
+            s(&d.join("rgb.png")).into(),
+            "--depth".into(),
+            s(depth).into(),
+            "--camera".into(),
+            s(camera).into(),
+            "--out".into(),
+            s(&d.join("bad")).into(),
+        ];
+        if let Some(p) = present {
+            args.extend(["--present".into(), p.into()]);
+        }
+        let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+        let o = perceive(&refs);
+        assert!(!o.status.success());
+        String::from_utf8_lossy(&o.stderr).to_string()
+    };
+    let cam = d.join("typo.json");
+    std::fs::write(
+        &cam,
+        r#"{"fx": 600, "fy": 600, "cx": 320, "cy": 240, "width": 640, "height": 480, "depth_scale": 0.000125}"#,
+    )
+    .unwrap();
+    let e = run(&cam, &d.join("depth.png"), None);
+    assert!(e.contains("typo.json") && e.contains("depth_scale"), "{e}");
+    let cam = d.join("nan.json");
+    std::fs::write(
+        &cam,
+        r#"{"fx": -1, "fy": 600, "cx": 320, "cy": 240, "width": 640, "height": 480, "depth_scale_m": 0.000125}"#,
+    )
+    .unwrap();
+    let e = run(&cam, &d.join("depth.png"), None);
+    assert!(e.contains("nan.json") && e.contains("fx"), "{e}");
+    let cam = d.join("small.json");
+    std::fs::write(
+        &cam,
+        r#"{"fx": 600, "fy": 600, "cx": 320, "cy": 240, "width": 320, "height": 240, "depth_scale_m": 0.000125}"#,
+    )
+    .unwrap();
+    let e = run(&cam, &d.join("depth.png"), None);
+    assert!(e.contains("rgb.png") && e.contains("320×240"), "{e}");
+    // An 8-bit depth image cannot hold depth.
+    let depth8 = d.join("depth8.png");
+    image::GrayImage::new(640, 480).save(&depth8).unwrap();
+    let e = run(&d.join("camera.json"), &depth8, None);
+    assert!(e.contains("depth8.png") && e.contains("16-bit"), "{e}");
+    let e = run(&d.join("camera.json"), &d.join("missing.png"), None);
+    assert!(e.contains("missing.png"), "{e}");
+    let e = run(
+        &d.join("camera.json"),
+        &d.join("depth.png"),
+        Some("drill_7"),
+    );
+    assert!(e.contains("drill_7") && e.contains("present"), "{e}");
+    assert!(!d.join("bad/detections.json").exists());
+}
+
+#[test]
+fn bench_reports_every_stage() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    setup(d);
+    let json = d.join("bench.json");
+    let o = perceive(&[
+        "bench",
+        "--models",
+        s(&d.join("nets")),
+        "--frames",
+        "5",
+        "--json",
+        s(&json),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    for stage in [
+        "resize",
+        "segmentation",
+        "labels",
+        "instances",
+        "pose",
+        "total",
+    ] {
+        assert!(v["stages"][stage]["median_ms"].is_number(), "{stage}: {v}");
+    }
+    assert_eq!(v["frames"], 5);
+    assert!(v["peak_rss_kib"].as_u64().unwrap() > 0);
+}

@@ -1,0 +1,162 @@
+//! A small segmentation file that follows the `kreisel-models` contract, written here with the
+//! ONNX protobuf types, so the runtime's stages can be tested with exactly known logits: one
+//! 1×1 convolution whose class 1 wins on red pixels and class 2 on green ones (background 0
+//! elsewhere). Tweaks break one part of the contract at a time.
+
+#![allow(dead_code)]
+
+use kreisel_models::onnx::{InputSpec, NetKind, NetMetadata, INPUT_NAME, OPSET, SEG_OUTPUT_NAME};
+use prost::Message;
+use tract_onnx::pb;
+
+/// What to write differently from a correct file.
+#[derive(Debug, Clone, Default)]
+pub struct Tweak {
+    pub kind: Option<NetKind>,
+    pub input_name: Option<&'static str>,
+    pub output_name: Option<&'static str>,
+    /// Output channels different from the class count.
+    pub channels: Option<usize>,
+    pub drop_key: Option<&'static str>,
+    pub key_value: Option<(&'static str, &'static str)>,
+}
+
+pub const CLASSES: [&str; 3] = ["background", "red_box", "green_disc"];
+
+fn value_info(name: &str, shape: &[i64]) -> pb::ValueInfoProto {
+    use pb::tensor_shape_proto::{dimension::Value, Dimension};
+    pb::ValueInfoProto {
+        name: name.to_string(),
+        r#type: Some(pb::TypeProto {
+            value: Some(pb::type_proto::Value::TensorType(pb::type_proto::Tensor {
+                elem_type: 1,
+                shape: Some(pb::TensorShapeProto {
+                    dim: shape
+                        .iter()
+                        .map(|&d| Dimension {
+                            value: Some(Value::DimValue(d)),
+                            ..Dimension::default()
+                        })
+                        .collect(),
+                }),
+            })),
+            ..pb::TypeProto::default()
+        }),
+        ..pb::ValueInfoProto::default()
+    }
+}
+
+fn tensor(name: &str, dims: &[i64], data: &[f32]) -> pb::TensorProto {
+    pb::TensorProto {
+        name: name.to_string(),
+        dims: dims.to_vec(),
+        data_type: 1,
+        raw_data: data.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        ..pb::TensorProto::default()
+    }
+}
+
+/// The colour net at `width × height` input.
+pub fn colour_net(width: u32, height: u32, tweak: &Tweak) -> Vec<u8> {
+    let classes = tweak.channels.unwrap_or(CLASSES.len());
+    // logit_1 = R − G − 1, logit_2 = G − R − 1 on normalised values; background 0.
+    let mut w = vec![0f32; classes * 3];
+    let mut b = vec![0f32; classes];
+    if classes >= 3 {
+        w[3] = 1.0;
+        w[4] = -1.0;
+        b[1] = -1.0;
+        w[6] = -1.0;
+        w[7] = 1.0;
+        b[2] = -1.0;
+    }
+    let input = tweak.input_name.unwrap_or(INPUT_NAME);
+    let output = tweak.output_name.unwrap_or(SEG_OUTPUT_NAME);
+    let (h, wd) = (i64::from(height), i64::from(width));
+    let meta = NetMetadata {
+        kind: tweak.kind.unwrap_or(NetKind::Segmentation),
+        classes: CLASSES.iter().map(|s| s.to_string()).collect(),
+        input: InputSpec {
+            width,
+            height,
+            ..InputSpec::default()
+        },
+    };
+    let mut props = meta.to_props();
+    if let Some(k) = tweak.drop_key {
+        props.remove(k);
+    }
+    if let Some((k, v)) = tweak.key_value {
+        props.insert(k.to_string(), v.to_string());
+    }
+    let model = pb::ModelProto {
+        ir_version: 8,
+        opset_import: vec![pb::OperatorSetIdProto {
+            domain: String::new(),
+            version: OPSET,
+        }],
+        graph: Some(pb::GraphProto {
+            name: "colour".into(),
+            node: vec![pb::NodeProto {
+                name: "conv".into(),
+                op_type: "Conv".into(),
+                input: vec![input.into(), "w".into(), "b".into()],
+                output: vec![output.into()],
+                ..pb::NodeProto::default()
+            }],
+            initializer: vec![
+                tensor("w", &[classes as i64, 3, 1, 1], &w),
+                tensor("b", &[classes as i64], &b),
+            ],
+            input: vec![value_info(input, &[1, 3, h, wd])],
+            output: vec![value_info(output, &[1, classes as i64, h, wd])],
+            ..pb::GraphProto::default()
+        }),
+        metadata_props: props
+            .into_iter()
+            .map(|(key, value)| pb::StringStringEntryProto { key, value })
+            .collect(),
+        ..pb::ModelProto::default()
+    };
+    model.encode_to_vec()
+}
+
+/// A grey 640 × 480 frame, depth 0.8 m everywhere, with a red square at (100..200, 80..180)
+/// and a green disc of radius 60 at (420, 300) (depth 0.7 m on the disc).
+pub fn scene() -> kreisel_hal::frame::RgbdFrame {
+    let (w, h) = (640, 480);
+    let in_disc = |x: u32, y: u32| {
+        let (dx, dy) = (x as f64 + 0.5 - 420.0, y as f64 + 0.5 - 300.0);
+        dx * dx + dy * dy < 60.0 * 60.0
+    };
+    let colour = image::RgbImage::from_fn(w, h, |x, y| {
+        if (100..200).contains(&x) && (80..180).contains(&y) {
+            image::Rgb([230, 20, 20])
+        } else if in_disc(x, y) {
+            image::Rgb([20, 230, 20])
+        } else {
+            image::Rgb([128, 128, 128])
+        }
+    });
+    let depth = kreisel_hal::frame::DepthImage::from_fn(w, h, |x, y| {
+        image::Luma([if in_disc(x, y) { 5600 } else { 6400 }])
+    });
+    kreisel_hal::frame::RgbdFrame {
+        frame_number: 1,
+        colour,
+        depth,
+        depth_scale_m: 1.0 / 8000.0,
+        intrinsics: kreisel_hal::geometry::Intrinsics {
+            width: w,
+            height: h,
+            fx: 600.0,
+            fy: 600.0,
+            cx: 320.0,
+            cy: 240.0,
+            distortion: Default::default(),
+        },
+        device_time_ns: 0,
+        host_time_ns: 0,
+        truth: None,
+    }
+}

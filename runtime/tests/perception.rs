@@ -1,0 +1,325 @@
+//! The runtime's stages on a network with known logits (`common::colour_net`): instances,
+//! boxes, depth and 3D positions, informed segmentation, the contract checks on loading, and
+//! thousands of hostile frames that must give a result or a reasoned error, never a panic.
+
+mod common;
+
+use common::{colour_net, scene, Tweak, CLASSES};
+use kreisel_runtime::net::SegNet;
+use kreisel_runtime::{Perception, PoseStatus, RunOptions};
+use proptest::prelude::*;
+use std::path::Path;
+
+fn perception(w: u32, h: u32) -> Perception {
+    let bytes = colour_net(w, h, &Tweak::default());
+    Perception::new(SegNet::from_bytes(Path::new("colour.onnx"), &bytes).unwrap()).unwrap()
+}
+
+#[test]
+fn instances_boxes_depth_and_positions_come_out_of_the_frame() {
+    let mut p = perception(320, 240);
+    assert_eq!(p.classes(), CLASSES);
+    let frame = scene();
+    let d = p.run(&frame, &RunOptions::default()).unwrap();
+    assert!(d.warnings.is_empty(), "{:?}", d.warnings);
+    assert_eq!(d.instances.len(), 2, "{:#?}", d.instances);
+    let by = |c: &str| d.instances.iter().find(|i| i.class == c).unwrap();
+    let square = by("red_box");
+    // 100 × 100 pixels; the 2× upsampling may move the edge by a pixel.
+    assert!(
+        (9_600..=10_400).contains(&square.pixels),
+        "{}",
+        square.pixels
+    );
+    for (got, want) in square.bbox.iter().zip([100, 80, 199, 179]) {
+        assert!(got.abs_diff(want) <= 1, "box {:?}", square.bbox);
+    }
+    assert!(
+        (square.depth_m.unwrap() - 0.8).abs() < 1e-9,
+        "{:?}",
+        square.depth_m
+    );
+    assert!(square.depth_coverage > 0.99);
+    let pos = square.position_m.unwrap();
+    // Centroid (150, 130) at 0.8 m with f = 600, c = (320, 240).
+    assert!(
+        (pos[0] - (150.0 - 320.0) / 600.0 * 0.8).abs() < 2e-3,
+        "{pos:?}"
+    );
+    assert!(
+        (pos[1] - (130.0 - 240.0) / 600.0 * 0.8).abs() < 2e-3,
+        "{pos:?}"
+    );
+    assert_eq!(square.pose_status, PoseStatus::NoPoseNet);
+    assert!(square.camera_from_object.is_none());
+    let disc = by("green_disc");
+    let area = std::f64::consts::PI * 60.0 * 60.0;
+    assert!(
+        (disc.pixels as f64 - area).abs() < 0.03 * area,
+        "{}",
+        disc.pixels
+    );
+    assert!(
+        (disc.depth_m.unwrap() - 0.7).abs() < 1e-9,
+        "{:?}",
+        disc.depth_m
+    );
+    assert!(!disc.touches_border);
+    // Labels at the frame's size; the instance map points into the instances.
+    let labels = p.labels().unwrap();
+    assert_eq!(labels.dimensions(), (640, 480));
+    assert_eq!(labels.get_pixel(150, 130)[0], 1);
+    assert_eq!(labels.get_pixel(420, 300)[0], 2);
+    assert_eq!(labels.get_pixel(5, 5)[0], 0);
+    let map = p.instance_map();
+    let k = map[130 * 640 + 150] as usize;
+    assert_eq!(d.instances[k - 1].class, "red_box");
+    assert!(d.boundary_pixels > 0 && d.boundary_pixels < 5_000);
+    assert!(d.times.total_ms >= d.times.segmentation_ms);
+}
+
+#[test]
+fn informed_segmentation_only_finds_the_classes_said_present() {
+    let mut p = perception(320, 240);
+    let ids = p.class_ids(&["red_box"]).unwrap();
+    let d = p
+        .run(
+            &scene(),
+            &RunOptions {
+                present: Some(ids),
+                ..RunOptions::default()
+            },
+        )
+        .unwrap();
+    let classes: Vec<&str> = d.instances.iter().map(|i| i.class.as_str()).collect();
+    assert_eq!(classes, ["red_box"]);
+    assert_eq!(d.present.as_deref(), Some(&["red_box".to_string()][..]));
+    let e = p.class_ids(&["drill_9"]).unwrap_err().to_string();
+    assert!(e.contains("drill_9") && e.contains("red_box"), "{e}");
+    let e = p
+        .run(
+            &scene(),
+            &RunOptions {
+                present: Some(vec![7]),
+                ..RunOptions::default()
+            },
+        )
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("present"), "{e}");
+}
+
+#[test]
+fn an_object_cut_by_the_border_and_a_frame_without_depth_still_give_instances() {
+    let mut p = perception(320, 240);
+    let mut frame = scene();
+    for y in 0..480 {
+        for x in 600..640 {
+            frame.colour.put_pixel(x, y, image::Rgb([230, 20, 20]));
+        }
+    }
+    frame.depth.pixels_mut().for_each(|d| d[0] = 0);
+    frame.depth_scale_m = f64::NAN;
+    let d = p.run(&frame, &RunOptions::default()).unwrap();
+    let cut = d
+        .instances
+        .iter()
+        .find(|i| i.bbox[2] == 639)
+        .expect("the strip at the border");
+    assert!(cut.touches_border);
+    assert!(d
+        .instances
+        .iter()
+        .all(|i| i.depth_m.is_none() && i.position_m.is_none()));
+    assert!(
+        d.warnings.iter().any(|w| w.contains("depth_scale_m")),
+        "{:?}",
+        d.warnings
+    );
+}
+
+#[test]
+fn files_that_break_the_contract_are_refused_naming_the_file_and_the_key() {
+    let path = Path::new("nets/broken.onnx");
+    let cases: Vec<(Tweak, &str)> = vec![
+        (
+            Tweak {
+                kind: Some(kreisel_models::onnx::NetKind::Pose),
+                ..Tweak::default()
+            },
+            "kreisel.kind",
+        ),
+        (
+            Tweak {
+                drop_key: Some("kreisel.classes"),
+                ..Tweak::default()
+            },
+            "kreisel.classes",
+        ),
+        (
+            Tweak {
+                key_value: Some(("kreisel.input", "{\"width\": 320}")),
+                ..Tweak::default()
+            },
+            "kreisel.input",
+        ),
+        (
+            Tweak {
+                input_name: Some("data"),
+                ..Tweak::default()
+            },
+            "`image`",
+        ),
+        (
+            Tweak {
+                output_name: Some("probabilities"),
+                ..Tweak::default()
+            },
+            "`logits`",
+        ),
+        (
+            Tweak {
+                channels: Some(5),
+                ..Tweak::default()
+            },
+            "kreisel.classes",
+        ),
+    ];
+    for (tweak, needle) in cases {
+        let bytes = colour_net(64, 48, &tweak);
+        let e = SegNet::from_bytes(path, &bytes).unwrap_err().to_string();
+        assert!(e.contains("nets/broken.onnx"), "{tweak:?}: {e}");
+        assert!(e.contains(needle), "{tweak:?}: `{needle}` not in: {e}");
+    }
+    let e = SegNet::from_bytes(path, b"not a protobuf at all")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("nets/broken.onnx") && e.contains("ONNX"), "{e}");
+    let dir = tempfile::tempdir().unwrap();
+    let e = Perception::load(dir.path()).unwrap_err().to_string();
+    assert!(e.contains("seg.onnx"), "{e}");
+}
+
+/// A frame of any size, colour and depth, with hostile scales and intrinsics.
+fn hostile_frame() -> impl Strategy<Value = kreisel_hal::frame::RgbdFrame> {
+    (
+        (1u32..90, 1u32..70),
+        any::<u64>(),
+        prop_oneof![
+            Just(f64::NAN),
+            Just(0.0),
+            Just(-1.0),
+            Just(f64::INFINITY),
+            Just(1.0 / 8000.0),
+            Just(1e-3)
+        ],
+        prop_oneof![
+            Just(f64::NAN),
+            Just(0.0),
+            Just(600.0),
+            Just(1e-9),
+            Just(1e12)
+        ],
+        any::<bool>(),
+        any::<bool>(),
+    )
+        .prop_map(|((w, h), seed, scale, fx, depth_fits, intr_fits)| {
+            let mut s = seed | 1;
+            let mut next = move || {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                s
+            };
+            let colour = image::RgbImage::from_fn(w, h, |_, _| {
+                let v = next();
+                // Large blocks of one colour make instances; the rest is noise.
+                image::Rgb([
+                    (v & 0xFF) as u8,
+                    ((v >> 8) & 0xFF) as u8,
+                    ((v >> 16) & 0xFF) as u8,
+                ])
+            });
+            let (dw, dh) = if depth_fits { (w, h) } else { (w + 1, h) };
+            let depth = kreisel_hal::frame::DepthImage::from_fn(dw, dh, |_, _| {
+                image::Luma([match next() % 4 {
+                    0 => 0,
+                    1 => u16::MAX,
+                    _ => (next() & 0xFFFF) as u16,
+                }])
+            });
+            let (iw, ih) = if intr_fits { (w, h) } else { (640, 480) };
+            kreisel_hal::frame::RgbdFrame {
+                frame_number: 0,
+                colour,
+                depth,
+                depth_scale_m: scale,
+                intrinsics: kreisel_hal::geometry::Intrinsics {
+                    width: iw,
+                    height: ih,
+                    fx,
+                    fy: fx,
+                    cx: f64::from(iw) / 2.0,
+                    cy: f64::from(ih) / 2.0,
+                    distortion: Default::default(),
+                },
+                device_time_ns: 0,
+                host_time_ns: 0,
+                truth: None,
+            }
+        })
+}
+
+#[test]
+fn hostile_frames_give_a_result_never_a_panic() {
+    use proptest::test_runner::{Config, TestRunner};
+    // One perception over every frame size: its buffers are rebuilt when the size changes.
+    let p = std::cell::RefCell::new(perception(32, 24));
+    let mut runner = TestRunner::new(Config {
+        cases: 2000,
+        ..Config::default()
+    });
+    let strategy = (
+        hostile_frame(),
+        proptest::option::of(proptest::collection::vec(1u8..3, 0..3)),
+        proptest::option::of(0u64..50),
+    );
+    runner
+        .run(&strategy, |(frame, present, min_pixels)| {
+            let mut p = p.borrow_mut();
+            let options = RunOptions {
+                present,
+                min_pixels,
+            };
+            let d = p
+                .run(&frame, &options)
+                .expect("a non-empty frame always gives a result");
+            let (w, h) = frame.colour.dimensions();
+            prop_assert_eq!(p.labels().unwrap().dimensions(), (w, h));
+            prop_assert_eq!(p.instance_map().len(), (w * h) as usize);
+            let total: u64 = d.instances.iter().map(|i| i.pixels).sum();
+            prop_assert!(total <= u64::from(w * h));
+            for i in &d.instances {
+                prop_assert!(i.pixels >= min_pixels.unwrap_or(150).max(1));
+                prop_assert!(i.bbox[2] < w && i.bbox[3] < h);
+                prop_assert!(i.depth_m.is_none_or(|z| z.is_finite() && z > 0.0));
+                prop_assert!(i.position_m.is_none_or(|p| p.iter().all(|v| v.is_finite())));
+                prop_assert!((0.0..=1.0).contains(&i.depth_coverage));
+            }
+            prop_assert!(serde_json::to_string(&d).is_ok());
+            Ok(())
+        })
+        .unwrap();
+}
+
+#[test]
+fn an_empty_frame_is_an_error_that_says_so() {
+    let mut p = perception(32, 24);
+    let mut frame = scene();
+    frame.colour = image::RgbImage::new(0, 0);
+    let e = p
+        .run(&frame, &RunOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("frame.colour") && e.contains("empty"), "{e}");
+}

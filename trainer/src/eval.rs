@@ -1,0 +1,351 @@
+//! Scoring the robot's runtime on freshly rendered bin scenes (`kreisel eval`).
+//!
+//! Each scene comes from `kreisel-sim` ([`render_bin_frame`]: 6–18 of the given objects heaped
+//! in the tote, an SR300 view from above with its colour noise and depth model) on seeds no
+//! training used, and goes through [`kreisel_runtime::Perception`] exactly as a frame from the
+//! robot's camera would: uninformed, and informed with the scene's classes named present. The
+//! ground truth only measures.
+//!
+//! `eval.json` ([`EvalReport`]):
+//!
+//! | field | meaning |
+//! | --- | --- |
+//! | `miou`, `miou_informed` | mean IoU over the classes that occur (background included), full frame resolution |
+//! | `per_class_iou`, `per_class_iou_informed` | class name → IoU |
+//! | `per_class` | class name → [`ClassFigures`]: IoU, visible instances, instance recall (a detection of the class with mask IoU ≥ 0.5), and the pose figures |
+//! | `overall` | the pose figures over every class |
+//! | `groups` | named sets of classes (e.g. `known` / `new`) → their mIoU and pose figures |
+//! | `runtime_ms` | mean milliseconds per frame and stage |
+//!
+//! Pose figures are `median_translation_mm`, `median_rotation_deg` (up to symmetry) and
+//! `add_s_recall`, without and with ICP (`*_icp`); they stay `null` with `posed = 0` while the
+//! nets folder has no pose network, and `pose_status` counts why instances were not posed.
+
+use crate::error::{Result, TrainError};
+use crate::synth::background::{render_bin_frame, BinFrame};
+use crate::train::metrics::Confusion;
+use image::RgbImage;
+use kreisel_runtime::overlay::{class_colour, overlay};
+use kreisel_runtime::{Detections, Perception, RunOptions, StageTimes};
+use kreisel_sim::objects::SimObject;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// Ground-truth instances smaller than this (visible pixels) are not counted for recall.
+pub const MIN_VISIBLE_PIXELS: u64 = 400;
+
+/// Pose accuracy of a set of instances.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct PoseFigures {
+    /// Instances that got a 6D pose.
+    pub posed: usize,
+    pub median_translation_mm: Option<f64>,
+    pub median_rotation_deg: Option<f64>,
+    pub add_s_recall: Option<f64>,
+    pub median_translation_mm_icp: Option<f64>,
+    pub median_rotation_deg_icp: Option<f64>,
+    pub add_s_recall_icp: Option<f64>,
+}
+
+/// One class's figures.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ClassFigures {
+    pub iou: Option<f64>,
+    pub iou_informed: Option<f64>,
+    /// Ground-truth instances with at least [`MIN_VISIBLE_PIXELS`] visible.
+    pub instances: usize,
+    /// Share of those found (uninformed): a detection of the class overlapping the instance's
+    /// mask with IoU ≥ 0.5.
+    pub instance_recall: Option<f64>,
+    /// Detections of the class matching no instance (uninformed).
+    pub false_detections: usize,
+    #[serde(flatten)]
+    pub pose: PoseFigures,
+}
+
+/// A named group of classes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GroupFigures {
+    pub classes: Vec<String>,
+    pub miou: f64,
+    pub miou_informed: f64,
+    pub instance_recall: Option<f64>,
+    #[serde(flatten)]
+    pub pose: PoseFigures,
+}
+
+/// `eval.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalReport {
+    pub models: PathBuf,
+    pub scenes: usize,
+    pub seed: u64,
+    pub objects: Vec<String>,
+    pub miou: f64,
+    pub miou_informed: f64,
+    pub per_class_iou: BTreeMap<String, f64>,
+    pub per_class_iou_informed: BTreeMap<String, f64>,
+    pub per_class: BTreeMap<String, ClassFigures>,
+    pub overall: PoseFigures,
+    pub groups: BTreeMap<String, GroupFigures>,
+    /// Why instances were not posed: status → count (uninformed runs).
+    pub pose_status: BTreeMap<String, usize>,
+    /// Mean per stage over the uninformed runs.
+    pub runtime_ms: StageTimes,
+}
+
+/// Matches detections to ground-truth instances by mask IoU ≥ 0.5 (same class); returns per
+/// class (found, instances, false detections).
+fn match_instances(
+    bin: &BinFrame,
+    detections: &Detections,
+    map: &[u32],
+    tally: &mut BTreeMap<u8, (usize, usize, usize)>,
+) {
+    let mut overlap: BTreeMap<(u32, u32), u64> = BTreeMap::new();
+    let mut det_pixels = vec![0u64; detections.instances.len()];
+    for (&d, &t) in map.iter().zip(&bin.instance_map) {
+        if d > 0 {
+            det_pixels[d as usize - 1] += 1;
+            if t > 0 {
+                *overlap.entry((d, t)).or_insert(0) += 1;
+            }
+        }
+    }
+    let mut det_used = vec![false; detections.instances.len()];
+    for (ti, truth) in bin.instances.iter().enumerate() {
+        if truth.class_id == 0 || truth.visible_pixels < MIN_VISIBLE_PIXELS {
+            continue;
+        }
+        let entry = tally.entry(truth.class_id).or_insert((0, 0, 0));
+        entry.1 += 1;
+        let hit = detections.instances.iter().enumerate().find(|(di, d)| {
+            let inter = overlap
+                .get(&(*di as u32 + 1, ti as u32 + 1))
+                .copied()
+                .unwrap_or(0);
+            let union = det_pixels[*di] + truth.visible_pixels - inter;
+            d.class_id == truth.class_id && union > 0 && inter * 2 >= union
+        });
+        if let Some((di, _)) = hit {
+            entry.0 += 1;
+            det_used[di] = true;
+        }
+    }
+    for (d, used) in detections.instances.iter().zip(det_used) {
+        if !used {
+            tally.entry(d.class_id).or_insert((0, 0, 0)).2 += 1;
+        }
+    }
+}
+
+/// One row of the examples picture: the runtime's overlay beside the true labels.
+fn example_row(bin: &BinFrame, overlay: &RgbImage) -> RgbImage {
+    let (w, h) = overlay.dimensions();
+    let mut row = RgbImage::new(2 * w, h);
+    image::imageops::replace(&mut row, overlay, 0, 0);
+    let truth = RgbImage::from_fn(w, h, |x, y| {
+        let p = bin.frame.colour.get_pixel(x, y).0;
+        let l = bin.labels.get_pixel(x, y).0[0];
+        if l == 0 {
+            image::Rgb(p.map(|v| v / 2))
+        } else {
+            let c = class_colour(l);
+            image::Rgb(std::array::from_fn(|k| {
+                ((u16::from(p[k]) + u16::from(c[k])) / 2) as u8
+            }))
+        }
+    });
+    image::imageops::replace(&mut row, &truth, i64::from(w), 0);
+    kreisel_hal::draw::label(&mut row, 4, 4, "RUNTIME", [255; 3], [0; 3], 2);
+    kreisel_hal::draw::label(&mut row, i64::from(w) + 4, 4, "TRUTH", [255; 3], [0; 3], 2);
+    row
+}
+
+/// Renders `scenes` bin scenes of stream `seed` holding `objects` and scores the nets of
+/// `models` on them; `groups` name sets of classes to report apart; the first `examples`
+/// scenes are drawn (the runtime's overlay beside the true labels, one row each);
+/// `progress` hears each scene done.
+pub fn evaluate(
+    models: &Path,
+    objects: &[SimObject],
+    scenes: usize,
+    seed: u64,
+    groups: &[(String, Vec<String>)],
+    examples: usize,
+    progress: &mut dyn FnMut(usize, &Detections),
+) -> Result<(EvalReport, Option<RgbImage>)> {
+    let mut perception = Perception::load(models)?;
+    let classes = perception.classes().to_vec();
+    if objects.is_empty() {
+        return Err(TrainError::invalid(
+            "objects",
+            "no objects to put in the bins",
+        ));
+    }
+    let mut class_of = Vec::with_capacity(objects.len());
+    for o in objects {
+        let id = classes.iter().position(|c| c == &o.name).filter(|&i| i > 0);
+        match id {
+            Some(i) => class_of.push(i as u8),
+            None => {
+                return Err(TrainError::invalid(
+                    "objects",
+                    format!(
+                        "`{}` is not a class of `{}` (its classes: {})",
+                        o.name,
+                        models.join(kreisel_runtime::perception::SEG_FILE).display(),
+                        classes[1..].join(", ")
+                    ),
+                ))
+            }
+        }
+    }
+    for (name, members) in groups {
+        if let Some(m) = members.iter().find(|m| !classes.contains(m)) {
+            return Err(TrainError::invalid(
+                format!("groups.{name}"),
+                format!("`{m}` is not a class of the nets"),
+            ));
+        }
+    }
+    let n = classes.len();
+    let mut uninformed = Confusion::new(n);
+    let mut informed = Confusion::new(n);
+    let mut tally: BTreeMap<u8, (usize, usize, usize)> = BTreeMap::new();
+    let mut pose_status: BTreeMap<String, usize> = BTreeMap::new();
+    let mut times = Vec::with_capacity(scenes);
+    let mut rows: Vec<RgbImage> = Vec::new();
+    for i in 0..scenes {
+        let bin = render_bin_frame(objects, &class_of, seed, i as u64);
+        let d = perception.run(&bin.frame, &RunOptions::default())?;
+        let labels = perception
+            .labels()
+            .ok_or_else(|| TrainError::invalid("eval", "the runtime gave no labels"))?;
+        uninformed.add(labels.as_raw(), bin.labels.as_raw());
+        if i < examples {
+            rows.push(example_row(
+                &bin,
+                &overlay(&bin.frame.colour, perception.instance_map(), &d),
+            ));
+        }
+        match_instances(&bin, &d, perception.instance_map(), &mut tally);
+        for inst in &d.instances {
+            let key = serde_json::to_value(inst.pose_status)
+                .ok()
+                .and_then(|v| v.as_str().map(str::to_string))
+                .unwrap_or_default();
+            *pose_status.entry(key).or_insert(0) += 1;
+        }
+        times.push(d.times);
+        let mut present: Vec<u8> = bin
+            .instances
+            .iter()
+            .filter(|t| t.class_id > 0 && t.visible_pixels > 0)
+            .map(|t| t.class_id)
+            .collect();
+        present.sort_unstable();
+        present.dedup();
+        let options = RunOptions {
+            present: Some(present),
+            ..RunOptions::default()
+        };
+        perception.run(&bin.frame, &options)?;
+        let labels = perception
+            .labels()
+            .ok_or_else(|| TrainError::invalid("eval", "the runtime gave no labels"))?;
+        informed.add(labels.as_raw(), bin.labels.as_raw());
+        progress(i, &d);
+    }
+    let per = |c: &Confusion| -> BTreeMap<String, f64> {
+        classes
+            .iter()
+            .enumerate()
+            .filter_map(|(i, name)| c.iou(i).map(|v| (name.clone(), v)))
+            .collect()
+    };
+    let recall = |found: usize, total: usize| (total > 0).then(|| found as f64 / total as f64);
+    let mut per_class = BTreeMap::new();
+    for (id, name) in classes.iter().enumerate().skip(1) {
+        let (found, total, false_det) = tally.get(&(id as u8)).copied().unwrap_or((0, 0, 0));
+        let iou = uninformed.iou(id);
+        if iou.is_none() && total == 0 {
+            continue;
+        }
+        per_class.insert(
+            name.clone(),
+            ClassFigures {
+                iou,
+                iou_informed: informed.iou(id),
+                instances: total,
+                instance_recall: recall(found, total),
+                false_detections: false_det,
+                pose: PoseFigures::default(),
+            },
+        );
+    }
+    let group_miou = |c: &Confusion, ids: &[usize]| {
+        let v: Vec<f64> = ids.iter().filter_map(|&i| c.iou(i)).collect();
+        if v.is_empty() {
+            0.0
+        } else {
+            v.iter().sum::<f64>() / v.len() as f64
+        }
+    };
+    let mut out_groups = BTreeMap::new();
+    for (name, members) in groups {
+        let ids: Vec<usize> = members
+            .iter()
+            .filter_map(|m| classes.iter().position(|c| c == m))
+            .collect();
+        let (found, total) = ids.iter().fold((0, 0), |(f, t), &i| {
+            let (a, b, _) = tally.get(&(i as u8)).copied().unwrap_or((0, 0, 0));
+            (f + a, t + b)
+        });
+        out_groups.insert(
+            name.clone(),
+            GroupFigures {
+                classes: members.clone(),
+                miou: group_miou(&uninformed, &ids),
+                miou_informed: group_miou(&informed, &ids),
+                instance_recall: recall(found, total),
+                pose: PoseFigures::default(),
+            },
+        );
+    }
+    let mut mean = StageTimes::default();
+    let k = times.len().max(1) as f64;
+    for t in &times {
+        mean.resize_ms += t.resize_ms / k;
+        mean.segmentation_ms += t.segmentation_ms / k;
+        mean.labels_ms += t.labels_ms / k;
+        mean.instances_ms += t.instances_ms / k;
+        mean.pose_ms += t.pose_ms / k;
+        mean.total_ms += t.total_ms / k;
+    }
+    let sheet = (!rows.is_empty()).then(|| {
+        let (w, h) = rows[0].dimensions();
+        let mut sheet = RgbImage::new(w, h * rows.len() as u32);
+        for (k, r) in rows.iter().enumerate() {
+            image::imageops::replace(&mut sheet, r, 0, i64::from(h) * k as i64);
+        }
+        sheet
+    });
+    let report = EvalReport {
+        models: models.to_path_buf(),
+        scenes,
+        seed,
+        objects: objects.iter().map(|o| o.name.clone()).collect(),
+        miou: uninformed.miou(),
+        miou_informed: informed.miou(),
+        per_class_iou: per(&uninformed),
+        per_class_iou_informed: per(&informed),
+        per_class,
+        overall: PoseFigures::default(),
+        groups: out_groups,
+        pose_status,
+        runtime_ms: mean,
+    };
+    Ok((report, sheet))
+}
