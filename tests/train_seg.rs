@@ -149,6 +149,34 @@ fn train_seg_resumes_after_a_kill_and_writes_the_nets_folder() {
     );
     let sheet = image::open(eval.join("eval_examples.png")).unwrap();
     assert_eq!((sheet.width(), sheet.height()), (1280, 960));
+    // The robot's binary over a capture folder: every stop, then a rerun that skips them.
+    let perceive = Path::new(env!("CARGO_BIN_EXE_kreisel")).with_file_name("kreisel-perceive");
+    assert!(
+        perceive.is_file(),
+        "{} is built by `cargo test --workspace`",
+        perceive.display()
+    );
+    let seen = tmp.path().join("seen");
+    let cap = tmp.path().join("cap_brush");
+    for _ in 0..2 {
+        let o = std::process::Command::new(&perceive)
+            .args(["capture", "--models", n, cap.to_str().unwrap(), "--out"])
+            .arg(&seen)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    let report = json(&seen.join("perceive.json"));
+    assert_eq!(report["frames"], 12, "{report}");
+    assert_eq!(
+        report["skipped_done"], 12,
+        "the rerun redid stops: {report}"
+    );
+    let stop = seen.join("seq_01/stop_005");
+    assert!(json(&stop.join("detections.json"))["instances"].is_array());
+    let labels = image::open(stop.join("labels.png")).unwrap();
+    assert_eq!((labels.width(), labels.height()), (640, 480));
+
     // An object the nets do not know is refused, naming it and the classes.
     let err = run_err(&[
         "eval",

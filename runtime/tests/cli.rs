@@ -193,3 +193,38 @@ fn bench_reports_every_stage() {
     assert_eq!(v["frames"], 5);
     assert!(v["peak_rss_kib"].as_u64().unwrap() > 0);
 }
+
+#[test]
+fn live_without_the_camera_feature_says_which_feature_is_missing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    setup(d);
+    let o = perceive(&[
+        "live",
+        "--models",
+        s(&d.join("nets")),
+        "--camera",
+        "realsense:auto",
+        "--out",
+        s(&d.join("live")),
+        "--frames",
+        "1",
+    ]);
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("realsense:auto") && e.contains("realsense"),
+        "{e}"
+    );
+    let o = perceive(&[
+        "live",
+        "--models",
+        s(&d.join("nets")),
+        "--camera",
+        "webcam:0",
+        "--out",
+        s(&d.join("live")),
+    ]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("webcam:0"));
+}

@@ -4,6 +4,7 @@
 //! kreisel-perceive image --models NETS_DIR --rgb RGB.png --depth DEPTH.png --camera CAMERA.json --out DIR [--present NAME,...]
 //! kreisel-perceive capture --models NETS_DIR CAPTURE_DIR --out DIR [--present NAME,...]
 //! kreisel-perceive bench --models NETS_DIR [--frames N] [--rgb … --depth … --camera …]
+//! kreisel-perceive live --models NETS_DIR --camera realsense:auto --out DIR [--frames N]
 //! ```
 //!
 //! Per frame it writes (atomically):
@@ -19,6 +20,9 @@
 //!
 //! `capture` writes those per stop under `DIR/seq_SS/stop_MMM/` and `DIR/perceive.json` (frames,
 //! instances per class, mean stage times); rerunning it skips stops already done.
+//! `live` streams from an RGB-D camera through `kreisel-hal` (build with `--features
+//! realsense`) and rewrites the three files in `DIR` for every frame, so a viewer always finds
+//! the latest; `--frames 0` (the default) runs until interrupted.
 //! `CAMERA.json` is described in `kreisel_runtime::input`.
 
 use anyhow::{bail, Context, Result};
@@ -88,6 +92,19 @@ enum Command {
         capture: PathBuf,
         #[arg(long)]
         out: PathBuf,
+    },
+    /// A live RGB-D camera (`realsense:auto`, `realsense:<serial>`).
+    Live {
+        #[command(flatten)]
+        nets: Nets,
+        /// The camera's device URI.
+        #[arg(long)]
+        camera: String,
+        #[arg(long)]
+        out: PathBuf,
+        /// Frames to process (0: until interrupted).
+        #[arg(long, default_value_t = 0)]
+        frames: u64,
     },
     /// Latency of each stage over repeated frames.
     Bench {
@@ -308,6 +325,32 @@ fn run(cli: Cli) -> Result<()> {
                 report.mean_times.total_ms,
                 out.display()
             );
+        }
+        Command::Live {
+            nets,
+            camera,
+            out,
+            frames,
+        } => {
+            let (mut p, options) = open(&nets)?;
+            let mut cam = kreisel_hal::uri::open_rgbd_camera(&camera)
+                .with_context(|| format!("--camera `{camera}`"))?;
+            cam.start().with_context(|| format!("start `{camera}`"))?;
+            let mut done = 0u64;
+            while frames == 0 || done < frames {
+                let frame = cam
+                    .wait_frame(std::time::Duration::from_secs(2))
+                    .with_context(|| format!("frame from `{camera}`"))?;
+                let d = perceive_into(&mut p, &options, &frame, &out)?;
+                done += 1;
+                println!(
+                    "frame {}: {} instances, {:.1} ms",
+                    frame.frame_number,
+                    d.instances.len(),
+                    d.times.total_ms
+                );
+            }
+            cam.stop()?;
         }
         Command::Bench {
             nets,
