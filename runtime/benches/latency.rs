@@ -93,6 +93,17 @@ fn main() {
     ] {
         println!("  {name:<22} {v:>8.2} ms");
     }
+    for workers in [1, 2] {
+        let fps = kreisel_runtime::perception::throughput(
+            p.seg(),
+            &RunOptions::default(),
+            &frame,
+            workers,
+            frames,
+        )
+        .expect("throughput");
+        println!("  throughput, {workers} pipeline(s) in parallel: {fps:>6.1} frames/s");
+    }
     let python = std::env::var("KREISEL_PEER_PYTHON").unwrap_or_else(|_| "python3".into());
     let script = root.join("tools/seg_latency_peer.py");
     let out = Command::new(&python)

@@ -415,3 +415,37 @@ fn detection(
         camera_from_object: None,
     }
 }
+
+/// Frames per second of `workers` pipelines sharing the plan of `seg`, each on its own thread
+/// with its own tract state and buffers, `frames` runs of `frame` in all (alternating between
+/// them): how many frames a second the robot keeps up with when frames overlap.
+pub fn throughput(
+    seg: &SegNet,
+    options: &RunOptions,
+    frame: &RgbdFrame,
+    workers: usize,
+    frames: usize,
+) -> Result<f64> {
+    let workers = workers.max(1);
+    let start = Instant::now();
+    std::thread::scope(|scope| -> Result<()> {
+        let handles: Vec<_> = (0..workers)
+            .map(|k| {
+                let seg = seg.clone();
+                scope.spawn(move || -> Result<()> {
+                    let mut mine = Perception::new(seg)?;
+                    for _ in (k..frames).step_by(workers) {
+                        mine.run(frame, options)?;
+                    }
+                    Ok(())
+                })
+            })
+            .collect();
+        for h in handles {
+            h.join()
+                .map_err(|_| RuntimeError::invalid("workers", "a pipeline thread panicked"))??;
+        }
+        Ok(())
+    })?;
+    Ok(frames as f64 / start.elapsed().as_secs_f64())
+}

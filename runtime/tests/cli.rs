@@ -191,6 +191,7 @@ fn bench_reports_every_stage() {
         assert!(v["stages"][stage]["median_ms"].is_number(), "{stage}: {v}");
     }
     assert_eq!(v["frames"], 5);
+    assert!(v["throughput_fps"].as_f64().unwrap() > 0.0, "{v}");
     assert!(v["peak_rss_kib"].as_u64().unwrap() > 0);
 }
 

@@ -122,6 +122,10 @@ enum Command {
         /// Also write the figures as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
+        /// Also measure the throughput of this many pipelines in parallel, each on its own
+        /// thread with its own tract state (frames alternate between them).
+        #[arg(long, default_value_t = 2)]
+        workers: usize,
     },
 }
 
@@ -359,6 +363,7 @@ fn run(cli: Cli) -> Result<()> {
             depth,
             camera,
             json,
+            workers,
         } => {
             let (mut p, options) = open(&nets)?;
             let frame = match (rgb, depth, camera) {
@@ -404,6 +409,17 @@ fn run(cli: Cli) -> Result<()> {
                     s.mean_ms, s.median_ms, s.p95_ms
                 );
             }
+            let throughput = kreisel_runtime::perception::throughput(
+                p.seg(),
+                &options,
+                &frame,
+                workers.max(1),
+                frames.max(1),
+            )?;
+            println!(
+                "  throughput with {} parallel pipelines: {throughput:.1} frames/s",
+                workers.max(1)
+            );
             let rss = peak_rss_kib();
             let exe = std::env::current_exe()
                 .ok()
@@ -421,6 +437,8 @@ fn run(cli: Cli) -> Result<()> {
                     "frames": all.len(),
                     "instances": instances,
                     "stages": table,
+                    "workers": workers.max(1),
+                    "throughput_fps": throughput,
                     "peak_rss_kib": rss,
                     "binary_bytes": exe,
                 });
