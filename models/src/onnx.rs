@@ -9,11 +9,15 @@
 //! | `kreisel.kind` | `segmentation` or `pose` ([`NetKind`]) |
 //! | `kreisel.classes` | JSON list of class names, index = class id, `"background"` at 0 |
 //! | `kreisel.input` | JSON [`InputSpec`]: `width`, `height`, `layout` (`NCHW`), `mean`, `std`, `pixel_scale` |
+//! | `kreisel.coarse_logits` | optional: the name of the tensor holding the logits before the graph's last `Resize` (bilinear, half-pixel) to the input size |
 //!
 //! The input tensor is `image` (`1 × 3 × height × width`, f32, the pixels normalised by
 //! [`InputSpec::normalise`]); a segmentation net's only output is `logits`
 //! (`1 × classes × height × width`: no softmax or argmax in the graph, they are cheaper in
-//! plain Rust than in tract).
+//! plain Rust than in tract). Where `kreisel.coarse_logits` names a tensor, `logits` is that
+//! tensor scaled bilinearly (half-pixel centres) to the input size, and a runtime may stop the
+//! graph there and scale, or decide class boundaries, itself: the robot's runtime does, going
+//! straight to the camera frame's size (the last `Resize` was a third of tract's time).
 //!
 //! Reading a file's metadata back ([`NetMetadata::from_props`]) checks every key and names the
 //! file and the key that is missing or wrong.
@@ -31,6 +35,10 @@ pub const KEY_KIND: &str = "kreisel.kind";
 pub const KEY_CLASSES: &str = "kreisel.classes";
 /// Metadata key: how to turn an image into the input tensor.
 pub const KEY_INPUT: &str = "kreisel.input";
+/// Metadata key (optional): the tensor of logits before their last bilinear scaling.
+pub const KEY_COARSE_LOGITS: &str = "kreisel.coarse_logits";
+/// The name the trainer gives that tensor.
+pub const SEG_COARSE_NAME: &str = "coarse_logits";
 /// The name of class 0 in `kreisel.classes`.
 pub const BACKGROUND_NAME: &str = "background";
 /// The ONNX opset the trainer writes.
@@ -153,6 +161,8 @@ pub struct NetMetadata {
     pub classes: Vec<String>,
     /// `kreisel.input`.
     pub input: InputSpec,
+    /// `kreisel.coarse_logits`, if the file has it.
+    pub coarse_logits: Option<String>,
 }
 
 /// A network file whose metadata breaks the contract.
@@ -181,6 +191,9 @@ impl NetMetadata {
             KEY_INPUT.to_string(),
             serde_json::to_string(&self.input).unwrap_or_default(),
         );
+        if let Some(t) = &self.coarse_logits {
+            props.insert(KEY_COARSE_LOGITS.to_string(), t.clone());
+        }
         props
     }
 
@@ -234,10 +247,15 @@ impl NetMetadata {
         let input: InputSpec = serde_json::from_str(get(KEY_INPUT)?)
             .map_err(|e| err(KEY_INPUT, format!("not an input description: {e}")))?;
         input.validate().map_err(|r| err(KEY_INPUT, r))?;
+        let coarse_logits = props.get(KEY_COARSE_LOGITS).cloned();
+        if coarse_logits.as_deref().is_some_and(str::is_empty) {
+            return Err(err(KEY_COARSE_LOGITS, "empty tensor name".into()));
+        }
         Ok(NetMetadata {
             kind,
             classes,
             input,
+            coarse_logits,
         })
     }
 
@@ -256,6 +274,7 @@ mod tests {
             kind: NetKind::Segmentation,
             classes: vec!["background".into(), "drill_1".into(), "brush".into()],
             input: InputSpec::default(),
+            coarse_logits: Some(SEG_COARSE_NAME.into()),
         }
     }
 
@@ -269,6 +288,7 @@ mod tests {
             r#"["background","drill_1","brush"]"#
         );
         assert!(props["kreisel.input"].contains(r#""layout":"NCHW""#));
+        assert_eq!(props["kreisel.coarse_logits"], "coarse_logits");
         assert_eq!(NetMetadata::from_props("seg.onnx", &props).unwrap(), m);
         let list = m.class_list().unwrap();
         assert_eq!(list.id_of("brush"), Some(2));
@@ -277,7 +297,8 @@ mod tests {
     #[test]
     fn every_broken_key_is_named_with_the_file() {
         let good = meta().to_props();
-        let cases: [(&str, Option<&str>); 7] = [
+        let cases: [(&str, Option<&str>); 8] = [
+            ("kreisel.coarse_logits", Some("")),
             ("kreisel.kind", None),
             ("kreisel.kind", Some("detector")),
             ("kreisel.classes", Some("drill_1")),

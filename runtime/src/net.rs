@@ -6,6 +6,11 @@
 //! tract optimises the graph (a symbolic batch dimension doubles tract's latency). The
 //! optimised graph's output must be `1 × classes × height × width`. Every error names the file
 //! and the key or tensor at fault.
+//!
+//! Where the file names its logits before their last bilinear scaling (`kreisel.coarse_logits`),
+//! the graph is cut there: the runtime scales to the camera frame itself, deciding only class
+//! boundaries from interpolated logits ([`crate::labels`]), instead of tract scaling every
+//! class map to the net's input size first (a third of tract's time on the default net).
 
 use crate::error::{Result, RuntimeError};
 use kreisel_models::onnx::{NetKind, NetMetadata, INPUT_NAME, SEG_OUTPUT_NAME};
@@ -20,6 +25,8 @@ pub struct SegNet {
     path: PathBuf,
     meta: NetMetadata,
     plan: Arc<TypedRunnableModel>,
+    /// Width and height of the logits the plan gives (the input's, or the coarse tensor's).
+    logits_size: (u32, u32),
 }
 
 /// The `metadata_props` of an ONNX model as tract read them (`kreisel.kind`, …).
@@ -102,6 +109,19 @@ impl SegNet {
             )));
         }
         let (w, h) = (meta.input.width as usize, meta.input.height as usize);
+        let mut model = model;
+        if let Some(name) = &meta.coarse_logits {
+            let outlet = model.find_outlet_label(name).ok_or_else(|| {
+                kreisel_models::onnx::MetadataError {
+                    file: file.clone(),
+                    key: kreisel_models::onnx::KEY_COARSE_LOGITS.into(),
+                    reason: format!("names tensor `{name}`, which the graph does not have"),
+                }
+            })?;
+            model
+                .select_output_outlets(&[outlet])
+                .map_err(|e| bad(format!("{e:#}")))?;
+        }
         let fact = InferenceFact::dt_shape(f32::datum_type(), tvec!(1, 3, h, w));
         let typed = model
             .with_input_fact(0, fact)
@@ -117,17 +137,30 @@ impl SegNet {
             .output_fact(0)
             .ok()
             .and_then(|f| f.shape.as_concrete().map(<[usize]>::to_vec));
-        if out_shape.as_deref() != Some(&[1, classes, h, w][..]) {
-            return Err(bad(format!(
-                "output `{SEG_OUTPUT_NAME}` has shape {out_shape:?}, expected [1, {classes}, \
-                 {h}, {w}] (`kreisel.classes` has {classes} entries)"
-            )));
-        }
+        let logits_size = match (out_shape.as_deref(), &meta.coarse_logits) {
+            (Some(&[1, c, oh, ow]), None) if c == classes && (oh, ow) == (h, w) => (ow, oh),
+            (Some(&[1, c, oh, ow]), Some(_))
+                if c == classes && (1..=h).contains(&oh) && (1..=w).contains(&ow) =>
+            {
+                (ow, oh)
+            }
+            (shape, coarse) => {
+                let (tensor, want) = match coarse {
+                    Some(t) => (t.as_str(), format!("[1, {classes}, ≤ {h}, ≤ {w}]")),
+                    None => (SEG_OUTPUT_NAME, format!("[1, {classes}, {h}, {w}]")),
+                };
+                return Err(bad(format!(
+                    "tensor `{tensor}` has shape {shape:?}, expected {want} (`kreisel.classes` \
+                     has {classes} entries)"
+                )));
+            }
+        };
         let plan = typed.into_runnable().map_err(|e| bad(format!("{e:#}")))?;
         Ok(SegNet {
             path: path.to_path_buf(),
             meta,
             plan,
+            logits_size: (logits_size.0 as u32, logits_size.1 as u32),
         })
     }
 
@@ -139,6 +172,12 @@ impl SegNet {
     /// Its `kreisel.*` metadata.
     pub fn metadata(&self) -> &NetMetadata {
         &self.meta
+    }
+
+    /// Width and height of the logits a run gives: the input's, or those of the coarse tensor
+    /// the graph was cut at.
+    pub fn logits_size(&self) -> (u32, u32) {
+        self.logits_size
     }
 
     /// Class names, index = class id, `background` at 0.
@@ -161,7 +200,7 @@ impl SegNet {
             state,
             input,
             classes: self.meta.classes.len(),
-            pixels: w * h,
+            pixels: (self.logits_size.0 * self.logits_size.1) as usize,
         })
     }
 

@@ -155,9 +155,9 @@ impl Perception {
     /// Perception with the segmentation net `seg`.
     pub fn new(seg: SegNet) -> Result<Self> {
         let session = seg.session()?;
-        let m = seg.metadata();
-        let n = (m.input.width * m.input.height) as usize;
-        let classes = m.classes.len();
+        let (lw, lh) = seg.logits_size();
+        let n = (lw * lh) as usize;
+        let classes = seg.classes().len();
         Ok(Perception {
             seg,
             session,
@@ -270,7 +270,7 @@ impl Perception {
         {
             self.frame = Some(FrameBuffers {
                 resampler: Resampler::new((fw, fh), (nw, nh)),
-                upsampler: Upsampler::new((nw, nh), (fw, fh)),
+                upsampler: Upsampler::new(self.seg.logits_size(), (fw, fh)),
                 labels: GrayImage::new(fw, fh),
             });
         }

@@ -79,6 +79,53 @@ fn instances_boxes_depth_and_positions_come_out_of_the_frame() {
 }
 
 #[test]
+fn a_graph_cut_at_its_coarse_logits_finds_the_same_instances() {
+    // The same net with its logits at half resolution and a final bilinear Resize: the
+    // runtime stops before the Resize and scales to the frame itself.
+    let bytes = colour_net(
+        320,
+        240,
+        &Tweak {
+            coarse: true,
+            ..Tweak::default()
+        },
+    );
+    let seg = SegNet::from_bytes(Path::new("coarse.onnx"), &bytes).unwrap();
+    assert_eq!(seg.logits_size(), (160, 120));
+    let mut coarse = Perception::new(seg).unwrap();
+    let mut full = perception(320, 240);
+    let (a, b) = (
+        coarse.run(&scene(), &RunOptions::default()).unwrap(),
+        full.run(&scene(), &RunOptions::default()).unwrap(),
+    );
+    assert_eq!(a.instances.len(), 2, "{:#?}", a.instances);
+    for (x, y) in a.instances.iter().zip(&b.instances) {
+        assert_eq!(x.class, y.class);
+        let d = x.pixels.abs_diff(y.pixels) as f64 / y.pixels as f64;
+        assert!(d < 0.03, "{} vs {} pixels", x.pixels, y.pixels);
+    }
+    // A coarse tensor the graph lacks is named with its key.
+    let bytes = colour_net(
+        64,
+        48,
+        &Tweak {
+            coarse: true,
+            key_value: Some(("kreisel.coarse_logits", "features_9")),
+            ..Tweak::default()
+        },
+    );
+    let e = SegNet::from_bytes(Path::new("nets/seg.onnx"), &bytes)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("nets/seg.onnx")
+            && e.contains("kreisel.coarse_logits")
+            && e.contains("features_9"),
+        "{e}"
+    );
+}
+
+#[test]
 fn informed_segmentation_only_finds_the_classes_said_present() {
     let mut p = perception(320, 240);
     let ids = p.class_ids(&["red_box"]).unwrap();

@@ -69,6 +69,7 @@ fn meta(classes: usize) -> NetMetadata {
             height: 8,
             ..InputSpec::default()
         },
+        coarse_logits: None,
     }
 }
 

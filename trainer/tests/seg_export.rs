@@ -95,6 +95,20 @@ fn default_net_burn_tract_and_onnxruntime_agree() {
     assert_eq!(meta.kind, NetKind::Segmentation);
     assert_eq!(meta.classes, classes());
     assert_eq!((meta.input.width, meta.input.height), (320, 240));
+    assert_eq!(meta.coarse_logits.as_deref(), Some("coarse_logits"));
+
+    // The robot's runtime cuts the graph at the coarse logits: burn's coarse logits, argmax
+    // at 1/4, agree with what the runtime's plan gives.
+    let seg =
+        kreisel_runtime::net::SegNet::from_bytes(std::path::Path::new("seg.onnx"), &bytes).unwrap();
+    assert_eq!(seg.logits_size(), (80, 60));
+    let x = Tensor::<4>::from_data(TensorData::new(input.clone(), [1, 3, 240, 320]), &device);
+    let coarse_burn = values(net.coarse_logits(x), "coarse logits").unwrap();
+    let mut session = seg.session().unwrap();
+    session.fill_input(|x| x.copy_from_slice(&input)).unwrap();
+    let coarse_tract = session.run(|l| l.to_vec()).unwrap();
+    let d = max_abs_diff(&coarse_burn, &coarse_tract);
+    assert!(d <= atol, "coarse logits: {d} > {atol}");
 
     peer::peer_check_within(
         &bytes,

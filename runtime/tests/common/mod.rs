@@ -19,6 +19,9 @@ pub struct Tweak {
     pub channels: Option<usize>,
     pub drop_key: Option<&'static str>,
     pub key_value: Option<(&'static str, &'static str)>,
+    /// Logits at half the input (a stride-2 convolution) scaled up by a final bilinear
+    /// `Resize`, named in `kreisel.coarse_logits` (as the trainer writes its nets).
+    pub coarse: bool,
 }
 
 pub const CLASSES: [&str; 3] = ["background", "red_box", "green_disc"];
@@ -81,6 +84,7 @@ pub fn colour_net(width: u32, height: u32, tweak: &Tweak) -> Vec<u8> {
             height,
             ..InputSpec::default()
         },
+        coarse_logits: tweak.coarse.then(|| "coarse_logits".to_string()),
     };
     let mut props = meta.to_props();
     if let Some(k) = tweak.drop_key {
@@ -89,6 +93,67 @@ pub fn colour_net(width: u32, height: u32, tweak: &Tweak) -> Vec<u8> {
     if let Some((k, v)) = tweak.key_value {
         props.insert(k.to_string(), v.to_string());
     }
+    let mut initializer = vec![
+        tensor("w", &[classes as i64, 3, 1, 1], &w),
+        tensor("b", &[classes as i64], &b),
+    ];
+    let node = if tweak.coarse {
+        initializer.push(pb::TensorProto {
+            name: "sizes".into(),
+            dims: vec![4],
+            data_type: 7,
+            raw_data: [1, classes as i64, h, wd]
+                .iter()
+                .flat_map(|v| v.to_le_bytes())
+                .collect(),
+            ..pb::TensorProto::default()
+        });
+        let attr = |name: &str, v: &str| pb::AttributeProto {
+            name: name.into(),
+            r#type: pb::attribute_proto::AttributeType::String as i32,
+            s: v.as_bytes().to_vec(),
+            ..pb::AttributeProto::default()
+        };
+        vec![
+            pb::NodeProto {
+                name: "conv".into(),
+                op_type: "Conv".into(),
+                input: vec![input.into(), "w".into(), "b".into()],
+                output: vec!["coarse_logits".into()],
+                attribute: vec![pb::AttributeProto {
+                    name: "strides".into(),
+                    r#type: pb::attribute_proto::AttributeType::Ints as i32,
+                    ints: vec![2, 2],
+                    ..pb::AttributeProto::default()
+                }],
+                ..pb::NodeProto::default()
+            },
+            pb::NodeProto {
+                name: "resize".into(),
+                op_type: "Resize".into(),
+                input: vec![
+                    "coarse_logits".into(),
+                    String::new(),
+                    String::new(),
+                    "sizes".into(),
+                ],
+                output: vec![output.into()],
+                attribute: vec![
+                    attr("mode", "linear"),
+                    attr("coordinate_transformation_mode", "half_pixel"),
+                ],
+                ..pb::NodeProto::default()
+            },
+        ]
+    } else {
+        vec![pb::NodeProto {
+            name: "conv".into(),
+            op_type: "Conv".into(),
+            input: vec![input.into(), "w".into(), "b".into()],
+            output: vec![output.into()],
+            ..pb::NodeProto::default()
+        }]
+    };
     let model = pb::ModelProto {
         ir_version: 8,
         opset_import: vec![pb::OperatorSetIdProto {
@@ -97,17 +162,8 @@ pub fn colour_net(width: u32, height: u32, tweak: &Tweak) -> Vec<u8> {
         }],
         graph: Some(pb::GraphProto {
             name: "colour".into(),
-            node: vec![pb::NodeProto {
-                name: "conv".into(),
-                op_type: "Conv".into(),
-                input: vec![input.into(), "w".into(), "b".into()],
-                output: vec![output.into()],
-                ..pb::NodeProto::default()
-            }],
-            initializer: vec![
-                tensor("w", &[classes as i64, 3, 1, 1], &w),
-                tensor("b", &[classes as i64], &b),
-            ],
+            node,
+            initializer,
             input: vec![value_info(input, &[1, 3, h, wd])],
             output: vec![value_info(output, &[1, classes as i64, h, wd])],
             ..pb::GraphProto::default()

@@ -310,6 +310,11 @@ impl GraphBuilder {
         }
     }
 
+    /// The first input of the last node added (e.g. the tensor a final `Resize` scales).
+    pub fn input_of_last_node(&self) -> Option<String> {
+        self.nodes.last().and_then(|n| n.input.first()).cloned()
+    }
+
     /// Declares `name` a graph output of `shape` (f32).
     pub fn output(&mut self, name: &str, shape: &[i64]) {
         self.outputs.push(value_info(name, shape));

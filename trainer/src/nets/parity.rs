@@ -104,6 +104,7 @@ pub fn graph_of(
             height: 8,
             ..InputSpec::default()
         },
+        coarse_logits: None,
     };
     Ok((encode(&g.finish("block", &meta)), out.dims))
 }

@@ -18,7 +18,9 @@ use burn::module::Module;
 use burn::nn::conv::Conv2d;
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
-use kreisel_models::onnx::{InputSpec, NetKind, NetMetadata, INPUT_NAME, SEG_OUTPUT_NAME};
+use kreisel_models::onnx::{
+    InputSpec, NetKind, NetMetadata, INPUT_NAME, SEG_COARSE_NAME, SEG_OUTPUT_NAME,
+};
 use serde::{Deserialize, Serialize};
 use tract_onnx::pb;
 
@@ -82,6 +84,7 @@ impl SegNetConfig {
             kind: NetKind::Segmentation,
             classes: self.classes.clone(),
             input: self.input.clone(),
+            coarse_logits: Some(SEG_COARSE_NAME.to_string()),
         }
     }
 }
@@ -156,7 +159,8 @@ impl SegNet {
 
     /// The ONNX model: input [`INPUT_NAME`] `[1, 3, height, width]` (normalised as
     /// `config.input` says), output [`SEG_OUTPUT_NAME`] `[1, classes, height, width]`, the
-    /// metadata of `config`. Call on the inference copy ([`Module::valid`]).
+    /// logits at 1/4 before the last `Resize` named [`SEG_COARSE_NAME`], the metadata of
+    /// `config` (with `kreisel.coarse_logits` naming that tensor). Call on the inference copy ([`Module::valid`]).
     pub fn export(&self, config: &SegNetConfig) -> Result<pb::ModelProto> {
         let (w, h) = (config.input.width as usize, config.input.height as usize);
         let mut g = GraphBuilder::new();
@@ -165,6 +169,11 @@ impl SegNet {
             [1, 3, h, w],
         );
         let out = self.onnx(&mut g, &input)?;
+        // The classifier's output, the last Resize's input: named so a runtime can stop there.
+        let coarse = g.input_of_last_node();
+        if let Some(c) = coarse {
+            g.rename(&c, SEG_COARSE_NAME);
+        }
         if out.dims != [1, config.classes.len(), h, w] {
             return Err(TrainError::invalid(
                 "segmentation net",
