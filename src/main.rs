@@ -58,6 +58,10 @@ struct EvalArgs {
     seed: u64,
     #[arg(long)]
     out: PathBuf,
+    /// Also write the first N scenes as `DIR/scenes/scene_NNN/{rgb.png, depth.png,
+    /// camera.json, truth_labels.png}` (inputs of `kreisel-perceive image`).
+    #[arg(long, default_value_t = 0)]
+    save_frames: usize,
 }
 
 #[derive(Subcommand)]
@@ -941,15 +945,17 @@ fn eval(a: EvalArgs) -> Result<()> {
         .collect::<Result<Vec<_>>>()?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("create `{}`", a.out.display()))?;
     let bar = ProgressBar::new(a.bins as u64);
-    let (report, sheet) = kreisel_trainer::eval::evaluate(
-        &a.models,
-        &objects,
-        a.bins,
-        a.seed,
-        &[],
-        3,
-        &mut |i, _| bar.set_position(i as u64 + 1),
-    )?;
+    let options = kreisel_trainer::eval::EvalOptions {
+        scenes: a.bins,
+        seed: a.seed,
+        examples: 3,
+        save_frames: (a.save_frames > 0).then(|| (a.out.join("scenes"), a.save_frames)),
+        ..Default::default()
+    };
+    let (report, sheet) =
+        kreisel_trainer::eval::evaluate(&a.models, &objects, &options, &mut |i, _| {
+            bar.set_position(i as u64 + 1)
+        })?;
     bar.finish_and_clear();
     if let Some(sheet) = sheet {
         kreisel_hal::fsutil::write_png_atomic(&a.out.join("eval_examples.png"), &sheet)?;

@@ -122,6 +122,8 @@ fn train_seg_resumes_after_a_kill_and_writes_the_nets_folder() {
         "5",
         "--out",
         eval.to_str().unwrap(),
+        "--save-frames",
+        "1",
     ]);
     let e = json(&eval.join("eval.json"));
     for key in ["miou", "miou_informed"] {
@@ -149,12 +151,31 @@ fn train_seg_resumes_after_a_kill_and_writes_the_nets_folder() {
     );
     let sheet = image::open(eval.join("eval_examples.png")).unwrap();
     assert_eq!((sheet.width(), sheet.height()), (1280, 960));
-    // The robot's binary over a capture folder: every stop, then a rerun that skips them.
+    // The robot's binary on a saved scene, and over a capture folder: every stop, then a
+    // rerun that skips them.
     let perceive = Path::new(env!("CARGO_BIN_EXE_kreisel")).with_file_name("kreisel-perceive");
     assert!(
         perceive.is_file(),
         "{} is built by `cargo test --workspace`",
         perceive.display()
+    );
+    let scene = eval.join("scenes/scene_000");
+    let o = std::process::Command::new(&perceive)
+        .args(["image", "--models", n, "--rgb"])
+        .arg(scene.join("rgb.png"))
+        .arg("--depth")
+        .arg(scene.join("depth.png"))
+        .arg("--camera")
+        .arg(scene.join("camera.json"))
+        .arg("--out")
+        .arg(tmp.path().join("one"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let one = json(&tmp.path().join("one/detections.json"));
+    assert_eq!(
+        (one["width"].as_u64(), one["height"].as_u64()),
+        (Some(640), Some(480))
     );
     let seen = tmp.path().join("seen");
     let cap = tmp.path().join("cap_brush");

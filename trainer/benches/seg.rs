@@ -195,8 +195,14 @@ fn main() {
         .iter()
         .map(|o| kreisel_sim::objects::load_object(o).expect("procedural object"))
         .collect();
-    let (eval, sheet) =
-        evaluate(&nets, &objects, bins, 0xB1_2026, &groups, 3, &mut |_, _| {}).expect("bin scenes");
+    let options = kreisel_trainer::eval::EvalOptions {
+        scenes: bins,
+        seed: 0xB1_2026,
+        groups,
+        examples: 3,
+        save_frames: Some((nets.join("bin_scenes"), 3)),
+    };
+    let (eval, sheet) = evaluate(&nets, &objects, &options, &mut |_, _| {}).expect("bin scenes");
     if let Some(sheet) = sheet {
         kreisel_hal::fsutil::write_png_atomic(&nets.join("bin_examples.png"), &sheet)
             .expect("bin_examples.png");

@@ -163,19 +163,60 @@ fn example_row(bin: &BinFrame, overlay: &RgbImage) -> RgbImage {
     row
 }
 
-/// Renders `scenes` bin scenes of stream `seed` holding `objects` and scores the nets of
-/// `models` on them; `groups` name sets of classes to report apart; the first `examples`
-/// scenes are drawn (the runtime's overlay beside the true labels, one row each);
-/// `progress` hears each scene done.
+/// What [`evaluate`] renders and keeps.
+#[derive(Debug, Clone, Default)]
+pub struct EvalOptions {
+    /// Number of bin scenes.
+    pub scenes: usize,
+    /// Their stream (one no training used).
+    pub seed: u64,
+    /// Named sets of classes reported apart.
+    pub groups: Vec<(String, Vec<String>)>,
+    /// The first this many scenes are drawn (the runtime's overlay beside the truth).
+    pub examples: usize,
+    /// The first `.1` scenes are written under `.0` as inputs of `kreisel-perceive image`
+    /// ([`save_scene`]).
+    pub save_frames: Option<(PathBuf, usize)>,
+}
+
+/// Writes a rendered scene as `kreisel-perceive image` reads it: `DIR/rgb.png`,
+/// `DIR/depth.png`, `DIR/camera.json`, and its truth apart in `DIR/truth_labels.png`.
+pub fn save_scene(bin: &BinFrame, dir: &Path) -> Result<()> {
+    use kreisel_hal::fsutil::{write_json_atomic, write_png_atomic};
+    std::fs::create_dir_all(dir).map_err(|e| TrainError::file("create", dir, e))?;
+    let k = bin.frame.intrinsics;
+    write_png_atomic(&dir.join("rgb.png"), &bin.frame.colour)?;
+    write_png_atomic(&dir.join("depth.png"), &bin.frame.depth)?;
+    write_png_atomic(&dir.join("truth_labels.png"), &bin.labels)?;
+    write_json_atomic(
+        &dir.join("camera.json"),
+        &kreisel_runtime::input::CameraFile {
+            fx: k.fx,
+            fy: k.fy,
+            cx: k.cx,
+            cy: k.cy,
+            width: k.width,
+            height: k.height,
+            depth_scale_m: bin.frame.depth_scale_m,
+        },
+    )?;
+    Ok(())
+}
+
+/// Renders `options.scenes` bin scenes holding `objects` and scores the nets of `models` on
+/// them; returns the report and the examples picture; `progress` hears each scene done.
 pub fn evaluate(
     models: &Path,
     objects: &[SimObject],
-    scenes: usize,
-    seed: u64,
-    groups: &[(String, Vec<String>)],
-    examples: usize,
+    options: &EvalOptions,
     progress: &mut dyn FnMut(usize, &Detections),
 ) -> Result<(EvalReport, Option<RgbImage>)> {
+    let (scenes, seed, groups, examples) = (
+        options.scenes,
+        options.seed,
+        &options.groups,
+        options.examples,
+    );
     let mut perception = Perception::load(models)?;
     let classes = perception.classes().to_vec();
     if objects.is_empty() {
@@ -219,6 +260,11 @@ pub fn evaluate(
     let mut rows: Vec<RgbImage> = Vec::new();
     for i in 0..scenes {
         let bin = render_bin_frame(objects, &class_of, seed, i as u64);
+        if let Some((dir, n)) = &options.save_frames {
+            if i < *n {
+                save_scene(&bin, &dir.join(format!("scene_{i:03}")))?;
+            }
+        }
         let d = perception.run(&bin.frame, &RunOptions::default())?;
         let labels = perception
             .labels()
