@@ -114,15 +114,26 @@ fn main() {
     match out {
         Ok(o) if o.status.success() => {
             let v: serde_json::Value = serde_json::from_slice(&o.stdout).expect("peer prints JSON");
+            let cut = v.get("coarse_threads").is_some();
             for t in ["1", "2"] {
                 let ort = v["threads"][t]["median_ms"].as_f64().unwrap_or(f64::NAN);
+                let plural = if t == "1" { "" } else { "s" };
                 println!(
-                    "  onnxruntime {} ({t} thread{}) segmentation {ort:>8.2} ms → tract / \
-                     onnxruntime = {:.2}×",
-                    v["onnxruntime"].as_str().unwrap_or("?"),
-                    if t == "1" { "" } else { "s" },
-                    seg / ort
+                    "  onnxruntime {} ({t} thread{plural}), whole file      {ort:>8.2} ms",
+                    v["onnxruntime"].as_str().unwrap_or("?")
                 );
+                if cut {
+                    let c = v["coarse_threads"][t]["median_ms"]
+                        .as_f64()
+                        .unwrap_or(f64::NAN);
+                    println!(
+                        "  onnxruntime ({t} thread{plural}), cut at coarse logits {c:>8.2} ms → \
+                         tract / onnxruntime on the same graph = {:.2}×",
+                        seg / c
+                    );
+                } else {
+                    println!("    tract / onnxruntime = {:.2}×", seg / ort);
+                }
             }
         }
         Ok(o) => panic!(

@@ -19,13 +19,36 @@ pub struct Component {
     pub touches_border: bool,
 }
 
-/// Finds components with buffers kept between frames.
+/// A horizontal run of one class in one row.
+#[derive(Debug, Clone, Copy)]
+struct Run {
+    y: u32,
+    x0: u32,
+    /// Exclusive.
+    x1: u32,
+    class: u8,
+}
+
+/// Finds components with buffers kept between frames: runs of equal labels per row, joined
+/// with the runs they touch in the row above (8-neighbourhood) by union-find, so the cost
+/// follows the number of runs, not of pixels.
 #[derive(Debug, Clone, Default)]
 pub struct Components {
     /// Per pixel: index + 1 of its component in the last result (0: background or too small).
     map: Vec<u32>,
-    stack: Vec<u32>,
-    pixels_of: Vec<u32>,
+    runs: Vec<Run>,
+    parent: Vec<u32>,
+    /// Per run: the index of its component among those found (`u32::MAX`: none yet).
+    slot: Vec<u32>,
+}
+
+fn root(parent: &mut [u32], mut i: u32) -> u32 {
+    while parent[i as usize] != i {
+        let p = parent[i as usize];
+        parent[i as usize] = parent[p as usize];
+        i = p;
+    }
+    i
 }
 
 impl Components {
@@ -39,84 +62,117 @@ impl Components {
         min_pixels: u64,
     ) -> Vec<Component> {
         let (w, h) = (width as usize, height as usize);
-        let n = w * h;
-        if labels.len() != n {
-            self.map.clear();
+        self.map.clear();
+        if labels.len() != w * h {
             return Vec::new();
         }
-        self.map.clear();
-        self.map.resize(n, 0);
-        let mut found: Vec<Component> = Vec::new();
-        // Component index + 1 of each pixel while searching (u32::MAX: dropped as too small).
-        for seed in 0..n {
-            let class = labels[seed];
-            if class == 0 || self.map[seed] != 0 {
-                continue;
-            }
-            let id = found.len() as u32 + 1;
-            self.stack.clear();
-            self.pixels_of.clear();
-            self.stack.push(seed as u32);
-            self.map[seed] = id;
-            let mut c = Component {
-                class_id: class,
-                pixels: 0,
-                bbox: [u32::MAX, u32::MAX, 0, 0],
-                centroid_px: [0.0, 0.0],
-                touches_border: false,
-            };
-            let (mut sx, mut sy) = (0f64, 0f64);
-            while let Some(p) = self.stack.pop() {
-                self.pixels_of.push(p);
-                let (x, y) = (p as usize % w, p as usize / w);
-                c.pixels += 1;
-                sx += x as f64 + 0.5;
-                sy += y as f64 + 0.5;
-                c.bbox[0] = c.bbox[0].min(x as u32);
-                c.bbox[1] = c.bbox[1].min(y as u32);
-                c.bbox[2] = c.bbox[2].max(x as u32);
-                c.bbox[3] = c.bbox[3].max(y as u32);
-                if x == 0 || y == 0 || x + 1 == w || y + 1 == h {
-                    c.touches_border = true;
+        self.map.resize(w * h, 0);
+        self.runs.clear();
+        self.parent.clear();
+        let mut prev = 0..0;
+        for y in 0..h {
+            let row = &labels[y * w..(y + 1) * w];
+            let start = self.runs.len();
+            let mut x = 0;
+            while x < w {
+                let c = row[x];
+                let x0 = x;
+                while x < w && row[x] == c {
+                    x += 1;
                 }
-                for dy in -1i64..=1 {
-                    for dx in -1i64..=1 {
-                        let (nx, ny) = (x as i64 + dx, y as i64 + dy);
-                        if (dx == 0 && dy == 0) || nx < 0 || ny < 0 {
-                            continue;
-                        }
-                        let (nx, ny) = (nx as usize, ny as usize);
-                        if nx >= w || ny >= h {
-                            continue;
-                        }
-                        let q = ny * w + nx;
-                        if labels[q] == class && self.map[q] == 0 {
-                            self.map[q] = id;
-                            self.stack.push(q as u32);
-                        }
+                if c != 0 {
+                    self.runs.push(Run {
+                        y: y as u32,
+                        x0: x0 as u32,
+                        x1: x as u32,
+                        class: c,
+                    });
+                    self.parent.push((self.runs.len() - 1) as u32);
+                }
+            }
+            // Join with the touching runs of the row above (diagonals included).
+            let mut j = prev.start;
+            for r in start..self.runs.len() {
+                let run = self.runs[r];
+                while j < prev.end && self.runs[j].x1 < run.x0 {
+                    j += 1;
+                }
+                let mut k = j;
+                while k < prev.end && self.runs[k].x0 <= run.x1 {
+                    if self.runs[k].class == run.class {
+                        let (a, b) = (
+                            root(&mut self.parent, r as u32),
+                            root(&mut self.parent, k as u32),
+                        );
+                        // The older root stays: components keep raster order of discovery.
+                        let (lo, hi) = if a < b { (a, b) } else { (b, a) };
+                        self.parent[hi as usize] = lo;
                     }
+                    k += 1;
                 }
             }
-            if c.pixels >= min_pixels.max(1) {
-                c.centroid_px = [sx / c.pixels as f64, sy / c.pixels as f64];
-                found.push(c);
-            } else {
-                for &p in &self.pixels_of {
-                    self.map[p as usize] = u32::MAX;
-                }
+            prev = start..self.runs.len();
+        }
+        // Statistics per component, in order of each one's first run.
+        let mut found: Vec<(Component, f64, f64)> = Vec::new();
+        self.slot.clear();
+        self.slot.resize(self.runs.len(), u32::MAX);
+        for r in 0..self.runs.len() {
+            let root = root(&mut self.parent, r as u32) as usize;
+            if self.slot[root] == u32::MAX {
+                self.slot[root] = found.len() as u32;
+                found.push((
+                    Component {
+                        class_id: self.runs[r].class,
+                        pixels: 0,
+                        bbox: [u32::MAX, u32::MAX, 0, 0],
+                        centroid_px: [0.0, 0.0],
+                        touches_border: false,
+                    },
+                    0.0,
+                    0.0,
+                ));
+            }
+            let Run { y, x0, x1, .. } = self.runs[r];
+            let (c, sx, sy) = &mut found[self.slot[root] as usize];
+            let len = u64::from(x1 - x0);
+            c.pixels += len;
+            *sx += len as f64 * (f64::from(x0) + f64::from(x1)) / 2.0;
+            *sy += len as f64 * (f64::from(y) + 0.5);
+            c.bbox[0] = c.bbox[0].min(x0);
+            c.bbox[1] = c.bbox[1].min(y);
+            c.bbox[2] = c.bbox[2].max(x1 - 1);
+            c.bbox[3] = c.bbox[3].max(y);
+            if x0 == 0 || x1 as usize == w || y == 0 || y as usize + 1 == h {
+                c.touches_border = true;
             }
         }
-        // Largest first; the map follows the new order.
-        let mut order: Vec<usize> = (0..found.len()).collect();
-        order.sort_by(|&a, &b| found[b].pixels.cmp(&found[a].pixels).then(a.cmp(&b)));
-        let mut rank = vec![0u32; found.len() + 1];
+        // Largest first among those large enough; ties keep the order of discovery.
+        let mut order: Vec<usize> = (0..found.len())
+            .filter(|&i| found[i].0.pixels >= min_pixels.max(1))
+            .collect();
+        order.sort_by(|&a, &b| found[b].0.pixels.cmp(&found[a].0.pixels).then(a.cmp(&b)));
+        let mut rank = vec![0u32; found.len()];
         for (new, &old) in order.iter().enumerate() {
-            rank[old + 1] = new as u32 + 1;
+            rank[old] = new as u32 + 1;
         }
-        for m in self.map.iter_mut() {
-            *m = if *m == u32::MAX { 0 } else { rank[*m as usize] };
+        for r in 0..self.runs.len() {
+            let root = root(&mut self.parent, r as u32) as usize;
+            let k = rank[self.slot[root] as usize];
+            if k > 0 {
+                let Run { y, x0, x1, .. } = self.runs[r];
+                let base = y as usize * w;
+                self.map[base + x0 as usize..base + x1 as usize].fill(k);
+            }
         }
-        order.into_iter().map(|i| found[i].clone()).collect()
+        order
+            .into_iter()
+            .map(|i| {
+                let (mut c, sx, sy) = found[i].clone();
+                c.centroid_px = [sx / c.pixels as f64, sy / c.pixels as f64];
+                c
+            })
+            .collect()
     }
 
     /// Per pixel: index + 1 of its component in the last [`Self::find`] (0: none).
@@ -209,7 +265,7 @@ mod tests {
         ];
         let mut cc = Components::default();
         let found = cc.find(&labels, 5, 4, 1);
-        // The lone 1 at (2, 2) touches (1, 1)? No: (1, 1) is 0; it touches (1, 0)? Not adjacent.
+        // The lone 1 at (2, 2) has no class-1 neighbour: (1, 1) is background.
         assert_eq!(found.len(), 4, "{found:?}");
         assert_eq!((found[0].class_id, found[0].pixels), (1, 3));
         assert_eq!((found[1].class_id, found[1].pixels), (2, 3));
@@ -226,6 +282,72 @@ mod tests {
         let diag = [1, 0, 0, 1];
         assert_eq!(cc.find(&diag, 2, 2, 1).len(), 1);
         assert!(cc.find(&diag, 3, 2, 1).is_empty(), "wrong size: nothing");
+    }
+
+    /// The run-based search against a plain flood fill on random label maps.
+    #[test]
+    fn runs_and_union_find_agree_with_a_flood_fill() {
+        let (w, h) = (37usize, 23usize);
+        let mut s = 0x9E37_79B9_7F4A_7C15u64;
+        for round in 0..50u32 {
+            let labels: Vec<u8> = (0..w * h)
+                .map(|_| {
+                    s ^= s << 13;
+                    s ^= s >> 7;
+                    s ^= s << 17;
+                    // Few classes and much background make larger, winding components.
+                    [0, 0, 1, 2][(s % 4) as usize]
+                        * u8::from(round.is_multiple_of(2) || !s.is_multiple_of(3))
+                })
+                .collect();
+            let mut cc = Components::default();
+            let found = cc.find(&labels, w as u32, h as u32, 1);
+            // Flood fill reference.
+            let mut seen = vec![0u32; w * h];
+            let mut sizes = Vec::new();
+            for seed in 0..w * h {
+                if labels[seed] == 0 || seen[seed] != 0 {
+                    continue;
+                }
+                sizes.push(0u64);
+                let id = sizes.len() as u32;
+                let mut stack = vec![seed];
+                seen[seed] = id;
+                while let Some(p) = stack.pop() {
+                    *sizes.last_mut().unwrap() += 1;
+                    let (x, y) = ((p % w) as i64, (p / w) as i64);
+                    for dy in -1..=1 {
+                        for dx in -1..=1 {
+                            let (nx, ny) = (x + dx, y + dy);
+                            if nx < 0 || ny < 0 || nx >= w as i64 || ny >= h as i64 {
+                                continue;
+                            }
+                            let q = ny as usize * w + nx as usize;
+                            if labels[q] == labels[p] && seen[q] == 0 {
+                                seen[q] = id;
+                                stack.push(q);
+                            }
+                        }
+                    }
+                }
+            }
+            let mut want = sizes.clone();
+            want.sort_unstable_by(|a, b| b.cmp(a));
+            let got: Vec<u64> = found.iter().map(|c| c.pixels).collect();
+            assert_eq!(got, want, "round {round}");
+            // Same partition: pixels share a component exactly when the reference says so.
+            for p in 0..w * h {
+                for q in [p + 1, p + w] {
+                    if q < w * h {
+                        assert_eq!(
+                            cc.map()[p] == cc.map()[q],
+                            seen[p] == seen[q],
+                            "round {round}, pixels {p} {q}"
+                        );
+                    }
+                }
+            }
+        }
     }
 
     #[test]
