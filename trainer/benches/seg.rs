@@ -11,9 +11,12 @@
 //! `WORK/nets*/seg_report.json`. With `--grow`, the last two objects are left out of a first
 //! training and added with `--from` (time and mIoU against the full training).
 //!
-//! Afterwards the exported `seg.onnx` runs in tract on `--bins` (default 24) freshly rendered
-//! bin scenes of new seeds (`train::bins`); classes named in `--bin-exclude` are kept out of
-//! the training backgrounds, so they were only ever pasted, and are reported apart.
+//! Afterwards the exported `seg.onnx` runs through the robot's runtime (`kreisel_runtime::
+//! Perception`, tract) on `--bins` (default 24) freshly rendered bin scenes of new seeds
+//! (`kreisel_trainer::eval`, as `kreisel eval`; `WORK/nets*/bin_eval.json`, `bin_examples.png`,
+//! and the first three scenes as `kreisel-perceive image` inputs in `bin_scenes/`); classes named
+//! in `--bin-exclude` are kept out of the training backgrounds, so they were only ever pasted,
+//! and are reported apart.
 
 use kreisel_trainer::eval::evaluate;
 use kreisel_trainer::object_model::{build_object_model, ObjectModelOptions};
