@@ -27,27 +27,6 @@ fn median(mut v: Vec<f64>) -> f64 {
     v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
 }
 
-fn pattern_frame() -> kreisel_hal::frame::RgbdFrame {
-    let (w, h) = (640, 480);
-    kreisel_hal::frame::RgbdFrame {
-        frame_number: 0,
-        colour: image::RgbImage::from_fn(w, h, |x, y| {
-            let v = (x * 7 + y * 13) ^ (x * y / 5);
-            image::Rgb([
-                (v % 256) as u8,
-                ((v / 3) % 256) as u8,
-                ((x + y) % 256) as u8,
-            ])
-        }),
-        depth: kreisel_hal::frame::DepthImage::from_fn(w, h, |_, y| image::Luma([6400 + y as u16])),
-        depth_scale_m: 1.0 / 8000.0,
-        intrinsics: kreisel_hal::geometry::Intrinsics::from_hfov(w, h, 68f64.to_radians()),
-        device_time_ns: 0,
-        host_time_ns: 0,
-        truth: None,
-    }
-}
-
 fn main() {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
     let models = arg("--models").map_or(root.join("models/zoo"), PathBuf::from);
@@ -57,7 +36,7 @@ fn main() {
             let cam = CameraFile::read(c.as_ref()).expect("camera file");
             read_frame(r.as_ref(), d.as_ref(), &cam).expect("frame files")
         }
-        _ => pattern_frame(),
+        _ => kreisel_runtime::input::pattern_frame(),
     };
     let mut p = Perception::load(&models).expect("nets");
     let meta = p.seg().metadata().clone();

@@ -169,3 +169,35 @@ pub fn capture_frame(folder: &CaptureFolder, stop: &StoredFrame) -> Result<RgbdF
         truth: None,
     })
 }
+
+/// A deterministic 640 × 480 frame for timing when no files are given (`kreisel-perceive
+/// bench`, the latency bench): textured colour, a slanted depth plane with holes. The nets'
+/// cost does not depend on the pixels; the instance stage does, so real frames measure it.
+pub fn pattern_frame() -> RgbdFrame {
+    let (w, h) = (640, 480);
+    let colour = image::RgbImage::from_fn(w, h, |x, y| {
+        let v = (x * 7 + y * 13) ^ (x * y / 5);
+        image::Rgb([
+            (v % 256) as u8,
+            ((v / 3) % 256) as u8,
+            ((x + y) % 256) as u8,
+        ])
+    });
+    let depth = kreisel_hal::frame::DepthImage::from_fn(w, h, |x, y| {
+        image::Luma([if (x * 31 + y * 17) % 97 == 0 {
+            0
+        } else {
+            6400 + y as u16 * 4
+        }])
+    });
+    RgbdFrame {
+        frame_number: 0,
+        colour,
+        depth,
+        depth_scale_m: 1.0 / 8000.0,
+        intrinsics: kreisel_hal::geometry::Intrinsics::from_hfov(w, h, 68f64.to_radians()),
+        device_time_ns: 0,
+        host_time_ns: 0,
+        truth: None,
+    }
+}

@@ -30,7 +30,7 @@ pub struct SegNet {
 }
 
 /// The `metadata_props` of an ONNX model as tract read them (`kreisel.kind`, …).
-fn metadata_props(model: &InferenceModel) -> BTreeMap<String, String> {
+fn props_of(model: &InferenceModel) -> BTreeMap<String, String> {
     model
         .properties
         .iter()
@@ -47,12 +47,16 @@ fn metadata_props(model: &InferenceModel) -> BTreeMap<String, String> {
         .collect()
 }
 
+/// Every `metadata_props` entry of the ONNX `bytes` (for a file called `path`), key → value.
+pub fn metadata_props(path: &Path, bytes: &[u8]) -> Result<BTreeMap<String, String>> {
+    Ok(props_of(&parse(path, bytes)?))
+}
+
 /// Reads the `kreisel.*` metadata of the ONNX `bytes` (for a file called `path`).
 pub fn read_metadata(path: &Path, bytes: &[u8]) -> Result<NetMetadata> {
-    let model = parse(path, bytes)?;
     Ok(NetMetadata::from_props(
         &path.display().to_string(),
-        &metadata_props(&model),
+        &metadata_props(path, bytes)?,
     )?)
 }
 
@@ -73,7 +77,7 @@ impl SegNet {
     pub fn from_bytes(path: &Path, bytes: &[u8]) -> Result<Self> {
         let model = parse(path, bytes)?;
         let file = path.display().to_string();
-        let meta = NetMetadata::from_props(&file, &metadata_props(&model))?;
+        let meta = NetMetadata::from_props(&file, &props_of(&model))?;
         if meta.kind != NetKind::Segmentation {
             return Err(kreisel_models::onnx::MetadataError {
                 file,

@@ -48,6 +48,13 @@ pub enum PoseStatus {
 }
 
 impl PoseStatus {
+    /// The value in `detections.json` (`no_pose_net`, …).
+    pub fn name(self) -> &'static str {
+        match self {
+            PoseStatus::NoPoseNet => "no_pose_net",
+        }
+    }
+
     /// The reason in words.
     pub fn reason(self) -> &'static str {
         match self {
@@ -99,6 +106,23 @@ pub struct StageTimes {
     /// The pose network and the 6D poses.
     pub pose_ms: f64,
     pub total_ms: f64,
+}
+
+impl StageTimes {
+    /// The mean of each stage over `all` (zeros for none).
+    pub fn mean(all: &[StageTimes]) -> StageTimes {
+        let n = all.len().max(1) as f64;
+        let mut m = StageTimes::default();
+        for t in all {
+            m.resize_ms += t.resize_ms / n;
+            m.segmentation_ms += t.segmentation_ms / n;
+            m.labels_ms += t.labels_ms / n;
+            m.instances_ms += t.instances_ms / n;
+            m.pose_ms += t.pose_ms / n;
+            m.total_ms += t.total_ms / n;
+        }
+        m
+    }
 }
 
 /// What one frame gave.
@@ -227,7 +251,7 @@ impl Perception {
                 format!("the colour image is {fw}×{fh}: empty"),
             ));
         }
-        let meta = self.seg.metadata().clone();
+        let meta = self.seg.metadata();
         let (nw, nh) = (meta.input.width, meta.input.height);
         let mut warnings = Vec::new();
         let aspect = |w: u32, h: u32| f64::from(w) / f64::from(h);
@@ -343,7 +367,7 @@ impl Perception {
         Ok(Detections {
             width: fw,
             height: fh,
-            classes: meta.classes,
+            classes: meta.classes.clone(),
             present,
             instances,
             boundary_pixels: boundary,

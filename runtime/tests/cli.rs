@@ -35,25 +35,43 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
+/// `kreisel-perceive image` on the files of `setup(d)`, with `camera` and `depth` in place of
+/// its own, into `out`, naming `present` classes.
+fn image(
+    d: &Path,
+    camera: &Path,
+    depth: &Path,
+    out: &Path,
+    present: Option<&str>,
+) -> std::process::Output {
+    let (nets, rgb) = (d.join("nets"), d.join("rgb.png"));
+    let mut args = vec![
+        "image",
+        "--models",
+        s(&nets),
+        "--rgb",
+        s(&rgb),
+        "--depth",
+        s(depth),
+        "--camera",
+        s(camera),
+        "--out",
+        s(out),
+    ];
+    if let Some(p) = present {
+        args.extend(["--present", p]);
+    }
+    perceive(&args)
+}
+
 #[test]
 fn image_writes_detections_labels_and_overlay() {
     let tmp = tempfile::tempdir().unwrap();
     let d = tmp.path();
     setup(d);
     let out = d.join("out");
-    let o = perceive(&[
-        "image",
-        "--models",
-        s(&d.join("nets")),
-        "--rgb",
-        s(&d.join("rgb.png")),
-        "--depth",
-        s(&d.join("depth.png")),
-        "--camera",
-        s(&d.join("camera.json")),
-        "--out",
-        s(&out),
-    ]);
+    let (camera, depth) = (d.join("camera.json"), d.join("depth.png"));
+    let o = image(d, &camera, &depth, &out, None);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let json: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("detections.json")).unwrap()).unwrap();
@@ -73,21 +91,7 @@ fn image_writes_detections_labels_and_overlay() {
     let overlay = image::open(out.join("overlay.png")).unwrap();
     assert_eq!((overlay.width(), overlay.height()), (640, 480));
     // Informed: only the disc is present.
-    let o = perceive(&[
-        "image",
-        "--models",
-        s(&d.join("nets")),
-        "--rgb",
-        s(&d.join("rgb.png")),
-        "--depth",
-        s(&d.join("depth.png")),
-        "--camera",
-        s(&d.join("camera.json")),
-        "--out",
-        s(&d.join("informed")),
-        "--present",
-        "green_disc",
-    ]);
+    let o = image(d, &camera, &depth, &d.join("informed"), Some("green_disc"));
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let json: serde_json::Value =
         serde_json::from_slice(&std::fs::read(d.join("informed/detections.json")).unwrap())
@@ -102,24 +106,7 @@ fn bad_inputs_are_named() {
     let d = tmp.path();
     setup(d);
     let run = |camera: &Path, depth: &Path, present: Option<&str>| {
-        let mut args = vec![
-            "image".to_string(),
-            "--models".into(),
-            s(&d.join("nets")).into(),
-            "--rgb".into(),
-            s(&d.join("rgb.png")).into(),
-            "--depth".into(),
-            s(depth).into(),
-            "--camera".into(),
-            s(camera).into(),
-            "--out".into(),
-            s(&d.join("bad")).into(),
-        ];
-        if let Some(p) = present {
-            args.extend(["--present".into(), p.into()]);
-        }
-        let refs: Vec<&str> = args.iter().map(String::as_str).collect();
-        let o = perceive(&refs);
+        let o = image(d, camera, depth, &d.join("bad"), present);
         assert!(!o.status.success());
         String::from_utf8_lossy(&o.stderr).to_string()
     };

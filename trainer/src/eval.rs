@@ -278,11 +278,9 @@ pub fn evaluate(
         }
         match_instances(&bin, &d, perception.instance_map(), &mut tally);
         for inst in &d.instances {
-            let key = serde_json::to_value(inst.pose_status)
-                .ok()
-                .and_then(|v| v.as_str().map(str::to_string))
-                .unwrap_or_default();
-            *pose_status.entry(key).or_insert(0) += 1;
+            *pose_status
+                .entry(inst.pose_status.name().to_string())
+                .or_insert(0) += 1;
         }
         times.push(d.times);
         let mut present: Vec<u8> = bin
@@ -360,16 +358,6 @@ pub fn evaluate(
             },
         );
     }
-    let mut mean = StageTimes::default();
-    let k = times.len().max(1) as f64;
-    for t in &times {
-        mean.resize_ms += t.resize_ms / k;
-        mean.segmentation_ms += t.segmentation_ms / k;
-        mean.labels_ms += t.labels_ms / k;
-        mean.instances_ms += t.instances_ms / k;
-        mean.pose_ms += t.pose_ms / k;
-        mean.total_ms += t.total_ms / k;
-    }
     let sheet = (!rows.is_empty()).then(|| {
         let (w, h) = rows[0].dimensions();
         let mut sheet = RgbImage::new(w, h * rows.len() as u32);
@@ -391,7 +379,7 @@ pub fn evaluate(
         overall: PoseFigures::default(),
         groups: out_groups,
         pose_status,
-        runtime_ms: mean,
+        runtime_ms: StageTimes::mean(&times),
     };
     Ok((report, sheet))
 }

@@ -202,20 +202,6 @@ struct CaptureReport {
     mean_times: StageTimes,
 }
 
-fn mean_times(all: &[StageTimes]) -> StageTimes {
-    let n = all.len().max(1) as f64;
-    let mut m = StageTimes::default();
-    for t in all {
-        m.resize_ms += t.resize_ms / n;
-        m.segmentation_ms += t.segmentation_ms / n;
-        m.labels_ms += t.labels_ms / n;
-        m.instances_ms += t.instances_ms / n;
-        m.pose_ms += t.pose_ms / n;
-        m.total_ms += t.total_ms / n;
-    }
-    m
-}
-
 #[derive(Serialize)]
 struct StageStats {
     mean_ms: f64,
@@ -234,37 +220,6 @@ fn stats(mut v: Vec<f64>) -> StageStats {
         mean_ms: v.iter().sum::<f64>() / v.len().max(1) as f64,
         median_ms: at(0.5),
         p95_ms: at(0.95),
-    }
-}
-
-/// A deterministic 640 × 480 frame for timing when no files are given: textured colour, a
-/// slanted depth plane with holes.
-fn synthetic_frame() -> RgbdFrame {
-    let (w, h) = (640, 480);
-    let colour = image::RgbImage::from_fn(w, h, |x, y| {
-        let v = (x * 7 + y * 13) ^ (x * y / 5);
-        image::Rgb([
-            (v % 256) as u8,
-            ((v / 3) % 256) as u8,
-            ((x + y) % 256) as u8,
-        ])
-    });
-    let depth = kreisel_hal::frame::DepthImage::from_fn(w, h, |x, y| {
-        image::Luma([if (x * 31 + y * 17) % 97 == 0 {
-            0
-        } else {
-            6400 + y as u16 * 4
-        }])
-    });
-    RgbdFrame {
-        frame_number: 0,
-        colour,
-        depth,
-        depth_scale_m: 1.0 / 8000.0,
-        intrinsics: kreisel_hal::geometry::Intrinsics::from_hfov(w, h, 68f64.to_radians()),
-        device_time_ns: 0,
-        host_time_ns: 0,
-        truth: None,
     }
 }
 
@@ -319,7 +274,7 @@ fn run(cli: Cli) -> Result<()> {
                 frames: stops.len(),
                 skipped_done: skipped,
                 instances_per_class: per_class,
-                mean_times: mean_times(&times),
+                mean_times: StageTimes::mean(&times),
             };
             write_json_atomic(&out.join("perceive.json"), &report)?;
             println!(
@@ -368,7 +323,7 @@ fn run(cli: Cli) -> Result<()> {
             let (mut p, options) = open(&nets)?;
             let frame = match (rgb, depth, camera) {
                 (Some(r), Some(d), Some(c)) => read_frame(&r, &d, &CameraFile::read(&c)?)?,
-                (None, None, None) => synthetic_frame(),
+                (None, None, None) => kreisel_runtime::input::pattern_frame(),
                 _ => bail!("--rgb, --depth and --camera go together"),
             };
             for _ in 0..5 {

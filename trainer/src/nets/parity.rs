@@ -39,26 +39,13 @@ pub fn run_tract(bytes: &[u8], inputs: &[(&[f32], [usize; 4])]) -> Result<(Vec<f
     Ok((data, t.shape().to_vec()))
 }
 
-/// The `metadata_props` of the ONNX `bytes` as tract reads them (`kreisel.kind`, …).
+/// The `metadata_props` of the ONNX `bytes` as tract reads them (`kreisel.kind`, …): the
+/// runtime's own reader.
 pub fn metadata_props(bytes: &[u8]) -> Result<std::collections::BTreeMap<String, String>> {
-    use tract_onnx::prelude::*;
-    let model = tract_onnx::onnx()
-        .model_for_read(&mut std::io::Cursor::new(bytes))
-        .map_err(|e| TrainError::invalid("tract", format!("{e:#}")))?;
-    Ok(model
-        .properties
-        .iter()
-        .filter_map(|(k, v)| {
-            let key = k.strip_prefix("onnx.metadata_props.")?;
-            let value = v
-                .try_as_plain_ram()
-                .ok()?
-                .to_scalar::<String>()
-                .ok()?
-                .clone();
-            Some((key.to_string(), value))
-        })
-        .collect())
+    Ok(kreisel_runtime::net::metadata_props(
+        std::path::Path::new("<ONNX bytes>"),
+        bytes,
+    )?)
 }
 
 /// Largest absolute difference of two equally long slices (infinite when lengths differ or a
