@@ -76,6 +76,103 @@ enum TrainCommand {
     /// `NETS_DIR/seg.onnx`, `seg_report.json`, `seg_curves.png` and a checkpoint. Rerun the same
     /// command to resume a killed training or to train on to a larger budget.
     Seg(SegArgs),
+    /// Train the pose net (thesis chapter 5) on the pose samples of a dataset of `train synth`,
+    /// on the features of the segmentation net in `--seg`; writes `NETS_DIR/pose.onnx`,
+    /// `pose_report.json` (validation medians per class at the 320-px crop scale),
+    /// `pose_curves.png` and the feature cache.
+    Pose(PoseArgs),
+    /// The thesis's pose experiments (7.1.1–7.1.8) on one dataset: `DIR/report.md` with
+    /// Kreisel's numbers beside the thesis's, and the curves as PNG.
+    PoseExperiments(PoseExperimentArgs),
+}
+
+#[derive(Clone, Copy, PartialEq, ValueEnum)]
+enum Variant {
+    /// One output block for every class.
+    Single,
+    /// One output block per class.
+    Multi,
+}
+
+#[derive(Args)]
+struct PoseArgs {
+    /// The dataset folder (from `kreisel train synth`).
+    dataset: PathBuf,
+    /// The nets folder holding the trained segmentation net (`seg_net.json`,
+    /// `seg.safetensors`) whose features the pose net reads.
+    #[arg(long)]
+    seg: PathBuf,
+    /// Where the pose net goes (may be the --seg folder).
+    #[arg(long)]
+    out: PathBuf,
+    /// Train for at most this many minutes (validation included; default 5 when --epochs is
+    /// not given either).
+    #[arg(long)]
+    minutes: Option<f64>,
+    /// Train for at most this many epochs.
+    #[arg(long)]
+    epochs: Option<u32>,
+    /// Output layout: `multi` (a block per class) or `single`.
+    #[arg(long, value_enum, default_value = "multi")]
+    variant: Variant,
+    /// Start from the pose net in this nets folder (its classes must begin the dataset's):
+    /// its weights are retained, new blocks copied from the old ones.
+    #[arg(long)]
+    from: Option<PathBuf>,
+    /// With --from: share of the old classes' samples used per epoch.
+    #[arg(long, default_value_t = 0.25)]
+    old_share: f64,
+    /// Side of the crop the net reads, pixels (errors are reported at 320).
+    #[arg(long, default_value_t = 128)]
+    input_px: u32,
+    /// Output x, y unscaled (pixels of the input crop) instead of in [-1, 1].
+    #[arg(long)]
+    unscaled: bool,
+    /// β of the loss (weighted form: β·xy + (1 − β)·q; inverse form: xy / β + q). Default 0.5
+    /// for the weighted form, 100 for the inverse one.
+    #[arg(long)]
+    beta: Option<f64>,
+    /// The loss form of thesis chapter 5 (xy / β + q) instead of 7.1.5's.
+    #[arg(long)]
+    inverse_loss: bool,
+    /// Train on samples without a synthetic occluder only.
+    #[arg(long)]
+    no_occlusion: bool,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Samples per step.
+    #[arg(long, default_value_t = 32)]
+    batch: usize,
+    /// Adam's learning rate (decayed over the budget).
+    #[arg(long, default_value_t = 1e-3)]
+    learning_rate: f64,
+    /// Compute threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+#[derive(Args)]
+struct PoseExperimentArgs {
+    /// The dataset folder (from `kreisel train synth`).
+    dataset: PathBuf,
+    /// The nets folder holding the trained segmentation net.
+    #[arg(long)]
+    seg: PathBuf,
+    /// Where the report, the curves and each experiment's runs go.
+    #[arg(long)]
+    out: PathBuf,
+    /// Epochs of each training run.
+    #[arg(long, default_value_t = 12)]
+    epochs: u32,
+    /// Side of the crop the nets read, pixels.
+    #[arg(long, default_value_t = 128)]
+    input_px: u32,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Run only these experiments (comma-separated: blocks, occlusion, orientations, scaling,
+    /// unseen, invariance, retain); all by default.
+    #[arg(long, value_delimiter = ',')]
+    only: Vec<String>,
 }
 
 #[derive(Args)]
@@ -488,6 +585,8 @@ fn run(cli: Cli) -> Result<()> {
         Command::Train(TrainCommand::Model(a)) => train_model(a),
         Command::Train(TrainCommand::Synth(a)) => train_synth(a),
         Command::Train(TrainCommand::Seg(a)) => train_seg(a),
+        Command::Train(TrainCommand::Pose(a)) => train_pose(a),
+        Command::Train(TrainCommand::PoseExperiments(a)) => pose_experiments(a),
         Command::Eval(a) => eval(a),
     }
 }
@@ -759,6 +858,114 @@ fn train_seg(a: SegArgs) -> Result<()> {
         report.export.max_abs_diff,
         a.out.join("seg.onnx").display()
     );
+    Ok(())
+}
+
+fn compute_threads(threads: Option<usize>) -> Result<()> {
+    if let Some(n) = threads {
+        // burn's CPU backend computes on rayon's global pool.
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(n.max(1))
+            .build_global()
+            .context("--threads: starting the compute pool")?;
+    }
+    Ok(())
+}
+
+fn train_pose(a: PoseArgs) -> Result<()> {
+    use kreisel_models::pose::{PoseBlocks, XyScaling};
+    use kreisel_trainer::train::pose::{train_pose, LossForm, Occlusion, PoseTrainConfig};
+    let loss = if a.inverse_loss {
+        LossForm::Inverse
+    } else {
+        LossForm::Weighted
+    };
+    let config = PoseTrainConfig {
+        seed: a.seed,
+        epochs: a.epochs,
+        minutes: a.minutes,
+        batch: a.batch,
+        learning_rate: a.learning_rate,
+        blocks: match a.variant {
+            Variant::Single => PoseBlocks::Single,
+            Variant::Multi => PoseBlocks::Multi,
+        },
+        xy: if a.unscaled {
+            XyScaling::Pixels
+        } else {
+            XyScaling::Unit
+        },
+        loss,
+        beta: a.beta.unwrap_or(match loss {
+            LossForm::Weighted => 0.5,
+            LossForm::Inverse => 100.0,
+        }),
+        input_px: a.input_px,
+        train_occlusion: if a.no_occlusion {
+            Occlusion::Without
+        } else {
+            Occlusion::All
+        },
+        from: a.from.clone(),
+        old_share: a.old_share,
+        ..PoseTrainConfig::default()
+    };
+    compute_threads(a.threads)?;
+    let bars = SynthBars {
+        bar: std::sync::Mutex::new(None),
+    };
+    let report = train_pose(&a.dataset, &a.seg, &a.out, &config, &bars)
+        .with_context(|| format!("training the pose net into {}", a.out.display()))?;
+    if let Some(bar) = bars.bar.lock().unwrap_or_else(|e| e.into_inner()).take() {
+        bar.finish();
+    }
+    let f = |v: Option<f64>| v.map_or("—".to_string(), |v| format!("{v:.2}"));
+    println!(
+        "{:<20} {:>9} {:>9} {:>9} {:>9}",
+        "class", "px", "deg", "px unocc", "deg unocc"
+    );
+    for (name, c) in &report.per_class {
+        println!(
+            "{name:<20} {:>9} {:>9} {:>9} {:>9}",
+            f(c.all.median_px),
+            f(c.all.median_deg),
+            f(c.unoccluded.median_px),
+            f(c.unoccluded.median_deg)
+        );
+    }
+    println!(
+        "val median {} px, {}° (320-px scale) after {:.1} epochs, {:.1} s per epoch, {:.0} samples/s; features {:.0} s{}; export: tract within {:.1e} of burn → {}",
+        f(report.overall.all.median_px),
+        f(report.overall.all.median_deg),
+        report.epochs,
+        report.epoch_seconds,
+        report.samples_per_s,
+        report.feature_seconds,
+        if report.feature_cache_reused { " (cache reused)" } else { "" },
+        report.export.max_abs_diff,
+        a.out.join("pose.onnx").display()
+    );
+    Ok(())
+}
+
+fn pose_experiments(a: PoseExperimentArgs) -> Result<()> {
+    use kreisel_trainer::train::pose_experiments::{run_experiments, ExperimentConfig};
+    let config = ExperimentConfig {
+        epochs: a.epochs,
+        input_px: a.input_px,
+        seed: a.seed,
+        only: a.only.clone(),
+    };
+    let bars = SynthBars {
+        bar: std::sync::Mutex::new(None),
+    };
+    let summary = run_experiments(&a.dataset, &a.seg, &a.out, &config, &bars)
+        .with_context(|| format!("running the pose experiments into {}", a.out.display()))?;
+    if let Some(bar) = bars.bar.lock().unwrap_or_else(|e| e.into_inner()).take() {
+        bar.finish();
+    }
+    println!("{summary}");
+    println!("→ {}", a.out.join("report.md").display());
     Ok(())
 }
 

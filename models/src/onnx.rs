@@ -9,6 +9,7 @@
 //! | `kreisel.kind` | `segmentation` or `pose` ([`NetKind`]) |
 //! | `kreisel.classes` | JSON list of class names, index = class id, `"background"` at 0 |
 //! | `kreisel.input` | JSON [`InputSpec`]: `width`, `height`, `layout` (`NCHW`), `mean`, `std`, `pixel_scale` |
+//! | `kreisel.pose` | pose nets only: JSON [`crate::pose::PoseSpec`] (block layout, `x, y` scaling, each class's crop size, reference distance, symmetry and diameter) |
 //! | `kreisel.coarse_logits` | optional: the name of the tensor holding the logits before the graph's last `Resize` (bilinear, half-pixel) to the input size |
 //!
 //! The input tensor is `image` (`1 × 3 × height × width`, f32, the pixels normalised by
@@ -37,6 +38,10 @@ pub const KEY_CLASSES: &str = "kreisel.classes";
 pub const KEY_INPUT: &str = "kreisel.input";
 /// Metadata key (optional): the tensor of logits before their last bilinear scaling.
 pub const KEY_COARSE_LOGITS: &str = "kreisel.coarse_logits";
+/// Metadata key (pose nets): JSON [`crate::pose::PoseSpec`].
+pub const KEY_POSE: &str = "kreisel.pose";
+/// Name of the pose network's output tensor (`1 × blocks × 6`).
+pub const POSE_OUTPUT_NAME: &str = "pose";
 /// The name the trainer gives that tensor.
 pub const SEG_COARSE_NAME: &str = "coarse_logits";
 /// The name of class 0 in `kreisel.classes`.
@@ -163,6 +168,8 @@ pub struct NetMetadata {
     pub input: InputSpec,
     /// `kreisel.coarse_logits`, if the file has it.
     pub coarse_logits: Option<String>,
+    /// `kreisel.pose`: present exactly in pose nets.
+    pub pose: Option<crate::pose::PoseSpec>,
 }
 
 /// A network file whose metadata breaks the contract.
@@ -193,6 +200,12 @@ impl NetMetadata {
         );
         if let Some(t) = &self.coarse_logits {
             props.insert(KEY_COARSE_LOGITS.to_string(), t.clone());
+        }
+        if let Some(p) = &self.pose {
+            props.insert(
+                KEY_POSE.to_string(),
+                serde_json::to_string(p).unwrap_or_default(),
+            );
         }
         props
     }
@@ -251,11 +264,36 @@ impl NetMetadata {
         if coarse_logits.as_deref().is_some_and(str::is_empty) {
             return Err(err(KEY_COARSE_LOGITS, "empty tensor name".into()));
         }
+        let pose = match (kind, props.get(KEY_POSE)) {
+            (NetKind::Pose, None) => {
+                return Err(err(
+                    KEY_POSE,
+                    "missing: a pose net says how to read it".into(),
+                ))
+            }
+            (NetKind::Pose, Some(text)) => {
+                let spec: crate::pose::PoseSpec = serde_json::from_str(text)
+                    .map_err(|e| err(KEY_POSE, format!("not a pose description: {e}")))?;
+                spec.validate(&classes).map_err(|r| err(KEY_POSE, r))?;
+                if input.width != input.height {
+                    return Err(err(
+                        KEY_INPUT,
+                        format!(
+                            "{}×{}: a pose net's crop is square",
+                            input.width, input.height
+                        ),
+                    ));
+                }
+                Some(spec)
+            }
+            (NetKind::Segmentation, _) => None,
+        };
         Ok(NetMetadata {
             kind,
             classes,
             input,
             coarse_logits,
+            pose,
         })
     }
 
@@ -275,6 +313,7 @@ mod tests {
             classes: vec!["background".into(), "drill_1".into(), "brush".into()],
             input: InputSpec::default(),
             coarse_logits: Some(SEG_COARSE_NAME.into()),
+            pose: None,
         }
     }
 
@@ -322,6 +361,59 @@ mod tests {
             assert_eq!(e.key, key, "{e}");
             assert!(e.to_string().contains("nets/seg.onnx"), "{e}");
         }
+    }
+
+    fn pose_meta() -> NetMetadata {
+        use crate::pose::{PoseBlocks, PoseObject, PoseSpec, XyScaling};
+        let object = |name: &str| PoseObject {
+            name: name.into(),
+            crop_px: 300.0,
+            reference_distance_m: 0.6,
+            focal_px: 600.0,
+            symmetry: crate::symmetry::Symmetry::none(),
+            diameter_m: 0.2,
+        };
+        NetMetadata {
+            kind: NetKind::Pose,
+            input: InputSpec {
+                width: 128,
+                height: 128,
+                ..InputSpec::default()
+            },
+            coarse_logits: None,
+            pose: Some(PoseSpec {
+                blocks: PoseBlocks::Multi,
+                xy: XyScaling::Unit,
+                objects: vec![object("drill_1"), object("brush")],
+            }),
+            ..meta()
+        }
+    }
+
+    #[test]
+    fn pose_metadata_round_trips_and_is_checked() {
+        let m = pose_meta();
+        let props = m.to_props();
+        assert_eq!(NetMetadata::from_props("pose.onnx", &props).unwrap(), m);
+        assert_eq!(m.pose.as_ref().unwrap().block_count(), 2);
+        let mut missing = props.clone();
+        missing.remove(KEY_POSE);
+        let e = NetMetadata::from_props("nets/pose.onnx", &missing).unwrap_err();
+        assert_eq!(e.key, KEY_POSE);
+        let mut wrong = m.clone();
+        wrong.pose.as_mut().unwrap().objects[1].name = "drill_2".into();
+        let e = NetMetadata::from_props("nets/pose.onnx", &wrong.to_props()).unwrap_err();
+        assert!(e.reason.contains("objects[1].name"), "{e}");
+        let mut short = m.clone();
+        short.pose.as_mut().unwrap().objects.pop();
+        assert!(NetMetadata::from_props("p", &short.to_props()).is_err());
+        let mut zero = m.clone();
+        zero.pose.as_mut().unwrap().objects[0].crop_px = 0.0;
+        assert!(NetMetadata::from_props("p", &zero.to_props()).is_err());
+        let mut oblong = m;
+        oblong.input.height = 96;
+        let e = NetMetadata::from_props("p", &oblong.to_props()).unwrap_err();
+        assert_eq!(e.key, KEY_INPUT);
     }
 
     #[test]

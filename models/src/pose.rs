@@ -11,6 +11,12 @@
 //! ([`xy_to_unit`]), and the unit quaternion `(w, x, y, z)`, `w ≥ 0`, of `camera_from_object`'s
 //! rotation (canonicalised over the object's symmetry by the trainer). Depth is not predicted:
 //! the runtime takes it from the depth image along the ray through the predicted pixel.
+//!
+//! A pose file's `kreisel.pose` metadata ([`PoseSpec`]) says how its output is laid out and
+//! how each class is cropped.
+
+use crate::symmetry::Symmetry;
+use serde::{Deserialize, Serialize};
 
 /// How far non-object pixels move towards pure red: `c' = c + s·(red − c)`.
 pub const RED_SHIFT: f32 = 0.5;
@@ -37,6 +43,136 @@ pub fn xy_to_unit(px: f64, size: u32) -> f64 {
 /// The inverse of [`xy_to_unit`].
 pub fn unit_to_xy(unit: f64, size: u32) -> f64 {
     (unit + 1.0) * size as f64 / 2.0
+}
+
+/// How the pose net's output lays out its blocks (thesis 5.1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PoseBlocks {
+    /// One block of 6 for every class.
+    Single,
+    /// One block of 6 per class (index = class id − 1); only the object's block is read.
+    Multi,
+}
+
+/// How the output's `x, y` are scaled (thesis 7.1.5).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum XyScaling {
+    /// `[-1, 1]` over the crop ([`xy_to_unit`]).
+    Unit,
+    /// Pixels of the net's input crop (`0 ..` its side).
+    Pixels,
+}
+
+impl XyScaling {
+    /// An output coordinate as `[-1, 1]` of the crop, for a net whose input is `input_px` wide.
+    pub fn to_unit(self, value: f64, input_px: u32) -> f64 {
+        match self {
+            XyScaling::Unit => value,
+            XyScaling::Pixels => xy_to_unit(value, input_px),
+        }
+    }
+
+    /// A `[-1, 1]` coordinate as this scaling's target.
+    pub fn from_unit(self, unit: f64, input_px: u32) -> f64 {
+        match self {
+            XyScaling::Unit => unit,
+            XyScaling::Pixels => unit_to_xy(unit, input_px),
+        }
+    }
+}
+
+/// What the pose net knows of one class: how to crop it and what is indistinguishable.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PoseObject {
+    /// The class name (as in `kreisel.classes`).
+    pub name: String,
+    /// Side of the square crop in camera pixels at [`PoseObject::reference_distance_m`]: the
+    /// object's largest view under any in-plane rotation fits.
+    pub crop_px: f64,
+    /// The distance the crop side refers to; seen at depth `z` the crop side is
+    /// `crop_px · reference_distance_m / z`.
+    pub reference_distance_m: f64,
+    /// Camera intrinsics' focal length the crop sizes were measured with (pixels); a camera
+    /// with focal length `f` scales the crop by `f / focal_px`.
+    pub focal_px: f64,
+    /// The object's symmetry (poses are reported up to it).
+    #[serde(default, skip_serializing_if = "Symmetry::is_none")]
+    pub symmetry: Symmetry,
+    /// The object's diameter, metres (ADD(-S) thresholds).
+    pub diameter_m: f64,
+}
+
+/// `kreisel.pose`: how to read a pose net's output (JSON in the file's metadata).
+///
+/// The output tensor `pose` is `1 × blocks × 6`: per block `x, y` of the object origin in the
+/// crop (scaled as [`PoseSpec::xy`] says) and the unit quaternion `w, x, y, z` of
+/// `camera_from_object`'s rotation (normalised in the graph; canonical over the symmetry, so
+/// the sign of `w` is not meaningful). The input `image` is the red-pushed crop
+/// ([`push_towards_red`] outside the object's mask) scaled to `kreisel.input`'s square size
+/// and normalised as it says.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PoseSpec {
+    pub blocks: PoseBlocks,
+    pub xy: XyScaling,
+    /// Index = class id − 1: every class of `kreisel.classes` but the background.
+    pub objects: Vec<PoseObject>,
+}
+
+impl PoseSpec {
+    /// Blocks in the output.
+    pub fn block_count(&self) -> usize {
+        match self.blocks {
+            PoseBlocks::Single => 1,
+            PoseBlocks::Multi => self.objects.len(),
+        }
+    }
+
+    /// The output block of class `class_id` (≥ 1).
+    pub fn block_of(&self, class_id: usize) -> usize {
+        match self.blocks {
+            PoseBlocks::Single => 0,
+            PoseBlocks::Multi => class_id.saturating_sub(1),
+        }
+    }
+
+    /// Checks the fields against the class names (background first); the error names the
+    /// field.
+    pub fn validate(&self, classes: &[String]) -> Result<(), String> {
+        if self.objects.len() + 1 != classes.len() {
+            return Err(format!(
+                "objects: {} entries for {} classes besides the background",
+                self.objects.len(),
+                classes.len().saturating_sub(1)
+            ));
+        }
+        for (i, o) in self.objects.iter().enumerate() {
+            if o.name != classes[i + 1] {
+                return Err(format!(
+                    "objects[{i}].name: `{}` but class {} is `{}`",
+                    o.name,
+                    i + 1,
+                    classes[i + 1]
+                ));
+            }
+            let positive = |v: f64| v.is_finite() && v > 0.0;
+            if !positive(o.crop_px)
+                || !positive(o.reference_distance_m)
+                || !positive(o.focal_px)
+                || !positive(o.diameter_m)
+            {
+                return Err(format!(
+                    "objects[{i}] ({}): crop_px, reference_distance_m, focal_px and diameter_m \
+                     must be positive",
+                    o.name
+                ));
+            }
+        }
+        Ok(())
+    }
 }
 
 #[cfg(test)]

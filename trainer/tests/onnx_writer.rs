@@ -70,6 +70,7 @@ fn meta(classes: usize) -> NetMetadata {
             ..InputSpec::default()
         },
         coarse_logits: None,
+        pose: None,
     }
 }
 

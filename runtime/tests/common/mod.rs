@@ -85,6 +85,7 @@ pub fn colour_net(width: u32, height: u32, tweak: &Tweak) -> Vec<u8> {
             ..InputSpec::default()
         },
         coarse_logits: tweak.coarse.then(|| "coarse_logits".to_string()),
+        pose: None,
     };
     let mut props = meta.to_props();
     if let Some(k) = tweak.drop_key {

@@ -7,6 +7,8 @@
 //! - [`rcu`], [`fusion`], [`crp`]: residual conv unit, multi-resolution fusion, chained
 //!   residual pooling (thesis figure 4.2); [`refine`]: the RefineNet block made of them;
 //! - [`seg`]: the whole segmentation net and its export;
+//! - [`pose`]: the pose head (thesis figure 5.1) and the pose graph (the segmentation net's
+//!   features of a crop, then the head);
 //! - [`onnx`]: the ONNX writer the blocks write with.
 
 pub mod backbone;
@@ -15,6 +17,7 @@ pub mod fusion;
 pub mod layers;
 pub mod onnx;
 pub mod parity;
+pub mod pose;
 pub mod rcu;
 pub mod refine;
 pub mod seg;

@@ -92,6 +92,7 @@ pub fn graph_of(
             ..InputSpec::default()
         },
         coarse_logits: None,
+        pose: None,
     };
     Ok((encode(&g.finish("block", &meta)), out.dims))
 }

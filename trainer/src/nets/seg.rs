@@ -85,6 +85,7 @@ impl SegNetConfig {
             classes: self.classes.clone(),
             input: self.input.clone(),
             coarse_logits: Some(SEG_COARSE_NAME.to_string()),
+            pose: None,
         }
     }
 }
@@ -140,7 +141,8 @@ impl SegNet {
         resize(self.coarse_logits(x), [h, w])
     }
 
-    fn features_onnx(&self, g: &mut GraphBuilder, x: &Value) -> Result<Value> {
+    /// The nodes of [`SegNet::features`] on `x`.
+    pub fn features_onnx(&self, g: &mut GraphBuilder, x: &Value) -> Result<Value> {
         let [f1, f2, f3, f4] = self.backbone.onnx(g, x)?;
         let y = self.refine4.onnx(g, &[f4])?;
         let y = self.refine3.onnx(g, &[f3, y])?;

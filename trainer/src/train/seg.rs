@@ -416,7 +416,7 @@ fn epoch_order(train: &[usize], seed: u64, epoch: u32) -> Vec<usize> {
 }
 
 /// A deterministic number in [0, 1) from `(seed, index)`.
-fn unit_hash(seed: u64, index: usize) -> f64 {
+pub(crate) fn unit_hash(seed: u64, index: usize) -> f64 {
     let mut h = seed ^ (index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
     h ^= h >> 33;
     h = h.wrapping_mul(0xff51_afd7_ed55_8ccd);
@@ -424,7 +424,7 @@ fn unit_hash(seed: u64, index: usize) -> f64 {
     (h >> 11) as f64 / (1u64 << 53) as f64
 }
 
-fn learning_rate(base: f64, steps: u64, progress: f64) -> f64 {
+pub(crate) fn learning_rate(base: f64, steps: u64, progress: f64) -> f64 {
     let warm = ((steps + 1) as f64 / 20.0).min(1.0);
     let p = progress.clamp(0.0, 1.0);
     base * warm * (0.02 + 0.98 * 0.5 * (1.0 + (std::f64::consts::PI * p).cos()))

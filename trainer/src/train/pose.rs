@@ -1,0 +1,1234 @@
+//! `kreisel train pose`: the pose net of thesis chapter 5 ([`crate::nets::pose`]) trained on
+//! the pose samples of a dataset folder, on the cached features of a trained segmentation net
+//! ([`super::pose_data`]), exported as one ONNX graph from the red-pushed crop to the pose.
+//!
+//! The loss (thesis 5.1, 7.1.5), summed over the batch as the thesis defines it, with `e_xy`
+//! the squared error of `x, y` and `e_q` that of the quaternion:
+//!
+//! - [`LossForm::Weighted`] (7.1.5): `β·e_xy + (1 − β)·e_q`;
+//! - [`LossForm::Inverse`] (chapter 5): `e_xy / β + e_q`.
+//!
+//! `e_q` is taken against the target and its negation, whichever is nearer (`q` and `−q` are one
+//! rotation; the thesis compared against the target alone). Targets are the synthesiser's,
+//! canonical over the object's symmetry; multi-block heads are scored on the object's block
+//! only. Adam with a short warm-up and a cosine decay over the budget (`--epochs`,
+//! `--minutes`, whichever ends first).
+//!
+//! Errors (thesis 5.2) are measured on the validation split at the thesis's 320-px crop scale:
+//! the origin's pixel error, the quaternion's norm error and the angle `2·acos(|<q1, q2>|)` up to
+//! the symmetry, and BOP's MSPD (pixels) and MSSD (mm) on the object's model points. For those
+//! 6D errors the depth of the object origin is the true one: the net predicts no depth, the
+//! runtime reads it from the depth image.
+//!
+//! # Files written to the nets folder
+//!
+//! ```text
+//! NETS_DIR/
+//!   pose.onnx           crop → pose: input `image` [1, 3, S, S], output `pose` [1, blocks, 6],
+//!                       metadata kreisel.kind = pose, kreisel.classes, kreisel.input,
+//!                       kreisel.pose (kreisel_models::pose::PoseSpec)
+//!   pose_report.json    [`PoseReport`]: per class and overall `median_px`, `median_deg`, …,
+//!                       `epoch_seconds`, the curve, the export check; written last
+//!   pose_curves.png     training loss and validation medians against training time
+//!   pose_net.json       [`PoseNetFile`]: head architecture, crop input, spec
+//!   pose_head.safetensors  the head's weights (for `--from`)
+//!   pose_features/      the feature cache ([`super::pose_data`])
+//! ```
+
+use super::checkpoint::{ids_from_paths, load_weights, save_weights};
+use super::curves::{render, Panel, Series};
+use super::pose_data::{sha256_hex, CacheSource, FeatureCache, PoseSet, SampleRef};
+use super::seg::{learning_rate, unit_hash};
+use crate::error::{Result, TrainError};
+use crate::nets::layers::values;
+use crate::nets::onnx::encode;
+use crate::nets::parity::{max_abs_diff, run_tract};
+use crate::nets::pose::{features_model, PoseHead, PoseHeadConfig, PoseNet, BLOCK};
+use crate::nets::seg::{SegNet, SegNetConfig};
+use crate::synth::run::Progress;
+use crate::synth::Split;
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use kreisel_hal::fsutil::{read_json, write_atomic, write_json_atomic, write_png_atomic};
+use kreisel_models::onnx::InputSpec;
+use kreisel_models::pose::{unit_to_xy, PoseBlocks, PoseSpec, XyScaling};
+use kreisel_models::symmetry::Symmetry;
+use nalgebra::{Matrix3, Point3, Quaternion, UnitQuaternion, Vector3};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_pcg::Pcg64Mcg;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// The thesis's crop side: errors are reported at this scale.
+pub const THESIS_CROP_PX: f64 = 320.0;
+
+/// The two forms of the weighted loss.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LossForm {
+    /// `β·e_xy + (1 − β)·e_q` (thesis 7.1.5).
+    Weighted,
+    /// `e_xy / β + e_q` (thesis chapter 5).
+    Inverse,
+}
+
+/// Which samples train (and which validate).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Occlusion {
+    /// Every sample.
+    All,
+    /// Only samples without a synthetic occluder.
+    Without,
+}
+
+/// Everything `kreisel train pose` can be told.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PoseTrainConfig {
+    pub seed: u64,
+    pub epochs: Option<u32>,
+    pub minutes: Option<f64>,
+    pub batch: usize,
+    pub learning_rate: f64,
+    pub blocks: PoseBlocks,
+    pub xy: XyScaling,
+    pub loss: LossForm,
+    /// β of the loss.
+    pub beta: f64,
+    /// Side of the crop the net reads (the thesis: 320; errors are reported at 320).
+    pub input_px: u32,
+    pub loader_threads: usize,
+    /// Training samples: all, or those without an occluder.
+    pub train_occlusion: Occlusion,
+    /// Only the first K in-plane rotations of each view train (thesis 7.1.2: 24 / 36 / 60).
+    pub per_view: Option<u32>,
+    /// Classes left out of training (evaluated only: thesis 7.1.6's unseen drill).
+    pub unseen: Vec<String>,
+    /// Start from the pose net in this folder: its head's weights are kept; a multi-block head
+    /// gets a block per new class, copied from the old blocks' mean.
+    pub from: Option<PathBuf>,
+    /// With `from`: share of the old classes' samples used in each epoch.
+    pub old_share: f64,
+    /// Head widths (convolutions, fully connected).
+    pub convs: [usize; 3],
+    pub fc: [usize; 2],
+    /// Rotation targets canonical over each object's symmetry (thesis 7.1.7's invariant ground
+    /// truth); false trains on the true rotation (with `w ≥ 0`) and is only for comparing.
+    pub canonical: bool,
+}
+
+impl Default for PoseTrainConfig {
+    fn default() -> Self {
+        let light = PoseHeadConfig::light(1, 1, 1);
+        Self {
+            seed: 0,
+            epochs: None,
+            minutes: None,
+            batch: 32,
+            learning_rate: 1e-3,
+            blocks: PoseBlocks::Multi,
+            xy: XyScaling::Unit,
+            loss: LossForm::Weighted,
+            beta: 0.5,
+            input_px: 128,
+            loader_threads: 2,
+            train_occlusion: Occlusion::All,
+            per_view: None,
+            unseen: vec![],
+            from: None,
+            old_share: 0.25,
+            convs: light.convs,
+            fc: light.fc,
+            canonical: true,
+        }
+    }
+}
+
+/// Default budget when neither `epochs` nor `minutes` is given.
+pub const DEFAULT_MINUTES: f64 = 5.0;
+
+/// The errors of a set of samples (medians; `None` without samples).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Figures {
+    pub samples: usize,
+    /// Origin pixel error at the 320-px crop scale.
+    pub median_px: Option<f64>,
+    /// Rotation angle up to the symmetry, degrees.
+    pub median_deg: Option<f64>,
+    /// `|q̂ − q|` (the nearer sign, up to the symmetry), the thesis's ·10⁻² figure divided by 100.
+    pub median_quat_norm: Option<f64>,
+    /// BOP's MSPD at the 320-px crop scale, pixels.
+    pub median_mspd_px: Option<f64>,
+    /// BOP's MSSD, millimetres.
+    pub median_mssd_mm: Option<f64>,
+    /// Share of samples within 5 px and 5°.
+    pub within_5px_5deg: Option<f64>,
+}
+
+/// Figures per class, all samples and split by occlusion.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ClassFigures {
+    #[serde(flatten)]
+    pub all: Figures,
+    pub unoccluded: Figures,
+    pub occluded: Figures,
+}
+
+/// One sample's errors.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SampleError {
+    pub class_id: u8,
+    pub occlusion: f64,
+    pub px: f64,
+    pub deg: f64,
+    pub quat_norm: f64,
+    pub mspd_px: f64,
+    pub mssd_mm: f64,
+}
+
+/// One validation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PosePoint {
+    pub epoch: f64,
+    pub seconds: f64,
+    pub train_loss: Option<f64>,
+    /// Mean training loss parts since the last point: `e_xy`, `e_q` per sample.
+    pub train_xy: Option<f64>,
+    pub train_q: Option<f64>,
+    pub val_median_px: Option<f64>,
+    pub val_median_deg: Option<f64>,
+    /// Per class name: validation median `[px, deg]`.
+    pub val_per_class: BTreeMap<String, [Option<f64>; 2]>,
+}
+
+/// The burn net against tract on the exported file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PoseExportCheck {
+    pub max_abs_diff: f32,
+    pub crops: usize,
+}
+
+/// `pose_net.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PoseNetFile {
+    pub head: PoseHeadConfig,
+    pub input: InputSpec,
+    pub spec: PoseSpec,
+    /// sha256 of the `seg.safetensors` whose features it reads.
+    pub seg_weights_sha256: String,
+}
+
+/// `pose_report.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PoseReport {
+    /// Per class name: validation figures at the 320-px scale.
+    pub per_class: BTreeMap<String, ClassFigures>,
+    /// Over every validation sample of the trained classes.
+    pub overall: ClassFigures,
+    /// Training-split figures (on up to [`TRAIN_FIGURE_SAMPLES`] samples), per class and overall.
+    pub train_per_class: BTreeMap<String, Figures>,
+    pub train_overall: Figures,
+    /// Mean seconds of a training epoch (without validation).
+    pub epoch_seconds: f64,
+    pub epochs: f64,
+    pub steps: u64,
+    pub train_seconds: f64,
+    pub samples_per_s: f64,
+    pub train_samples_per_epoch: usize,
+    /// Seconds computing the feature cache (0 when it was reused).
+    pub feature_seconds: f64,
+    pub feature_cache_reused: bool,
+    /// Classes added to `from`'s net.
+    pub new_classes: Vec<String>,
+    pub parameters: usize,
+    pub export: PoseExportCheck,
+    pub config: PoseTrainConfig,
+    pub net: PoseNetFile,
+    pub curve: Vec<PosePoint>,
+    /// `(seconds, loss)` every few steps.
+    pub loss: Vec<(f64, f64)>,
+}
+
+/// Training samples evaluated for the training-split figures.
+pub const TRAIN_FIGURE_SAMPLES: usize = 3000;
+
+/// The devices: training (autodiff) and inference (burn's CPU backend).
+fn devices() -> (Device, Device) {
+    let inference = Device::flex();
+    (inference.clone().autodiff(), inference)
+}
+
+/// The segmentation net of a nets folder (`seg_net.json`, `seg.safetensors`) and the sha256
+/// of its weights.
+pub fn load_seg(nets: &Path, device: &Device) -> Result<(SegNet, SegNetConfig, String)> {
+    let cfg_path = nets.join("seg_net.json");
+    let config: SegNetConfig = read_json(&cfg_path)?;
+    config
+        .validate()
+        .map_err(|e| TrainError::within(&cfg_path, e))?;
+    let weights = nets.join("seg.safetensors");
+    let bytes = std::fs::read(&weights).map_err(|e| TrainError::file("read", &weights, e))?;
+    let mut net = ids_from_paths(SegNet::new(&config, device));
+    load_weights(&mut net, &weights)?;
+    Ok((net, config, sha256_hex(&bytes)))
+}
+
+/// The target of a record: `x, y` (as `xy` scales them for an `input_px` crop) and the
+/// quaternion.
+fn target(
+    record: &crate::synth::pose::PoseSampleRecord,
+    xy: XyScaling,
+    input_px: u32,
+    canonical: bool,
+) -> [f32; 6] {
+    let [x, y] = record.origin_unit;
+    let q = if canonical {
+        record.quaternion_wxyz
+    } else {
+        let q = record.camera_from_object.rotation_wxyz;
+        if q[0] < 0.0 {
+            q.map(|v| -v)
+        } else {
+            q
+        }
+    };
+    [
+        xy.from_unit(x, input_px) as f32,
+        xy.from_unit(y, input_px) as f32,
+        q[0] as f32,
+        q[1] as f32,
+        q[2] as f32,
+        q[3] as f32,
+    ]
+}
+
+/// The rotations `S` of a symmetry for MSSD / MSPD: the finite part, and the continuous axis
+/// sampled every `step_deg` (BOP discretises continuous symmetries the same way).
+pub fn symmetry_rotations(symmetry: &Symmetry, step_deg: f64) -> Vec<UnitQuaternion<f64>> {
+    let mut finite = vec![UnitQuaternion::identity()];
+    finite.extend(symmetry.discrete_elements().iter().copied());
+    match symmetry.continuous_axis() {
+        None => finite,
+        Some(axis) => {
+            let n = (360.0 / step_deg).round().max(1.0) as usize;
+            let mut out = Vec::with_capacity(n * finite.len());
+            for k in 0..n {
+                let turn =
+                    UnitQuaternion::from_axis_angle(&axis, (k as f64 * step_deg).to_radians());
+                out.extend(finite.iter().map(|s| turn * s));
+            }
+            out
+        }
+    }
+}
+
+/// The errors of one prediction (`pred`: `x, y` as `[-1, 1]` of the crop and a unit
+/// quaternion) against its record (see the module docs).
+pub fn sample_error(
+    record: &crate::synth::pose::PoseSampleRecord,
+    pred_unit: [f64; 2],
+    pred_q: [f64; 4],
+    symmetry: &Symmetry,
+    rotations: &[UnitQuaternion<f64>],
+    points: &[Point3<f64>],
+) -> SampleError {
+    let size = record.size_px;
+    let [tx, ty] = record.origin_unit;
+    let du = (pred_unit[0] - tx).hypot(pred_unit[1] - ty);
+    let px = du * THESIS_CROP_PX / 2.0;
+    let q_hat = UnitQuaternion::from_quaternion(Quaternion::new(
+        pred_q[0], pred_q[1], pred_q[2], pred_q[3],
+    ));
+    let t = record.quaternion_wxyz;
+    let q_true = UnitQuaternion::from_quaternion(Quaternion::new(t[0], t[1], t[2], t[3]));
+    let deg = symmetry.angle_between(&q_hat, &q_true).to_degrees();
+    let c = symmetry.canonical(&q_hat);
+    let (a, b) = (c.into_inner().coords, q_true.into_inner().coords);
+    let quat_norm = (a - b).norm().min((a + b).norm());
+    // 6D: the predicted origin pixel back-projected at the true depth.
+    let k = Matrix3::from_row_slice(&record.cam_k);
+    let truth = &record.camera_from_object;
+    let t_true = Vector3::from(truth.translation_m);
+    let r_true = UnitQuaternion::from_quaternion(Quaternion::new(
+        truth.rotation_wxyz[0],
+        truth.rotation_wxyz[1],
+        truth.rotation_wxyz[2],
+        truth.rotation_wxyz[3],
+    ));
+    let (u, v) = (
+        unit_to_xy(pred_unit[0], size),
+        unit_to_xy(pred_unit[1], size),
+    );
+    let z = t_true.z;
+    let t_hat = Vector3::new(
+        (u - k[(0, 2)]) / k[(0, 0)] * z,
+        (v - k[(1, 2)]) / k[(1, 1)] * z,
+        z,
+    );
+    // The predicted rotation is the canonical one; the true pose is the uncanonicalised one:
+    // both are compared up to the symmetry.
+    let project = |p: &Vector3<f64>| {
+        let x = k * p;
+        nalgebra::Vector2::new(x.x / x.z, x.y / x.z)
+    };
+    let mut mssd = f64::INFINITY;
+    let mut mspd = f64::INFINITY;
+    let scale = THESIS_CROP_PX / f64::from(size);
+    for s in rotations {
+        let r_sym = r_true * s;
+        let (mut d3, mut d2) = (0f64, 0f64);
+        for p in points {
+            let a = q_hat * p.coords + t_hat;
+            let b = r_sym * p.coords + t_true;
+            d3 = d3.max((a - b).norm());
+            d2 = d2.max((project(&a) - project(&b)).norm());
+        }
+        mssd = mssd.min(d3);
+        mspd = mspd.min(d2);
+    }
+    SampleError {
+        class_id: record.class_id,
+        occlusion: record.occlusion,
+        px,
+        deg,
+        quat_norm,
+        mspd_px: mspd * scale,
+        mssd_mm: mssd * 1000.0,
+    }
+}
+
+fn median(mut v: Vec<f64>) -> Option<f64> {
+    v.retain(|x| x.is_finite());
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(|a, b| a.total_cmp(b));
+    let n = v.len();
+    Some(if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        (v[n / 2 - 1] + v[n / 2]) / 2.0
+    })
+}
+
+/// Medians of `errors`.
+pub fn figures(errors: &[&SampleError]) -> Figures {
+    let get = |f: fn(&SampleError) -> f64| median(errors.iter().map(|e| f(e)).collect());
+    Figures {
+        samples: errors.len(),
+        median_px: get(|e| e.px),
+        median_deg: get(|e| e.deg),
+        median_quat_norm: get(|e| e.quat_norm),
+        median_mspd_px: get(|e| e.mspd_px),
+        median_mssd_mm: get(|e| e.mssd_mm),
+        within_5px_5deg: (!errors.is_empty()).then(|| {
+            errors
+                .iter()
+                .filter(|e| e.px <= 5.0 && e.deg <= 5.0)
+                .count() as f64
+                / errors.len() as f64
+        }),
+    }
+}
+
+/// All / unoccluded / occluded figures of `errors`.
+pub fn class_figures(errors: &[&SampleError]) -> ClassFigures {
+    let un: Vec<&SampleError> = errors
+        .iter()
+        .copied()
+        .filter(|e| e.occlusion <= 0.0)
+        .collect();
+    let oc: Vec<&SampleError> = errors
+        .iter()
+        .copied()
+        .filter(|e| e.occlusion > 0.0)
+        .collect();
+    ClassFigures {
+        all: figures(errors),
+        unoccluded: figures(&un),
+        occluded: figures(&oc),
+    }
+}
+
+/// Per-class figures by name and over every error.
+pub fn per_class<T>(
+    errors: &[SampleError],
+    classes: &[String],
+    make: impl Fn(&[&SampleError]) -> T,
+) -> (BTreeMap<String, T>, T) {
+    let mut map = BTreeMap::new();
+    for (id, name) in classes.iter().enumerate().skip(1) {
+        let e: Vec<&SampleError> = errors
+            .iter()
+            .filter(|e| usize::from(e.class_id) == id)
+            .collect();
+        if !e.is_empty() {
+            map.insert(name.clone(), make(&e));
+        }
+    }
+    let all: Vec<&SampleError> = errors.iter().collect();
+    (map, make(&all))
+}
+
+fn class_medians(errors: &[SampleError], classes: &[String]) -> BTreeMap<String, [Option<f64>; 2]> {
+    per_class(errors, classes, figures)
+        .0
+        .into_iter()
+        .map(|(k, f)| (k, [f.median_px, f.median_deg]))
+        .collect()
+}
+
+/// Everything prepared for training: the set, the cache, the nets.
+pub struct Prepared {
+    pub set: PoseSet,
+    pub cache: FeatureCache,
+    pub seg: SegNet,
+    pub seg_config: SegNetConfig,
+    pub seg_sha: String,
+    pub input: InputSpec,
+}
+
+/// Opens the dataset, checks it against the segmentation net and opens or builds the
+/// feature cache in `cache_dir`.
+pub fn prepare(
+    dataset_dir: &Path,
+    seg_dir: &Path,
+    cache_dir: &Path,
+    input_px: u32,
+    progress: &dyn Progress,
+) -> Result<Prepared> {
+    if !(32..=512).contains(&input_px) || input_px % 4 != 0 {
+        return Err(TrainError::invalid(
+            "input_px",
+            "a multiple of 4 in 32 ..= 512",
+        ));
+    }
+    let set = PoseSet::open(dataset_dir)?;
+    let (_, infer) = devices();
+    let (seg, seg_config, seg_sha) = load_seg(seg_dir, &infer)?;
+    if seg_config.classes != set.classes {
+        return Err(TrainError::bad_file(
+            seg_dir.join("seg_net.json"),
+            format!(
+                "its classes {:?} differ from the dataset's {:?} ({})",
+                &seg_config.classes[1..],
+                &set.classes[1..],
+                dataset_dir.join("classes.json").display()
+            ),
+        ));
+    }
+    let input = InputSpec {
+        width: input_px,
+        height: input_px,
+        ..seg_config.input.clone()
+    };
+    let features_onnx = encode(&features_model(&seg, &seg_config, input_px as usize)?);
+    let cache = FeatureCache::open_or_build(
+        cache_dir,
+        &CacheSource {
+            set: &set,
+            seg_weights_sha256: seg_sha.clone(),
+            input_px,
+            input: input.clone(),
+            features_onnx,
+        },
+        progress,
+    )?;
+    Ok(Prepared {
+        set,
+        cache,
+        seg,
+        seg_config,
+        seg_sha,
+        input,
+    })
+}
+
+/// The head's predictions for `samples`: per sample `x, y` as `[-1, 1]` and the quaternion of
+/// the sample's block.
+pub fn predict(
+    head: &PoseHead,
+    prepared: &Prepared,
+    samples: &[SampleRef],
+    xy: XyScaling,
+    blocks: PoseBlocks,
+    threads: usize,
+    device: &Device,
+) -> Result<Vec<([f64; 2], [f64; 4])>> {
+    let [c, h, w] = prepared.cache.manifest.dims;
+    let chunk = 64;
+    let batches: Vec<Vec<SampleRef>> = samples.chunks(chunk).map(|c| c.to_vec()).collect();
+    let loader = prepared.cache.loader(batches.clone(), threads, 2);
+    let mut out = Vec::with_capacity(samples.len());
+    for (batch, x) in batches.iter().zip(loader) {
+        let x = x?;
+        let n = batch.len();
+        let t = Tensor::<4>::from_data(TensorData::new(x, [n, c, h, w]), device);
+        let y = values(head.forward(t), "pose")?;
+        let nb = head.blocks();
+        for (k, s) in batch.iter().enumerate() {
+            let class = usize::from(prepared.set.record(*s).class_id);
+            let b = match blocks {
+                PoseBlocks::Single => 0,
+                PoseBlocks::Multi => class - 1,
+            };
+            let v = &y[(k * nb + b) * BLOCK..(k * nb + b + 1) * BLOCK];
+            let s_px = prepared.input.width;
+            out.push((
+                [
+                    xy.to_unit(f64::from(v[0]), s_px),
+                    xy.to_unit(f64::from(v[1]), s_px),
+                ],
+                [v[2], v[3], v[4], v[5]].map(f64::from),
+            ));
+        }
+    }
+    Ok(out)
+}
+
+/// The errors of `samples` under `head`.
+pub fn evaluate(
+    head: &PoseHead,
+    prepared: &Prepared,
+    samples: &[SampleRef],
+    config: &PoseTrainConfig,
+    device: &Device,
+) -> Result<Vec<SampleError>> {
+    let preds = predict(
+        head,
+        prepared,
+        samples,
+        config.xy,
+        config.blocks,
+        config.loader_threads,
+        device,
+    )?;
+    let rotations: Vec<Vec<UnitQuaternion<f64>>> = prepared
+        .set
+        .objects
+        .iter()
+        .map(|o| symmetry_rotations(&o.symmetry, 5.0))
+        .collect();
+    use rayon::prelude::*;
+    Ok(samples
+        .par_iter()
+        .zip(preds.par_iter())
+        .map(|(s, (u, q))| {
+            let r = prepared.set.record(*s);
+            let id = usize::from(r.class_id) - 1;
+            sample_error(
+                r,
+                *u,
+                *q,
+                &prepared.set.objects[id].symmetry,
+                &rotations[id],
+                &prepared.set.points[id],
+            )
+        })
+        .collect())
+}
+
+fn check_config(config: &PoseTrainConfig) -> Result<()> {
+    if config.batch == 0 || config.batch > 1024 {
+        return Err(TrainError::invalid("batch", "must be 1 ..= 1024"));
+    }
+    if !(config.learning_rate > 0.0 && config.learning_rate < 1.0) {
+        return Err(TrainError::invalid("learning_rate", "must be in (0, 1)"));
+    }
+    if config.epochs == Some(0) || config.minutes.is_some_and(|m| m.is_nan() || m <= 0.0) {
+        return Err(TrainError::invalid("epochs / minutes", "must be positive"));
+    }
+    let beta_ok = match config.loss {
+        LossForm::Weighted => config.beta > 0.0 && config.beta < 1.0,
+        LossForm::Inverse => config.beta > 0.0 && config.beta.is_finite(),
+    };
+    if !beta_ok {
+        return Err(TrainError::invalid(
+            "beta",
+            format!(
+                "{}: in (0, 1) for the weighted loss, positive for the inverse one",
+                config.beta
+            ),
+        ));
+    }
+    if !(0.0..=1.0).contains(&config.old_share) {
+        return Err(TrainError::invalid("old_share", "must be in [0, 1]"));
+    }
+    if config.per_view == Some(0) {
+        return Err(TrainError::invalid("per_view", "at least 1"));
+    }
+    Ok(())
+}
+
+/// The head to start from, its classes' count before growing and the new class names.
+fn initial_head(
+    config: &PoseTrainConfig,
+    head_config: &PoseHeadConfig,
+    classes: &[String],
+    device: &Device,
+) -> Result<(PoseHead, Vec<String>)> {
+    device.seed(config.seed ^ 0x905e);
+    let Some(from) = &config.from else {
+        return Ok((ids_from_paths(PoseHead::new(head_config, device)), vec![]));
+    };
+    let path = from.join("pose_net.json");
+    let old: PoseNetFile = read_json(&path)?;
+    let n_old = old.spec.objects.len() + 1;
+    let old_names: Vec<&str> = old.spec.objects.iter().map(|o| o.name.as_str()).collect();
+    let new_names: Vec<&str> = classes[1..].iter().map(String::as_str).collect();
+    if new_names.len() < old_names.len() || new_names[..old_names.len()] != old_names[..] {
+        return Err(TrainError::bad_file(
+            &path,
+            format!("its classes {old_names:?} must begin the dataset's classes {new_names:?}"),
+        ));
+    }
+    if old.spec.blocks != config.blocks || old.spec.xy != config.xy {
+        return Err(TrainError::bad_file(
+            &path,
+            format!(
+                "a {:?}-block net with {:?} output; asked for {:?} / {:?}",
+                old.spec.blocks, old.spec.xy, config.blocks, config.xy
+            ),
+        ));
+    }
+    let same_shape = PoseHeadConfig {
+        blocks: old.head.blocks,
+        feature_mean: old.head.feature_mean.clone(),
+        feature_std: old.head.feature_std.clone(),
+        ..head_config.clone()
+    };
+    if old.head != same_shape {
+        return Err(TrainError::bad_file(
+            &path,
+            format!("head {:?}, this run's is {:?}", old.head, same_shape),
+        ));
+    }
+    let mut head = ids_from_paths(PoseHead::new(&old.head, device));
+    load_weights(&mut head, &from.join("pose_head.safetensors"))?;
+    let head = ids_from_paths(head.grow_blocks(head_config.blocks)?);
+    Ok((head, classes[n_old..].to_vec()))
+}
+
+/// Trains on the dataset at `dataset_dir` with the features of the segmentation net in
+/// `seg_dir`, into `out` (see the module docs).
+pub fn train_pose(
+    dataset_dir: &Path,
+    seg_dir: &Path,
+    out: &Path,
+    config: &PoseTrainConfig,
+    progress: &dyn Progress,
+) -> Result<PoseReport> {
+    check_config(config)?;
+    std::fs::create_dir_all(out).map_err(|e| TrainError::file("create", out, e))?;
+    let report_path = out.join("pose_report.json");
+    // A report left from an earlier run would look like this one's until it is rewritten.
+    if report_path.is_file() {
+        std::fs::remove_file(&report_path)
+            .map_err(|e| TrainError::file("remove", &report_path, e))?;
+    }
+    let prepared = prepare(
+        dataset_dir,
+        seg_dir,
+        &out.join("pose_features"),
+        config.input_px,
+        progress,
+    )?;
+    let (report, head) = train_prepared(&prepared, config, progress)?;
+    write_outputs(out, &prepared, &head, report)
+}
+
+/// The training on prepared features (no files written): the report (without the export
+/// check) and the trained head.
+pub fn train_prepared(
+    prepared: &Prepared,
+    config: &PoseTrainConfig,
+    progress: &dyn Progress,
+) -> Result<(PoseReport, PoseHead)> {
+    train_prepared_from(prepared, config, None, progress)
+}
+
+/// [`train_prepared`] starting from the head weights in `start` (a `.safetensors` of
+/// [`save_weights`] for a head of this run's shape; `config.from` is then ignored): what the
+/// retain/copy experiment compares.
+pub fn train_prepared_from(
+    prepared: &Prepared,
+    config: &PoseTrainConfig,
+    start: Option<&Path>,
+    progress: &dyn Progress,
+) -> Result<(PoseReport, PoseHead)> {
+    check_config(config)?;
+    let set = &prepared.set;
+    for u in &config.unseen {
+        if !set.classes[1..].contains(u) {
+            return Err(TrainError::invalid(
+                "unseen",
+                format!(
+                    "`{u}` is not a class of the dataset ({:?})",
+                    &set.classes[1..]
+                ),
+            ));
+        }
+    }
+    let (device, infer) = devices();
+    let objects = set.classes.len() - 1;
+    let blocks = match config.blocks {
+        PoseBlocks::Single => 1,
+        PoseBlocks::Multi => objects,
+    };
+    let [c, h, w] = prepared.cache.manifest.dims;
+    if h != w {
+        return Err(TrainError::invalid(
+            "features",
+            format!("{h}×{w} maps are not square"),
+        ));
+    }
+    let head_config = PoseHeadConfig {
+        features: c,
+        feature_px: h,
+        convs: config.convs,
+        fc: config.fc,
+        blocks,
+        feature_mean: prepared.cache.manifest.channel_mean.clone(),
+        feature_std: prepared.cache.manifest.channel_std.clone(),
+    };
+    head_config.validate()?;
+    let (mut head, new_classes) = match start {
+        Some(weights) => {
+            let mut h = ids_from_paths(PoseHead::new(&head_config, &device));
+            load_weights(&mut h, weights)?;
+            (h, vec![])
+        }
+        None => initial_head(config, &head_config, &set.classes, &device)?,
+    };
+    let first_new = set.classes.len() - new_classes.len();
+    let unseen = |id: u8| config.unseen.contains(&set.classes[usize::from(id)]);
+    let keep = |s: &SampleRef| {
+        let r = set.record(*s);
+        !unseen(r.class_id)
+            && (config.train_occlusion == Occlusion::All || r.occlusion <= 0.0)
+            && config.per_view.is_none_or(|k| r.rotation_index < k)
+    };
+    let all_train: Vec<SampleRef> = set.samples(Split::Train).into_iter().filter(keep).collect();
+    let train: Vec<SampleRef> = all_train
+        .iter()
+        .copied()
+        .enumerate()
+        .filter(|(i, s)| {
+            config.from.is_none()
+                || usize::from(set.record(*s).class_id) >= first_new
+                || unit_hash(config.seed, *i) < config.old_share
+        })
+        .map(|(_, s)| s)
+        .collect();
+    let val: Vec<SampleRef> = set
+        .samples(Split::Val)
+        .into_iter()
+        .filter(|s| config.train_occlusion == Occlusion::All || set.record(*s).occlusion <= 0.0)
+        .collect();
+    if train.len() < config.batch {
+        return Err(TrainError::invalid(
+            "batch",
+            format!(
+                "{} training samples for batches of {}",
+                train.len(),
+                config.batch
+            ),
+        ));
+    }
+    if val.is_empty() {
+        return Err(TrainError::bad_file(
+            set.root.join("pose").join("val"),
+            "no validation samples",
+        ));
+    }
+    let batches_per_epoch = train.len() / config.batch;
+    let (max_epochs, max_seconds) = match (config.epochs, config.minutes) {
+        (None, None) => (None, Some(DEFAULT_MINUTES * 60.0)),
+        (e, m) => (e, m.map(|m| m * 60.0)),
+    };
+    let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
+    let s_px = prepared.input.width;
+    let val_seen: Vec<SampleRef> = val
+        .iter()
+        .copied()
+        .filter(|s| !unseen(set.record(*s).class_id))
+        .collect();
+    let score = |head: &PoseHead| -> Result<Vec<SampleError>> {
+        evaluate(&head.valid(), prepared, &val, config, &infer)
+    };
+    let seen_errors = |errors: &[SampleError]| -> Vec<SampleError> {
+        errors
+            .iter()
+            .copied()
+            .filter(|e| !unseen(e.class_id))
+            .collect()
+    };
+    let mut curve = Vec::new();
+    let mut loss_points = Vec::new();
+    let mut train_seconds = 0.0;
+    let mut epoch_seconds = Vec::new();
+    let mut step_seconds = 0.0;
+    let (mut steps, mut samples_seen, mut epoch) = (0u64, 0u64, 0u32);
+    let mut last_errors = None;
+    let progress_of = |epoch: u32, batch: usize, seconds: f64| {
+        let by_epochs = max_epochs.map_or(0.0, |e| {
+            (f64::from(epoch) + batch as f64 / batches_per_epoch as f64) / f64::from(e)
+        });
+        let by_time = max_seconds.map_or(0.0, |m| seconds / m);
+        by_epochs.max(by_time)
+    };
+    let spent = |epoch: u32, seconds: f64| {
+        max_epochs.is_some_and(|e| epoch >= e) || max_seconds.is_some_and(|m| seconds >= m)
+    };
+    {
+        let t = Instant::now();
+        let e = score(&head)?;
+        train_seconds += t.elapsed().as_secs_f64();
+        let f = figures(&seen_errors(&e).iter().collect::<Vec<_>>());
+        curve.push(PosePoint {
+            epoch: 0.0,
+            seconds: train_seconds,
+            train_loss: None,
+            train_xy: None,
+            train_q: None,
+            val_median_px: f.median_px,
+            val_median_deg: f.median_deg,
+            val_per_class: class_medians(&e, &set.classes),
+        });
+        progress.note(&format!(
+            "before training: val median {:.1} px, {:.1}° ({} train samples, {} val)",
+            f.median_px.unwrap_or(f64::NAN),
+            f.median_deg.unwrap_or(f64::NAN),
+            train.len(),
+            val_seen.len()
+        ));
+    }
+    let beta = config.beta as f32;
+    let (w_xy, w_q) = match config.loss {
+        LossForm::Weighted => (beta, 1.0 - beta),
+        LossForm::Inverse => (1.0 / beta, 1.0),
+    };
+    let mut stopped_early = false;
+    while !spent(epoch, train_seconds) && !stopped_early {
+        let mut order = train.clone();
+        order.shuffle(&mut Pcg64Mcg::seed_from_u64(
+            config.seed ^ 0x9053 ^ (u64::from(epoch) << 32),
+        ));
+        let batches: Vec<Vec<SampleRef>> = order
+            .chunks_exact(config.batch)
+            .map(|c| c.to_vec())
+            .collect();
+        let loader = prepared
+            .cache
+            .loader(batches.clone(), config.loader_threads, 4);
+        progress.stage(&format!("pose epoch {}", epoch + 1), batches.len() as u64);
+        let epoch_start = train_seconds;
+        let (mut sum, mut sum_xy, mut sum_q, mut n) = (0f64, 0f64, 0f64, 0u64);
+        let mut window = (0f64, 0u64);
+        for (bi, (batch, x)) in batches.iter().zip(loader).enumerate() {
+            let t = Instant::now();
+            let x = x?;
+            let b = batch.len();
+            let mut tv = Vec::with_capacity(b * BLOCK);
+            let mut idx = Vec::with_capacity(b * BLOCK);
+            for s in batch {
+                let r = set.record(*s);
+                tv.extend_from_slice(&target(r, config.xy, s_px, config.canonical));
+                let block = match config.blocks {
+                    PoseBlocks::Single => 0,
+                    PoseBlocks::Multi => i64::from(r.class_id) - 1,
+                };
+                idx.extend(std::iter::repeat_n(block, BLOCK));
+            }
+            let x = Tensor::<4>::from_data(TensorData::new(x, [b, c, h, w]), &device);
+            let tgt = Tensor::<2>::from_data(TensorData::new(tv, [b, BLOCK]), &device);
+            let pred = head.forward(x);
+            let pred = match config.blocks {
+                PoseBlocks::Single => pred,
+                PoseBlocks::Multi => pred.gather(
+                    1,
+                    Tensor::<3, Int>::from_data(TensorData::new(idx, [b, 1, BLOCK]), &device),
+                ),
+            }
+            .reshape([b, BLOCK]);
+            let dxy = pred.clone().slice([0..b, 0..2]) - tgt.clone().slice([0..b, 0..2]);
+            let pq = pred.slice([0..b, 2..BLOCK]);
+            let tq = tgt.slice([0..b, 2..BLOCK]);
+            let e_xy = (dxy.clone() * dxy).sum_dim(1);
+            let dm = pq.clone() - tq.clone();
+            let dp = pq + tq;
+            let e_q = (dm.clone() * dm)
+                .sum_dim(1)
+                .min_pair((dp.clone() * dp).sum_dim(1));
+            let exy_sum = e_xy.clone().sum();
+            let eq_sum = e_q.clone().sum();
+            let loss = exy_sum.clone().mul_scalar(w_xy) + eq_sum.clone().mul_scalar(w_q);
+            let lv = f64::from(loss.clone().into_scalar::<f32>());
+            if !lv.is_finite() {
+                return Err(TrainError::invalid(
+                    "training",
+                    format!("the loss became {lv} at step {steps} (lower --learning-rate?)"),
+                ));
+            }
+            sum_xy += f64::from(exy_sum.into_scalar::<f32>());
+            sum_q += f64::from(eq_sum.into_scalar::<f32>());
+            let grads = GradientsParams::from_grads(loss.backward(), &head);
+            let lr = learning_rate(
+                config.learning_rate,
+                steps,
+                progress_of(epoch, bi, train_seconds),
+            );
+            head = optim.step(lr, head, grads);
+            let dt = t.elapsed().as_secs_f64();
+            steps += 1;
+            samples_seen += b as u64;
+            step_seconds += dt;
+            train_seconds += dt;
+            sum += lv / b as f64;
+            n += 1;
+            window.0 += lv / b as f64;
+            window.1 += 1;
+            if window.1 >= 20 {
+                loss_points.push((train_seconds, window.0 / window.1 as f64));
+                window = (0.0, 0);
+            }
+            progress.advance(1);
+            if max_seconds.is_some_and(|m| train_seconds >= m) && bi + 1 < batches.len() {
+                stopped_early = true;
+                break;
+            }
+        }
+        let done = n as f64 / batches_per_epoch as f64;
+        if !stopped_early {
+            epoch += 1;
+            epoch_seconds.push(train_seconds - epoch_start);
+        }
+        let t = Instant::now();
+        let e = score(&head)?;
+        train_seconds += t.elapsed().as_secs_f64();
+        let f = figures(&seen_errors(&e).iter().collect::<Vec<_>>());
+        let samples = (n as usize * config.batch) as f64;
+        let point = PosePoint {
+            epoch: if stopped_early {
+                f64::from(epoch) + done
+            } else {
+                f64::from(epoch)
+            },
+            seconds: train_seconds,
+            train_loss: (n > 0).then(|| sum / n as f64),
+            train_xy: (n > 0).then(|| sum_xy / samples),
+            train_q: (n > 0).then(|| sum_q / samples),
+            val_median_px: f.median_px,
+            val_median_deg: f.median_deg,
+            val_per_class: class_medians(&e, &set.classes),
+        };
+        progress.note(&format!(
+            "pose epoch {:.2}: loss {:.4}, val median {:.2} px, {:.2}°, {:.0} s",
+            point.epoch,
+            point.train_loss.unwrap_or(f64::NAN),
+            f.median_px.unwrap_or(f64::NAN),
+            f.median_deg.unwrap_or(f64::NAN),
+            train_seconds
+        ));
+        curve.push(point);
+        last_errors = Some(e);
+    }
+    let errors = match last_errors {
+        Some(e) => e,
+        None => score(&head)?,
+    };
+    let valid = head.valid();
+    let (per, _) = per_class(&errors, &set.classes, class_figures);
+    let seen = seen_errors(&errors);
+    let overall = class_figures(&seen.iter().collect::<Vec<_>>());
+    let train_fig: Vec<SampleRef> = {
+        let stride = all_train.len().div_ceil(TRAIN_FIGURE_SAMPLES).max(1);
+        all_train.iter().copied().step_by(stride).collect()
+    };
+    let train_errors = evaluate(&valid, prepared, &train_fig, config, &infer)?;
+    let (train_per_class, train_overall) = per_class(&train_errors, &set.classes, figures);
+    let spec = PoseSpec {
+        blocks: config.blocks,
+        xy: config.xy,
+        objects: set.objects.clone(),
+    };
+    let epochs_done = curve.last().map_or(0.0, |p| p.epoch);
+    let report = PoseReport {
+        per_class: per,
+        overall,
+        train_per_class,
+        train_overall,
+        epoch_seconds: if epoch_seconds.is_empty() {
+            0.0
+        } else {
+            epoch_seconds.iter().sum::<f64>() / epoch_seconds.len() as f64
+        },
+        epochs: epochs_done,
+        steps,
+        train_seconds,
+        samples_per_s: if step_seconds > 0.0 {
+            samples_seen as f64 / step_seconds
+        } else {
+            0.0
+        },
+        train_samples_per_epoch: batches_per_epoch * config.batch,
+        feature_seconds: if prepared.cache.built {
+            prepared.cache.manifest.seconds
+        } else {
+            0.0
+        },
+        feature_cache_reused: !prepared.cache.built,
+        new_classes,
+        parameters: valid.num_params(),
+        export: PoseExportCheck {
+            max_abs_diff: f32::NAN,
+            crops: 0,
+        },
+        config: config.clone(),
+        net: PoseNetFile {
+            head: head_config,
+            input: prepared.input.clone(),
+            spec,
+            seg_weights_sha256: prepared.seg_sha.clone(),
+        },
+        curve,
+        loss: loss_points,
+    };
+    Ok((report, valid))
+}
+
+/// Exports the trained head with the segmentation features, checks tract against burn on
+/// validation crops and writes the files of the module docs (the report last).
+pub fn write_outputs(
+    out: &Path,
+    prepared: &Prepared,
+    head: &PoseHead,
+    mut report: PoseReport,
+) -> Result<PoseReport> {
+    let net = PoseNet {
+        seg: &prepared.seg,
+        head,
+    };
+    let model = net.export(&prepared.seg_config, &prepared.input, &report.net.spec)?;
+    let bytes = encode(&model);
+    report.export = check_export(&net, &bytes, prepared)?;
+    if report.export.max_abs_diff > 1e-3 {
+        return Err(TrainError::invalid(
+            "export",
+            format!(
+                "tract and burn differ by {} on the exported pose net (bug)",
+                report.export.max_abs_diff
+            ),
+        ));
+    }
+    write_atomic(&out.join("pose.onnx"), &bytes)?;
+    save_weights(head, &out.join("pose_head.safetensors"))?;
+    write_json_atomic(&out.join("pose_net.json"), &report.net)?;
+    write_png_atomic(&out.join("pose_curves.png"), &curves_image(&report))?;
+    write_json_atomic(&out.join("pose_report.json"), &report)?;
+    Ok(report)
+}
+
+/// burn's whole pose net (features and head) against tract on the exported bytes, on the first
+/// validation crops.
+fn check_export(net: &PoseNet, bytes: &[u8], prepared: &Prepared) -> Result<PoseExportCheck> {
+    let (_, infer) = devices();
+    let s = prepared.input.width;
+    let side = s as usize;
+    let val = prepared.set.samples(Split::Val);
+    let mut worst = 0f32;
+    let crops = val.len().min(2);
+    for sref in val.iter().take(crops) {
+        let r = prepared.set.record(*sref);
+        let path = crate::synth::bop::rgb_path(&prepared.set.scenes[sref.scene].dir, r.image_id);
+        let rgb = image::open(&path)
+            .map_err(|e| TrainError::bad_file(&path, format!("not an image: {e}")))?
+            .to_rgb8();
+        let mut x = vec![0f32; 3 * side * side];
+        let mut rs = kreisel_runtime::resample::Resampler::new(rgb.dimensions(), (s, s));
+        if !rs.run(&rgb, &prepared.input, &mut x) {
+            return Err(TrainError::bad_file(&path, "cannot be resampled"));
+        }
+        let (tract, _) = run_tract(bytes, &[(&x, [1, 3, side, side])])?;
+        let t = Tensor::<4>::from_data(TensorData::new(x, [1, 3, side, side]), &infer);
+        let burn = values(net.forward(t), "pose")?;
+        worst = worst.max(max_abs_diff(&burn, &tract));
+    }
+    Ok(PoseExportCheck {
+        max_abs_diff: worst,
+        crops,
+    })
+}
+
+/// `pose_curves.png`: training loss, validation median pixel and angle errors.
+pub fn curves_image(report: &PoseReport) -> image::RgbImage {
+    let px: Vec<(f64, f64)> = report
+        .curve
+        .iter()
+        .filter_map(|p| p.val_median_px.map(|v| (p.seconds, v)))
+        .collect();
+    let deg: Vec<(f64, f64)> = report
+        .curve
+        .iter()
+        .filter_map(|p| p.val_median_deg.map(|v| (p.seconds, v)))
+        .collect();
+    render(&[
+        Panel {
+            title: "training loss (per sample)",
+            x_label: "training seconds",
+            y_range: None,
+            series: vec![Series {
+                name: "weighted loss",
+                colour: [200, 40, 40],
+                points: &report.loss,
+            }],
+        },
+        Panel {
+            title: "validation median errors (320-px crop scale)",
+            x_label: "training seconds",
+            y_range: None,
+            series: vec![
+                Series {
+                    name: "origin [px]",
+                    colour: [30, 90, 200],
+                    points: &px,
+                },
+                Series {
+                    name: "rotation [deg]",
+                    colour: [30, 160, 60],
+                    points: &deg,
+                },
+            ],
+        },
+    ])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn continuous_symmetries_are_sampled_with_their_flip() {
+        let s = Symmetry::new(
+            Some([0.0, 0.0, 1.0]),
+            &[kreisel_models::symmetry::DiscreteGenerator {
+                axis: [1.0, 0.0, 0.0],
+                order: 2,
+            }],
+        )
+        .unwrap();
+        assert_eq!(symmetry_rotations(&s, 10.0).len(), 72);
+        assert_eq!(symmetry_rotations(&Symmetry::none(), 10.0).len(), 1);
+    }
+
+    #[test]
+    fn medians() {
+        assert_eq!(median(vec![3.0, 1.0, 2.0]), Some(2.0));
+        assert_eq!(median(vec![4.0, 1.0, 2.0, 3.0]), Some(2.5));
+        assert_eq!(median(vec![f64::NAN]), None);
+    }
+}

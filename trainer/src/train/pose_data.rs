@@ -1,0 +1,620 @@
+//! The pose set of a dataset folder (`DIR/pose/`, a BOP set with Kreisel's `samples.json`,
+//! [`crate::synth::bop`]), the feature cache and the loader threads of the pose trainer.
+//!
+//! # The feature cache (thesis chapter 6)
+//!
+//! The pose net reads the segmentation net's last feature maps of each crop; the segmentation
+//! net is frozen, so they are computed once per sample — the crop (already red-pushed by the
+//! synthesiser) scaled to the pose input with the runtime's own resampler, normalised, run
+//! through the feature graph in tract ([`crate::nets::pose::features_model`]) — and stored as
+//! little-endian f16:
+//!
+//! ```text
+//! NETS_DIR/pose_features/
+//!   manifest.json        [`CacheManifest`]: the segmentation weights' sha256, input side,
+//!                        feature shape, one entry per scene; written last
+//!   train_000001.f16     the features of scene (train, class 1), sample after sample,
+//!   val_000001.f16       C × H × W values each, in image-id order
+//! ```
+//!
+//! A manifest for other weights, another input side or another dataset is rebuilt; a manifest
+//! that matches but names a missing or short file is refused, naming it (remove the folder to
+//! rebuild). Loader threads read samples back with positioned reads and send batches through
+//! bounded queues, taken round-robin so the batches do not depend on thread timing.
+
+use crate::error::{Result, TrainError};
+use crate::synth::bop::{read_camera, read_models_info, scene_dir};
+use crate::synth::pose::PoseSampleRecord;
+use crate::synth::run::{Progress, Summary};
+use crate::synth::{Split, SYNTH_FORMAT_VERSION};
+use half::f16;
+use kreisel_hal::fsutil::{read_json, write_atomic, write_json_atomic};
+use kreisel_models::classes::ClassList;
+use kreisel_models::onnx::{InputSpec, BACKGROUND_NAME};
+use kreisel_models::pose::PoseObject;
+use kreisel_models::symmetry::Symmetry;
+use nalgebra::Point3;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::fs::File;
+use std::os::unix::fs::FileExt;
+use std::path::{Path, PathBuf};
+use std::sync::mpsc::{sync_channel, Receiver};
+use std::sync::Arc;
+
+/// Version of `manifest.json`.
+pub const CACHE_VERSION: u32 = 2;
+
+/// Model points kept per object for MSSD / MSPD (evenly strided over the PLY's points).
+pub const METRIC_POINTS: usize = 256;
+
+/// One scene of the pose set: the samples of one class in one split.
+#[derive(Debug, Clone)]
+pub struct PoseScene {
+    pub split: Split,
+    pub class_id: u8,
+    pub dir: PathBuf,
+    /// `samples.json`, ordered by image id.
+    pub records: Vec<PoseSampleRecord>,
+}
+
+/// A sample: its scene and its index there.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SampleRef {
+    pub scene: usize,
+    pub index: usize,
+}
+
+/// The pose part of a dataset folder.
+#[derive(Debug, Clone)]
+pub struct PoseSet {
+    pub root: PathBuf,
+    /// Class names, index = id, background at 0.
+    pub classes: Vec<String>,
+    /// Per class (index = id − 1): crop size, reference distance, symmetry, diameter.
+    pub objects: Vec<PoseObject>,
+    /// Per class (index = id − 1): model points in metres (object frame).
+    pub points: Vec<Vec<Point3<f64>>>,
+    pub scenes: Vec<PoseScene>,
+}
+
+impl PoseSet {
+    /// Reads `DIR/summary.json`, `classes.json` and every scene's `samples.json`; errors name
+    /// the file.
+    pub fn open(root: &Path) -> Result<Self> {
+        let summary_path = root.join("summary.json");
+        if !summary_path.is_file() {
+            return Err(TrainError::bad_file(
+                &summary_path,
+                "missing: not a finished dataset of `kreisel train synth`",
+            ));
+        }
+        let summary: Summary = read_json(&summary_path)?;
+        if summary.format_version != SYNTH_FORMAT_VERSION {
+            return Err(TrainError::bad_file(
+                &summary_path,
+                format!(
+                    "format version {}, expected {SYNTH_FORMAT_VERSION}",
+                    summary.format_version
+                ),
+            ));
+        }
+        let list: ClassList = read_json(&root.join("classes.json"))?;
+        let mut classes = vec![BACKGROUND_NAME.to_string()];
+        classes.extend(list.classes.iter().map(|c| c.name.clone()));
+        let pose_root = root.join("pose");
+        let camera = read_camera(&pose_root)?;
+        let infos = read_models_info(&pose_root)?;
+        let mut objects = Vec::new();
+        let mut points = Vec::new();
+        for (i, entry) in list.classes.iter().enumerate() {
+            let id = i + 1;
+            if usize::from(entry.id) != id {
+                return Err(TrainError::bad_file(
+                    root.join("classes.json"),
+                    format!("class {} has id {}, expected {id}", entry.name, entry.id),
+                ));
+            }
+            let c = summary
+                .classes
+                .iter()
+                .find(|c| c.name == entry.name)
+                .ok_or_else(|| {
+                    TrainError::bad_file(&summary_path, format!("no entry for `{}`", entry.name))
+                })?;
+            let info = infos.get(&(id as u32)).ok_or_else(|| {
+                TrainError::bad_file(
+                    pose_root.join("models").join("models_info.json"),
+                    format!("no entry for object {id} ({})", entry.name),
+                )
+            })?;
+            objects.push(PoseObject {
+                name: entry.name.clone(),
+                crop_px: f64::from(c.pose_crop_px),
+                reference_distance_m: c.pose_reference_distance_m,
+                focal_px: camera.fx,
+                symmetry: c.symmetry.clone(),
+                diameter_m: info.diameter / 1000.0,
+            });
+            let ply = pose_root.join("models").join(format!("obj_{id:06}.ply"));
+            let cloud = crate::align::ply::read_ply(&ply)?;
+            if cloud.points_m.is_empty() {
+                return Err(TrainError::bad_file(&ply, "no model points"));
+            }
+            let stride = cloud.points_m.len().div_ceil(METRIC_POINTS).max(1);
+            points.push(
+                cloud
+                    .points_m
+                    .iter()
+                    .step_by(stride)
+                    .map(|p| Point3::from(p.coords / 1000.0))
+                    .collect(),
+            );
+        }
+        let mut scenes = Vec::new();
+        for split in Split::ALL {
+            for id in 1..classes.len() {
+                let dir = scene_dir(&pose_root, split, id as u8);
+                let samples = dir.join("samples.json");
+                if !samples.is_file() {
+                    return Err(TrainError::bad_file(
+                        &samples,
+                        "missing: the pose set needs Kreisel's samples.json beside the BOP files \
+                         (made by `kreisel train synth`)",
+                    ));
+                }
+                let records: Vec<PoseSampleRecord> = read_json(&samples)?;
+                for (j, r) in records.iter().enumerate() {
+                    if r.image_id as usize != j || usize::from(r.class_id) != id || r.split != split
+                    {
+                        return Err(TrainError::bad_file(
+                            &samples,
+                            format!(
+                                "entry {j}: image {} of class {} ({:?}), expected image {j} of \
+                                 class {id} ({split:?})",
+                                r.image_id, r.class_id, r.split
+                            ),
+                        ));
+                    }
+                }
+                scenes.push(PoseScene {
+                    split,
+                    class_id: id as u8,
+                    dir,
+                    records,
+                });
+            }
+        }
+        Ok(Self {
+            root: root.to_path_buf(),
+            classes,
+            objects,
+            points,
+            scenes,
+        })
+    }
+
+    /// Every sample of `split`.
+    pub fn samples(&self, split: Split) -> Vec<SampleRef> {
+        self.scenes
+            .iter()
+            .enumerate()
+            .filter(|(_, s)| s.split == split)
+            .flat_map(|(scene, s)| {
+                (0..s.records.len()).map(move |index| SampleRef { scene, index })
+            })
+            .collect()
+    }
+
+    pub fn record(&self, s: SampleRef) -> &PoseSampleRecord {
+        &self.scenes[s.scene].records[s.index]
+    }
+
+    /// The symmetry of class `class_id`.
+    pub fn symmetry(&self, class_id: u8) -> &Symmetry {
+        &self.objects[usize::from(class_id) - 1].symmetry
+    }
+}
+
+/// One scene's cache file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CacheScene {
+    pub split: Split,
+    pub class_id: u8,
+    pub samples: usize,
+    pub file: String,
+}
+
+/// `pose_features/manifest.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CacheManifest {
+    pub version: u32,
+    /// The dataset folder (canonical path).
+    pub dataset: PathBuf,
+    /// sha256 of the segmentation net's `seg.safetensors`.
+    pub seg_weights_sha256: String,
+    /// Side of the net's input crop.
+    pub input_px: u32,
+    /// `[channels, height, width]` of each sample's features.
+    pub dims: [usize; 3],
+    pub scenes: Vec<CacheScene>,
+    /// Per-channel mean and standard deviation over the training split's features (what the
+    /// pose head standardises with).
+    pub channel_mean: Vec<f32>,
+    pub channel_std: Vec<f32>,
+    /// Seconds it took to compute.
+    pub seconds: f64,
+}
+
+impl CacheManifest {
+    pub fn sample_len(&self) -> usize {
+        self.dims.iter().product()
+    }
+}
+
+/// The sha256 of `bytes` as hex.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::Digest;
+    sha2::Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
+/// The open cache: its manifest and one file per scene.
+pub struct FeatureCache {
+    pub dir: PathBuf,
+    pub manifest: CacheManifest,
+    files: Vec<Arc<File>>,
+    /// Whether this run computed it.
+    pub built: bool,
+}
+
+/// What the cache is built from.
+pub struct CacheSource<'a> {
+    pub set: &'a PoseSet,
+    pub seg_weights_sha256: String,
+    /// Side of the crop the net reads.
+    pub input_px: u32,
+    /// The segmentation net's normalisation (its `kreisel.input`), at `input_px`.
+    pub input: InputSpec,
+    /// The feature graph's bytes (`image` `[1, 3, S, S]` → `features`).
+    pub features_onnx: Vec<u8>,
+}
+
+fn scene_file(split: Split, class_id: u8) -> String {
+    format!("{}_{class_id:06}.f16", split.name())
+}
+
+impl FeatureCache {
+    /// Opens the cache in `dir` if it was made from `source`, else builds it (progress per
+    /// sample).
+    pub fn open_or_build(
+        dir: &Path,
+        source: &CacheSource,
+        progress: &dyn Progress,
+    ) -> Result<Self> {
+        let dataset = std::fs::canonicalize(&source.set.root)
+            .map_err(|e| TrainError::file("resolve", &source.set.root, e))?;
+        let manifest_path = dir.join("manifest.json");
+        if manifest_path.is_file() {
+            let m: CacheManifest = read_json(&manifest_path)?;
+            if m.version == CACHE_VERSION
+                && m.dataset == dataset
+                && m.seg_weights_sha256 == source.seg_weights_sha256
+                && m.input_px == source.input_px
+            {
+                let cache = Self::open(dir, m)?;
+                cache.check_against(source.set)?;
+                return Ok(cache);
+            }
+            progress.note(&format!(
+                "{} is for other segmentation weights, input size or dataset: rebuilding",
+                manifest_path.display()
+            ));
+            std::fs::remove_file(&manifest_path)
+                .map_err(|e| TrainError::file("remove", &manifest_path, e))?;
+        }
+        std::fs::create_dir_all(dir).map_err(|e| TrainError::file("create", dir, e))?;
+        let started = std::time::Instant::now();
+        let plan = FeaturePlan::new(&source.features_onnx, source.input_px)?;
+        let total: usize = source.set.scenes.iter().map(|s| s.records.len()).sum();
+        progress.stage("caching pose features", total as u64);
+        let mut dims = None;
+        let mut scenes = Vec::new();
+        // Per-channel sums over the training split (f64: millions of values).
+        let mut sums: Vec<(f64, f64, u64)> = Vec::new();
+        for scene in &source.set.scenes {
+            let results: Vec<Result<(Vec<u8>, [usize; 3])>> = scene
+                .records
+                .par_iter()
+                .map(|r| {
+                    let path = crate::synth::bop::rgb_path(&scene.dir, r.image_id);
+                    let rgb = image::open(&path)
+                        .map_err(|e| TrainError::bad_file(&path, format!("not an image: {e}")))?
+                        .to_rgb8();
+                    let (values, d) = plan
+                        .run(&rgb, &source.input)
+                        .map_err(|e| TrainError::within(&path, e))?;
+                    progress.advance(1);
+                    let bytes: Vec<u8> = values
+                        .iter()
+                        .flat_map(|&v| f16::from_f32(v).to_le_bytes())
+                        .collect();
+                    Ok((bytes, d))
+                })
+                .collect();
+            let mut blob = Vec::new();
+            for r in results {
+                let (bytes, d) = r?;
+                if *dims.get_or_insert(d) != d {
+                    return Err(TrainError::invalid(
+                        "feature cache",
+                        "feature shapes differ",
+                    ));
+                }
+                if scene.split == Split::Train {
+                    let plane = d[1] * d[2];
+                    sums.resize(d[0], (0.0, 0.0, 0));
+                    for (i, c) in bytes.chunks_exact(2).enumerate() {
+                        let v = f64::from(f16::from_le_bytes([c[0], c[1]]).to_f32());
+                        let s = &mut sums[i / plane];
+                        s.0 += v;
+                        s.1 += v * v;
+                        s.2 += 1;
+                    }
+                }
+                blob.extend_from_slice(&bytes);
+            }
+            let file = scene_file(scene.split, scene.class_id);
+            write_atomic(&dir.join(&file), &blob)?;
+            scenes.push(CacheScene {
+                split: scene.split,
+                class_id: scene.class_id,
+                samples: scene.records.len(),
+                file,
+            });
+        }
+        let manifest = CacheManifest {
+            version: CACHE_VERSION,
+            dataset,
+            seg_weights_sha256: source.seg_weights_sha256.clone(),
+            input_px: source.input_px,
+            dims: dims.unwrap_or([0, 0, 0]),
+            scenes,
+            channel_mean: sums
+                .iter()
+                .map(|s| (s.0 / s.2.max(1) as f64) as f32)
+                .collect(),
+            channel_std: sums
+                .iter()
+                .map(|s| {
+                    let n = s.2.max(1) as f64;
+                    let m = s.0 / n;
+                    ((s.1 / n - m * m).max(0.0).sqrt() as f32).max(1e-3)
+                })
+                .collect(),
+            seconds: started.elapsed().as_secs_f64(),
+        };
+        write_json_atomic(&manifest_path, &manifest)?;
+        let mut cache = Self::open(dir, manifest)?;
+        cache.built = true;
+        Ok(cache)
+    }
+
+    fn open(dir: &Path, manifest: CacheManifest) -> Result<Self> {
+        let expected = (manifest.sample_len() * 2) as u64;
+        let mut files = Vec::new();
+        for s in &manifest.scenes {
+            let path = dir.join(&s.file);
+            let f = File::open(&path).map_err(|e| {
+                TrainError::bad_file(
+                    &path,
+                    format!(
+                        "a feature cache entry of {} is missing ({e}); remove {} to rebuild the cache",
+                        dir.join("manifest.json").display(),
+                        dir.display()
+                    ),
+                )
+            })?;
+            let len = f
+                .metadata()
+                .map_err(|e| TrainError::file("inspect", &path, e))?
+                .len();
+            if len != expected * s.samples as u64 {
+                return Err(TrainError::bad_file(
+                    &path,
+                    format!(
+                        "{len} bytes, the manifest says {} samples of {expected}: remove {} to rebuild",
+                        s.samples,
+                        dir.display()
+                    ),
+                ));
+            }
+            files.push(Arc::new(f));
+        }
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            manifest,
+            files,
+            built: false,
+        })
+    }
+
+    /// The manifest's scenes are the set's, in its order.
+    fn check_against(&self, set: &PoseSet) -> Result<()> {
+        let same = self.manifest.scenes.len() == set.scenes.len()
+            && self.manifest.scenes.iter().zip(&set.scenes).all(|(c, s)| {
+                c.split == s.split && c.class_id == s.class_id && c.samples == s.records.len()
+            });
+        if !same {
+            return Err(TrainError::bad_file(
+                self.dir.join("manifest.json"),
+                format!(
+                    "its scenes differ from the dataset's at {}: remove {} to rebuild",
+                    set.root.display(),
+                    self.dir.display()
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Reads sample `s`'s features into `out` (f32).
+    pub fn read(&self, s: SampleRef, out: &mut [f32]) -> Result<()> {
+        read_sample(&self.files, &self.manifest, &self.dir, s, out)
+    }
+
+    /// A loader over `batches` (lists of samples), `threads` threads, `depth` batches ahead
+    /// each.
+    pub fn loader(
+        &self,
+        batches: Vec<Vec<SampleRef>>,
+        threads: usize,
+        depth: usize,
+    ) -> FeatureLoader {
+        let threads = threads.max(1);
+        let batches = Arc::new(batches);
+        let mut receivers = Vec::with_capacity(threads);
+        for t in 0..threads {
+            let (tx, rx) = sync_channel(depth.max(1));
+            receivers.push(rx);
+            let files = self.files.clone();
+            let manifest = self.manifest.clone();
+            let dir = self.dir.clone();
+            let batches = batches.clone();
+            std::thread::Builder::new()
+                .name(format!("pose-loader-{t}"))
+                .spawn(move || {
+                    let n = manifest.sample_len();
+                    let mut b = t;
+                    while b < batches.len() {
+                        let mut x = vec![0f32; n * batches[b].len()];
+                        let mut result = Ok(());
+                        for (k, &s) in batches[b].iter().enumerate() {
+                            result =
+                                read_sample(&files, &manifest, &dir, s, &mut x[k * n..(k + 1) * n]);
+                            if result.is_err() {
+                                break;
+                            }
+                        }
+                        if tx.send(result.map(|_| x)).is_err() {
+                            return;
+                        }
+                        b += threads;
+                    }
+                })
+                .expect("spawning a loader thread");
+        }
+        FeatureLoader {
+            receivers,
+            next: 0,
+            total: batches.len(),
+        }
+    }
+}
+
+fn read_sample(
+    files: &[Arc<File>],
+    manifest: &CacheManifest,
+    dir: &Path,
+    s: SampleRef,
+    out: &mut [f32],
+) -> Result<()> {
+    let n = manifest.sample_len();
+    let entry = manifest.scenes.get(s.scene).ok_or_else(|| {
+        TrainError::invalid(
+            "feature cache",
+            format!("no scene {} in the manifest", s.scene),
+        )
+    })?;
+    if s.index >= entry.samples || out.len() != n {
+        return Err(TrainError::bad_file(
+            dir.join(&entry.file),
+            format!("no sample {} of {}", s.index, entry.samples),
+        ));
+    }
+    let mut bytes = vec![0u8; n * 2];
+    files[s.scene]
+        .read_exact_at(&mut bytes, (s.index * n * 2) as u64)
+        .map_err(|e| TrainError::file("read", dir.join(&entry.file), e))?;
+    for (o, c) in out.iter_mut().zip(bytes.chunks_exact(2)) {
+        *o = f16::from_le_bytes([c[0], c[1]]).to_f32();
+    }
+    Ok(())
+}
+
+/// Batches of features in the order they were asked for.
+pub struct FeatureLoader {
+    receivers: Vec<Receiver<Result<Vec<f32>>>>,
+    next: usize,
+    total: usize,
+}
+
+impl Iterator for FeatureLoader {
+    type Item = Result<Vec<f32>>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        if self.next >= self.total {
+            return None;
+        }
+        let rx = &self.receivers[self.next % self.receivers.len()];
+        self.next += 1;
+        Some(
+            rx.recv()
+                .unwrap_or_else(|_| Err(TrainError::invalid("loader", "a loader thread stopped"))),
+        )
+    }
+}
+
+/// The feature graph in tract, and the resampler of the runtime.
+pub struct FeaturePlan {
+    plan: std::sync::Arc<tract_onnx::prelude::TypedSimplePlan>,
+    side: u32,
+}
+
+impl FeaturePlan {
+    pub fn new(bytes: &[u8], side: u32) -> Result<Self> {
+        use tract_onnx::prelude::*;
+        let tract_err = |e: TractError| TrainError::invalid("feature graph", format!("{e:#}"));
+        let plan = tract_onnx::onnx()
+            .model_for_read(&mut std::io::Cursor::new(bytes))
+            .map_err(tract_err)?
+            .into_optimized()
+            .map_err(tract_err)?
+            .into_runnable()
+            .map_err(tract_err)?;
+        Ok(Self { plan, side })
+    }
+
+    /// The features of a crop: scaled to the input side (the runtime's resampler), normalised
+    /// by `input`, run; values and `[C, H, W]`.
+    pub fn run(&self, crop: &image::RgbImage, input: &InputSpec) -> Result<(Vec<f32>, [usize; 3])> {
+        use tract_onnx::prelude::*;
+        let tract_err = |e: TractError| TrainError::invalid("feature graph", format!("{e:#}"));
+        let s = self.side as usize;
+        let mut x = vec![0f32; 3 * s * s];
+        let mut resampler =
+            kreisel_runtime::resample::Resampler::new(crop.dimensions(), (self.side, self.side));
+        if !resampler.run(crop, input, &mut x) {
+            return Err(TrainError::invalid("crop", "cannot be resampled"));
+        }
+        let t = tract_onnx::prelude::Tensor::from_shape(&[1, 3, s, s], &x).map_err(tract_err)?;
+        let out = self.plan.run(tvec!(TValue::from(t))).map_err(tract_err)?;
+        let t = out[0].clone().into_tensor();
+        let shape = t.shape().to_vec();
+        if shape.len() != 4 {
+            return Err(TrainError::invalid(
+                "feature graph",
+                format!("output shape {shape:?}"),
+            ));
+        }
+        let values = t
+            .try_as_plain_ram()
+            .map_err(tract_err)?
+            .as_slice::<f32>()
+            .map_err(tract_err)?
+            .to_vec();
+        Ok((values, [shape[1], shape[2], shape[3]]))
+    }
+}

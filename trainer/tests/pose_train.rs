@@ -1,0 +1,213 @@
+//! A short pose training on samples synthesised from two simulated captures, on the features
+//! of a segmentation net trained on the same dataset (the real pipeline: capture → object model
+//! → `run_synth` → `train_seg` → `train_pose`): the loss falls and the validation errors fall
+//! below the untrained head's, the exported `pose.onnx` agrees with burn in tract and in
+//! onnxruntime and reads back into the `kreisel-models` contract, the feature cache is reused,
+//! `--from` adds a class keeping the old blocks, and bad input is refused naming the file.
+
+mod common;
+mod peer;
+
+use kreisel_models::onnx::{NetKind, NetMetadata, POSE_OUTPUT_NAME};
+use kreisel_models::pose::PoseBlocks;
+use kreisel_trainer::nets::parity::{metadata_props, run_tract};
+use kreisel_trainer::synth::run::{run_synth, Quiet, SynthConfig};
+use kreisel_trainer::train::pose::{train_pose, PoseReport, PoseTrainConfig};
+use kreisel_trainer::train::seg::{train_seg, SegTrainConfig};
+use std::path::{Path, PathBuf};
+
+fn dataset(models: &[PathBuf], dir: &Path) {
+    let mut c = SynthConfig {
+        seed: 6,
+        seg_scenes: 32,
+        val_fraction: 0.25,
+        distractors: 4,
+        ..SynthConfig::default()
+    };
+    (c.seg.width_px, c.seg.height_px) = (160, 120);
+    c.pose.per_view = 12;
+    c.pose.size_px = 96;
+    c.backgrounds.bin_scenes = 2;
+    run_synth(models, dir, &c, false, &Quiet).expect("synthetic data");
+}
+
+fn seg_nets(data: &Path, out: &Path) {
+    let mut c = SegTrainConfig {
+        seed: 1,
+        epochs: Some(1),
+        batch: 4,
+        learning_rate: 3e-3,
+        loader_threads: 1,
+        ..SegTrainConfig::default()
+    };
+    c.backbone.widths = [8, 16, 24, 32];
+    c.refine_widths = [8, 16, 24, 24];
+    train_seg(data, out, &c, &Quiet).expect("segmentation training");
+}
+
+fn small(epochs: u32) -> PoseTrainConfig {
+    PoseTrainConfig {
+        seed: 2,
+        epochs: Some(epochs),
+        batch: 16,
+        learning_rate: 2e-3,
+        input_px: 48,
+        loader_threads: 2,
+        convs: [16, 24, 32],
+        fc: [64, 32],
+        ..PoseTrainConfig::default()
+    }
+}
+
+#[test]
+fn pose_training_learns_exports_and_grows() {
+    let tmp = tempfile::tempdir().unwrap();
+    let bottle = common::model_dir("spray_bottle", 8);
+    let brush = common::model_dir("brush", 8);
+    let two = tmp.path().join("two");
+    dataset(&[bottle.clone(), brush.clone()], &two);
+    let seg = tmp.path().join("seg");
+    seg_nets(&two, &seg);
+
+    let nets = tmp.path().join("nets");
+    let r: PoseReport = train_pose(&two, &seg, &nets, &small(12), &Quiet).expect("pose training");
+    let curve: Vec<_> = r
+        .curve
+        .iter()
+        .map(|p| (p.train_loss, p.val_median_px, p.val_median_deg))
+        .collect();
+    eprintln!(
+        "{} epochs, {:.2} s each, {:.0} samples/s: curve {curve:?}",
+        r.epochs, r.epoch_seconds, r.samples_per_s
+    );
+    assert_eq!(r.curve.len(), 13, "the untrained head and every epoch");
+    let (first, last) = (&r.curve[1], r.curve.last().unwrap());
+    assert!(
+        last.train_loss.unwrap() < 0.6 * first.train_loss.unwrap(),
+        "training loss {:?} → {:?}",
+        first.train_loss,
+        last.train_loss
+    );
+    let untrained = &r.curve[0];
+    assert!(
+        last.val_median_px.unwrap() < 0.8 * untrained.val_median_px.unwrap(),
+        "validation px {:?} → {:?}",
+        untrained.val_median_px,
+        last.val_median_px
+    );
+    assert!(
+        last.val_median_deg.unwrap() < 0.8 * untrained.val_median_deg.unwrap(),
+        "validation deg {:?} → {:?}",
+        untrained.val_median_deg,
+        last.val_median_deg
+    );
+    for name in ["spray_bottle", "brush"] {
+        let c = &r.per_class[name];
+        assert!(
+            c.all.median_px.is_some() && c.all.median_mssd_mm.is_some(),
+            "{name}: {c:?}"
+        );
+        assert_eq!(c.all.samples, c.unoccluded.samples + c.occluded.samples);
+    }
+    assert!(r.epoch_seconds > 0.0 && r.feature_seconds > 0.0 && !r.feature_cache_reused);
+    assert!(r.export.max_abs_diff < 1e-4, "{:?}", r.export);
+
+    // The file: the contract's metadata and output, tract and onnxruntime agree.
+    let bytes = std::fs::read(nets.join("pose.onnx")).unwrap();
+    let meta = NetMetadata::from_props("pose.onnx", &metadata_props(&bytes).unwrap()).unwrap();
+    assert_eq!(meta.kind, NetKind::Pose);
+    assert_eq!(meta.classes, ["background", "spray_bottle", "brush"]);
+    assert_eq!((meta.input.width, meta.input.height), (48, 48));
+    let spec = meta.pose.unwrap();
+    assert_eq!(spec.blocks, PoseBlocks::Multi);
+    assert_eq!(spec.objects[1].name, "brush");
+    assert!(spec
+        .objects
+        .iter()
+        .all(|o| o.crop_px > 0.0 && o.diameter_m > 0.0));
+    let x: Vec<f32> = (0..3 * 48 * 48)
+        .map(|i| ((i % 97) as f32 / 48.0) - 1.0)
+        .collect();
+    let (y, shape) = run_tract(&bytes, &[(&x, [1, 3, 48, 48])]).unwrap();
+    assert_eq!(shape, [1, 2, 6], "`{POSE_OUTPUT_NAME}` is 1 × blocks × 6");
+    for b in y.chunks(6) {
+        let n: f32 = b[2..].iter().map(|v| v * v).sum();
+        assert!((n - 1.0).abs() < 1e-4, "unit quaternion: {b:?}");
+    }
+    peer::peer_check(&bytes, &x, &[1, 3, 48, 48], &y, &[1, 2, 6]);
+    for f in [
+        "pose_report.json",
+        "pose_curves.png",
+        "pose_net.json",
+        "pose_head.safetensors",
+    ] {
+        assert!(nets.join(f).is_file(), "{f}");
+    }
+
+    // A rerun reuses the cache.
+    let again = train_pose(&two, &seg, &tmp.path().join("nets_b"), &small(1), &Quiet);
+    assert!(again.is_ok());
+    let cached = train_pose(&two, &seg, &nets, &small(1), &Quiet).unwrap();
+    assert!(cached.feature_cache_reused && cached.feature_seconds == 0.0);
+
+    // --from: a third class gets its own block; the others are kept.
+    let roll = common::model_dir("paper_roll", 8);
+    let three = tmp.path().join("three");
+    dataset(&[bottle, brush, roll], &three);
+    let seg3 = tmp.path().join("seg3");
+    seg_nets(&three, &seg3);
+    // A segmentation net of other classes is refused, naming its file.
+    let e = train_pose(&three, &seg, &tmp.path().join("x"), &small(1), &Quiet).unwrap_err();
+    assert!(e.to_string().contains("seg_net.json"), "{e}");
+    // Pose nets from other segmentation features are trained anew from the kept weights.
+    let mut grow = small(2);
+    grow.from = Some(nets.clone());
+    let g = train_pose(&three, &seg3, &tmp.path().join("grown"), &grow, &Quiet).expect("grow");
+    assert_eq!(g.new_classes, ["paper_roll"]);
+    assert_eq!(g.net.head.blocks, 3);
+    // Classes of --from that do not begin the dataset's are refused.
+    let mut wrong = small(1);
+    wrong.from = Some(tmp.path().join("grown"));
+    let e = train_pose(&two, &seg, &tmp.path().join("y"), &wrong, &Quiet).unwrap_err();
+    assert!(e.to_string().contains("pose_net.json"), "{e}");
+}
+
+#[test]
+fn bad_pose_sets_and_caches_are_refused_naming_the_file() {
+    let tmp = tempfile::tempdir().unwrap();
+    let bottle = common::model_dir("spray_bottle", 8);
+    let brush = common::model_dir("brush", 8);
+    let data = tmp.path().join("data");
+    dataset(&[bottle, brush], &data);
+    let seg = tmp.path().join("seg");
+    seg_nets(&data, &seg);
+    let nets = tmp.path().join("nets");
+    train_pose(&data, &seg, &nets, &small(1), &Quiet).expect("one epoch");
+
+    // A cache entry gone: refused naming it, and no report is left looking complete.
+    let entry = nets.join("pose_features").join("val_000002.f16");
+    std::fs::remove_file(&entry).unwrap();
+    let e = train_pose(&data, &seg, &nets, &small(1), &Quiet).unwrap_err();
+    assert!(e.to_string().contains("val_000002.f16"), "{e}");
+    assert!(!nets.join("pose_report.json").exists());
+
+    // A pose set without samples.json.
+    let samples = data.join("pose/train/000001/samples.json");
+    std::fs::rename(&samples, tmp.path().join("aside.json")).unwrap();
+    let e = train_pose(&data, &seg, &tmp.path().join("n2"), &small(1), &Quiet).unwrap_err();
+    assert!(e.to_string().contains("samples.json"), "{e}");
+    std::fs::rename(tmp.path().join("aside.json"), &samples).unwrap();
+
+    // Bad options are named.
+    let mut c = small(1);
+    c.beta = 2.0;
+    let e = train_pose(&data, &seg, &tmp.path().join("n3"), &c, &Quiet).unwrap_err();
+    assert!(e.to_string().contains("beta"), "{e}");
+    let mut c = small(1);
+    c.input_px = 30;
+    let e = train_pose(&data, &seg, &tmp.path().join("n4"), &c, &Quiet).unwrap_err();
+    assert!(e.to_string().contains("input_px"), "{e}");
+    // A dataset folder that is not one.
+    let e = train_pose(tmp.path(), &seg, &tmp.path().join("n5"), &small(1), &Quiet).unwrap_err();
+    assert!(e.to_string().contains("summary.json"), "{e}");
+}
