@@ -9,6 +9,7 @@
 //! - [`resample`]: the colour frame scaled and normalised into the input tensor;
 //! - [`labels`]: argmax (uninformed or informed) and labels at the frame's size;
 //! - [`instances`]: connected components per class, observed depth per instance;
+//! - [`pose`]: the pose net, the crop of an instance and its `camera_from_object`;
 //! - [`perception`]: the whole pipeline, [`Perception::run`] → [`Detections`];
 //! - [`input`]: frames from image files (`CAMERA.json`) and capture folders;
 //! - [`overlay`]: the picture of a result.
@@ -23,6 +24,7 @@ pub mod labels;
 pub mod net;
 pub mod overlay;
 pub mod perception;
+pub mod pose;
 pub mod resample;
 
 pub use error::{Result, RuntimeError};

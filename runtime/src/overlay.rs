@@ -26,7 +26,13 @@ pub fn class_colour(id: u8) -> [u8; 3] {
 
 /// `colour` with every instance of `map` (index + 1 per pixel into `detections.instances`)
 /// tinted, outlined by its box and labelled.
-pub fn overlay(colour: &RgbImage, map: &[u32], detections: &Detections) -> RgbImage {
+/// With `intrinsics`, posed instances get their axes drawn ([`draw_axes`]).
+pub fn overlay(
+    colour: &RgbImage,
+    map: &[u32],
+    detections: &Detections,
+    intrinsics: Option<&kreisel_hal::geometry::Intrinsics>,
+) -> RgbImage {
     let mut out = colour.clone();
     let (w, h) = out.dimensions();
     if map.len() == (w * h) as usize {
@@ -69,5 +75,49 @@ pub fn overlay(colour: &RgbImage, map: &[u32], detections: &Detections) -> RgbIm
             scale,
         );
     }
+    if let Some(k) = intrinsics {
+        for d in &detections.instances {
+            if let Some(m) = d.camera_from_object {
+                draw_axes(&mut out, k, &m, AXIS_M, i64::from(scale));
+            }
+        }
+    }
     out
+}
+
+/// Length of the drawn pose axes, metres.
+pub const AXIS_M: f64 = 0.05;
+
+/// The object frame's axes of `camera_from_object` `m` (x red, y green, z blue), `length`
+/// metres long, projected with `k`; axes behind the camera are left out.
+pub fn draw_axes(
+    out: &mut RgbImage,
+    k: &kreisel_hal::geometry::Intrinsics,
+    m: &[[f64; 4]; 4],
+    length: f64,
+    width: i64,
+) {
+    let project = |p: [f64; 3]| -> Option<(f64, f64)> {
+        (p[2] > 1e-3).then(|| (k.fx * p[0] / p[2] + k.cx, k.fy * p[1] / p[2] + k.cy))
+    };
+    let at = |local: [f64; 3]| -> [f64; 3] {
+        std::array::from_fn(|r| {
+            m[r][0] * local[0] + m[r][1] * local[1] + m[r][2] * local[2] + m[r][3]
+        })
+    };
+    let Some(o) = project(at([0.0; 3])) else {
+        return;
+    };
+    for (axis, colour) in [
+        ([length, 0.0, 0.0], [255, 40, 40]),
+        ([0.0, length, 0.0], [40, 220, 40]),
+        ([0.0, 0.0, length], [60, 120, 255]),
+    ] {
+        if let Some(e) = project(at(axis)) {
+            let near = |p: (f64, f64)| p.0.abs() < 1e4 && p.1.abs() < 1e4;
+            if near(o) && near(e) {
+                draw::line(out, o, e, colour, width);
+            }
+        }
+    }
 }

@@ -5,14 +5,17 @@
 //! Every buffer is allocated when the first frame of a size arrives and reused for the next
 //! frames (tract allocates its own intermediate tensors inside a run).
 //!
-//! The pose stage needs the pose network (`pose.onnx`, the pose trainer's file); without it
-//! every instance says so in its `pose_status`, and still carries its observed depth and the
-//! 3D point of its centroid.
+//! The pose stage needs the pose network (`pose.onnx`, the pose trainer's file, [`crate::pose`]);
+//! without it every instance says so in its `pose_status`, and still carries its observed depth
+//! and the 3D point of its centroid. With it, each instance asked for (all by default) is
+//! cropped and posed; the crops of a frame are shared between two tract states on two threads
+//! (tract runs one plan on one core). An instance that cannot be posed says why.
 
 use crate::error::{Result, RuntimeError};
 use crate::instances::{median_depths, Component, Components, DepthRule};
 use crate::labels::{argmax, Upsampler};
 use crate::net::{SegNet, SegSession};
+use crate::pose::{crop_window, depth_near, pose_matrix, CropRefusal, PoseNet, PoseSession};
 use crate::resample::Resampler;
 use image::GrayImage;
 use kreisel_hal::frame::RgbdFrame;
@@ -33,7 +36,14 @@ pub struct RunOptions {
     pub present: Option<Vec<u8>>,
     /// Components smaller than this are not instances (default [`DEFAULT_MIN_PIXELS`]).
     pub min_pixels: Option<u64>,
+    /// Class ids to pose (`None`: every class the pose net knows).
+    pub pose_classes: Option<Vec<u8>>,
+    /// Pose at most this many instances, the largest first (`None`: all).
+    pub max_poses: Option<usize>,
 }
+
+/// Pose threads per pipeline.
+pub const POSE_WORKERS: usize = 2;
 
 /// Components below this many frame pixels are noise, not objects (an object 0.7 m from the
 /// SR300 covering 12 × 12 pixels is under 2 cm across).
@@ -43,22 +53,54 @@ pub const DEFAULT_MIN_PIXELS: u64 = 150;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PoseStatus {
+    /// `camera_from_object` is given.
+    Posed,
     /// No pose network was loaded (the nets folder has no `pose.onnx`).
     NoPoseNet,
+    /// Not asked for (`pose_classes`, `max_poses`).
+    NotRequested,
+    /// No valid depth over the instance: its scale, and so its crop, is unknown.
+    NoDepth,
+    /// The frame's intrinsics are unusable.
+    NoIntrinsics,
+    /// The crop would be under `pose::MIN_CROP_PX` pixels.
+    CropTooSmall,
+    /// The crop would be many frames wide (a depth far too small for the object).
+    CropTooLarge,
+    /// The net's output was not finite.
+    NoPoseOutput,
 }
 
 impl PoseStatus {
-    /// The value in `detections.json` (`no_pose_net`, …).
+    /// The value in `detections.json` (`posed`, `no_pose_net`, …).
     pub fn name(self) -> &'static str {
         match self {
+            PoseStatus::Posed => "posed",
             PoseStatus::NoPoseNet => "no_pose_net",
+            PoseStatus::NotRequested => "not_requested",
+            PoseStatus::NoDepth => "no_depth",
+            PoseStatus::NoIntrinsics => "no_intrinsics",
+            PoseStatus::CropTooSmall => "crop_too_small",
+            PoseStatus::CropTooLarge => "crop_too_large",
+            PoseStatus::NoPoseOutput => "no_pose_output",
         }
     }
 
     /// The reason in words.
     pub fn reason(self) -> &'static str {
         match self {
+            PoseStatus::Posed => {
+                "posed by the pose net; depth of the visible surface at the origin's pixel"
+            }
             PoseStatus::NoPoseNet => "no pose network loaded (no pose.onnx beside seg.onnx)",
+            PoseStatus::NotRequested => "not asked for (pose classes or the most poses per frame)",
+            PoseStatus::NoDepth => "no valid depth over the instance: its crop scale is unknown",
+            PoseStatus::NoIntrinsics => "the frame's intrinsics are unusable",
+            PoseStatus::CropTooSmall => "the object is too far or too small to crop",
+            PoseStatus::CropTooLarge => {
+                "the crop would be far larger than the frame (depth too small for the object)"
+            }
+            PoseStatus::NoPoseOutput => "the pose net gave no finite pose",
         }
     }
 }
@@ -90,6 +132,15 @@ pub struct Detection {
     /// The full 6D pose when posed: 4 × 4 row-major, metres.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub camera_from_object: Option<[[f64; 4]; 4]>,
+    /// When posed: the object origin's pixel in the frame.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub origin_px: Option<[f64; 2]>,
+    /// When posed: the crop `[x0, y0, side]` in frame pixels.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub crop_px: Option<[f64; 3]>,
+    /// The object is symmetric: the rotation is one of its equivalent ones.
+    #[serde(default)]
+    pub up_to_symmetry: bool,
 }
 
 /// Milliseconds spent per stage on one frame.
@@ -161,6 +212,7 @@ pub struct Perception {
     frame: Option<FrameBuffers>,
     components: Components,
     depth_scratch: Vec<Vec<f64>>,
+    pose: Vec<PoseSession>,
 }
 
 impl Perception {
@@ -173,7 +225,38 @@ impl Perception {
                 format!("no {SEG_FILE}: not a nets folder of `kreisel train seg`"),
             ));
         }
-        Self::new(SegNet::load(&seg_path)?)
+        let perception = Self::new(SegNet::load(&seg_path)?)?;
+        let pose_path = dir.join(POSE_FILE);
+        if pose_path.is_file() {
+            return perception.with_pose(PoseNet::load(&pose_path)?);
+        }
+        Ok(perception)
+    }
+
+    /// Adds the pose net; its classes must be the segmentation net's.
+    pub fn with_pose(mut self, pose: PoseNet) -> Result<Self> {
+        if pose.metadata().classes != self.seg.classes() {
+            return Err(kreisel_models::onnx::MetadataError {
+                file: pose.path().display().to_string(),
+                key: kreisel_models::onnx::KEY_CLASSES.into(),
+                reason: format!(
+                    "{:?}, but `{}` has {:?}: the two files must agree",
+                    &pose.metadata().classes[1..],
+                    self.seg.path().display(),
+                    &self.seg.classes()[1..]
+                ),
+            }
+            .into());
+        }
+        self.pose = (0..POSE_WORKERS)
+            .map(|_| pose.session())
+            .collect::<Result<_>>()?;
+        Ok(self)
+    }
+
+    /// The pose net, when loaded.
+    pub fn pose_net(&self) -> Option<&PoseNet> {
+        self.pose.first().map(PoseSession::net)
     }
 
     /// Perception with the segmentation net `seg`.
@@ -191,6 +274,7 @@ impl Perception {
             frame: None,
             components: Components::default(),
             depth_scratch: Vec::new(),
+            pose: Vec::new(),
         })
     }
 
@@ -355,7 +439,7 @@ impl Perception {
             &mut self.depth_scratch,
         );
         let intrinsics = usable_intrinsics(frame, &mut warnings);
-        let instances = found
+        let mut instances: Vec<Detection> = found
             .iter()
             .zip(depths)
             .map(|(c, (depth_m, coverage))| {
@@ -363,6 +447,20 @@ impl Perception {
             })
             .collect();
         times.instances_ms = ms(t);
+        let t = Instant::now();
+        if !self.pose.is_empty() {
+            let depth = rule.filter(|_| depth_fits).map(|_| frame.depth_scale_m);
+            pose_stage(
+                &mut self.pose,
+                &mut instances,
+                frame,
+                self.components.map(),
+                depth,
+                &intrinsics,
+                options,
+            )?;
+        }
+        times.pose_ms = ms(t);
         times.total_ms = ms(start);
         Ok(Detections {
             width: fw,
@@ -437,7 +535,132 @@ fn detection(
         pose_status: status,
         pose_reason: status.reason().to_string(),
         camera_from_object: None,
+        origin_px: None,
+        crop_px: None,
+        up_to_symmetry: false,
     }
+}
+
+/// The pose stage over the frame's detections (see the module docs).
+fn pose_stage(
+    sessions: &mut [PoseSession],
+    instances: &mut [Detection],
+    frame: &RgbdFrame,
+    map: &[u32],
+    depth_scale: Option<f64>,
+    intrinsics: &Option<kreisel_hal::geometry::Intrinsics>,
+    options: &RunOptions,
+) -> Result<()> {
+    let Some(net) = sessions.first().map(|s| s.net().clone()) else {
+        return Ok(());
+    };
+    let spec = net.spec();
+    let mut order: Vec<usize> = (0..instances.len()).collect();
+    order.sort_by_key(|&i| std::cmp::Reverse(instances[i].pixels));
+    let mut jobs = Vec::new();
+    for (rank, &i) in order.iter().enumerate() {
+        let d = &mut instances[i];
+        let set = |d: &mut Detection, s: PoseStatus| {
+            d.pose_status = s;
+            d.pose_reason = s.reason().to_string();
+        };
+        let asked = options
+            .pose_classes
+            .as_ref()
+            .is_none_or(|c| c.contains(&d.class_id))
+            && options.max_poses.is_none_or(|m| rank < m);
+        if !asked {
+            set(d, PoseStatus::NotRequested);
+            continue;
+        }
+        let Some(object) = spec.objects.get(usize::from(d.class_id).wrapping_sub(1)) else {
+            set(d, PoseStatus::NotRequested);
+            continue;
+        };
+        d.up_to_symmetry = !object.symmetry.is_none();
+        let Some(k) = intrinsics else {
+            set(d, PoseStatus::NoIntrinsics);
+            continue;
+        };
+        let (Some(z), Some(_)) = (d.depth_m, depth_scale) else {
+            set(d, PoseStatus::NoDepth);
+            continue;
+        };
+        match crop_window(d.bbox, z, object, k.fx, frame.colour.dimensions()) {
+            Ok(w) => jobs.push((i, w)),
+            Err(CropRefusal::TooSmall) => set(d, PoseStatus::CropTooSmall),
+            Err(CropRefusal::TooLarge) => set(d, PoseStatus::CropTooLarge),
+        }
+    }
+    let workers = sessions.len().min(jobs.len()).max(1);
+    let results: Vec<Result<Vec<(usize, Option<crate::pose::RawPose>)>>> =
+        std::thread::scope(|scope| {
+            let handles: Vec<_> = sessions
+                .iter_mut()
+                .take(workers)
+                .enumerate()
+                .map(|(w, session)| {
+                    let mine: Vec<(usize, crate::pose::CropWindow, u8)> = jobs
+                        .iter()
+                        .skip(w)
+                        .step_by(workers)
+                        .map(|&(i, win)| (i, win, instances[i].class_id))
+                        .collect();
+                    scope.spawn(move || {
+                        mine.into_iter()
+                            .map(|(i, win, class)| {
+                                session
+                                    .run(&frame.colour, map, i as u32 + 1, class, win)
+                                    .map(|p| (i, p))
+                            })
+                            .collect::<Result<Vec<_>>>()
+                    })
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| {
+                    h.join().unwrap_or_else(|_| {
+                        Err(RuntimeError::invalid("pose", "a pose thread panicked"))
+                    })
+                })
+                .collect()
+        });
+    let windows: std::collections::HashMap<usize, crate::pose::CropWindow> =
+        jobs.into_iter().collect();
+    let mut scratch = Vec::new();
+    for r in results {
+        for (i, raw) in r? {
+            let d = &mut instances[i];
+            let status = match (raw, intrinsics, depth_scale) {
+                (Some(p), Some(k), Some(scale)) => {
+                    let z = depth_near(
+                        &frame.depth,
+                        scale,
+                        map,
+                        i as u32 + 1,
+                        p.origin_px,
+                        3,
+                        &mut scratch,
+                    )
+                    .or(d.depth_m);
+                    match z.and_then(|z| pose_matrix(k, p.origin_px, z, &p.rotation)) {
+                        Some(m) => {
+                            d.camera_from_object = Some(m);
+                            d.origin_px = Some(p.origin_px);
+                            d.crop_px = windows.get(&i).map(|w| [w.x0, w.y0, w.side]);
+                            PoseStatus::Posed
+                        }
+                        None => PoseStatus::NoPoseOutput,
+                    }
+                }
+                _ => PoseStatus::NoPoseOutput,
+            };
+            d.pose_status = status;
+            d.pose_reason = status.reason().to_string();
+        }
+    }
+    Ok(())
 }
 
 /// Frames per second of `workers` pipelines sharing the plan of `seg`, each on its own thread

@@ -273,7 +273,12 @@ pub fn evaluate(
         if i < examples {
             rows.push(example_row(
                 &bin,
-                &overlay(&bin.frame.colour, perception.instance_map(), &d),
+                &overlay(
+                    &bin.frame.colour,
+                    perception.instance_map(),
+                    &d,
+                    Some(&bin.frame.intrinsics),
+                ),
             ));
         }
         match_instances(&bin, &d, perception.instance_map(), &mut tally);

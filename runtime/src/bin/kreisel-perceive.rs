@@ -59,6 +59,12 @@ struct Nets {
     /// Components smaller than this many pixels are not instances.
     #[arg(long)]
     min_pixels: Option<u64>,
+    /// Pose only these classes, comma-separated (default: every class the pose net knows).
+    #[arg(long, value_delimiter = ',')]
+    pose: Option<Vec<String>>,
+    /// Pose at most this many instances per frame, the largest first.
+    #[arg(long)]
+    max_poses: Option<usize>,
 }
 
 #[derive(Args)]
@@ -142,9 +148,15 @@ fn open(nets: &Nets) -> Result<(Perception, RunOptions)> {
         Some(names) => Some(p.class_ids(names)?),
         None => None,
     };
+    let pose_classes = match &nets.pose {
+        Some(names) => Some(p.class_ids(names)?),
+        None => None,
+    };
     let options = RunOptions {
         present,
         min_pixels: nets.min_pixels,
+        pose_classes,
+        max_poses: nets.max_poses,
     };
     Ok((p, options))
 }
@@ -163,7 +175,7 @@ fn perceive_into(
     }
     write_png_atomic(
         &out.join("overlay.png"),
-        &overlay(&frame.colour, p.instance_map(), &d),
+        &overlay(&frame.colour, p.instance_map(), &d, Some(&frame.intrinsics)),
     )?;
     write_json_atomic(&out.join("detections.json"), &d)?;
     Ok(d)

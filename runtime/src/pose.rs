@@ -1,0 +1,434 @@
+//! The pose stage (thesis chapter 5, figure 6.1, and its future work: 5D → 6D): the pose net
+//! loaded and checked, the crop of each instance, and the full `camera_from_object`.
+//!
+//! For an instance of class `c` seen at median depth `z` the crop is the square centred on its
+//! mask box, of side `crop_px(c) · reference_distance_m(c) / z · fx / focal_px(c)` camera
+//! pixels (`kreisel.pose`, [`PoseObject`]): the object appears at the scale it was trained at.
+//! Pixels of the crop outside the instance's mask are pushed towards red
+//! ([`push_towards_red`]); crop pixels beyond the frame are mid grey, pushed the same way.
+//! The crop is sampled (nearest pixel) at most [`CROP_SAMPLE_PX`] wide and scaled to the net's
+//! input with the same triangle filter the trainer used.
+//!
+//! The net gives the object origin's pixel in the crop and the rotation. The origin's pixel in
+//! the frame, the median valid depth of the instance's pixels in a 7 × 7 window around it (the
+//! instance's median depth when there are none) and the intrinsics give the translation; the
+//! quaternion the rotation. That depth is the visible surface's: the origin lies behind it by
+//! up to the object's radius, which ICP against the model points (not yet in the runtime)
+//! removes. Symmetric objects' rotations are canonical over their symmetry
+//! (`kreisel_models::symmetry`), so any symmetric equivalent is as right.
+
+use crate::error::{Result, RuntimeError};
+use crate::net::read_metadata;
+use crate::resample::Resampler;
+use image::{Rgb, RgbImage};
+use kreisel_hal::geometry::Intrinsics;
+use kreisel_models::onnx::{NetKind, NetMetadata, INPUT_NAME, POSE_OUTPUT_NAME};
+use kreisel_models::pose::{push_towards_red, PoseObject, PoseSpec};
+use nalgebra::{Quaternion, UnitQuaternion};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use tract_onnx::prelude::*;
+
+/// Crops are sampled at most this many pixels wide before the triangle filter scales them to
+/// the net's input: the size of the trainer's crops (`kreisel train synth`'s default 320), so
+/// the runtime's crop goes through the same last scaling the training crops did.
+pub const CROP_SAMPLE_PX: f64 = 320.0;
+
+/// Crops smaller than this many camera pixels carry too little to pose.
+pub const MIN_CROP_PX: f64 = 8.0;
+
+/// Crops larger than this many times the frame's longer side are refused (a depth far too
+/// small for the object).
+pub const MAX_CROP_FRAMES: f64 = 4.0;
+
+/// A pose network, optimised and ready to run.
+#[derive(Debug, Clone)]
+pub struct PoseNet {
+    path: PathBuf,
+    meta: NetMetadata,
+    spec: PoseSpec,
+    plan: Arc<TypedRunnableModel>,
+}
+
+impl PoseNet {
+    /// Loads and checks the pose net `path`.
+    pub fn load(path: &Path) -> Result<Self> {
+        let bytes = std::fs::read(path).map_err(|e| RuntimeError::file("read", path, e))?;
+        Self::from_bytes(path, &bytes)
+    }
+
+    /// Loads and checks a pose net from its bytes; `path` names it in errors.
+    pub fn from_bytes(path: &Path, bytes: &[u8]) -> Result<Self> {
+        let meta = read_metadata(path, bytes)?;
+        let file = path.display().to_string();
+        if meta.kind != NetKind::Pose {
+            return Err(kreisel_models::onnx::MetadataError {
+                file,
+                key: kreisel_models::onnx::KEY_KIND.into(),
+                reason: format!("`{}`: expected `pose`", meta.kind.as_str()),
+            }
+            .into());
+        }
+        let spec = meta
+            .pose
+            .clone()
+            .ok_or_else(|| kreisel_models::onnx::MetadataError {
+                file: file.clone(),
+                key: kreisel_models::onnx::KEY_POSE.into(),
+                reason: "missing".into(),
+            })?;
+        let bad = |reason: String| RuntimeError::bad_file(path, reason);
+        let model = tract_onnx::onnx()
+            .model_for_read(&mut std::io::Cursor::new(bytes))
+            .map_err(|e| bad(format!("not a readable ONNX model: {e:#}")))?;
+        let inputs = model.input_outlets().map_err(|e| bad(format!("{e:#}")))?;
+        let input_names: Vec<&str> = inputs
+            .iter()
+            .map(|o| model.node(o.node).name.as_str())
+            .collect();
+        if input_names != [INPUT_NAME] {
+            return Err(bad(format!(
+                "inputs {input_names:?}: a pose net has one input `{INPUT_NAME}`"
+            )));
+        }
+        let outputs = model.output_outlets().map_err(|e| bad(format!("{e:#}")))?;
+        let output_names: Vec<&str> = outputs
+            .iter()
+            .map(|o| {
+                model
+                    .outlet_label(*o)
+                    .unwrap_or(model.node(o.node).name.as_str())
+            })
+            .collect();
+        if output_names != [POSE_OUTPUT_NAME] {
+            return Err(bad(format!(
+                "outputs {output_names:?}: a pose net has one output `{POSE_OUTPUT_NAME}`"
+            )));
+        }
+        let s = meta.input.width as usize;
+        let fact = InferenceFact::dt_shape(f32::datum_type(), tvec!(1, 3, s, s));
+        let typed = model
+            .with_input_fact(0, fact)
+            .and_then(|m| m.into_optimized())
+            .map_err(|e| {
+                bad(format!(
+                    "tract cannot run it with input `{INPUT_NAME}` 1×3×{s}×{s}: {e:#}"
+                ))
+            })?;
+        let blocks = spec.block_count();
+        let shape = typed
+            .output_fact(0)
+            .ok()
+            .and_then(|f| f.shape.as_concrete().map(<[usize]>::to_vec));
+        if shape.as_deref() != Some(&[1, blocks, 6]) {
+            return Err(bad(format!(
+                "tensor `{POSE_OUTPUT_NAME}` has shape {shape:?}, expected [1, {blocks}, 6] \
+                 (`kreisel.pose`: {:?} blocks for {} classes)",
+                spec.blocks,
+                spec.objects.len()
+            )));
+        }
+        let plan = typed.into_runnable().map_err(|e| bad(format!("{e:#}")))?;
+        Ok(PoseNet {
+            path: path.to_path_buf(),
+            meta,
+            spec,
+            plan,
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn metadata(&self) -> &NetMetadata {
+        &self.meta
+    }
+
+    pub fn spec(&self) -> &PoseSpec {
+        &self.spec
+    }
+
+    /// Side of the crop the net reads.
+    pub fn side(&self) -> u32 {
+        self.meta.input.width
+    }
+
+    /// A running state: tract's buffers, the input tensor and the crop images, reused.
+    pub fn session(&self) -> Result<PoseSession> {
+        let err = |e: TractError| RuntimeError::Inference {
+            path: self.path.clone(),
+            reason: format!("{e:#}"),
+        };
+        let s = self.side() as usize;
+        Ok(PoseSession {
+            net: self.clone(),
+            state: self.plan.spawn().map_err(err)?,
+            input: Arc::new(Tensor::zero::<f32>(&[1, 3, s, s]).map_err(err)?),
+            crop: RgbImage::new(1, 1),
+            resamplers: HashMap::new(),
+        })
+    }
+}
+
+/// The window of a crop in frame pixels: top-left corner and side.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CropWindow {
+    pub x0: f64,
+    pub y0: f64,
+    pub side: f64,
+}
+
+/// Why a crop could not be made.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CropRefusal {
+    TooSmall,
+    TooLarge,
+}
+
+/// The crop of an instance with box `bbox` (inclusive pixels) at depth `depth_m` (see the
+/// module docs).
+pub fn crop_window(
+    bbox: [u32; 4],
+    depth_m: f64,
+    object: &PoseObject,
+    fx: f64,
+    frame: (u32, u32),
+) -> std::result::Result<CropWindow, CropRefusal> {
+    let side = object.crop_px * object.reference_distance_m / depth_m * fx / object.focal_px;
+    if !side.is_finite() || side < MIN_CROP_PX {
+        return Err(CropRefusal::TooSmall);
+    }
+    if side > MAX_CROP_FRAMES * f64::from(frame.0.max(frame.1)) {
+        return Err(CropRefusal::TooLarge);
+    }
+    let cx = (f64::from(bbox[0]) + f64::from(bbox[2]) + 1.0) / 2.0;
+    let cy = (f64::from(bbox[1]) + f64::from(bbox[3]) + 1.0) / 2.0;
+    Ok(CropWindow {
+        x0: cx - side / 2.0,
+        y0: cy - side / 2.0,
+        side,
+    })
+}
+
+/// A posed instance: the origin's pixel in the frame and the rotation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RawPose {
+    pub origin_px: [f64; 2],
+    pub rotation: UnitQuaternion<f64>,
+}
+
+/// One thread's way of running a [`PoseNet`].
+#[derive(Debug)]
+pub struct PoseSession {
+    net: PoseNet,
+    state: TypedSimpleState,
+    input: Arc<Tensor>,
+    crop: RgbImage,
+    /// One per crop side seen (crops of one object at one depth recur frame after frame).
+    resamplers: HashMap<u32, Resampler>,
+}
+
+impl PoseSession {
+    pub fn net(&self) -> &PoseNet {
+        &self.net
+    }
+
+    /// The pose of instance `instance` (its value in `instance_map`, 1-based) of class
+    /// `class_id` in `window` of `colour`; `None` when the net's output is not finite.
+    pub fn run(
+        &mut self,
+        colour: &RgbImage,
+        instance_map: &[u32],
+        instance: u32,
+        class_id: u8,
+        window: CropWindow,
+    ) -> Result<Option<RawPose>> {
+        let (fw, fh) = colour.dimensions();
+        let side_px = window.side.min(CROP_SAMPLE_PX).round().max(1.0) as u32;
+        if self.crop.dimensions() != (side_px, side_px) {
+            self.crop = RgbImage::new(side_px, side_px);
+        }
+        let step = window.side / f64::from(side_px);
+        let outside = Rgb(push_towards_red([128, 128, 128]));
+        for j in 0..side_px {
+            let sy = (window.y0 + (f64::from(j) + 0.5) * step).floor();
+            for i in 0..side_px {
+                let sx = (window.x0 + (f64::from(i) + 0.5) * step).floor();
+                let px = if sx < 0.0 || sy < 0.0 || sx >= f64::from(fw) || sy >= f64::from(fh) {
+                    outside
+                } else {
+                    let (x, y) = (sx as u32, sy as u32);
+                    let p = colour.get_pixel(x, y).0;
+                    if instance_map.get((y * fw + x) as usize) == Some(&instance) {
+                        Rgb(p)
+                    } else {
+                        Rgb(push_towards_red(p))
+                    }
+                };
+                self.crop.put_pixel(i, j, px);
+            }
+        }
+        let s = self.net.side();
+        let resampler = self
+            .resamplers
+            .entry(side_px)
+            .or_insert_with(|| Resampler::new((side_px, side_px), (s, s)));
+        let err = |reason: String| RuntimeError::Inference {
+            path: self.net.path.clone(),
+            reason,
+        };
+        let t = Arc::make_mut(&mut self.input);
+        let mut view = t
+            .try_as_plain_ram_mut()
+            .map_err(|e| err(format!("{e:#}")))?;
+        let values = view
+            .as_slice_mut::<f32>()
+            .map_err(|e| err(format!("{e:#}")))?;
+        if !resampler.run(&self.crop, &self.net.meta.input, values) {
+            return Err(err("the crop does not fit the resampler".into()));
+        }
+        let out = self
+            .state
+            .run(tvec!(TValue::from_const(self.input.clone())))
+            .map_err(|e| err(format!("{e:#}")))?;
+        let y = out
+            .first()
+            .ok_or_else(|| err("no output".into()))?
+            .try_as_plain_ram()
+            .map_err(|e| err(format!("{e:#}")))?
+            .as_slice::<f32>()
+            .map_err(|e| err(format!("{e:#}")))?;
+        let b = self.net.spec.block_of(usize::from(class_id));
+        let Some(v) = y.get(b * 6..b * 6 + 6) else {
+            return Err(err(format!("{} values, no block {b}", y.len())));
+        };
+        let v: Vec<f64> = v.iter().map(|&x| f64::from(x)).collect();
+        if !v.iter().all(|x| x.is_finite()) {
+            return Ok(None);
+        }
+        let xu = self.net.spec.xy.to_unit(v[0], s);
+        let yu = self.net.spec.xy.to_unit(v[1], s);
+        let q = Quaternion::new(v[2], v[3], v[4], v[5]);
+        if q.norm() < 1e-6 {
+            return Ok(None);
+        }
+        Ok(Some(RawPose {
+            origin_px: [
+                window.x0 + (xu + 1.0) / 2.0 * window.side,
+                window.y0 + (yu + 1.0) / 2.0 * window.side,
+            ],
+            rotation: UnitQuaternion::from_quaternion(q),
+        }))
+    }
+}
+
+/// The median depth (metres) of the instance's valid pixels within `radius` of `px`.
+pub fn depth_near(
+    depth: &image::ImageBuffer<image::Luma<u16>, Vec<u16>>,
+    scale_m: f64,
+    instance_map: &[u32],
+    instance: u32,
+    px: [f64; 2],
+    radius: i64,
+    scratch: &mut Vec<f64>,
+) -> Option<f64> {
+    let (w, h) = depth.dimensions();
+    scratch.clear();
+    let (cx, cy) = (px[0].floor() as i64, px[1].floor() as i64);
+    for y in (cy - radius).max(0)..=(cy + radius).min(i64::from(h) - 1) {
+        for x in (cx - radius).max(0)..=(cx + radius).min(i64::from(w) - 1) {
+            let i = (y as u32 * w + x as u32) as usize;
+            if instance_map.get(i) != Some(&instance) {
+                continue;
+            }
+            let d = depth.get_pixel(x as u32, y as u32).0[0];
+            if d != 0 && d != u16::MAX {
+                scratch.push(f64::from(d) * scale_m);
+            }
+        }
+    }
+    if scratch.is_empty() {
+        return None;
+    }
+    scratch.sort_by(|a, b| a.total_cmp(b));
+    Some(scratch[scratch.len() / 2])
+}
+
+/// `camera_from_object` as a 4 × 4 row-major matrix from the origin's pixel, its depth and
+/// the rotation; `None` when not finite.
+pub fn pose_matrix(
+    k: &Intrinsics,
+    origin_px: [f64; 2],
+    depth_m: f64,
+    rotation: &UnitQuaternion<f64>,
+) -> Option<[[f64; 4]; 4]> {
+    let t = k.backproject(origin_px[0], origin_px[1], depth_m);
+    let r = rotation.to_rotation_matrix();
+    let m = r.matrix();
+    let rows = [
+        [m[(0, 0)], m[(0, 1)], m[(0, 2)], t.x],
+        [m[(1, 0)], m[(1, 1)], m[(1, 2)], t.y],
+        [m[(2, 0)], m[(2, 1)], m[(2, 2)], t.z],
+        [0.0, 0.0, 0.0, 1.0],
+    ];
+    rows.iter().flatten().all(|v| v.is_finite()).then_some(rows)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn object() -> PoseObject {
+        PoseObject {
+            name: "o".into(),
+            crop_px: 200.0,
+            reference_distance_m: 0.6,
+            focal_px: 600.0,
+            symmetry: Default::default(),
+            diameter_m: 0.2,
+        }
+    }
+
+    #[test]
+    fn crops_scale_with_depth_and_focal_length() {
+        let w = crop_window([100, 100, 199, 149], 0.6, &object(), 600.0, (640, 480)).unwrap();
+        assert_eq!(
+            (w.side, w.x0 + w.side / 2.0, w.y0 + w.side / 2.0),
+            (200.0, 150.0, 125.0)
+        );
+        let far = crop_window([100, 100, 199, 149], 1.2, &object(), 600.0, (640, 480)).unwrap();
+        assert_eq!(far.side, 100.0);
+        let long = crop_window([100, 100, 199, 149], 1.2, &object(), 1200.0, (640, 480)).unwrap();
+        assert_eq!(long.side, 200.0);
+        assert_eq!(
+            crop_window([0, 0, 1, 1], 100.0, &object(), 600.0, (640, 480)),
+            Err(CropRefusal::TooSmall)
+        );
+        assert_eq!(
+            crop_window([0, 0, 1, 1], 0.01, &object(), 600.0, (640, 480)),
+            Err(CropRefusal::TooLarge)
+        );
+        assert!(crop_window([0, 0, 1, 1], f64::NAN, &object(), 600.0, (640, 480)).is_err());
+    }
+
+    #[test]
+    fn the_pose_matrix_is_the_ray_at_the_depth_and_the_rotation() {
+        let k = Intrinsics {
+            width: 640,
+            height: 480,
+            fx: 600.0,
+            fy: 600.0,
+            cx: 320.0,
+            cy: 240.0,
+            distortion: Default::default(),
+        };
+        let r = UnitQuaternion::from_euler_angles(0.1, 0.2, 0.3);
+        let m = pose_matrix(&k, [380.0, 240.0], 0.6, &r).unwrap();
+        assert!((m[0][3] - 0.06).abs() < 1e-12 && m[1][3].abs() < 1e-12 && m[2][3] == 0.6);
+        let back = r.to_rotation_matrix();
+        assert!((m[1][2] - back[(1, 2)]).abs() < 1e-12);
+        assert!(pose_matrix(&k, [f64::NAN, 0.0], 0.6, &r).is_none());
+    }
+}
