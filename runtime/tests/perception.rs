@@ -4,8 +4,9 @@
 
 mod common;
 
-use common::{colour_net, scene, Tweak, CLASSES};
+use common::{colour_net, pose_net, scene, Tweak, CLASSES, POSE_OUT};
 use kreisel_runtime::net::SegNet;
+use kreisel_runtime::pose::PoseNet;
 use kreisel_runtime::{Perception, PoseStatus, RunOptions};
 use proptest::prelude::*;
 use std::path::Path;
@@ -194,7 +195,8 @@ fn files_that_break_the_contract_are_refused_naming_the_file_and_the_key() {
                 kind: Some(kreisel_models::onnx::NetKind::Pose),
                 ..Tweak::default()
             },
-            "kreisel.kind",
+            // A file that says it is a pose net lacks the pose net's description.
+            "kreisel.pose",
         ),
         (
             Tweak {
@@ -318,10 +320,119 @@ fn hostile_frame() -> impl Strategy<Value = kreisel_hal::frame::RgbdFrame> {
 }
 
 #[test]
+fn poses_come_from_the_crop_the_depth_and_the_intrinsics() {
+    let pose = PoseNet::from_bytes(Path::new("pose.onnx"), &pose_net(32, None)).unwrap();
+    let mut p = perception(320, 240).with_pose(pose).unwrap();
+    let frame = scene();
+    let d = p.run(&frame, &RunOptions::default()).unwrap();
+    let square = d.instances.iter().find(|i| i.class == "red_box").unwrap();
+    assert_eq!(
+        square.pose_status,
+        PoseStatus::Posed,
+        "{}",
+        square.pose_reason
+    );
+    // Crop: 200 px at 0.8 m (the reference distance, f = focal) centred on the box centre
+    // (150, 130); the net says (0.5, -0.5) of it: (150 + 50, 130 - 50).
+    let [x0, y0, side] = square.crop_px.unwrap();
+    assert!(
+        (side - 200.0).abs() < 1e-9
+            && (x0 + 100.0 - 150.0).abs() <= 1.0
+            && (y0 + 100.0 - 130.0).abs() <= 1.0
+    );
+    let o = square.origin_px.unwrap();
+    assert!(
+        (o[0] - (x0 + 0.75 * side)).abs() < 1e-6 && (o[1] - (y0 + 0.25 * side)).abs() < 1e-6,
+        "{o:?}"
+    );
+    // (200, 80) lies on the square's corner: the depth there is the square's (0.8 m).
+    let m = square.camera_from_object.unwrap();
+    assert!((m[2][3] - 0.8).abs() < 1e-9, "{m:?}");
+    assert!((m[0][3] - (o[0] - 320.0) / 600.0 * 0.8).abs() < 1e-9);
+    assert!((m[1][3] - (o[1] - 240.0) / 600.0 * 0.8).abs() < 1e-9);
+    // POSE_OUT's quaternion (2, 0, 0, 0) normalised: the identity.
+    assert_eq!(POSE_OUT[2], 2.0);
+    for r in 0..3 {
+        for c in 0..3 {
+            assert!((m[r][c] - f64::from(u8::from(r == c))).abs() < 1e-9);
+        }
+    }
+    assert_eq!(m[3], [0.0, 0.0, 0.0, 1.0]);
+    // Only the classes asked for, and at most one instance, are posed.
+    let only_disc = p.class_ids(&["green_disc"]).unwrap();
+    let d = p
+        .run(
+            &frame,
+            &RunOptions {
+                pose_classes: Some(only_disc),
+                ..RunOptions::default()
+            },
+        )
+        .unwrap();
+    let status = |d: &kreisel_runtime::Detections, c: &str| {
+        d.instances
+            .iter()
+            .find(|i| i.class == c)
+            .unwrap()
+            .pose_status
+    };
+    assert_eq!(status(&d, "red_box"), PoseStatus::NotRequested);
+    assert_eq!(status(&d, "green_disc"), PoseStatus::Posed);
+    let d = p
+        .run(
+            &frame,
+            &RunOptions {
+                max_poses: Some(1),
+                ..RunOptions::default()
+            },
+        )
+        .unwrap();
+    // The disc (11 300 px) is larger than the square (10 000 px).
+    assert_eq!(status(&d, "green_disc"), PoseStatus::Posed);
+    assert_eq!(status(&d, "red_box"), PoseStatus::NotRequested);
+    // No depth: no scale for the crop, a reasoned no-pose.
+    let mut flat = scene();
+    flat.depth.pixels_mut().for_each(|v| v.0[0] = 0);
+    let d = p.run(&flat, &RunOptions::default()).unwrap();
+    assert_eq!(status(&d, "red_box"), PoseStatus::NoDepth);
+    assert!(d.times.pose_ms >= 0.0);
+}
+
+#[test]
+fn pose_files_that_break_the_contract_or_disagree_are_refused() {
+    let path = Path::new("nets/pose.onnx");
+    let other = pose_net(32, Some(&["background", "red_box", "blue_cup"]));
+    let pose = PoseNet::from_bytes(path, &other).unwrap();
+    let e = perception(320, 240)
+        .with_pose(pose)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("nets/pose.onnx") && e.contains("kreisel.classes"),
+        "{e}"
+    );
+    // A segmentation file is not a pose file.
+    let seg = colour_net(32, 32, &Tweak::default());
+    let e = PoseNet::from_bytes(path, &seg).unwrap_err().to_string();
+    assert!(e.contains("kreisel.kind"), "{e}");
+    // A pose file is not a segmentation file.
+    let e = SegNet::from_bytes(Path::new("nets/seg.onnx"), &pose_net(32, None))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("kreisel.kind") && e.contains("nets/seg.onnx"),
+        "{e}"
+    );
+    assert!(PoseNet::from_bytes(path, b"not onnx").is_err());
+}
+
+#[test]
 fn hostile_frames_give_a_result_never_a_panic() {
     use proptest::test_runner::{Config, TestRunner};
-    // One perception over every frame size: its buffers are rebuilt when the size changes.
-    let p = std::cell::RefCell::new(perception(32, 24));
+    // One perception over every frame size: its buffers are rebuilt when the size changes;
+    // with a pose net, so crops leaving the frame, tiny and huge crops are driven too.
+    let pose = PoseNet::from_bytes(Path::new("pose.onnx"), &pose_net(16, None)).unwrap();
+    let p = std::cell::RefCell::new(perception(32, 24).with_pose(pose).unwrap());
     let mut runner = TestRunner::new(Config {
         cases: 2000,
         ..Config::default()
@@ -337,6 +448,7 @@ fn hostile_frames_give_a_result_never_a_panic() {
             let options = RunOptions {
                 present,
                 min_pixels,
+                ..RunOptions::default()
             };
             let d = p
                 .run(&frame, &options)
@@ -352,6 +464,14 @@ fn hostile_frames_give_a_result_never_a_panic() {
                 prop_assert!(i.depth_m.is_none_or(|z| z.is_finite() && z > 0.0));
                 prop_assert!(i.position_m.is_none_or(|p| p.iter().all(|v| v.is_finite())));
                 prop_assert!((0.0..=1.0).contains(&i.depth_coverage));
+                prop_assert_eq!(
+                    i.pose_status == PoseStatus::Posed,
+                    i.camera_from_object.is_some()
+                );
+                prop_assert!(i
+                    .camera_from_object
+                    .is_none_or(|m| m.iter().flatten().all(|v| v.is_finite())));
+                prop_assert!(i.pose_status != PoseStatus::NoPoseNet && !i.pose_reason.is_empty());
             }
             prop_assert!(serde_json::to_string(&d).is_ok());
             Ok(())

@@ -217,3 +217,101 @@ pub fn scene() -> kreisel_hal::frame::RgbdFrame {
         truth: None,
     }
 }
+
+/// What the pose file gives: per block `x, y` in [-1, 1] of the crop and a quaternion (not
+/// normalised: the runtime normalises).
+pub const POSE_OUT: [f32; 6] = [0.5, -0.5, 2.0, 0.0, 0.0, 0.0];
+
+/// A pose file for [`CLASSES`] with a `side`-pixel crop: a zero-weight convolution over the
+/// whole crop whose bias is [`POSE_OUT`] for every block (multi-block), so its output is known.
+/// `classes` replaces the class list (to make files that disagree with the segmentation net).
+pub fn pose_net(side: u32, classes: Option<&[&str]>) -> Vec<u8> {
+    use kreisel_models::pose::{PoseBlocks, PoseObject, PoseSpec, XyScaling};
+    let names: Vec<String> = classes
+        .unwrap_or(&CLASSES)
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    let blocks = names.len() - 1;
+    let spec = PoseSpec {
+        blocks: PoseBlocks::Multi,
+        xy: XyScaling::Unit,
+        objects: names[1..]
+            .iter()
+            .map(|n| PoseObject {
+                name: n.clone(),
+                crop_px: 200.0,
+                reference_distance_m: 0.8,
+                focal_px: 600.0,
+                symmetry: Default::default(),
+                diameter_m: 0.15,
+            })
+            .collect(),
+    };
+    let meta = NetMetadata {
+        kind: NetKind::Pose,
+        classes: names,
+        input: InputSpec {
+            width: side,
+            height: side,
+            ..InputSpec::default()
+        },
+        coarse_logits: None,
+        pose: Some(spec),
+    };
+    let s = i64::from(side);
+    let n = 6 * blocks as i64;
+    let bias: Vec<f32> = (0..blocks).flat_map(|_| POSE_OUT).collect();
+    let initializer = vec![
+        tensor("w", &[n, 3, s, s], &vec![0.0; (n * 3 * s * s) as usize]),
+        tensor("b", &[n], &bias),
+        pb::TensorProto {
+            name: "shape".into(),
+            dims: vec![3],
+            data_type: 7,
+            raw_data: [1, blocks as i64, 6]
+                .iter()
+                .flat_map(|v| v.to_le_bytes())
+                .collect(),
+            ..pb::TensorProto::default()
+        },
+    ];
+    let node = vec![
+        pb::NodeProto {
+            name: "conv".into(),
+            op_type: "Conv".into(),
+            input: vec![INPUT_NAME.into(), "w".into(), "b".into()],
+            output: vec!["flat".into()],
+            ..pb::NodeProto::default()
+        },
+        pb::NodeProto {
+            name: "reshape".into(),
+            op_type: "Reshape".into(),
+            input: vec!["flat".into(), "shape".into()],
+            output: vec!["pose".into()],
+            ..pb::NodeProto::default()
+        },
+    ];
+    pb::ModelProto {
+        ir_version: 8,
+        opset_import: vec![pb::OperatorSetIdProto {
+            domain: String::new(),
+            version: OPSET,
+        }],
+        graph: Some(pb::GraphProto {
+            name: "pose".into(),
+            node,
+            initializer,
+            input: vec![value_info(INPUT_NAME, &[1, 3, s, s])],
+            output: vec![value_info("pose", &[1, blocks as i64, 6])],
+            ..pb::GraphProto::default()
+        }),
+        metadata_props: meta
+            .to_props()
+            .into_iter()
+            .map(|(key, value)| pb::StringStringEntryProto { key, value })
+            .collect(),
+        ..pb::ModelProto::default()
+    }
+    .encode_to_vec()
+}
