@@ -169,6 +169,9 @@ struct PoseExperimentArgs {
     input_px: u32,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Samples per step.
+    #[arg(long, default_value_t = 32)]
+    batch: usize,
     /// Run only these experiments (comma-separated: blocks, occlusion, orientations, scaling,
     /// unseen, invariance, retain); all by default.
     #[arg(long, value_delimiter = ',')]
@@ -954,6 +957,7 @@ fn pose_experiments(a: PoseExperimentArgs) -> Result<()> {
         epochs: a.epochs,
         input_px: a.input_px,
         seed: a.seed,
+        batch: a.batch,
         only: a.only.clone(),
     };
     let bars = SynthBars {

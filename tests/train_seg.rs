@@ -32,7 +32,7 @@ fn train_seg_resumes_after_a_kill_and_writes_the_nets_folder() {
         "--seg-scenes",
         "40",
         "--pose-per-view",
-        "1",
+        "4",
         "--pose-size",
         "32",
         "--bin-backgrounds",
@@ -108,6 +108,63 @@ fn train_seg_resumes_after_a_kill_and_writes_the_nets_folder() {
     );
     onnx_peer_check(&nets.join("seg.onnx"));
 
+    // The pose net on the segmentation net's features, into the same nets folder.
+    run_ok(&[
+        "train",
+        "pose",
+        d,
+        "--seg",
+        n,
+        "--out",
+        n,
+        "--epochs",
+        "2",
+        "--input-px",
+        "32",
+        "--batch",
+        "8",
+    ]);
+    let pose = json(&nets.join("pose_report.json"));
+    for class in ["spray_bottle", "brush"] {
+        for key in ["median_px", "median_deg"] {
+            assert!(
+                pose["per_class"][class][key].as_f64().is_some(),
+                "{class}.{key}: {pose}"
+            );
+        }
+    }
+    assert!(pose["overall"]["median_px"].as_f64().is_some(), "{pose}");
+    assert!(pose["epoch_seconds"].as_f64().unwrap() > 0.0, "{pose}");
+    assert!(image::open(nets.join("pose_curves.png")).is_ok());
+    let bytes = std::fs::read(nets.join("pose.onnx")).unwrap();
+    let x: Vec<f32> = (0..3 * 32 * 32)
+        .map(|i| (i % 17) as f32 / 8.0 - 1.0)
+        .collect();
+    let (y, shape) = run_tract(&bytes, &[(&x, [1, 3, 32, 32])]).unwrap();
+    assert_eq!(shape, [1, 2, 6]);
+    peer::peer_check(&bytes, &x, &[1, 3, 32, 32], &y, &shape);
+    // The experiments runner on one experiment: its table beside the thesis's.
+    let exp = tmp.path().join("experiments");
+    run_ok(&[
+        "train",
+        "pose-experiments",
+        d,
+        "--seg",
+        n,
+        "--out",
+        exp.to_str().unwrap(),
+        "--epochs",
+        "1",
+        "--input-px",
+        "32",
+        "--batch",
+        "8",
+        "--only",
+        "scaling",
+    ]);
+    let md = std::fs::read_to_string(exp.join("report.md")).unwrap();
+    assert!(md.contains("table 7.5") && md.contains("unscaled"), "{md}");
+
     // The trained nets through the robot's pipeline on fresh bin scenes (`kreisel eval`).
     let eval = tmp.path().join("eval");
     run_ok(&[
@@ -177,6 +234,16 @@ fn train_seg_resumes_after_a_kill_and_writes_the_nets_folder() {
         (one["width"].as_u64(), one["height"].as_u64()),
         (Some(640), Some(480))
     );
+    // With pose.onnx beside seg.onnx every instance is posed or says why not.
+    for inst in one["instances"].as_array().unwrap() {
+        let status = inst["pose_status"].as_str().unwrap();
+        assert_ne!(status, "no_pose_net", "{inst}");
+        if status == "posed" {
+            let m = inst["camera_from_object"].as_array().unwrap();
+            assert_eq!(m.len(), 4, "{inst}");
+            assert!(m[2][3].as_f64().unwrap() > 0.1, "{inst}");
+        }
+    }
     let seen = tmp.path().join("seen");
     let cap = tmp.path().join("cap_brush");
     for _ in 0..2 {

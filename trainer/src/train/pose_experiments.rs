@@ -37,6 +37,7 @@ pub struct ExperimentConfig {
     pub epochs: u32,
     pub input_px: u32,
     pub seed: u64,
+    pub batch: usize,
     /// Experiments to run (all when empty).
     pub only: Vec<String>,
 }
@@ -115,6 +116,7 @@ pub fn run_experiments(
         seed: config.seed,
         epochs: Some(config.epochs),
         input_px: config.input_px,
+        batch: config.batch,
         ..PoseTrainConfig::default()
     };
     let started = std::time::Instant::now();
