@@ -40,16 +40,38 @@ fn main() {
     };
     let mut p = Perception::load(&models).expect("nets");
     let meta = p.seg().metadata().clone();
+    // The issue's frame: three posed objects (the three largest instances).
+    let poses: usize = arg("--poses").and_then(|v| v.parse().ok()).unwrap_or(3);
+    let options = RunOptions {
+        max_poses: Some(poses),
+        ..RunOptions::default()
+    };
     for _ in 0..5 {
-        p.run(&frame, &RunOptions::default()).expect("run");
+        p.run(&frame, &options).expect("run");
     }
     let mut times: Vec<StageTimes> = Vec::with_capacity(frames);
     let mut instances = 0;
+    let mut posed = 0;
     for _ in 0..frames {
-        let d = p.run(&frame, &RunOptions::default()).expect("run");
+        let d = p.run(&frame, &options).expect("run");
         instances = d.instances.len();
+        posed = d
+            .instances
+            .iter()
+            .filter(|i| i.pose_status == kreisel_runtime::PoseStatus::Posed)
+            .count();
         times.push(d.times);
     }
+    // One crop on one thread: the pose net's own latency in tract (crop building included).
+    let one = RunOptions {
+        max_poses: Some(1),
+        ..RunOptions::default()
+    };
+    let pose_one = median(
+        (0..frames)
+            .map(|_| p.run(&frame, &one).expect("run").times.pose_ms)
+            .collect(),
+    );
     let m = |f: fn(&StageTimes) -> f64| median(times.iter().map(f).collect());
     println!(
         "kreisel-runtime (tract 0.23.10, 1 thread), {}×{} frame → {}×{} net, {} classes, {} \
@@ -61,13 +83,19 @@ fn main() {
         meta.classes.len(),
         instances
     );
+    println!(
+        "  posed per frame: {posed} (asked for {poses}; pose net: {})",
+        p.pose_net()
+            .map_or("none".to_string(), |n| n.path().display().to_string())
+    );
     let seg = m(|t| t.segmentation_ms);
     for (name, v) in [
         ("resize + normalise", m(|t| t.resize_ms)),
         ("segmentation (tract)", seg),
         ("argmax + labels", m(|t| t.labels_ms)),
         ("instances + depth", m(|t| t.instances_ms)),
-        ("pose", m(|t| t.pose_ms)),
+        ("pose (2 threads)", m(|t| t.pose_ms)),
+        ("one pose (1 thread)", pose_one),
         ("whole frame", m(|t| t.total_ms)),
     ] {
         println!("  {name:<22} {v:>8.2} ms");
@@ -121,5 +149,22 @@ fn main() {
             String::from_utf8_lossy(&o.stderr)
         ),
         Err(e) => panic!("cannot run `{python}` for the peer: {e}"),
+    }
+    let pose_file = models.join(kreisel_runtime::perception::POSE_FILE);
+    if pose_file.is_file() {
+        let o = Command::new(&python)
+            .arg(&script)
+            .arg(&pose_file)
+            .args(["--frames", &frames.to_string(), "--threads", "1"])
+            .output()
+            .expect("run the peer on pose.onnx");
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).expect("peer prints JSON");
+        let ort = v["threads"]["1"]["median_ms"].as_f64().unwrap_or(f64::NAN);
+        println!(
+            "  onnxruntime (1 thread), pose.onnx per crop {ort:>8.2} ms → tract (one pose, crop \
+             included) / onnxruntime = {:.2}×",
+            pose_one / ort
+        );
     }
 }

@@ -541,6 +541,9 @@ fn detection(
     }
 }
 
+/// The poses one thread made: detection index and its pose (`None`: no finite output).
+type PoseResults = Vec<(usize, Option<crate::pose::RawPose>)>;
+
 /// The pose stage over the frame's detections (see the module docs).
 fn pose_stage(
     sessions: &mut [PoseSession],
@@ -593,39 +596,38 @@ fn pose_stage(
         }
     }
     let workers = sessions.len().min(jobs.len()).max(1);
-    let results: Vec<Result<Vec<(usize, Option<crate::pose::RawPose>)>>> =
-        std::thread::scope(|scope| {
-            let handles: Vec<_> = sessions
-                .iter_mut()
-                .take(workers)
-                .enumerate()
-                .map(|(w, session)| {
-                    let mine: Vec<(usize, crate::pose::CropWindow, u8)> = jobs
-                        .iter()
-                        .skip(w)
-                        .step_by(workers)
-                        .map(|&(i, win)| (i, win, instances[i].class_id))
-                        .collect();
-                    scope.spawn(move || {
-                        mine.into_iter()
-                            .map(|(i, win, class)| {
-                                session
-                                    .run(&frame.colour, map, i as u32 + 1, class, win)
-                                    .map(|p| (i, p))
-                            })
-                            .collect::<Result<Vec<_>>>()
-                    })
+    let results: Vec<Result<PoseResults>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = sessions
+            .iter_mut()
+            .take(workers)
+            .enumerate()
+            .map(|(w, session)| {
+                let mine: Vec<(usize, crate::pose::CropWindow, u8)> = jobs
+                    .iter()
+                    .skip(w)
+                    .step_by(workers)
+                    .map(|&(i, win)| (i, win, instances[i].class_id))
+                    .collect();
+                scope.spawn(move || {
+                    mine.into_iter()
+                        .map(|(i, win, class)| {
+                            session
+                                .run(&frame.colour, map, i as u32 + 1, class, win)
+                                .map(|p| (i, p))
+                        })
+                        .collect::<Result<Vec<_>>>()
                 })
-                .collect();
-            handles
-                .into_iter()
-                .map(|h| {
-                    h.join().unwrap_or_else(|_| {
-                        Err(RuntimeError::invalid("pose", "a pose thread panicked"))
-                    })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join().unwrap_or_else(|_| {
+                    Err(RuntimeError::invalid("pose", "a pose thread panicked"))
                 })
-                .collect()
-        });
+            })
+            .collect()
+    });
     let windows: std::collections::HashMap<usize, crate::pose::CropWindow> =
         jobs.into_iter().collect();
     let mut scratch = Vec::new();

@@ -352,9 +352,9 @@ fn poses_come_from_the_crop_the_depth_and_the_intrinsics() {
     assert!((m[1][3] - (o[1] - 240.0) / 600.0 * 0.8).abs() < 1e-9);
     // POSE_OUT's quaternion (2, 0, 0, 0) normalised: the identity.
     assert_eq!(POSE_OUT[2], 2.0);
-    for r in 0..3 {
-        for c in 0..3 {
-            assert!((m[r][c] - f64::from(u8::from(r == c))).abs() < 1e-9);
+    for (r, row) in m.iter().take(3).enumerate() {
+        for (c, v) in row.iter().take(3).enumerate() {
+            assert!((v - f64::from(u8::from(r == c))).abs() < 1e-9);
         }
     }
     assert_eq!(m[3], [0.0, 0.0, 0.0, 1.0]);

@@ -501,7 +501,7 @@ pub fn prepare(
     input_px: u32,
     progress: &dyn Progress,
 ) -> Result<Prepared> {
-    if !(32..=512).contains(&input_px) || input_px % 4 != 0 {
+    if !(32..=512).contains(&input_px) || !input_px.is_multiple_of(4) {
         return Err(TrainError::invalid(
             "input_px",
             "a multiple of 4 in 32 ..= 512",

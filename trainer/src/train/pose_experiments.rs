@@ -328,13 +328,12 @@ pub fn run_experiments(
                 &rows,
             );
             let colours = [[30, 90, 200], [200, 40, 40]];
-            let series =
-                |s: &[(String, Vec<(f64, f64)>)]| -> Vec<(String, [u8; 3], Vec<(f64, f64)>)> {
-                    s.iter()
-                        .zip(colours)
-                        .map(|((n, p), c)| (n.clone(), c, p.clone()))
-                        .collect()
-                };
+            let series = |s: &[(String, Points)]| -> Vec<Curve> {
+                s.iter()
+                    .zip(colours)
+                    .map(|((n, p), c)| (n.clone(), c, p.clone()))
+                    .collect()
+            };
             write_png_atomic(
                 &out.join("occlusion.png"),
                 &curves_png(&[
@@ -554,7 +553,7 @@ pub fn run_experiments(
     if wants("retain") && names.len() >= 2 {
         let new = names[names.len() - 1].clone();
         let old: Vec<String> = names[..names.len() - 1].to_vec();
-        let mut curves: Vec<(String, Vec<(f64, f64)>, Vec<(f64, f64)>)> = Vec::new();
+        let mut curves: Vec<(String, Points, Points)> = Vec::new();
         let mut rows = Vec::new();
         for blocks in [PoseBlocks::Multi, PoseBlocks::Single] {
             let tag = if blocks == PoseBlocks::Multi {
@@ -675,7 +674,7 @@ pub fn run_experiments(
             &rows,
         );
         let colours = [[30, 90, 200], [200, 40, 40], [30, 160, 60]];
-        let pick = |px: bool| -> Vec<(String, [u8; 3], Vec<(f64, f64)>)> {
+        let pick = |px: bool| -> Vec<Curve> {
             curves
                 .iter()
                 .zip(colours)
@@ -707,8 +706,14 @@ pub fn run_experiments(
     ))
 }
 
-/// Panels of `(title, x label, series (name, colour, points))`.
-type PanelSpec<'a> = (&'a str, &'a str, Vec<(String, [u8; 3], Vec<(f64, f64)>)>);
+/// `(x, y)` points of a curve.
+type Points = Vec<(f64, f64)>;
+
+/// A curve: name, colour, points.
+type Curve = (String, [u8; 3], Points);
+
+/// A panel: title, x label, curves.
+type PanelSpec<'a> = (&'a str, &'a str, Vec<Curve>);
 
 fn curves_png(panels: &[PanelSpec]) -> image::RgbImage {
     let panels: Vec<Panel> = panels
