@@ -66,6 +66,43 @@ fn parse(path: &Path, bytes: &[u8]) -> Result<InferenceModel> {
         .map_err(|e| RuntimeError::bad_file(path, format!("not a readable ONNX model: {e:#}")))
 }
 
+/// Checks that `model` has the one input [`INPUT_NAME`] and the one output `output`; the error
+/// names the file and what it has (`what`: "a pose net", …; `why` is added to the output's).
+pub(crate) fn check_tensor_names(
+    model: &InferenceModel,
+    path: &Path,
+    what: &str,
+    output: &str,
+    why: &str,
+) -> Result<()> {
+    let bad = |reason: String| RuntimeError::bad_file(path, reason);
+    let inputs = model.input_outlets().map_err(|e| bad(format!("{e:#}")))?;
+    let input_names: Vec<&str> = inputs
+        .iter()
+        .map(|o| model.node(o.node).name.as_str())
+        .collect();
+    if input_names != [INPUT_NAME] {
+        return Err(bad(format!(
+            "inputs {input_names:?}: {what} has one input `{INPUT_NAME}`"
+        )));
+    }
+    let outputs = model.output_outlets().map_err(|e| bad(format!("{e:#}")))?;
+    let output_names: Vec<&str> = outputs
+        .iter()
+        .map(|o| {
+            model
+                .outlet_label(*o)
+                .unwrap_or(model.node(o.node).name.as_str())
+        })
+        .collect();
+    if output_names != [output] {
+        return Err(bad(format!(
+            "outputs {output_names:?}: {what} has one output `{output}`{why}"
+        )));
+    }
+    Ok(())
+}
+
 impl SegNet {
     /// Loads and checks the segmentation net `path`.
     pub fn load(path: &Path) -> Result<Self> {
@@ -87,31 +124,13 @@ impl SegNet {
             .into());
         }
         let bad = |reason: String| RuntimeError::bad_file(path, reason);
-        let inputs = model.input_outlets().map_err(|e| bad(format!("{e:#}")))?;
-        let input_names: Vec<&str> = inputs
-            .iter()
-            .map(|o| model.node(o.node).name.as_str())
-            .collect();
-        if input_names != [INPUT_NAME] {
-            return Err(bad(format!(
-                "inputs {input_names:?}: a segmentation net has one input `{INPUT_NAME}`"
-            )));
-        }
-        let outputs = model.output_outlets().map_err(|e| bad(format!("{e:#}")))?;
-        let output_names: Vec<&str> = outputs
-            .iter()
-            .map(|o| {
-                model
-                    .outlet_label(*o)
-                    .unwrap_or(model.node(o.node).name.as_str())
-            })
-            .collect();
-        if output_names != [SEG_OUTPUT_NAME] {
-            return Err(bad(format!(
-                "outputs {output_names:?}: a segmentation net has one output `{SEG_OUTPUT_NAME}` \
-                 (logits; no softmax or argmax in the graph)"
-            )));
-        }
+        check_tensor_names(
+            &model,
+            path,
+            "a segmentation net",
+            SEG_OUTPUT_NAME,
+            " (logits; no softmax or argmax in the graph)",
+        )?;
         let (w, h) = (meta.input.width as usize, meta.input.height as usize);
         let mut model = model;
         if let Some(name) = &meta.coarse_logits {

@@ -18,7 +18,7 @@
 //! (`kreisel_models::symmetry`), so any symmetric equivalent is as right.
 
 use crate::error::{Result, RuntimeError};
-use crate::net::read_metadata;
+use crate::net::{check_tensor_names, read_metadata};
 use crate::resample::Resampler;
 use image::{Rgb, RgbImage};
 use kreisel_hal::geometry::Intrinsics;
@@ -82,30 +82,7 @@ impl PoseNet {
         let model = tract_onnx::onnx()
             .model_for_read(&mut std::io::Cursor::new(bytes))
             .map_err(|e| bad(format!("not a readable ONNX model: {e:#}")))?;
-        let inputs = model.input_outlets().map_err(|e| bad(format!("{e:#}")))?;
-        let input_names: Vec<&str> = inputs
-            .iter()
-            .map(|o| model.node(o.node).name.as_str())
-            .collect();
-        if input_names != [INPUT_NAME] {
-            return Err(bad(format!(
-                "inputs {input_names:?}: a pose net has one input `{INPUT_NAME}`"
-            )));
-        }
-        let outputs = model.output_outlets().map_err(|e| bad(format!("{e:#}")))?;
-        let output_names: Vec<&str> = outputs
-            .iter()
-            .map(|o| {
-                model
-                    .outlet_label(*o)
-                    .unwrap_or(model.node(o.node).name.as_str())
-            })
-            .collect();
-        if output_names != [POSE_OUTPUT_NAME] {
-            return Err(bad(format!(
-                "outputs {output_names:?}: a pose net has one output `{POSE_OUTPUT_NAME}`"
-            )));
-        }
+        check_tensor_names(&model, path, "a pose net", POSE_OUTPUT_NAME, "")?;
         let s = meta.input.width as usize;
         let fact = InferenceFact::dt_shape(f32::datum_type(), tvec!(1, 3, s, s));
         let typed = model

@@ -16,13 +16,7 @@ pub fn run_tract(bytes: &[u8], inputs: &[(&[f32], [usize; 4])]) -> Result<(Vec<f
     use tract_onnx::prelude::*;
     let tract_err =
         |e: tract_onnx::prelude::TractError| TrainError::invalid("tract", format!("{e:#}"));
-    let plan = tract_onnx::onnx()
-        .model_for_read(&mut std::io::Cursor::new(bytes))
-        .map_err(tract_err)?
-        .into_optimized()
-        .map_err(tract_err)?
-        .into_runnable()
-        .map_err(tract_err)?;
+    let plan = tract_plan(bytes)?;
     let mut values = tvec!();
     for (data, shape) in inputs {
         let t = tract_onnx::prelude::Tensor::from_shape(shape, data).map_err(tract_err)?;
@@ -37,6 +31,20 @@ pub fn run_tract(bytes: &[u8], inputs: &[(&[f32], [usize; 4])]) -> Result<(Vec<f
         .map_err(tract_err)?
         .to_vec();
     Ok((data, t.shape().to_vec()))
+}
+
+/// The ONNX `bytes` optimised and made runnable in tract, as the runtime runs them.
+pub fn tract_plan(bytes: &[u8]) -> Result<std::sync::Arc<tract_onnx::prelude::TypedSimplePlan>> {
+    use tract_onnx::prelude::*;
+    let tract_err =
+        |e: tract_onnx::prelude::TractError| TrainError::invalid("tract", format!("{e:#}"));
+    tract_onnx::onnx()
+        .model_for_read(&mut std::io::Cursor::new(bytes))
+        .map_err(tract_err)?
+        .into_optimized()
+        .map_err(tract_err)?
+        .into_runnable()
+        .map_err(tract_err)
 }
 
 /// The `metadata_props` of the ONNX `bytes` as tract reads them (`kreisel.kind`, …): the

@@ -575,15 +575,8 @@ pub struct FeaturePlan {
 
 impl FeaturePlan {
     pub fn new(bytes: &[u8], side: u32) -> Result<Self> {
-        use tract_onnx::prelude::*;
-        let tract_err = |e: TractError| TrainError::invalid("feature graph", format!("{e:#}"));
-        let plan = tract_onnx::onnx()
-            .model_for_read(&mut std::io::Cursor::new(bytes))
-            .map_err(tract_err)?
-            .into_optimized()
-            .map_err(tract_err)?
-            .into_runnable()
-            .map_err(tract_err)?;
+        let plan = crate::nets::parity::tract_plan(bytes)
+            .map_err(|e| TrainError::within(std::path::Path::new("<feature graph>"), e))?;
         Ok(Self { plan, side })
     }
 
