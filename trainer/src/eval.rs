@@ -18,8 +18,11 @@
 //! | `runtime_ms` | mean milliseconds per frame and stage |
 //!
 //! Pose figures are `median_translation_mm`, `median_rotation_deg` (up to symmetry) and
-//! `add_s_recall`, without and with ICP (`*_icp`); they stay `null` with `posed = 0` while the
-//! nets folder has no pose network, and `pose_status` counts why instances were not posed.
+//! `add_s_recall`, without and with ICP (`*_icp`). They stay `null` (`posed = 0`) for now, also
+//! with a pose net: the runtime's poses are in each object model's frame (the alignment's:
+//! `trainer/src/object_model.rs`), the bin scenes' truth in the simulator's object frame, and
+//! the transform between the two (from the capture's ground truth of its first stop) is not yet
+//! carried into the evaluation. `pose_status` counts how instances were posed or why not.
 
 use crate::error::{Result, TrainError};
 use crate::synth::background::{render_bin_frame, BinFrame};
