@@ -125,6 +125,10 @@ struct PoseArgs {
     /// Side of the crop the net reads, pixels (errors are reported at 320).
     #[arg(long, default_value_t = 128)]
     input_px: u32,
+    /// The segmentation net's refine block whose output the pose head reads: 1 (the last, at
+    /// 1/4 of the crop, as the thesis) to 4 (1/32).
+    #[arg(long, default_value_t = 1)]
+    feature_level: u8,
     /// Output x, y unscaled (pixels of the input crop) instead of in [-1, 1].
     #[arg(long)]
     unscaled: bool,
@@ -167,6 +171,9 @@ struct PoseExperimentArgs {
     /// Side of the crop the nets read, pixels.
     #[arg(long, default_value_t = 128)]
     input_px: u32,
+    /// The refine block the heads read (1: the last).
+    #[arg(long, default_value_t = 1)]
+    feature_level: u8,
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Samples per step.
@@ -904,6 +911,7 @@ fn train_pose(a: PoseArgs) -> Result<()> {
             LossForm::Inverse => 100.0,
         }),
         input_px: a.input_px,
+        feature_level: a.feature_level,
         train_occlusion: if a.no_occlusion {
             Occlusion::Without
         } else {
@@ -956,6 +964,7 @@ fn pose_experiments(a: PoseExperimentArgs) -> Result<()> {
     let config = ExperimentConfig {
         epochs: a.epochs,
         input_px: a.input_px,
+        feature_level: a.feature_level,
         seed: a.seed,
         batch: a.batch,
         only: a.only.clone(),

@@ -3,7 +3,7 @@
 //! features in the same run (`tools/pose_torch_peer.py`), with the ratio.
 //!
 //! `cargo bench -p kreisel-trainer --bench pose -- --data DATASET --seg NETS --work DIR
-//! [--epochs N] [--input-px S] [--peer PYTHON] [--rebuild]`
+//! [--epochs N] [--input-px S] [--feature-level L] [--peer PYTHON] [--rebuild]`
 //!
 //! `DIR` receives the nets (`DIR/pose.onnx`, `pose_report.json`, the feature cache); with
 //! `--rebuild` the cache is made anew (its time is then measured). `--peer` names a Python
@@ -42,17 +42,19 @@ fn main() {
     };
     let epochs: u32 = arg("--epochs").unwrap_or(3);
     let input_px: u32 = arg("--input-px").unwrap_or(128);
+    let level: u8 = arg("--feature-level").unwrap_or(1);
     let cache = work.join("pose_features");
     if std::env::args().any(|a| a == "--rebuild") {
         let _ = std::fs::remove_dir_all(&cache);
     }
     let t = Instant::now();
-    let prepared = prepare(&data, &seg, &cache, input_px, &Log).expect("features");
+    let prepared = prepare(&data, &seg, &cache, input_px, level, &Log).expect("features");
     let prepare_s = t.elapsed().as_secs_f64();
     let samples: usize = prepared.set.scenes.iter().map(|s| s.records.len()).sum();
     let config = PoseTrainConfig {
         epochs: Some(epochs),
         input_px,
+        feature_level: level,
         ..PoseTrainConfig::default()
     };
     let (report, head) = train_prepared(&prepared, &config, &Log).expect("training");

@@ -340,12 +340,14 @@ impl PoseHead {
 pub struct PoseNet<'a> {
     pub seg: &'a SegNet,
     pub head: &'a PoseHead,
+    /// The refine block whose output the head reads ([`SegNet::features_at`]).
+    pub level: u8,
 }
 
 impl PoseNet<'_> {
     /// Crops `[batch, 3, S, S]` (normalised) → poses `[batch, blocks, 6]`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<3> {
-        self.head.forward(self.seg.features(x))
+        self.head.forward(self.seg.features_at(x, self.level))
     }
 
     /// `pose.onnx`: input [`INPUT_NAME`] `[1, 3, S, S]`, output [`POSE_OUTPUT_NAME`]
@@ -387,7 +389,7 @@ impl PoseNet<'_> {
             g.input(INPUT_NAME, &[1, 3, s as i64, s as i64]),
             [1, 3, s, s],
         );
-        let features = self.seg.features_onnx(&mut g, &x)?;
+        let features = self.seg.features_at_onnx(&mut g, &x, self.level)?;
         let out = self.head.onnx(&mut g, &features)?;
         g.rename(&out, POSE_OUTPUT_NAME);
         g.output(POSE_OUTPUT_NAME, &[1, blocks as i64, BLOCK as i64]);
@@ -401,13 +403,14 @@ pub fn features_model(
     seg: &SegNet,
     seg_config: &SegNetConfig,
     side: usize,
+    level: u8,
 ) -> Result<pb::ModelProto> {
     let mut g = GraphBuilder::new();
     let x = Value::new(
         g.input(INPUT_NAME, &[1, 3, side as i64, side as i64]),
         [1, 3, side, side],
     );
-    let f = seg.features_onnx(&mut g, &x)?;
+    let f = seg.features_at_onnx(&mut g, &x, level)?;
     g.rename(&f.name, "features");
     g.output("features", &f.dims.map(|d| d as i64));
     let meta = NetMetadata {

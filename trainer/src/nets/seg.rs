@@ -120,12 +120,27 @@ impl SegNet {
         }
     }
 
-    /// The refined feature maps at 1/4 of the input (what the pose network reads).
+    /// The refined feature maps at 1/4 of the input (the last ones).
     pub fn features(&self, x: Tensor<4>) -> Tensor<4> {
+        self.features_at(x, 1)
+    }
+
+    /// The output of refine block `level` (1: at 1/4 of the input, the last; 2: at 1/8; 3: at
+    /// 1/16; 4: at 1/32). Levels outside 1–4 are clamped.
+    pub fn features_at(&self, x: Tensor<4>, level: u8) -> Tensor<4> {
         let [f1, f2, f3, f4] = self.backbone.forward(x);
         let y = self.refine4.forward(vec![f4]);
+        if level >= 4 {
+            return y;
+        }
         let y = self.refine3.forward(vec![f3, y]);
+        if level == 3 {
+            return y;
+        }
         let y = self.refine2.forward(vec![f2, y]);
+        if level == 2 {
+            return y;
+        }
         self.refine1.forward(vec![f1, y])
     }
 
@@ -143,10 +158,24 @@ impl SegNet {
 
     /// The nodes of [`SegNet::features`] on `x`.
     pub fn features_onnx(&self, g: &mut GraphBuilder, x: &Value) -> Result<Value> {
+        self.features_at_onnx(g, x, 1)
+    }
+
+    /// The nodes of [`SegNet::features_at`] on `x`.
+    pub fn features_at_onnx(&self, g: &mut GraphBuilder, x: &Value, level: u8) -> Result<Value> {
         let [f1, f2, f3, f4] = self.backbone.onnx(g, x)?;
         let y = self.refine4.onnx(g, &[f4])?;
+        if level >= 4 {
+            return Ok(y);
+        }
         let y = self.refine3.onnx(g, &[f3, y])?;
+        if level == 3 {
+            return Ok(y);
+        }
         let y = self.refine2.onnx(g, &[f2, y])?;
+        if level == 2 {
+            return Ok(y);
+        }
         self.refine1.onnx(g, &[f1, y])
     }
 
@@ -265,6 +294,20 @@ mod tests {
         let out = net.forward(x.clone());
         assert_eq!(out.dims(), [1, 3, 30, 40]);
         assert_parity(&[x], out, |g, xs| net.onnx(g, &xs[0]));
+    }
+
+    #[test]
+    fn every_feature_level_agrees_in_burn_and_tract() {
+        let device = Device::flex();
+        let net = SegNet::new(&tiny(3), &device);
+        let x = random_input([1, 3, 32, 32], 13, &device);
+        for (level, side) in [(1u8, 8), (2, 4), (3, 2), (4, 1)] {
+            let out = net.features_at(x.clone(), level);
+            assert_eq!(out.dims()[2..], [side, side], "level {level}");
+            assert_parity(std::slice::from_ref(&x), out, |g, xs| {
+                net.features_at_onnx(g, &xs[0], level)
+            });
+        }
     }
 
     #[test]

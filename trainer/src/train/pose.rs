@@ -101,6 +101,10 @@ pub struct PoseTrainConfig {
     pub beta: f64,
     /// Side of the crop the net reads (the thesis: 320; errors are reported at 320).
     pub input_px: u32,
+    /// The refine block whose output the head reads: 1 (1/4 of the crop, the last maps, as the
+    /// thesis) to 4 (1/32).
+    #[serde(default = "first_level")]
+    pub feature_level: u8,
     pub loader_threads: usize,
     /// Training samples: all, or those without an occluder.
     pub train_occlusion: Occlusion,
@@ -135,6 +139,7 @@ impl Default for PoseTrainConfig {
             loss: LossForm::Weighted,
             beta: 0.5,
             input_px: 128,
+            feature_level: 1,
             loader_threads: 2,
             train_occlusion: Occlusion::All,
             per_view: None,
@@ -212,10 +217,17 @@ pub struct PoseExportCheck {
     pub crops: usize,
 }
 
+fn first_level() -> u8 {
+    1
+}
+
 /// `pose_net.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PoseNetFile {
     pub head: PoseHeadConfig,
+    /// The refine block the head reads.
+    #[serde(default = "first_level")]
+    pub feature_level: u8,
     pub input: InputSpec,
     pub spec: PoseSpec,
     /// sha256 of the `seg.safetensors` whose features it reads.
@@ -490,6 +502,8 @@ pub struct Prepared {
     pub seg_config: SegNetConfig,
     pub seg_sha: String,
     pub input: InputSpec,
+    /// The refine block the features come from.
+    pub level: u8,
 }
 
 /// Opens the dataset, checks it against the segmentation net and opens or builds the
@@ -499,8 +513,15 @@ pub fn prepare(
     seg_dir: &Path,
     cache_dir: &Path,
     input_px: u32,
+    level: u8,
     progress: &dyn Progress,
 ) -> Result<Prepared> {
+    if !(1..=4).contains(&level) {
+        return Err(TrainError::invalid(
+            "feature_level",
+            format!("{level}: a refine block, 1 (1/4 of the crop, the last) ..= 4 (1/32)"),
+        ));
+    }
     if !(32..=512).contains(&input_px) || !input_px.is_multiple_of(4) {
         return Err(TrainError::invalid(
             "input_px",
@@ -526,13 +547,19 @@ pub fn prepare(
         height: input_px,
         ..seg_config.input.clone()
     };
-    let features_onnx = encode(&features_model(&seg, &seg_config, input_px as usize)?);
+    let features_onnx = encode(&features_model(
+        &seg,
+        &seg_config,
+        input_px as usize,
+        level,
+    )?);
     let cache = FeatureCache::open_or_build(
         cache_dir,
         &CacheSource {
             set: &set,
             seg_weights_sha256: seg_sha.clone(),
             input_px,
+            level,
             input: input.clone(),
             features_onnx,
         },
@@ -545,6 +572,7 @@ pub fn prepare(
         seg_config,
         seg_sha,
         input,
+        level,
     })
 }
 
@@ -735,6 +763,7 @@ pub fn train_pose(
         seg_dir,
         &out.join("pose_features"),
         config.input_px,
+        config.feature_level,
         progress,
     )?;
     let (report, head) = train_prepared(&prepared, config, progress)?;
@@ -1091,6 +1120,7 @@ pub fn train_prepared_from(
         config: config.clone(),
         net: PoseNetFile {
             head: head_config,
+            feature_level: prepared.level,
             input: prepared.input.clone(),
             spec,
             seg_weights_sha256: prepared.seg_sha.clone(),
@@ -1112,6 +1142,7 @@ pub fn write_outputs(
     let net = PoseNet {
         seg: &prepared.seg,
         head,
+        level: prepared.level,
     };
     let model = net.export(&prepared.seg_config, &prepared.input, &report.net.spec)?;
     let bytes = encode(&model);

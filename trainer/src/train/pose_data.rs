@@ -235,6 +235,9 @@ pub struct CacheManifest {
     pub seg_weights_sha256: String,
     /// Side of the net's input crop.
     pub input_px: u32,
+    /// The refine block the features come from (1: the last, at 1/4).
+    #[serde(default = "first_level")]
+    pub level: u8,
     /// `[channels, height, width]` of each sample's features.
     pub dims: [usize; 3],
     pub scenes: Vec<CacheScene>,
@@ -244,6 +247,10 @@ pub struct CacheManifest {
     pub channel_std: Vec<f32>,
     /// Seconds it took to compute.
     pub seconds: f64,
+}
+
+fn first_level() -> u8 {
+    1
 }
 
 impl CacheManifest {
@@ -276,6 +283,8 @@ pub struct CacheSource<'a> {
     pub seg_weights_sha256: String,
     /// Side of the crop the net reads.
     pub input_px: u32,
+    /// The refine block the features come from.
+    pub level: u8,
     /// The segmentation net's normalisation (its `kreisel.input`), at `input_px`.
     pub input: InputSpec,
     /// The feature graph's bytes (`image` `[1, 3, S, S]` → `features`).
@@ -303,13 +312,14 @@ impl FeatureCache {
                 && m.dataset == dataset
                 && m.seg_weights_sha256 == source.seg_weights_sha256
                 && m.input_px == source.input_px
+                && m.level == source.level
             {
                 let cache = Self::open(dir, m)?;
                 cache.check_against(source.set)?;
                 return Ok(cache);
             }
             progress.note(&format!(
-                "{} is for other segmentation weights, input size or dataset: rebuilding",
+                "{} is for other segmentation weights, input size, feature level or dataset: rebuilding",
                 manifest_path.display()
             ));
             std::fs::remove_file(&manifest_path)
@@ -380,6 +390,7 @@ impl FeatureCache {
             dataset,
             seg_weights_sha256: source.seg_weights_sha256.clone(),
             input_px: source.input_px,
+            level: source.level,
             dims: dims.unwrap_or([0, 0, 0]),
             scenes,
             channel_mean: sums

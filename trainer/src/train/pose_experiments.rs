@@ -36,6 +36,8 @@ pub struct ExperimentConfig {
     /// Epochs of each run.
     pub epochs: u32,
     pub input_px: u32,
+    /// The refine block the heads read.
+    pub feature_level: u8,
     pub seed: u64,
     pub batch: usize,
     /// Experiments to run (all when empty).
@@ -109,6 +111,7 @@ pub fn run_experiments(
         seg,
         &out.join("pose_features"),
         config.input_px,
+        config.feature_level,
         progress,
     )?;
     let classes = prepared.set.classes.clone();
@@ -116,6 +119,7 @@ pub fn run_experiments(
         seed: config.seed,
         epochs: Some(config.epochs),
         input_px: config.input_px,
+        feature_level: config.feature_level,
         batch: config.batch,
         ..PoseTrainConfig::default()
     };
