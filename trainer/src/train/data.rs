@@ -70,27 +70,35 @@ fn scenes_of(root: &Path, split: Split, expected: u64) -> Result<Vec<SceneFiles>
     Ok(out)
 }
 
+/// `DIR/summary.json` of a finished dataset (it is written last), of this format version; the
+/// error names the file.
+pub fn read_summary(root: &Path) -> Result<Summary> {
+    let summary_path = root.join("summary.json");
+    if !summary_path.is_file() {
+        return Err(TrainError::bad_file(
+            &summary_path,
+            "missing: not a finished dataset of `kreisel train synth`",
+        ));
+    }
+    let summary: Summary = read_json(&summary_path)?;
+    if summary.format_version != SYNTH_FORMAT_VERSION {
+        return Err(TrainError::bad_file(
+            &summary_path,
+            format!(
+                "format version {} (this trainer reads version {SYNTH_FORMAT_VERSION}): rebuild it with `kreisel train synth`",
+                summary.format_version
+            ),
+        ));
+    }
+    Ok(summary)
+}
+
 impl SegDataset {
     /// Opens the dataset at `root`: `summary.json` must be there (it is written last) and of
     /// this format version; `classes.json` gives the classes.
     pub fn open(root: &Path) -> Result<Self> {
+        let summary = read_summary(root)?;
         let summary_path = root.join("summary.json");
-        if !summary_path.is_file() {
-            return Err(TrainError::bad_file(
-                &summary_path,
-                "missing: not a finished dataset of `kreisel train synth`",
-            ));
-        }
-        let summary: Summary = read_json(&summary_path)?;
-        if summary.format_version != SYNTH_FORMAT_VERSION {
-            return Err(TrainError::bad_file(
-                &summary_path,
-                format!(
-                    "format version {} (this trainer reads version {SYNTH_FORMAT_VERSION}): rebuild it with `kreisel train synth`",
-                    summary.format_version
-                ),
-            ));
-        }
         let classes_path = root.join("classes.json");
         let list: ClassList = read_json(&classes_path)?;
         let mut classes = vec![BACKGROUND_NAME.to_string()];

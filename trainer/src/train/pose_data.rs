@@ -25,8 +25,8 @@
 use crate::error::{Result, TrainError};
 use crate::synth::bop::{read_camera, read_models_info, scene_dir};
 use crate::synth::pose::PoseSampleRecord;
-use crate::synth::run::{Progress, Summary};
-use crate::synth::{Split, SYNTH_FORMAT_VERSION};
+use crate::synth::run::Progress;
+use crate::synth::Split;
 use half::f16;
 use kreisel_hal::fsutil::{read_json, write_atomic, write_json_atomic};
 use kreisel_models::classes::ClassList;
@@ -82,23 +82,8 @@ impl PoseSet {
     /// Reads `DIR/summary.json`, `classes.json` and every scene's `samples.json`; errors name
     /// the file.
     pub fn open(root: &Path) -> Result<Self> {
+        let summary = super::data::read_summary(root)?;
         let summary_path = root.join("summary.json");
-        if !summary_path.is_file() {
-            return Err(TrainError::bad_file(
-                &summary_path,
-                "missing: not a finished dataset of `kreisel train synth`",
-            ));
-        }
-        let summary: Summary = read_json(&summary_path)?;
-        if summary.format_version != SYNTH_FORMAT_VERSION {
-            return Err(TrainError::bad_file(
-                &summary_path,
-                format!(
-                    "format version {}, expected {SYNTH_FORMAT_VERSION}",
-                    summary.format_version
-                ),
-            ));
-        }
         let list: ClassList = read_json(&root.join("classes.json"))?;
         let mut classes = vec![BACKGROUND_NAME.to_string()];
         classes.extend(list.classes.iter().map(|c| c.name.clone()));
