@@ -123,7 +123,7 @@ struct PoseArgs {
     #[arg(long, default_value_t = 0.25)]
     old_share: f64,
     /// Side of the crop the net reads, pixels (errors are reported at 320).
-    #[arg(long, default_value_t = 128)]
+    #[arg(long, default_value_t = 96)]
     input_px: u32,
     /// The segmentation net's refine block whose output the pose head reads: 1 (the last, at
     /// 1/4 of the crop, as the thesis) to 4 (1/32).
@@ -169,7 +169,7 @@ struct PoseExperimentArgs {
     #[arg(long, default_value_t = 12)]
     epochs: u32,
     /// Side of the crop the nets read, pixels.
-    #[arg(long, default_value_t = 128)]
+    #[arg(long, default_value_t = 96)]
     input_px: u32,
     /// The refine block the heads read (1: the last).
     #[arg(long, default_value_t = 1)]

@@ -41,7 +41,7 @@ fn main() {
         return;
     };
     let epochs: u32 = arg("--epochs").unwrap_or(3);
-    let input_px: u32 = arg("--input-px").unwrap_or(128);
+    let input_px: u32 = arg("--input-px").unwrap_or(96);
     let level: u8 = arg("--feature-level").unwrap_or(1);
     let cache = work.join("pose_features");
     if std::env::args().any(|a| a == "--rebuild") {

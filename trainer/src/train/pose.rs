@@ -138,7 +138,7 @@ impl Default for PoseTrainConfig {
             xy: XyScaling::Unit,
             loss: LossForm::Weighted,
             beta: 0.5,
-            input_px: 128,
+            input_px: 96,
             feature_level: 1,
             loader_threads: 2,
             train_occlusion: Occlusion::All,
