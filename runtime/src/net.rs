@@ -30,7 +30,7 @@ pub struct SegNet {
 }
 
 /// The `metadata_props` of an ONNX model as tract read them (`kreisel.kind`, …).
-fn props_of(model: &InferenceModel) -> BTreeMap<String, String> {
+pub(crate) fn props_of(model: &InferenceModel) -> BTreeMap<String, String> {
     model
         .properties
         .iter()
@@ -60,7 +60,7 @@ pub fn read_metadata(path: &Path, bytes: &[u8]) -> Result<NetMetadata> {
     )?)
 }
 
-fn parse(path: &Path, bytes: &[u8]) -> Result<InferenceModel> {
+pub(crate) fn parse(path: &Path, bytes: &[u8]) -> Result<InferenceModel> {
     tract_onnx::onnx()
         .model_for_read(&mut std::io::Cursor::new(bytes))
         .map_err(|e| RuntimeError::bad_file(path, format!("not a readable ONNX model: {e:#}")))

@@ -542,7 +542,7 @@ fn detection(
 }
 
 /// The poses one thread made: detection index and its pose (`None`: no finite output).
-type PoseResults = Vec<(usize, Option<crate::pose::RawPose>)>;
+type PoseResults = Vec<(usize, crate::pose::CropWindow, Option<crate::pose::RawPose>)>;
 
 /// The pose stage over the frame's detections (see the module docs).
 fn pose_stage(
@@ -554,10 +554,9 @@ fn pose_stage(
     intrinsics: &Option<kreisel_hal::geometry::Intrinsics>,
     options: &RunOptions,
 ) -> Result<()> {
-    let Some(net) = sessions.first().map(|s| s.net().clone()) else {
+    let Some(spec) = sessions.first().map(|s| s.net().spec()) else {
         return Ok(());
     };
-    let spec = net.spec();
     let mut order: Vec<usize> = (0..instances.len()).collect();
     order.sort_by_key(|&i| std::cmp::Reverse(instances[i].pixels));
     let mut jobs = Vec::new();
@@ -613,7 +612,7 @@ fn pose_stage(
                         .map(|(i, win, class)| {
                             session
                                 .run(&frame.colour, map, i as u32 + 1, class, win)
-                                .map(|p| (i, p))
+                                .map(|p| (i, win, p))
                         })
                         .collect::<Result<Vec<_>>>()
                 })
@@ -628,11 +627,9 @@ fn pose_stage(
             })
             .collect()
     });
-    let windows: std::collections::HashMap<usize, crate::pose::CropWindow> =
-        jobs.into_iter().collect();
     let mut scratch = Vec::new();
     for r in results {
-        for (i, raw) in r? {
+        for (i, win, raw) in r? {
             let d = &mut instances[i];
             let status = match (raw, intrinsics, depth_scale) {
                 (Some(p), Some(k), Some(scale)) => {
@@ -650,7 +647,7 @@ fn pose_stage(
                         Some(m) => {
                             d.camera_from_object = Some(m);
                             d.origin_px = Some(p.origin_px);
-                            d.crop_px = windows.get(&i).map(|w| [w.x0, w.y0, w.side]);
+                            d.crop_px = Some([win.x0, win.y0, win.side]);
                             PoseStatus::Posed
                         }
                         None => PoseStatus::NoPoseOutput,

@@ -18,7 +18,7 @@
 //! (`kreisel_models::symmetry`), so any symmetric equivalent is as right.
 
 use crate::error::{Result, RuntimeError};
-use crate::net::{check_tensor_names, read_metadata};
+use crate::net::{check_tensor_names, parse, props_of};
 use crate::resample::Resampler;
 use image::{Rgb, RgbImage};
 use kreisel_hal::geometry::Intrinsics;
@@ -60,8 +60,9 @@ impl PoseNet {
 
     /// Loads and checks a pose net from its bytes; `path` names it in errors.
     pub fn from_bytes(path: &Path, bytes: &[u8]) -> Result<Self> {
-        let meta = read_metadata(path, bytes)?;
+        let model = parse(path, bytes)?;
         let file = path.display().to_string();
+        let meta = NetMetadata::from_props(&file, &props_of(&model))?;
         if meta.kind != NetKind::Pose {
             return Err(kreisel_models::onnx::MetadataError {
                 file,
@@ -79,9 +80,6 @@ impl PoseNet {
                 reason: "missing".into(),
             })?;
         let bad = |reason: String| RuntimeError::bad_file(path, reason);
-        let model = tract_onnx::onnx()
-            .model_for_read(&mut std::io::Cursor::new(bytes))
-            .map_err(|e| bad(format!("not a readable ONNX model: {e:#}")))?;
         check_tensor_names(&model, path, "a pose net", POSE_OUTPUT_NAME, "")?;
         let s = meta.input.width as usize;
         let fact = InferenceFact::dt_shape(f32::datum_type(), tvec!(1, 3, s, s));

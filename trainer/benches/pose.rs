@@ -57,8 +57,8 @@ fn main() {
         feature_level: level,
         ..PoseTrainConfig::default()
     };
-    let (report, head) = train_prepared(&prepared, &config, &Log).expect("training");
-    let report = write_outputs(&work, &prepared, &head, report).expect("export");
+    let trained = train_prepared(&prepared, &config, &Log).expect("training");
+    let report = write_outputs(&work, &prepared, &trained.head, trained.report).expect("export");
     println!(
         "features: {samples} crops at {input_px} px → {:?} in {:.1} s ({}), {:.0} crops/s",
         prepared.cache.manifest.dims,

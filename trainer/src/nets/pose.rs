@@ -21,7 +21,7 @@ use burn::nn::{Linear, LinearConfig};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor, TensorData};
 use kreisel_models::onnx::{InputSpec, NetKind, NetMetadata, INPUT_NAME, POSE_OUTPUT_NAME};
-use kreisel_models::pose::{PoseBlocks, PoseSpec};
+use kreisel_models::pose::PoseSpec;
 use serde::{Deserialize, Serialize};
 use tract_onnx::pb;
 
@@ -260,34 +260,26 @@ impl PoseHead {
         if blocks == old {
             return Ok(self);
         }
+        // Room for the new blocks (zeros), then each filled by [`PoseHead::copy_block`].
         let [d_in, _] = self.out.weight.dims();
-        let w = self.out.weight.val().detach();
-        let mean_w = w
-            .clone()
-            .reshape([d_in, old, BLOCK])
-            .mean_dim(1)
-            .reshape([d_in, BLOCK]);
-        let mut parts = vec![w];
-        parts.extend((old..blocks).map(|_| mean_w.clone()));
-        let weight = Tensor::cat(parts, 1);
+        let device = self.out.weight.device();
+        let extra = (blocks - old) * BLOCK;
+        let weight = Tensor::cat(
+            vec![
+                self.out.weight.val().detach(),
+                Tensor::zeros([d_in, extra], &device),
+            ],
+            1,
+        );
         self.out.weight = super::layers::replace_param(&self.out.weight, weight);
         if let Some(b) = &self.out.bias {
-            let bv = b.val().detach();
-            let mean_b = bv
-                .clone()
-                .reshape([old, BLOCK])
-                .mean_dim(0)
-                .reshape([BLOCK]);
-            let mut parts = vec![bv];
-            parts.extend((old..blocks).map(|_| mean_b.clone()));
-            let bias = super::layers::replace_param(b, Tensor::cat(parts, 0));
-            self.out.bias = Some(bias);
+            let bias = Tensor::cat(vec![b.val().detach(), Tensor::zeros([extra], &device)], 0);
+            self.out.bias = Some(super::layers::replace_param(b, bias));
         }
-        Ok(self)
+        let sources: Vec<usize> = (0..old).collect();
+        (old..blocks).try_fold(self, |head, b| head.copy_block(b, &sources))
     }
-}
 
-impl PoseHead {
     /// Sets block `target`'s output weights to the mean of `sources`' (copying weights to a
     /// block that was never trained, thesis 7.1.8).
     pub fn copy_block(mut self, target: usize, sources: &[usize]) -> Result<Self> {
@@ -427,15 +419,6 @@ pub fn features_model(
     Ok(g.finish("kreisel_pose_features", &meta))
 }
 
-/// Which block layout a head of `blocks` outputs has for `classes` object classes.
-pub fn layout_of(blocks: usize, classes: usize) -> PoseBlocks {
-    if blocks == 1 && classes != 1 {
-        PoseBlocks::Single
-    } else {
-        PoseBlocks::Multi
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::super::onnx::encode;
@@ -516,9 +499,7 @@ mod tests {
     }
 
     #[test]
-    fn layouts() {
-        assert_eq!(layout_of(1, 5), PoseBlocks::Single);
-        assert_eq!(layout_of(5, 5), PoseBlocks::Multi);
+    fn three_convolutions_halve_the_maps_three_times() {
         assert_eq!(tiny(1).reduced_px(), 2);
     }
 }

@@ -297,12 +297,44 @@ pub fn load_sample(
     })
 }
 
-/// Samples of `order` (indices into `scenes`) decoded by `threads` loader threads.
-pub struct Loader {
-    receivers: Vec<Receiver<Result<Sample>>>,
+/// Items made by loader threads, each sending through its own bounded queue, taken
+/// round-robin: item `k` comes from thread `k % threads`, so the order never depends on thread
+/// timing.
+pub struct RoundRobin<T> {
+    receivers: Vec<Receiver<Result<T>>>,
     next: usize,
     total: usize,
 }
+
+impl<T> RoundRobin<T> {
+    /// `total` items from `receivers` (thread `t` sends items `t, t + threads, …`).
+    pub fn new(receivers: Vec<Receiver<Result<T>>>, total: usize) -> Self {
+        Self {
+            receivers,
+            next: 0,
+            total,
+        }
+    }
+}
+
+impl<T> Iterator for RoundRobin<T> {
+    type Item = Result<T>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        if self.next >= self.total || self.receivers.is_empty() {
+            return None;
+        }
+        let rx = &self.receivers[self.next % self.receivers.len()];
+        self.next += 1;
+        Some(
+            rx.recv()
+                .unwrap_or_else(|_| Err(TrainError::invalid("loader", "a loader thread stopped"))),
+        )
+    }
+}
+
+/// Samples of `order` (indices into `scenes`) decoded by `threads` loader threads.
+pub type Loader = RoundRobin<Sample>;
 
 /// What the loader threads need.
 #[derive(Clone)]
@@ -318,7 +350,7 @@ pub struct LoaderSpec {
     pub depth: usize,
 }
 
-impl Loader {
+impl RoundRobin<Sample> {
     pub fn spawn(spec: &LoaderSpec, order: Vec<usize>) -> Self {
         let threads = spec.threads.max(1);
         let total = order.len();
@@ -359,27 +391,7 @@ impl Loader {
                 })
                 .expect("spawning a loader thread");
         }
-        Self {
-            receivers,
-            next: 0,
-            total,
-        }
-    }
-}
-
-impl Iterator for Loader {
-    type Item = Result<Sample>;
-
-    fn next(&mut self) -> Option<Self::Item> {
-        if self.next >= self.total {
-            return None;
-        }
-        let rx = &self.receivers[self.next % self.receivers.len()];
-        self.next += 1;
-        Some(
-            rx.recv()
-                .unwrap_or_else(|_| Err(TrainError::invalid("loader", "a loader thread stopped"))),
-        )
+        Self::new(receivers, total)
     }
 }
 

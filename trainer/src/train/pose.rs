@@ -38,7 +38,7 @@
 use super::checkpoint::{ids_from_paths, load_weights, save_weights};
 use super::curves::{render, Panel, Series};
 use super::pose_data::{sha256_hex, CacheSource, FeatureCache, PoseSet, SampleRef};
-use super::seg::{learning_rate, unit_hash};
+use super::seg::{devices, learning_rate, unit_hash};
 use crate::error::{Result, TrainError};
 use crate::nets::layers::values;
 use crate::nets::onnx::encode;
@@ -267,12 +267,6 @@ pub struct PoseReport {
 
 /// Training samples evaluated for the training-split figures.
 pub const TRAIN_FIGURE_SAMPLES: usize = 3000;
-
-/// The devices: training (autodiff) and inference (burn's CPU backend).
-fn devices() -> (Device, Device) {
-    let inference = Device::flex();
-    (inference.clone().autodiff(), inference)
-}
 
 /// The segmentation net of a nets folder (`seg_net.json`, `seg.safetensors`) and the sha256
 /// of its weights.
@@ -766,17 +760,24 @@ pub fn train_pose(
         config.feature_level,
         progress,
     )?;
-    let (report, head) = train_prepared(&prepared, config, progress)?;
-    write_outputs(out, &prepared, &head, report)
+    let trained = train_prepared(&prepared, config, progress)?;
+    write_outputs(out, &prepared, &trained.head, trained.report)
 }
 
-/// The training on prepared features (no files written): the report (without the export
-/// check) and the trained head.
+/// A finished training: the report (without the export check), the head (inference copy) and
+/// its errors on every validation sample of the run.
+pub struct Trained {
+    pub report: PoseReport,
+    pub head: PoseHead,
+    pub errors: Vec<SampleError>,
+}
+
+/// The training on prepared features (no files written).
 pub fn train_prepared(
     prepared: &Prepared,
     config: &PoseTrainConfig,
     progress: &dyn Progress,
-) -> Result<(PoseReport, PoseHead)> {
+) -> Result<Trained> {
     train_prepared_from(prepared, config, None, progress)
 }
 
@@ -788,7 +789,7 @@ pub fn train_prepared_from(
     config: &PoseTrainConfig,
     start: Option<&Path>,
     progress: &dyn Progress,
-) -> Result<(PoseReport, PoseHead)> {
+) -> Result<Trained> {
     check_config(config)?;
     let set = &prepared.set;
     for u in &config.unseen {
@@ -1128,7 +1129,11 @@ pub fn train_prepared_from(
         curve,
         loss: loss_points,
     };
-    Ok((report, valid))
+    Ok(Trained {
+        report,
+        head: valid,
+        errors,
+    })
 }
 
 /// Exports the trained head with the segmentation features, checks tract against burn on
@@ -1168,22 +1173,14 @@ pub fn write_outputs(
 /// validation crops.
 fn check_export(net: &PoseNet, bytes: &[u8], prepared: &Prepared) -> Result<PoseExportCheck> {
     let (_, infer) = devices();
-    let s = prepared.input.width;
-    let side = s as usize;
+    let side = prepared.input.width as usize;
     let val = prepared.set.samples(Split::Val);
     let mut worst = 0f32;
     let crops = val.len().min(2);
     for sref in val.iter().take(crops) {
         let r = prepared.set.record(*sref);
         let path = crate::synth::bop::rgb_path(&prepared.set.scenes[sref.scene].dir, r.image_id);
-        let rgb = image::open(&path)
-            .map_err(|e| TrainError::bad_file(&path, format!("not an image: {e}")))?
-            .to_rgb8();
-        let mut x = vec![0f32; 3 * side * side];
-        let mut rs = kreisel_runtime::resample::Resampler::new(rgb.dimensions(), (s, s));
-        if !rs.run(&rgb, &prepared.input, &mut x) {
-            return Err(TrainError::bad_file(&path, "cannot be resampled"));
-        }
+        let x = super::pose_data::read_crop_input(&path, &prepared.input)?;
         let (tract, _) = run_tract(bytes, &[(&x, [1, 3, side, side])])?;
         let t = Tensor::<4>::from_data(TensorData::new(x, [1, 3, side, side]), &infer);
         let burn = values(net.forward(t), "pose")?;

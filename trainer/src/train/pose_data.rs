@@ -39,7 +39,7 @@ use serde::{Deserialize, Serialize};
 use std::fs::File;
 use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
-use std::sync::mpsc::{sync_channel, Receiver};
+use std::sync::mpsc::sync_channel;
 use std::sync::Arc;
 
 /// Version of `manifest.json`.
@@ -325,12 +325,8 @@ impl FeatureCache {
                 .par_iter()
                 .map(|r| {
                     let path = crate::synth::bop::rgb_path(&scene.dir, r.image_id);
-                    let rgb = image::open(&path)
-                        .map_err(|e| TrainError::bad_file(&path, format!("not an image: {e}")))?
-                        .to_rgb8();
-                    let (values, d) = plan
-                        .run(&rgb, &source.input)
-                        .map_err(|e| TrainError::within(&path, e))?;
+                    let x = read_crop_input(&path, &source.input)?;
+                    let (values, d) = plan.run(&x).map_err(|e| TrainError::within(&path, e))?;
                     progress.advance(1);
                     let bytes: Vec<u8> = values
                         .iter()
@@ -502,11 +498,7 @@ impl FeatureCache {
                 })
                 .expect("spawning a loader thread");
         }
-        FeatureLoader {
-            receivers,
-            next: 0,
-            total: batches.len(),
-        }
+        FeatureLoader::new(receivers, batches.len())
     }
 }
 
@@ -541,29 +533,24 @@ fn read_sample(
 }
 
 /// Batches of features in the order they were asked for.
-pub struct FeatureLoader {
-    receivers: Vec<Receiver<Result<Vec<f32>>>>,
-    next: usize,
-    total: usize,
-}
+pub type FeatureLoader = super::data::RoundRobin<Vec<f32>>;
 
-impl Iterator for FeatureLoader {
-    type Item = Result<Vec<f32>>;
-
-    fn next(&mut self) -> Option<Self::Item> {
-        if self.next >= self.total {
-            return None;
-        }
-        let rx = &self.receivers[self.next % self.receivers.len()];
-        self.next += 1;
-        Some(
-            rx.recv()
-                .unwrap_or_else(|_| Err(TrainError::invalid("loader", "a loader thread stopped"))),
-        )
+/// The pose crop PNG at `path` as the net's input tensor: scaled to `input`'s (square) side
+/// with the runtime's resampler and normalised as `input` says (`3 × S × S`).
+pub fn read_crop_input(path: &Path, input: &InputSpec) -> Result<Vec<f32>> {
+    let rgb = image::open(path)
+        .map_err(|e| TrainError::bad_file(path, format!("not an image: {e}")))?
+        .to_rgb8();
+    let s = input.width;
+    let mut x = vec![0f32; 3 * (s as usize) * (s as usize)];
+    let mut resampler = kreisel_runtime::resample::Resampler::new(rgb.dimensions(), (s, s));
+    if !resampler.run(&rgb, input, &mut x) {
+        return Err(TrainError::bad_file(path, "cannot be resampled"));
     }
+    Ok(x)
 }
 
-/// The feature graph in tract, and the resampler of the runtime.
+/// The feature graph in tract.
 pub struct FeaturePlan {
     plan: std::sync::Arc<tract_onnx::prelude::TypedSimplePlan>,
     side: u32,
@@ -576,19 +563,12 @@ impl FeaturePlan {
         Ok(Self { plan, side })
     }
 
-    /// The features of a crop: scaled to the input side (the runtime's resampler), normalised
-    /// by `input`, run; values and `[C, H, W]`.
-    pub fn run(&self, crop: &image::RgbImage, input: &InputSpec) -> Result<(Vec<f32>, [usize; 3])> {
+    /// The features of a crop's input tensor ([`read_crop_input`]): values and `[C, H, W]`.
+    pub fn run(&self, x: &[f32]) -> Result<(Vec<f32>, [usize; 3])> {
         use tract_onnx::prelude::*;
         let tract_err = |e: TractError| TrainError::invalid("feature graph", format!("{e:#}"));
         let s = self.side as usize;
-        let mut x = vec![0f32; 3 * s * s];
-        let mut resampler =
-            kreisel_runtime::resample::Resampler::new(crop.dimensions(), (self.side, self.side));
-        if !resampler.run(crop, input, &mut x) {
-            return Err(TrainError::invalid("crop", "cannot be resampled"));
-        }
-        let t = tract_onnx::prelude::Tensor::from_shape(&[1, 3, s, s], &x).map_err(tract_err)?;
+        let t = tract_onnx::prelude::Tensor::from_shape(&[1, 3, s, s], x).map_err(tract_err)?;
         let out = self.plan.run(tvec!(TValue::from(t))).map_err(tract_err)?;
         let t = out[0].clone().into_tensor();
         let shape = t.shape().to_vec();

@@ -20,8 +20,8 @@
 use super::checkpoint::save_weights;
 use super::curves::{render, Panel, Series};
 use super::pose::{
-    figures, per_class, prepare, train_prepared, train_prepared_from, LossForm, Occlusion,
-    PoseReport, PoseTrainConfig, SampleError,
+    figures, per_class, prepare, train_prepared_from, LossForm, Occlusion, PoseReport,
+    PoseTrainConfig, SampleError,
 };
 use crate::error::{Result, TrainError};
 use crate::synth::run::Progress;
@@ -73,7 +73,8 @@ fn table(md: &mut String, head: &[&str], rows: &[Vec<String>]) {
     md.push('\n');
 }
 
-/// Validation errors of a run's classes (the report keeps figures; the errors come with it).
+/// A run's report and its errors on every validation sample.
+#[derive(Clone)]
 struct Run {
     report: PoseReport,
     errors: Vec<SampleError>,
@@ -127,36 +128,25 @@ pub fn run_experiments(
     let mut runs: Vec<(String, Run)> = Vec::new();
     let mut run = |name: &str, c: &PoseTrainConfig, start: Option<&Path>| -> Result<Run> {
         if let Some((_, r)) = runs.iter().find(|(n, _)| n == name) {
-            return Ok(Run {
-                report: r.report.clone(),
-                errors: r.errors.clone(),
-            });
+            return Ok(r.clone());
         }
         progress.note(&format!("pose experiment run `{name}`"));
-        let (report, head) = train_prepared_from(&prepared, c, start, progress)?;
-        let val: Vec<_> = prepared
-            .set
-            .samples(crate::synth::Split::Val)
-            .into_iter()
-            .filter(|s| {
-                c.train_occlusion == Occlusion::All || prepared.set.record(*s).occlusion <= 0.0
-            })
-            .collect();
-        let errors =
-            super::pose::evaluate(&head, &prepared, &val, c, &burn::tensor::Device::flex())?;
-        write_json_atomic(&out.join("runs").join(format!("{name}.json")), &report)?;
-        save_weights(&head, &out.join("runs").join(format!("{name}.safetensors")))?;
-        let r = Run { report, errors };
-        runs.push((
-            name.to_string(),
-            Run {
-                report: r.report.clone(),
-                errors: r.errors.clone(),
-            },
-        ));
+        let trained = train_prepared_from(&prepared, c, start, progress)?;
+        write_json_atomic(
+            &out.join("runs").join(format!("{name}.json")),
+            &trained.report,
+        )?;
+        save_weights(
+            &trained.head,
+            &out.join("runs").join(format!("{name}.safetensors")),
+        )?;
+        let r = Run {
+            report: trained.report,
+            errors: trained.errors,
+        };
+        runs.push((name.to_string(), r.clone()));
         Ok(r)
     };
-    let _ = train_prepared; // the plain entry point; experiments use the `_from` form
     let mut md = String::new();
     let _ = writeln!(
         md,

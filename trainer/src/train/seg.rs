@@ -215,7 +215,7 @@ pub struct SegReport {
 /// The devices: training (autodiff) and inference. burn's pure-Rust CPU backend (`flex`); built
 /// with the trainer's `cuda` feature, `KREISEL_DEVICE=cuda` trains on the first NVIDIA GPU
 /// instead (that feature cannot build offline, so CI never builds it).
-fn devices() -> (Device, Device) {
+pub(crate) fn devices() -> (Device, Device) {
     #[cfg(feature = "cuda")]
     if std::env::var("KREISEL_DEVICE").as_deref() == Ok("cuda") {
         let gpu = Device::cuda(0);
