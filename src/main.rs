@@ -62,6 +62,12 @@ struct EvalArgs {
     /// camera.json, truth_labels.png}` (inputs of `kreisel-perceive image`).
     #[arg(long, default_value_t = 0)]
     save_frames: usize,
+    /// Rotations spread over SO(3) the ICP tries besides the net's for the `*_icp` figures.
+    #[arg(long, default_value_t = 0)]
+    icp_hypotheses: usize,
+    /// Score the net's poses only (no `*_icp` figures).
+    #[arg(long)]
+    no_icp: bool,
 }
 
 #[derive(Subcommand)]
@@ -1170,6 +1176,10 @@ fn eval(a: EvalArgs) -> Result<()> {
         seed: a.seed,
         examples: 3,
         save_frames: (a.save_frames > 0).then(|| (a.out.join("scenes"), a.save_frames)),
+        refine: (!a.no_icp).then(|| kreisel_trainer::eval::RefineOptions {
+            hypotheses: a.icp_hypotheses,
+            ..Default::default()
+        }),
         ..Default::default()
     };
     let (report, sheet) =
@@ -1200,6 +1210,19 @@ fn eval(a: EvalArgs) -> Result<()> {
     }
     for (status, n) in &report.pose_status {
         println!("  pose: {n} instances {status}");
+    }
+    let p = &report.overall;
+    if p.posed > 0 {
+        println!(
+            "  6D over {} posed instances: net {} mm {}° ADD(-S) {}; ICP {} mm {}° ADD(-S) {}",
+            p.posed,
+            fmt_opt(p.median_translation_mm),
+            fmt_opt(p.median_rotation_deg),
+            fmt_opt(p.add_s_recall),
+            fmt_opt(p.median_translation_mm_icp),
+            fmt_opt(p.median_rotation_deg_icp),
+            fmt_opt(p.add_s_recall_icp),
+        );
     }
     println!("wrote {}/eval.json, eval_examples.png", a.out.display());
     Ok(())

@@ -372,6 +372,7 @@ mod tests {
             focal_px: 600.0,
             symmetry: crate::symmetry::Symmetry::none(),
             diameter_m: 0.2,
+            model_points: Default::default(),
         };
         NetMetadata {
             kind: NetKind::Pose,

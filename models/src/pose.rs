@@ -103,6 +103,77 @@ pub struct PoseObject {
     pub symmetry: Symmetry,
     /// The object's diameter, metres (ADD(-S) thresholds).
     pub diameter_m: f64,
+    /// A few hundred points of the object model with their normals (object frame), for the
+    /// runtime's ICP refinement and ADD(-S); empty in files written before they travelled with
+    /// the net.
+    #[serde(default, skip_serializing_if = "ModelPoints::is_empty")]
+    pub model_points: ModelPoints,
+}
+
+/// Points on an object model's surface with their outward unit normals, object frame.
+/// Millimetres (rounded to 0.1 mm in the file) keep the JSON short.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelPoints {
+    pub points_mm: Vec<[f32; 3]>,
+    pub normals: Vec<[f32; 3]>,
+}
+
+impl ModelPoints {
+    /// Rounds `points_m` (metres) to 0.1 mm and the normals to 1e-4, as written.
+    pub fn from_metres(points_m: &[[f64; 3]], normals: &[[f64; 3]]) -> Self {
+        let round = |v: f64, step: f64| ((v / step).round() * step) as f32;
+        ModelPoints {
+            points_mm: points_m
+                .iter()
+                .map(|p| p.map(|v| round(v * 1e3, 0.1)))
+                .collect(),
+            normals: normals
+                .iter()
+                .map(|n| {
+                    let l = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt().max(1e-12);
+                    n.map(|v| round(v / l, 1e-4))
+                })
+                .collect(),
+        }
+    }
+
+    /// No points.
+    pub fn is_empty(&self) -> bool {
+        self.points_mm.is_empty()
+    }
+
+    /// The points in metres.
+    pub fn points_m(&self) -> impl Iterator<Item = [f64; 3]> + '_ {
+        self.points_mm
+            .iter()
+            .map(|p| p.map(|v| f64::from(v) * 1e-3))
+    }
+
+    /// As many normals as points, every value finite, normals of unit length (±1 %).
+    pub fn validate(&self) -> Result<(), String> {
+        if self.normals.len() != self.points_mm.len() {
+            return Err(format!(
+                "model_points: {} points but {} normals",
+                self.points_mm.len(),
+                self.normals.len()
+            ));
+        }
+        if let Some(i) = self
+            .points_mm
+            .iter()
+            .position(|p| p.iter().any(|v| !v.is_finite()))
+        {
+            return Err(format!("model_points.points_mm[{i}] is not finite"));
+        }
+        if let Some(i) = self.normals.iter().position(|n| {
+            let l = n.iter().map(|v| v * v).sum::<f32>().sqrt();
+            !l.is_finite() || (l - 1.0).abs() > 0.01
+        }) {
+            return Err(format!("model_points.normals[{i}] is not a unit vector"));
+        }
+        Ok(())
+    }
 }
 
 /// `kreisel.pose`: how to read a pose net's output (JSON in the file's metadata).
@@ -170,6 +241,9 @@ impl PoseSpec {
                     o.name
                 ));
             }
+            o.model_points
+                .validate()
+                .map_err(|e| format!("objects[{i}] ({}).{e}", o.name))?;
         }
         Ok(())
     }

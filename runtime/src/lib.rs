@@ -10,6 +10,8 @@
 //! - [`labels`]: argmax (uninformed or informed) and labels at the frame's size;
 //! - [`instances`]: connected components per class, observed depth per instance;
 //! - [`pose`]: the pose net, the crop of an instance and its `camera_from_object`;
+//! - [`refine`]: ICP of the model points against the observed depth (optional);
+//! - [`kdtree`]: nearest neighbours among 3-D points (kiddo);
 //! - [`perception`]: the whole pipeline, [`Perception::run`] → [`Detections`];
 //! - [`input`]: frames from image files (`CAMERA.json`) and capture folders;
 //! - [`overlay`]: the picture of a result.
@@ -20,11 +22,13 @@
 pub mod error;
 pub mod input;
 pub mod instances;
+pub mod kdtree;
 pub mod labels;
 pub mod net;
 pub mod overlay;
 pub mod perception;
 pub mod pose;
+pub mod refine;
 pub mod resample;
 
 pub use error::{Result, RuntimeError};

@@ -16,6 +16,7 @@ use crate::instances::{median_depths, Component, Components, DepthRule};
 use crate::labels::{argmax, Upsampler};
 use crate::net::{SegNet, SegSession};
 use crate::pose::{crop_window, depth_near, pose_matrix, CropRefusal, PoseNet, PoseSession};
+use crate::refine::{observed_points, refine, DepthView, ModelIndex, RefineOptions, Refined};
 use crate::resample::Resampler;
 use image::GrayImage;
 use kreisel_hal::frame::RgbdFrame;
@@ -40,6 +41,9 @@ pub struct RunOptions {
     pub pose_classes: Option<Vec<u8>>,
     /// Pose at most this many instances, the largest first (`None`: all).
     pub max_poses: Option<usize>,
+    /// Refine each pose by ICP against the observed depth ([`crate::refine`]; `None`: the
+    /// net's poses as they are).
+    pub refine: Option<RefineOptions>,
 }
 
 /// Pose threads per pipeline.
@@ -141,6 +145,27 @@ pub struct Detection {
     /// The object is symmetric: the rotation is one of its equivalent ones.
     #[serde(default)]
     pub up_to_symmetry: bool,
+    /// When the pose was refined by ICP: the fit and the net's pose before it
+    /// (`camera_from_object` is then the refined one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub refinement: Option<Refinement>,
+}
+
+/// How ICP changed a pose ([`crate::refine`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Refinement {
+    /// The pose net's `camera_from_object` before refinement, 4 × 4 row-major, metres.
+    pub net_camera_from_object: [[f64; 4]; 4],
+    /// RMS point-to-plane distance of the inlier points, millimetres.
+    pub rms_mm: f64,
+    /// Share of the observed points within 5 mm of the model's surface.
+    pub inlier_fraction: f64,
+    /// Share of the model's camera-facing points in front of the observed surface.
+    pub free_space_fraction: f64,
+    /// The winning start: 0 the net's pose, 1 its rotation re-placed, 2… spread rotations.
+    pub hypothesis: usize,
+    /// Observed points used.
+    pub points: usize,
 }
 
 /// Milliseconds spent per stage on one frame.
@@ -156,6 +181,9 @@ pub struct StageTimes {
     pub instances_ms: f64,
     /// The pose network and the 6D poses.
     pub pose_ms: f64,
+    /// ICP refinement of the poses (0 when not asked for).
+    #[serde(default)]
+    pub refine_ms: f64,
     pub total_ms: f64,
 }
 
@@ -170,6 +198,7 @@ impl StageTimes {
             m.labels_ms += t.labels_ms / n;
             m.instances_ms += t.instances_ms / n;
             m.pose_ms += t.pose_ms / n;
+            m.refine_ms += t.refine_ms / n;
             m.total_ms += t.total_ms / n;
         }
         m
@@ -213,6 +242,8 @@ pub struct Perception {
     components: Components,
     depth_scratch: Vec<Vec<f64>>,
     pose: Vec<PoseSession>,
+    /// Per class (index = id − 1): the pose net's model points, indexed for ICP.
+    models: Vec<Option<ModelIndex>>,
 }
 
 impl Perception {
@@ -248,6 +279,12 @@ impl Perception {
             }
             .into());
         }
+        self.models = pose
+            .spec()
+            .objects
+            .iter()
+            .map(|o| ModelIndex::new(&o.model_points, o.diameter_m))
+            .collect();
         self.pose = (0..POSE_WORKERS)
             .map(|_| pose.session())
             .collect::<Result<_>>()?;
@@ -275,6 +312,7 @@ impl Perception {
             components: Components::default(),
             depth_scratch: Vec::new(),
             pose: Vec::new(),
+            models: Vec::new(),
         })
     }
 
@@ -461,6 +499,27 @@ impl Perception {
             )?;
         }
         times.pose_ms = ms(t);
+        let t = Instant::now();
+        if let (Some(refine), Some(k), Some(scale)) = (
+            options.refine.as_ref(),
+            intrinsics.as_ref(),
+            rule.filter(|_| depth_fits).map(|_| frame.depth_scale_m),
+        ) {
+            let view = DepthView {
+                depth: &frame.depth,
+                scale_m: scale,
+                intrinsics: k,
+            };
+            refine_stage(
+                &self.models,
+                &mut instances,
+                &view,
+                self.components.map(),
+                refine,
+                &mut warnings,
+            );
+        }
+        times.refine_ms = ms(t);
         times.total_ms = ms(start);
         Ok(Detections {
             width: fw,
@@ -538,6 +597,101 @@ fn detection(
         origin_px: None,
         crop_px: None,
         up_to_symmetry: false,
+        refinement: None,
+    }
+}
+
+/// 4 × 4 row-major of a pose.
+pub fn matrix_of(p: &kreisel_hal::geometry::Pose) -> [[f64; 4]; 4] {
+    let m = p.to_homogeneous();
+    std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)]))
+}
+
+/// The pose of a 4 × 4 row-major matrix (its rotation part re-orthonormalised).
+pub fn pose_of(m: &[[f64; 4]; 4]) -> kreisel_hal::geometry::Pose {
+    let r = nalgebra::Matrix3::from_fn(|i, j| m[i][j]);
+    let rotation = nalgebra::UnitQuaternion::from_matrix(&r);
+    nalgebra::Isometry3::from_parts(
+        nalgebra::Translation3::new(m[0][3], m[1][3], m[2][3]),
+        rotation,
+    )
+}
+
+/// ICP over the posed instances, split between [`POSE_WORKERS`] threads.
+fn refine_stage(
+    models: &[Option<ModelIndex>],
+    instances: &mut [Detection],
+    view: &DepthView,
+    map: &[u32],
+    options: &RefineOptions,
+    warnings: &mut Vec<String>,
+) {
+    let mut jobs = Vec::new();
+    let mut missing = Vec::new();
+    for (i, d) in instances.iter().enumerate() {
+        let Some(m) = d.camera_from_object else {
+            continue;
+        };
+        match models.get(usize::from(d.class_id).wrapping_sub(1)) {
+            Some(Some(model)) => jobs.push((i, model, m)),
+            _ => missing.push(d.class.clone()),
+        }
+    }
+    missing.sort();
+    missing.dedup();
+    if !missing.is_empty() {
+        warnings.push(format!(
+            "pose.onnx carries no model points for {}: their poses are not refined",
+            missing.join(", ")
+        ));
+    }
+    let workers = POSE_WORKERS.min(jobs.len()).max(1);
+    let results: Vec<Vec<(usize, Option<Refined>)>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..workers)
+            .map(|w| {
+                let mine: Vec<_> = jobs
+                    .iter()
+                    .skip(w)
+                    .step_by(workers)
+                    .map(|&(i, model, m)| (i, model, m, instances[i].bbox, instances[i].pixels))
+                    .collect();
+                scope.spawn(move || {
+                    let mut points = Vec::new();
+                    mine.into_iter()
+                        .map(|(i, model, m, bbox, pixels)| {
+                            observed_points(
+                                view,
+                                map,
+                                i as u32 + 1,
+                                bbox,
+                                pixels,
+                                options.max_points,
+                                &mut points,
+                            );
+                            (i, refine(model, &points, view, &pose_of(&m), options))
+                        })
+                        .collect()
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().unwrap_or_default())
+            .collect()
+    });
+    for (i, r) in results.into_iter().flatten() {
+        let d = &mut instances[i];
+        if let (Some(r), Some(net)) = (r, d.camera_from_object) {
+            d.camera_from_object = Some(matrix_of(&r.camera_from_object));
+            d.refinement = Some(Refinement {
+                net_camera_from_object: net,
+                rms_mm: r.rms_mm,
+                inlier_fraction: r.inlier_fraction,
+                free_space_fraction: r.free_space_fraction,
+                hypothesis: r.hypothesis,
+                points: r.points,
+            });
+        }
     }
 }
 

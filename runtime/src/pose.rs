@@ -363,6 +363,7 @@ mod tests {
             focal_px: 600.0,
             symmetry: Default::default(),
             diameter_m: 0.2,
+            model_points: Default::default(),
         }
     }
 

@@ -4,9 +4,12 @@
 
 mod common;
 
-use common::{colour_net, pose_net, scene, Tweak, CLASSES, POSE_OUT};
+use common::{
+    colour_net, plate_points, pose_net, pose_net_with_points, scene, Tweak, CLASSES, POSE_OUT,
+};
 use kreisel_runtime::net::SegNet;
 use kreisel_runtime::pose::PoseNet;
+use kreisel_runtime::refine::RefineOptions;
 use kreisel_runtime::{Perception, PoseStatus, RunOptions};
 use proptest::prelude::*;
 use std::path::Path;
@@ -399,6 +402,49 @@ fn poses_come_from_the_crop_the_depth_and_the_intrinsics() {
 }
 
 #[test]
+fn icp_moves_the_net_s_pose_onto_the_observed_surface_and_reports_the_fit() {
+    let bytes = pose_net_with_points(32, None, &plate_points());
+    let pose = PoseNet::from_bytes(Path::new("pose.onnx"), &bytes).unwrap();
+    let mut p = perception(320, 240).with_pose(pose).unwrap();
+    let frame = scene();
+    let options = RunOptions {
+        refine: Some(RefineOptions::default()),
+        pose_classes: Some(p.class_ids(&["red_box"]).unwrap()),
+        ..RunOptions::default()
+    };
+    let d = p.run(&frame, &options).unwrap();
+    let square = d.instances.iter().find(|i| i.class == "red_box").unwrap();
+    let r = square.refinement.as_ref().expect("refined");
+    // The net put the origin on the square's corner (200, 80); the plate's centre is the
+    // square's (150, 130) at 0.8 m. The plate is coplanar with the grey wall behind it, so
+    // ICP holds depth and tilt; the re-placed start (hypothesis 1) centres it.
+    let m = square.camera_from_object.unwrap();
+    let centre = [(150.0 - 320.0) / 600.0 * 0.8, (130.0 - 240.0) / 600.0 * 0.8];
+    assert!((m[2][3] - 0.8).abs() < 0.002, "{m:?}");
+    assert!(
+        (m[0][3] - centre[0]).abs() < 0.01 && (m[1][3] - centre[1]).abs() < 0.01,
+        "{m:?} vs {centre:?} ({r:?})"
+    );
+    assert!(m[2][2] > 0.999, "the plate still faces the camera: {m:?}");
+    assert!(r.inlier_fraction > 0.9 && r.rms_mm < 1.0, "{r:?}");
+    // The net's pose (at the corner, 50 px ≈ 6.7 cm off in x and y) is kept beside it.
+    let net = r.net_camera_from_object;
+    assert!((net[0][3] - m[0][3]).abs() > 0.05 && (net[1][3] - m[1][3]).abs() > 0.05);
+    assert!(d.times.refine_ms > 0.0);
+    // Without model points in the file: the net's pose stays, and a warning says why.
+    let pose = PoseNet::from_bytes(Path::new("pose.onnx"), &pose_net(32, None)).unwrap();
+    let mut p = perception(320, 240).with_pose(pose).unwrap();
+    let d = p.run(&frame, &options).unwrap();
+    let square = d.instances.iter().find(|i| i.class == "red_box").unwrap();
+    assert!(square.refinement.is_none() && square.camera_from_object.is_some());
+    assert!(
+        d.warnings.iter().any(|w| w.contains("no model points for red_box")),
+        "{:?}",
+        d.warnings
+    );
+}
+
+#[test]
 fn pose_files_that_break_the_contract_or_disagree_are_refused() {
     let path = Path::new("nets/pose.onnx");
     let other = pose_net(32, Some(&["background", "red_box", "blue_cup"]));
@@ -430,8 +476,10 @@ fn pose_files_that_break_the_contract_or_disagree_are_refused() {
 fn hostile_frames_give_a_result_never_a_panic() {
     use proptest::test_runner::{Config, TestRunner};
     // One perception over every frame size: its buffers are rebuilt when the size changes;
-    // with a pose net, so crops leaving the frame, tiny and huge crops are driven too.
-    let pose = PoseNet::from_bytes(Path::new("pose.onnx"), &pose_net(16, None)).unwrap();
+    // with a pose net, so crops leaving the frame, tiny and huge crops are driven too, and
+    // with model points, so ICP runs on whatever depth the frame has (half the cases).
+    let bytes = pose_net_with_points(16, None, &plate_points());
+    let pose = PoseNet::from_bytes(Path::new("pose.onnx"), &bytes).unwrap();
     let p = std::cell::RefCell::new(perception(32, 24).with_pose(pose).unwrap());
     let mut runner = TestRunner::new(Config {
         cases: 2000,
@@ -441,13 +489,18 @@ fn hostile_frames_give_a_result_never_a_panic() {
         hostile_frame(),
         proptest::option::of(proptest::collection::vec(1u8..3, 0..3)),
         proptest::option::of(0u64..50),
+        proptest::option::of(0usize..6),
     );
     runner
-        .run(&strategy, |(frame, present, min_pixels)| {
+        .run(&strategy, |(frame, present, min_pixels, hypotheses)| {
             let mut p = p.borrow_mut();
             let options = RunOptions {
                 present,
                 min_pixels,
+                refine: hypotheses.map(|hypotheses| RefineOptions {
+                    hypotheses,
+                    ..RefineOptions::default()
+                }),
                 ..RunOptions::default()
             };
             let d = p
@@ -471,6 +524,11 @@ fn hostile_frames_give_a_result_never_a_panic() {
                 prop_assert!(i
                     .camera_from_object
                     .is_none_or(|m| m.iter().flatten().all(|v| v.is_finite())));
+                let fit_in_range = i.refinement.as_ref().is_none_or(|r| {
+                    (0.0..=1.0).contains(&r.inlier_fraction)
+                        && (0.0..=1.0).contains(&r.free_space_fraction)
+                });
+                prop_assert!(fit_in_range);
                 prop_assert!(i.pose_status != PoseStatus::NoPoseNet && !i.pose_reason.is_empty());
             }
             prop_assert!(serde_json::to_string(&d).is_ok());

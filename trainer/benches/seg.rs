@@ -204,6 +204,7 @@ fn main() {
         groups,
         examples: 3,
         save_frames: Some((nets.join("bin_scenes"), 3)),
+        refine: None,
     };
     let (eval, sheet) = evaluate(&nets, &objects, &options, &mut |_, _| {}).expect("bin scenes");
     if let Some(sheet) = sheet {

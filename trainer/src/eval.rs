@@ -18,19 +18,27 @@
 //! | `runtime_ms` | mean milliseconds per frame and stage |
 //!
 //! Pose figures are `median_translation_mm`, `median_rotation_deg` (up to symmetry) and
-//! `add_s_recall`, without and with ICP (`*_icp`). They stay `null` (`posed = 0`) for now, also
-//! with a pose net: the runtime's poses are in each object model's frame (the alignment's:
-//! `trainer/src/object_model.rs`), the bin scenes' truth in the simulator's object frame, and
-//! the transform between the two (from the capture's ground truth of its first stop) is not yet
-//! carried into the evaluation. `pose_status` counts how instances were posed or why not.
+//! `add_s_recall` (ADD for asymmetric objects, ADD-S for symmetric ones, below 10 % of the
+//! diameter, on the model points the pose net carries), over the detections matched to a true
+//! instance (mask IoU ≥ 0.5) that got a pose: without ICP (the pose net's own pose) and with it
+//! (`*_icp`, [`kreisel_runtime::refine`], one run gives both). `posed` counts them; `posed_share`
+//! is their share of the matched instances. The runtime's poses are in each object model's frame
+//! (the alignment's: `trainer/src/object_model.rs`), the bin scenes' truth in the simulator's
+//! object frame; `pose_net.json` carries the transform between the two for every class captured
+//! on the simulated rig ([`crate::object_model::sim_from_model`]); a class without it has no
+//! pose figures. `pose_status` counts how instances were posed or why not.
 
 use crate::error::{Result, TrainError};
 use crate::synth::background::{render_bin_frame, BinFrame};
 use crate::train::metrics::Confusion;
 use image::RgbImage;
+use kreisel_hal::geometry::Pose;
 use kreisel_runtime::overlay::{class_colour, overlay};
+use kreisel_runtime::perception::pose_of;
+pub use kreisel_runtime::refine::RefineOptions;
 use kreisel_runtime::{Detections, Perception, RunOptions, StageTimes};
 use kreisel_sim::objects::SimObject;
+use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -41,8 +49,10 @@ pub const MIN_VISIBLE_PIXELS: u64 = 400;
 /// Pose accuracy of a set of instances.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct PoseFigures {
-    /// Instances that got a 6D pose.
+    /// Matched instances that got a 6D pose (and have a truth to score against).
     pub posed: usize,
+    /// Their share of the matched instances.
+    pub posed_share: Option<f64>,
     pub median_translation_mm: Option<f64>,
     pub median_rotation_deg: Option<f64>,
     pub add_s_recall: Option<f64>,
@@ -96,16 +106,128 @@ pub struct EvalReport {
     pub pose_status: BTreeMap<String, usize>,
     /// Mean per stage over the uninformed runs.
     pub runtime_ms: StageTimes,
+    /// The ICP settings the `*_icp` figures were made with (`None`: no ICP run).
+    pub refine: Option<RefineOptions>,
 }
 
-/// Matches detections to ground-truth instances by mask IoU ≥ 0.5 (same class); returns per
-/// class (found, instances, false detections).
+/// The errors of one pose against the truth.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PoseError {
+    pub translation_mm: f64,
+    /// Up to the object's symmetry.
+    pub rotation_deg: f64,
+    /// ADD (asymmetric) or ADD-S (symmetric), millimetres.
+    pub add_mm: f64,
+    /// `add_mm` below 10 % of the diameter.
+    pub add_ok: bool,
+}
+
+/// The errors of `estimate` against `truth` (both `camera_from_object` in the model's frame)
+/// for `object` (symmetry, diameter, model points).
+pub fn pose_error(
+    estimate: &Pose,
+    truth: &Pose,
+    object: &kreisel_models::pose::PoseObject,
+    points: &[Point3<f64>],
+) -> PoseError {
+    let translation_mm = (estimate.translation.vector - truth.translation.vector).norm() * 1e3;
+    let rotation_deg = object
+        .symmetry
+        .angle_between(&truth.rotation, &estimate.rotation)
+        .to_degrees();
+    let add_m = if points.is_empty() {
+        f64::NAN
+    } else if object.symmetry.is_none() {
+        points
+            .iter()
+            .map(|p| (estimate * p - truth * p).norm())
+            .sum::<f64>()
+            / points.len() as f64
+    } else {
+        let moved: Vec<Point3<f64>> = points.iter().map(|p| truth * p).collect();
+        let index = kreisel_runtime::kdtree::PointIndex::new(&moved);
+        points
+            .iter()
+            .filter_map(|p| index.nearest(&(estimate * p)).map(|(_, d2)| d2.sqrt()))
+            .sum::<f64>()
+            / points.len() as f64
+    };
+    PoseError {
+        translation_mm,
+        rotation_deg,
+        add_mm: add_m * 1e3,
+        add_ok: add_m < 0.1 * object.diameter_m,
+    }
+}
+
+/// Net and ICP errors of a set of instances.
+#[derive(Debug, Clone, Default)]
+struct PoseTally {
+    matched: usize,
+    net: Vec<PoseError>,
+    icp: Vec<PoseError>,
+}
+
+impl PoseTally {
+    fn extend(&mut self, other: &PoseTally) {
+        self.matched += other.matched;
+        self.net.extend_from_slice(&other.net);
+        self.icp.extend_from_slice(&other.icp);
+    }
+
+    fn figures(&self, with_icp: bool) -> PoseFigures {
+        let median = |v: Vec<f64>| -> Option<f64> {
+            let mut v: Vec<f64> = v.into_iter().filter(|x| x.is_finite()).collect();
+            if v.is_empty() {
+                return None;
+            }
+            v.sort_by(|a, b| a.total_cmp(b));
+            let n = v.len();
+            Some(if n % 2 == 1 {
+                v[n / 2]
+            } else {
+                (v[n / 2 - 1] + v[n / 2]) / 2.0
+            })
+        };
+        let recall = |e: &[PoseError]| {
+            (!e.is_empty()).then(|| e.iter().filter(|x| x.add_ok).count() as f64 / e.len() as f64)
+        };
+        let of = |e: &[PoseError]| {
+            (
+                median(e.iter().map(|x| x.translation_mm).collect()),
+                median(e.iter().map(|x| x.rotation_deg).collect()),
+                recall(e),
+            )
+        };
+        let (t, r, a) = of(&self.net);
+        let (ti, ri, ai) = if with_icp {
+            of(&self.icp)
+        } else {
+            (None, None, None)
+        };
+        PoseFigures {
+            posed: self.net.len(),
+            posed_share: (self.matched > 0).then(|| self.net.len() as f64 / self.matched as f64),
+            median_translation_mm: t,
+            median_rotation_deg: r,
+            add_s_recall: a,
+            median_translation_mm_icp: ti,
+            median_rotation_deg_icp: ri,
+            add_s_recall_icp: ai,
+        }
+    }
+}
+
+/// Matches detections to ground-truth instances by mask IoU ≥ 0.5 (same class); adds per
+/// class (found, instances, false detections) to `tally` and returns the matched
+/// `(detection, instance)` index pairs.
 fn match_instances(
     bin: &BinFrame,
     detections: &Detections,
     map: &[u32],
     tally: &mut BTreeMap<u8, (usize, usize, usize)>,
-) {
+) -> Vec<(usize, usize)> {
+    let mut pairs = Vec::new();
     let mut overlap: BTreeMap<(u32, u32), u64> = BTreeMap::new();
     let mut det_pixels = vec![0u64; detections.instances.len()];
     for (&d, &t) in map.iter().zip(&bin.instance_map) {
@@ -134,6 +256,7 @@ fn match_instances(
         if let Some((di, _)) = hit {
             entry.0 += 1;
             det_used[di] = true;
+            pairs.push((di, ti));
         }
     }
     for (d, used) in detections.instances.iter().zip(det_used) {
@@ -141,6 +264,7 @@ fn match_instances(
             tally.entry(d.class_id).or_insert((0, 0, 0)).2 += 1;
         }
     }
+    pairs
 }
 
 /// One row of the examples picture: the runtime's overlay beside the true labels.
@@ -180,6 +304,27 @@ pub struct EvalOptions {
     /// The first `.1` scenes are written under `.0` as inputs of `kreisel-perceive image`
     /// ([`save_scene`]).
     pub save_frames: Option<(PathBuf, usize)>,
+    /// ICP settings for the `*_icp` figures (`None`: the net's poses only).
+    pub refine: Option<RefineOptions>,
+}
+
+/// Per class name: `sim_from_model` from the nets' `pose_net.json` (empty without one).
+pub fn read_sim_truth(models: &Path) -> Result<BTreeMap<String, Pose>> {
+    let path = models.join("pose_net.json");
+    if !path.is_file() {
+        return Ok(BTreeMap::new());
+    }
+    let file: crate::train::pose::PoseNetFile = kreisel_hal::fsutil::read_json(&path)?;
+    file.sim_from_model
+        .iter()
+        .map(|(name, r)| {
+            Ok((
+                name.clone(),
+                r.to_pose(&format!("sim_from_model.{name}"))
+                    .map_err(|e| TrainError::bad_file(&path, e.to_string()))?,
+            ))
+        })
+        .collect()
 }
 
 /// Writes a rendered scene as `kreisel-perceive image` reads it: `DIR/rgb.png`,
@@ -254,6 +399,22 @@ pub fn evaluate(
             ));
         }
     }
+    let sim_truth = read_sim_truth(models)?;
+    // Per class id − 1: the pose net's object and its model points.
+    let pose_objects: Vec<(kreisel_models::pose::PoseObject, Vec<Point3<f64>>)> = perception
+        .pose_net()
+        .map(|p| {
+            p.spec()
+                .objects
+                .iter()
+                .map(|o| {
+                    let pts = o.model_points.points_m().map(Point3::from).collect();
+                    (o.clone(), pts)
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    let mut pose_tally: BTreeMap<u8, PoseTally> = BTreeMap::new();
     let n = classes.len();
     let mut uninformed = Confusion::new(n);
     let mut informed = Confusion::new(n);
@@ -268,7 +429,11 @@ pub fn evaluate(
                 save_scene(&bin, &dir.join(format!("scene_{i:03}")))?;
             }
         }
-        let d = perception.run(&bin.frame, &RunOptions::default())?;
+        let run_options = RunOptions {
+            refine: options.refine,
+            ..RunOptions::default()
+        };
+        let d = perception.run(&bin.frame, &run_options)?;
         let labels = perception
             .labels()
             .ok_or_else(|| TrainError::invalid("eval", "the runtime gave no labels"))?;
@@ -284,7 +449,34 @@ pub fn evaluate(
                 ),
             ));
         }
-        match_instances(&bin, &d, perception.instance_map(), &mut tally);
+        let pairs = match_instances(&bin, &d, perception.instance_map(), &mut tally);
+        for (di, ti) in pairs {
+            let det = &d.instances[di];
+            let truth = &bin.instances[ti];
+            let (Some(sim_from_model), Some((object, points))) = (
+                sim_truth.get(&det.class),
+                pose_objects.get(usize::from(det.class_id).wrapping_sub(1)),
+            ) else {
+                continue;
+            };
+            let entry = pose_tally.entry(det.class_id).or_default();
+            entry.matched += 1;
+            let Some(m) = det.camera_from_object else {
+                continue;
+            };
+            let true_pose = truth.camera_from_object * sim_from_model;
+            let net = det
+                .refinement
+                .as_ref()
+                .map(|r| r.net_camera_from_object)
+                .unwrap_or(m);
+            entry
+                .net
+                .push(pose_error(&pose_of(&net), &true_pose, object, points));
+            entry
+                .icp
+                .push(pose_error(&pose_of(&m), &true_pose, object, points));
+        }
         for inst in &d.instances {
             *pose_status
                 .entry(inst.pose_status.name().to_string())
@@ -310,6 +502,7 @@ pub fn evaluate(
         informed.add(labels.as_raw(), bin.labels.as_raw());
         progress(i, &d);
     }
+    let with_icp = options.refine.is_some();
     let per = |c: &Confusion| -> BTreeMap<String, f64> {
         classes
             .iter()
@@ -333,7 +526,10 @@ pub fn evaluate(
                 instances: total,
                 instance_recall: recall(found, total),
                 false_detections: false_det,
-                pose: PoseFigures::default(),
+                pose: pose_tally
+                    .get(&(id as u8))
+                    .map(|t| t.figures(with_icp))
+                    .unwrap_or_default(),
             },
         );
     }
@@ -355,6 +551,12 @@ pub fn evaluate(
             let (a, b, _) = tally.get(&(i as u8)).copied().unwrap_or((0, 0, 0));
             (f + a, t + b)
         });
+        let mut group_poses = PoseTally::default();
+        for &i in &ids {
+            if let Some(t) = pose_tally.get(&(i as u8)) {
+                group_poses.extend(t);
+            }
+        }
         out_groups.insert(
             name.clone(),
             GroupFigures {
@@ -362,9 +564,13 @@ pub fn evaluate(
                 miou: group_miou(&uninformed, &ids),
                 miou_informed: group_miou(&informed, &ids),
                 instance_recall: recall(found, total),
-                pose: PoseFigures::default(),
+                pose: group_poses.figures(with_icp),
             },
         );
+    }
+    let mut all_poses = PoseTally::default();
+    for t in pose_tally.values() {
+        all_poses.extend(t);
     }
     let sheet = (!rows.is_empty()).then(|| {
         let (w, h) = rows[0].dimensions();
@@ -384,10 +590,11 @@ pub fn evaluate(
         per_class_iou: per(&uninformed),
         per_class_iou_informed: per(&informed),
         per_class,
-        overall: PoseFigures::default(),
+        overall: all_poses.figures(with_icp),
         groups: out_groups,
         pose_status,
         runtime_ms: StageTimes::mean(&times),
+        refine: options.refine,
     };
     Ok((report, sheet))
 }

@@ -414,6 +414,65 @@ fn summary(mut v: Vec<f64>) -> Option<IouSummary> {
     })
 }
 
+/// Where the object model's frame lies in the simulator's object frame (`sim_from_model`),
+/// from the capture's ground truth: per view of sequence 0, the true `rgbd_from_object` of its
+/// stop against the model's `rgbd_from_object` (`sim_from_model = true⁻¹ · model`); the view
+/// whose transform is nearest all others (the medoid) is taken. A yardstick for scoring poses
+/// against rendered scenes (`kreisel eval`), never an input of training or perception.
+/// `Ok(None)` for a capture without ground truth (a real rig).
+pub fn sim_from_model(model_dir: &Path) -> Result<Option<Pose>> {
+    let record: ObjectModelRecord = kreisel_hal::fsutil::read_json(&model_dir.join("model.json"))?;
+    let capture = if record.capture.is_absolute() {
+        record.capture.clone()
+    } else {
+        model_dir.join(&record.capture)
+    };
+    let folder = CaptureFolder::open(&capture).map_err(|e| {
+        TrainError::bad_file(
+            model_dir.join("model.json"),
+            format!("its capture `{}`: {e}", capture.display()),
+        )
+    })?;
+    if !folder.has_ground_truth() {
+        return Ok(None);
+    }
+    let views = model_dir.join("views");
+    let mut names: Vec<PathBuf> = std::fs::read_dir(&views)
+        .map_err(|e| TrainError::file("list", &views, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.join("view.json").is_file())
+        .collect();
+    names.sort();
+    let mut estimates = Vec::new();
+    for dir in names {
+        let view: ViewRecord = kreisel_hal::fsutil::read_json(&dir.join("view.json"))?;
+        if view.sequence != 0 {
+            continue;
+        }
+        let truth = folder
+            .truth(view.sequence, view.stop)
+            .map_err(|e| TrainError::bad_file(&dir, e.to_string()))?;
+        let Some(t) = truth.and_then(|t| t.rgbd_from_object) else {
+            continue;
+        };
+        let truth = t.to_pose("ground truth rgbd_from_object")?;
+        let model = view.rgbd_from_object.to_pose("rgbd_from_object")?;
+        estimates.push(truth.inverse() * model);
+    }
+    let distance = |a: &Pose, b: &Pose| {
+        (a.translation.vector - b.translation.vector).norm() / 0.01
+            + a.rotation.angle_to(&b.rotation).to_degrees()
+    };
+    Ok(estimates
+        .iter()
+        .min_by(|a, b| {
+            let sa: f64 = estimates.iter().map(|o| distance(a, o)).sum();
+            let sb: f64 = estimates.iter().map(|o| distance(b, o)).sum();
+            sa.total_cmp(&sb)
+        })
+        .copied())
+}
+
 fn report(
     folder: &CaptureFolder,
     masks: &CaptureMasks,

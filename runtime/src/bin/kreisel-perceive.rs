@@ -1,7 +1,7 @@
 //! `kreisel-perceive`: the robot's perception over image files and capture folders.
 //!
 //! ```text
-//! kreisel-perceive image --models NETS_DIR --rgb RGB.png --depth DEPTH.png --camera CAMERA.json --out DIR [--present NAME,...]
+//! kreisel-perceive image --models NETS_DIR --rgb RGB.png --depth DEPTH.png --camera CAMERA.json --out DIR [--present NAME,...] [--icp]
 //! kreisel-perceive capture --models NETS_DIR CAPTURE_DIR --out DIR [--present NAME,...]
 //! kreisel-perceive bench --models NETS_DIR [--frames N] [--rgb … --depth … --camera …]
 //! kreisel-perceive live --models NETS_DIR --camera realsense:auto --out DIR [--frames N]
@@ -13,8 +13,9 @@
 //!   instance `class`, `class_id`, `pixels`, `box` (`[x_min, y_min, x_max, y_max]`, inclusive),
 //!   `centroid_px`, `touches_border`, `depth_m` (median observed depth), `depth_coverage`,
 //!   `position_m` (the centroid's 3D point, camera frame), `pose_status` and `pose_reason`, and
-//!   when posed `camera_from_object` (4 × 4 row-major, metres); `warnings`; `times` (ms per
-//!   stage);
+//!   when posed `camera_from_object` (4 × 4 row-major, metres), and with `--icp` its
+//!   `refinement` (the net's pose before ICP, the fit: `rms_mm`, `inlier_fraction`,
+//!   `free_space_fraction`); `warnings`; `times` (ms per stage);
 //! - `labels.png`: 8-bit class ids at the frame's size (0 = background);
 //! - `overlay.png`: the frame with the instances tinted, boxed and named.
 //!
@@ -32,6 +33,7 @@ use kreisel_hal::frame::RgbdFrame;
 use kreisel_hal::fsutil::{write_json_atomic, write_png_atomic};
 use kreisel_runtime::input::{capture_frame, read_frame, CameraFile};
 use kreisel_runtime::overlay::overlay;
+use kreisel_runtime::refine::RefineOptions;
 use kreisel_runtime::{Detections, Perception, RunOptions, StageTimes};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -65,6 +67,13 @@ struct Nets {
     /// Pose at most this many instances per frame, the largest first.
     #[arg(long)]
     max_poses: Option<usize>,
+    /// Refine each pose by ICP of the model points (carried by `pose.onnx`) against the depth.
+    #[arg(long)]
+    icp: bool,
+    /// With `--icp`: also try this many rotations spread over SO(3) besides the net's (a
+    /// global search; slower).
+    #[arg(long, default_value_t = 0)]
+    icp_hypotheses: usize,
 }
 
 #[derive(Args)]
@@ -157,6 +166,10 @@ fn open(nets: &Nets) -> Result<(Perception, RunOptions)> {
         min_pixels: nets.min_pixels,
         pose_classes,
         max_poses: nets.max_poses,
+        refine: nets.icp.then(|| RefineOptions {
+            hypotheses: nets.icp_hypotheses,
+            ..RefineOptions::default()
+        }),
     };
     Ok((p, options))
 }

@@ -226,6 +226,31 @@ pub const POSE_OUT: [f32; 6] = [0.5, -0.5, 2.0, 0.0, 0.0, 0.0];
 /// whole crop whose bias is [`POSE_OUT`] for every block (multi-block), so its output is known.
 /// `classes` replaces the class list (to make files that disagree with the segmentation net).
 pub fn pose_net(side: u32, classes: Option<&[&str]>) -> Vec<u8> {
+    pose_net_with_points(side, classes, &Default::default())
+}
+
+/// The red square of [`scene`] as model points: a plate of 0.8 m · 100 px / 600 px a side
+/// centred on the origin, 5 mm apart, its face (normal −z) towards a camera looking along +z.
+pub fn plate_points() -> kreisel_models::pose::ModelPoints {
+    let side = 0.8 * 100.0 / 600.0;
+    let n = 27;
+    let (mut p, mut normals) = (Vec::new(), Vec::new());
+    for i in 0..n {
+        for j in 0..n {
+            let f = |k: i32| -side / 2.0 + side * f64::from(k) / f64::from(n - 1);
+            p.push([f(i), f(j), 0.0]);
+            normals.push([0.0, 0.0, -1.0]);
+        }
+    }
+    kreisel_models::pose::ModelPoints::from_metres(&p, &normals)
+}
+
+/// [`pose_net`] whose objects carry `points` (every class the same).
+pub fn pose_net_with_points(
+    side: u32,
+    classes: Option<&[&str]>,
+    points: &kreisel_models::pose::ModelPoints,
+) -> Vec<u8> {
     use kreisel_models::pose::{PoseBlocks, PoseObject, PoseSpec, XyScaling};
     let names: Vec<String> = classes
         .unwrap_or(&CLASSES)
@@ -245,6 +270,7 @@ pub fn pose_net(side: u32, classes: Option<&[&str]>) -> Vec<u8> {
                 focal_px: 600.0,
                 symmetry: Default::default(),
                 diameter_m: 0.15,
+                model_points: points.clone(),
             })
             .collect(),
     };

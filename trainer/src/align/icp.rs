@@ -438,28 +438,7 @@ pub fn principal_axis_candidates(source: &PointCloud, target: &PointCloud) -> Ve
         .collect()
 }
 
-/// `n` rotations spread evenly over SO(3) (Alexa's super-Fibonacci spiral, CVPR 2022):
-/// deterministic, no clusters, for the global search where principal axes are ambiguous
-/// (near-equal extents, e.g. a roll as tall as it is wide).
-pub fn spread_rotations(n: usize) -> Vec<UnitQuaternion<f64>> {
-    let phi = std::f64::consts::SQRT_2;
-    let psi = 1.533_751_168_755_204_3;
-    (0..n)
-        .map(|i| {
-            let s = i as f64 + 0.5;
-            let r = (s / n as f64).sqrt();
-            let big_r = (1.0 - s / n as f64).sqrt();
-            let alpha = std::f64::consts::TAU * s / phi;
-            let beta = std::f64::consts::TAU * s / psi;
-            UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-                big_r * beta.cos(),
-                r * alpha.sin(),
-                r * alpha.cos(),
-                big_r * beta.sin(),
-            ))
-        })
-        .collect()
-}
+pub use kreisel_runtime::refine::spread_rotations;
 
 /// Initial guesses that turn the source about its centroid by [`spread_rotations`] and put
 /// its centroid on the target's.

@@ -34,7 +34,7 @@
 
 pub mod cloud;
 pub mod icp;
-mod kdtree;
+pub(crate) use kreisel_runtime::kdtree;
 pub mod ply;
 pub mod truth;
 

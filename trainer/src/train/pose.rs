@@ -51,6 +51,7 @@ use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use kreisel_hal::fsutil::{read_json, write_atomic, write_json_atomic, write_png_atomic};
+use kreisel_hal::geometry::PoseRecord;
 use kreisel_models::onnx::InputSpec;
 use kreisel_models::pose::{unit_to_xy, PoseBlocks, PoseSpec, XyScaling};
 use kreisel_models::symmetry::Symmetry;
@@ -232,6 +233,24 @@ pub struct PoseNetFile {
     pub spec: PoseSpec,
     /// sha256 of the `seg.safetensors` whose features it reads.
     pub seg_weights_sha256: String,
+    /// Per class whose capture was simulated: the object model's frame in the simulator's
+    /// object frame ([`crate::object_model::sim_from_model`]). Ground truth for `kreisel eval`
+    /// only (the runtime never reads this file).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub sim_from_model: BTreeMap<String, PoseRecord>,
+}
+
+/// [`PoseNetFile::sim_from_model`] of every class of the dataset at `root` whose object model
+/// came from a simulated capture.
+pub fn sim_truth(root: &Path) -> Result<BTreeMap<String, PoseRecord>> {
+    let summary = super::data::read_summary(root)?;
+    let mut out = BTreeMap::new();
+    for c in &summary.classes {
+        if let Some(p) = crate::object_model::sim_from_model(&c.model_dir)? {
+            out.insert(c.name.clone(), PoseRecord::from(&p));
+        }
+    }
+    Ok(out)
 }
 
 /// `pose_report.json`.
@@ -1125,6 +1144,7 @@ pub fn train_prepared_from(
             input: prepared.input.clone(),
             spec,
             seg_weights_sha256: prepared.seg_sha.clone(),
+            sim_from_model: sim_truth(&prepared.set.root)?,
         },
         curve,
         loss: loss_points,

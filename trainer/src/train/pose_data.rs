@@ -22,6 +22,7 @@
 //! rebuild). Loader threads read samples back with positioned reads and send batches through
 //! bounded queues, taken round-robin so the batches do not depend on thread timing.
 
+use crate::align::cloud::{voxel_downsample, PointCloud};
 use crate::error::{Result, TrainError};
 use crate::synth::bop::{read_camera, read_models_info, scene_dir};
 use crate::synth::pose::PoseSampleRecord;
@@ -31,7 +32,7 @@ use half::f16;
 use kreisel_hal::fsutil::{read_json, write_atomic, write_json_atomic};
 use kreisel_models::classes::ClassList;
 use kreisel_models::onnx::{InputSpec, BACKGROUND_NAME};
-use kreisel_models::pose::PoseObject;
+use kreisel_models::pose::{ModelPoints, PoseObject};
 use kreisel_models::symmetry::Symmetry;
 use nalgebra::Point3;
 use rayon::prelude::*;
@@ -47,6 +48,46 @@ pub const CACHE_VERSION: u32 = 2;
 
 /// Model points kept per object for MSSD / MSPD (evenly strided over the PLY's points).
 pub const METRIC_POINTS: usize = 256;
+
+/// Model points that travel with the pose net (`kreisel.pose`, for the runtime's ICP) at most.
+pub const TRAVELLING_POINTS: usize = 600;
+
+/// The BOP model `cloud` (millimetres, with normals) thinned on a voxel grid to at most
+/// [`TRAVELLING_POINTS`], in metres, as the pose net carries them.
+pub fn travelling_points(cloud: &PointCloud, ply: &Path) -> Result<ModelPoints> {
+    if !cloud.has_normals() {
+        return Err(TrainError::bad_file(
+            ply,
+            "the model points have no normals (nx, ny, nz): the runtime's ICP needs them",
+        ));
+    }
+    let metres = PointCloud {
+        points_m: cloud.points_m.iter().map(|p| p / 1000.0).collect(),
+        normals: cloud.normals.clone(),
+        colours_rgb: cloud.colours_rgb.clone(),
+    };
+    let (lo, hi) = metres.points_m.iter().fold(
+        ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]),
+        |(lo, hi), p| {
+            (
+                std::array::from_fn(|k| lo[k].min(p[k])),
+                std::array::from_fn(|k| hi[k].max(p[k])),
+            )
+        },
+    );
+    let extent = (0..3).map(|k| hi[k] - lo[k]).fold(1e-3, f64::max);
+    let mut voxel = extent / 40.0;
+    let mut thin = voxel_downsample(&metres, voxel);
+    while thin.len() > TRAVELLING_POINTS {
+        voxel *= 1.2;
+        thin = voxel_downsample(&metres, voxel);
+    }
+    let points: Vec<[f64; 3]> = thin.points_m.iter().map(|p| [p.x, p.y, p.z]).collect();
+    let normals: Vec<[f64; 3]> = thin.normals.iter().map(|n| [n.x, n.y, n.z]).collect();
+    let out = ModelPoints::from_metres(&points, &normals);
+    out.validate().map_err(|e| TrainError::bad_file(ply, e))?;
+    Ok(out)
+}
 
 /// One scene of the pose set: the samples of one class in one split.
 #[derive(Debug, Clone)]
@@ -113,6 +154,11 @@ impl PoseSet {
                     format!("no entry for object {id} ({})", entry.name),
                 )
             })?;
+            let ply = pose_root.join("models").join(format!("obj_{id:06}.ply"));
+            let cloud = crate::align::ply::read_ply(&ply)?;
+            if cloud.points_m.is_empty() {
+                return Err(TrainError::bad_file(&ply, "no model points"));
+            }
             objects.push(PoseObject {
                 name: entry.name.clone(),
                 crop_px: f64::from(c.pose_crop_px),
@@ -120,12 +166,8 @@ impl PoseSet {
                 focal_px: camera.fx,
                 symmetry: c.symmetry.clone(),
                 diameter_m: info.diameter / 1000.0,
+                model_points: travelling_points(&cloud, &ply)?,
             });
-            let ply = pose_root.join("models").join(format!("obj_{id:06}.ply"));
-            let cloud = crate::align::ply::read_ply(&ply)?;
-            if cloud.points_m.is_empty() {
-                return Err(TrainError::bad_file(&ply, "no model points"));
-            }
             let stride = cloud.points_m.len().div_ceil(METRIC_POINTS).max(1);
             points.push(
                 cloud

@@ -5,13 +5,13 @@ use nalgebra::Point3;
 use std::num::NonZeroUsize;
 
 /// Nearest-neighbour index over a fixed set of points (indices into the slice it was built from).
-pub(crate) struct PointIndex {
+pub struct PointIndex {
     tree: Option<ImmutableKdTree<f64, 3>>,
 }
 
 impl PointIndex {
     /// Builds the index; an empty slice gives an index that finds nothing.
-    pub(crate) fn new(points: &[Point3<f64>]) -> Self {
+    pub fn new(points: &[Point3<f64>]) -> Self {
         let coords: Vec<[f64; 3]> = points.iter().map(|p| [p.x, p.y, p.z]).collect();
         let tree = if coords.is_empty() {
             None
@@ -22,7 +22,7 @@ impl PointIndex {
     }
 
     /// The nearest point: `(index, squared distance)`.
-    pub(crate) fn nearest(&self, q: &Point3<f64>) -> Option<(usize, f64)> {
+    pub fn nearest(&self, q: &Point3<f64>) -> Option<(usize, f64)> {
         let tree = self.tree.as_ref()?;
         let r = tree
             .query(&[q.x, q.y, q.z])
@@ -32,7 +32,7 @@ impl PointIndex {
     }
 
     /// The `k` nearest points, nearest first: `(index, squared distance)`.
-    pub(crate) fn nearest_k(&self, q: &Point3<f64>, k: usize) -> Vec<(usize, f64)> {
+    pub fn nearest_k(&self, q: &Point3<f64>, k: usize) -> Vec<(usize, f64)> {
         let (Some(tree), Some(k)) = (self.tree.as_ref(), NonZeroUsize::new(k)) else {
             return Vec::new();
         };

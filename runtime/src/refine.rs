@@ -1,0 +1,621 @@
+//! ICP refinement of a pose against the observed depth (issue: "optional refinement by
+//! point-to-plane ICP of the object's model points against the observed depth").
+//!
+//! The pose net's file carries a few hundred model points with normals per class
+//! (`kreisel.pose`, [`kreisel_models::pose::ModelPoints`]). For a posed instance:
+//!
+//! 1. **Observation**: the instance's pixels with a valid depth, on a stride grid (at most
+//!    [`RefineOptions::max_points`]), back-projected into the camera frame.
+//! 2. **Hypotheses**: the net's pose; the net's rotation with the translation that puts the
+//!    centroid of the model's camera-facing half on the observed points' centroid (the net's
+//!    depth is the visible surface's, the origin lies behind it); and, when asked for,
+//!    [`RefineOptions::hypotheses`] rotations spread evenly over SO(3) (super-Fibonacci),
+//!    placed the same way — a global search for when the net's rotation is far off.
+//! 3. **Point-to-plane ICP** of the observed points onto the model (nearest model point by a
+//!    k-d tree built once per class, its normal as the plane; Huber weights; a correspondence
+//!    gate that shrinks from a quarter of the object's diameter to 4 mm; pairs whose model
+//!    normal faces away from the camera are dropped, so the back of the object does not pull
+//!    the visible surface). Every hypothesis runs a few coarse iterations on a subset; the
+//!    best few run to convergence on all points.
+//! 4. **Score**: the share of observed points within 5 mm of the model surface, minus the share
+//!    of the model's camera-facing points that would hide observed surface (they project onto a
+//!    pixel whose observed depth is more than 1 cm behind them: free space the model claims).
+//!    The best hypothesis wins; its fit is reported ([`Refined`]).
+
+use crate::kdtree::PointIndex;
+use image::{ImageBuffer, Luma};
+use kreisel_hal::geometry::{Intrinsics, Pose};
+use kreisel_models::pose::ModelPoints;
+use nalgebra::{
+    Isometry3, Matrix6, Point3, Quaternion, Translation3, UnitQuaternion, Vector3, Vector6,
+};
+use serde::{Deserialize, Serialize};
+
+/// How the refinement runs.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RefineOptions {
+    /// Extra rotations spread over SO(3) tried besides the net's (0: refine the net's pose
+    /// only).
+    pub hypotheses: usize,
+    /// Observed points used at most.
+    pub max_points: usize,
+    /// ICP iterations of the final run at most.
+    pub iterations: u32,
+}
+
+impl Default for RefineOptions {
+    fn default() -> Self {
+        RefineOptions {
+            hypotheses: 0,
+            max_points: 500,
+            iterations: 30,
+        }
+    }
+}
+
+/// Coarse iterations per hypothesis, and how many hypotheses go on to the full run.
+const COARSE_ITERATIONS: u32 = 8;
+const COARSE_POINTS: usize = 150;
+const FINALISTS: usize = 3;
+/// An observed point within this of the model surface is explained by it, metres.
+const INLIER_M: f64 = 0.005;
+/// A model point this far in front of the observed surface claims free space, metres.
+const FREE_SPACE_M: f64 = 0.01;
+/// The correspondence gate's floor, metres.
+const FINAL_GATE_M: f64 = 0.004;
+/// Huber threshold of the point-to-plane residual, metres.
+const HUBER_M: f64 = 0.003;
+
+/// A class's model points, indexed once.
+pub struct ModelIndex {
+    points: Vec<Point3<f64>>,
+    normals: Vec<Vector3<f64>>,
+    index: PointIndex,
+    diameter_m: f64,
+}
+
+impl std::fmt::Debug for ModelIndex {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ModelIndex")
+            .field("points", &self.points.len())
+            .field("diameter_m", &self.diameter_m)
+            .finish()
+    }
+}
+
+impl ModelIndex {
+    /// Indexes `points` (validated with the net's metadata); `None` when there are none.
+    pub fn new(points: &ModelPoints, diameter_m: f64) -> Option<Self> {
+        if points.is_empty() || points.validate().is_err() {
+            return None;
+        }
+        let pts: Vec<Point3<f64>> = points.points_m().map(Point3::from).collect();
+        let normals = points
+            .normals
+            .iter()
+            .map(|n| Vector3::new(f64::from(n[0]), f64::from(n[1]), f64::from(n[2])).normalize())
+            .collect();
+        Some(ModelIndex {
+            index: PointIndex::new(&pts),
+            points: pts,
+            normals,
+            diameter_m,
+        })
+    }
+
+    /// The model points, object frame, metres.
+    pub fn points(&self) -> &[Point3<f64>] {
+        &self.points
+    }
+
+    /// The centroid of the points whose normals face the camera under `camera_from_object`
+    /// (all points when none do), object frame.
+    fn facing_centroid(
+        &self,
+        rotation: &UnitQuaternion<f64>,
+        towards: &Vector3<f64>,
+    ) -> Vector3<f64> {
+        let mut sum = Vector3::zeros();
+        let mut n = 0usize;
+        for (p, normal) in self.points.iter().zip(&self.normals) {
+            // `towards` is the direction from the object to the camera, camera frame.
+            if (rotation * normal).dot(towards) > 0.0 {
+                sum += p.coords;
+                n += 1;
+            }
+        }
+        if n == 0 {
+            let all = self
+                .points
+                .iter()
+                .fold(Vector3::zeros(), |a, p| a + p.coords);
+            return all / self.points.len().max(1) as f64;
+        }
+        sum / n as f64
+    }
+}
+
+/// The observed depth of a frame, for the free-space test.
+#[derive(Clone, Copy)]
+pub struct DepthView<'a> {
+    pub depth: &'a ImageBuffer<Luma<u16>, Vec<u16>>,
+    pub scale_m: f64,
+    pub intrinsics: &'a Intrinsics,
+}
+
+impl DepthView<'_> {
+    /// Depth at pixel `(x, y)`, metres (`None`: no reading or outside).
+    fn at(&self, x: i64, y: i64) -> Option<f64> {
+        let (w, h) = self.depth.dimensions();
+        if x < 0 || y < 0 || x >= i64::from(w) || y >= i64::from(h) {
+            return None;
+        }
+        let d = self.depth.get_pixel(x as u32, y as u32).0[0];
+        (d != 0 && d != u16::MAX).then(|| f64::from(d) * self.scale_m)
+    }
+}
+
+/// The instance's observed points: pixels of `instance` in `map` within `bbox`
+/// (`[x0, y0, x1, y1]` inclusive) with a valid depth, on a stride grid so that at most about
+/// `max_points` remain, back-projected at their pixel centres. Cleared first.
+pub fn observed_points(
+    view: &DepthView,
+    map: &[u32],
+    instance: u32,
+    bbox: [u32; 4],
+    pixels: u64,
+    max_points: usize,
+    out: &mut Vec<Point3<f64>>,
+) {
+    out.clear();
+    let (w, h) = view.depth.dimensions();
+    let stride = ((pixels as f64 / max_points.max(1) as f64).sqrt().ceil() as u32).max(1);
+    let x1 = bbox[2].min(w.saturating_sub(1));
+    let y1 = bbox[3].min(h.saturating_sub(1));
+    let mut y = bbox[1];
+    while y <= y1 {
+        let mut x = bbox[0];
+        while x <= x1 {
+            let i = (y * w + x) as usize;
+            if map.get(i) == Some(&instance) {
+                if let Some(z) = view.at(i64::from(x), i64::from(y)) {
+                    let p = view
+                        .intrinsics
+                        .backproject(f64::from(x) + 0.5, f64::from(y) + 0.5, z);
+                    if p.coords.iter().all(|v| v.is_finite()) {
+                        out.push(p);
+                    }
+                }
+            }
+            x += stride;
+        }
+        y += stride;
+    }
+}
+
+/// The outcome of the refinement.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Refined {
+    pub camera_from_object: Pose,
+    /// RMS point-to-plane distance of the inlier points, millimetres.
+    pub rms_mm: f64,
+    /// Share of the observed points within 5 mm of the model surface.
+    pub inlier_fraction: f64,
+    /// Share of the model's camera-facing points claiming free space (see the module docs).
+    pub free_space_fraction: f64,
+    /// Which hypothesis won (0: the net's pose, 1: the net's rotation re-placed, 2…: spread).
+    pub hypothesis: usize,
+    /// Observed points used.
+    pub points: usize,
+}
+
+/// Refines `initial` (`camera_from_object`) against `observed` (camera frame); `None` when
+/// too few points (under 20) or no hypothesis keeps enough correspondences.
+pub fn refine(
+    model: &ModelIndex,
+    observed: &[Point3<f64>],
+    view: &DepthView,
+    initial: &Pose,
+    options: &RefineOptions,
+) -> Option<Refined> {
+    if observed.len() < 20 {
+        return None;
+    }
+    let centroid =
+        observed.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / observed.len() as f64;
+    let towards = -centroid.normalize();
+    let place = |q: UnitQuaternion<f64>| {
+        let t = centroid - q * model.facing_centroid(&q, &towards);
+        Isometry3::from_parts(Translation3::from(t), q)
+    };
+    let mut starts = vec![*initial, place(initial.rotation)];
+    for s in spread_rotations(options.hypotheses) {
+        starts.push(place(initial.rotation * s));
+    }
+    let coarse_stride = observed.len().div_ceil(COARSE_POINTS).max(1);
+    let coarse: Vec<Point3<f64>> = observed.iter().step_by(coarse_stride).copied().collect();
+    let start_gate = (model.diameter_m * 0.25).max(0.02);
+    let mut scored: Vec<(f64, usize, Pose)> = starts
+        .iter()
+        .enumerate()
+        .filter_map(|(h, s)| {
+            let pose = if starts.len() > FINALISTS {
+                icp(model, &coarse, s, COARSE_ITERATIONS, start_gate)?
+            } else {
+                *s
+            };
+            let (score, ..) = score(model, &coarse, view, &pose);
+            Some((score, h, pose))
+        })
+        .collect();
+    scored.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let mut best: Option<Refined> = None;
+    for &(_, h, ref pose) in scored.iter().take(FINALISTS) {
+        let gate = if starts.len() > FINALISTS {
+            start_gate * 0.3
+        } else {
+            start_gate
+        };
+        let Some(pose) = icp(model, observed, pose, options.iterations, gate) else {
+            continue;
+        };
+        let (s, inliers, free, rms) = score(model, observed, view, &pose);
+        if best
+            .as_ref()
+            .is_none_or(|b| s > b.inlier_fraction - b.free_space_fraction)
+        {
+            best = Some(Refined {
+                camera_from_object: pose,
+                rms_mm: rms * 1e3,
+                inlier_fraction: inliers,
+                free_space_fraction: free,
+                hypothesis: h,
+                points: observed.len(),
+            });
+        }
+    }
+    best
+}
+
+/// Point-to-plane ICP of `observed` onto the model from `camera_from_object`; `None` when
+/// fewer than 12 pairs survive an iteration's gate.
+fn icp(
+    model: &ModelIndex,
+    observed: &[Point3<f64>],
+    camera_from_object: &Pose,
+    iterations: u32,
+    start_gate: f64,
+) -> Option<Pose> {
+    // Solved as `object_from_camera`: the observed points move onto the fixed, indexed model.
+    let mut m = camera_from_object.inverse();
+    let mut gate = start_gate;
+    for _ in 0..iterations {
+        let mut a = Matrix6::<f64>::zeros();
+        let mut b = Vector6::<f64>::zeros();
+        let mut pairs = 0usize;
+        // The camera's position in the object frame: a model normal must face it.
+        let eye = m.translation.vector;
+        for q in observed {
+            let p = m * q;
+            let Some((j, d2)) = model.index.nearest(&p) else {
+                continue;
+            };
+            if d2 > gate * gate {
+                continue;
+            }
+            let n = model.normals[j];
+            if n.dot(&(eye - p.coords)) <= 0.0 {
+                continue;
+            }
+            let r = n.dot(&(p - model.points[j]));
+            let w = if r.abs() <= HUBER_M {
+                1.0
+            } else {
+                HUBER_M / r.abs()
+            };
+            let c = p.coords.cross(&n);
+            let jr = Vector6::new(c.x, c.y, c.z, n.x, n.y, n.z);
+            a += w * jr * jr.transpose();
+            b -= w * r * jr;
+            pairs += 1;
+        }
+        if pairs < 12 {
+            return None;
+        }
+        let a = a + Matrix6::identity() * (1e-9 * a.trace().max(1e-12));
+        let x = a.cholesky()?.solve(&b);
+        let omega = Vector3::new(x[0], x[1], x[2]);
+        let v = Vector3::new(x[3], x[4], x[5]);
+        m = Isometry3::from_parts(
+            Translation3::from(v),
+            UnitQuaternion::from_scaled_axis(omega),
+        ) * m;
+        gate = (gate * 0.75).max(FINAL_GATE_M);
+        if omega.norm() < 1e-5 && v.norm() < 1e-5 && gate <= FINAL_GATE_M {
+            break;
+        }
+    }
+    let out = m.inverse();
+    out.translation
+        .vector
+        .iter()
+        .chain(out.rotation.coords.iter())
+        .all(|v| v.is_finite())
+        .then_some(out)
+}
+
+/// `(score, inlier fraction, free-space fraction, inlier RMS)` of `camera_from_object`.
+fn score(
+    model: &ModelIndex,
+    observed: &[Point3<f64>],
+    view: &DepthView,
+    camera_from_object: &Pose,
+) -> (f64, f64, f64, f64) {
+    let m = camera_from_object.inverse();
+    let (mut inliers, mut sq) = (0usize, 0.0);
+    for q in observed {
+        let p = m * q;
+        if let Some((j, d2)) = model.index.nearest(&p) {
+            let r = model.normals[j].dot(&(p - model.points[j]));
+            if d2 <= (2.0 * INLIER_M) * (2.0 * INLIER_M) && r.abs() <= INLIER_M {
+                inliers += 1;
+                sq += r * r;
+            }
+        }
+    }
+    let (mut facing, mut claims) = (0usize, 0usize);
+    for (p, n) in model.points.iter().zip(&model.normals) {
+        let c = camera_from_object * p;
+        if (camera_from_object.rotation * n).dot(&c.coords) >= 0.0 {
+            continue;
+        }
+        let Some((u, v)) = view.intrinsics.project(&c) else {
+            continue;
+        };
+        let Some(z) = view.at(u.floor() as i64, v.floor() as i64) else {
+            continue;
+        };
+        facing += 1;
+        if z > c.z + FREE_SPACE_M {
+            claims += 1;
+        }
+    }
+    let inlier_fraction = inliers as f64 / observed.len().max(1) as f64;
+    let free = claims as f64 / facing.max(1) as f64;
+    let rms = if inliers > 0 {
+        (sq / inliers as f64).sqrt()
+    } else {
+        f64::INFINITY
+    };
+    (inlier_fraction - free, inlier_fraction, free, rms)
+}
+
+/// `n` rotations spread evenly over SO(3) (Alexa's super-Fibonacci spiral, CVPR 2022):
+/// deterministic, no clusters.
+pub fn spread_rotations(n: usize) -> Vec<UnitQuaternion<f64>> {
+    let phi = std::f64::consts::SQRT_2;
+    let psi = 1.533_751_168_755_204_3;
+    (0..n)
+        .map(|i| {
+            let s = i as f64 + 0.5;
+            let r = (s / n as f64).sqrt();
+            let big_r = (1.0 - s / n as f64).sqrt();
+            let alpha = std::f64::consts::TAU * s / phi;
+            let beta = std::f64::consts::TAU * s / psi;
+            UnitQuaternion::from_quaternion(Quaternion::new(
+                big_r * beta.cos(),
+                r * alpha.sin(),
+                r * alpha.cos(),
+                big_r * beta.sin(),
+            ))
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A closed box's surface points with outward normals, 5 mm apart.
+    pub(crate) fn box_points(size: [f64; 3]) -> ModelPoints {
+        let (mut pts, mut normals) = (Vec::new(), Vec::new());
+        let step = 0.005;
+        for axis in 0..3 {
+            for sign in [-1.0, 1.0] {
+                let (a, b) = ((axis + 1) % 3, (axis + 2) % 3);
+                let na = (size[a] / step).round() as i32;
+                let nb = (size[b] / step).round() as i32;
+                for i in 0..=na {
+                    for j in 0..=nb {
+                        let mut p = [0.0; 3];
+                        p[axis] = sign * size[axis] / 2.0;
+                        p[a] = -size[a] / 2.0 + f64::from(i) * size[a] / f64::from(na);
+                        p[b] = -size[b] / 2.0 + f64::from(j) * size[b] / f64::from(nb);
+                        let mut n = [0.0; 3];
+                        n[axis] = sign;
+                        pts.push(p);
+                        normals.push(n);
+                    }
+                }
+            }
+        }
+        ModelPoints::from_metres(&pts, &normals)
+    }
+
+    /// Depth image of the box under `pose` seen by `k` (ray casting against its 6 faces).
+    fn render_box(
+        k: &Intrinsics,
+        size: [f64; 3],
+        pose: &Pose,
+    ) -> (ImageBuffer<Luma<u16>, Vec<u16>>, Vec<u32>) {
+        let inv = pose.inverse();
+        let mut depth = ImageBuffer::new(k.width, k.height);
+        let mut map = vec![0u32; (k.width * k.height) as usize];
+        for y in 0..k.height {
+            for x in 0..k.width {
+                let dir = k
+                    .backproject(f64::from(x) + 0.5, f64::from(y) + 0.5, 1.0)
+                    .coords;
+                // Slab intersection in the box frame.
+                let o = inv * Point3::origin();
+                let d = inv.rotation * dir;
+                let (mut t0, mut t1) = (0.0f64, f64::INFINITY);
+                for a in 0..3 {
+                    let h = size[a] / 2.0;
+                    if d[a].abs() < 1e-12 {
+                        if o[a].abs() > h {
+                            t0 = f64::INFINITY;
+                        }
+                        continue;
+                    }
+                    let (mut ta, mut tb) = ((-h - o[a]) / d[a], (h - o[a]) / d[a]);
+                    if ta > tb {
+                        std::mem::swap(&mut ta, &mut tb);
+                    }
+                    t0 = t0.max(ta);
+                    t1 = t1.min(tb);
+                }
+                if t0 <= t1 && t0.is_finite() {
+                    let z = t0 * dir.z;
+                    depth.put_pixel(x, y, Luma([(z / 0.000125).round() as u16]));
+                    map[(y * k.width + x) as usize] = 1;
+                }
+            }
+        }
+        (depth, map)
+    }
+
+    fn camera() -> Intrinsics {
+        Intrinsics {
+            width: 320,
+            height: 240,
+            fx: 300.0,
+            fy: 300.0,
+            cx: 160.0,
+            cy: 120.0,
+            distortion: Default::default(),
+        }
+    }
+
+    fn setup(truth: &Pose) -> (ModelIndex, ImageBuffer<Luma<u16>, Vec<u16>>, Vec<u32>) {
+        let size = [0.12, 0.08, 0.05];
+        let model = ModelIndex::new(&box_points(size), 0.15).unwrap();
+        let (depth, map) = render_box(&camera(), size, truth);
+        (model, depth, map)
+    }
+
+    fn run(truth: &Pose, start: &Pose, hypotheses: usize) -> Refined {
+        let (model, depth, map) = setup(truth);
+        let k = camera();
+        let view = DepthView {
+            depth: &depth,
+            scale_m: 0.000125,
+            intrinsics: &k,
+        };
+        let mut pts = Vec::new();
+        let pixels = map.iter().filter(|&&m| m == 1).count() as u64;
+        observed_points(&view, &map, 1, [0, 0, 319, 239], pixels, 500, &mut pts);
+        assert!(pts.len() > 100, "{} observed points", pts.len());
+        let options = RefineOptions {
+            hypotheses,
+            ..RefineOptions::default()
+        };
+        refine(&model, &pts, &view, start, &options).expect("refined")
+    }
+
+    fn truth() -> Pose {
+        Isometry3::from_parts(
+            Translation3::new(0.02, -0.01, 0.6),
+            UnitQuaternion::from_euler_angles(0.5, 0.3, 0.9),
+        )
+    }
+
+    fn errors(a: &Pose, b: &Pose) -> (f64, f64) {
+        (
+            (a.translation.vector - b.translation.vector).norm() * 1e3,
+            a.rotation.angle_to(&b.rotation).to_degrees(),
+        )
+    }
+
+    #[test]
+    fn a_nearby_pose_converges_to_the_truth() {
+        let t = truth();
+        // 2 cm off (the net's depth is the surface's) and 10° off.
+        let start = Isometry3::from_parts(
+            Translation3::new(0.035, 0.0, 0.585),
+            t.rotation * UnitQuaternion::from_euler_angles(0.1, -0.12, 0.08),
+        );
+        let before = errors(&start, &t);
+        let r = run(&t, &start, 0);
+        let (mm, deg) = errors(&r.camera_from_object, &t);
+        assert!(
+            mm < 2.0 && deg < 1.5,
+            "{before:?} → {mm:.2} mm, {deg:.2}° ({r:?})"
+        );
+        assert!(r.inlier_fraction > 0.9, "{r:?}");
+    }
+
+    #[test]
+    fn spread_hypotheses_recover_a_rotation_the_net_got_wrong() {
+        let t = truth();
+        // 100° off: beyond what ICP alone recovers.
+        let start = Isometry3::from_parts(
+            t.translation,
+            t.rotation * UnitQuaternion::from_euler_angles(0.0, 1.75, 0.0),
+        );
+        let alone = run(&t, &start, 0);
+        let searched = run(&t, &start, 48);
+        let (mm, deg) = errors(&searched.camera_from_object, &t);
+        // A box is symmetric under 180° turns about its axes: the angle to the nearest one.
+        let sym = [
+            UnitQuaternion::identity(),
+            UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0),
+            UnitQuaternion::from_euler_angles(0.0, std::f64::consts::PI, 0.0),
+            UnitQuaternion::from_euler_angles(0.0, 0.0, std::f64::consts::PI),
+        ];
+        let deg_sym = sym
+            .iter()
+            .map(|s| {
+                searched
+                    .camera_from_object
+                    .rotation
+                    .angle_to(&(t.rotation * s))
+                    .to_degrees()
+            })
+            .fold(f64::INFINITY, f64::min);
+        assert!(
+            mm < 3.0 && deg_sym < 2.0,
+            "{mm:.2} mm {deg:.1}° ({deg_sym:.1}° up to the box's symmetry)"
+        );
+        assert!(
+            searched.inlier_fraction - searched.free_space_fraction
+                >= alone.inlier_fraction - alone.free_space_fraction,
+            "{alone:?} vs {searched:?}"
+        );
+    }
+
+    #[test]
+    fn too_few_points_give_no_refinement() {
+        let (model, depth, _) = setup(&truth());
+        let k = camera();
+        let view = DepthView {
+            depth: &depth,
+            scale_m: 0.000125,
+            intrinsics: &k,
+        };
+        let pts = vec![Point3::new(0.0, 0.0, 0.6); 5];
+        assert!(refine(&model, &pts, &view, &truth(), &RefineOptions::default()).is_none());
+    }
+
+    #[test]
+    fn spread_rotations_are_unit_and_distinct() {
+        let r = spread_rotations(24);
+        assert_eq!(r.len(), 24);
+        for (i, a) in r.iter().enumerate() {
+            assert!((a.norm() - 1.0).abs() < 1e-9);
+            for b in &r[i + 1..] {
+                assert!(a.angle_to(b) > 0.2);
+            }
+        }
+    }
+}
