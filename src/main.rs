@@ -62,8 +62,8 @@ struct EvalArgs {
     /// camera.json, truth_labels.png}` (inputs of `kreisel-perceive image`).
     #[arg(long, default_value_t = 0)]
     save_frames: usize,
-    /// Rotations spread over SO(3) the ICP tries besides the net's for the `*_icp` figures.
-    #[arg(long, default_value_t = 0)]
+    /// Rotations spread over SO(3) the ICP starts from besides the net's pose (`*_icp`).
+    #[arg(long, default_value_t = kreisel_trainer::eval::DEFAULT_HYPOTHESES)]
     icp_hypotheses: usize,
     /// Score the net's poses only (no `*_icp` figures).
     #[arg(long)]
@@ -1171,16 +1171,29 @@ fn eval(a: EvalArgs) -> Result<()> {
         .collect::<Result<Vec<_>>>()?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("create `{}`", a.out.display()))?;
     let bar = ProgressBar::new(a.bins as u64);
+    // The pose goals are for asymmetric objects: both kinds are reported apart.
+    let groups = [("asymmetric", true), ("symmetric", false)]
+        .into_iter()
+        .map(|(name, asymmetric)| {
+            let members: Vec<String> = objects
+                .iter()
+                .filter(|o| o.symmetry.is_none() == asymmetric)
+                .map(|o| o.name.clone())
+                .collect();
+            (name.to_string(), members)
+        })
+        .filter(|(_, m)| !m.is_empty())
+        .collect();
     let options = kreisel_trainer::eval::EvalOptions {
         scenes: a.bins,
         seed: a.seed,
+        groups,
         examples: 3,
         save_frames: (a.save_frames > 0).then(|| (a.out.join("scenes"), a.save_frames)),
         refine: (!a.no_icp).then(|| kreisel_trainer::eval::RefineOptions {
             hypotheses: a.icp_hypotheses,
             ..Default::default()
         }),
-        ..Default::default()
     };
     let (report, sheet) =
         kreisel_trainer::eval::evaluate(&a.models, &objects, &options, &mut |i, _| {
@@ -1211,10 +1224,11 @@ fn eval(a: EvalArgs) -> Result<()> {
     for (status, n) in &report.pose_status {
         println!("  pose: {n} instances {status}");
     }
-    let p = &report.overall;
-    if p.posed > 0 {
+    let all = std::iter::once(("all", &report.overall))
+        .chain(report.groups.iter().map(|(n, g)| (n.as_str(), &g.pose)));
+    for (name, p) in all.filter(|(_, p)| p.posed > 0) {
         println!(
-            "  6D over {} posed instances: net {} mm {}° ADD(-S) {}; ICP {} mm {}° ADD(-S) {}",
+            "  6D, {name}, {} posed instances: net {} mm {}° ADD(-S) {}; ICP {} mm {}° ADD(-S) {}",
             p.posed,
             fmt_opt(p.median_translation_mm),
             fmt_opt(p.median_rotation_deg),

@@ -198,10 +198,29 @@ fn train_seg_resumes_after_a_kill_and_writes_the_nets_folder() {
             > 0,
         "{e}"
     );
-    assert!(
-        e["per_class"]["brush"]["median_translation_mm"].is_null(),
-        "{e}"
-    );
+    // 6D figures: the nets' pose_net.json knows both objects' frames in the simulator's, so
+    // every matched, posed instance is scored, with and without ICP.
+    let pose_net = json(&Path::new(n).join("pose_net.json"));
+    for name in ["spray_bottle", "brush"] {
+        assert!(pose_net["sim_from_model"][name].is_object(), "{pose_net}");
+    }
+    assert!(e["refine"]["max_points"].as_u64().unwrap() > 0, "{e}");
+    let overall = &e["overall"];
+    if overall["posed"].as_u64().unwrap() > 0 {
+        for key in [
+            "median_translation_mm",
+            "median_rotation_deg",
+            "add_s_recall",
+            "median_translation_mm_icp",
+            "median_rotation_deg_icp",
+            "add_s_recall_icp",
+        ] {
+            assert!(
+                overall[key].as_f64().is_some_and(|v| v >= 0.0),
+                "{key}: {e}"
+            );
+        }
+    }
     assert!(
         e["runtime_ms"]["segmentation_ms"].as_f64().unwrap() > 0.0,
         "{e}"

@@ -117,6 +117,10 @@ pub struct PoseObject {
 pub struct ModelPoints {
     pub points_mm: Vec<[f32; 3]>,
     pub normals: Vec<[f32; 3]>,
+    /// 8-bit RGB per point as captured (empty: no colours). Tells apart poses that geometry
+    /// alone cannot (a box turned end over end).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub colours_rgb: Vec<[u8; 3]>,
 }
 
 impl ModelPoints {
@@ -135,7 +139,14 @@ impl ModelPoints {
                     n.map(|v| round(v / l, 1e-4))
                 })
                 .collect(),
+            colours_rgb: Vec::new(),
         }
+    }
+
+    /// The same with a colour per point.
+    pub fn with_colours(mut self, colours_rgb: Vec<[u8; 3]>) -> Self {
+        self.colours_rgb = colours_rgb;
+        self
     }
 
     /// No points.
@@ -157,6 +168,13 @@ impl ModelPoints {
                 "model_points: {} points but {} normals",
                 self.points_mm.len(),
                 self.normals.len()
+            ));
+        }
+        if !self.colours_rgb.is_empty() && self.colours_rgb.len() != self.points_mm.len() {
+            return Err(format!(
+                "model_points: {} points but {} colours",
+                self.points_mm.len(),
+                self.colours_rgb.len()
             ));
         }
         if let Some(i) = self

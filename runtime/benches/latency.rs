@@ -2,7 +2,10 @@
 //! segmentation file in the same run as the peer (1 and 2 threads), and the ratio.
 //!
 //! `cargo bench -p kreisel-runtime --bench latency -- [--models NETS_DIR] [--frames N]
-//! [--rgb RGB.png --depth DEPTH.png --camera CAMERA.json]`
+//! [--poses N] [--rgb RGB.png --depth DEPTH.png --camera CAMERA.json]`
+//!
+//! The optional ICP refinement of the same poses is timed apart (`refine_ms`; from the net's
+//! pose, and with the default 96 spread rotations).
 //!
 //! `--models` defaults to `models/zoo`. The peer is `tools/seg_latency_peer.py`, run with
 //! `KREISEL_PEER_PYTHON` (a Python with numpy, onnx and onnxruntime; `.ci/peer-venv.sh` makes
@@ -72,6 +75,22 @@ fn main() {
             .map(|_| p.run(&frame, &one).expect("run").times.pose_ms)
             .collect(),
     );
+    // ICP over the same poses: from the net's pose only, and with the default spread rotations.
+    let mut icp = |hypotheses: usize| {
+        let o = RunOptions {
+            refine: Some(kreisel_runtime::refine::RefineOptions {
+                hypotheses,
+                ..Default::default()
+            }),
+            ..options.clone()
+        };
+        median(
+            (0..frames.min(30))
+                .map(|_| p.run(&frame, &o).expect("run").times.refine_ms)
+                .collect(),
+        )
+    };
+    let (icp_net, icp_spread) = (icp(0), icp(kreisel_runtime::refine::DEFAULT_HYPOTHESES));
     let m = |f: fn(&StageTimes) -> f64| median(times.iter().map(f).collect());
     println!(
         "kreisel-runtime (tract 0.23.10, 1 thread), {}×{} frame → {}×{} net, {} classes, {} \
@@ -97,6 +116,8 @@ fn main() {
         ("pose (2 threads)", m(|t| t.pose_ms)),
         ("one pose (1 thread)", pose_one),
         ("whole frame", m(|t| t.total_ms)),
+        ("+ ICP from the net", icp_net),
+        ("+ ICP, 96 hypotheses", icp_spread),
     ] {
         println!("  {name:<22} {v:>8.2} ms");
     }

@@ -16,7 +16,9 @@ use crate::instances::{median_depths, Component, Components, DepthRule};
 use crate::labels::{argmax, Upsampler};
 use crate::net::{SegNet, SegSession};
 use crate::pose::{crop_window, depth_near, pose_matrix, CropRefusal, PoseNet, PoseSession};
-use crate::refine::{observed_points, refine, DepthView, ModelIndex, RefineOptions, Refined};
+use crate::refine::{
+    observed_points, refine, DepthView, ModelIndex, Observed, RefineOptions, Refined,
+};
 use crate::resample::Resampler;
 use image::GrayImage;
 use kreisel_hal::frame::RgbdFrame;
@@ -513,6 +515,7 @@ impl Perception {
             refine_stage(
                 &self.models,
                 &mut instances,
+                &frame.colour,
                 &view,
                 self.components.map(),
                 refine,
@@ -621,6 +624,7 @@ pub fn pose_of(m: &[[f64; 4]; 4]) -> kreisel_hal::geometry::Pose {
 fn refine_stage(
     models: &[Option<ModelIndex>],
     instances: &mut [Detection],
+    colour: &image::RgbImage,
     view: &DepthView,
     map: &[u32],
     options: &RefineOptions,
@@ -656,11 +660,12 @@ fn refine_stage(
                     .map(|&(i, model, m)| (i, model, m, instances[i].bbox, instances[i].pixels))
                     .collect();
                 scope.spawn(move || {
-                    let mut points = Vec::new();
+                    let mut points = Observed::default();
                     mine.into_iter()
                         .map(|(i, model, m, bbox, pixels)| {
                             observed_points(
                                 view,
+                                Some(colour),
                                 map,
                                 i as u32 + 1,
                                 bbox,

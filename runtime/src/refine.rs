@@ -31,6 +31,11 @@ use nalgebra::{
 };
 use serde::{Deserialize, Serialize};
 
+/// Spread rotations tried by default: the pose net learnt the turntable's views, objects heaped
+/// in a bin lie in poses it never saw, and its rotation is no start for ICP there (measured in
+/// `BENCHMARKS.md`: 96 halves the median rotation error of 48; 192 gains nothing).
+pub const DEFAULT_HYPOTHESES: usize = 96;
+
 /// How the refinement runs.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct RefineOptions {
@@ -46,7 +51,7 @@ pub struct RefineOptions {
 impl Default for RefineOptions {
     fn default() -> Self {
         RefineOptions {
-            hypotheses: 0,
+            hypotheses: DEFAULT_HYPOTHESES,
             max_points: 500,
             iterations: 30,
         }
@@ -56,7 +61,7 @@ impl Default for RefineOptions {
 /// Coarse iterations per hypothesis, and how many hypotheses go on to the full run.
 const COARSE_ITERATIONS: u32 = 8;
 const COARSE_POINTS: usize = 150;
-const FINALISTS: usize = 3;
+const FINALISTS: usize = 5;
 /// An observed point within this of the model surface is explained by it, metres.
 const INLIER_M: f64 = 0.005;
 /// A model point this far in front of the observed surface claims free space, metres.
@@ -70,6 +75,8 @@ const HUBER_M: f64 = 0.003;
 pub struct ModelIndex {
     points: Vec<Point3<f64>>,
     normals: Vec<Vector3<f64>>,
+    /// Per point its [`chromaticity`] (empty: the file has no colours).
+    chroma: Vec<[f64; 3]>,
     index: PointIndex,
     diameter_m: f64,
 }
@@ -99,6 +106,11 @@ impl ModelIndex {
             index: PointIndex::new(&pts),
             points: pts,
             normals,
+            chroma: points
+                .colours_rgb
+                .iter()
+                .map(|c| chromaticity(*c))
+                .collect(),
             diameter_m,
         })
     }
@@ -155,19 +167,42 @@ impl DepthView<'_> {
     }
 }
 
+/// `rgb / (r + g + b)`: colour without its brightness (lighting differs between the rig and the
+/// scene).
+pub fn chromaticity(rgb: [u8; 3]) -> [f64; 3] {
+    let s = f64::from(rgb[0]) + f64::from(rgb[1]) + f64::from(rgb[2]) + 3.0;
+    rgb.map(|v| (f64::from(v) + 1.0) / s)
+}
+
+/// Chromaticities further apart than this (L1) disagree.
+const CHROMA_TOLERANCE: f64 = 0.12;
+
+/// An instance's observed surface: camera-frame points and, per point, the chromaticity of its
+/// pixel (empty when no colour image was given).
+#[derive(Debug, Clone, Default)]
+pub struct Observed {
+    pub points: Vec<Point3<f64>>,
+    pub chroma: Vec<[f64; 3]>,
+}
+
 /// The instance's observed points: pixels of `instance` in `map` within `bbox`
 /// (`[x0, y0, x1, y1]` inclusive) with a valid depth, on a stride grid so that at most about
-/// `max_points` remain, back-projected at their pixel centres. Cleared first.
+/// `max_points` remain, back-projected at their pixel centres, with the chromaticity of
+/// `colour` there (when its size is the depth's). Cleared first.
+#[allow(clippy::too_many_arguments)]
 pub fn observed_points(
     view: &DepthView,
+    colour: Option<&image::RgbImage>,
     map: &[u32],
     instance: u32,
     bbox: [u32; 4],
     pixels: u64,
     max_points: usize,
-    out: &mut Vec<Point3<f64>>,
+    out: &mut Observed,
 ) {
-    out.clear();
+    out.points.clear();
+    out.chroma.clear();
+    let colour = colour.filter(|c| c.dimensions() == view.depth.dimensions());
     let (w, h) = view.depth.dimensions();
     let stride = ((pixels as f64 / max_points.max(1) as f64).sqrt().ceil() as u32).max(1);
     let x1 = bbox[2].min(w.saturating_sub(1));
@@ -183,7 +218,10 @@ pub fn observed_points(
                         .intrinsics
                         .backproject(f64::from(x) + 0.5, f64::from(y) + 0.5, z);
                     if p.coords.iter().all(|v| v.is_finite()) {
-                        out.push(p);
+                        out.points.push(p);
+                        if let Some(c) = colour {
+                            out.chroma.push(chromaticity(c.get_pixel(x, y).0));
+                        }
                     }
                 }
             }
@@ -213,11 +251,14 @@ pub struct Refined {
 /// too few points (under 20) or no hypothesis keeps enough correspondences.
 pub fn refine(
     model: &ModelIndex,
-    observed: &[Point3<f64>],
+    observed: &Observed,
     view: &DepthView,
     initial: &Pose,
     options: &RefineOptions,
 ) -> Option<Refined> {
+    let chroma = (!model.chroma.is_empty() && observed.chroma.len() == observed.points.len())
+        .then_some(observed.chroma.as_slice());
+    let observed = observed.points.as_slice();
     if observed.len() < 20 {
         return None;
     }
@@ -234,6 +275,8 @@ pub fn refine(
     }
     let coarse_stride = observed.len().div_ceil(COARSE_POINTS).max(1);
     let coarse: Vec<Point3<f64>> = observed.iter().step_by(coarse_stride).copied().collect();
+    let coarse_chroma: Option<Vec<[f64; 3]>> =
+        chroma.map(|c| c.iter().step_by(coarse_stride).copied().collect());
     let start_gate = (model.diameter_m * 0.25).max(0.02);
     let mut scored: Vec<(f64, usize, Pose)> = starts
         .iter()
@@ -244,7 +287,7 @@ pub fn refine(
             } else {
                 *s
             };
-            let (score, ..) = score(model, &coarse, view, &pose);
+            let (score, ..) = score(model, &coarse, coarse_chroma.as_deref(), view, &pose);
             Some((score, h, pose))
         })
         .collect();
@@ -259,7 +302,7 @@ pub fn refine(
         let Some(pose) = icp(model, observed, pose, options.iterations, gate) else {
             continue;
         };
-        let (s, inliers, free, rms) = score(model, observed, view, &pose);
+        let (s, inliers, free, rms) = score(model, observed, chroma, view, &pose);
         if best
             .as_ref()
             .is_none_or(|b| s > b.inlier_fraction - b.free_space_fraction)
@@ -344,20 +387,26 @@ fn icp(
         .then_some(out)
 }
 
-/// `(score, inlier fraction, free-space fraction, inlier RMS)` of `camera_from_object`.
+/// `(score, inlier fraction, free-space fraction, inlier RMS)` of `camera_from_object`; with
+/// `chroma` (per observed point) an inlier must also agree in colour with its model point.
 fn score(
     model: &ModelIndex,
     observed: &[Point3<f64>],
+    chroma: Option<&[[f64; 3]]>,
     view: &DepthView,
     camera_from_object: &Pose,
 ) -> (f64, f64, f64, f64) {
     let m = camera_from_object.inverse();
     let (mut inliers, mut sq) = (0usize, 0.0);
-    for q in observed {
+    for (i, q) in observed.iter().enumerate() {
         let p = m * q;
         if let Some((j, d2)) = model.index.nearest(&p) {
             let r = model.normals[j].dot(&(p - model.points[j]));
-            if d2 <= (2.0 * INLIER_M) * (2.0 * INLIER_M) && r.abs() <= INLIER_M {
+            let colour_agrees = chroma.is_none_or(|c| {
+                let (a, b) = (c[i], model.chroma[j]);
+                (a[0] - b[0]).abs() + (a[1] - b[1]).abs() + (a[2] - b[2]).abs() < CHROMA_TOLERANCE
+            });
+            if d2 <= (2.0 * INLIER_M) * (2.0 * INLIER_M) && r.abs() <= INLIER_M && colour_agrees {
                 inliers += 1;
                 sq += r * r;
             }
@@ -448,7 +497,27 @@ mod tests {
         size: [f64; 3],
         pose: &Pose,
     ) -> (ImageBuffer<Luma<u16>, Vec<u16>>, Vec<u32>) {
+        let (depth, map, _) = render_box_coloured(k, size, pose);
+        (depth, map)
+    }
+
+    /// The two-coloured box's colour at a point of its frame: red where x > 0, blue elsewhere.
+    fn box_colour(p: &[f64; 3]) -> [u8; 3] {
+        if p[0] > 0.0 {
+            [200, 40, 40]
+        } else {
+            [40, 40, 200]
+        }
+    }
+
+    /// [`render_box`] with the colour image of the two-coloured box ([`box_colour`]).
+    fn render_box_coloured(
+        k: &Intrinsics,
+        size: [f64; 3],
+        pose: &Pose,
+    ) -> (ImageBuffer<Luma<u16>, Vec<u16>>, Vec<u32>, image::RgbImage) {
         let inv = pose.inverse();
+        let mut colour = image::RgbImage::new(k.width, k.height);
         let mut depth = ImageBuffer::new(k.width, k.height);
         let mut map = vec![0u32; (k.width * k.height) as usize];
         for y in 0..k.height {
@@ -479,10 +548,12 @@ mod tests {
                     let z = t0 * dir.z;
                     depth.put_pixel(x, y, Luma([(z / 0.000125).round() as u16]));
                     map[(y * k.width + x) as usize] = 1;
+                    let hit = o + d * t0;
+                    colour.put_pixel(x, y, image::Rgb(box_colour(&[hit.x, hit.y, hit.z])));
                 }
             }
         }
-        (depth, map)
+        (depth, map, colour)
     }
 
     fn camera() -> Intrinsics {
@@ -512,10 +583,23 @@ mod tests {
             scale_m: 0.000125,
             intrinsics: &k,
         };
-        let mut pts = Vec::new();
+        let mut pts = Observed::default();
         let pixels = map.iter().filter(|&&m| m == 1).count() as u64;
-        observed_points(&view, &map, 1, [0, 0, 319, 239], pixels, 500, &mut pts);
-        assert!(pts.len() > 100, "{} observed points", pts.len());
+        observed_points(
+            &view,
+            None,
+            &map,
+            1,
+            [0, 0, 319, 239],
+            pixels,
+            500,
+            &mut pts,
+        );
+        assert!(
+            pts.points.len() > 100,
+            "{} observed points",
+            pts.points.len()
+        );
         let options = RefineOptions {
             hypotheses,
             ..RefineOptions::default()
@@ -595,6 +679,63 @@ mod tests {
     }
 
     #[test]
+    fn colour_tells_apart_the_poses_geometry_cannot() {
+        // A box turned 180° about its z axis has the same surface; its colours (red at x > 0,
+        // blue elsewhere) are swapped.
+        let size = [0.12, 0.08, 0.05];
+        let t = truth();
+        let plain = box_points(size);
+        let colours = plain.points_m().map(|p| box_colour(&p)).collect::<Vec<_>>();
+        let coloured = plain.clone().with_colours(colours);
+        let k = camera();
+        let (depth, map, rgb) = render_box_coloured(&k, size, &t);
+        let view = DepthView {
+            depth: &depth,
+            scale_m: 0.000125,
+            intrinsics: &k,
+        };
+        let pixels = map.iter().filter(|&&m| m == 1).count() as u64;
+        let mut pts = Observed::default();
+        observed_points(
+            &view,
+            Some(&rgb),
+            &map,
+            1,
+            [0, 0, 319, 239],
+            pixels,
+            500,
+            &mut pts,
+        );
+        let flipped = Isometry3::from_parts(
+            t.translation,
+            t.rotation * UnitQuaternion::from_euler_angles(0.0, 0.0, std::f64::consts::PI),
+        );
+        let options = RefineOptions {
+            hypotheses: 24,
+            ..RefineOptions::default()
+        };
+        // The two-coloured box still looks the same turned 180° about its x axis.
+        let angle = |m: &ModelPoints| {
+            let model = ModelIndex::new(m, 0.15).unwrap();
+            let r = refine(&model, &pts, &view, &flipped, &options).unwrap();
+            let about_x = UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0);
+            let q = r.camera_from_object.rotation;
+            let deg = q
+                .angle_to(&t.rotation)
+                .min(q.angle_to(&(t.rotation * about_x)))
+                .to_degrees();
+            (deg, r)
+        };
+        let (with, r) = angle(&coloured);
+        assert!(with < 2.0, "with colours: {with:.1}° off ({r:?})");
+        assert!(r.inlier_fraction > 0.8, "{r:?}");
+        // Without colours the flipped start fits as well as the truth and stays.
+        let (without, r) = angle(&plain);
+        assert!(r.inlier_fraction > 0.8, "{r:?}");
+        assert!(without > 170.0, "without colours: {without:.1}°");
+    }
+
+    #[test]
     fn too_few_points_give_no_refinement() {
         let (model, depth, _) = setup(&truth());
         let k = camera();
@@ -603,7 +744,10 @@ mod tests {
             scale_m: 0.000125,
             intrinsics: &k,
         };
-        let pts = vec![Point3::new(0.0, 0.0, 0.6); 5];
+        let pts = Observed {
+            points: vec![Point3::new(0.0, 0.0, 0.6); 5],
+            chroma: Vec::new(),
+        };
         assert!(refine(&model, &pts, &view, &truth(), &RefineOptions::default()).is_none());
     }
 

@@ -438,7 +438,9 @@ fn icp_moves_the_net_s_pose_onto_the_observed_surface_and_reports_the_fit() {
     let square = d.instances.iter().find(|i| i.class == "red_box").unwrap();
     assert!(square.refinement.is_none() && square.camera_from_object.is_some());
     assert!(
-        d.warnings.iter().any(|w| w.contains("no model points for red_box")),
+        d.warnings
+            .iter()
+            .any(|w| w.contains("no model points for red_box")),
         "{:?}",
         d.warnings
     );

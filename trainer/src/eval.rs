@@ -23,10 +23,13 @@
 //! instance (mask IoU ≥ 0.5) that got a pose: without ICP (the pose net's own pose) and with it
 //! (`*_icp`, [`kreisel_runtime::refine`], one run gives both). `posed` counts them; `posed_share`
 //! is their share of the matched instances. The runtime's poses are in each object model's frame
-//! (the alignment's: `trainer/src/object_model.rs`), the bin scenes' truth in the simulator's
-//! object frame; `pose_net.json` carries the transform between the two for every class captured
-//! on the simulated rig ([`crate::object_model::sim_from_model`]); a class without it has no
-//! pose figures. `pose_status` counts how instances were posed or why not.
+//! (the alignment's: `trainer/src/object_model.rs`, whose origin is the turntable's centre, not
+//! the object's), the bin scenes' truth in the simulator's object frame (origin at the mesh's
+//! bounding-box centre, where its symmetry is defined); `pose_net.json` carries the transform
+//! between the two for every class captured on the simulated rig
+//! ([`crate::object_model::sim_from_model`]), and the errors are taken in the simulator's frame:
+//! translation at the object's centre, rotation up to the simulator's symmetry. A class without
+//! that transform has no pose figures. `pose_status` counts how instances were posed or why not.
 
 use crate::error::{Result, TrainError};
 use crate::synth::background::{render_bin_frame, BinFrame};
@@ -35,7 +38,7 @@ use image::RgbImage;
 use kreisel_hal::geometry::Pose;
 use kreisel_runtime::overlay::{class_colour, overlay};
 use kreisel_runtime::perception::pose_of;
-pub use kreisel_runtime::refine::RefineOptions;
+pub use kreisel_runtime::refine::{RefineOptions, DEFAULT_HYPOTHESES};
 use kreisel_runtime::{Detections, Perception, RunOptions, StageTimes};
 use kreisel_sim::objects::SimObject;
 use nalgebra::Point3;
@@ -122,22 +125,23 @@ pub struct PoseError {
     pub add_ok: bool,
 }
 
-/// The errors of `estimate` against `truth` (both `camera_from_object` in the model's frame)
-/// for `object` (symmetry, diameter, model points).
+/// The errors of `estimate` against `truth`, both `camera_from_object` in the simulator's object
+/// frame (origin at the mesh's bounding-box centre, where its `symmetry` is defined, so a
+/// symmetry rotation leaves the origin in place), `points` the model points in that frame.
 pub fn pose_error(
     estimate: &Pose,
     truth: &Pose,
-    object: &kreisel_models::pose::PoseObject,
+    symmetry: &kreisel_models::symmetry::Symmetry,
+    diameter_m: f64,
     points: &[Point3<f64>],
 ) -> PoseError {
     let translation_mm = (estimate.translation.vector - truth.translation.vector).norm() * 1e3;
-    let rotation_deg = object
-        .symmetry
+    let rotation_deg = symmetry
         .angle_between(&truth.rotation, &estimate.rotation)
         .to_degrees();
     let add_m = if points.is_empty() {
         f64::NAN
-    } else if object.symmetry.is_none() {
+    } else if symmetry.is_none() {
         points
             .iter()
             .map(|p| (estimate * p - truth * p).norm())
@@ -156,7 +160,7 @@ pub fn pose_error(
         translation_mm,
         rotation_deg,
         add_mm: add_m * 1e3,
-        add_ok: add_m < 0.1 * object.diameter_m,
+        add_ok: add_m < 0.1 * diameter_m,
     }
 }
 
@@ -400,20 +404,21 @@ pub fn evaluate(
         }
     }
     let sim_truth = read_sim_truth(models)?;
-    // Per class id − 1: the pose net's object and its model points.
-    let pose_objects: Vec<(kreisel_models::pose::PoseObject, Vec<Point3<f64>>)> = perception
-        .pose_net()
-        .map(|p| {
-            p.spec()
-                .objects
-                .iter()
-                .map(|o| {
-                    let pts = o.model_points.points_m().map(Point3::from).collect();
-                    (o.clone(), pts)
-                })
-                .collect()
-        })
-        .unwrap_or_default();
+    // Per class name: the object's diameter, and the pose net's model points moved into the
+    // simulator's object frame.
+    let mut pose_objects: BTreeMap<String, (f64, Vec<Point3<f64>>)> = BTreeMap::new();
+    if let Some(p) = perception.pose_net() {
+        for o in &p.spec().objects {
+            if let Some(sim_from_model) = sim_truth.get(&o.name) {
+                let pts = o
+                    .model_points
+                    .points_m()
+                    .map(|q| sim_from_model * Point3::from(q))
+                    .collect();
+                pose_objects.insert(o.name.clone(), (o.diameter_m, pts));
+            }
+        }
+    }
     let mut pose_tally: BTreeMap<u8, PoseTally> = BTreeMap::new();
     let n = classes.len();
     let mut uninformed = Confusion::new(n);
@@ -453,29 +458,36 @@ pub fn evaluate(
         for (di, ti) in pairs {
             let det = &d.instances[di];
             let truth = &bin.instances[ti];
-            let (Some(sim_from_model), Some((object, points))) = (
-                sim_truth.get(&det.class),
-                pose_objects.get(usize::from(det.class_id).wrapping_sub(1)),
-            ) else {
+            let (Some(sim_from_model), Some((diameter, points))) =
+                (sim_truth.get(&det.class), pose_objects.get(&det.class))
+            else {
                 continue;
             };
+            let symmetry = &objects[truth.object].symmetry;
             let entry = pose_tally.entry(det.class_id).or_default();
             entry.matched += 1;
             let Some(m) = det.camera_from_object else {
                 continue;
             };
-            let true_pose = truth.camera_from_object * sim_from_model;
+            // The runtime's poses are the model frame's: into the simulator's.
+            let model_from_sim = sim_from_model.inverse();
             let net = det
                 .refinement
                 .as_ref()
                 .map(|r| r.net_camera_from_object)
                 .unwrap_or(m);
-            entry
-                .net
-                .push(pose_error(&pose_of(&net), &true_pose, object, points));
-            entry
-                .icp
-                .push(pose_error(&pose_of(&m), &true_pose, object, points));
+            let truth = &truth.camera_from_object;
+            let score = |m: &[[f64; 4]; 4]| {
+                pose_error(
+                    &(pose_of(m) * model_from_sim),
+                    truth,
+                    symmetry,
+                    *diameter,
+                    points,
+                )
+            };
+            entry.net.push(score(&net));
+            entry.icp.push(score(&m));
         }
         for inst in &d.instances {
             *pose_status

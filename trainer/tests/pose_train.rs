@@ -59,6 +59,44 @@ fn small(epochs: u32) -> PoseTrainConfig {
     }
 }
 
+/// Sorted distances (mm) of `points` moved by `sim_from_model` to `mesh`'s surface (sampled
+/// every millimetre or so).
+fn distances_to_surface(
+    mesh: &kreisel_sim::mesh::Mesh,
+    sim_from_model: &kreisel_hal::geometry::Pose,
+    points: &kreisel_models::pose::ModelPoints,
+) -> Vec<f64> {
+    use nalgebra::Point3;
+    let v = |i: u32| {
+        let p = mesh.positions[i as usize];
+        Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]))
+    };
+    let mut samples = Vec::new();
+    for t in &mesh.triangles {
+        let (a, b, c) = (v(t[0]), v(t[1]), v(t[2]));
+        let longest = (b - a).norm().max((c - a).norm()).max((c - b).norm());
+        let n = (longest / 0.001).ceil().max(1.0) as usize;
+        for i in 0..=n {
+            for j in 0..=n - i {
+                let (u, w) = (i as f64 / n as f64, j as f64 / n as f64);
+                samples.push(a + (b - a) * u + (c - a) * w);
+            }
+        }
+    }
+    let index = kreisel_runtime::kdtree::PointIndex::new(&samples);
+    let mut d: Vec<f64> = points
+        .points_m()
+        .map(|p| {
+            let q = sim_from_model * Point3::from(p);
+            index
+                .nearest(&q)
+                .map_or(f64::INFINITY, |(_, d2)| d2.sqrt() * 1e3)
+        })
+        .collect();
+    d.sort_by(|a, b| a.total_cmp(b));
+    d
+}
+
 #[test]
 fn pose_training_learns_exports_and_grows() {
     let tmp = tempfile::tempdir().unwrap();
@@ -142,6 +180,30 @@ fn pose_training_learns_exports_and_grows() {
         "pose_head.safetensors",
     ] {
         assert!(nets.join(f).is_file(), "{f}");
+    }
+
+    // The model points travel in the file, and pose_net.json knows where each object model's
+    // frame lies in the simulator's: moved by it, the points lie on the simulator's mesh.
+    let file: kreisel_trainer::train::pose::PoseNetFile =
+        kreisel_hal::fsutil::read_json(&nets.join("pose_net.json")).unwrap();
+    for (i, name) in ["spray_bottle", "brush"].iter().enumerate() {
+        let points = &spec.objects[i].model_points;
+        assert!(
+            points.points_mm.len() >= 100 && points.points_mm.len() <= 600,
+            "{name}: {} points",
+            points.points_mm.len()
+        );
+        let sim_from_model = file.sim_from_model[*name].to_pose(name).unwrap();
+        let mesh = kreisel_sim::objects::load_object(name).unwrap().mesh;
+        let distances = distances_to_surface(&mesh, &sim_from_model, points);
+        let (median, p90) = (
+            distances[distances.len() / 2],
+            distances[distances.len() * 9 / 10],
+        );
+        assert!(
+            median < 3.0 && p90 < 6.0,
+            "{name}: model points {median:.1} mm (median), {p90:.1} mm (90 %) from the mesh"
+        );
     }
 
     // A rerun reuses the cache.

@@ -70,9 +70,9 @@ struct Nets {
     /// Refine each pose by ICP of the model points (carried by `pose.onnx`) against the depth.
     #[arg(long)]
     icp: bool,
-    /// With `--icp`: also try this many rotations spread over SO(3) besides the net's (a
-    /// global search; slower).
-    #[arg(long, default_value_t = 0)]
+    /// With `--icp`: also start from this many rotations spread over SO(3) (a global search:
+    /// the net's rotation is no start for objects heaped in a bin; 0: the net's pose only).
+    #[arg(long, default_value_t = kreisel_runtime::refine::DEFAULT_HYPOTHESES)]
     icp_hypotheses: usize,
 }
 

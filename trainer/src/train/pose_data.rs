@@ -84,7 +84,7 @@ pub fn travelling_points(cloud: &PointCloud, ply: &Path) -> Result<ModelPoints> 
     }
     let points: Vec<[f64; 3]> = thin.points_m.iter().map(|p| [p.x, p.y, p.z]).collect();
     let normals: Vec<[f64; 3]> = thin.normals.iter().map(|n| [n.x, n.y, n.z]).collect();
-    let out = ModelPoints::from_metres(&points, &normals);
+    let out = ModelPoints::from_metres(&points, &normals).with_colours(thin.colours_rgb.clone());
     out.validate().map_err(|e| TrainError::bad_file(ply, e))?;
     Ok(out)
 }
