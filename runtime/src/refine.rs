@@ -15,8 +15,8 @@
 //!    k-d tree built once per class, its normal as the plane; Huber weights; a correspondence
 //!    gate that shrinks from a quarter of the object's diameter to 4 mm; pairs whose model
 //!    normal faces away from the camera are dropped, so the back of the object does not pull
-//!    the visible surface). Every hypothesis runs a few coarse iterations on a subset; the
-//!    best few run to convergence on all points.
+//!    the visible surface). The search halves successively: every hypothesis runs three
+//!    iterations on 60 points, the best 16 five more on 150, the best 5 to convergence on all.
 //! 4. **Score**: the share of observed points within 5 mm of the model surface, minus the share
 //!    of the model's camera-facing points that would hide observed surface (they project onto a
 //!    pixel whose observed depth is more than 1 cm behind them: free space the model claims).
@@ -59,9 +59,11 @@ impl Default for RefineOptions {
 }
 
 /// Coarse iterations per hypothesis, and how many hypotheses go on to the full run.
-const COARSE_ITERATIONS: u32 = 8;
-const COARSE_POINTS: usize = 150;
+/// The search's stages: (ICP iterations, observed points, starts kept after it).
+const SEARCH_STAGES: [(u32, usize, usize); 2] = [(5, 80, 32), (4, 150, FINALISTS)];
 const FINALISTS: usize = 5;
+/// The correspondence gate shrinks by this per iteration.
+const GATE_SHRINK: f64 = 0.75;
 /// An observed point within this of the model surface is explained by it, metres.
 const INLIER_M: f64 = 0.005;
 /// A model point this far in front of the observed surface claims free space, metres.
@@ -273,32 +275,37 @@ pub fn refine(
     for s in spread_rotations(options.hypotheses) {
         starts.push(place(initial.rotation * s));
     }
-    let coarse_stride = observed.len().div_ceil(COARSE_POINTS).max(1);
-    let coarse: Vec<Point3<f64>> = observed.iter().step_by(coarse_stride).copied().collect();
-    let coarse_chroma: Option<Vec<[f64; 3]>> =
-        chroma.map(|c| c.iter().step_by(coarse_stride).copied().collect());
     let start_gate = (model.diameter_m * 0.25).max(0.02);
-    let mut scored: Vec<(f64, usize, Pose)> = starts
+    // Successive halving: every start a few iterations on few points, the better ones more on
+    // more points, the best few to convergence on all.
+    let mut pool: Vec<(f64, usize, Pose)> = starts
         .iter()
         .enumerate()
-        .filter_map(|(h, s)| {
-            let pose = if starts.len() > FINALISTS {
-                icp(model, &coarse, s, COARSE_ITERATIONS, start_gate)?
-            } else {
-                *s
-            };
-            let (score, ..) = score(model, &coarse, coarse_chroma.as_deref(), view, &pose);
-            Some((score, h, pose))
-        })
+        .map(|(h, s)| (0.0, h, *s))
         .collect();
-    scored.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let mut gate = start_gate;
+    if starts.len() > FINALISTS {
+        for &(iterations, points, keep) in &SEARCH_STAGES {
+            let stride = observed.len().div_ceil(points).max(1);
+            let sub: Vec<Point3<f64>> = observed.iter().step_by(stride).copied().collect();
+            let sub_chroma: Option<Vec<[f64; 3]>> =
+                chroma.map(|c| c.iter().step_by(stride).copied().collect());
+            pool = pool
+                .iter()
+                .filter_map(|&(_, h, s)| {
+                    let pose = icp(model, &sub, &s, iterations, gate)?;
+                    let (score, ..) = score(model, &sub, sub_chroma.as_deref(), view, &pose);
+                    Some((score, h, pose))
+                })
+                .collect();
+            pool.sort_by(|a, b| b.0.total_cmp(&a.0));
+            pool.truncate(keep);
+            gate = (gate * GATE_SHRINK.powi(iterations as i32)).max(FINAL_GATE_M);
+        }
+    }
+    let scored = pool;
     let mut best: Option<Refined> = None;
     for &(_, h, ref pose) in scored.iter().take(FINALISTS) {
-        let gate = if starts.len() > FINALISTS {
-            start_gate * 0.3
-        } else {
-            start_gate
-        };
         let Some(pose) = icp(model, observed, pose, options.iterations, gate) else {
             continue;
         };
@@ -373,7 +380,7 @@ fn icp(
             Translation3::from(v),
             UnitQuaternion::from_scaled_axis(omega),
         ) * m;
-        gate = (gate * 0.75).max(FINAL_GATE_M);
+        gate = (gate * GATE_SHRINK).max(FINAL_GATE_M);
         if omega.norm() < 1e-5 && v.norm() < 1e-5 && gate <= FINAL_GATE_M {
             break;
         }
