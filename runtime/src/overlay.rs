@@ -78,7 +78,7 @@ pub fn overlay(
     if let Some(k) = intrinsics {
         for d in &detections.instances {
             if let Some(m) = d.camera_from_object {
-                draw_axes(&mut out, k, &m, AXIS_M, i64::from(scale));
+                draw_axes(&mut out, k, &m, d.centre_m, AXIS_M, i64::from(scale));
             }
         }
     }
@@ -89,20 +89,23 @@ pub fn overlay(
 pub const AXIS_M: f64 = 0.05;
 
 /// The object frame's axes of `camera_from_object` `m` (x red, y green, z blue), `length`
-/// metres long, projected with `k`; axes behind the camera are left out.
+/// metres long, from `start` (camera frame; the frame's origin when `None`), projected with `k`;
+/// axes behind the camera are left out.
 pub fn draw_axes(
     out: &mut RgbImage,
     k: &kreisel_hal::geometry::Intrinsics,
     m: &[[f64; 4]; 4],
+    start: Option<[f64; 3]>,
     length: f64,
     width: i64,
 ) {
     let project = |p: [f64; 3]| -> Option<(f64, f64)> {
         (p[2] > 1e-3).then(|| (k.fx * p[0] / p[2] + k.cx, k.fy * p[1] / p[2] + k.cy))
     };
+    let origin = start.unwrap_or([m[0][3], m[1][3], m[2][3]]);
     let at = |local: [f64; 3]| -> [f64; 3] {
         std::array::from_fn(|r| {
-            m[r][0] * local[0] + m[r][1] * local[1] + m[r][2] * local[2] + m[r][3]
+            m[r][0] * local[0] + m[r][1] * local[1] + m[r][2] * local[2] + origin[r]
         })
     };
     let Some(o) = project(at([0.0; 3])) else {

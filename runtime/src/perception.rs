@@ -147,6 +147,12 @@ pub struct Detection {
     /// The object is symmetric: the rotation is one of its equivalent ones.
     #[serde(default)]
     pub up_to_symmetry: bool,
+    /// When posed and the pose file carries model points: the object's centre (the model
+    /// points' bounding-box centre) in the camera frame, metres. The model frame's origin
+    /// (`camera_from_object`'s translation) is where the capture rig's turntable centre was,
+    /// not necessarily inside the object.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub centre_m: Option<[f64; 3]>,
     /// When the pose was refined by ICP: the fit and the net's pose before it
     /// (`camera_from_object` is then the refined one).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -523,6 +529,13 @@ impl Perception {
             );
         }
         times.refine_ms = ms(t);
+        for d in instances.iter_mut() {
+            let model = self.models.get(usize::from(d.class_id).wrapping_sub(1));
+            if let (Some(m), Some(Some(model))) = (d.camera_from_object, model) {
+                let c = pose_of(&m) * model.centre();
+                d.centre_m = Some([c.x, c.y, c.z]);
+            }
+        }
         times.total_ms = ms(start);
         Ok(Detections {
             width: fw,
@@ -600,6 +613,7 @@ fn detection(
         origin_px: None,
         crop_px: None,
         up_to_symmetry: false,
+        centre_m: None,
         refinement: None,
     }
 }

@@ -122,6 +122,20 @@ impl ModelIndex {
         &self.points
     }
 
+    /// The centre of the points' bounding box, object frame.
+    pub fn centre(&self) -> Point3<f64> {
+        let (lo, hi) = self.points.iter().fold(
+            ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]),
+            |(lo, hi), p| {
+                (
+                    std::array::from_fn(|k| lo[k].min(p[k])),
+                    std::array::from_fn(|k| hi[k].max(p[k])),
+                )
+            },
+        );
+        Point3::from(std::array::from_fn(|k| (lo[k] + hi[k]) / 2.0))
+    }
+
     /// The centroid of the points whose normals face the camera under `camera_from_object`
     /// (all points when none do), object frame.
     fn facing_centroid(

@@ -426,6 +426,12 @@ fn icp_moves_the_net_s_pose_onto_the_observed_surface_and_reports_the_fit() {
         "{m:?} vs {centre:?} ({r:?})"
     );
     assert!(m[2][2] > 0.999, "the plate still faces the camera: {m:?}");
+    // The plate's points are centred on its origin: its centre is the pose's translation.
+    let c = square.centre_m.expect("centre with model points");
+    assert!(
+        (0..3).all(|k| (c[k] - m[k][3]).abs() < 1e-3),
+        "{c:?} vs {m:?}"
+    );
     assert!(r.inlier_fraction > 0.9 && r.rms_mm < 1.0, "{r:?}");
     // The net's pose (at the corner, 50 px ≈ 6.7 cm off in x and y) is kept beside it.
     let net = r.net_camera_from_object;

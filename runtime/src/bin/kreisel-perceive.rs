@@ -13,9 +13,10 @@
 //!   instance `class`, `class_id`, `pixels`, `box` (`[x_min, y_min, x_max, y_max]`, inclusive),
 //!   `centroid_px`, `touches_border`, `depth_m` (median observed depth), `depth_coverage`,
 //!   `position_m` (the centroid's 3D point, camera frame), `pose_status` and `pose_reason`, and
-//!   when posed `camera_from_object` (4 × 4 row-major, metres), and with `--icp` its
-//!   `refinement` (the net's pose before ICP, the fit: `rms_mm`, `inlier_fraction`,
-//!   `free_space_fraction`); `warnings`; `times` (ms per stage);
+//!   when posed `camera_from_object` (4 × 4 row-major, metres; the model frame's origin is the
+//!   capture turntable's centre) and `centre_m` (the object's centre, camera frame), and with
+//!   `--icp` its `refinement` (the net's pose before ICP, the fit: `rms_mm`,
+//!   `inlier_fraction`, `free_space_fraction`); `warnings`; `times` (ms per stage);
 //! - `labels.png`: 8-bit class ids at the frame's size (0 = background);
 //! - `overlay.png`: the frame with the instances tinted, boxed and named.
 //!
