@@ -204,6 +204,24 @@ impl Symmetry {
         })
     }
 
+    /// The same symmetry in a frame where the object is turned by `r` (`new_from_old`): every
+    /// axis `a` becomes `r·a`, so `S' = r·S·r⁻¹`.
+    pub fn rotated(&self, r: &UnitQuaternion<f64>) -> Self {
+        let continuous_axis = self
+            .continuous_axis
+            .map(|a| Unit::new_normalize(r * a.into_inner()));
+        let generators = self
+            .generators
+            .iter()
+            .map(|g| DiscreteGenerator {
+                axis: (r * Vector3::from(g.axis)).into(),
+                order: g.order,
+            })
+            .collect();
+        // Rotating a valid declaration keeps it valid (angles between axes are kept).
+        Self::build(continuous_axis, generators).unwrap_or_else(|_| self.clone())
+    }
+
     /// True when every rotation is distinguishable.
     pub fn is_none(&self) -> bool {
         self.continuous_axis.is_none() && self.elements.is_empty()
@@ -577,6 +595,34 @@ impl From<Symmetry> for SymmetrySpec {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn a_rotated_symmetry_is_the_conjugated_one() {
+        let r = UnitQuaternion::from_euler_angles(0.4, -1.1, 0.7);
+        for sym in [
+            Symmetry::new(
+                Some([0.0, 0.0, 1.0]),
+                &[DiscreteGenerator {
+                    axis: [1.0, 0.0, 0.0],
+                    order: 2,
+                }],
+            )
+            .unwrap(),
+            Symmetry::cyclic([0.0, 1.0, 0.0], 4).unwrap(),
+        ] {
+            let turned = sym.rotated(&r);
+            // a and b are equivalent under `sym` iff r·a·r⁻¹ and r·b·r⁻¹ are under `turned`.
+            let a = UnitQuaternion::from_euler_angles(0.2, 0.3, -0.5);
+            let b = a * sym.discrete_elements().first().copied().unwrap_or_else(|| {
+                UnitQuaternion::from_axis_angle(&sym.continuous_axis().unwrap(), 1.0)
+            });
+            assert!(sym.angle_between(&a, &b) < 1e-9);
+            let (a2, b2) = (r * a * r.inverse(), r * b * r.inverse());
+            assert!(turned.angle_between(&a2, &b2) < 1e-9, "{turned:?}");
+            // Not equivalent in the wrong frame (the axes moved).
+            assert!(sym.angle_between(&a2, &b2) > 1e-3);
+        }
+    }
+
     use super::*;
     use proptest::prelude::*;
     use std::f64::consts::{FRAC_PI_2, PI, TAU};

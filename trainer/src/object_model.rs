@@ -56,7 +56,8 @@ pub struct ObjectModelRecord {
     pub size_m: [f64; 3],
     /// Centre of the fused cloud's bounding box in the object frame, metres.
     pub centre_m: [f64; 3],
-    /// As declared by the operator (an object file), `none` otherwise.
+    /// As declared by the operator (an object file), `none` otherwise; in the object frame
+    /// (the object file's declaration turned into it by [`carry_symmetry`]).
     pub symmetry: Symmetry,
     /// The square crop (pixels) that holds the object in every SR300 / DSLR view.
     pub rgbd_crop_px: u32,
@@ -152,6 +153,47 @@ fn object_source(folder: &CaptureFolder) -> &str {
         .unwrap_or(&folder.session.object)
 }
 
+/// The symmetry `object` declares in its own file's frame, in the object model's frame: the
+/// file's mesh registered onto the fused `cloud` (global registration, geometry only: symmetric
+/// objects are why this is needed, and their symmetry cannot mislead it) gives
+/// `model_from_file`, whose rotation turns every axis ([`Symmetry::rotated`]). The model frame
+/// is the turntable's, so an object lying on its side has its axis horizontal there.
+pub fn carry_symmetry(
+    object: &kreisel_sim::objects::SimObject,
+    cloud: &align::PointCloud,
+) -> Result<Symmetry> {
+    use align::icp::{register, RegisterConfig};
+    let mesh = &object.mesh;
+    let mut source = align::PointCloud::default();
+    let v = |i: u32| {
+        let p = mesh.positions[i as usize];
+        nalgebra::Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]))
+    };
+    for t in &mesh.triangles {
+        let (a, b, c) = (v(t[0]), v(t[1]), v(t[2]));
+        let Some(n) = (b - a).cross(&(c - a)).try_normalize(1e-12) else {
+            continue;
+        };
+        let longest = (b - a).norm().max((c - a).norm()).max((c - b).norm());
+        let steps = (longest / 0.003).ceil().clamp(1.0, 200.0) as usize;
+        for i in 0..=steps {
+            for j in 0..=steps - i {
+                let (u, w) = (i as f64 / steps as f64, j as f64 / steps as f64);
+                source.points_m.push(a + (b - a) * u + (c - a) * w);
+                source.normals.push(n);
+                source.colours_rgb.push([128; 3]);
+            }
+        }
+    }
+    let mut config = RegisterConfig::default();
+    config.coarse_icp.colour_weight = 0.0;
+    config.fine_icp.colour_weight = 0.0;
+    config.score.colour_weight = 0.0;
+    let source = align::cloud::voxel_downsample(&source, 0.002);
+    let r = register(&source, cloud, &[], &config)?;
+    Ok(object.symmetry.rotated(&r.target_from_source.rotation))
+}
+
 /// Builds the object model of `capture_dir` into `out` (see the module docs).
 pub fn build_object_model(
     capture_dir: &Path,
@@ -199,11 +241,14 @@ pub fn build_object_model(
     let alignment_s = t.elapsed().as_secs_f64();
 
     let t = std::time::Instant::now();
-    let declared = options
-        .symmetry
-        .clone()
-        .or_else(|| load_object(object_source(&folder)).ok().map(|o| o.symmetry))
-        .unwrap_or_default();
+    let declared = match options.symmetry.clone() {
+        Some(s) => s,
+        None => match load_object(object_source(&folder)) {
+            Ok(o) if !o.symmetry.is_none() => carry_symmetry(&o, &aligned.model)?,
+            Ok(o) => o.symmetry,
+            Err(_) => Symmetry::none(),
+        },
+    };
     let (views, rgbd_crop, still_crop) =
         write_views(&folder, &calibration, &masks, &aligned.report, out)?;
     align::write_ply(&out.join("cloud.ply"), &aligned.model)?;
