@@ -39,6 +39,35 @@ enum Command {
     /// holding the given objects: `DIR/eval.json` (mIoU uninformed and informed, per class IoU,
     /// instance recall, pose figures) and `DIR/eval_examples.png`.
     Eval(EvalArgs),
+    /// The thesis's scenario on the simulated rig: known objects learnt, new objects captured
+    /// and onboarded, the runtime scored on fresh bin scenes holding both; one table of stage
+    /// times and figures, `DIR/summary.json`.
+    Demo(DemoArgs),
+}
+
+#[derive(Args)]
+struct DemoArgs {
+    /// Output folder (captures, models, datasets, nets, eval, summary.json).
+    #[arg(long)]
+    out: PathBuf,
+    /// Small sizes (for tests): a few stops, scenes and epochs.
+    #[arg(long)]
+    quick: bool,
+    /// Objects learnt first (procedural names or object / OBJ files).
+    #[arg(long, value_delimiter = ',')]
+    known: Vec<String>,
+    /// Objects onboarded onto the known ones.
+    #[arg(long, value_delimiter = ',')]
+    new: Vec<String>,
+    /// Train the known objects' nets here from nothing (the shipped default nets are not there
+    /// yet, so this is required for now).
+    #[arg(long)]
+    from_scratch: bool,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Folders of background photos for the synthetic scenes.
+    #[arg(long)]
+    backgrounds: Vec<PathBuf>,
 }
 
 #[derive(Args)]
@@ -604,7 +633,45 @@ fn run(cli: Cli) -> Result<()> {
         Command::Train(TrainCommand::Pose(a)) => train_pose(a),
         Command::Train(TrainCommand::PoseExperiments(a)) => pose_experiments(a),
         Command::Eval(a) => eval(a),
+        Command::Demo(a) => demo(a),
     }
+}
+
+fn demo(a: DemoArgs) -> Result<()> {
+    let options = kreisel::demo::DemoOptions {
+        out: a.out.clone(),
+        quick: a.quick,
+        known: a.known,
+        new: a.new,
+        from_scratch: a.from_scratch,
+        seed: a.seed,
+        backgrounds: a.backgrounds,
+    };
+    let s = kreisel::demo::run_demo(&options, &mut |line| eprintln!("{line}"))?;
+    println!("{:<40} {:>8}", "stage", "seconds");
+    for st in &s.stages {
+        println!("{:<40} {:>8.1}", st.name, st.seconds);
+    }
+    println!(
+        "onboarding (last captured frame → deployed ONNX): {:.1} s",
+        s.onboarding_seconds
+    );
+    println!(
+        "{:<10} {:>6} {:>9} {:>10} {:>10} {:>10}",
+        "group", "mIoU", "recall", "mm (ICP)", "° (ICP)", "ADD(-S)"
+    );
+    for (name, g) in &s.eval.groups {
+        println!(
+            "{name:<10} {:>6.3} {:>9} {:>10} {:>10} {:>10}",
+            g.miou,
+            fmt_opt(g.instance_recall),
+            fmt_opt(g.pose.median_translation_mm_icp),
+            fmt_opt(g.pose.median_rotation_deg_icp),
+            fmt_opt(g.pose.add_s_recall_icp)
+        );
+    }
+    println!("wrote {}", a.out.join("summary.json").display());
+    Ok(())
 }
 
 fn capture(a: CaptureArgs) -> Result<()> {
