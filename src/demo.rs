@@ -187,27 +187,14 @@ pub fn run_demo(o: &DemoOptions, say: &mut dyn FnMut(&str)) -> Result<DemoSummar
 
     // The known objects: captured, modelled, learnt.
     let known_models = capture_and_model(&known_objects, o, &sizes, &calibration, &mut stages)?;
-    let known_nets = o.out.join("known").join("nets");
-    learn(
-        &known_models,
-        &o.out.join("known").join("data"),
-        &known_nets,
-        None,
-        &sizes,
-        o,
-        "known",
-        &mut stages,
-    )?;
+    let known_nets = learn(&known_models, None, &sizes, o, "known", &mut stages)?;
 
     // The new objects: captured and modelled; from the last captured frame on, onboarding.
     let new_models = capture_and_model(&new_objects, o, &sizes, &calibration, &mut stages)?;
     let onboard_start = Instant::now();
     let models: Vec<PathBuf> = known_models.iter().chain(&new_models).cloned().collect();
-    let nets = o.out.join("onboard").join("nets");
-    learn(
+    let nets = learn(
         &models,
-        &o.out.join("onboard").join("data"),
-        &nets,
         Some(&known_nets),
         &sizes,
         o,
@@ -349,17 +336,21 @@ fn capture(
     Ok(())
 }
 
-/// Dataset, segmentation and pose nets of `models` (onto `from` when given).
+/// Dataset (`DIR/PHASE/data`), segmentation and pose nets (`DIR/PHASE/nets`, returned) of
+/// `models`, onto `from` when given.
 fn learn(
     models: &[PathBuf],
-    data: &Path,
-    nets: &Path,
     from: Option<&Path>,
     sizes: &Sizes,
     o: &DemoOptions,
     phase: &str,
     stages: &mut Stages,
-) -> Result<()> {
+) -> Result<PathBuf> {
+    let (data, nets) = (
+        o.out.join(phase).join("data"),
+        o.out.join(phase).join("nets"),
+    );
+    let (data, nets) = (data.as_path(), nets.as_path());
     let t = Instant::now();
     let mut config = SynthConfig {
         seed: o.seed,
@@ -397,5 +388,5 @@ fn learn(
     train_pose(data, nets, nets, &pose, &Quiet)
         .with_context(|| format!("pose net into {}", nets.display()))?;
     stages.record(format!("{phase}: pose net"), t);
-    Ok(())
+    Ok(nets.to_path_buf())
 }
