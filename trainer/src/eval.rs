@@ -180,19 +180,7 @@ impl PoseTally {
     }
 
     fn figures(&self, with_icp: bool) -> PoseFigures {
-        let median = |v: Vec<f64>| -> Option<f64> {
-            let mut v: Vec<f64> = v.into_iter().filter(|x| x.is_finite()).collect();
-            if v.is_empty() {
-                return None;
-            }
-            v.sort_by(|a, b| a.total_cmp(b));
-            let n = v.len();
-            Some(if n % 2 == 1 {
-                v[n / 2]
-            } else {
-                (v[n / 2 - 1] + v[n / 2]) / 2.0
-            })
-        };
+        use crate::train::pose::median;
         let recall = |e: &[PoseError]| {
             (!e.is_empty()).then(|| e.iter().filter(|x| x.add_ok).count() as f64 / e.len() as f64)
         };

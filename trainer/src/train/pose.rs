@@ -426,7 +426,8 @@ pub fn sample_error(
     }
 }
 
-fn median(mut v: Vec<f64>) -> Option<f64> {
+/// The median of the finite values (`None` for none).
+pub(crate) fn median(mut v: Vec<f64>) -> Option<f64> {
     v.retain(|x| x.is_finite());
     if v.is_empty() {
         return None;
