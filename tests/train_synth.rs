@@ -69,10 +69,15 @@ fn synthetic_dataset_from_two_object_models() {
     assert_eq!(classes.len(), 2);
     assert_eq!(classes[0]["name"], "drill_1");
     assert_eq!(classes[1]["name"], "paper_roll");
-    assert_eq!(
-        classes[1]["symmetry"]["continuous_axis"],
-        serde_json::json!([0.0, 0.0, 1.0])
-    );
+    // The roll stands on the turntable: its axis is the model frame's vertical (as a line:
+    // its flip turns it end over end), carried from the object file by registration.
+    let axis: Vec<f64> = classes[1]["symmetry"]["continuous_axis"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    assert!(axis[2].abs() > 1f64.to_radians().cos(), "{axis:?}");
     assert_eq!(classes[1]["symmetry"]["discrete"][0]["order"], 2);
     let class_list = json(&out.join("classes.json"));
     assert_eq!(class_list["classes"][1]["id"], 2);
