@@ -80,6 +80,9 @@ struct Sizes {
     scene: (u32, u32),
     bin_backgrounds: usize,
     seg_epochs: u32,
+    /// A time budget for each segmentation training (minutes; whichever of it and the epochs
+    /// comes first).
+    seg_minutes: Option<f64>,
     seg_batch: usize,
     pose_epochs: u32,
     pose_px: u32,
@@ -99,6 +102,7 @@ impl Sizes {
                 scene: (160, 120),
                 bin_backgrounds: 2,
                 seg_epochs: 2,
+                seg_minutes: None,
                 seg_batch: 4,
                 pose_epochs: 2,
                 pose_px: 32,
@@ -114,7 +118,8 @@ impl Sizes {
                 pose_size: 320,
                 scene: (320, 240),
                 bin_backgrounds: 12,
-                seg_epochs: 3,
+                seg_epochs: 40,
+                seg_minutes: Some(2.5),
                 seg_batch: 8,
                 pose_epochs: 6,
                 pose_px: 96,
@@ -369,6 +374,7 @@ fn learn(
     let seg = SegTrainConfig {
         seed: o.seed,
         epochs: Some(sizes.seg_epochs),
+        minutes: sizes.seg_minutes,
         batch: sizes.seg_batch,
         from: from.map(Path::to_path_buf),
         ..SegTrainConfig::default()
