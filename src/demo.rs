@@ -156,8 +156,8 @@ pub fn run_demo(o: &DemoOptions, say: &mut dyn FnMut(&str)) -> Result<DemoSummar
              (the known objects are then captured and trained here first)"
         );
     }
-    let known = names_or_default(&o.known, &DEFAULT_KNOWN);
-    let new = names_or_default(&o.new, &DEFAULT_NEW);
+    let known_given = names_or_default(&o.known, &DEFAULT_KNOWN);
+    let new_given = names_or_default(&o.new, &DEFAULT_NEW);
     // Everything that can be refused is refused before anything long starts.
     let load = |names: &[String], flag: &str| -> Result<Vec<SimObject>> {
         names
@@ -165,8 +165,12 @@ pub fn run_demo(o: &DemoOptions, say: &mut dyn FnMut(&str)) -> Result<DemoSummar
             .map(|n| load_object(n).with_context(|| format!("{flag} `{n}`")))
             .collect()
     };
-    let known_objects = load(&known, "--known")?;
-    let new_objects = load(&new, "--new")?;
+    let known_objects = load(&known_given, "--known")?;
+    let new_objects = load(&new_given, "--new")?;
+    // Class names: a procedural object's name, an object file's `name`, an OBJ's file stem.
+    let names =
+        |objects: &[SimObject]| -> Vec<String> { objects.iter().map(|o| o.name.clone()).collect() };
+    let (known, new) = (names(&known_objects), names(&new_objects));
     let mut all_names: Vec<String> = Vec::new();
     for obj in known_objects.iter().chain(&new_objects) {
         if all_names.contains(&obj.name) {
