@@ -60,6 +60,27 @@ pub fn read_metadata(path: &Path, bytes: &[u8]) -> Result<NetMetadata> {
     )?)
 }
 
+/// Parses `bytes` and reads the contract's metadata, refusing a file of another `kind`; `path`
+/// names it in errors.
+pub(crate) fn parse_kind(
+    path: &Path,
+    bytes: &[u8],
+    kind: NetKind,
+) -> Result<(InferenceModel, NetMetadata)> {
+    let model = parse(path, bytes)?;
+    let file = path.display().to_string();
+    let meta = NetMetadata::from_props(&file, &props_of(&model))?;
+    if meta.kind != kind {
+        return Err(kreisel_models::onnx::MetadataError {
+            file,
+            key: kreisel_models::onnx::KEY_KIND.into(),
+            reason: format!("`{}`: expected `{}`", meta.kind.as_str(), kind.as_str()),
+        }
+        .into());
+    }
+    Ok((model, meta))
+}
+
 pub(crate) fn parse(path: &Path, bytes: &[u8]) -> Result<InferenceModel> {
     tract_onnx::onnx()
         .model_for_read(&mut std::io::Cursor::new(bytes))
@@ -112,17 +133,8 @@ impl SegNet {
 
     /// Loads and checks a segmentation net from its bytes; `path` names it in errors.
     pub fn from_bytes(path: &Path, bytes: &[u8]) -> Result<Self> {
-        let model = parse(path, bytes)?;
+        let (model, meta) = parse_kind(path, bytes, NetKind::Segmentation)?;
         let file = path.display().to_string();
-        let meta = NetMetadata::from_props(&file, &props_of(&model))?;
-        if meta.kind != NetKind::Segmentation {
-            return Err(kreisel_models::onnx::MetadataError {
-                file,
-                key: kreisel_models::onnx::KEY_KIND.into(),
-                reason: format!("`{}`: expected `segmentation`", meta.kind.as_str()),
-            }
-            .into());
-        }
         let bad = |reason: String| RuntimeError::bad_file(path, reason);
         check_tensor_names(
             &model,

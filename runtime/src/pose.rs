@@ -18,7 +18,7 @@
 //! (`kreisel_models::symmetry`), so any symmetric equivalent is as right.
 
 use crate::error::{Result, RuntimeError};
-use crate::net::{check_tensor_names, parse, props_of};
+use crate::net::{check_tensor_names, parse_kind};
 use crate::resample::Resampler;
 use image::{Rgb, RgbImage};
 use kreisel_hal::geometry::Intrinsics;
@@ -60,17 +60,8 @@ impl PoseNet {
 
     /// Loads and checks a pose net from its bytes; `path` names it in errors.
     pub fn from_bytes(path: &Path, bytes: &[u8]) -> Result<Self> {
-        let model = parse(path, bytes)?;
+        let (model, meta) = parse_kind(path, bytes, NetKind::Pose)?;
         let file = path.display().to_string();
-        let meta = NetMetadata::from_props(&file, &props_of(&model))?;
-        if meta.kind != NetKind::Pose {
-            return Err(kreisel_models::onnx::MetadataError {
-                file,
-                key: kreisel_models::onnx::KEY_KIND.into(),
-                reason: format!("`{}`: expected `pose`", meta.kind.as_str()),
-            }
-            .into());
-        }
         let spec = meta
             .pose
             .clone()

@@ -79,6 +79,8 @@ pub struct ModelIndex {
     normals: Vec<Vector3<f64>>,
     /// Per point its [`chromaticity`] (empty: the file has no colours).
     chroma: Vec<[f64; 3]>,
+    /// The centre of the points' bounding box.
+    centre: Point3<f64>,
     index: PointIndex,
     diameter_m: f64,
 }
@@ -104,7 +106,17 @@ impl ModelIndex {
             .iter()
             .map(|n| Vector3::new(f64::from(n[0]), f64::from(n[1]), f64::from(n[2])).normalize())
             .collect();
+        let (lo, hi) = pts.iter().fold(
+            ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]),
+            |(lo, hi), p| {
+                (
+                    std::array::from_fn(|k| lo[k].min(p[k])),
+                    std::array::from_fn(|k| hi[k].max(p[k])),
+                )
+            },
+        );
         Some(ModelIndex {
+            centre: Point3::from(std::array::from_fn(|k| (lo[k] + hi[k]) / 2.0)),
             index: PointIndex::new(&pts),
             points: pts,
             normals,
@@ -124,16 +136,7 @@ impl ModelIndex {
 
     /// The centre of the points' bounding box, object frame.
     pub fn centre(&self) -> Point3<f64> {
-        let (lo, hi) = self.points.iter().fold(
-            ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]),
-            |(lo, hi), p| {
-                (
-                    std::array::from_fn(|k| lo[k].min(p[k])),
-                    std::array::from_fn(|k| hi[k].max(p[k])),
-                )
-            },
-        );
-        Point3::from(std::array::from_fn(|k| (lo[k] + hi[k]) / 2.0))
+        self.centre
     }
 
     /// The centroid of the points whose normals face the camera under `camera_from_object`

@@ -9,27 +9,12 @@
 //! `--rebuild` the cache is made anew (its time is then measured). `--peer` names a Python
 //! with torch (default: `KREISEL_TORCH_PYTHON`); without one the peer is reported missing.
 
-use kreisel_trainer::synth::run::Progress;
+mod common;
+
+use common::{arg, Log};
 use kreisel_trainer::train::pose::{prepare, train_prepared, write_outputs, PoseTrainConfig};
 use std::path::PathBuf;
 use std::time::Instant;
-
-struct Log;
-impl Progress for Log {
-    fn stage(&self, _: &str, _: u64) {}
-    fn advance(&self, _: u64) {}
-    fn note(&self, line: &str) {
-        println!("  {line}");
-    }
-}
-
-fn arg<T: std::str::FromStr>(name: &str) -> Option<T> {
-    let args: Vec<String> = std::env::args().collect();
-    args.iter()
-        .position(|a| a == name)
-        .and_then(|i| args.get(i + 1))
-        .and_then(|v| v.parse().ok())
-}
 
 fn main() {
     let (Some(data), Some(seg), Some(work)) = (

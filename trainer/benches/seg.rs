@@ -18,9 +18,13 @@
 //! in `--bin-exclude` are kept out of the training backgrounds, so they were only ever pasted,
 //! and are reported apart.
 
+#[path = "common/mod.rs"]
+mod bench_common;
+
+use bench_common::{arg, Log};
 use kreisel_trainer::eval::evaluate;
 use kreisel_trainer::object_model::{build_object_model, ObjectModelOptions};
-use kreisel_trainer::synth::run::{run_synth, Progress, SynthConfig};
+use kreisel_trainer::synth::run::{run_synth, SynthConfig};
 use kreisel_trainer::train::seg::{train_seg, SegReport, SegTrainConfig};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -40,23 +44,6 @@ const OBJECTS: [&str; 10] = [
     "dumbbell",
     "brush",
 ];
-
-struct Log;
-impl Progress for Log {
-    fn stage(&self, _: &str, _: u64) {}
-    fn advance(&self, _: u64) {}
-    fn note(&self, line: &str) {
-        println!("  {line}");
-    }
-}
-
-fn arg<T: std::str::FromStr>(name: &str) -> Option<T> {
-    let args: Vec<String> = std::env::args().collect();
-    args.iter()
-        .position(|a| a == name)
-        .and_then(|i| args.get(i + 1))
-        .and_then(|v| v.parse().ok())
-}
 
 fn model(work: &Path, object: &str, stops: u32) -> PathBuf {
     let out = work.join(format!("model_{object}"));

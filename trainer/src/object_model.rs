@@ -291,7 +291,8 @@ pub fn build_object_model(
 }
 
 /// Axis-aligned bounds of a cloud (zeros for an empty one).
-fn cloud_bounds(cloud: &align::PointCloud) -> ([f64; 3], [f64; 3]) {
+/// The axis-aligned bounds `(lo, hi)` of `cloud` (zeros when empty).
+pub(crate) fn cloud_bounds(cloud: &align::PointCloud) -> ([f64; 3], [f64; 3]) {
     if cloud.is_empty() {
         return ([0.0; 3], [0.0; 3]);
     }

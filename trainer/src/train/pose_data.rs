@@ -66,15 +66,7 @@ pub fn travelling_points(cloud: &PointCloud, ply: &Path) -> Result<ModelPoints> 
         normals: cloud.normals.clone(),
         colours_rgb: cloud.colours_rgb.clone(),
     };
-    let (lo, hi) = metres.points_m.iter().fold(
-        ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]),
-        |(lo, hi), p| {
-            (
-                std::array::from_fn(|k| lo[k].min(p[k])),
-                std::array::from_fn(|k| hi[k].max(p[k])),
-            )
-        },
-    );
+    let (lo, hi) = crate::object_model::cloud_bounds(&metres);
     let extent = (0..3).map(|k| hi[k] - lo[k]).fold(1e-3, f64::max);
     let mut voxel = extent / 40.0;
     let mut thin = voxel_downsample(&metres, voxel);
