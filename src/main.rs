@@ -43,6 +43,88 @@ enum Command {
     /// and onboarded, the runtime scored on fresh bin scenes holding both; one table of stage
     /// times and figures, `DIR/summary.json`.
     Demo(DemoArgs),
+    /// New objects learnt onto trained nets: object models of their captures, data of old and
+    /// new objects, segmentation grown, pose blocks retained and copied, nets deployed into
+    /// `--out` (`onboard.json` reports the time from the last captured frame to deployed nets).
+    Onboard(OnboardArgs),
+    /// The default nets (`models/zoo`).
+    #[command(subcommand)]
+    Zoo(ZooCommand),
+}
+
+#[derive(Subcommand)]
+enum ZooCommand {
+    /// Make a zoo from nothing on the simulated rig: capture and model the known objects,
+    /// train both nets, score them on fresh bin scenes, write the nets and their card
+    /// (`card.json`, `CARD.md`). `kreisel zoo make --out models/zoo` made the shipped one.
+    Make(ZooMakeArgs),
+    /// Check a zoo's files against its card (sizes and sha256) and print the card's figures.
+    Check(ZooCheckArgs),
+}
+
+#[derive(Args)]
+struct ZooMakeArgs {
+    /// The zoo folder (nets, card.json, CARD.md).
+    #[arg(long)]
+    out: PathBuf,
+    /// Work folder (captures, object models, dataset, checkpoints; a rerun resumes there).
+    /// Default: `kreisel-zoo-SEED` in the system's temporary folder.
+    #[arg(long)]
+    work: Option<PathBuf>,
+    /// The known objects (procedural names or object / OBJ files).
+    #[arg(long, value_delimiter = ',')]
+    known: Vec<String>,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Small sizes (for tests).
+    #[arg(long)]
+    quick: bool,
+    /// Folders of background photos for the synthetic scenes.
+    #[arg(long)]
+    backgrounds: Vec<PathBuf>,
+}
+
+#[derive(Args)]
+struct ZooCheckArgs {
+    /// The zoo folder (default: the shipped `models/zoo`).
+    dir: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct OnboardArgs {
+    /// The nets to start from (a zoo or an earlier onboarding's `--out`).
+    #[arg(long)]
+    models: PathBuf,
+    /// Object model folders of every class the nets know.
+    #[arg(long, num_args = 1.., required = true)]
+    objects: Vec<PathBuf>,
+    /// Finished capture folders of the new objects.
+    #[arg(long, num_args = 1..)]
+    new: Vec<PathBuf>,
+    /// Where the onboarded nets go (and the work: object models, dataset, checkpoints).
+    #[arg(long)]
+    out: PathBuf,
+    /// Pick up the capture folders in DIR as they complete (the rig may still be capturing).
+    #[arg(long)]
+    watch: Option<PathBuf>,
+    /// With --watch: start training once this many new captures are in.
+    #[arg(long)]
+    expect: Option<usize>,
+    /// With --watch and no --expect: seconds without change before the captures count as all
+    /// there.
+    #[arg(long, default_value_t = 10.0)]
+    settle: f64,
+    /// Segmentation time budget, minutes (default 2.5).
+    #[arg(long)]
+    seg_minutes: Option<f64>,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Small sizes (for tests).
+    #[arg(long)]
+    quick: bool,
+    /// Folders of background photos for the synthetic scenes.
+    #[arg(long)]
+    backgrounds: Vec<PathBuf>,
 }
 
 #[derive(Args)]
@@ -59,10 +141,13 @@ struct DemoArgs {
     /// Objects onboarded onto the known ones.
     #[arg(long, value_delimiter = ',')]
     new: Vec<String>,
-    /// Train the known objects' nets here from nothing (the shipped default nets are not there
-    /// yet, so this is required for now).
+    /// Make the zoo here from nothing (as `kreisel zoo make` does) instead of starting from
+    /// the shipped one; `--known` then chooses its objects.
     #[arg(long)]
     from_scratch: bool,
+    /// The zoo to start from (default: the shipped `models/zoo`).
+    #[arg(long)]
+    zoo: Option<PathBuf>,
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// Folders of background photos for the synthetic scenes.
@@ -634,6 +719,9 @@ fn run(cli: Cli) -> Result<()> {
         Command::Train(TrainCommand::PoseExperiments(a)) => pose_experiments(a),
         Command::Eval(a) => eval(a),
         Command::Demo(a) => demo(a),
+        Command::Onboard(a) => onboard(a),
+        Command::Zoo(ZooCommand::Make(a)) => zoo_make(a),
+        Command::Zoo(ZooCommand::Check(a)) => zoo_check(a),
     }
 }
 
@@ -644,6 +732,7 @@ fn demo(a: DemoArgs) -> Result<()> {
         known: a.known,
         new: a.new,
         from_scratch: a.from_scratch,
+        zoo: a.zoo,
         seed: a.seed,
         backgrounds: a.backgrounds,
     };
@@ -671,6 +760,67 @@ fn demo(a: DemoArgs) -> Result<()> {
         );
     }
     println!("wrote {}", a.out.join("summary.json").display());
+    Ok(())
+}
+
+fn onboard(a: OnboardArgs) -> Result<()> {
+    let options = kreisel::onboard::OnboardOptions {
+        models: a.models,
+        objects: a.objects,
+        new: a.new,
+        watch: a.watch,
+        expect: a.expect,
+        settle_s: a.settle,
+        out: a.out.clone(),
+        seed: a.seed,
+        quick: a.quick,
+        seg_minutes: a.seg_minutes,
+        backgrounds: a.backgrounds,
+    };
+    let r = kreisel::onboard::onboard(&options, &mut |line| eprintln!("{line}"))?;
+    println!(
+        "onboarded {} onto {} ({}): last captured frame → deployed nets {:.1} s",
+        r.new.join(", "),
+        r.known.join(", "),
+        r.from.display(),
+        r.onboarding_seconds
+    );
+    if let Some(m) = r.seg_val_miou {
+        println!("segmentation validation mIoU (synthetic scenes): {m:.3}");
+    }
+    println!("wrote {}", a.out.join("onboard.json").display());
+    Ok(())
+}
+
+fn zoo_make(a: ZooMakeArgs) -> Result<()> {
+    let options = kreisel::zoo::ZooOptions {
+        out: a.out.clone(),
+        work: a
+            .work
+            .unwrap_or_else(|| std::env::temp_dir().join(format!("kreisel-zoo-{}", a.seed))),
+        known: if a.known.is_empty() {
+            kreisel::zoo::ZOO_KNOWN
+                .iter()
+                .map(|s| s.to_string())
+                .collect()
+        } else {
+            a.known
+        },
+        seed: a.seed,
+        quick: a.quick,
+        backgrounds: a.backgrounds,
+    };
+    let made = kreisel::zoo::make_zoo(&options, &mut |line| eprintln!("{line}"))?;
+    print!("{}", kreisel::zoo::card_markdown(&made.zoo.card));
+    println!("wrote {}", a.out.join("card.json").display());
+    Ok(())
+}
+
+fn zoo_check(a: ZooCheckArgs) -> Result<()> {
+    let dir = a.dir.unwrap_or_else(kreisel::zoo::shipped_zoo);
+    let zoo = kreisel::zoo::load_zoo(&dir)?;
+    print!("{}", kreisel::zoo::card_markdown(&zoo.card));
+    println!("{}: every file matches its card", dir.display());
     Ok(())
 }
 

@@ -1,0 +1,254 @@
+//! What the zoo, onboarding and the demo share: the sizes of a learning run, the stages timed
+//! as they end, and one learning run (synthetic data → segmentation net → pose net).
+
+use anyhow::{Context, Result};
+use kreisel_trainer::synth::run::{run_synth, Quiet, SynthConfig};
+use kreisel_trainer::train::pose::{train_pose, PoseTrainConfig};
+use kreisel_trainer::train::seg::{train_seg, SegTrainConfig};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// One stage and its wall time.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Stage {
+    pub name: String,
+    pub seconds: f64,
+}
+
+/// The stages done so far, each told as it ends.
+pub struct Stages<'a> {
+    pub done: Vec<Stage>,
+    pub say: &'a mut dyn FnMut(&str),
+}
+
+impl<'a> Stages<'a> {
+    pub fn new(say: &'a mut dyn FnMut(&str)) -> Self {
+        Stages {
+            done: Vec::new(),
+            say,
+        }
+    }
+
+    /// Records a stage that began at `t`.
+    pub fn record(&mut self, name: String, t: Instant) {
+        self.push(name, t.elapsed().as_secs_f64());
+    }
+
+    /// Records a stage that took `seconds`.
+    pub fn push(&mut self, name: String, seconds: f64) {
+        (self.say)(&format!("{name:<44} {seconds:>8.1} s"));
+        self.done.push(Stage { name, seconds });
+    }
+
+    /// Tells a line that is not a stage.
+    pub fn note(&mut self, line: &str) {
+        (self.say)(line);
+    }
+}
+
+/// The sizes of one learning run (synthetic data and the two trainings).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LearnSizes {
+    /// Segmentation scenes synthesised (a fifth go to validation).
+    pub seg_scenes: u32,
+    /// Pose samples per object view.
+    pub pose_per_view: u32,
+    /// Pose sample size (pixels, the thesis's 320-px scale).
+    pub pose_size: u32,
+    /// Segmentation scene size = the net's input (width, height).
+    pub scene: (u32, u32),
+    /// Rendered empty-bin backgrounds among the synthesiser's backgrounds.
+    pub bin_backgrounds: usize,
+    /// Segmentation epochs …
+    pub seg_epochs: u32,
+    /// … or minutes, whichever ends first.
+    pub seg_minutes: Option<f64>,
+    pub seg_batch: usize,
+    pub pose_epochs: u32,
+    /// The pose net's crop size (pixels).
+    pub pose_px: u32,
+    pub pose_batch: usize,
+}
+
+impl LearnSizes {
+    /// The default nets of `models/zoo` (`quick`: the tests' small version). Segmentation is
+    /// bounded by epochs, not minutes, so that the nets do not depend on how busy the machine
+    /// is.
+    pub fn zoo(quick: bool) -> Self {
+        if quick {
+            LearnSizes {
+                seg_scenes: 40,
+                pose_per_view: 4,
+                pose_size: 64,
+                scene: (160, 120),
+                bin_backgrounds: 2,
+                seg_epochs: 2,
+                seg_minutes: None,
+                seg_batch: 4,
+                pose_epochs: 2,
+                pose_px: 32,
+                pose_batch: 8,
+            }
+        } else {
+            LearnSizes {
+                seg_scenes: 480,
+                pose_per_view: 12,
+                pose_size: 320,
+                scene: (320, 240),
+                bin_backgrounds: 24,
+                seg_epochs: 20,
+                seg_minutes: None,
+                seg_batch: 8,
+                pose_epochs: 8,
+                pose_px: 96,
+                pose_batch: 32,
+            }
+        }
+    }
+
+    /// Onboarding new objects onto nets whose input is `scene` and pose crop `pose_px`
+    /// (`quick`: the tests' small version). Segmentation gets a time budget: onboarding must
+    /// end within minutes.
+    pub fn onboard(quick: bool, scene: (u32, u32), pose_px: u32) -> Self {
+        if quick {
+            LearnSizes {
+                seg_scenes: 40,
+                pose_per_view: 4,
+                pose_size: 64,
+                scene,
+                bin_backgrounds: 2,
+                seg_epochs: 2,
+                seg_minutes: None,
+                seg_batch: 4,
+                pose_epochs: 2,
+                pose_px,
+                pose_batch: 8,
+            }
+        } else {
+            LearnSizes {
+                seg_scenes: 160,
+                pose_per_view: 12,
+                pose_size: 320,
+                scene,
+                bin_backgrounds: 12,
+                seg_epochs: 40,
+                seg_minutes: Some(2.5),
+                seg_batch: 8,
+                pose_epochs: 6,
+                pose_px,
+                pose_batch: 32,
+            }
+        }
+    }
+}
+
+/// Where one learning run writes, and from what.
+pub struct LearnRun<'a> {
+    /// Object model folders, in class order (class id = index + 1).
+    pub models: &'a [PathBuf],
+    /// Nets to start from (their classes must begin `models`' names).
+    pub from: Option<&'a Path>,
+    pub sizes: &'a LearnSizes,
+    pub seed: u64,
+    pub backgrounds: &'a [PathBuf],
+    /// The dataset folder; a complete one (its `summary.json` written) is used as it is.
+    pub data: &'a Path,
+    /// The nets folder; a rerun resumes the trainings' checkpoints there.
+    pub nets: &'a Path,
+    /// Stage names begin with this (`known`, `onboard`).
+    pub phase: &'a str,
+}
+
+/// Synthetic data, segmentation net and pose net of `run.models` into `run.nets`.
+pub fn learn(run: &LearnRun, stages: &mut Stages) -> Result<()> {
+    let (data, nets, phase, sizes) = (run.data, run.nets, run.phase, run.sizes);
+    let t = Instant::now();
+    if data.join("summary.json").is_file() {
+        stages.note(&format!(
+            "{phase}: using the complete dataset in {}",
+            data.display()
+        ));
+    } else {
+        let mut config = SynthConfig {
+            seed: run.seed,
+            seg_scenes: sizes.seg_scenes,
+            ..SynthConfig::default()
+        };
+        config.pose.per_view = sizes.pose_per_view;
+        config.pose.size_px = sizes.pose_size;
+        (config.seg.width_px, config.seg.height_px) = sizes.scene;
+        config.backgrounds.bin_scenes = sizes.bin_backgrounds;
+        config.backgrounds.photo_dirs = run.backgrounds.to_vec();
+        // An unfinished dataset (a killed run) is made again from nothing.
+        run_synth(run.models, data, &config, true, &Quiet)
+            .with_context(|| format!("synthetic data into {}", data.display()))?;
+    }
+    stages.record(format!("{phase}: synthetic data"), t);
+    let t = Instant::now();
+    let seg = SegTrainConfig {
+        seed: run.seed,
+        epochs: Some(sizes.seg_epochs),
+        minutes: sizes.seg_minutes,
+        batch: sizes.seg_batch,
+        from: run.from.map(Path::to_path_buf),
+        ..SegTrainConfig::default()
+    };
+    train_seg(data, nets, &seg, &Quiet)
+        .with_context(|| format!("segmentation net into {}", nets.display()))?;
+    stages.record(format!("{phase}: segmentation net"), t);
+    let t = Instant::now();
+    let pose = PoseTrainConfig {
+        seed: run.seed,
+        epochs: Some(sizes.pose_epochs),
+        input_px: sizes.pose_px,
+        batch: sizes.pose_batch,
+        from: run.from.map(Path::to_path_buf),
+        ..PoseTrainConfig::default()
+    };
+    train_pose(data, nets, nets, &pose, &Quiet)
+        .with_context(|| format!("pose net into {}", nets.display()))?;
+    stages.record(format!("{phase}: pose net"), t);
+    Ok(())
+}
+
+/// The files of a nets folder that the runtime, `kreisel eval` and a later `--from` need, in
+/// the order they are deployed: the two ONNX files last, `seg.onnx` the very last, so a
+/// folder with `seg.onnx` is complete.
+pub const DEPLOYED: [&str; 10] = [
+    "seg_net.json",
+    "seg.safetensors",
+    "seg_report.json",
+    "seg_curves.png",
+    "pose_net.json",
+    "pose_head.safetensors",
+    "pose_curves.png",
+    "pose_report.json",
+    "pose.onnx",
+    "seg.onnx",
+];
+
+/// Copies the deployed files of the nets folder `from` into `to`, each atomically, in the
+/// order of [`DEPLOYED`]; files a net folder may lack (curves) are skipped. Returns the names
+/// copied.
+pub fn deploy(from: &Path, to: &Path, skip: &[&str]) -> Result<Vec<String>> {
+    std::fs::create_dir_all(to).with_context(|| format!("create {}", to.display()))?;
+    let mut copied = Vec::new();
+    for name in DEPLOYED {
+        if skip.contains(&name) {
+            continue;
+        }
+        let src = from.join(name);
+        if !src.is_file() {
+            if name.ends_with(".png") {
+                continue;
+            }
+            anyhow::bail!("{}: missing from the trained nets", src.display());
+        }
+        let bytes = std::fs::read(&src).with_context(|| format!("read {}", src.display()))?;
+        kreisel_hal::fsutil::write_atomic(&to.join(name), &bytes)
+            .with_context(|| format!("write {}", to.join(name).display()))?;
+        copied.push(name.to_string());
+    }
+    Ok(copied)
+}
