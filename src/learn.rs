@@ -252,3 +252,42 @@ pub fn deploy(from: &Path, to: &Path, skip: &[&str]) -> Result<Vec<String>> {
     }
     Ok(copied)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn deploy_copies_every_file_with_seg_onnx_last_and_names_a_missing_one() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (from, to) = (tmp.path().join("nets"), tmp.path().join("out"));
+        std::fs::create_dir_all(&from).unwrap();
+        for name in DEPLOYED {
+            if name != "pose_curves.png" {
+                std::fs::write(from.join(name), name).unwrap();
+            }
+        }
+        let copied = deploy(&from, &to, &[]).unwrap();
+        assert_eq!(copied.last().map(String::as_str), Some("seg.onnx"));
+        assert!(!copied.contains(&"pose_curves.png".to_string()));
+        assert_eq!(
+            std::fs::read_to_string(to.join("pose.onnx")).unwrap(),
+            "pose.onnx"
+        );
+        // Nothing half-written is left beside the files.
+        let names: Vec<String> = std::fs::read_dir(&to)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+            .collect();
+        assert_eq!(names.len(), copied.len(), "{names:?}");
+
+        std::fs::remove_file(from.join("pose.onnx")).unwrap();
+        let other = tmp.path().join("other");
+        let e = deploy(&from, &other, &[]).unwrap_err().to_string();
+        assert!(e.contains("pose.onnx") && e.contains("missing"), "{e}");
+        assert!(
+            !other.join("seg.onnx").exists(),
+            "seg.onnx marks complete nets"
+        );
+    }
+}

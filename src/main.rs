@@ -74,6 +74,13 @@ struct ZooMakeArgs {
     /// The known objects (procedural names or object / OBJ files).
     #[arg(long, value_delimiter = ',')]
     known: Vec<String>,
+    #[command(flatten)]
+    learn: LearnArgs,
+}
+
+/// What every learning command takes.
+#[derive(Args)]
+struct LearnArgs {
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// Small sizes (for tests).
@@ -117,14 +124,8 @@ struct OnboardArgs {
     /// Segmentation time budget, minutes (default 2.5).
     #[arg(long)]
     seg_minutes: Option<f64>,
-    #[arg(long, default_value_t = 1)]
-    seed: u64,
-    /// Small sizes (for tests).
-    #[arg(long)]
-    quick: bool,
-    /// Folders of background photos for the synthetic scenes.
-    #[arg(long)]
-    backgrounds: Vec<PathBuf>,
+    #[command(flatten)]
+    learn: LearnArgs,
 }
 
 #[derive(Args)]
@@ -135,10 +136,11 @@ struct DemoArgs {
     /// Small sizes (for tests): a few stops, scenes and epochs.
     #[arg(long)]
     quick: bool,
-    /// Objects learnt first (procedural names or object / OBJ files).
+    /// The zoo's objects: with --from-scratch those to learn first (procedural names or object
+    /// / OBJ files); otherwise, if given, they must be those of the zoo.
     #[arg(long, value_delimiter = ',')]
     known: Vec<String>,
-    /// Objects onboarded onto the known ones.
+    /// Objects onboarded onto the known ones (default brush,drill_1).
     #[arg(long, value_delimiter = ',')]
     new: Vec<String>,
     /// Make the zoo here from nothing (as `kreisel zoo make` does) instead of starting from
@@ -749,6 +751,10 @@ fn demo(a: DemoArgs) -> Result<()> {
         "{:<10} {:>6} {:>9} {:>10} {:>10} {:>10}",
         "group", "mIoU", "recall", "mm (ICP)", "° (ICP)", "ADD(-S)"
     );
+    println!(
+        "{:<10} {:>6.3}   (the zoo card's, bins of known objects alone)",
+        "known/zoo", s.zoo_known_miou
+    );
     for (name, g) in &s.eval.groups {
         println!(
             "{name:<10} {:>6.3} {:>9} {:>10} {:>10} {:>10}",
@@ -772,10 +778,10 @@ fn onboard(a: OnboardArgs) -> Result<()> {
         expect: a.expect,
         settle_s: a.settle,
         out: a.out.clone(),
-        seed: a.seed,
-        quick: a.quick,
+        seed: a.learn.seed,
+        quick: a.learn.quick,
         seg_minutes: a.seg_minutes,
-        backgrounds: a.backgrounds,
+        backgrounds: a.learn.backgrounds,
     };
     let r = kreisel::onboard::onboard(&options, &mut |line| eprintln!("{line}"))?;
     println!(
@@ -797,7 +803,7 @@ fn zoo_make(a: ZooMakeArgs) -> Result<()> {
         out: a.out.clone(),
         work: a
             .work
-            .unwrap_or_else(|| std::env::temp_dir().join(format!("kreisel-zoo-{}", a.seed))),
+            .unwrap_or_else(|| std::env::temp_dir().join(format!("kreisel-zoo-{}", a.learn.seed))),
         known: if a.known.is_empty() {
             kreisel::zoo::ZOO_KNOWN
                 .iter()
@@ -806,9 +812,9 @@ fn zoo_make(a: ZooMakeArgs) -> Result<()> {
         } else {
             a.known
         },
-        seed: a.seed,
-        quick: a.quick,
-        backgrounds: a.backgrounds,
+        seed: a.learn.seed,
+        quick: a.learn.quick,
+        backgrounds: a.learn.backgrounds,
     };
     let made = kreisel::zoo::make_zoo(&options, &mut |line| eprintln!("{line}"))?;
     print!("{}", kreisel::zoo::card_markdown(&made.zoo.card));

@@ -261,7 +261,7 @@ pub fn onboard(o: &OnboardOptions, say: &mut dyn FnMut(&str)) -> Result<OnboardR
         pose.input.width,
     );
     if let Some(m) = o.seg_minutes {
-        if !(m > 0.0) {
+        if !m.is_finite() || m <= 0.0 {
             bail!("--seg-minutes: must be above 0");
         }
         sizes.seg_minutes = Some(m);

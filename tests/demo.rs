@@ -1,6 +1,6 @@
-//! `kreisel demo --quick --from-scratch` (the command outside checks run): known objects
-//! captured, modelled and learnt on the simulated rig, a new object (an OBJ mesh given by its
-//! path, captured like a procedural object) onboarded onto their nets
+//! `kreisel demo --quick --from-scratch` (the command outside checks run): a zoo of known
+//! objects made on the simulated rig (as `kreisel zoo make` does), a new object (an OBJ mesh
+//! given by its path, captured like a procedural object) onboarded onto its nets
 //! (segmentation grown, pose blocks kept and added), the runtime scored on fresh bin scenes;
 //! `summary.json` holds the stages, the onboarding time and the evaluation with `known` and
 //! `new` groups. Bad input is refused before anything long starts.
@@ -57,6 +57,15 @@ fn ell_obj(dir: &std::path::Path) -> std::path::PathBuf {
     path
 }
 
+fn stage_names(summary: &serde_json::Value) -> Vec<&str> {
+    summary["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|st| st["name"].as_str().unwrap())
+        .collect()
+}
+
 #[test]
 fn the_quick_demo_onboards_a_new_object_and_scores_both_groups() {
     let tmp = tempfile::tempdir().unwrap();
@@ -76,12 +85,7 @@ fn the_quick_demo_onboards_a_new_object_and_scores_both_groups() {
     ]);
     let wall = t.elapsed().as_secs_f64();
     let s = json(&out.join("summary.json"));
-    let names: Vec<&str> = s["stages"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|st| st["name"].as_str().unwrap())
-        .collect();
+    let names = stage_names(&s);
     for want in [
         "calibration turn",
         "capture spray_bottle",
@@ -108,8 +112,16 @@ fn the_quick_demo_onboards_a_new_object_and_scores_both_groups() {
         onboarding > 0.0 && onboarding < total,
         "{onboarding} of {total}"
     );
+    // The zoo made here, with its card.
+    let card = json(&out.join("zoo/card.json"));
+    assert_eq!(
+        card["known"],
+        serde_json::json!(["spray_bottle", "paper_roll"])
+    );
+    assert_eq!(s["zoo"].as_str(), out.join("zoo").to_str());
     // The onboarded nets know every class, the new one after the known ones.
-    let nets = out.join("onboard/nets");
+    let nets = out.join("onboard");
+    assert!(nets.join("onboard.json").is_file());
     let seg_net = json(&nets.join("seg_net.json"));
     assert_eq!(
         seg_net["classes"],
@@ -130,6 +142,45 @@ fn the_quick_demo_onboards_a_new_object_and_scores_both_groups() {
     );
     assert_eq!(json(&out.join("eval/eval.json")), *e);
     assert!(image::open(out.join("eval/eval_examples.png")).is_ok());
+}
+
+/// The floors of the quick demo from the shipped zoo (2 short epochs of onboarding, 2 bin
+/// scenes): the known objects keep at least `KNOWN_KEPT` of the card's mIoU, the new one
+/// reaches `NEW_FLOOR`. Measured: see `BENCHMARKS.md` "Demo".
+const KNOWN_KEPT: f64 = 0.5;
+const NEW_FLOOR: f64 = 0.05;
+
+#[test]
+fn the_quick_demo_from_the_shipped_zoo_keeps_the_old_objects_and_learns_the_new_one() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("demo");
+    run_ok(&[
+        "demo",
+        "--out",
+        out.to_str().unwrap(),
+        "--quick",
+        "--new",
+        "brush",
+    ]);
+    let s = json(&out.join("summary.json"));
+    let zoo = kreisel::zoo::load_zoo(&kreisel::zoo::shipped_zoo()).unwrap();
+    assert_eq!(s["known"], serde_json::json!(zoo.card.known));
+    // The known objects' models were made again with the card's seed: the same captures.
+    let names = stage_names(&s);
+    assert!(!names.iter().any(|n| n.starts_with("known: ")), "{names:?}");
+    let zoo_known = s["zoo_known_miou"].as_f64().unwrap();
+    let known = s["eval"]["groups"]["known"]["miou"].as_f64().unwrap();
+    let new = s["eval"]["groups"]["new"]["miou"].as_f64().unwrap();
+    assert!(
+        known >= KNOWN_KEPT * zoo_known,
+        "known objects' mIoU {known}, the zoo's {zoo_known}"
+    );
+    assert!(new >= NEW_FLOOR, "new object's mIoU {new}");
+    let seg_net = json(&out.join("onboard/seg_net.json"));
+    let mut classes = vec!["background".to_string()];
+    classes.extend(zoo.card.known.iter().cloned());
+    classes.push("brush".into());
+    assert_eq!(seg_net["classes"], serde_json::json!(classes));
 }
 
 #[test]
@@ -159,7 +210,18 @@ fn bad_demo_input_is_refused_before_anything_long_starts() {
         "brush",
     ]);
     assert!(e.contains("named twice"), "{e}");
-    let e = run_err(&["demo", "--out", o, "--quick"]);
-    assert!(e.contains("--from-scratch"), "{e}");
+    let nowhere = tmp.path().join("no_zoo");
+    let e = run_err(&[
+        "demo",
+        "--out",
+        o,
+        "--quick",
+        "--zoo",
+        nowhere.to_str().unwrap(),
+    ]);
+    assert!(e.contains("card.json") && e.contains("no_zoo"), "{e}");
+    // The shipped zoo knows its own objects; others need --from-scratch.
+    let e = run_err(&["demo", "--out", o, "--quick", "--known", "brush"]);
+    assert!(e.contains("--from-scratch") && e.contains("knows"), "{e}");
     assert!(!out.exists(), "nothing written for refused input");
 }

@@ -46,25 +46,7 @@ fn zoo() -> &'static (PathBuf, Vec<PathBuf>) {
 
 /// A quick simulated capture of `object` into `dir` (as the rig does it).
 fn capture(object: &str, dir: &Path) {
-    run_ok(&[
-        "rig",
-        "capture",
-        "--sim",
-        "--object",
-        object,
-        "--sequences",
-        "2",
-        "--stops",
-        "6",
-        "--seed",
-        "5",
-        "--calibration-stops",
-        "12",
-        "--settle-ms",
-        "0",
-        "--out",
-        dir.to_str().unwrap(),
-    ]);
+    common::sim_capture(dir, object, 5);
 }
 
 fn onboard_args<'a>(zoo: &'a Path, models: &'a [PathBuf], out: &'a Path) -> Vec<String> {

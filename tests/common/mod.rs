@@ -42,11 +42,10 @@ pub fn json(path: &Path) -> Value {
     serde_json::from_slice(&bytes).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
-/// A simulated capture of `object` (2 placements × 6 stops, seed 3, a 12-stop calibration turn)
-/// and its object model, both through the CLI, in `dir`; returns the model folder.
-pub fn object_model(dir: &Path, object: &str) -> PathBuf {
-    let cap = dir.join(format!("cap_{object}"));
-    let model = dir.join(format!("model_{object}"));
+/// A quick simulated capture of `object` into `cap` through the CLI (2 placements × 6 stops,
+/// seed `seed`, a 12-stop calibration turn).
+pub fn sim_capture(cap: &Path, object: &str, seed: u64) {
+    let seed = seed.to_string();
     run_ok(&[
         "rig",
         "capture",
@@ -58,12 +57,20 @@ pub fn object_model(dir: &Path, object: &str) -> PathBuf {
         "--stops",
         "6",
         "--seed",
-        "3",
+        &seed,
         "--calibration-stops",
         "12",
         "--out",
         cap.to_str().unwrap(),
     ]);
+}
+
+/// A simulated capture of `object` ([`sim_capture`], seed 3) and its object model, both
+/// through the CLI, in `dir`; returns the model folder.
+pub fn object_model(dir: &Path, object: &str) -> PathBuf {
+    let cap = dir.join(format!("cap_{object}"));
+    let model = dir.join(format!("model_{object}"));
+    sim_capture(&cap, object, 3);
     run_ok(&[
         "train",
         "model",

@@ -1,0 +1,129 @@
+//! The shipped default nets (`models/zoo`): their files match their card, they still meet the
+//! card's figures on fresh rendered bin scenes, and `kreisel zoo make` (the card's command)
+//! reproduces its nets bit for bit.
+//!
+//! The full-size command takes about 20 minutes on two cores, too long for a test; its quick
+//! version runs the same code (same stages, same seeds, smaller sizes) twice here and must give
+//! byte-identical ONNX files and identical figures — so the card's command, run again, makes
+//! the shipped nets again. `BENCHMARKS.md` records the full run.
+
+mod common;
+
+use common::{json, run_ok};
+use kreisel::zoo::{load_zoo, shipped_zoo};
+
+/// What the card's figures may lose on other scenes: the card scores 20 bin scenes, this test
+/// 8 others, and per-scene mIoU varies (measured: see `BENCHMARKS.md`).
+const MIOU_SLACK: f64 = 0.08;
+
+#[test]
+fn the_shipped_zoo_matches_its_card_and_fits_in_git() {
+    let zoo = load_zoo(&shipped_zoo()).expect("models/zoo matches its card");
+    let total: u64 = zoo.card.files.iter().map(|f| f.bytes).sum();
+    assert!(total <= 20 << 20, "{total} bytes");
+    assert!(!zoo.card.quick);
+    assert!(zoo
+        .card
+        .command
+        .starts_with("kreisel zoo make --out models/zoo"));
+    let checked = run_ok(&["zoo", "check"]);
+    assert!(checked.contains("every file matches its card"), "{checked}");
+    let md = std::fs::read_to_string(shipped_zoo().join("CARD.md")).unwrap();
+    for f in &zoo.card.files {
+        assert!(md.contains(&f.sha256), "CARD.md lacks {}", f.name);
+    }
+    // A changed file is refused, naming it.
+    let tmp = tempfile::tempdir().unwrap();
+    for e in std::fs::read_dir(shipped_zoo()).unwrap() {
+        let p = e.unwrap().path();
+        std::fs::copy(&p, tmp.path().join(p.file_name().unwrap())).unwrap();
+    }
+    let mut onnx = std::fs::read(tmp.path().join("pose.onnx")).unwrap();
+    let n = onnx.len();
+    onnx[n - 1] ^= 1;
+    std::fs::write(tmp.path().join("pose.onnx"), onnx).unwrap();
+    let e = format!("{:#}", load_zoo(tmp.path()).unwrap_err());
+    assert!(e.contains("pose.onnx") && e.contains("sha256"), "{e}");
+}
+
+#[test]
+fn the_shipped_nets_still_meet_their_card_on_fresh_bin_scenes() {
+    let zoo = load_zoo(&shipped_zoo()).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("eval");
+    run_ok(&[
+        "eval",
+        "--models",
+        shipped_zoo().to_str().unwrap(),
+        "--objects",
+        &zoo.card.known.join(","),
+        "--bins",
+        "8",
+        "--seed",
+        "4242",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let e = json(&out.join("eval.json"));
+    let miou = e["miou"].as_f64().unwrap();
+    assert!(
+        miou >= zoo.card.eval.miou - MIOU_SLACK,
+        "mIoU {miou} on fresh scenes, the card says {}",
+        zoo.card.eval.miou
+    );
+    // Symmetric objects are posed as well as the card says (ICP; ADD-S recall).
+    let card_recall = zoo.card.eval.overall.add_s_recall_icp.unwrap_or(0.0);
+    let recall = e["overall"]["add_s_recall_icp"].as_f64().unwrap_or(0.0);
+    assert!(
+        recall >= card_recall - 0.2,
+        "ADD(-S) recall {recall}, the card says {card_recall}"
+    );
+}
+
+#[test]
+fn the_zoo_command_reproduces_its_nets() {
+    let tmp = tempfile::tempdir().unwrap();
+    let make = |name: &str| {
+        let (out, work) = (
+            tmp.path().join(name),
+            tmp.path().join(format!("{name}_work")),
+        );
+        run_ok(&[
+            "zoo",
+            "make",
+            "--quick",
+            "--known",
+            "epsom_salts,brush",
+            "--seed",
+            "9",
+            "--out",
+            out.to_str().unwrap(),
+            "--work",
+            work.to_str().unwrap(),
+        ]);
+        load_zoo(&out).unwrap().card
+    };
+    let (a, b) = (make("a"), make("b"));
+    let sha = |c: &kreisel::zoo::ZooCard, n: &str| {
+        c.files
+            .iter()
+            .find(|f| f.name == n)
+            .map(|f| f.sha256.clone())
+            .unwrap()
+    };
+    for n in ["seg.onnx", "pose.onnx"] {
+        assert_eq!(sha(&a, n), sha(&b, n), "{n}");
+    }
+    assert_eq!(a.eval.per_class_iou, b.eval.per_class_iou);
+    assert_eq!(a.eval.overall, b.eval.overall);
+    assert_eq!(a.known, ["epsom_salts", "brush"]);
+    // An existing zoo is not overwritten.
+    let again = common::run_err(&[
+        "zoo",
+        "make",
+        "--quick",
+        "--out",
+        tmp.path().join("a").to_str().unwrap(),
+    ]);
+    assert!(again.contains("card.json"), "{again}");
+}
