@@ -127,13 +127,13 @@ impl LearnSizes {
             }
         } else {
             LearnSizes {
-                seg_scenes: 160,
+                seg_scenes: 320,
                 pose_per_view: 12,
                 pose_size: 320,
                 scene,
                 bin_backgrounds: 12,
                 seg_epochs: 40,
-                seg_minutes: Some(2.5),
+                seg_minutes: Some(3.75),
                 seg_batch: 8,
                 pose_epochs: 6,
                 pose_px,

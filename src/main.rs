@@ -121,7 +121,7 @@ struct OnboardArgs {
     /// there.
     #[arg(long, default_value_t = 10.0)]
     settle: f64,
-    /// Segmentation time budget, minutes (default 2.5).
+    /// Segmentation time budget, minutes (default 3.75).
     #[arg(long)]
     seg_minutes: Option<f64>,
     #[command(flatten)]
