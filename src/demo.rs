@@ -85,7 +85,7 @@ fn bins(quick: bool) -> usize {
     if quick {
         2
     } else {
-        10
+        20
     }
 }
 
@@ -214,6 +214,7 @@ pub fn run_demo(o: &DemoOptions, say: &mut dyn FnMut(&str)) -> Result<DemoSummar
             seed: o.seed,
             quick: o.quick,
             seg_minutes: None,
+            old_share: None,
             backgrounds: o.backgrounds.clone(),
         },
         &mut |line| (stages.say)(line),

@@ -69,6 +69,14 @@ pub struct LearnSizes {
     /// The pose net's crop size (pixels).
     pub pose_px: u32,
     pub pose_batch: usize,
+    /// Onboarding (`--from`): the share of the scenes and pose samples without a new object
+    /// that each epoch also takes (thesis 7.2.1: the old data in reduced share).
+    #[serde(default = "default_old_share")]
+    pub old_share: f64,
+}
+
+fn default_old_share() -> f64 {
+    0.25
 }
 
 impl LearnSizes {
@@ -89,6 +97,7 @@ impl LearnSizes {
                 pose_epochs: 2,
                 pose_px: 32,
                 pose_batch: 8,
+                old_share: 0.25,
             }
         } else {
             LearnSizes {
@@ -103,6 +112,7 @@ impl LearnSizes {
                 pose_epochs: 8,
                 pose_px: 96,
                 pose_batch: 32,
+                old_share: 0.25,
             }
         }
     }
@@ -124,6 +134,7 @@ impl LearnSizes {
                 pose_epochs: 2,
                 pose_px,
                 pose_batch: 8,
+                old_share: 0.25,
             }
         } else {
             LearnSizes {
@@ -138,6 +149,7 @@ impl LearnSizes {
                 pose_epochs: 6,
                 pose_px,
                 pose_batch: 32,
+                old_share: 0.25,
             }
         }
     }
@@ -192,6 +204,7 @@ pub fn learn(run: &LearnRun, stages: &mut Stages) -> Result<()> {
         minutes: sizes.seg_minutes,
         batch: sizes.seg_batch,
         from: run.from.map(Path::to_path_buf),
+        old_share: sizes.old_share,
         ..SegTrainConfig::default()
     };
     train_seg(data, nets, &seg, &Quiet)
@@ -204,6 +217,7 @@ pub fn learn(run: &LearnRun, stages: &mut Stages) -> Result<()> {
         input_px: sizes.pose_px,
         batch: sizes.pose_batch,
         from: run.from.map(Path::to_path_buf),
+        old_share: sizes.old_share,
         ..PoseTrainConfig::default()
     };
     train_pose(data, nets, nets, &pose, &Quiet)

@@ -124,6 +124,10 @@ struct OnboardArgs {
     /// Segmentation time budget, minutes (default 3.75).
     #[arg(long)]
     seg_minutes: Option<f64>,
+    /// Share of the old objects' scenes and pose samples (those without a new object) each
+    /// epoch also takes (default 0.25).
+    #[arg(long)]
+    old_share: Option<f64>,
     #[command(flatten)]
     learn: LearnArgs,
 }
@@ -781,6 +785,7 @@ fn onboard(a: OnboardArgs) -> Result<()> {
         seed: a.learn.seed,
         quick: a.learn.quick,
         seg_minutes: a.seg_minutes,
+        old_share: a.old_share,
         backgrounds: a.learn.backgrounds,
     };
     let r = kreisel::onboard::onboard(&options, &mut |line| eprintln!("{line}"))?;

@@ -67,6 +67,8 @@ pub struct OnboardOptions {
     pub quick: bool,
     /// Overrides the segmentation time budget.
     pub seg_minutes: Option<f64>,
+    /// Overrides the share of old data per epoch ([`LearnSizes::old_share`]).
+    pub old_share: Option<f64>,
     pub backgrounds: Vec<PathBuf>,
 }
 
@@ -265,6 +267,12 @@ pub fn onboard(o: &OnboardOptions, say: &mut dyn FnMut(&str)) -> Result<OnboardR
             bail!("--seg-minutes: must be above 0");
         }
         sizes.seg_minutes = Some(m);
+    }
+    if let Some(share) = o.old_share {
+        if !(0.0..=1.0).contains(&share) {
+            bail!("--old-share {share}: must be in [0, 1]");
+        }
+        sizes.old_share = share;
     }
     // The given captures are checked whole before anything is built.
     let mut captures: Vec<NewCapture> = Vec::new();

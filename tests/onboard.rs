@@ -188,6 +188,28 @@ fn a_killed_onboarding_leaves_no_complete_looking_nets_and_resumes() {
     // A finished onboarding is not overwritten.
     let e = run_err(&args.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(e.contains("onboard.json"), "{e}");
+
+    // The onboarded nets are a starting point like the zoo: one more object onto them, with
+    // the object model the first onboarding kept.
+    let cap2 = tmp.path().join("cap_dumbbell");
+    capture("dumbbell", &cap2);
+    let out2 = tmp.path().join("nets2");
+    let mut all = models.clone();
+    all.push(out.join("work/objects/brush"));
+    let mut args2 = onboard_args(&out, &all, &out2);
+    args2.extend(["--new".to_string(), cap2.display().to_string()]);
+    run_ok(&args2.iter().map(String::as_str).collect::<Vec<_>>());
+    let seg = json(&out2.join("seg_net.json"));
+    assert_eq!(
+        seg["classes"],
+        serde_json::json!([
+            "background",
+            "spray_bottle",
+            "paper_roll",
+            "brush",
+            "dumbbell"
+        ])
+    );
 }
 
 #[test]
@@ -260,6 +282,11 @@ fn bad_onboarding_input_is_refused_before_anything_long_starts() {
     a.extend(["--new".to_string(), cap.display().to_string()]);
     let e = run_err(&a.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(e.contains("pose_net.json") && e.contains("kettle"), "{e}");
+    // Settings out of range.
+    let e = run(models, &[&cap], &["--old-share", "2"]);
+    assert!(e.contains("--old-share 2"), "{e}");
+    let e = run(models, &[&cap], &["--seg-minutes", "0"]);
+    assert!(e.contains("--seg-minutes"), "{e}");
     // No new captures at all.
     let e = run(models, &[], &[]);
     assert!(e.contains("--new") && e.contains("--watch"), "{e}");
