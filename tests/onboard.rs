@@ -102,17 +102,7 @@ fn onboarding_picks_up_captures_as_they_complete_and_grows_both_nets() {
         serde_json::json!(["spray_bottle", "paper_roll"])
     );
     assert_eq!(r["new"], serde_json::json!(["brush", "dumbbell"]));
-    let seg = json(&out.join("seg_net.json"));
-    assert_eq!(
-        seg["classes"],
-        serde_json::json!([
-            "background",
-            "spray_bottle",
-            "paper_roll",
-            "brush",
-            "dumbbell"
-        ])
-    );
+    assert_five_classes(&out);
     let pose = json(&out.join("pose_net.json"));
     let names: Vec<&str> = pose["spec"]["objects"]
         .as_array()
@@ -199,17 +189,7 @@ fn a_killed_onboarding_leaves_no_complete_looking_nets_and_resumes() {
     let mut args2 = onboard_args(&out, &all, &out2);
     args2.extend(["--new".to_string(), cap2.display().to_string()]);
     run_ok(&args2.iter().map(String::as_str).collect::<Vec<_>>());
-    let seg = json(&out2.join("seg_net.json"));
-    assert_eq!(
-        seg["classes"],
-        serde_json::json!([
-            "background",
-            "spray_bottle",
-            "paper_roll",
-            "brush",
-            "dumbbell"
-        ])
-    );
+    assert_five_classes(&out2);
 }
 
 #[test]
@@ -291,6 +271,24 @@ fn bad_onboarding_input_is_refused_before_anything_long_starts() {
     let e = run(models, &[], &[]);
     assert!(e.contains("--new") && e.contains("--watch"), "{e}");
     assert!(!out.exists(), "nothing written for refused input");
+}
+
+/// The segmentation net in `nets` knows the zoo's two objects, then brush and dumbbell.
+fn assert_five_classes(nets: &Path) {
+    let seg = json(&nets.join("seg_net.json"));
+    let want = [
+        "background",
+        "spray_bottle",
+        "paper_roll",
+        "brush",
+        "dumbbell",
+    ];
+    assert_eq!(
+        seg["classes"],
+        serde_json::json!(want),
+        "{}",
+        nets.display()
+    );
 }
 
 fn copy_dir(from: &Path, to: &Path) {
