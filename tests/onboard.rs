@@ -15,33 +15,71 @@ use std::process::Stdio;
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
-/// A quick zoo of two objects, made once for this file's tests (under cargo's temporary
-/// folder for integration tests): `(zoo, its object models)`.
+/// `kreisel zoo make --quick` of spray_bottle and paper_roll into `root/{zoo,work}`: `(zoo,
+/// its object models)`.
+fn make_zoo(root: &Path) -> (PathBuf, Vec<PathBuf>) {
+    if root.exists() {
+        std::fs::remove_dir_all(root).unwrap();
+    }
+    let (zoo, work) = (root.join("zoo"), root.join("work"));
+    run_ok(&[
+        "zoo",
+        "make",
+        "--quick",
+        "--known",
+        "spray_bottle,paper_roll",
+        "--out",
+        zoo.to_str().unwrap(),
+        "--work",
+        work.to_str().unwrap(),
+    ]);
+    let models = ["spray_bottle", "paper_roll"]
+        .iter()
+        .map(|n| work.join("models").join(n))
+        .collect();
+    (zoo, models)
+}
+
+/// The quick zoo, made once for this file's tests (under cargo's temporary folder for
+/// integration tests).
 fn zoo() -> &'static (PathBuf, Vec<PathBuf>) {
     static ZOO: OnceLock<(PathBuf, Vec<PathBuf>)> = OnceLock::new();
-    ZOO.get_or_init(|| {
-        let root = Path::new(env!("CARGO_TARGET_TMPDIR")).join("onboard_zoo");
-        if root.exists() {
-            std::fs::remove_dir_all(&root).unwrap();
-        }
-        let (zoo, work) = (root.join("zoo"), root.join("work"));
-        run_ok(&[
-            "zoo",
-            "make",
-            "--quick",
-            "--known",
-            "spray_bottle,paper_roll",
-            "--out",
-            zoo.to_str().unwrap(),
-            "--work",
-            work.to_str().unwrap(),
-        ]);
-        let models = ["spray_bottle", "paper_roll"]
+    ZOO.get_or_init(|| make_zoo(&Path::new(env!("CARGO_TARGET_TMPDIR")).join("onboard_zoo")))
+}
+
+/// The card's command reproduces its nets bit for bit: the same command again gives
+/// byte-identical ONNX files and identical figures (the full-size command, 22 minutes, was
+/// checked the same way: `BENCHMARKS.md` "Demo"). An existing zoo is not overwritten.
+#[test]
+fn the_zoo_command_reproduces_its_nets() {
+    let (a, _) = zoo();
+    let tmp = tempfile::tempdir().unwrap();
+    let (b, _) = make_zoo(&tmp.path().join("again"));
+    let (a, b) = (
+        kreisel::zoo::load_zoo(a).unwrap().card,
+        kreisel::zoo::load_zoo(&b).unwrap().card,
+    );
+    let sha = |c: &kreisel::zoo::ZooCard, n: &str| {
+        c.files
             .iter()
-            .map(|n| work.join("models").join(n))
-            .collect();
-        (zoo, models)
-    })
+            .find(|f| f.name == n)
+            .map(|f| f.sha256.clone())
+            .unwrap()
+    };
+    for n in ["seg.onnx", "pose.onnx"] {
+        assert_eq!(sha(&a, n), sha(&b, n), "{n}");
+    }
+    assert_eq!(a.eval.per_class_iou, b.eval.per_class_iou);
+    assert_eq!(a.eval.overall, b.eval.overall);
+    assert_eq!(a.known, ["spray_bottle", "paper_roll"]);
+    let again = run_err(&[
+        "zoo",
+        "make",
+        "--quick",
+        "--out",
+        tmp.path().join("again/zoo").to_str().unwrap(),
+    ]);
+    assert!(again.contains("card.json"), "{again}");
 }
 
 /// A quick simulated capture of `object` into `dir` (as the rig does it).

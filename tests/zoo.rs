@@ -1,11 +1,7 @@
-//! The shipped default nets (`models/zoo`): their files match their card, they still meet the
-//! card's figures on fresh rendered bin scenes, and `kreisel zoo make` (the card's command)
-//! reproduces its nets bit for bit.
-//!
-//! The full-size command takes about 20 minutes on two cores, too long for a test; its quick
-//! version runs the same code (same stages, same seeds, smaller sizes) twice here and must give
-//! byte-identical ONNX files and identical figures — so the card's command, run again, makes
-//! the shipped nets again. `BENCHMARKS.md` records the full run.
+//! The shipped default nets (`models/zoo`): their files match their card, and they still meet
+//! the card's figures on fresh rendered bin scenes. That the card's command reproduces them bit
+//! for bit is tested in `tests/onboard.rs` (its quick version, run twice) and was checked at
+//! full size (`BENCHMARKS.md` "Demo").
 
 mod common;
 
@@ -78,52 +74,4 @@ fn the_shipped_nets_still_meet_their_card_on_fresh_bin_scenes() {
         recall >= card_recall - 0.2,
         "ADD(-S) recall {recall}, the card says {card_recall}"
     );
-}
-
-#[test]
-fn the_zoo_command_reproduces_its_nets() {
-    let tmp = tempfile::tempdir().unwrap();
-    let make = |name: &str| {
-        let (out, work) = (
-            tmp.path().join(name),
-            tmp.path().join(format!("{name}_work")),
-        );
-        run_ok(&[
-            "zoo",
-            "make",
-            "--quick",
-            "--known",
-            "epsom_salts,brush",
-            "--seed",
-            "9",
-            "--out",
-            out.to_str().unwrap(),
-            "--work",
-            work.to_str().unwrap(),
-        ]);
-        load_zoo(&out).unwrap().card
-    };
-    let (a, b) = (make("a"), make("b"));
-    let sha = |c: &kreisel::zoo::ZooCard, n: &str| {
-        c.files
-            .iter()
-            .find(|f| f.name == n)
-            .map(|f| f.sha256.clone())
-            .unwrap()
-    };
-    for n in ["seg.onnx", "pose.onnx"] {
-        assert_eq!(sha(&a, n), sha(&b, n), "{n}");
-    }
-    assert_eq!(a.eval.per_class_iou, b.eval.per_class_iou);
-    assert_eq!(a.eval.overall, b.eval.overall);
-    assert_eq!(a.known, ["epsom_salts", "brush"]);
-    // An existing zoo is not overwritten.
-    let again = common::run_err(&[
-        "zoo",
-        "make",
-        "--quick",
-        "--out",
-        tmp.path().join("a").to_str().unwrap(),
-    ]);
-    assert!(again.contains("card.json"), "{again}");
 }
