@@ -245,13 +245,10 @@ pub const DEPLOYED: [&str; 10] = [
 /// Copies the deployed files of the nets folder `from` into `to`, each atomically, in the
 /// order of [`DEPLOYED`]; files a net folder may lack (curves) are skipped. Returns the names
 /// copied.
-pub fn deploy(from: &Path, to: &Path, skip: &[&str]) -> Result<Vec<String>> {
+pub fn deploy(from: &Path, to: &Path) -> Result<Vec<String>> {
     std::fs::create_dir_all(to).with_context(|| format!("create {}", to.display()))?;
     let mut copied = Vec::new();
     for name in DEPLOYED {
-        if skip.contains(&name) {
-            continue;
-        }
         let src = from.join(name);
         if !src.is_file() {
             if name.ends_with(".png") {
@@ -281,7 +278,7 @@ mod tests {
                 std::fs::write(from.join(name), name).unwrap();
             }
         }
-        let copied = deploy(&from, &to, &[]).unwrap();
+        let copied = deploy(&from, &to).unwrap();
         assert_eq!(copied.last().map(String::as_str), Some("seg.onnx"));
         assert!(!copied.contains(&"pose_curves.png".to_string()));
         assert_eq!(
@@ -297,7 +294,7 @@ mod tests {
 
         std::fs::remove_file(from.join("pose.onnx")).unwrap();
         let other = tmp.path().join("other");
-        let e = deploy(&from, &other, &[]).unwrap_err().to_string();
+        let e = deploy(&from, &other).unwrap_err().to_string();
         assert!(e.contains("pose.onnx") && e.contains("missing"), "{e}");
         assert!(
             !other.join("seg.onnx").exists(),

@@ -99,8 +99,9 @@ pub struct OnboardReport {
     pub files: Vec<String>,
 }
 
-/// The classes of a nets folder, its two files agreeing.
-pub fn nets_classes(nets: &Path) -> Result<Vec<String>> {
+/// The two descriptions of a nets folder (`seg_net.json`, `pose_net.json`), read once and
+/// checked to agree, with the weights a growing run needs beside them.
+pub fn read_nets(nets: &Path) -> Result<(SegNetConfig, PoseNetFile)> {
     let seg_path = nets.join("seg_net.json");
     let seg: SegNetConfig = kreisel_hal::fsutil::read_json(&seg_path)
         .with_context(|| format!("--models {}: read seg_net.json", nets.display()))?;
@@ -124,7 +125,7 @@ pub fn nets_classes(nets: &Path) -> Result<Vec<String>> {
             );
         }
     }
-    Ok(seg.classes[1..].to_vec())
+    Ok((seg, pose))
 }
 
 /// The name of the object model in `dir` (`model.json`'s `name`).
@@ -226,14 +227,13 @@ fn unix_s(t: SystemTime) -> f64 {
 
 /// `kreisel onboard` (see the module docs); `say` hears one line per stage.
 pub fn onboard(o: &OnboardOptions, say: &mut dyn FnMut(&str)) -> Result<OnboardReport> {
-    let known = nets_classes(&o.models)?;
+    let (seg, pose) = read_nets(&o.models)?;
+    let known = seg.classes[1..].to_vec();
     let known_models = order_models(&known, &o.objects, &o.models)?;
     if o.new.is_empty() && o.watch.is_none() {
         bail!("give the new objects' captures (--new CAPTURE_DIR… or --watch DIR)");
     }
-    if o.out.canonicalize().ok().is_some()
-        && o.out.canonicalize().ok() == o.models.canonicalize().ok()
-    {
+    if matches!((o.out.canonicalize(), o.models.canonicalize()), (Ok(a), Ok(b)) if a == b) {
         bail!("--out {}: the nets started from are there", o.out.display());
     }
     if o.out.join("onboard.json").exists() {
@@ -255,8 +255,6 @@ pub fn onboard(o: &OnboardOptions, say: &mut dyn FnMut(&str)) -> Result<OnboardR
             bail!("--backgrounds {}: not a folder", d.display());
         }
     }
-    let seg: SegNetConfig = kreisel_hal::fsutil::read_json(&o.models.join("seg_net.json"))?;
-    let pose: PoseNetFile = kreisel_hal::fsutil::read_json(&o.models.join("pose_net.json"))?;
     let mut sizes = LearnSizes::onboard(
         o.quick,
         (seg.input.width, seg.input.height),
@@ -330,7 +328,7 @@ pub fn onboard(o: &OnboardOptions, say: &mut dyn FnMut(&str)) -> Result<OnboardR
         &mut stages,
     )?;
     let t = Instant::now();
-    let files = deploy(&nets, &o.out, &[])?;
+    let files = deploy(&nets, &o.out)?;
     let deployed = SystemTime::now();
     stages.record("onboard: deploy".into(), t);
     let seg_val_miou =

@@ -194,7 +194,7 @@ pub fn make_zoo(o: &ZooOptions, say: &mut dyn FnMut(&str)) -> Result<MadeZoo> {
     stages.record("card: evaluation on fresh bin scenes".into(), t);
 
     std::fs::create_dir_all(&o.out).with_context(|| format!("create {}", o.out.display()))?;
-    let mut names = deploy(&nets, &o.out, &[])?;
+    let mut names = deploy(&nets, &o.out)?;
     if let Some(sheet) = sheet {
         kreisel_hal::fsutil::write_png_atomic(&o.out.join("eval_examples.png"), &sheet)?;
         names.push("eval_examples.png".into());
