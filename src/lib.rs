@@ -5,8 +5,9 @@
 //! real devices) with its operator ([`workstation`]); the simulated rig's captures and object
 //! models ([`rig`]); one learning run and the stages' times ([`learn`]); the default nets
 //! ([`zoo`]); new objects learnt onto trained nets ([`onboard`]); the thesis's scenario end to
-//! end ([`demo`]).
+//! end ([`demo`]); the operator's web page over a data folder ([`console`]).
 
+pub mod console;
 pub mod demo;
 pub mod learn;
 pub mod onboard;

@@ -50,6 +50,35 @@ enum Command {
     /// The default nets (`models/zoo`).
     #[command(subcommand)]
     Zoo(ZooCommand),
+    /// The operator's web page over a data folder: devices, captures (start, pause, resume),
+    /// background subtraction, alignment, training curves, perception overlays. Serves on
+    /// 127.0.0.1 and prints the URL; only `--data` is reachable from it.
+    Console(ConsoleArgs),
+}
+
+#[derive(Args)]
+struct ConsoleArgs {
+    /// The data folder (captures, object models, nets, outputs); nothing outside it is read or
+    /// written.
+    #[arg(long)]
+    data: PathBuf,
+    /// Port on 127.0.0.1 (0: any free one).
+    #[arg(long, default_value_t = 7878)]
+    port: u16,
+    /// Address to bind; anything but a loopback address exposes the rig to the network.
+    #[arg(long, default_value = "127.0.0.1")]
+    bind: std::net::IpAddr,
+    /// Drive the simulated rig (SR300, D3400 and turntable firmware on a pseudo-terminal).
+    #[arg(long)]
+    sim: bool,
+    /// Width of the simulated DSLR stills.
+    #[arg(long, default_value_t = 1200)]
+    still_width: u32,
+    /// Run the simulated clock at this multiple of real time (default: as fast as possible).
+    #[arg(long)]
+    sim_speed: Option<f64>,
+    #[command(flatten)]
+    devices: RealRigArgs,
 }
 
 #[derive(Subcommand)]
@@ -416,7 +445,8 @@ struct ModelArgs {
     /// Where the object model goes.
     #[arg(long)]
     out: PathBuf,
-    /// Mask settings (JSON; see trainer/src/mask/settings.rs); default: automatic.
+    /// Mask settings (JSON; see trainer/src/mask/settings.rs); default: the capture's own
+    /// `mask_settings.json` (written by `kreisel console`) if it has one, else automatic.
     #[arg(long)]
     mask_settings: Option<PathBuf>,
     /// The operator's SR300 threshold (instead of the automatic one).
@@ -426,7 +456,8 @@ struct ModelArgs {
     #[arg(long, value_enum)]
     shape: Option<ShapeArg>,
     /// The operator's transforms between sequences (JSON: {"seq0_from_seq": {"1": pose}}),
-    /// which win over the automatic alignment.
+    /// which win over the automatic alignment; default: the capture's own
+    /// `alignment_overrides.json` (written by `kreisel console`) if it has one.
     #[arg(long)]
     alignment: Option<PathBuf>,
 }
@@ -714,6 +745,7 @@ fn main() {
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Rig(RigCommand::Capture(a)) => capture(a),
+        Command::Console(a) => console(a),
         Command::Rig(RigCommand::Render(a)) => render(a),
         Command::Rig(RigCommand::Calibrate(a)) => calibrate(a),
         Command::Rig(RigCommand::Turntable(a)) => turntable(a),
@@ -833,6 +865,21 @@ fn zoo_check(a: ZooCheckArgs) -> Result<()> {
     print!("{}", kreisel::zoo::card_markdown(&zoo.card));
     println!("{}: every file matches its card", dir.display());
     Ok(())
+}
+
+fn console(a: ConsoleArgs) -> Result<()> {
+    let sim = SimArgs {
+        sim: a.sim,
+        object: None,
+        seed: 0,
+        still_width: a.still_width,
+        sim_speed: a.sim_speed,
+    };
+    kreisel::console::serve(kreisel::console::ConsoleOptions {
+        data: a.data,
+        addr: std::net::SocketAddr::new(a.bind, a.port),
+        rig: sim.choice(&a.devices)?,
+    })
 }
 
 fn capture(a: CaptureArgs) -> Result<()> {
@@ -955,13 +1002,12 @@ fn render(a: RenderArgs) -> Result<()> {
 
 fn train_model(a: ModelArgs) -> Result<()> {
     use kreisel_trainer::mask::MaskSettings;
+    // The capture's own operator files (from `kreisel console`) first; flags win over them.
+    let mut options = kreisel_trainer::object_model::ObjectModelOptions::of_capture(&a.capture)
+        .with_context(|| format!("the operator's settings in {}", a.capture.display()))?;
     let mut masks = match &a.mask_settings {
-        Some(p) => {
-            let bytes = std::fs::read(p).with_context(|| format!("reading {}", p.display()))?;
-            serde_json::from_slice::<MaskSettings>(&bytes)
-                .with_context(|| format!("{}: not mask settings", p.display()))?
-        }
-        None => MaskSettings::default(),
+        Some(p) => MaskSettings::load(p)?,
+        None => options.masks.clone(),
     };
     if let Some(t) = a.threshold {
         masks.threshold = Some(t);
@@ -969,11 +1015,10 @@ fn train_model(a: ModelArgs) -> Result<()> {
     if let Some(shape) = a.shape {
         masks.shape = shape.into();
     }
-    let options = kreisel_trainer::object_model::ObjectModelOptions {
-        masks,
-        alignment_overrides: a.alignment.clone(),
-        symmetry: None,
-    };
+    options.masks = masks;
+    if let Some(p) = &a.alignment {
+        options.alignment_overrides = Some(p.clone());
+    }
     eprintln!("building the object model of {} …", a.capture.display());
     let report = kreisel_trainer::object_model::build_object_model(&a.capture, &a.out, &options)
         .with_context(|| format!("object model of {}", a.capture.display()))?;

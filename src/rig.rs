@@ -136,7 +136,9 @@ pub fn model_of(cap: &Path, model: &Path) -> Result<()> {
     if model.exists() {
         std::fs::remove_dir_all(model).with_context(|| format!("remove {}", model.display()))?;
     }
-    build_object_model(cap, model, &ObjectModelOptions::default())
+    let options = ObjectModelOptions::of_capture(cap)
+        .with_context(|| format!("the operator's settings in {}", cap.display()))?;
+    build_object_model(cap, model, &options)
         .with_context(|| format!("object model of {}", cap.display()))?;
     Ok(())
 }

@@ -15,6 +15,8 @@ use kreisel_hal::geometry::PoseRecord;
 use kreisel_hal::rig::{Operator, Rig};
 use std::f64::consts::TAU;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 
 /// What a capture is asked to do.
@@ -23,7 +25,8 @@ pub struct CaptureConfig {
     /// Object name recorded in the folder (the class name later stages use).
     pub object: String,
     /// What the simulated object was loaded from (object file or mesh path), recorded as
-    /// `object_source`; `None` for a procedural object or a real rig.
+    /// `object_source`; `None` for a procedural object recorded under its own name or a real
+    /// rig (a procedural object under another class name records its procedural name).
     pub object_source: Option<String>,
     /// Problems met loading the object that did not stop the capture, recorded in
     /// `session.json`.
@@ -44,6 +47,10 @@ pub struct CaptureConfig {
     pub seed: Option<u64>,
     /// Where the calibration the poses come from is taken from.
     pub calibration: CalibrationSource,
+    /// Set by another thread to stop the capture before its next stop (a pause): the stops
+    /// already on disk stay, [`run_capture`] returns [`HalError::Interrupted`], and running it
+    /// again resumes. `None`: the capture runs to its end.
+    pub interrupt: Option<Arc<AtomicBool>>,
 }
 
 /// Where a capture's calibration comes from. Whichever it is, the capture folder keeps a copy
@@ -76,6 +83,7 @@ impl Default for CaptureConfig {
             force: false,
             seed: None,
             calibration: CalibrationSource::None,
+            interrupt: None,
         }
     }
 }
@@ -185,6 +193,18 @@ pub fn run_capture(
         operator.place_object(sequence, resuming)?;
         progress(&Progress::Sequence { sequence });
         for stop in missing {
+            if config
+                .interrupt
+                .as_ref()
+                .is_some_and(|f| f.load(Ordering::SeqCst))
+            {
+                rig.rgbd.stop()?;
+                return Err(HalError::Interrupted {
+                    what: format!("capture into {}", out.display()),
+                    done: CaptureFolder::open(out)?.frames()?.len() as u32,
+                    total,
+                });
+            }
             let commanded = TAU * stop as f64 / config.stops as f64;
             let reached = rig.turntable.rotate_to(commanded)?;
             rig.clock.sleep(config.settle);

@@ -22,12 +22,17 @@
 //!                              of `--calibration FILE`, or made by a calibration turn of the
 //!                              empty turntable at the start), rgbd_axis.png, still_axis.png
 //!   capture.json               written when the capture is complete ([`CaptureSummary`])
+//!   mask_settings.json         optional, the operator's: mask threshold and shape (written by
+//!                              `kreisel console`; format in kreisel-trainer's `mask::settings`)
+//!   alignment_overrides.json   optional, the operator's: sequence transforms (the console;
+//!                              format in kreisel-trainer's `align::Overrides`)
 //! ```
 //!
 //! Every file is written atomically, and a stop's `frame.json` is written after its images and
 //! ground truth: a stop is captured exactly when its `frame.json` exists. A capture killed or
 //! interrupted by an unplugged device resumes by re-running the same command: stops with a
-//! `frame.json` are kept, the rest are shot. A finished capture, or one made with other
+//! `frame.json` are kept, the rest are shot (a pause, `CaptureConfig::interrupt` in
+//! kreisel-capture, is such an interruption on purpose). A finished capture, or one made with other
 //! settings, is never overwritten without `--force`.
 
 //! The capture folder's records and its reading and validation.

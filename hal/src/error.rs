@@ -70,6 +70,10 @@ pub enum HalError {
     /// A capture folder that cannot be written or resumed as asked.
     #[error("capture `{}`: {reason}", path.display())]
     Capture { path: PathBuf, reason: String },
+    /// Work stopped because its caller asked it to (a paused capture); what is on disk is
+    /// kept, and running it again resumes it.
+    #[error("{what}: interrupted on request after {done} of {total}; run it again to resume")]
+    Interrupted { what: String, done: u32, total: u32 },
 }
 
 /// An error and its causes as one line, `outer: cause: cause` (what `{e:#}` prints at the

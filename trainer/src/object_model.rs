@@ -25,6 +25,12 @@
 //!                         where the capture has it)
 //! ```
 //!
+//! The operator's choices, when there are any, live in the capture folder beside what the
+//! rig wrote: `mask_settings.json` ([`OPERATOR_MASK_SETTINGS`]) and `alignment_overrides.json`
+//! ([`OPERATOR_ALIGNMENT`]), both written by `kreisel console` or by hand, and taken up by
+//! [`ObjectModelOptions::of_capture`] (so `kreisel train model`, `kreisel onboard` and the
+//! console build the same model from the same folder).
+//!
 //! The object frame is the alignment's (see [`crate::align`]): the base frame at the first stop
 //! of sequence 0. A view of sequence `s` at turntable angle θ sees the object at
 //! `camera_from_object = camera_from_base · base_from_turntable(θ) · (object_from_seq0 · seq0_from_seq_s)⁻¹`.
@@ -141,6 +147,41 @@ pub struct ObjectModelOptions {
     /// The operator's symmetry declaration; `None`: from the object file of the capture's
     /// object if there is one.
     pub symmetry: Option<Symmetry>,
+}
+
+/// The operator's mask settings in a capture folder ([`MaskSettings`] as JSON), written by
+/// `kreisel console` (or by hand); [`ObjectModelOptions::of_capture`] takes them up.
+pub const OPERATOR_MASK_SETTINGS: &str = "mask_settings.json";
+
+/// The operator's sequence transforms in a capture folder ([`align::Overrides`] as JSON),
+/// written by `kreisel console` (or by hand); [`ObjectModelOptions::of_capture`] takes them up.
+pub const OPERATOR_ALIGNMENT: &str = "alignment_overrides.json";
+
+impl ObjectModelOptions {
+    /// What a capture folder asks for: its operator's mask settings
+    /// ([`OPERATOR_MASK_SETTINGS`]) and sequence transforms ([`OPERATOR_ALIGNMENT`]) where it
+    /// holds them, the automatic defaults otherwise. A bad file is an error naming it and the
+    /// field, never silently ignored.
+    pub fn of_capture(capture_dir: &Path) -> Result<Self> {
+        let settings = capture_dir.join(OPERATOR_MASK_SETTINGS);
+        let masks = if settings.is_file() {
+            MaskSettings::load(&settings)?
+        } else {
+            MaskSettings::default()
+        };
+        let alignment = capture_dir.join(OPERATOR_ALIGNMENT);
+        let alignment_overrides = if alignment.is_file() {
+            align::Overrides::load(&alignment)?;
+            Some(alignment)
+        } else {
+            None
+        };
+        Ok(ObjectModelOptions {
+            masks,
+            alignment_overrides,
+            symmetry: None,
+        })
+    }
 }
 
 /// What the capture's object was loaded from: its recorded source (an object file or mesh),

@@ -109,9 +109,7 @@ pub fn mask_capture(
     let in_frame = |f: &StoredFrame, e: TrainError| TrainError::within(&f.dir, e);
 
     // The sample the automatic thresholds come from.
-    let n = frames.len();
-    let k = settings.sample_frames.min(n);
-    let sample: Vec<&StoredFrame> = (0..k).map(|i| &frames[i * n / k.max(1)]).collect();
+    let sample = sample_of(&frames, settings.sample_frames);
     let need_auto = settings.threshold.is_none() || settings.still_threshold.is_none();
     let fpr = settings.max_false_positive_rate;
     // SR300 first: the still's seeds come from the SR300's masks at its threshold.
@@ -129,13 +127,7 @@ pub fn mask_capture(
     };
     let rgbd_threshold = match settings.threshold {
         Some(t) => ThresholdChoice::operator(t),
-        None => {
-            let mut h = [[0u64; 256]; 3];
-            for (_, _, a) in &loaded {
-                add_rgbd_histograms(a, &mut h);
-            }
-            automatic_threshold(&h[0], &h[1], &h[2], fpr)
-        }
+        None => rgbd_choice(loaded.iter().map(|(_, _, a)| a), fpr),
     };
     let still_threshold = match settings.still_threshold {
         Some(t) => ThresholdChoice::operator(t),
@@ -186,6 +178,46 @@ pub fn mask_capture(
             sample_frames: sample.iter().map(|f| label(f)).collect(),
         },
     })
+}
+
+/// `k` frames spread evenly over `frames` (all of them when there are fewer).
+fn sample_of(frames: &[StoredFrame], k: usize) -> Vec<&StoredFrame> {
+    let n = frames.len();
+    let k = k.min(n);
+    (0..k).map(|i| &frames[i * n / k.max(1)]).collect()
+}
+
+/// The automatic SR300 threshold from the analyses of the sampled frames.
+fn rgbd_choice<'a>(analyses: impl Iterator<Item = &'a RgbdAnalysis>, fpr: f64) -> ThresholdChoice {
+    let mut h = [[0u64; 256]; 3];
+    for a in analyses {
+        add_rgbd_histograms(a, &mut h);
+    }
+    automatic_threshold(&h[0], &h[1], &h[2], fpr)
+}
+
+/// The SR300 threshold [`mask_capture`] would choose for `folder` when its settings give none
+/// (Otsu over `masker.settings.sample_frames` frames spread over the capture, checked against
+/// depth): what an operator sees before overruling it.
+pub fn automatic_rgbd_threshold(
+    folder: &CaptureFolder,
+    masker: &Masker,
+) -> Result<ThresholdChoice> {
+    let frames = folder.frames()?;
+    let sample = sample_of(&frames, masker.settings.sample_frames);
+    let analyses = sample
+        .par_iter()
+        .map(|f| -> Result<RgbdAnalysis> {
+            let stop = load_stop(f)?;
+            masker
+                .analyse_rgbd(&stop)
+                .map_err(|e| TrainError::within(&f.dir, e))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok(rgbd_choice(
+        analyses.iter(),
+        masker.settings.max_false_positive_rate,
+    ))
 }
 
 /// Where a stop's masks are written: `DIR/masks/seq_XX/stop_YYY/`.
