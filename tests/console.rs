@@ -687,6 +687,34 @@ fn the_page_drives_a_capture_masks_alignment_training_and_perception_on_the_simu
         "residual {residual} mm"
     );
     browser.screenshot("alignment");
+    // An entered transform, 2 cm off the automatic one, fits worse.
+    let t = browser.js("return document.getElementById('align-t').value");
+    let mut t: Vec<f64> = t
+        .as_str()
+        .unwrap()
+        .split(',')
+        .map(|v| v.trim().parse().unwrap())
+        .collect();
+    t[0] += 0.02;
+    browser.type_into(
+        "#align-t",
+        &t.iter()
+            .map(|v| format!("{v:.5}"))
+            .collect::<Vec<_>>()
+            .join(", "),
+    );
+    browser.click("#align-preview");
+    let worse = browser.wait(
+        "the entered transform's residual",
+        &format!("const r = document.getElementById('align-residual').textContent; return r !== '{residual:.3}' && r"),
+        60,
+    );
+    let worse: f64 = worse.as_str().unwrap().parse().unwrap_or(f64::INFINITY);
+    assert!(
+        worse > residual,
+        "2 cm off: residual {worse} mm, automatic {residual} mm"
+    );
+    browser.screenshot("alignment-entered");
     browser.click("#align-accept");
     browser.wait(
         "the accepted transform",
@@ -724,10 +752,60 @@ fn the_page_drives_a_capture_masks_alignment_training_and_perception_on_the_simu
         "capture",
         "masks",
         "alignment",
+        "alignment-entered",
         "training",
         "perception",
     ] {
         assert!(shots.join(format!("{view}.png")).is_file(), "{view}");
     }
     eprintln!("screenshots in {}", shots.display());
+}
+
+#[test]
+fn without_sim_the_console_reports_the_real_devices_it_cannot_open_and_refuses_to_capture() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut child = common::kreisel()
+        .args(["console", "--data"])
+        .arg(dir.path())
+        .args([
+            "--port",
+            "0",
+            "--turntable",
+            "serial:/dev/kreisel-no-such-port",
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let console = Console {
+        addr: line
+            .split("http://")
+            .nth(1)
+            .and_then(|r| r.split('/').next())
+            .unwrap()
+            .to_string(),
+        child,
+    };
+    let (status, v) = http_json(&console.addr, "GET", "/api/status", &Value::Null);
+    assert_eq!(status, 200);
+    assert_eq!(v["simulated"], false);
+    let devices = v["devices"].as_array().unwrap();
+    assert_eq!(devices.len(), 3);
+    for d in devices {
+        assert_eq!(d["simulated"], false, "{d}");
+        assert_eq!(d["ok"], false, "{d}");
+        let uri = d["uri"].as_str().unwrap();
+        assert!(
+            d["detail"].as_str().unwrap().contains(uri),
+            "the reason names the device: {d}"
+        );
+    }
+    // A real rig captures only with a calibration of the data folder.
+    let (status, _, body) = http(&console.addr, "POST", "/api/capture", br#"{"name": "cup"}"#);
+    assert_eq!(status, 409);
+    assert!(String::from_utf8_lossy(&body).contains("calibrate"));
 }
