@@ -292,37 +292,16 @@ fn bad_requests_get_a_4xx_with_a_message_and_never_crash_the_console() {
     let huge = vec![b' '; 8 << 20];
     let (status, _, _) = http(&a, "POST", "/api/capture", &huge);
     assert_eq!(status, 413, "an 8 MiB body");
-    // Nothing to pause, nobody to answer, unknown routes and methods.
-    assert_refused(
-        http(&a, "POST", "/api/capture/pause", b""),
-        409,
-        "no capture",
-        "pause",
-    );
-    assert_refused(
-        http(&a, "POST", "/api/operator/continue", b""),
-        409,
-        "operator",
-        "continue",
-    );
-    assert_refused(
-        http(&a, "GET", "/api/nothing", b""),
-        404,
-        "route",
-        "unknown route",
-    );
-    assert_refused(
-        http(&a, "DELETE", "/api/status", b""),
-        405,
-        "method",
-        "wrong method",
-    );
-    assert_refused(
-        http(&a, "GET", "/files/link", b""),
-        403,
-        "outside",
-        "a folder through a link",
-    );
+    // Nothing to pause, nobody to answer, unknown routes and methods, a folder through a link.
+    for (method, target, status, word) in [
+        ("POST", "/api/capture/pause", 409, "no capture"),
+        ("POST", "/api/operator/continue", 409, "operator"),
+        ("GET", "/api/nothing", 404, "route"),
+        ("DELETE", "/api/status", 405, "method"),
+        ("GET", "/files/link", 403, "outside"),
+    ] {
+        assert_refused(http(&a, method, target, b""), status, word, target);
+    }
 
     // Still serving, and nothing was written outside or inside.
     assert!(console.alive(), "the console died");

@@ -505,14 +505,31 @@ async fn start_capture(State(app): State<Arc<App>>, body: Bytes) -> ApiResult<Re
         r.name.clone()
     };
     config.calibration = calibration_for(&app, r.calibration_stops)?;
+    start_capture_job(&app, &loaded, r.seed, config, out, target)
+}
+
+/// Starts a capture job: 202 with the job.
+fn start_capture_job(
+    app: &App,
+    loaded: &str,
+    seed: u64,
+    config: CaptureConfig,
+    out: PathBuf,
+    target: String,
+) -> ApiResult<Response> {
     let view = app.jobs.capture(CaptureJob {
-        rig: rig_for(&app, &loaded, r.seed),
+        rig: rig_for(app, loaded, seed),
         config,
         out,
         target,
         data: app.root.path().to_path_buf(),
     })?;
-    Ok((StatusCode::ACCEPTED, Json(json!({ "job": view }))).into_response())
+    Ok(accepted(view))
+}
+
+/// 202 with the job just started.
+fn accepted(view: jobs::JobView) -> Response {
+    (StatusCode::ACCEPTED, Json(json!({ "job": view }))).into_response()
 }
 
 fn check_sizes(config: &CaptureConfig) -> ApiResult<()> {
@@ -592,25 +609,24 @@ async fn resume_capture(State(app): State<Arc<App>>, body: Bytes) -> ApiResult<R
     };
     let target = app.root.relative(&out).unwrap_or_else(|| r.capture.clone());
     app.masks.forget(&out);
-    let view = app.jobs.capture(CaptureJob {
-        rig: rig_for(&app, &loaded, seed),
-        config,
-        out,
-        target,
-        data: app.root.path().to_path_buf(),
-    })?;
-    Ok((StatusCode::ACCEPTED, Json(json!({ "job": view }))).into_response())
+    start_capture_job(&app, &loaded, seed, config, out, target)
 }
 
-/// A capture folder named by the page: inside the data folder, with a `session.json`.
-fn capture_dir(app: &App, rel: &str) -> ApiResult<PathBuf> {
-    let dir = app.root.existing("capture", rel)?;
-    if !dir.join("session.json").is_file() {
+/// A folder named by the page in the request field `field`: inside the data folder, holding
+/// `marker` (what makes it a `kind`).
+fn folder_with(app: &App, field: &str, rel: &str, marker: &str, kind: &str) -> ApiResult<PathBuf> {
+    let dir = app.root.existing(field, rel)?;
+    if !dir.join(marker).is_file() {
         return Err(ApiError::not_found(format!(
-            "`capture` = {rel:?}: not a capture folder (no session.json)"
+            "`{field}` = {rel:?}: not {kind} (no {marker})"
         )));
     }
     Ok(dir)
+}
+
+/// A capture folder named by the page.
+fn capture_dir(app: &App, rel: &str) -> ApiResult<PathBuf> {
+    folder_with(app, "capture", rel, "session.json", "a capture folder")
 }
 
 fn parse_shape(s: &str) -> ApiResult<MaskShape> {
@@ -745,19 +761,12 @@ async fn build_model(State(app): State<Arc<App>>, body: Bytes) -> ApiResult<Resp
         )));
     }
     app.align.forget(&out);
-    let view = app.jobs.model(capture, out, target)?;
-    Ok((StatusCode::ACCEPTED, Json(json!({ "job": view }))).into_response())
+    Ok(accepted(app.jobs.model(capture, out, target)?))
 }
 
 /// An object model folder named by the page.
 fn model_dir(app: &App, rel: &str) -> ApiResult<PathBuf> {
-    let dir = app.root.existing("model", rel)?;
-    if !dir.join("model.json").is_file() {
-        return Err(ApiError::not_found(format!(
-            "`model` = {rel:?}: not an object model (no model.json)"
-        )));
-    }
-    Ok(dir)
+    folder_with(app, "model", rel, "model.json", "an object model")
 }
 
 /// The capture a model records, confined to the data folder.
