@@ -71,6 +71,16 @@ fn train_seg_resumes_after_a_kill_and_writes_the_nets_folder() {
         !nets.join("seg.onnx").exists(),
         "a killed training exports nothing"
     );
+    // What the operator's console shows of a training in progress: its checkpoint's curve.
+    let live = kreisel::console::scan::training(&nets);
+    assert_eq!(live["running"], true, "{live}");
+    assert_eq!(live["seg"]["epoch"].as_u64(), Some(done_epochs), "{live}");
+    assert_eq!(
+        live["seg"]["curve"]["validations"].as_array().map(Vec::len),
+        killed["curve"]["validations"].as_array().map(Vec::len),
+        "{live}"
+    );
+    assert!(!live["seg"]["curve"]["loss"].as_array().unwrap().is_empty());
 
     // The same command with a budget of two epochs more resumes.
     let epochs = (done_epochs + 2).to_string();

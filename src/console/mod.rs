@@ -295,6 +295,11 @@ pub fn serve(options: ConsoleOptions) -> anyhow::Result<()> {
             .await
             .map_err(|e| anyhow::anyhow!("listening on {}: {e}", options.addr))?;
         let addr = listener.local_addr()?;
+        if !addr.ip().is_loopback() {
+            eprintln!(
+                "warning: listening on {addr}, not a loopback address: anyone who reaches it can drive the rig and read the data folder"
+            );
+        }
         println!(
             "kreisel console: http://{addr}/ (data folder {})",
             app.root.path().display()
