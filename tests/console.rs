@@ -593,6 +593,11 @@ fn the_page_drives_a_capture_masks_alignment_training_and_perception_on_the_simu
         "const i = document.getElementById('latest-frame'); return i.complete && i.naturalWidth > 0",
         30,
     );
+    browser.wait(
+        "the earlier frames beside it",
+        "return Array.from(document.querySelectorAll('#recent-frames img')).filter(i => i.complete && i.naturalWidth > 0).length >= 2",
+        30,
+    );
     browser.screenshot("capture");
 
     // Masks: the automatic threshold first, then the slider moved with the keyboard.
