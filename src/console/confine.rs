@@ -153,4 +153,39 @@ mod tests {
         assert_eq!(e.status, axum::http::StatusCode::FORBIDDEN);
         assert_eq!(root.relative(outside.path()), None);
     }
+
+    proptest::proptest! {
+        /// Whatever the page sends, a path that resolves is inside the data folder, also
+        /// after every link along it is followed.
+        #[test]
+        fn nothing_resolves_outside(parts in proptest::collection::vec(
+            proptest::prop_oneof![
+                proptest::strategy::Just("..".to_string()),
+                proptest::strategy::Just(".".to_string()),
+                proptest::strategy::Just("".to_string()),
+                proptest::strategy::Just("out".to_string()),
+                proptest::strategy::Just("in".to_string()),
+                proptest::strategy::Just("%2e%2e".to_string()),
+                "[a-z./\\\\]{1,6}",
+            ],
+            0..6,
+        ), leading_slash in proptest::bool::ANY) {
+            let dir = tempfile::tempdir().unwrap();
+            let outside = tempfile::tempdir().unwrap();
+            std::fs::create_dir_all(dir.path().join("in/deeper")).unwrap();
+            std::os::unix::fs::symlink(outside.path(), dir.path().join("out")).unwrap();
+            std::os::unix::fs::symlink(outside.path(), dir.path().join("in/out")).unwrap();
+            let root = DataRoot::open(dir.path()).unwrap();
+            let rel = format!("{}{}", if leading_slash { "/" } else { "" }, parts.join("/"));
+            if let Ok(p) = root.resolve("path", &rel) {
+                proptest::prop_assert!(p.starts_with(root.path()), "{rel:?} → {}", p.display());
+                let mut existing = p.clone();
+                while std::fs::symlink_metadata(&existing).is_err() {
+                    existing.pop();
+                }
+                let real = existing.canonicalize().unwrap();
+                proptest::prop_assert!(real.starts_with(root.path()), "{rel:?} → {}", real.display());
+            }
+        }
+    }
 }
