@@ -5,13 +5,14 @@
 //! on disk (running it again resumes it, as `kreisel rig capture` does), a finished one has its
 //! `capture.json`, and an object model is its folder.
 
+use super::confine::DataRoot;
 use super::ApiError;
 use crate::workstation::RigChoice;
 use kreisel_capture::session::{run_capture, CaptureConfig, Progress};
 use kreisel_hal::rig::Operator;
 use kreisel_hal::HalError;
 use serde::Serialize;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 
@@ -85,9 +86,7 @@ impl Job {
     }
 
     fn update(&self, f: impl FnOnce(&mut JobView)) {
-        if let Ok(mut v) = self.view.lock() {
-            f(&mut v);
-        }
+        f(&mut self.view.lock().unwrap_or_else(|p| p.into_inner()));
     }
 
     /// The job as the page sees it now.
@@ -228,7 +227,7 @@ pub struct CaptureJob {
     /// `out` relative to the data folder.
     pub target: String,
     /// The data folder (for the page's frame paths).
-    pub data: PathBuf,
+    pub data: DataRoot,
 }
 
 fn run(job: &Arc<Job>, mut request: CaptureJob) -> anyhow::Result<String> {
@@ -272,7 +271,7 @@ fn run(job: &Arc<Job>, mut request: CaptureJob) -> anyhow::Result<String> {
             let frame = out
                 .join(kreisel_hal::capture::stop_dir(*sequence, *stop))
                 .join("rgb.png");
-            let rel = relative_to(&data, &frame);
+            let rel = data.relative(&frame);
             job.update(|v| {
                 v.done += 1;
                 v.message = format!("sequence {sequence} stop {stop}");
@@ -291,16 +290,6 @@ fn run(job: &Arc<Job>, mut request: CaptureJob) -> anyhow::Result<String> {
         "captured {} pairs ({} discarded, largest kept dt {:.1} ms)",
         summary.matched_pairs, summary.discarded_pairs, summary.max_kept_dt_ms
     ))
-}
-
-fn relative_to(data: &Path, path: &Path) -> Option<String> {
-    let rel = path.strip_prefix(data).ok()?;
-    Some(
-        rel.components()
-            .map(|c| c.as_os_str().to_string_lossy().into_owned())
-            .collect::<Vec<_>>()
-            .join("/"),
-    )
 }
 
 /// Stands in for the simulated operator once it was taken out of the open rig.

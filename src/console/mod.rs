@@ -527,7 +527,7 @@ fn start_capture_job(
         config,
         out,
         target,
-        data: app.root.path().to_path_buf(),
+        data: app.root.clone(),
     })?;
     Ok(accepted(view))
 }
@@ -861,7 +861,7 @@ async fn alignment_save(State(app): State<Arc<App>>, body: Bytes) -> ApiResult<R
                 m.sequences()
             )));
         }
-        let (fit, _) = m.preview(r.sequence, r.seq0_from_seq.as_ref())?;
+        let (fit, _) = m.fit(r.sequence, r.seq0_from_seq.as_ref())?;
         let path = m.capture.join(OPERATOR_ALIGNMENT);
         let mut overrides = if path.is_file() {
             Overrides::load(&path).map_err(|e| ApiError::from_chain(&e))?

@@ -175,12 +175,8 @@ fn capture(dir: &Path, rel: &str) -> Value {
         "latest_frame": latest,
         "mask_settings": dir.join(kreisel_trainer::object_model::OPERATOR_MASK_SETTINGS).is_file(),
         "alignment_overrides": dir.join(kreisel_trainer::object_model::OPERATOR_ALIGNMENT).is_file(),
-        "modified": modified(&dir.join("session.json")).max(latest_time(dir)),
+        "modified": modified(&dir.join("session.json")).max(modified(&dir.join("capture.json"))),
     })
-}
-
-fn latest_time(dir: &Path) -> f64 {
-    modified(&dir.join("capture.json"))
 }
 
 /// `GET /api/training`: a nets folder's curves — the segmentation training's checkpoint

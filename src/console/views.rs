@@ -238,6 +238,8 @@ pub struct ModelClouds {
     /// The model's alignment (`alignment.json`).
     pub automatic: Vec<SequenceAlignment>,
     object_from_seq0: Pose,
+    /// Sequence 0 in the object frame, as every preview draws it.
+    reference: PointCloud,
 }
 
 /// What `POST /api/alignment/preview` measures for a transform.
@@ -309,12 +311,17 @@ impl AlignViews {
             .object_from_seq0
             .to_pose("object_from_seq0")
             .map_err(|e| ApiError::from_chain(&e))?;
+        let reference = clouds
+            .first()
+            .map(|c| c.transformed(&object_from_seq0))
+            .unwrap_or_default();
         let m = Arc::new(ModelClouds {
             capture,
             clouds,
             target,
             automatic: record.alignment.sequences.clone(),
             object_from_seq0,
+            reference,
         });
         self.lock().insert(dir.to_path_buf(), m.clone());
         Ok(m)
@@ -340,13 +347,12 @@ impl ModelClouds {
     }
 
     /// Sequence `sequence` under `seq0_from_seq` (the automatic one when `None`): its fit
-    /// against sequence 0 and both clouds drawn from the front, the side and above (sequence 0
-    /// tinted blue, the other orange).
-    pub fn preview(
+    /// against sequence 0 (residual and overlap), and the transform as a pose.
+    pub fn fit(
         &self,
         sequence: u32,
         seq0_from_seq: Option<&PoseRecord>,
-    ) -> Result<(Fit, RgbImage), ApiError> {
+    ) -> Result<(Fit, Pose), ApiError> {
         let cloud = self.clouds.get(sequence as usize).ok_or_else(|| {
             ApiError::not_found(format!(
                 "`sequence` = {sequence}: the model has sequences 0..{}",
@@ -378,9 +384,19 @@ impl ModelClouds {
                 .filter(|r| r.is_finite()),
             overlap: quality.map(|q| q.overlap).unwrap_or(0.0),
         };
-        let reference = self.clouds[0].transformed(&self.object_from_seq0);
-        let moved = cloud.transformed(&(self.object_from_seq0 * pose));
-        Ok((fit, draw_clouds(&reference, &moved)))
+        Ok((fit, pose))
+    }
+
+    /// [`ModelClouds::fit`], and both clouds drawn from the front, the side and above
+    /// (sequence 0 tinted blue, the other orange).
+    pub fn preview(
+        &self,
+        sequence: u32,
+        seq0_from_seq: Option<&PoseRecord>,
+    ) -> Result<(Fit, RgbImage), ApiError> {
+        let (fit, pose) = self.fit(sequence, seq0_from_seq)?;
+        let moved = self.clouds[sequence as usize].transformed(&(self.object_from_seq0 * pose));
+        Ok((fit, draw_clouds(&self.reference, &moved)))
     }
 }
 
