@@ -108,7 +108,7 @@ fn pose_training_learns_exports_and_grows() {
     seg_nets(&two, &seg);
 
     let nets = tmp.path().join("nets");
-    let r: PoseReport = train_pose(&two, &seg, &nets, &small(12), &Quiet).expect("pose training");
+    let r: PoseReport = train_pose(&two, &seg, &nets, &small(24), &Quiet).expect("pose training");
     let curve: Vec<_> = r
         .curve
         .iter()
@@ -118,7 +118,7 @@ fn pose_training_learns_exports_and_grows() {
         "{} epochs, {:.2} s each, {:.0} samples/s: curve {curve:?}",
         r.epochs, r.epoch_seconds, r.samples_per_s
     );
-    assert_eq!(r.curve.len(), 13, "the untrained head and every epoch");
+    assert_eq!(r.curve.len(), 25, "the untrained head and every epoch");
     let (first, last) = (&r.curve[1], r.curve.last().unwrap());
     assert!(
         last.train_loss.unwrap() < 0.6 * first.train_loss.unwrap(),
