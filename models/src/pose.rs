@@ -35,6 +35,19 @@ pub fn push_towards_red(rgb: [u8; 3]) -> [u8; 3] {
     ]
 }
 
+/// [`push_towards_red`] as a table per channel (`table[channel][value]`): the same values, for
+/// code that pushes whole crops.
+pub fn red_push_table() -> [[u8; 256]; 3] {
+    let mut t = [[0u8; 256]; 3];
+    for v in 0..=255u8 {
+        let p = push_towards_red([v, v, v]);
+        for c in 0..3 {
+            t[c][usize::from(v)] = p[c];
+        }
+    }
+    t
+}
+
 /// A pixel coordinate of a `size`-pixel crop (pixel-corner origin, `0..size`) as `[-1, 1]`.
 pub fn xy_to_unit(px: f64, size: u32) -> f64 {
     2.0 * px / size as f64 - 1.0
@@ -270,6 +283,25 @@ impl PoseSpec {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn red_push_table_is_push_towards_red() {
+        let t = red_push_table();
+        for r in (0..=255u8).step_by(3) {
+            for g in (0..=255u8).step_by(5) {
+                for b in (0..=255u8).step_by(7) {
+                    let want = push_towards_red([r, g, b]);
+                    let got = [
+                        t[0][usize::from(r)],
+                        t[1][usize::from(g)],
+                        t[2][usize::from(b)],
+                    ];
+                    assert_eq!(got, want, "{r} {g} {b}");
+                }
+            }
+        }
+        assert_eq!(push_towards_red([0, 255, 255]), [128, 128, 128]);
+    }
 
     #[test]
     fn red_shift_halves_the_way_to_red() {

@@ -1,7 +1,8 @@
-//! Where tract spends its time on a segmentation file: every node of the optimised plan timed
-//! over repeated runs, summed by operator, largest first.
+//! Where tract spends its time on a network file (`seg.onnx` by default, `--file pose.onnx`):
+//! every node of the optimised plan timed over repeated runs, summed by operator, largest first.
 //!
-//! `cargo bench -p kreisel-runtime --bench seg_profile -- [--models NETS_DIR] [--runs N] [--top K]`
+//! `cargo bench -p kreisel-runtime --bench seg_profile -- [--models NETS_DIR] [--file NAME]
+//! [--runs N] [--top K]`
 //! (`--models` defaults to `models/zoo`).
 
 use kreisel_models::onnx::INPUT_NAME;
@@ -23,8 +24,8 @@ fn main() -> TractResult<()> {
     let models = arg("--models").map_or(root.join("models/zoo"), PathBuf::from);
     let runs: usize = arg("--runs").and_then(|v| v.parse().ok()).unwrap_or(20);
     let top: usize = arg("--top").and_then(|v| v.parse().ok()).unwrap_or(25);
-    let path = models.join("seg.onnx");
-    let bytes = std::fs::read(&path).expect("seg.onnx");
+    let path = models.join(arg("--file").unwrap_or_else(|| "seg.onnx".into()));
+    let bytes = std::fs::read(&path).expect("the network file");
     let meta = kreisel_runtime::net::read_metadata(&path, &bytes).expect("metadata");
     let (w, h) = (meta.input.width as usize, meta.input.height as usize);
     let plan = tract_onnx::onnx()

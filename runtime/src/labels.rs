@@ -66,6 +66,9 @@ impl Axis {
     }
 }
 
+/// Frames with at least this many pixels are labelled on two threads.
+const PARALLEL_PIXELS: usize = 65_536;
+
 /// Scales a net-resolution label map to the frame, refining class boundaries.
 #[derive(Debug, Clone)]
 pub struct Upsampler {
@@ -103,10 +106,40 @@ impl Upsampler {
             return 0;
         }
         let classes = logits.len() / plane;
+        if fw * fh < PARALLEL_PIXELS || fh < 2 {
+            return self.band(logits, net_labels, classes, 0, out);
+        }
+        // Two bands of frame rows, one per thread.
+        let (top, bottom) = out.split_at_mut(fh / 2 * fw);
+        std::thread::scope(|scope| {
+            let lower = scope.spawn(|| self.band(logits, net_labels, classes, fh / 2, bottom));
+            let upper = self.band(logits, net_labels, classes, 0, top);
+            // A band's indices come from the axes' own tables: a panic there is a bug, and
+            // it stays one, as on one thread.
+            upper
+                + lower
+                    .join()
+                    .unwrap_or_else(|e| std::panic::resume_unwind(e))
+        })
+    }
+
+    /// Frame rows `first..` (as many as `out` holds) of [`Upsampler::run`]; returns the
+    /// boundary pixels among them.
+    fn band(
+        &self,
+        logits: &[f32],
+        net_labels: &[u8],
+        classes: usize,
+        first: usize,
+        out: &mut [u8],
+    ) -> usize {
+        let nw = self.net.0 as usize;
+        let fw = self.frame.0 as usize;
+        let plane = nw * self.net.1 as usize;
         let mut boundary = 0;
-        for fy in 0..fh {
+        for (i, row) in out.chunks_exact_mut(fw).enumerate() {
+            let fy = first + i;
             let (y0, y1, ty) = (self.y.lo[fy] as usize, self.y.hi[fy] as usize, self.y.t[fy]);
-            let row = &mut out[fy * fw..(fy + 1) * fw];
             for (fx, o) in row.iter_mut().enumerate() {
                 let (x0, x1, tx) = (self.x.lo[fx] as usize, self.x.hi[fx] as usize, self.x.t[fx]);
                 let idx = [y0 * nw + x0, y0 * nw + x1, y1 * nw + x0, y1 * nw + x1];
@@ -164,6 +197,29 @@ mod tests {
         let logits = [0.0, 0.0, f32::NAN, 1.0];
         argmax(&logits, 2, None, &mut out, &mut best);
         assert_eq!(out, [0, 1]);
+    }
+
+    #[test]
+    fn two_bands_label_as_one() {
+        let (nw, nh, fw, fh) = (40usize, 30usize, 320usize, 240usize);
+        assert!(fw * fh >= PARALLEL_PIXELS);
+        // Three classes whose logits are waves of different phase: many boundaries.
+        let logits: Vec<f32> = (0..3 * nw * nh)
+            .map(|i| {
+                let (c, p) = (i / (nw * nh), i % (nw * nh));
+                let (x, y) = ((p % nw) as f32, (p / nw) as f32);
+                (x * 0.4 + c as f32 * 2.1).sin() + (y * 0.3 - c as f32).cos()
+            })
+            .collect();
+        let (mut net, mut best) = (vec![0u8; nw * nh], vec![0f32; nw * nh]);
+        argmax(&logits, 3, None, &mut net, &mut best);
+        let up = Upsampler::new((nw as u32, nh as u32), (fw as u32, fh as u32));
+        let mut two = vec![0u8; fw * fh];
+        let b2 = up.run(&logits, &net, &mut two);
+        let mut one = vec![0u8; fw * fh];
+        let b1 = up.band(&logits, &net, 3, 0, &mut one);
+        assert_eq!((b1, &one), (b2, &two));
+        assert!(b2 > 1000, "{b2} boundary pixels");
     }
 
     #[test]

@@ -10,6 +10,12 @@
 //! and the 3D point of its centroid. With it, each instance asked for (all by default) is
 //! cropped and posed; the crops of a frame are shared between two tract states on two threads
 //! (tract runs one plan on one core). An instance that cannot be posed says why.
+//!
+//! The work around the nets uses the second core too: the frame's scaling into the input
+//! tensor and its labelling at the frame's size each run as two bands of rows on two threads
+//! (`resample`, `labels`). tract's own thread pool (`multithread-mm`) was measured and left
+//! off: on these small convolutions its per-operator dispatch kept 1.15 cores busy and the
+//! segmentation no faster (BENCHMARKS.md, "Runtime").
 
 use crate::error::{Result, RuntimeError};
 use crate::instances::{median_depths, Component, Components, DepthRule};

@@ -20,10 +20,10 @@
 use crate::error::{Result, RuntimeError};
 use crate::net::{check_tensor_names, parse_kind};
 use crate::resample::Resampler;
-use image::{Rgb, RgbImage};
+use image::RgbImage;
 use kreisel_hal::geometry::Intrinsics;
 use kreisel_models::onnx::{NetKind, NetMetadata, INPUT_NAME, POSE_OUTPUT_NAME};
-use kreisel_models::pose::{push_towards_red, PoseObject, PoseSpec};
+use kreisel_models::pose::{push_towards_red, red_push_table, PoseObject, PoseSpec};
 use nalgebra::{Quaternion, UnitQuaternion};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -132,7 +132,7 @@ impl PoseNet {
             net: self.clone(),
             state: self.plan.spawn().map_err(err)?,
             input: Arc::new(Tensor::zero::<f32>(&[1, 3, s, s]).map_err(err)?),
-            crop: RgbImage::new(1, 1),
+            crop: CropBuilder::new(),
             resamplers: HashMap::new(),
         })
     }
@@ -185,13 +185,94 @@ pub struct RawPose {
     pub rotation: UnitQuaternion<f64>,
 }
 
+/// Builds an instance's crop, sampled from the frame (nearest pixel), with the pixels of other
+/// instances and the background pushed towards red; its buffers are reused crop after crop.
+#[derive(Debug, Clone)]
+pub struct CropBuilder {
+    /// The last crop built.
+    pub image: RgbImage,
+    /// Per crop column, its frame column (`None`: beyond the frame).
+    columns: Vec<Option<usize>>,
+    /// [`push_towards_red`] per channel and value.
+    red: [[u8; 256]; 3],
+}
+
+impl Default for CropBuilder {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl CropBuilder {
+    pub fn new() -> Self {
+        CropBuilder {
+            image: RgbImage::new(1, 1),
+            columns: Vec::new(),
+            red: red_push_table(),
+        }
+    }
+
+    /// Samples `window` of `colour` into [`CropBuilder::image`] at its side, at most
+    /// [`CROP_SAMPLE_PX`]: the pixels of instance `instance` (its value in `instance_map`) as
+    /// they are, the others pushed towards red, those beyond the frame mid grey pushed the
+    /// same way. Returns the side.
+    pub fn build(
+        &mut self,
+        colour: &RgbImage,
+        instance_map: &[u32],
+        instance: u32,
+        window: CropWindow,
+    ) -> u32 {
+        let (fw, fh) = colour.dimensions();
+        let side_px = window.side.min(CROP_SAMPLE_PX).round().max(1.0) as u32;
+        if self.image.dimensions() != (side_px, side_px) {
+            self.image = RgbImage::new(side_px, side_px);
+        }
+        let step = window.side / f64::from(side_px);
+        let column = |i: u32| {
+            let sx = (window.x0 + (f64::from(i) + 0.5) * step).floor();
+            (sx >= 0.0 && sx < f64::from(fw)).then_some(sx as usize)
+        };
+        self.columns.clear();
+        self.columns.extend((0..side_px).map(column));
+        let red = &self.red;
+        let outside = push_towards_red([128, 128, 128]);
+        let (fw, src) = (fw as usize, colour.as_raw());
+        let rows = self.image.chunks_exact_mut(side_px as usize * 3);
+        for (j, out) in (0..side_px).zip(rows) {
+            let sy = (window.y0 + (f64::from(j) + 0.5) * step).floor();
+            let row = (sy >= 0.0 && sy < f64::from(fh)).then_some(sy as usize);
+            for (px, col) in out.chunks_exact_mut(3).zip(&self.columns) {
+                let p = match (row, *col) {
+                    (Some(y), Some(x)) => {
+                        let k = y * fw + x;
+                        let p = [src[3 * k], src[3 * k + 1], src[3 * k + 2]];
+                        if instance_map.get(k) == Some(&instance) {
+                            p
+                        } else {
+                            [
+                                red[0][usize::from(p[0])],
+                                red[1][usize::from(p[1])],
+                                red[2][usize::from(p[2])],
+                            ]
+                        }
+                    }
+                    _ => outside,
+                };
+                px.copy_from_slice(&p);
+            }
+        }
+        side_px
+    }
+}
+
 /// One thread's way of running a [`PoseNet`].
 #[derive(Debug)]
 pub struct PoseSession {
     net: PoseNet,
     state: TypedSimpleState,
     input: Arc<Tensor>,
-    crop: RgbImage,
+    crop: CropBuilder,
     /// One per crop side seen (crops of one object at one depth recur frame after frame).
     resamplers: HashMap<u32, Resampler>,
 }
@@ -211,31 +292,7 @@ impl PoseSession {
         class_id: u8,
         window: CropWindow,
     ) -> Result<Option<RawPose>> {
-        let (fw, fh) = colour.dimensions();
-        let side_px = window.side.min(CROP_SAMPLE_PX).round().max(1.0) as u32;
-        if self.crop.dimensions() != (side_px, side_px) {
-            self.crop = RgbImage::new(side_px, side_px);
-        }
-        let step = window.side / f64::from(side_px);
-        let outside = Rgb(push_towards_red([128, 128, 128]));
-        for j in 0..side_px {
-            let sy = (window.y0 + (f64::from(j) + 0.5) * step).floor();
-            for i in 0..side_px {
-                let sx = (window.x0 + (f64::from(i) + 0.5) * step).floor();
-                let px = if sx < 0.0 || sy < 0.0 || sx >= f64::from(fw) || sy >= f64::from(fh) {
-                    outside
-                } else {
-                    let (x, y) = (sx as u32, sy as u32);
-                    let p = colour.get_pixel(x, y).0;
-                    if instance_map.get((y * fw + x) as usize) == Some(&instance) {
-                        Rgb(p)
-                    } else {
-                        Rgb(push_towards_red(p))
-                    }
-                };
-                self.crop.put_pixel(i, j, px);
-            }
-        }
+        let side_px = self.crop.build(colour, instance_map, instance, window);
         let s = self.net.side();
         let resampler = self
             .resamplers
@@ -252,7 +309,7 @@ impl PoseSession {
         let values = view
             .as_slice_mut::<f32>()
             .map_err(|e| err(format!("{e:#}")))?;
-        if !resampler.run(&self.crop, &self.net.meta.input, values) {
+        if !resampler.run(&self.crop.image, &self.net.meta.input, values) {
             return Err(err("the crop does not fit the resampler".into()));
         }
         let out = self
@@ -345,6 +402,80 @@ pub fn pose_matrix(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The crop pixel by pixel, as the pose trainer's crops are defined: nearest frame pixel,
+    /// non-instance pixels pushed towards red, beyond the frame mid grey pushed.
+    fn reference_crop(colour: &RgbImage, map: &[u32], instance: u32, w: CropWindow) -> RgbImage {
+        let (fw, fh) = colour.dimensions();
+        let side = w.side.min(CROP_SAMPLE_PX).round().max(1.0) as u32;
+        let step = w.side / f64::from(side);
+        RgbImage::from_fn(side, side, |i, j| {
+            let sx = (w.x0 + (f64::from(i) + 0.5) * step).floor();
+            let sy = (w.y0 + (f64::from(j) + 0.5) * step).floor();
+            if sx < 0.0 || sy < 0.0 || sx >= f64::from(fw) || sy >= f64::from(fh) {
+                return image::Rgb(push_towards_red([128, 128, 128]));
+            }
+            let (x, y) = (sx as u32, sy as u32);
+            let p = colour.get_pixel(x, y).0;
+            if map[(y * fw + x) as usize] == instance {
+                image::Rgb(p)
+            } else {
+                image::Rgb(push_towards_red(p))
+            }
+        })
+    }
+
+    #[test]
+    fn crops_match_the_pixelwise_definition() {
+        let (fw, fh) = (64u32, 48u32);
+        let colour = RgbImage::from_fn(fw, fh, |x, y| {
+            image::Rgb([(x * 4) as u8, (y * 5) as u8, ((x * y) % 256) as u8])
+        });
+        // Instance 2 is a disc, instance 1 the rest of the left half.
+        let map: Vec<u32> = (0..fw * fh)
+            .map(|k| {
+                let (x, y) = ((k % fw) as f64, (k / fw) as f64);
+                if (x - 30.0).hypot(y - 20.0) < 9.0 {
+                    2
+                } else {
+                    u32::from(x < 32.0)
+                }
+            })
+            .collect();
+        let mut b = CropBuilder::new();
+        for (x0, y0, side) in [
+            (10.0, 5.0, 30.0),     // inside, upscaled
+            (-7.3, -4.9, 25.5),    // over the top-left corner
+            (50.2, 40.7, 21.0),    // over the bottom-right corner
+            (-40.0, -30.0, 400.0), // larger than the frame and than CROP_SAMPLE_PX
+            (100.0, 100.0, 12.0),  // wholly outside
+        ] {
+            let w = CropWindow { x0, y0, side };
+            for instance in [1, 2, 7] {
+                let side_px = b.build(&colour, &map, instance, w);
+                let want = reference_crop(&colour, &map, instance, w);
+                assert_eq!(side_px, want.width());
+                assert_eq!(b.image, want, "window {w:?}, instance {instance}");
+            }
+        }
+        // The pushed and the unpushed pixels are both there: the test can tell them apart.
+        let w = CropWindow {
+            x0: 20.0,
+            y0: 10.0,
+            side: 20.0,
+        };
+        b.build(&colour, &map, 2, w);
+        let kept = b
+            .image
+            .pixels()
+            .filter(|p| p.0 == colour.get_pixel(20 + 10, 10 + 10).0)
+            .count();
+        assert!(kept >= 1);
+        assert!(b
+            .image
+            .pixels()
+            .any(|p| p.0 == push_towards_red(colour.get_pixel(20, 10).0)));
+    }
 
     fn object() -> PoseObject {
         PoseObject {

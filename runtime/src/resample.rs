@@ -104,29 +104,78 @@ impl Resampler {
     /// (`3 × dst height × dst width`, channel-major). Returns false, writing nothing, when the
     /// sizes do not fit.
     pub fn run(&mut self, rgb: &RgbImage, spec: &InputSpec, out: &mut [f32]) -> bool {
-        let (sw, sh) = (self.src.0 as usize, self.src.1 as usize);
+        let sw = self.src.0 as usize;
         let (dw, dh) = (self.dst.0 as usize, self.dst.1 as usize);
         if rgb.dimensions() != self.src || out.len() != 3 * dw * dh {
             return false;
         }
-        let raw = rgb.as_raw();
-        let row_len = sw * 3;
-        for oy in 0..dh {
-            let (start, w) = self.rows.get(oy);
-            let acc = &mut self.scratch[oy * row_len..(oy + 1) * row_len];
+        let plane = dw * dh;
+        let norm = Normalise {
+            scale: std::array::from_fn(|c| spec.pixel_scale / spec.std[c]),
+            offset: std::array::from_fn(|c| spec.mean[c] / spec.std[c]),
+        };
+        let src = Source {
+            raw: rgb.as_raw(),
+            row_len: sw * 3,
+            rows: &self.rows,
+            cols: &self.cols,
+        };
+        let (r, rest) = out.split_at_mut(plane);
+        let (g, b) = rest.split_at_mut(plane);
+        if plane < PARALLEL_PIXELS || dh < 2 {
+            src.band(0, &mut self.scratch, [r, g, b], &norm);
+            return true;
+        }
+        // Two bands of output rows, one per thread: each row depends on its taps alone.
+        let mid = dh / 2;
+        let (s0, s1) = self.scratch.split_at_mut(mid * src.row_len);
+        let (r0, r1) = r.split_at_mut(mid * dw);
+        let (g0, g1) = g.split_at_mut(mid * dw);
+        let (b0, b1) = b.split_at_mut(mid * dw);
+        std::thread::scope(|scope| {
+            let (src, norm) = (&src, &norm);
+            scope.spawn(move || src.band(mid, s1, [r1, g1, b1], norm));
+            src.band(0, s0, [r0, g0, b0], norm);
+        });
+        true
+    }
+}
+
+/// Frames with at least this many output pixels are scaled on two threads (the net's input:
+/// 320 × 240 is 76 800; a pose crop, 96 × 96, stays on its own thread).
+const PARALLEL_PIXELS: usize = 32_768;
+
+/// The per-channel normalisation on the way out.
+struct Normalise {
+    scale: [f32; 3],
+    offset: [f32; 3],
+}
+
+/// The source image and the taps of both passes.
+struct Source<'a> {
+    raw: &'a [u8],
+    row_len: usize,
+    rows: &'a Taps,
+    cols: &'a Taps,
+}
+
+impl Source<'_> {
+    /// Output rows `first..first + planes[0].len() / width` into the three planes, through
+    /// `scratch` (as many source-width rows).
+    fn band(&self, first: usize, scratch: &mut [f32], planes: [&mut [f32]; 3], norm: &Normalise) {
+        let row_len = self.row_len;
+        let dw = self.cols.start.len();
+        let [pr, pg, pb] = planes;
+        for (i, acc) in scratch.chunks_exact_mut(row_len).enumerate() {
+            let (start, w) = self.rows.get(first + i);
             acc.iter_mut().for_each(|v| *v = 0.0);
             for (k, &wk) in w.iter().enumerate() {
-                let src_row = &raw[(start + k) * row_len..(start + k + 1) * row_len];
+                let src_row = &self.raw[(start + k) * row_len..(start + k + 1) * row_len];
                 for (a, &s) in acc.iter_mut().zip(src_row) {
                     *a += wk * f32::from(s);
                 }
             }
-        }
-        let plane = dw * dh;
-        let scale: [f32; 3] = std::array::from_fn(|c| spec.pixel_scale / spec.std[c]);
-        let offset: [f32; 3] = std::array::from_fn(|c| spec.mean[c] / spec.std[c]);
-        for oy in 0..dh {
-            let acc = &self.scratch[oy * row_len..(oy + 1) * row_len];
+            let base = i * dw;
             for ox in 0..dw {
                 let (start, w) = self.cols.get(ox);
                 let mut v = [0f32; 3];
@@ -136,14 +185,11 @@ impl Resampler {
                     v[1] += wk * p[1];
                     v[2] += wk * p[2];
                 }
-                let i = oy * dw + ox;
-                for c in 0..3 {
-                    out[c * plane + i] = v[c] * scale[c] - offset[c];
-                }
+                pr[base + ox] = v[0] * norm.scale[0] - norm.offset[0];
+                pg[base + ox] = v[1] * norm.scale[1] - norm.offset[1];
+                pb[base + ox] = v[2] * norm.scale[2] - norm.offset[2];
             }
         }
-        let _ = sh;
-        true
     }
 }
 
@@ -180,6 +226,39 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn two_bands_give_the_values_of_one() {
+        let src = RgbImage::from_fn(640, 480, |x, y| {
+            image::Rgb([
+                (x % 256) as u8,
+                (y % 256) as u8,
+                ((x * 7 + y * 3) % 256) as u8,
+            ])
+        });
+        let spec = InputSpec::default();
+        let (dw, dh) = (320, 240);
+        assert!(dw * dh >= PARALLEL_PIXELS);
+        let mut r = Resampler::new((640, 480), (dw as u32, dh as u32));
+        let mut two = vec![0.0; 3 * dw * dh];
+        assert!(r.run(&src, &spec, &mut two));
+        let mut one = vec![0.0; 3 * dw * dh];
+        let norm = Normalise {
+            scale: std::array::from_fn(|c| spec.pixel_scale / spec.std[c]),
+            offset: std::array::from_fn(|c| spec.mean[c] / spec.std[c]),
+        };
+        let source = Source {
+            raw: src.as_raw(),
+            row_len: 640 * 3,
+            rows: &r.rows,
+            cols: &r.cols,
+        };
+        let (pr, rest) = one.split_at_mut(dw * dh);
+        let (pg, pb) = rest.split_at_mut(dw * dh);
+        source.band(0, &mut vec![0.0; dh * 640 * 3], [pr, pg, pb], &norm);
+        assert_eq!(one, two);
+        assert!(two.iter().any(|&v| v != two[0]));
     }
 
     #[test]
