@@ -77,7 +77,7 @@ pub struct Resampler {
     dst: (u32, u32),
     rows: Taps,
     cols: Taps,
-    /// The vertical pass: `dst height × src width × 3`.
+    /// The vertical pass, one source row (`src width × 3`) per band of output rows.
     scratch: Vec<f32>,
 }
 
@@ -91,7 +91,7 @@ impl Resampler {
             dst: (dw, dh),
             rows: Taps::new(sh, dh),
             cols: Taps::new(sw, dw),
-            scratch: vec![0.0; dh as usize * sw as usize * 3],
+            scratch: vec![0.0; 2 * sw as usize * 3],
         }
     }
 
@@ -123,12 +123,12 @@ impl Resampler {
         let (r, rest) = out.split_at_mut(plane);
         let (g, b) = rest.split_at_mut(plane);
         if plane < PARALLEL_PIXELS || dh < 2 {
-            src.band(0, &mut self.scratch, [r, g, b], &norm);
+            src.band(0, &mut self.scratch[..src.row_len], [r, g, b], &norm);
             return true;
         }
         // Two bands of output rows, one per thread: each row depends on its taps alone.
         let mid = dh / 2;
-        let (s0, s1) = self.scratch.split_at_mut(mid * src.row_len);
+        let (s0, s1) = self.scratch.split_at_mut(src.row_len);
         let (r0, r1) = r.split_at_mut(mid * dw);
         let (g0, g1) = g.split_at_mut(mid * dw);
         let (b0, b1) = b.split_at_mut(mid * dw);
@@ -161,12 +161,13 @@ struct Source<'a> {
 
 impl Source<'_> {
     /// Output rows `first..first + planes[0].len() / width` into the three planes, through
-    /// `scratch` (as many source-width rows).
+    /// `scratch` (one source-width row, reused row after row).
     fn band(&self, first: usize, scratch: &mut [f32], planes: [&mut [f32]; 3], norm: &Normalise) {
         let row_len = self.row_len;
         let dw = self.cols.start.len();
         let [pr, pg, pb] = planes;
-        for (i, acc) in scratch.chunks_exact_mut(row_len).enumerate() {
+        let acc = &mut scratch[..row_len];
+        for i in 0..pr.len() / dw.max(1) {
             let (start, w) = self.rows.get(first + i);
             acc.iter_mut().for_each(|v| *v = 0.0);
             for (k, &wk) in w.iter().enumerate() {
@@ -256,7 +257,7 @@ mod tests {
         };
         let (pr, rest) = one.split_at_mut(dw * dh);
         let (pg, pb) = rest.split_at_mut(dw * dh);
-        source.band(0, &mut vec![0.0; dh * 640 * 3], [pr, pg, pb], &norm);
+        source.band(0, &mut vec![0.0; 640 * 3], [pr, pg, pb], &norm);
         assert_eq!(one, two);
         assert!(two.iter().any(|&v| v != two[0]));
     }
