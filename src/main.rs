@@ -305,6 +305,14 @@ struct PoseArgs {
     /// Adam's learning rate (decayed over the budget).
     #[arg(long, default_value_t = 1e-3)]
     learning_rate: f64,
+    /// After the head: epochs training the feature extractor and the head together, end to
+    /// end on the crops (the extractor then is the pose net's own, in `pose.onnx` and
+    /// `pose_features.safetensors`). 0: the segmentation net's features as they are.
+    #[arg(long, default_value_t = 0)]
+    fine_tune_epochs: u32,
+    /// Adam's peak learning rate of the fine-tuning.
+    #[arg(long, default_value_t = 3e-4)]
+    fine_tune_learning_rate: f64,
     /// Compute threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
@@ -1092,8 +1100,9 @@ impl kreisel_trainer::synth::run::Progress for SynthBars {
 
     fn note(&self, line: &str) {
         match self.bar.lock().unwrap_or_else(|e| e.into_inner()).as_ref() {
-            Some(bar) => bar.println(line),
-            None => eprintln!("{line}"),
+            // A hidden bar (stderr not a terminal: a log file) drops what it is told to print.
+            Some(bar) if !bar.is_hidden() => bar.println(line),
+            _ => eprintln!("{line}"),
         }
     }
 }
@@ -1198,6 +1207,8 @@ fn train_pose(a: PoseArgs) -> Result<()> {
         },
         from: a.from.clone(),
         old_share: a.old_share,
+        fine_tune_epochs: a.fine_tune_epochs,
+        fine_tune_learning_rate: a.fine_tune_learning_rate,
         ..PoseTrainConfig::default()
     };
     compute_threads(a.threads)?;

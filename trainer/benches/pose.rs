@@ -33,7 +33,7 @@ fn main() {
         let _ = std::fs::remove_dir_all(&cache);
     }
     let t = Instant::now();
-    let prepared = prepare(&data, &seg, &cache, input_px, level, &Log).expect("features");
+    let prepared = prepare(&data, &seg, &cache, input_px, level, None, &Log).expect("features");
     let prepare_s = t.elapsed().as_secs_f64();
     let samples: usize = prepared.set.scenes.iter().map(|s| s.records.len()).sum();
     let config = PoseTrainConfig {
@@ -43,7 +43,14 @@ fn main() {
         ..PoseTrainConfig::default()
     };
     let trained = train_prepared(&prepared, &config, &Log).expect("training");
-    let report = write_outputs(&work, &prepared, &trained.head, trained.report).expect("export");
+    let report = write_outputs(
+        &work,
+        &prepared,
+        &trained.head,
+        trained.features.as_ref(),
+        trained.report,
+    )
+    .expect("export");
     println!(
         "features: {samples} crops at {input_px} px → {:?} in {:.1} s ({}), {:.0} crops/s",
         prepared.cache.manifest.dims,

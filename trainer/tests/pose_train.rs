@@ -242,6 +242,90 @@ fn pose_training_learns_exports_and_grows() {
 }
 
 #[test]
+fn fine_tuning_trains_the_extractor_end_to_end_and_carries_it() {
+    let tmp = tempfile::tempdir().unwrap();
+    let two = tmp.path().join("two");
+    dataset(
+        &[
+            common::model_dir("spray_bottle", 8),
+            common::model_dir("brush", 8),
+        ],
+        &two,
+    );
+    let seg = tmp.path().join("seg");
+    seg_nets(&two, &seg);
+    let nets = tmp.path().join("nets");
+    let mut config = small(12);
+    config.fine_tune_epochs = 6;
+    config.fine_tune_learning_rate = 1e-3;
+    let r = train_pose(&two, &seg, &nets, &config, &Quiet).expect("fine-tuning");
+    let curve: Vec<_> = r
+        .curve
+        .iter()
+        .map(|p| (p.train_loss, p.val_median_px, p.val_median_deg))
+        .collect();
+    eprintln!("fine-tuning: {:?}, curve {curve:?}", r.fine_tune);
+    let f = r.fine_tune.as_ref().expect("the report's fine_tune");
+    assert_eq!(f.epochs, 6);
+    assert!(f.samples_per_s > 0.0 && f.epoch_seconds > 0.0);
+    assert_eq!(
+        r.curve.len(),
+        1 + 12 + 6,
+        "untrained, head epochs, fine-tuning epochs"
+    );
+    let (untrained, tuning, last) = (&r.curve[0], &r.curve[13], r.curve.last().unwrap());
+    assert!(
+        last.val_median_px.unwrap() < 0.8 * untrained.val_median_px.unwrap(),
+        "validation px {:?} → {:?}",
+        untrained.val_median_px,
+        last.val_median_px
+    );
+    // The fine-tuning learns: its training loss falls from its first epoch to its last (its
+    // warm-up first moves the head away from where it had settled: 0.19 → 0.34 in one run).
+    assert!(
+        last.train_loss.unwrap() < 0.9 * tuning.train_loss.unwrap(),
+        "training loss {:?} in the first fine-tuning epoch, {:?} in the last",
+        tuning.train_loss,
+        last.train_loss
+    );
+    // The extractor is the pose net's own now: its weights are kept and named, they moved
+    // away from the segmentation net's, and the exported graph computes with them.
+    let file: kreisel_trainer::train::pose::PoseNetFile =
+        kreisel_hal::fsutil::read_json(&nets.join("pose_net.json")).unwrap();
+    let tuned = file.tuned_features.clone().expect("tuned_features");
+    let weights = std::fs::read(nets.join(&tuned.file)).unwrap();
+    assert_eq!(
+        kreisel_trainer::train::pose_data::sha256_hex(&weights),
+        tuned.sha256
+    );
+    assert_eq!(tuned.epochs, 6);
+    let conv1 = |bytes: &[u8]| -> Vec<u8> {
+        let t = safetensors::SafeTensors::deserialize(bytes).unwrap();
+        t.tensor("backbone.conv1.weight").unwrap().data().to_vec()
+    };
+    let seg_weights = std::fs::read(seg.join("seg.safetensors")).unwrap();
+    assert_ne!(conv1(&weights), conv1(&seg_weights), "the stem trained");
+    assert!(r.export.max_abs_diff < 1e-4, "{:?}", r.export);
+
+    // --from a fine-tuned net: its head is retained on its own extractor's features (the
+    // cache is built from them, not from the segmentation net's), and the extractor travels on.
+    let mut from = small(1);
+    from.from = Some(nets.clone());
+    let again = tmp.path().join("again");
+    let g = train_pose(&two, &seg, &again, &from, &Quiet).expect("from a fine-tuned net");
+    assert_eq!(g.net.seg_weights_sha256, tuned.sha256);
+    assert!(g.fine_tune.is_none());
+    let carried = g.net.tuned_features.expect("carried on");
+    assert_eq!(carried.sha256, tuned.sha256);
+    assert!(again.join(&carried.file).is_file());
+    // A later run without fine-tuning into the first folder reads the segmentation net's
+    // features again and leaves no extractor file behind.
+    let plain = train_pose(&two, &seg, &nets, &small(1), &Quiet).unwrap();
+    assert!(plain.net.tuned_features.is_none());
+    assert!(!nets.join(&tuned.file).exists());
+}
+
+#[test]
 fn bad_pose_sets_and_caches_are_refused_naming_the_file() {
     let tmp = tempfile::tempdir().unwrap();
     let bottle = common::model_dir("spray_bottle", 8);

@@ -9,8 +9,8 @@
 //! It returns the features at 1/4, 1/8, 1/16 and 1/32 of the input for the RefineNet blocks.
 
 use super::layers::{
-    add_onnx, batch_norm, batch_norm_onnx, conv, conv_onnx, max_pool, max_pool_onnx, relu_onnx,
-    Value,
+    add_onnx, batch_norm, batch_norm_forward, batch_norm_onnx, conv, conv_onnx, max_pool,
+    max_pool_onnx, relu_onnx, BatchNormMode, Value,
 };
 use super::onnx::GraphBuilder;
 use crate::error::{Result, TrainError};
@@ -108,10 +108,19 @@ impl BasicBlock {
     }
 
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let y = relu(self.bn1.forward(self.conv1.forward(x.clone())));
-        let y = self.bn2.forward(self.conv2.forward(y));
+        self.forward_with(x, BatchNormMode::Burn)
+    }
+
+    /// [`BasicBlock::forward`] with its batch norms in `mode`.
+    pub fn forward_with(&self, x: Tensor<4>, mode: BatchNormMode) -> Tensor<4> {
+        let y = relu(batch_norm_forward(
+            &self.bn1,
+            self.conv1.forward(x.clone()),
+            mode,
+        ));
+        let y = batch_norm_forward(&self.bn2, self.conv2.forward(y), mode);
         let skip = match &self.downsample {
-            Some(d) => d.bn.forward(d.conv.forward(x)),
+            Some(d) => batch_norm_forward(&d.bn, d.conv.forward(x), mode),
             None => x,
         };
         relu(y + skip)
@@ -163,9 +172,9 @@ fn layer(
         .collect()
 }
 
-fn run(blocks: &[BasicBlock], mut x: Tensor<4>) -> Tensor<4> {
+fn run(blocks: &[BasicBlock], mut x: Tensor<4>, mode: BatchNormMode) -> Tensor<4> {
     for b in blocks {
-        x = b.forward(x);
+        x = b.forward_with(x, mode);
     }
     x
 }
@@ -194,12 +203,17 @@ impl Backbone {
 
     /// Features at 1/4, 1/8, 1/16 and 1/32 of the input.
     pub fn forward(&self, x: Tensor<4>) -> [Tensor<4>; 4] {
-        let x = relu(self.bn1.forward(self.conv1.forward(x)));
+        self.forward_with(x, BatchNormMode::Burn)
+    }
+
+    /// [`Backbone::forward`] with its batch norms in `mode`.
+    pub fn forward_with(&self, x: Tensor<4>, mode: BatchNormMode) -> [Tensor<4>; 4] {
+        let x = relu(batch_norm_forward(&self.bn1, self.conv1.forward(x), mode));
         let x = max_pool(x, 3, 2, 1);
-        let f1 = run(&self.layer1, x);
-        let f2 = run(&self.layer2, f1.clone());
-        let f3 = run(&self.layer3, f2.clone());
-        let f4 = run(&self.layer4, f3.clone());
+        let f1 = run(&self.layer1, x, mode);
+        let f2 = run(&self.layer2, f1.clone(), mode);
+        let f3 = run(&self.layer3, f2.clone(), mode);
+        let f4 = run(&self.layer4, f3.clone(), mode);
         [f1, f2, f3, f4]
     }
 

@@ -146,6 +146,31 @@ pub fn conv_onnx(g: &mut GraphBuilder, conv: &Conv2d, x: &Value) -> Result<Value
     Ok(x.with(name, [x.dims[0], o, h, w]))
 }
 
+/// How batch norms compute in a forward pass.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BatchNormMode {
+    /// burn's own: batch statistics while training (updating the running ones), running
+    /// statistics in inference.
+    Burn,
+    /// Always the running statistics, which stay as they are; only the scale and shift train
+    /// ("frozen" batch norm: fine-tuning a trained net on small batches of other images, whose
+    /// statistics would otherwise move every feature the next layers were trained on).
+    Frozen,
+}
+
+/// `bn` on `x` as `mode` says.
+pub fn batch_norm_forward(bn: &BatchNorm, x: Tensor<4>, mode: BatchNormMode) -> Tensor<4> {
+    match mode {
+        BatchNormMode::Burn => bn.forward(x),
+        BatchNormMode::Frozen => {
+            let c = bn.gamma.dims()[0];
+            let scale = bn.gamma.val() / (bn.running_var.value() + bn.epsilon).sqrt();
+            let shift = bn.beta.val() - bn.running_mean.value() * scale.clone();
+            x * scale.reshape([1, c, 1, 1]) + shift.reshape([1, c, 1, 1])
+        }
+    }
+}
+
 /// The `BatchNormalization` node of a burn batch norm (its running statistics).
 pub fn batch_norm_onnx(g: &mut GraphBuilder, bn: &BatchNorm, x: &Value) -> Result<Value> {
     let name = g.batch_norm(
@@ -261,4 +286,50 @@ pub fn replace_param<const D: usize>(
     let mut p = Param::from_tensor(tensor.detach());
     p.id = param.id;
     p
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::parity::{max_abs_diff, random_input};
+    use super::*;
+    use burn::module::RunningState;
+
+    fn trained_bn(device: &Device) -> BatchNorm {
+        let mut bn = batch_norm(3, device);
+        bn.running_mean = RunningState::new(Tensor::from_floats([0.5, -1.0, 2.0], device));
+        bn.running_var = RunningState::new(Tensor::from_floats([0.25, 4.0, 1.5], device));
+        bn.gamma = Param::from_tensor(Tensor::from_floats([1.5, 0.5, -2.0], device));
+        bn.beta = Param::from_tensor(Tensor::from_floats([0.1, -0.3, 0.7], device));
+        bn
+    }
+
+    #[test]
+    fn frozen_batch_norm_is_the_inference_form_and_keeps_its_statistics() {
+        let infer = Device::flex();
+        let x = random_input([2, 3, 4, 5], 3, &infer);
+        let bn = trained_bn(&infer);
+        let inference = values(bn.forward(x.clone()), "burn").unwrap();
+        let frozen = values(
+            batch_norm_forward(&bn, x.clone(), BatchNormMode::Frozen),
+            "frozen",
+        )
+        .unwrap();
+        assert!(max_abs_diff(&inference, &frozen) < 1e-5);
+        // While training: the same values (not the batch's statistics), the running statistics
+        // untouched, and the scale still learns.
+        let train = infer.clone().autodiff();
+        let bn = trained_bn(&train);
+        let xt = Tensor::<4>::from_data(x.to_data(), &train);
+        let y = batch_norm_forward(&bn, xt.clone(), BatchNormMode::Frozen);
+        assert!(max_abs_diff(&values(y.clone(), "y").unwrap(), &inference) < 1e-5);
+        let grads = y.sum().backward();
+        assert!(bn.gamma.val().grad(&grads).is_some());
+        let mean = values(bn.running_mean.value(), "mean").unwrap();
+        assert_eq!(mean, vec![0.5, -1.0, 2.0]);
+        let batch = values(bn.forward(xt), "batch").unwrap();
+        assert!(
+            max_abs_diff(&batch, &inference) > 0.1,
+            "burn's training form differs"
+        );
+    }
 }

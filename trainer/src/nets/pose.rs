@@ -11,7 +11,7 @@
 //! (each halves the feature map; the thesis's figure gives no strides), ReLU after every layer
 //! but the output, and the quaternion normalised as `q / sqrt(|q|² + 1e-8)`.
 
-use super::layers::{conv, conv_onnx, relu_onnx, values, Value};
+use super::layers::{conv, conv_onnx, relu_onnx, values, BatchNormMode, Value};
 use super::onnx::{attr_int, GraphBuilder};
 use super::seg::{SegNet, SegNetConfig};
 use crate::error::{Result, TrainError};
@@ -386,6 +386,27 @@ impl PoseNet<'_> {
         g.rename(&out, POSE_OUTPUT_NAME);
         g.output(POSE_OUTPUT_NAME, &[1, blocks as i64, BLOCK as i64]);
         Ok(g.finish("kreisel_pose", &meta))
+    }
+}
+
+/// The feature extractor and the head as one module, trained together end to end on the
+/// crops ([`crate::train::pose`]'s fine-tuning). The segmentation net's classifier and last
+/// residual unit are carried along unused (no gradient reaches them), so the extractor's
+/// weights stay in [`SegNet`]'s layout and export through [`PoseNet`].
+#[derive(Module, Debug)]
+pub struct TunedPose {
+    pub seg: SegNet,
+    pub head: PoseHead,
+}
+
+impl TunedPose {
+    /// Crops `[batch, 3, S, S]` (normalised) → poses `[batch, blocks, 6]`, the head reading
+    /// refine block `level`. The backbone's batch norms are frozen (running statistics, in
+    /// training too): the head learnt on the features those statistics give, and the
+    /// exported graph uses them.
+    pub fn forward(&self, x: Tensor<4>, level: u8) -> Tensor<3> {
+        self.head
+            .forward(self.seg.features_with(x, level, BatchNormMode::Frozen))
     }
 }
 

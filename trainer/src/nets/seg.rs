@@ -8,7 +8,7 @@
 
 use super::backbone::{Backbone, BackboneConfig};
 use super::layers::{
-    conv_onnx, conv_with_gain, relu_onnx, replace_param, resize, resize_onnx, Value,
+    conv_onnx, conv_with_gain, relu_onnx, replace_param, resize, resize_onnx, BatchNormMode, Value,
 };
 use super::onnx::GraphBuilder;
 use super::rcu::Rcu;
@@ -128,7 +128,12 @@ impl SegNet {
     /// The output of refine block `level` (1: at 1/4 of the input, the last; 2: at 1/8; 3: at
     /// 1/16; 4: at 1/32). Levels outside 1–4 are clamped.
     pub fn features_at(&self, x: Tensor<4>, level: u8) -> Tensor<4> {
-        let [f1, f2, f3, f4] = self.backbone.forward(x);
+        self.features_with(x, level, BatchNormMode::Burn)
+    }
+
+    /// [`SegNet::features_at`] with the backbone's batch norms in `mode`.
+    pub fn features_with(&self, x: Tensor<4>, level: u8, mode: BatchNormMode) -> Tensor<4> {
+        let [f1, f2, f3, f4] = self.backbone.forward_with(x, mode);
         let y = self.refine4.forward(vec![f4]);
         if level >= 4 {
             return y;

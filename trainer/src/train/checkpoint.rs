@@ -74,6 +74,11 @@ pub fn save_weights<M: Module>(module: &M, path: &Path) -> Result<()> {
 /// shape that differs is an error naming the file.
 pub fn load_weights<M: Module>(module: &mut M, path: &Path) -> Result<()> {
     let bytes = std::fs::read(path).map_err(|e| TrainError::file("read", path, e))?;
+    load_weights_bytes(module, bytes, path)
+}
+
+/// [`load_weights`] from safetensors bytes; errors name `path` (where they came from).
+pub fn load_weights_bytes<M: Module>(module: &mut M, bytes: Vec<u8>, path: &Path) -> Result<()> {
     let mut store = SafetensorsStore::from_bytes(Some(bytes)).allow_partial(false);
     let applied = module
         .load_from(&mut store)

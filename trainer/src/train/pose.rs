@@ -14,6 +14,13 @@
 //! only. Adam with a short warm-up and a cosine decay over the budget (`--epochs`,
 //! `--minutes`, whichever ends first).
 //!
+//! Optionally (`fine_tune_epochs`, `--fine-tune-epochs`), the head's training is followed by
+//! end-to-end epochs: a trainable copy of the segmentation net's feature extractor and the head
+//! learn together on the crops themselves (decoded once into memory, [`CropStore`]), with their
+//! own Adam, warm-up and cosine decay. The pose net then carries its own extractor: `pose.onnx`
+//! holds it, `pose_features.safetensors` keeps its weights, `pose_net.json` names them
+//! (`tuned_features`) and the report gains `fine_tune`.
+//!
 //! Errors (thesis 5.2) are measured on the validation split at the thesis's 320-px crop scale:
 //! the origin's pixel error, the quaternion's norm error and the angle `2·acos(|<q1, q2>|)` up to
 //! the symmetry, and BOP's MSPD (pixels) and MSSD (mm) on the object's model points. For those
@@ -32,18 +39,22 @@
 //!   pose_curves.png     training loss and validation medians against training time
 //!   pose_net.json       [`PoseNetFile`]: head architecture, crop input, spec
 //!   pose_head.safetensors  the head's weights (for `--from`)
+//!   pose_features.safetensors  with fine-tuning only: the extractor's weights (the
+//!                       segmentation net's layout; removed by a later run without it)
 //!   pose_features/      the feature cache ([`super::pose_data`])
 //! ```
 
-use super::checkpoint::{ids_from_paths, load_weights, save_weights};
+use super::checkpoint::{
+    ids_from_paths, load_weights, load_weights_bytes, save_weights, weights_bytes,
+};
 use super::curves::{render, Panel, Series};
-use super::pose_data::{sha256_hex, CacheSource, FeatureCache, PoseSet, SampleRef};
+use super::pose_data::{sha256_hex, CacheSource, CropStore, FeatureCache, PoseSet, SampleRef};
 use super::seg::{devices, learning_rate, unit_hash};
 use crate::error::{Result, TrainError};
 use crate::nets::layers::values;
 use crate::nets::onnx::encode;
 use crate::nets::parity::{max_abs_diff, run_tract};
-use crate::nets::pose::{features_model, PoseHead, PoseHeadConfig, PoseNet, BLOCK};
+use crate::nets::pose::{features_model, PoseHead, PoseHeadConfig, PoseNet, TunedPose, BLOCK};
 use crate::nets::seg::{SegNet, SegNetConfig};
 use crate::synth::run::Progress;
 use crate::synth::Split;
@@ -124,6 +135,18 @@ pub struct PoseTrainConfig {
     /// Rotation targets canonical over each object's symmetry (thesis 7.1.7's invariant ground
     /// truth); false trains on the true rotation (with `w ≥ 0`) and is only for comparing.
     pub canonical: bool,
+    /// After the head has trained on the cached features: epochs of end-to-end training of the
+    /// feature extractor and the head together on the crops (0: none, the features stay the
+    /// segmentation net's).
+    #[serde(default)]
+    pub fine_tune_epochs: u32,
+    /// Adam's peak learning rate of the fine-tuning (warm-up and cosine decay over its epochs).
+    #[serde(default = "fine_tune_rate")]
+    pub fine_tune_learning_rate: f64,
+}
+
+fn fine_tune_rate() -> f64 {
+    3e-4
 }
 
 impl Default for PoseTrainConfig {
@@ -150,6 +173,8 @@ impl Default for PoseTrainConfig {
             convs: light.convs,
             fc: light.fc,
             canonical: true,
+            fine_tune_epochs: 0,
+            fine_tune_learning_rate: fine_tune_rate(),
         }
     }
 }
@@ -231,14 +256,33 @@ pub struct PoseNetFile {
     pub feature_level: u8,
     pub input: InputSpec,
     pub spec: PoseSpec,
-    /// sha256 of the `seg.safetensors` whose features it reads.
+    /// sha256 of the weights whose features the head first trained on: the segmentation net's
+    /// `seg.safetensors`, or (`--from` a fine-tuned net) that net's `tuned_features`.
     pub seg_weights_sha256: String,
+    /// With fine-tuning: the feature extractor's own weights (`pose_features.safetensors`, in
+    /// the segmentation net's layout), which `pose.onnx` holds instead of the segmentation
+    /// net's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tuned_features: Option<TunedFeatures>,
     /// Per class whose capture was simulated: the object model's frame in the simulator's
     /// object frame ([`crate::object_model::sim_from_model`]). Ground truth for `kreisel eval`
     /// only (the runtime never reads this file).
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub sim_from_model: BTreeMap<String, PoseRecord>,
 }
+
+/// [`PoseNetFile::tuned_features`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TunedFeatures {
+    /// File name in the nets folder.
+    pub file: String,
+    pub sha256: String,
+    /// Epochs of end-to-end training.
+    pub epochs: u32,
+}
+
+/// The fine-tuned feature extractor's weights file in a nets folder.
+pub const TUNED_FEATURES_FILE: &str = "pose_features.safetensors";
 
 /// [`PoseNetFile::sim_from_model`] of every class of the dataset at `root` whose object model
 /// came from a simulated capture.
@@ -275,6 +319,9 @@ pub struct PoseReport {
     pub feature_cache_reused: bool,
     /// Classes added to `from`'s net.
     pub new_classes: Vec<String>,
+    /// The end-to-end fine-tuning, when there was one (its epochs are the curve's last).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fine_tune: Option<FineTuneFigures>,
     pub parameters: usize,
     pub export: PoseExportCheck,
     pub config: PoseTrainConfig,
@@ -282,6 +329,18 @@ pub struct PoseReport {
     pub curve: Vec<PosePoint>,
     /// `(seconds, loss)` every few steps.
     pub loss: Vec<(f64, f64)>,
+}
+
+/// [`PoseReport::fine_tune`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FineTuneFigures {
+    pub epochs: u32,
+    /// Mean seconds of an epoch (without validation).
+    pub epoch_seconds: f64,
+    pub samples_per_s: f64,
+    /// Seconds decoding the crops into memory.
+    pub crop_seconds: f64,
+    pub learning_rate: f64,
 }
 
 /// Training samples evaluated for the training-split figures.
@@ -518,16 +577,64 @@ pub struct Prepared {
     pub input: InputSpec,
     /// The refine block the features come from.
     pub level: u8,
+    /// When `seg` is not the segmentation net's extractor but a fine-tuned pose net's
+    /// (`--from` a fine-tuned net): its file's entry and bytes.
+    pub tuned: Option<(TunedFeatures, Vec<u8>)>,
+}
+
+/// The fine-tuned feature extractor of the pose net in `nets` (its `pose_net.json` naming
+/// `tuned_features`), with the classifier grown to `classes` so that it has the shape of
+/// `seg_config`'s net, and its file; `None` when that net reads the segmentation net's
+/// features. Errors name the file.
+pub fn load_tuned_features(
+    nets: &Path,
+    seg_config: &SegNetConfig,
+    device: &Device,
+) -> Result<Option<(SegNet, TunedFeatures, Vec<u8>)>> {
+    let path = nets.join("pose_net.json");
+    let file: PoseNetFile = read_json(&path)?;
+    let Some(tuned) = file.tuned_features else {
+        return Ok(None);
+    };
+    let weights = nets.join(&tuned.file);
+    let bytes = std::fs::read(&weights).map_err(|e| TrainError::file("read", &weights, e))?;
+    if sha256_hex(&bytes) != tuned.sha256 {
+        return Err(TrainError::bad_file(
+            &weights,
+            format!("its sha256 is not the one {} names", path.display()),
+        ));
+    }
+    let old_classes = file.spec.objects.len() + 1;
+    if old_classes > seg_config.classes.len() {
+        return Err(TrainError::bad_file(
+            &path,
+            format!(
+                "{} classes, more than the segmentation net's {}",
+                old_classes,
+                seg_config.classes.len()
+            ),
+        ));
+    }
+    let old_config = SegNetConfig {
+        classes: seg_config.classes[..old_classes].to_vec(),
+        ..seg_config.clone()
+    };
+    let mut net = ids_from_paths(SegNet::new(&old_config, device));
+    load_weights_bytes(&mut net, bytes.clone(), &weights)?;
+    let net = ids_from_paths(net.grow_classes(seg_config.classes.len(), device)?);
+    Ok(Some((net, tuned, bytes)))
 }
 
 /// Opens the dataset, checks it against the segmentation net and opens or builds the
-/// feature cache in `cache_dir`.
+/// feature cache in `cache_dir`. With `features_from` (a nets folder whose pose net was
+/// fine-tuned), the features are that pose net's own extractor's, not the segmentation net's.
 pub fn prepare(
     dataset_dir: &Path,
     seg_dir: &Path,
     cache_dir: &Path,
     input_px: u32,
     level: u8,
+    features_from: Option<&Path>,
     progress: &dyn Progress,
 ) -> Result<Prepared> {
     if !(1..=4).contains(&level) {
@@ -556,6 +663,15 @@ pub fn prepare(
             ),
         ));
     }
+    let (seg, seg_sha, tuned) =
+        match features_from.map(|d| load_tuned_features(d, &seg_config, &infer)) {
+            Some(Err(e)) => return Err(e),
+            Some(Ok(Some((net, tuned, bytes)))) => {
+                let sha = tuned.sha256.clone();
+                (net, sha, Some((tuned, bytes)))
+            }
+            Some(Ok(None)) | None => (seg, seg_sha, None),
+        };
     let input = InputSpec {
         width: input_px,
         height: input_px,
@@ -587,13 +703,21 @@ pub fn prepare(
         seg_sha,
         input,
         level,
+        tuned,
     })
 }
 
-/// The head's predictions for `samples`: per sample `x, y` as `[-1, 1]` and the quaternion of
-/// the sample's block.
+/// What predicts: the head on the cached features, or a fine-tuned whole net on the crops.
+#[derive(Clone, Copy)]
+pub enum Predictor<'a> {
+    Head(&'a PoseHead),
+    Whole(&'a TunedPose, &'a CropStore),
+}
+
+/// The predictions for `samples`: per sample `x, y` as `[-1, 1]` and the quaternion of the
+/// sample's block.
 pub fn predict(
-    head: &PoseHead,
+    net: Predictor,
     prepared: &Prepared,
     samples: &[SampleRef],
     xy: XyScaling,
@@ -604,14 +728,26 @@ pub fn predict(
     let [c, h, w] = prepared.cache.manifest.dims;
     let chunk = 64;
     let batches: Vec<Vec<SampleRef>> = samples.chunks(chunk).map(|c| c.to_vec()).collect();
-    let loader = prepared.cache.loader(batches.clone(), threads, 2);
+    let side = prepared.input.width as usize;
+    let inputs: Box<dyn Iterator<Item = Result<Vec<f32>>>> = match net {
+        Predictor::Head(_) => Box::new(prepared.cache.loader(batches.clone(), threads, 2)),
+        Predictor::Whole(_, crops) => Box::new(batches.iter().map(|b| crops.batch(b))),
+    };
     let mut out = Vec::with_capacity(samples.len());
-    for (batch, x) in batches.iter().zip(loader) {
+    for (batch, x) in batches.iter().zip(inputs) {
         let x = x?;
         let n = batch.len();
-        let t = Tensor::<4>::from_data(TensorData::new(x, [n, c, h, w]), device);
-        let y = values(head.forward(t), "pose")?;
-        let nb = head.blocks();
+        let (y, nb) = match net {
+            Predictor::Head(head) => {
+                let t = Tensor::<4>::from_data(TensorData::new(x, [n, c, h, w]), device);
+                (head.forward(t), head.blocks())
+            }
+            Predictor::Whole(whole, _) => {
+                let t = Tensor::<4>::from_data(TensorData::new(x, [n, 3, side, side]), device);
+                (whole.forward(t, prepared.level), whole.head.blocks())
+            }
+        };
+        let y = values(y, "pose")?;
         for (k, s) in batch.iter().enumerate() {
             let class = usize::from(prepared.set.record(*s).class_id);
             let b = match blocks {
@@ -632,16 +768,16 @@ pub fn predict(
     Ok(out)
 }
 
-/// The errors of `samples` under `head`.
+/// The errors of `samples` under `net`.
 pub fn evaluate(
-    head: &PoseHead,
+    net: Predictor,
     prepared: &Prepared,
     samples: &[SampleRef],
     config: &PoseTrainConfig,
     device: &Device,
 ) -> Result<Vec<SampleError>> {
     let preds = predict(
-        head,
+        net,
         prepared,
         samples,
         config.xy,
@@ -672,6 +808,70 @@ pub fn evaluate(
             )
         })
         .collect())
+}
+
+/// The loss of a batch's predictions `[b, blocks, 6]` (module docs) and, as numbers, the loss
+/// and its sums `Σ e_xy`, `Σ e_q`; a loss that is not finite is an error.
+fn batch_loss(
+    pred: Tensor<3>,
+    batch: &[SampleRef],
+    set: &PoseSet,
+    config: &PoseTrainConfig,
+    s_px: u32,
+    step: u64,
+    device: &Device,
+) -> Result<(Tensor<1>, f64, f64, f64)> {
+    let b = batch.len();
+    let mut tv = Vec::with_capacity(b * BLOCK);
+    let mut idx = Vec::with_capacity(b * BLOCK);
+    for s in batch {
+        let r = set.record(*s);
+        tv.extend_from_slice(&target(r, config.xy, s_px, config.canonical));
+        let block = match config.blocks {
+            PoseBlocks::Single => 0,
+            PoseBlocks::Multi => i64::from(r.class_id) - 1,
+        };
+        idx.extend(std::iter::repeat_n(block, BLOCK));
+    }
+    let tgt = Tensor::<2>::from_data(TensorData::new(tv, [b, BLOCK]), device);
+    let pred = match config.blocks {
+        PoseBlocks::Single => pred,
+        PoseBlocks::Multi => pred.gather(
+            1,
+            Tensor::<3, Int>::from_data(TensorData::new(idx, [b, 1, BLOCK]), device),
+        ),
+    }
+    .reshape([b, BLOCK]);
+    let dxy = pred.clone().slice([0..b, 0..2]) - tgt.clone().slice([0..b, 0..2]);
+    let pq = pred.slice([0..b, 2..BLOCK]);
+    let tq = tgt.slice([0..b, 2..BLOCK]);
+    let e_xy = (dxy.clone() * dxy).sum_dim(1);
+    let dm = pq.clone() - tq.clone();
+    let dp = pq + tq;
+    let e_q = (dm.clone() * dm)
+        .sum_dim(1)
+        .min_pair((dp.clone() * dp).sum_dim(1));
+    let exy_sum = e_xy.sum();
+    let eq_sum = e_q.sum();
+    let beta = config.beta as f32;
+    let (w_xy, w_q) = match config.loss {
+        LossForm::Weighted => (beta, 1.0 - beta),
+        LossForm::Inverse => (1.0 / beta, 1.0),
+    };
+    let loss = exy_sum.clone().mul_scalar(w_xy) + eq_sum.clone().mul_scalar(w_q);
+    let lv = f64::from(loss.clone().into_scalar::<f32>());
+    if !lv.is_finite() {
+        return Err(TrainError::invalid(
+            "training",
+            format!("the loss became {lv} at step {step} (lower the learning rate?)"),
+        ));
+    }
+    Ok((
+        loss,
+        lv,
+        f64::from(exy_sum.into_scalar::<f32>()),
+        f64::from(eq_sum.into_scalar::<f32>()),
+    ))
 }
 
 fn check_config(config: &PoseTrainConfig) -> Result<()> {
@@ -778,10 +978,17 @@ pub fn train_pose(
         &out.join("pose_features"),
         config.input_px,
         config.feature_level,
+        config.from.as_deref(),
         progress,
     )?;
     let trained = train_prepared(&prepared, config, progress)?;
-    write_outputs(out, &prepared, &trained.head, trained.report)
+    write_outputs(
+        out,
+        &prepared,
+        &trained.head,
+        trained.features.as_ref(),
+        trained.report,
+    )
 }
 
 /// A finished training: the report (without the export check), the head (inference copy) and
@@ -789,6 +996,8 @@ pub fn train_pose(
 pub struct Trained {
     pub report: PoseReport,
     pub head: PoseHead,
+    /// The fine-tuned feature extractor (inference copy), when the run fine-tuned.
+    pub features: Option<SegNet>,
     pub errors: Vec<SampleError>,
 }
 
@@ -908,7 +1117,13 @@ pub fn train_prepared_from(
         .filter(|s| !unseen(set.record(*s).class_id))
         .collect();
     let score = |head: &PoseHead| -> Result<Vec<SampleError>> {
-        evaluate(&head.valid(), prepared, &val, config, &infer)
+        evaluate(
+            Predictor::Head(&head.valid()),
+            prepared,
+            &val,
+            config,
+            &infer,
+        )
     };
     let seen_errors = |errors: &[SampleError]| -> Vec<SampleError> {
         errors
@@ -957,12 +1172,8 @@ pub fn train_prepared_from(
             val_seen.len()
         ));
     }
-    let beta = config.beta as f32;
-    let (w_xy, w_q) = match config.loss {
-        LossForm::Weighted => (beta, 1.0 - beta),
-        LossForm::Inverse => (1.0 / beta, 1.0),
-    };
     let mut stopped_early = false;
+    let mut fine_tune = None;
     while !spent(epoch, train_seconds) && !stopped_early {
         let mut order = train.clone();
         order.shuffle(&mut Pcg64Mcg::seed_from_u64(
@@ -983,49 +1194,11 @@ pub fn train_prepared_from(
             let t = Instant::now();
             let x = x?;
             let b = batch.len();
-            let mut tv = Vec::with_capacity(b * BLOCK);
-            let mut idx = Vec::with_capacity(b * BLOCK);
-            for s in batch {
-                let r = set.record(*s);
-                tv.extend_from_slice(&target(r, config.xy, s_px, config.canonical));
-                let block = match config.blocks {
-                    PoseBlocks::Single => 0,
-                    PoseBlocks::Multi => i64::from(r.class_id) - 1,
-                };
-                idx.extend(std::iter::repeat_n(block, BLOCK));
-            }
             let x = Tensor::<4>::from_data(TensorData::new(x, [b, c, h, w]), &device);
-            let tgt = Tensor::<2>::from_data(TensorData::new(tv, [b, BLOCK]), &device);
             let pred = head.forward(x);
-            let pred = match config.blocks {
-                PoseBlocks::Single => pred,
-                PoseBlocks::Multi => pred.gather(
-                    1,
-                    Tensor::<3, Int>::from_data(TensorData::new(idx, [b, 1, BLOCK]), &device),
-                ),
-            }
-            .reshape([b, BLOCK]);
-            let dxy = pred.clone().slice([0..b, 0..2]) - tgt.clone().slice([0..b, 0..2]);
-            let pq = pred.slice([0..b, 2..BLOCK]);
-            let tq = tgt.slice([0..b, 2..BLOCK]);
-            let e_xy = (dxy.clone() * dxy).sum_dim(1);
-            let dm = pq.clone() - tq.clone();
-            let dp = pq + tq;
-            let e_q = (dm.clone() * dm)
-                .sum_dim(1)
-                .min_pair((dp.clone() * dp).sum_dim(1));
-            let exy_sum = e_xy.clone().sum();
-            let eq_sum = e_q.clone().sum();
-            let loss = exy_sum.clone().mul_scalar(w_xy) + eq_sum.clone().mul_scalar(w_q);
-            let lv = f64::from(loss.clone().into_scalar::<f32>());
-            if !lv.is_finite() {
-                return Err(TrainError::invalid(
-                    "training",
-                    format!("the loss became {lv} at step {steps} (lower --learning-rate?)"),
-                ));
-            }
-            sum_xy += f64::from(exy_sum.into_scalar::<f32>());
-            sum_q += f64::from(eq_sum.into_scalar::<f32>());
+            let (loss, lv, exy, eq) = batch_loss(pred, batch, set, config, s_px, steps, &device)?;
+            sum_xy += exy;
+            sum_q += eq;
             let grads = GradientsParams::from_grads(loss.backward(), &head);
             let lr = learning_rate(
                 config.learning_rate,
@@ -1087,19 +1260,143 @@ pub fn train_prepared_from(
         curve.push(point);
         last_errors = Some(e);
     }
-    let errors = match last_errors {
-        Some(e) => e,
-        None => score(&head)?,
-    };
-    let valid = head.valid();
-    let (per, _) = per_class(&errors, &set.classes, class_figures);
-    let seen = seen_errors(&errors);
-    let overall = class_figures(&seen.iter().collect::<Vec<_>>());
     let train_fig: Vec<SampleRef> = {
         let stride = all_train.len().div_ceil(TRAIN_FIGURE_SAMPLES).max(1);
         all_train.iter().copied().step_by(stride).collect()
     };
-    let train_errors = evaluate(&valid, prepared, &train_fig, config, &infer)?;
+    let (valid, tuned) = if config.fine_tune_epochs == 0 {
+        (head.valid(), None)
+    } else {
+        // End to end: the extractor (a trainable copy of the segmentation net's) and the
+        // head together on the crops, decoded once.
+        let t = Instant::now();
+        let mut need = train.clone();
+        need.extend_from_slice(&val);
+        need.extend_from_slice(&train_fig);
+        let crops = CropStore::load(set, &need, &prepared.input, progress)?;
+        let crop_seconds = t.elapsed().as_secs_f64();
+        train_seconds += crop_seconds;
+        let mut seg = ids_from_paths(SegNet::new(&prepared.seg_config, &device));
+        load_weights_bytes(
+            &mut seg,
+            weights_bytes(&prepared.seg)?,
+            Path::new("<the segmentation net's weights>"),
+        )?;
+        let mut whole = ids_from_paths(TunedPose { seg, head });
+        let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
+        let side = prepared.input.width as usize;
+        let total = config.fine_tune_epochs;
+        let (mut tune_steps, mut tune_samples, mut tune_step_seconds) = (0u64, 0u64, 0f64);
+        let mut tune_epoch_seconds = Vec::new();
+        for te in 0..total {
+            let mut order = train.clone();
+            order.shuffle(&mut Pcg64Mcg::seed_from_u64(
+                config.seed ^ 0x7e57 ^ (u64::from(te) << 32),
+            ));
+            let batches: Vec<&[SampleRef]> = order.chunks_exact(config.batch).collect();
+            progress.stage(
+                &format!("pose fine-tuning epoch {}", te + 1),
+                batches.len() as u64,
+            );
+            let epoch_start = train_seconds;
+            let (mut sum, mut sum_xy, mut sum_q, mut n) = (0f64, 0f64, 0f64, 0u64);
+            let mut window = (0f64, 0u64);
+            for (bi, batch) in batches.iter().enumerate() {
+                let t = Instant::now();
+                let b = batch.len();
+                let x = Tensor::<4>::from_data(
+                    TensorData::new(crops.batch(batch)?, [b, 3, side, side]),
+                    &device,
+                );
+                let pred = whole.forward(x, prepared.level);
+                let (loss, lv, exy, eq) =
+                    batch_loss(pred, batch, set, config, s_px, steps, &device)?;
+                sum_xy += exy;
+                sum_q += eq;
+                let grads = GradientsParams::from_grads(loss.backward(), &whole);
+                let lr = learning_rate(
+                    config.fine_tune_learning_rate,
+                    tune_steps,
+                    (f64::from(te) + bi as f64 / batches.len() as f64) / f64::from(total),
+                );
+                whole = optim.step(lr, whole, grads);
+                let dt = t.elapsed().as_secs_f64();
+                steps += 1;
+                tune_steps += 1;
+                tune_samples += b as u64;
+                tune_step_seconds += dt;
+                train_seconds += dt;
+                sum += lv / b as f64;
+                n += 1;
+                window.0 += lv / b as f64;
+                window.1 += 1;
+                if window.1 >= 20 {
+                    loss_points.push((train_seconds, window.0 / window.1 as f64));
+                    window = (0.0, 0);
+                }
+                progress.advance(1);
+            }
+            epoch += 1;
+            tune_epoch_seconds.push(train_seconds - epoch_start);
+            let t = Instant::now();
+            let e = evaluate(
+                Predictor::Whole(&whole.valid(), &crops),
+                prepared,
+                &val,
+                config,
+                &infer,
+            )?;
+            train_seconds += t.elapsed().as_secs_f64();
+            let f = figures(&seen_errors(&e).iter().collect::<Vec<_>>());
+            let samples = (n as usize * config.batch) as f64;
+            let point = PosePoint {
+                epoch: f64::from(epoch),
+                seconds: train_seconds,
+                train_loss: (n > 0).then(|| sum / n as f64),
+                train_xy: (n > 0).then(|| sum_xy / samples),
+                train_q: (n > 0).then(|| sum_q / samples),
+                val_median_px: f.median_px,
+                val_median_deg: f.median_deg,
+                val_per_class: class_medians(&e, &set.classes),
+            };
+            progress.note(&format!(
+                "pose fine-tuning epoch {}: loss {:.4}, val median {:.2} px, {:.2}°, {:.0} s",
+                te + 1,
+                point.train_loss.unwrap_or(f64::NAN),
+                f.median_px.unwrap_or(f64::NAN),
+                f.median_deg.unwrap_or(f64::NAN),
+                train_seconds
+            ));
+            curve.push(point);
+            last_errors = Some(e);
+        }
+        let whole = whole.valid();
+        fine_tune = Some(FineTuneFigures {
+            epochs: total,
+            epoch_seconds: tune_epoch_seconds.iter().sum::<f64>()
+                / tune_epoch_seconds.len().max(1) as f64,
+            samples_per_s: if tune_step_seconds > 0.0 {
+                tune_samples as f64 / tune_step_seconds
+            } else {
+                0.0
+            },
+            crop_seconds,
+            learning_rate: config.fine_tune_learning_rate,
+        });
+        (whole.head.clone(), Some((whole, crops)))
+    };
+    let predictor = match &tuned {
+        Some((whole, crops)) => Predictor::Whole(whole, crops),
+        None => Predictor::Head(&valid),
+    };
+    let errors = match last_errors {
+        Some(e) => e,
+        None => evaluate(predictor, prepared, &val, config, &infer)?,
+    };
+    let (per, _) = per_class(&errors, &set.classes, class_figures);
+    let seen = seen_errors(&errors);
+    let overall = class_figures(&seen.iter().collect::<Vec<_>>());
+    let train_errors = evaluate(predictor, prepared, &train_fig, config, &infer)?;
     let (train_per_class, train_overall) = per_class(&train_errors, &set.classes, figures);
     let spec = PoseSpec {
         blocks: config.blocks,
@@ -1133,6 +1430,7 @@ pub fn train_prepared_from(
         },
         feature_cache_reused: !prepared.cache.built,
         new_classes,
+        fine_tune,
         parameters: valid.num_params(),
         export: PoseExportCheck {
             max_abs_diff: f32::NAN,
@@ -1145,6 +1443,7 @@ pub fn train_prepared_from(
             input: prepared.input.clone(),
             spec,
             seg_weights_sha256: prepared.seg_sha.clone(),
+            tuned_features: None,
             sim_from_model: sim_truth(&prepared.set.root)?,
         },
         curve,
@@ -1153,6 +1452,7 @@ pub fn train_prepared_from(
     Ok(Trained {
         report,
         head: valid,
+        features: tuned.map(|(whole, _)| whole.seg),
         errors,
     })
 }
@@ -1163,13 +1463,44 @@ pub fn write_outputs(
     out: &Path,
     prepared: &Prepared,
     head: &PoseHead,
+    features: Option<&SegNet>,
     mut report: PoseReport,
 ) -> Result<PoseReport> {
+    // A head trained on a fine-tuned extractor's features (this run's, or `--from`'s) is
+    // exported and kept with that extractor.
+    let carried = features
+        .is_none()
+        .then_some(prepared.tuned.as_ref())
+        .flatten();
+    let features = features.or(carried.map(|_| &prepared.seg));
     let net = PoseNet {
-        seg: &prepared.seg,
+        seg: features.unwrap_or(&prepared.seg),
         head,
         level: prepared.level,
     };
+    let tuned_path = out.join(TUNED_FEATURES_FILE);
+    report.net.tuned_features = None;
+    if let Some((tuned, bytes)) = carried {
+        // `--from`'s file as it is (its sha256 then still names it).
+        write_atomic(&tuned_path, bytes)?;
+        report.net.tuned_features = Some(TunedFeatures {
+            file: TUNED_FEATURES_FILE.to_string(),
+            ..tuned.clone()
+        });
+    } else if let Some(seg) = features {
+        let bytes = weights_bytes(seg)?;
+        write_atomic(&tuned_path, &bytes)?;
+        report.net.tuned_features = Some(TunedFeatures {
+            file: TUNED_FEATURES_FILE.to_string(),
+            sha256: sha256_hex(&bytes),
+            epochs: report.config.fine_tune_epochs
+                + prepared.tuned.as_ref().map_or(0, |(t, _)| t.epochs),
+        });
+    } else if tuned_path.is_file() {
+        // Left by an earlier fine-tuned run: this net does not read it.
+        std::fs::remove_file(&tuned_path)
+            .map_err(|e| TrainError::file("remove", &tuned_path, e))?;
+    }
     let model = net.export(&prepared.seg_config, &prepared.input, &report.net.spec)?;
     let bytes = encode(&model);
     report.export = check_export(&net, &bytes, prepared)?;

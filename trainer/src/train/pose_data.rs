@@ -92,7 +92,7 @@ pub struct PoseScene {
 }
 
 /// A sample: its scene and its index there.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub struct SampleRef {
     pub scene: usize,
     pub index: usize,
@@ -582,6 +582,78 @@ pub fn read_crop_input(path: &Path, input: &InputSpec) -> Result<Vec<f32>> {
         return Err(TrainError::bad_file(path, "cannot be resampled"));
     }
     Ok(x)
+}
+
+/// The crops of a list of samples as the net's input tensors ([`read_crop_input`]), decoded
+/// once (on all cores) and held in memory as f16 (`3 × S × S` values each): what the pose
+/// net's end-to-end fine-tuning reads every epoch.
+pub struct CropStore {
+    len: usize,
+    index: std::collections::HashMap<SampleRef, usize>,
+    data: Vec<f16>,
+}
+
+impl CropStore {
+    /// Decodes every crop of `samples` (duplicates once); errors name the crop's file.
+    pub fn load(
+        set: &PoseSet,
+        samples: &[SampleRef],
+        input: &InputSpec,
+        progress: &dyn Progress,
+    ) -> Result<Self> {
+        let mut unique: Vec<SampleRef> = samples.to_vec();
+        unique.sort();
+        unique.dedup();
+        let len = 3 * (input.width as usize) * (input.height as usize);
+        progress.stage("pose crops", unique.len() as u64);
+        let chunks: Vec<Result<Vec<f16>>> = unique
+            .par_chunks(64)
+            .map(|chunk| {
+                let mut out = Vec::with_capacity(chunk.len() * len);
+                for s in chunk {
+                    let r = set.record(*s);
+                    let path = crate::synth::bop::rgb_path(&set.scenes[s.scene].dir, r.image_id);
+                    out.extend(
+                        read_crop_input(&path, input)?
+                            .into_iter()
+                            .map(f16::from_f32),
+                    );
+                }
+                progress.advance(chunk.len() as u64);
+                Ok(out)
+            })
+            .collect();
+        let mut data = Vec::with_capacity(unique.len() * len);
+        for c in chunks {
+            data.extend(c?);
+        }
+        let index = unique.iter().enumerate().map(|(i, s)| (*s, i)).collect();
+        Ok(Self { len, index, data })
+    }
+
+    /// Values per crop.
+    pub fn crop_len(&self) -> usize {
+        self.len
+    }
+
+    /// The crops of `batch`, one after the other (f32); a sample not loaded is an error.
+    pub fn batch(&self, batch: &[SampleRef]) -> Result<Vec<f32>> {
+        let mut x = Vec::with_capacity(batch.len() * self.len);
+        for s in batch {
+            let i = *self.index.get(s).ok_or_else(|| {
+                TrainError::invalid(
+                    "pose crops",
+                    format!("sample {} of scene {} was not loaded", s.index, s.scene),
+                )
+            })?;
+            x.extend(
+                self.data[i * self.len..(i + 1) * self.len]
+                    .iter()
+                    .map(|v| v.to_f32()),
+            );
+        }
+        Ok(x)
+    }
 }
 
 /// The feature graph in tract.
