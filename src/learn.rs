@@ -228,12 +228,14 @@ pub fn learn(run: &LearnRun, stages: &mut Stages) -> Result<()> {
 
 /// The files of a nets folder that the runtime, `kreisel eval` and a later `--from` need, in
 /// the order they are deployed: the two ONNX files last, `seg.onnx` the very last, so a
-/// folder with `seg.onnx` is complete.
-pub const DEPLOYED: [&str; 10] = [
+/// folder with `seg.onnx` is complete. `pose_features.safetensors` exists only for a pose net
+/// with its own fine-tuned extractor (which its `pose_net.json` names).
+pub const DEPLOYED: [&str; 11] = [
     "seg_net.json",
     "seg.safetensors",
     "seg_report.json",
     "seg_curves.png",
+    "pose_features.safetensors",
     "pose_net.json",
     "pose_head.safetensors",
     "pose_curves.png",
@@ -243,15 +245,24 @@ pub const DEPLOYED: [&str; 10] = [
 ];
 
 /// Copies the deployed files of the nets folder `from` into `to`, each atomically, in the
-/// order of [`DEPLOYED`]; files a net folder may lack (curves) are skipped. Returns the names
-/// copied.
+/// order of [`DEPLOYED`]; files a net folder may lack (curves, a fine-tuned extractor) are
+/// skipped, and an extractor left in `to` by earlier nets is removed. Returns the names copied.
 pub fn deploy(from: &Path, to: &Path) -> Result<Vec<String>> {
+    const OPTIONAL_FEATURES: &str = kreisel_trainer::train::pose::TUNED_FEATURES_FILE;
     std::fs::create_dir_all(to).with_context(|| format!("create {}", to.display()))?;
     let mut copied = Vec::new();
     for name in DEPLOYED {
         let src = from.join(name);
         if !src.is_file() {
             if name.ends_with(".png") {
+                continue;
+            }
+            if name == OPTIONAL_FEATURES {
+                let stale = to.join(name);
+                if stale.is_file() {
+                    std::fs::remove_file(&stale)
+                        .with_context(|| format!("remove {}", stale.display()))?;
+                }
                 continue;
             }
             anyhow::bail!("{}: missing from the trained nets", src.display());
@@ -274,11 +285,15 @@ mod tests {
         let (from, to) = (tmp.path().join("nets"), tmp.path().join("out"));
         std::fs::create_dir_all(&from).unwrap();
         for name in DEPLOYED {
-            if name != "pose_curves.png" {
+            if name != "pose_curves.png" && name != "pose_features.safetensors" {
                 std::fs::write(from.join(name), name).unwrap();
             }
         }
+        // An extractor of earlier nets in the target does not outlive them.
+        std::fs::create_dir_all(&to).unwrap();
+        std::fs::write(to.join("pose_features.safetensors"), "old").unwrap();
         let copied = deploy(&from, &to).unwrap();
+        assert!(!to.join("pose_features.safetensors").exists());
         assert_eq!(copied.last().map(String::as_str), Some("seg.onnx"));
         assert!(!copied.contains(&"pose_curves.png".to_string()));
         assert_eq!(

@@ -117,7 +117,11 @@ pub fn read_nets(nets: &Path) -> Result<(SegNetConfig, PoseNetFile)> {
             seg_path.display()
         );
     }
-    for f in ["seg.safetensors", "pose_head.safetensors"] {
+    let tuned = pose.tuned_features.as_ref().map(|t| t.file.as_str());
+    for f in ["seg.safetensors", "pose_head.safetensors"]
+        .into_iter()
+        .chain(tuned)
+    {
         if !nets.join(f).is_file() {
             bail!(
                 "--models {}: no {f} (needed to grow the nets)",
