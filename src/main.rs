@@ -307,7 +307,8 @@ struct PoseArgs {
     learning_rate: f64,
     /// After the head: epochs training the feature extractor and the head together, end to
     /// end on the crops (the extractor then is the pose net's own, in `pose.onnx` and
-    /// `pose_features.safetensors`). 0: the segmentation net's features as they are.
+    /// `pose_features.safetensors`), on top of the head's --minutes / --epochs; about 9× the
+    /// head's time per epoch. 0: the segmentation net's features as they are.
     #[arg(long, default_value_t = 0)]
     fine_tune_epochs: u32,
     /// Adam's peak learning rate of the fine-tuning.

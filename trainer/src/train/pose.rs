@@ -810,6 +810,80 @@ pub fn evaluate(
         .collect())
 }
 
+/// An epoch's training losses so far, and the window of the loss curve.
+#[derive(Default)]
+struct EpochLoss {
+    /// Sum of the steps' per-sample losses, and of `e_xy`, `e_q` over every sample.
+    sum: f64,
+    sum_xy: f64,
+    sum_q: f64,
+    /// Steps.
+    n: u64,
+    window: (f64, u64),
+}
+
+impl EpochLoss {
+    /// A step's loss `lv` over a batch of `b` and its parts' sums; every 20 steps a point of the
+    /// loss curve at `seconds`.
+    fn add(
+        &mut self,
+        lv: f64,
+        exy: f64,
+        eq: f64,
+        b: usize,
+        seconds: f64,
+        curve: &mut Vec<(f64, f64)>,
+    ) {
+        self.sum += lv / b as f64;
+        self.sum_xy += exy;
+        self.sum_q += eq;
+        self.n += 1;
+        self.window.0 += lv / b as f64;
+        self.window.1 += 1;
+        if self.window.1 >= 20 {
+            curve.push((seconds, self.window.0 / self.window.1 as f64));
+            self.window = (0.0, 0);
+        }
+    }
+
+    /// The curve's point after the epoch: these losses, the medians of `seen` (the trained
+    /// classes' validation errors) and per class those of `errors`.
+    fn point(
+        &self,
+        epoch: f64,
+        seconds: f64,
+        batch: usize,
+        seen: &[SampleError],
+        errors: &[SampleError],
+        set: &PoseSet,
+    ) -> PosePoint {
+        let f = figures(&seen.iter().collect::<Vec<_>>());
+        let n = self.n;
+        let samples = (n as usize * batch) as f64;
+        PosePoint {
+            epoch,
+            seconds,
+            train_loss: (n > 0).then(|| self.sum / n as f64),
+            train_xy: (n > 0).then(|| self.sum_xy / samples),
+            train_q: (n > 0).then(|| self.sum_q / samples),
+            val_median_px: f.median_px,
+            val_median_deg: f.median_deg,
+            val_per_class: class_medians(errors, &set.classes),
+        }
+    }
+}
+
+/// A curve point as a line of progress.
+fn point_line(p: &PosePoint) -> String {
+    format!(
+        "loss {:.4}, val median {:.2} px, {:.2}°, {:.0} s",
+        p.train_loss.unwrap_or(f64::NAN),
+        p.val_median_px.unwrap_or(f64::NAN),
+        p.val_median_deg.unwrap_or(f64::NAN),
+        p.seconds
+    )
+}
+
 /// The loss of a batch's predictions `[b, blocks, 6]` (module docs) and, as numbers, the loss
 /// and its sums `Σ e_xy`, `Σ e_q`; a loss that is not finite is an error.
 fn batch_loss(
@@ -1188,8 +1262,7 @@ pub fn train_prepared_from(
             .loader(batches.clone(), config.loader_threads, 4);
         progress.stage(&format!("pose epoch {}", epoch + 1), batches.len() as u64);
         let epoch_start = train_seconds;
-        let (mut sum, mut sum_xy, mut sum_q, mut n) = (0f64, 0f64, 0f64, 0u64);
-        let mut window = (0f64, 0u64);
+        let mut losses = EpochLoss::default();
         for (bi, (batch, x)) in batches.iter().zip(loader).enumerate() {
             let t = Instant::now();
             let x = x?;
@@ -1197,8 +1270,6 @@ pub fn train_prepared_from(
             let x = Tensor::<4>::from_data(TensorData::new(x, [b, c, h, w]), &device);
             let pred = head.forward(x);
             let (loss, lv, exy, eq) = batch_loss(pred, batch, set, config, s_px, steps, &device)?;
-            sum_xy += exy;
-            sum_q += eq;
             let grads = GradientsParams::from_grads(loss.backward(), &head);
             let lr = learning_rate(
                 config.learning_rate,
@@ -1211,21 +1282,14 @@ pub fn train_prepared_from(
             samples_seen += b as u64;
             step_seconds += dt;
             train_seconds += dt;
-            sum += lv / b as f64;
-            n += 1;
-            window.0 += lv / b as f64;
-            window.1 += 1;
-            if window.1 >= 20 {
-                loss_points.push((train_seconds, window.0 / window.1 as f64));
-                window = (0.0, 0);
-            }
+            losses.add(lv, exy, eq, b, train_seconds, &mut loss_points);
             progress.advance(1);
             if max_seconds.is_some_and(|m| train_seconds >= m) && bi + 1 < batches.len() {
                 stopped_early = true;
                 break;
             }
         }
-        let done = n as f64 / batches_per_epoch as f64;
+        let done = losses.n as f64 / batches_per_epoch as f64;
         if !stopped_early {
             epoch += 1;
             epoch_seconds.push(train_seconds - epoch_start);
@@ -1233,30 +1297,13 @@ pub fn train_prepared_from(
         let t = Instant::now();
         let e = score(&head)?;
         train_seconds += t.elapsed().as_secs_f64();
-        let f = figures(&seen_errors(&e).iter().collect::<Vec<_>>());
-        let samples = (n as usize * config.batch) as f64;
-        let point = PosePoint {
-            epoch: if stopped_early {
-                f64::from(epoch) + done
-            } else {
-                f64::from(epoch)
-            },
-            seconds: train_seconds,
-            train_loss: (n > 0).then(|| sum / n as f64),
-            train_xy: (n > 0).then(|| sum_xy / samples),
-            train_q: (n > 0).then(|| sum_q / samples),
-            val_median_px: f.median_px,
-            val_median_deg: f.median_deg,
-            val_per_class: class_medians(&e, &set.classes),
+        let at = if stopped_early {
+            f64::from(epoch) + done
+        } else {
+            f64::from(epoch)
         };
-        progress.note(&format!(
-            "pose epoch {:.2}: loss {:.4}, val median {:.2} px, {:.2}°, {:.0} s",
-            point.epoch,
-            point.train_loss.unwrap_or(f64::NAN),
-            f.median_px.unwrap_or(f64::NAN),
-            f.median_deg.unwrap_or(f64::NAN),
-            train_seconds
-        ));
+        let point = losses.point(at, train_seconds, config.batch, &seen_errors(&e), &e, set);
+        progress.note(&format!("pose epoch {at:.2}: {}", point_line(&point)));
         curve.push(point);
         last_errors = Some(e);
     }
@@ -1299,8 +1346,7 @@ pub fn train_prepared_from(
                 batches.len() as u64,
             );
             let epoch_start = train_seconds;
-            let (mut sum, mut sum_xy, mut sum_q, mut n) = (0f64, 0f64, 0f64, 0u64);
-            let mut window = (0f64, 0u64);
+            let mut losses = EpochLoss::default();
             for (bi, batch) in batches.iter().enumerate() {
                 let t = Instant::now();
                 let b = batch.len();
@@ -1311,8 +1357,6 @@ pub fn train_prepared_from(
                 let pred = whole.forward(x, prepared.level);
                 let (loss, lv, exy, eq) =
                     batch_loss(pred, batch, set, config, s_px, steps, &device)?;
-                sum_xy += exy;
-                sum_q += eq;
                 let grads = GradientsParams::from_grads(loss.backward(), &whole);
                 let lr = learning_rate(
                     config.fine_tune_learning_rate,
@@ -1326,14 +1370,7 @@ pub fn train_prepared_from(
                 tune_samples += b as u64;
                 tune_step_seconds += dt;
                 train_seconds += dt;
-                sum += lv / b as f64;
-                n += 1;
-                window.0 += lv / b as f64;
-                window.1 += 1;
-                if window.1 >= 20 {
-                    loss_points.push((train_seconds, window.0 / window.1 as f64));
-                    window = (0.0, 0);
-                }
+                losses.add(lv, exy, eq, b, train_seconds, &mut loss_points);
                 progress.advance(1);
             }
             epoch += 1;
@@ -1347,25 +1384,18 @@ pub fn train_prepared_from(
                 &infer,
             )?;
             train_seconds += t.elapsed().as_secs_f64();
-            let f = figures(&seen_errors(&e).iter().collect::<Vec<_>>());
-            let samples = (n as usize * config.batch) as f64;
-            let point = PosePoint {
-                epoch: f64::from(epoch),
-                seconds: train_seconds,
-                train_loss: (n > 0).then(|| sum / n as f64),
-                train_xy: (n > 0).then(|| sum_xy / samples),
-                train_q: (n > 0).then(|| sum_q / samples),
-                val_median_px: f.median_px,
-                val_median_deg: f.median_deg,
-                val_per_class: class_medians(&e, &set.classes),
-            };
+            let point = losses.point(
+                f64::from(epoch),
+                train_seconds,
+                config.batch,
+                &seen_errors(&e),
+                &e,
+                set,
+            );
             progress.note(&format!(
-                "pose fine-tuning epoch {}: loss {:.4}, val median {:.2} px, {:.2}°, {:.0} s",
+                "pose fine-tuning epoch {}: {}",
                 te + 1,
-                point.train_loss.unwrap_or(f64::NAN),
-                f.median_px.unwrap_or(f64::NAN),
-                f.median_deg.unwrap_or(f64::NAN),
-                train_seconds
+                point_line(&point)
             ));
             curve.push(point);
             last_errors = Some(e);
