@@ -231,6 +231,24 @@ fn train_seg_resumes_after_a_kill_and_writes_the_nets_folder() {
             );
         }
     }
+    // What the medians are made of: one record per matched, posed instance, the refined ones
+    // with the truth scored as ICP scores its hypotheses.
+    let instances = e["instances"].as_array().unwrap();
+    assert_eq!(
+        instances.len() as u64,
+        overall["posed"].as_u64().unwrap(),
+        "{e}"
+    );
+    for i in instances {
+        assert!(i["refined"]["rotation_deg"].as_f64().is_some(), "{i}");
+        if i["refinement"].is_object() {
+            let fit = i["truth_fit"].as_array().unwrap();
+            assert!(
+                fit.iter().all(|v| v.as_f64().is_some_and(f64::is_finite)),
+                "{i}"
+            );
+        }
+    }
     assert!(
         e["runtime_ms"]["segmentation_ms"].as_f64().unwrap() > 0.0,
         "{e}"

@@ -344,6 +344,22 @@ pub fn refine(
     best
 }
 
+/// How well `camera_from_object` explains `observed` by the score [`refine`] ranks its
+/// hypotheses with (module docs, step 4): `(score, inlier fraction, free-space fraction)`,
+/// with colour when both the model and `observed` have it. For judging a pose from elsewhere
+/// (the truth, in `kreisel eval`) as the search would have.
+pub fn fit(
+    model: &ModelIndex,
+    observed: &Observed,
+    view: &DepthView,
+    camera_from_object: &Pose,
+) -> (f64, f64, f64) {
+    let chroma = (!model.chroma.is_empty() && observed.chroma.len() == observed.points.len())
+        .then_some(observed.chroma.as_slice());
+    let (s, inliers, free, _) = score(model, &observed.points, chroma, view, camera_from_object);
+    (s, inliers, free)
+}
+
 /// Point-to-plane ICP of `observed` onto the model from `camera_from_object`; `None` when
 /// fewer than 12 pairs survive an iteration's gate.
 fn icp(
@@ -643,6 +659,42 @@ mod tests {
             (a.translation.vector - b.translation.vector).norm() * 1e3,
             a.rotation.angle_to(&b.rotation).to_degrees(),
         )
+    }
+
+    #[test]
+    fn fit_scores_the_truth_as_the_search_scores_its_winner() {
+        let t = truth();
+        let (model, depth, map) = setup(&t);
+        let k = camera();
+        let view = DepthView {
+            depth: &depth,
+            scale_m: 0.000125,
+            intrinsics: &k,
+        };
+        let mut pts = Observed::default();
+        let pixels = map.iter().filter(|&&m| m == 1).count() as u64;
+        observed_points(
+            &view,
+            None,
+            &map,
+            1,
+            [0, 0, 319, 239],
+            pixels,
+            500,
+            &mut pts,
+        );
+        let (score, inliers, free) = fit(&model, &pts, &view, &t);
+        assert!(inliers > 0.9 && free < 0.05, "{inliers} {free}");
+        assert!((score - (inliers - free)).abs() < 1e-12);
+        let r = refine(&model, &pts, &view, &t, &RefineOptions::default()).unwrap();
+        let winner = fit(&model, &pts, &view, &r.camera_from_object);
+        assert!(
+            (winner.1 - r.inlier_fraction).abs() < 1e-12,
+            "{winner:?} {r:?}"
+        );
+        // 3 cm off is no fit.
+        let off = Isometry3::from_parts(Translation3::new(0.05, -0.01, 0.6), t.rotation);
+        assert!(fit(&model, &pts, &view, &off).0 < score - 0.3);
     }
 
     #[test]

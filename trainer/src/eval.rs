@@ -16,6 +16,7 @@
 //! | `overall` | the pose figures over every class |
 //! | `groups` | named sets of classes (e.g. `known` / `new`) → their mIoU and pose figures |
 //! | `runtime_ms` | mean milliseconds per frame and stage |
+//! | `instances` | every matched, posed instance ([`InstanceEval`]): its scene, class, visible pixels, the net's and the refined pose's errors and ICP's fit (which start won, inliers, free space): what the medians are made of |
 //!
 //! Pose figures are `median_translation_mm`, `median_rotation_deg` (up to symmetry) and
 //! `add_s_recall` (ADD for asymmetric objects, ADD-S for symmetric ones, below 10 % of the
@@ -111,10 +112,41 @@ pub struct EvalReport {
     pub runtime_ms: StageTimes,
     /// The ICP settings the `*_icp` figures were made with (`None`: no ICP run).
     pub refine: Option<RefineOptions>,
+    /// Every matched instance that got a pose, in scene order.
+    #[serde(default)]
+    pub instances: Vec<InstanceEval>,
+}
+
+/// One matched, posed instance of `eval.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct InstanceEval {
+    /// Scene index (0-based, of this run's seed).
+    pub scene: usize,
+    pub class: String,
+    /// The true instance's visible pixels, and the detection's.
+    pub visible_pixels: u64,
+    pub detected_pixels: u64,
+    /// The pose net's own pose.
+    pub net: PoseError,
+    /// The pose reported (after ICP when it ran; else the net's).
+    pub refined: PoseError,
+    /// ICP's fit, when it ran.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub refinement: Option<kreisel_runtime::perception::Refinement>,
+    /// When ICP ran: the true pose scored on the same observed points as ICP scored its
+    /// hypotheses (`[score, inlier fraction, free-space fraction]`,
+    /// [`kreisel_runtime::refine::fit`]), as it is and after ICP from it alone (the truth's
+    /// own optimum: the object model's frame is known to a few millimetres only). When the
+    /// refined truth scores below the refinement's own score (inliers minus free space) while
+    /// the refinement is wrong, the score prefers the wrong pose; above it, the search missed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub truth_fit: Option<[f64; 3]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub truth_refined_fit: Option<[f64; 3]>,
 }
 
 /// The errors of one pose against the truth.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct PoseError {
     pub translation_mm: f64,
     /// Up to the object's symmetry.
@@ -408,6 +440,22 @@ pub fn evaluate(
         }
     }
     let mut pose_tally: BTreeMap<u8, PoseTally> = BTreeMap::new();
+    let mut instance_evals = Vec::new();
+    // Per class name: its model points indexed as the runtime's ICP indexes them.
+    let fit_models: BTreeMap<String, kreisel_runtime::refine::ModelIndex> = perception
+        .pose_net()
+        .map(|p| {
+            p.spec()
+                .objects
+                .iter()
+                .filter_map(|o| {
+                    kreisel_runtime::refine::ModelIndex::new(&o.model_points, o.diameter_m)
+                        .map(|m| (o.name.clone(), m))
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    let mut observed = kreisel_runtime::refine::Observed::default();
     let n = classes.len();
     let mut uninformed = Confusion::new(n);
     let mut informed = Confusion::new(n);
@@ -464,6 +512,7 @@ pub fn evaluate(
                 .as_ref()
                 .map(|r| r.net_camera_from_object)
                 .unwrap_or(m);
+            let truth_pixels = truth.visible_pixels;
             let truth = &truth.camera_from_object;
             let score = |m: &[[f64; 4]; 4]| {
                 pose_error(
@@ -474,8 +523,65 @@ pub fn evaluate(
                     points,
                 )
             };
-            entry.net.push(score(&net));
-            entry.icp.push(score(&m));
+            let (net, refined) = (score(&net), score(&m));
+            entry.net.push(net);
+            entry.icp.push(refined);
+            let (truth_fit, truth_refined_fit) = match (&options.refine, fit_models.get(&det.class))
+            {
+                (Some(refine), Some(model)) if det.refinement.is_some() => {
+                    let view = kreisel_runtime::refine::DepthView {
+                        depth: &bin.frame.depth,
+                        scale_m: bin.frame.depth_scale_m,
+                        intrinsics: &bin.frame.intrinsics,
+                    };
+                    kreisel_runtime::refine::observed_points(
+                        &view,
+                        Some(&bin.frame.colour),
+                        perception.instance_map(),
+                        di as u32 + 1,
+                        det.bbox,
+                        det.pixels,
+                        refine.max_points,
+                        &mut observed,
+                    );
+                    let truth_pose = *truth * sim_from_model;
+                    let (s, inliers, free) =
+                        kreisel_runtime::refine::fit(model, &observed, &view, &truth_pose);
+                    let alone = RefineOptions {
+                        hypotheses: 0,
+                        ..*refine
+                    };
+                    let refined_truth = kreisel_runtime::refine::refine(
+                        model,
+                        &observed,
+                        &view,
+                        &truth_pose,
+                        &alone,
+                    )
+                    .map(|r| {
+                        let (s, i, f) = kreisel_runtime::refine::fit(
+                            model,
+                            &observed,
+                            &view,
+                            &r.camera_from_object,
+                        );
+                        [s, i, f]
+                    });
+                    (Some([s, inliers, free]), refined_truth)
+                }
+                _ => (None, None),
+            };
+            instance_evals.push(InstanceEval {
+                scene: i,
+                class: det.class.clone(),
+                visible_pixels: truth_pixels,
+                detected_pixels: det.pixels,
+                net,
+                refined,
+                refinement: det.refinement.clone(),
+                truth_fit,
+                truth_refined_fit,
+            });
         }
         for inst in &d.instances {
             *pose_status
@@ -595,6 +701,7 @@ pub fn evaluate(
         pose_status,
         runtime_ms: StageTimes::mean(&times),
         refine: options.refine,
+        instances: instance_evals,
     };
     Ok((report, sheet))
 }
