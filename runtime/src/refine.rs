@@ -615,6 +615,14 @@ mod tests {
         (model, depth, map)
     }
 
+    /// Instance 1's observed points in a whole 320 × 240 frame (no colour).
+    fn observe(view: &DepthView, map: &[u32]) -> Observed {
+        let mut pts = Observed::default();
+        let pixels = map.iter().filter(|&&m| m == 1).count() as u64;
+        observed_points(view, None, map, 1, [0, 0, 319, 239], pixels, 500, &mut pts);
+        pts
+    }
+
     fn run(truth: &Pose, start: &Pose, hypotheses: usize) -> Refined {
         let (model, depth, map) = setup(truth);
         let k = camera();
@@ -623,18 +631,7 @@ mod tests {
             scale_m: 0.000125,
             intrinsics: &k,
         };
-        let mut pts = Observed::default();
-        let pixels = map.iter().filter(|&&m| m == 1).count() as u64;
-        observed_points(
-            &view,
-            None,
-            &map,
-            1,
-            [0, 0, 319, 239],
-            pixels,
-            500,
-            &mut pts,
-        );
+        let pts = observe(&view, &map);
         assert!(
             pts.points.len() > 100,
             "{} observed points",
@@ -671,18 +668,7 @@ mod tests {
             scale_m: 0.000125,
             intrinsics: &k,
         };
-        let mut pts = Observed::default();
-        let pixels = map.iter().filter(|&&m| m == 1).count() as u64;
-        observed_points(
-            &view,
-            None,
-            &map,
-            1,
-            [0, 0, 319, 239],
-            pixels,
-            500,
-            &mut pts,
-        );
+        let pts = observe(&view, &map);
         let (score, inliers, free) = fit(&model, &pts, &view, &t);
         assert!(inliers > 0.9 && free < 0.05, "{inliers} {free}");
         assert!((score - (inliers - free)).abs() < 1e-12);
