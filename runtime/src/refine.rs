@@ -204,6 +204,15 @@ pub struct Observed {
     pub chroma: Vec<[f64; 3]>,
 }
 
+impl Observed {
+    /// The points' chromaticities, when both they and `model` have colours (else the score
+    /// runs on geometry alone).
+    fn chroma_for(&self, model: &ModelIndex) -> Option<&[[f64; 3]]> {
+        (!model.chroma.is_empty() && self.chroma.len() == self.points.len())
+            .then_some(self.chroma.as_slice())
+    }
+}
+
 /// The instance's observed points: pixels of `instance` in `map` within `bbox`
 /// (`[x0, y0, x1, y1]` inclusive) with a valid depth, on a stride grid so that at most about
 /// `max_points` remain, back-projected at their pixel centres, with the chromaticity of
@@ -275,8 +284,7 @@ pub fn refine(
     initial: &Pose,
     options: &RefineOptions,
 ) -> Option<Refined> {
-    let chroma = (!model.chroma.is_empty() && observed.chroma.len() == observed.points.len())
-        .then_some(observed.chroma.as_slice());
+    let chroma = observed.chroma_for(model);
     let observed = observed.points.as_slice();
     if observed.len() < 20 {
         return None;
@@ -354,8 +362,7 @@ pub fn fit(
     view: &DepthView,
     camera_from_object: &Pose,
 ) -> (f64, f64, f64) {
-    let chroma = (!model.chroma.is_empty() && observed.chroma.len() == observed.points.len())
-        .then_some(observed.chroma.as_slice());
+    let chroma = observed.chroma_for(model);
     let (s, inliers, free, _) = score(model, &observed.points, chroma, view, camera_from_object);
     (s, inliers, free)
 }

@@ -558,14 +558,10 @@ pub fn evaluate(
                         &truth_pose,
                         &alone,
                     )
+                    // ICP's fit of its result is `fit` there, already computed.
                     .map(|r| {
-                        let (s, i, f) = kreisel_runtime::refine::fit(
-                            model,
-                            &observed,
-                            &view,
-                            &r.camera_from_object,
-                        );
-                        [s, i, f]
+                        let (i, f) = (r.inlier_fraction, r.free_space_fraction);
+                        [i - f, i, f]
                     });
                     (Some([s, inliers, free]), refined_truth)
                 }
