@@ -217,6 +217,9 @@ struct EvalArgs {
     /// Score the net's poses only (no `*_icp` figures).
     #[arg(long)]
     no_icp: bool,
+    /// Skip the ICP's last step (the winner's 180° twins and the polish by the score).
+    #[arg(long)]
+    icp_no_polish: bool,
 }
 
 #[derive(Subcommand)]
@@ -1477,6 +1480,7 @@ fn eval(a: EvalArgs) -> Result<()> {
         save_frames: (a.save_frames > 0).then(|| (a.out.join("scenes"), a.save_frames)),
         refine: (!a.no_icp).then(|| kreisel_trainer::eval::RefineOptions {
             hypotheses: a.icp_hypotheses,
+            polish: !a.icp_no_polish,
             ..Default::default()
         }),
     };

@@ -15,19 +15,29 @@
 //!    k-d tree built once per class, its normal as the plane; Huber weights; a correspondence
 //!    gate that shrinks from a quarter of the object's diameter to 4 mm; pairs whose model
 //!    normal faces away from the camera are dropped, so the back of the object does not pull
-//!    the visible surface). The search halves successively: every hypothesis runs three
-//!    iterations on 60 points, the best 16 five more on 150, the best 5 to convergence on all.
+//!    the visible surface). The search halves successively: every hypothesis runs five
+//!    iterations on 80 points, the best 32 four more on 150, the best 5 to convergence on all.
 //! 4. **Score**: the share of observed points within 5 mm of the model surface, minus the share
 //!    of the model's camera-facing points that would hide observed surface (they project onto a
 //!    pixel whose observed depth is more than 1 cm behind them: free space the model claims).
-//!    The best hypothesis wins; its fit is reported ([`Refined`]).
+//!    With colours (both the model's and the frame's), an inlier must also agree in
+//!    chromaticity with its model point. The best hypothesis wins.
+//! 5. **Twins and polish** (with colours, [`RefineOptions::polish`]): a box or a cylinder fits
+//!    its surface as well turned 180° about any of its principal axes, and ICP fits geometry
+//!    alone, so the winner's three twins (turned so about the model's centre and settled by
+//!    ICP) compete with it. Each is polished: the score is hill-climbed by shifts and turns
+//!    of 4, 2, 1 mm and 3°, 1.5°, 0.75° (where one face of a box fills the view, ICP barely
+//!    constrains its in-plane position and turn; the print does), then ICP settles it again;
+//!    the settled pose stays unless the polished one explains 1 % more. The best of the four
+//!    is reported ([`Refined`]).
 
 use crate::kdtree::PointIndex;
 use image::{ImageBuffer, Luma};
 use kreisel_hal::geometry::{Intrinsics, Pose};
 use kreisel_models::pose::ModelPoints;
 use nalgebra::{
-    Isometry3, Matrix6, Point3, Quaternion, Translation3, UnitQuaternion, Vector3, Vector6,
+    Isometry3, Matrix3, Matrix6, Point3, Quaternion, SymmetricEigen, Translation3, UnitQuaternion,
+    Vector3, Vector6,
 };
 use serde::{Deserialize, Serialize};
 
@@ -46,6 +56,14 @@ pub struct RefineOptions {
     pub max_points: usize,
     /// ICP iterations of the final run at most.
     pub iterations: u32,
+    /// When colours are at hand, whether the winner and its three 180° twins (module docs,
+    /// step 5) are tried and polished by the score.
+    #[serde(default = "polish_by_default")]
+    pub polish: bool,
+}
+
+fn polish_by_default() -> bool {
+    true
 }
 
 impl Default for RefineOptions {
@@ -54,6 +72,7 @@ impl Default for RefineOptions {
             hypotheses: DEFAULT_HYPOTHESES,
             max_points: 500,
             iterations: 30,
+            polish: true,
         }
     }
 }
@@ -81,6 +100,9 @@ pub struct ModelIndex {
     chroma: Vec<[f64; 3]>,
     /// The centre of the points' bounding box.
     centre: Point3<f64>,
+    /// The points' principal axes (unit, object frame): a box's or a cylinder's shape is the
+    /// same turned 180° about each.
+    axes: [Vector3<f64>; 3],
     index: PointIndex,
     diameter_m: f64,
 }
@@ -115,8 +137,23 @@ impl ModelIndex {
                 )
             },
         );
+        let mean = pts.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / pts.len() as f64;
+        let cov = pts.iter().fold(Matrix3::zeros(), |a, p| {
+            let d = p.coords - mean;
+            a + d * d.transpose()
+        });
+        let eigen = SymmetricEigen::new(cov);
+        let axes = std::array::from_fn(|k| {
+            eigen
+                .eigenvectors
+                .column(k)
+                .into_owned()
+                .try_normalize(1e-12)
+                .unwrap_or_else(|| Vector3::ith(k, 1.0))
+        });
         Some(ModelIndex {
             centre: Point3::from(std::array::from_fn(|k| (lo[k] + hi[k]) / 2.0)),
+            axes,
             index: PointIndex::new(&pts),
             points: pts,
             normals,
@@ -269,7 +306,8 @@ pub struct Refined {
     pub inlier_fraction: f64,
     /// Share of the model's camera-facing points claiming free space (see the module docs).
     pub free_space_fraction: f64,
-    /// Which hypothesis won (0: the net's pose, 1: the net's rotation re-placed, 2…: spread).
+    /// Which hypothesis won (0: the net's pose, 1: the net's rotation re-placed, 2…: spread,
+    /// then the winner's three twins, module docs step 5).
     pub hypothesis: usize,
     /// Observed points used.
     pub points: usize,
@@ -349,7 +387,126 @@ pub fn refine(
             });
         }
     }
+    match (best, chroma) {
+        (Some(b), Some(_)) if options.polish => Some(polish_and_twins(
+            model,
+            observed,
+            chroma,
+            view,
+            &centroid,
+            b,
+            (options.iterations, gate),
+            starts.len(),
+        )),
+        _ => best,
+    }
+}
+
+/// Step 5 (module docs): the winner and its three twins — turned 180° about each principal
+/// axis through the model's centre and settled by ICP (`icp`: iterations and gate) — each
+/// polished by the score ([`polish`]); the best of the four. A twin that wins reports
+/// hypothesis `first_twin + axis`.
+#[allow(clippy::too_many_arguments)]
+fn polish_and_twins(
+    model: &ModelIndex,
+    observed: &[Point3<f64>],
+    chroma: Option<&[[f64; 3]]>,
+    view: &DepthView,
+    centroid: &Vector3<f64>,
+    winner: Refined,
+    (iterations, gate): (u32, f64),
+    first_twin: usize,
+) -> Refined {
+    let c = Translation3::from(model.centre.coords);
+    let mut candidates = vec![(winner.hypothesis, winner.camera_from_object)];
+    for (k, axis) in model.axes.iter().enumerate() {
+        let turn = c * UnitQuaternion::from_scaled_axis(axis * std::f64::consts::PI) * c.inverse();
+        let start = winner.camera_from_object * turn;
+        if let Some(pose) = icp(model, observed, &start, iterations, gate.max(TWIN_GATE_M)) {
+            candidates.push((first_twin + k, pose));
+        }
+    }
+    let mut best = winner;
+    let mut best_score = f64::NEG_INFINITY;
+    for (h, pose) in candidates {
+        let polished = polish(model, observed, chroma, view, centroid, pose);
+        // Polishing moves in whole steps; ICP from there settles the geometry again. The
+        // settled pose stays unless the polished one explains clearly more (`POLISH_MARGIN`).
+        let settled = icp(model, observed, &polished, iterations, FINAL_GATE_M);
+        for (pose, margin) in settled
+            .map(|p| (p, 0.0))
+            .into_iter()
+            .chain([(polished, POLISH_MARGIN)])
+        {
+            let (s, inliers, free, rms) = score(model, observed, chroma, view, &pose);
+            let s = s - margin;
+            if s <= best_score {
+                continue;
+            }
+            best_score = s;
+            best = Refined {
+                camera_from_object: pose,
+                rms_mm: rms * 1e3,
+                inlier_fraction: inliers,
+                free_space_fraction: free,
+                hypothesis: h,
+                points: observed.len(),
+            };
+        }
+    }
     best
+}
+
+/// The correspondence gate a twin's ICP starts from, metres (its surface lies close already).
+const TWIN_GATE_M: f64 = 0.01;
+
+/// Polishing's steps, coarse to fine: (shift in metres, turn in degrees), each tried along and
+/// about the camera's three axes, up to [`POLISH_ROUNDS`] moves per step.
+const POLISH_STEPS: [(f64, f64); 3] = [(0.004, 3.0), (0.002, 1.5), (0.001, 0.75)];
+const POLISH_ROUNDS: usize = 3;
+/// How much more of the observation a polished pose must explain than ICP settled from it.
+const POLISH_MARGIN: f64 = 0.01;
+
+/// Hill-climbs the score from `pose` by small shifts and turns about the observed centroid
+/// (camera frame). ICP fits geometry alone: where one face of a box fills the view its
+/// in-plane position and turn are barely constrained, and the print (colour) decides them.
+fn polish(
+    model: &ModelIndex,
+    observed: &[Point3<f64>],
+    chroma: Option<&[[f64; 3]]>,
+    view: &DepthView,
+    centroid: &Vector3<f64>,
+    mut pose: Pose,
+) -> Pose {
+    let mut best = score(model, observed, chroma, view, &pose).0;
+    let c = Translation3::from(*centroid);
+    for (shift, turn) in POLISH_STEPS {
+        for _ in 0..POLISH_ROUNDS {
+            let mut improved = None;
+            for axis in 0..3 {
+                for sign in [-1.0, 1.0] {
+                    let v = Vector3::ith(axis, sign);
+                    let shifted = Translation3::from(v * shift) * pose;
+                    let turned = c
+                        * UnitQuaternion::from_scaled_axis(v * turn.to_radians())
+                        * c.inverse()
+                        * pose;
+                    for candidate in [shifted, turned] {
+                        let s = score(model, observed, chroma, view, &candidate).0;
+                        if s > best + 1e-9 {
+                            best = s;
+                            improved = Some(candidate);
+                        }
+                    }
+                }
+            }
+            match improved {
+                Some(p) => pose = p,
+                None => break,
+            }
+        }
+    }
+    pose
 }
 
 /// How well `camera_from_object` explains `observed` by the score [`refine`] ranks its
@@ -747,59 +904,124 @@ mod tests {
         );
     }
 
-    #[test]
-    fn colour_tells_apart_the_poses_geometry_cannot() {
-        // A box turned 180° about its z axis has the same surface; its colours (red at x > 0,
-        // blue elsewhere) are swapped.
-        let size = [0.12, 0.08, 0.05];
-        let t = truth();
-        let plain = box_points(size);
-        let colours = plain.points_m().map(|p| box_colour(&p)).collect::<Vec<_>>();
-        let coloured = plain.clone().with_colours(colours);
-        let k = camera();
-        let (depth, map, rgb) = render_box_coloured(&k, size, &t);
-        let view = DepthView {
-            depth: &depth,
-            scale_m: 0.000125,
-            intrinsics: &k,
-        };
-        let pixels = map.iter().filter(|&&m| m == 1).count() as u64;
-        let mut pts = Observed::default();
-        observed_points(
-            &view,
-            Some(&rgb),
-            &map,
-            1,
-            [0, 0, 319, 239],
-            pixels,
-            500,
-            &mut pts,
-        );
-        let flipped = Isometry3::from_parts(
-            t.translation,
-            t.rotation * UnitQuaternion::from_euler_angles(0.0, 0.0, std::f64::consts::PI),
-        );
-        let options = RefineOptions {
-            hypotheses: 24,
-            ..RefineOptions::default()
-        };
-        // The two-coloured box still looks the same turned 180° about its x axis.
-        let angle = |m: &ModelPoints| {
+    /// The two-coloured box ([`box_colour`], 0.12 × 0.08 × 0.05 m) at [`truth`]: its plain and
+    /// coloured model points, the frame's observation of it, and the pose turned 180° about its
+    /// z axis (the same surface, the colours swapped).
+    struct ColouredBox {
+        plain: ModelPoints,
+        coloured: ModelPoints,
+        k: Intrinsics,
+        depth: ImageBuffer<Luma<u16>, Vec<u16>>,
+        observed: Observed,
+        flipped: Pose,
+    }
+
+    impl ColouredBox {
+        fn new() -> Self {
+            let size = [0.12, 0.08, 0.05];
+            let t = truth();
+            let plain = box_points(size);
+            let colours = plain.points_m().map(|p| box_colour(&p)).collect::<Vec<_>>();
+            let coloured = plain.clone().with_colours(colours);
+            let k = camera();
+            let (depth, map, rgb) = render_box_coloured(&k, size, &t);
+            let pixels = map.iter().filter(|&&m| m == 1).count() as u64;
+            let mut observed = Observed::default();
+            let view = DepthView {
+                depth: &depth,
+                scale_m: 0.000125,
+                intrinsics: &k,
+            };
+            let whole = [0, 0, 319, 239];
+            observed_points(
+                &view,
+                Some(&rgb),
+                &map,
+                1,
+                whole,
+                pixels,
+                500,
+                &mut observed,
+            );
+            let flipped = Isometry3::from_parts(
+                t.translation,
+                t.rotation * UnitQuaternion::from_euler_angles(0.0, 0.0, std::f64::consts::PI),
+            );
+            ColouredBox {
+                plain,
+                coloured,
+                k,
+                depth,
+                observed,
+                flipped,
+            }
+        }
+
+        /// Refines from the flipped pose: the angle to the truth up to the box's remaining
+        /// symmetry (180° about x: the colours split at x = 0), the translation error (mm), and
+        /// the outcome.
+        fn refine_flipped(&self, m: &ModelPoints, options: &RefineOptions) -> (f64, f64, Refined) {
+            let t = truth();
+            let view = DepthView {
+                depth: &self.depth,
+                scale_m: 0.000125,
+                intrinsics: &self.k,
+            };
             let model = ModelIndex::new(m, 0.15).unwrap();
-            let r = refine(&model, &pts, &view, &flipped, &options).unwrap();
+            let r = refine(&model, &self.observed, &view, &self.flipped, options).unwrap();
             let about_x = UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0);
             let q = r.camera_from_object.rotation;
             let deg = q
                 .angle_to(&t.rotation)
                 .min(q.angle_to(&(t.rotation * about_x)))
                 .to_degrees();
-            (deg, r)
+            let mm = (r.camera_from_object.translation.vector - t.translation.vector).norm() * 1e3;
+            (deg, mm, r)
+        }
+    }
+
+    #[test]
+    fn the_winners_twins_undo_a_flip_that_icp_alone_keeps() {
+        // No spread starts: ICP from the flipped pose fits the surface and keeps the flip; the
+        // twins step turns it back.
+        let scene = ColouredBox::new();
+        let run = |polish: bool| {
+            let options = RefineOptions {
+                hypotheses: 0,
+                polish,
+                ..RefineOptions::default()
+            };
+            scene.refine_flipped(&scene.coloured, &options)
         };
-        let (with, r) = angle(&coloured);
+        let (deg, mm, r) = run(false);
+        assert!(deg > 170.0, "without the twins: {deg:.1}° ({r:?})");
+        assert!(
+            mm < 10.0,
+            "the flipped fit sits on the surface too: {mm:.1} mm"
+        );
+        let (deg, mm, r) = run(true);
+        // Measured: 0.1° and 4.2 mm.
+        assert!(
+            deg < 2.0 && mm < 6.0,
+            "with the twins: {deg:.1}° {mm:.1} mm ({r:?})"
+        );
+        assert!(r.hypothesis >= 2, "a twin won: {r:?}");
+    }
+
+    #[test]
+    fn colour_tells_apart_the_poses_geometry_cannot() {
+        let scene = ColouredBox::new();
+        // The search alone, without the twins step.
+        let options = RefineOptions {
+            hypotheses: 24,
+            polish: false,
+            ..RefineOptions::default()
+        };
+        let (with, _, r) = scene.refine_flipped(&scene.coloured, &options);
         assert!(with < 2.0, "with colours: {with:.1}° off ({r:?})");
         assert!(r.inlier_fraction > 0.8, "{r:?}");
         // Without colours the flipped start fits as well as the truth and stays.
-        let (without, r) = angle(&plain);
+        let (without, _, r) = scene.refine_flipped(&scene.plain, &options);
         assert!(r.inlier_fraction > 0.8, "{r:?}");
         assert!(without > 170.0, "without colours: {without:.1}°");
     }
