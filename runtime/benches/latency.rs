@@ -5,7 +5,7 @@
 //! [--poses N] [--rgb RGB.png --depth DEPTH.png --camera CAMERA.json]`
 //!
 //! The optional ICP refinement of the same poses is timed apart (`refine_ms`; from the net's
-//! pose, and with the default 96 spread rotations).
+//! pose, and with the default 96 spread rotations, with and without the twins step).
 //!
 //! `--models` defaults to `models/zoo`. The peer is `tools/seg_latency_peer.py`, run with
 //! `KREISEL_PEER_PYTHON` (a Python with numpy, onnx and onnxruntime; `.ci/peer-venv.sh` makes
@@ -75,11 +75,13 @@ fn main() {
             .map(|_| p.run(&frame, &one).expect("run").times.pose_ms)
             .collect(),
     );
-    // ICP over the same poses: from the net's pose only, and with the default spread rotations.
-    let mut icp = |hypotheses: usize| {
+    // ICP over the same poses: from the net's pose only, and with the default spread rotations,
+    // with and without the last step (the winner's twins polished by the colour score).
+    let mut icp = |hypotheses: usize, polish: bool| {
         let o = RunOptions {
             refine: Some(kreisel_runtime::refine::RefineOptions {
                 hypotheses,
+                polish,
                 ..Default::default()
             }),
             ..options.clone()
@@ -90,7 +92,9 @@ fn main() {
                 .collect(),
         )
     };
-    let (icp_net, icp_spread) = (icp(0), icp(kreisel_runtime::refine::DEFAULT_HYPOTHESES));
+    let spread = kreisel_runtime::refine::DEFAULT_HYPOTHESES;
+    let (icp_net, icp_spread) = (icp(0, true), icp(spread, true));
+    let icp_unpolished = icp(spread, false);
     let m = |f: fn(&StageTimes) -> f64| median(times.iter().map(f).collect());
     println!(
         "kreisel-runtime (tract 0.23.10, 1 thread), {}×{} frame → {}×{} net, {} classes, {} \
@@ -118,6 +122,7 @@ fn main() {
         ("whole frame", m(|t| t.total_ms)),
         ("+ ICP from the net", icp_net),
         ("+ ICP, 96 hypotheses", icp_spread),
+        ("+ ICP, 96, no twins", icp_unpolished),
     ] {
         println!("  {name:<22} {v:>8.2} ms");
     }
