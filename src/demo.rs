@@ -231,6 +231,8 @@ pub fn run_demo(o: &DemoOptions, say: &mut dyn FnMut(&str)) -> Result<DemoSummar
         examples: 3,
         save_frames: None,
         refine: Some(RefineOptions::default()),
+        depth_jump_m: None,
+        fragment_pixels: None,
     };
     let eval_dir = o.out.join("eval");
     std::fs::create_dir_all(&eval_dir).with_context(|| format!("create {}", eval_dir.display()))?;

@@ -188,6 +188,8 @@ pub fn make_zoo(o: &ZooOptions, say: &mut dyn FnMut(&str)) -> Result<MadeZoo> {
         examples: 1,
         save_frames: None,
         refine: Some(RefineOptions::default()),
+        depth_jump_m: None,
+        fragment_pixels: None,
     };
     let (mut eval, sheet) = evaluate(&nets, &objects, &options, &mut |_, _| {})
         .context("scoring the zoo's nets on bin scenes")?;

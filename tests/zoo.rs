@@ -75,3 +75,59 @@ fn the_shipped_nets_still_meet_their_card_on_fresh_bin_scenes() {
         "ADD(-S) recall {recall}, the card says {card_recall}"
     );
 }
+
+/// Instances found (mask IoU ≥ 0.5 with a true one) and false detections, over all classes.
+fn found_and_false(eval: &serde_json::Value) -> (f64, f64) {
+    let mut sums = (0.0, 0.0);
+    for (class, c) in eval["per_class"].as_object().unwrap() {
+        if class == "background" {
+            continue;
+        }
+        let recall = c["instance_recall"].as_f64().unwrap_or(0.0);
+        sums.0 += recall * c["instances"].as_f64().unwrap();
+        sums.1 += c["false_detections"].as_f64().unwrap();
+    }
+    sums
+}
+
+/// The runtime parts one class's heap at its depth edges: on the same bin scenes, with the
+/// shipped nets, the depth cut finds far more whole instances than the label map's components.
+#[test]
+fn depth_edges_part_heaped_instances_of_one_class() {
+    let zoo = load_zoo(&shipped_zoo()).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let eval = |name: &str, extra: &[&str]| {
+        let out = tmp.path().join(name);
+        let objects = zoo.card.known.join(",");
+        let models = shipped_zoo();
+        let mut args = vec![
+            "eval",
+            "--models",
+            models.to_str().unwrap(),
+            "--objects",
+            &objects,
+            "--bins",
+            "6",
+            "--seed",
+            "4242",
+            "--no-icp",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        run_ok(&args);
+        found_and_false(&json(&out.join("eval.json")))
+    };
+    let (plain, plain_false) = eval("plain", &["--no-depth-cut"]);
+    let (cut, cut_false) = eval("cut", &[]);
+    // Measured: 21 → 43 found, false detections 1.5–2.6× (BENCHMARKS.md, "Runtime").
+    assert!(
+        cut >= 1.4 * plain,
+        "found {cut} with the cut, {plain} without (false {cut_false}, {plain_false})"
+    );
+    let (looser, _) = eval("looser", &["--depth-jump-mm", "1000"]);
+    assert!(
+        (looser - plain).abs() < 0.5,
+        "a 1-m jump cuts nothing: {looser} against {plain}"
+    );
+}

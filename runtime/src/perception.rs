@@ -1,6 +1,7 @@
 //! The pipeline of one RGB-D frame (thesis figure 6.1): resize + normalise → segmentation
 //! logits (tract) → argmax, uninformed or informed → labels at the frame's size → connected
-//! components per class into instances → observed depth over each → the pose stage.
+//! components per class, cut at depth edges, into instances ([`crate::instances`]: a heap of
+//! one class is one component of the label map) → observed depth over each → the pose stage.
 //!
 //! Every buffer is allocated when the first frame of a size arrives and reused for the next
 //! frames (tract allocates its own intermediate tensors inside a run).
@@ -18,7 +19,7 @@
 //! segmentation no faster (BENCHMARKS.md, "Runtime").
 
 use crate::error::{Result, RuntimeError};
-use crate::instances::{median_depths, Component, Components, DepthRule};
+use crate::instances::{median_depths, Component, Components, DepthCut, DepthRule};
 use crate::labels::{argmax, Upsampler};
 use crate::net::{SegNet, SegSession};
 use crate::pose::{crop_window, depth_near, pose_matrix, CropRefusal, PoseNet, PoseSession};
@@ -45,6 +46,13 @@ pub struct RunOptions {
     pub present: Option<Vec<u8>>,
     /// Components smaller than this are not instances (default [`DEFAULT_MIN_PIXELS`]).
     pub min_pixels: Option<u64>,
+    /// Neighbouring pixels of one class whose depths differ by more than this many metres
+    /// belong to different instances ([`crate::instances`]; default [`DEFAULT_DEPTH_JUMP_M`],
+    /// infinite: the label map's components as they are).
+    pub depth_jump_m: Option<f64>,
+    /// Parts of that cut under this many pixels join the part beside them (default
+    /// [`DEFAULT_FRAGMENT_PIXELS`]).
+    pub fragment_pixels: Option<u64>,
     /// Class ids to pose (`None`: every class the pose net knows).
     pub pose_classes: Option<Vec<u8>>,
     /// Pose at most this many instances, the largest first (`None`: all).
@@ -60,6 +68,32 @@ pub const POSE_WORKERS: usize = 2;
 /// Components below this many frame pixels are noise, not objects (an object 0.7 m from the
 /// SR300 covering 12 × 12 pixels is under 2 cm across).
 pub const DEFAULT_MIN_PIXELS: u64 = 150;
+
+/// A depth step between neighbouring pixels beyond which one class's pixels are two instances:
+/// more than a steep surface's step between pixels of the SR300 (about 7 mm at 0.7 m and 80°
+/// from the view axis), less than the thickness of the objects it is meant to part.
+pub const DEFAULT_DEPTH_JUMP_M: f64 = 0.02;
+
+/// The command lines' `--depth-jump-mm MM` / `--no-depth-cut` as [`RunOptions::depth_jump_m`];
+/// an error naming the flag for a value that is no distance.
+pub fn depth_jump_from_flags(
+    mm: Option<f64>,
+    off: bool,
+) -> std::result::Result<Option<f64>, String> {
+    if off {
+        return Ok(Some(f64::INFINITY));
+    }
+    match mm {
+        Some(v) if !(v.is_finite() && v >= 0.0) => Err(format!(
+            "--depth-jump-mm {v}: not a distance in millimetres"
+        )),
+        v => Ok(v.map(|v| v / 1e3)),
+    }
+}
+
+/// Parts of a depth cut smaller than this are pieces of the object beside them
+/// ([`crate::instances::DepthCut::fragment_pixels`]).
+pub const DEFAULT_FRAGMENT_PIXELS: u64 = 1000;
 
 /// Why an instance has, or has no, pose.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -465,9 +499,6 @@ impl Perception {
         times.labels_ms = ms(t) - seg_ms;
         let t = Instant::now();
         let min_pixels = options.min_pixels.unwrap_or(DEFAULT_MIN_PIXELS);
-        let found = self
-            .components
-            .find(buffers.labels.as_raw(), fw, fh, min_pixels);
         let rule = DepthRule::new(frame.depth_scale_m);
         if rule.is_none() {
             warnings.push(format!(
@@ -483,6 +514,23 @@ impl Perception {
                 frame.depth.height()
             ));
         }
+        let jump_m = options.depth_jump_m.unwrap_or(DEFAULT_DEPTH_JUMP_M);
+        if jump_m.is_nan() || jump_m < 0.0 {
+            warnings.push(format!(
+                "depth_jump_m {jump_m} is not a distance: instances are not cut at depth edges"
+            ));
+        }
+        let cut = rule
+            .filter(|_| depth_fits && jump_m.is_finite() && jump_m >= 0.0)
+            .map(|rule| DepthCut {
+                raw: frame.depth.as_raw(),
+                rule,
+                jump_m,
+                fragment_pixels: options.fragment_pixels.unwrap_or(DEFAULT_FRAGMENT_PIXELS),
+            });
+        let found = self
+            .components
+            .find(buffers.labels.as_raw(), fw, fh, min_pixels, cut);
         let depths = median_depths(
             self.components.map(),
             found.len(),

@@ -147,6 +147,22 @@ fn bad_inputs_are_named() {
         Some("drill_7"),
     );
     assert!(e.contains("drill_7") && e.contains("present"), "{e}");
+    // A depth jump that is no distance.
+    let (nets, rgb, depth, cam) = (
+        d.join("nets"),
+        d.join("rgb.png"),
+        d.join("depth.png"),
+        d.join("camera.json"),
+    );
+    let (bad, base) = (d.join("bad"), ["--rgb", s(&rgb), "--depth", s(&depth)]);
+    for jump in ["--depth-jump-mm=-3", "--depth-jump-mm=NaN"] {
+        let mut args = vec!["image", "--models", s(&nets), "--camera", s(&cam)];
+        args.extend(base);
+        args.extend(["--out", s(&bad), jump]);
+        let o = perceive(&args);
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && e.contains("--depth-jump-mm"), "{e}");
+    }
     assert!(!d.join("bad/detections.json").exists());
 }
 

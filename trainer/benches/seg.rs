@@ -192,6 +192,8 @@ fn main() {
         examples: 3,
         save_frames: Some((nets.join("bin_scenes"), 3)),
         refine: None,
+        depth_jump_m: None,
+        fragment_pixels: None,
     };
     let (eval, sheet) = evaluate(&nets, &objects, &options, &mut |_, _| {}).expect("bin scenes");
     if let Some(sheet) = sheet {

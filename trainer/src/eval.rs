@@ -38,6 +38,7 @@ use crate::train::metrics::Confusion;
 use image::RgbImage;
 use kreisel_hal::geometry::Pose;
 use kreisel_runtime::overlay::{class_colour, overlay};
+pub use kreisel_runtime::perception::depth_jump_from_flags;
 use kreisel_runtime::perception::pose_of;
 pub use kreisel_runtime::refine::{RefineOptions, DEFAULT_HYPOTHESES};
 use kreisel_runtime::{Detections, Perception, RunOptions, StageTimes};
@@ -330,6 +331,10 @@ pub struct EvalOptions {
     pub save_frames: Option<(PathBuf, usize)>,
     /// ICP settings for the `*_icp` figures (`None`: the net's poses only).
     pub refine: Option<RefineOptions>,
+    /// [`RunOptions::depth_jump_m`] (`None`: the runtime's default).
+    pub depth_jump_m: Option<f64>,
+    /// [`RunOptions::fragment_pixels`] (`None`: the runtime's default).
+    pub fragment_pixels: Option<u64>,
 }
 
 /// Per class name: `sim_from_model` from the nets' `pose_net.json` (empty without one).
@@ -472,6 +477,8 @@ pub fn evaluate(
         }
         let run_options = RunOptions {
             refine: options.refine,
+            depth_jump_m: options.depth_jump_m,
+            fragment_pixels: options.fragment_pixels,
             ..RunOptions::default()
         };
         let d = perception.run(&bin.frame, &run_options)?;

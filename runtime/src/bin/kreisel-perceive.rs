@@ -34,6 +34,7 @@ use kreisel_hal::frame::RgbdFrame;
 use kreisel_hal::fsutil::{write_json_atomic, write_png_atomic};
 use kreisel_runtime::input::{capture_frame, read_frame, CameraFile};
 use kreisel_runtime::overlay::overlay;
+use kreisel_runtime::perception::depth_jump_from_flags;
 use kreisel_runtime::refine::RefineOptions;
 use kreisel_runtime::{Detections, Perception, RunOptions, StageTimes};
 use serde::Serialize;
@@ -62,6 +63,16 @@ struct Nets {
     /// Components smaller than this many pixels are not instances.
     #[arg(long)]
     min_pixels: Option<u64>,
+    /// Neighbouring pixels of one class whose depths differ by more than this many
+    /// millimetres are two instances (default 20).
+    #[arg(long, conflicts_with = "no_depth_cut")]
+    depth_jump_mm: Option<f64>,
+    /// Instances are the label map's components as they are, not cut at depth edges.
+    #[arg(long)]
+    no_depth_cut: bool,
+    /// Parts of a depth cut under this many pixels join the part beside them (default 1000).
+    #[arg(long)]
+    fragment_pixels: Option<u64>,
     /// Pose only these classes, comma-separated (default: every class the pose net knows).
     #[arg(long, value_delimiter = ',')]
     pose: Option<Vec<String>>,
@@ -165,6 +176,9 @@ fn open(nets: &Nets) -> Result<(Perception, RunOptions)> {
     let options = RunOptions {
         present,
         min_pixels: nets.min_pixels,
+        depth_jump_m: depth_jump_from_flags(nets.depth_jump_mm, nets.no_depth_cut)
+            .map_err(anyhow::Error::msg)?,
+        fragment_pixels: nets.fragment_pixels,
         pose_classes,
         max_poses: nets.max_poses,
         refine: nets.icp.then(|| RefineOptions {
