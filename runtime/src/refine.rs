@@ -313,6 +313,42 @@ pub struct Refined {
     pub points: usize,
 }
 
+impl Refined {
+    /// The result for `pose` with its [`score`] parts `(_, inliers, free, rms)`.
+    fn new(
+        pose: Pose,
+        (_, inliers, free, rms): (f64, f64, f64, f64),
+        hypothesis: usize,
+        points: usize,
+    ) -> Self {
+        Refined {
+            camera_from_object: pose,
+            rms_mm: rms * 1e3,
+            inlier_fraction: inliers,
+            free_space_fraction: free,
+            hypothesis,
+            points,
+        }
+    }
+}
+
+/// What a pose is scored against: the model, the observed points (with their chromaticity
+/// when colour counts) and the depth image's free space.
+#[derive(Clone, Copy)]
+struct Scoring<'a> {
+    model: &'a ModelIndex,
+    observed: &'a [Point3<f64>],
+    chroma: Option<&'a [[f64; 3]]>,
+    view: &'a DepthView<'a>,
+}
+
+impl Scoring<'_> {
+    /// [`score`] of `pose`: `(score, inlier fraction, free-space fraction, rms)`.
+    fn score(&self, pose: &Pose) -> (f64, f64, f64, f64) {
+        score(self.model, self.observed, self.chroma, self.view, pose)
+    }
+}
+
 /// Refines `initial` (`camera_from_object`) against `observed` (camera frame); `None` when
 /// too few points (under 20) or no hypothesis keeps enough correspondences.
 pub fn refine(
@@ -372,27 +408,23 @@ pub fn refine(
         let Some(pose) = icp(model, observed, pose, options.iterations, gate) else {
             continue;
         };
-        let (s, inliers, free, rms) = score(model, observed, chroma, view, &pose);
+        let parts = score(model, observed, chroma, view, &pose);
         if best
             .as_ref()
-            .is_none_or(|b| s > b.inlier_fraction - b.free_space_fraction)
+            .is_none_or(|b| parts.0 > b.inlier_fraction - b.free_space_fraction)
         {
-            best = Some(Refined {
-                camera_from_object: pose,
-                rms_mm: rms * 1e3,
-                inlier_fraction: inliers,
-                free_space_fraction: free,
-                hypothesis: h,
-                points: observed.len(),
-            });
+            best = Some(Refined::new(pose, parts, h, observed.len()));
         }
     }
+    let all = Scoring {
+        model,
+        observed,
+        chroma,
+        view,
+    };
     match (best, chroma) {
         (Some(b), Some(_)) if options.polish => Some(polish_and_twins(
-            model,
-            observed,
-            chroma,
-            view,
+            &all,
             &centroid,
             b,
             (options.iterations, gate),
@@ -404,19 +436,17 @@ pub fn refine(
 
 /// Step 5 (module docs): the winner and its three twins — turned 180° about each principal
 /// axis through the model's centre and settled by ICP (`icp`: iterations and gate) — each
-/// polished by the score ([`polish`]); the best of the four. A twin that wins reports
-/// hypothesis `first_twin + axis`.
-#[allow(clippy::too_many_arguments)]
+/// polished by the score ([`polish`], on all points: on a subsample of 250 the carton's print
+/// no longer told front from back, BENCHMARKS.md); the best of the four. A twin that wins
+/// reports hypothesis `first_twin + axis`.
 fn polish_and_twins(
-    model: &ModelIndex,
-    observed: &[Point3<f64>],
-    chroma: Option<&[[f64; 3]]>,
-    view: &DepthView,
+    all: &Scoring,
     centroid: &Vector3<f64>,
     winner: Refined,
     (iterations, gate): (u32, f64),
     first_twin: usize,
 ) -> Refined {
+    let (model, observed) = (all.model, all.observed);
     let c = Translation3::from(model.centre.coords);
     let mut candidates = vec![(winner.hypothesis, winner.camera_from_object)];
     for (k, axis) in model.axes.iter().enumerate() {
@@ -429,7 +459,7 @@ fn polish_and_twins(
     let mut best = winner;
     let mut best_score = f64::NEG_INFINITY;
     for (h, pose) in candidates {
-        let polished = polish(model, observed, chroma, view, centroid, pose);
+        let polished = polish(all, centroid, pose);
         // Polishing moves in whole steps; ICP from there settles the geometry again. The
         // settled pose stays unless the polished one explains clearly more (`POLISH_MARGIN`).
         let settled = icp(model, observed, &polished, iterations, FINAL_GATE_M);
@@ -438,20 +468,13 @@ fn polish_and_twins(
             .into_iter()
             .chain([(polished, POLISH_MARGIN)])
         {
-            let (s, inliers, free, rms) = score(model, observed, chroma, view, &pose);
-            let s = s - margin;
+            let parts = all.score(&pose);
+            let s = parts.0 - margin;
             if s <= best_score {
                 continue;
             }
             best_score = s;
-            best = Refined {
-                camera_from_object: pose,
-                rms_mm: rms * 1e3,
-                inlier_fraction: inliers,
-                free_space_fraction: free,
-                hypothesis: h,
-                points: observed.len(),
-            };
+            best = Refined::new(pose, parts, h, observed.len());
         }
     }
     best
@@ -470,15 +493,8 @@ const POLISH_MARGIN: f64 = 0.01;
 /// Hill-climbs the score from `pose` by small shifts and turns about the observed centroid
 /// (camera frame). ICP fits geometry alone: where one face of a box fills the view its
 /// in-plane position and turn are barely constrained, and the print (colour) decides them.
-fn polish(
-    model: &ModelIndex,
-    observed: &[Point3<f64>],
-    chroma: Option<&[[f64; 3]]>,
-    view: &DepthView,
-    centroid: &Vector3<f64>,
-    mut pose: Pose,
-) -> Pose {
-    let mut best = score(model, observed, chroma, view, &pose).0;
+fn polish(scoring: &Scoring, centroid: &Vector3<f64>, mut pose: Pose) -> Pose {
+    let mut best = scoring.score(&pose).0;
     let c = Translation3::from(*centroid);
     for (shift, turn) in POLISH_STEPS {
         for _ in 0..POLISH_ROUNDS {
@@ -492,7 +508,7 @@ fn polish(
                         * c.inverse()
                         * pose;
                     for candidate in [shifted, turned] {
-                        let s = score(model, observed, chroma, view, &candidate).0;
+                        let s = scoring.score(&candidate).0;
                         if s > best + 1e-9 {
                             best = s;
                             improved = Some(candidate);
