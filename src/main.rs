@@ -220,16 +220,11 @@ struct EvalArgs {
     /// Skip the ICP's last step (the winner's 180° twins and the polish by the score).
     #[arg(long)]
     icp_no_polish: bool,
-    /// Neighbouring pixels of one class whose depths differ by more than this many
-    /// millimetres are two instances (the runtime's default: 20).
-    #[arg(long, conflicts_with = "no_depth_cut")]
-    depth_jump_mm: Option<f64>,
-    /// Instances are the label map's components as they are, not cut at depth edges.
+    /// Keep instances apart that ICP put on the same object.
     #[arg(long)]
-    no_depth_cut: bool,
-    /// Parts of a depth cut under this many pixels join the part beside them (default 1000).
-    #[arg(long)]
-    fragment_pixels: Option<u64>,
+    icp_no_join: bool,
+    #[command(flatten)]
+    instances: kreisel_trainer::eval::InstanceFlags,
 }
 
 #[derive(Subcommand)]
@@ -1491,11 +1486,11 @@ fn eval(a: EvalArgs) -> Result<()> {
         refine: (!a.no_icp).then(|| kreisel_trainer::eval::RefineOptions {
             hypotheses: a.icp_hypotheses,
             polish: !a.icp_no_polish,
+            join_same_object: !a.icp_no_join,
             ..Default::default()
         }),
-        depth_jump_m: kreisel_trainer::eval::depth_jump_from_flags(a.depth_jump_mm, a.no_depth_cut)
-            .map_err(anyhow::Error::msg)?,
-        fragment_pixels: a.fragment_pixels,
+        depth_jump_m: a.instances.depth_jump_m().map_err(anyhow::Error::msg)?,
+        fragment_pixels: a.instances.fragment_pixels,
     };
     let (report, sheet) =
         kreisel_trainer::eval::evaluate(&a.models, &objects, &options, &mut |i, _| {

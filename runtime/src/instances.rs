@@ -369,6 +369,14 @@ impl Components {
         self.cuts = edges;
     }
 
+    /// Renumbers the map: component `i + 1` becomes `new_id[i]` (0: none); ids past the table
+    /// become 0.
+    pub fn renumber(&mut self, new_id: &[u32]) {
+        for m in self.map.iter_mut().filter(|m| **m > 0) {
+            *m = new_id.get(*m as usize - 1).copied().unwrap_or(0);
+        }
+    }
+
     /// Per pixel: index + 1 of its component in the last [`Self::find`] (0: none).
     pub fn map(&self) -> &[u32] {
         &self.map

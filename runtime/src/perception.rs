@@ -74,20 +74,33 @@ pub const DEFAULT_MIN_PIXELS: u64 = 150;
 /// from the view axis), less than the thickness of the objects it is meant to part.
 pub const DEFAULT_DEPTH_JUMP_M: f64 = 0.02;
 
-/// The command lines' `--depth-jump-mm MM` / `--no-depth-cut` as [`RunOptions::depth_jump_m`];
-/// an error naming the flag for a value that is no distance.
-pub fn depth_jump_from_flags(
-    mm: Option<f64>,
-    off: bool,
-) -> std::result::Result<Option<f64>, String> {
-    if off {
-        return Ok(Some(f64::INFINITY));
-    }
-    match mm {
-        Some(v) if !(v.is_finite() && v >= 0.0) => Err(format!(
-            "--depth-jump-mm {v}: not a distance in millimetres"
-        )),
-        v => Ok(v.map(|v| v / 1e3)),
+/// The command lines' flags for how instances are parted (`kreisel-perceive`, `kreisel eval`).
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct InstanceFlags {
+    /// Neighbouring pixels of one class whose depths differ by more than this many
+    /// millimetres are two instances (default 20).
+    #[arg(long, conflicts_with = "no_depth_cut")]
+    pub depth_jump_mm: Option<f64>,
+    /// Instances are the label map's components as they are, not cut at depth edges.
+    #[arg(long)]
+    pub no_depth_cut: bool,
+    /// Parts of a depth cut under this many pixels join the part beside them (default 1000).
+    #[arg(long)]
+    pub fragment_pixels: Option<u64>,
+}
+
+impl InstanceFlags {
+    /// [`RunOptions::depth_jump_m`]; an error naming the flag for a value that is no distance.
+    pub fn depth_jump_m(&self) -> std::result::Result<Option<f64>, String> {
+        if self.no_depth_cut {
+            return Ok(Some(f64::INFINITY));
+        }
+        match self.depth_jump_mm {
+            Some(v) if !(v.is_finite() && v >= 0.0) => Err(format!(
+                "--depth-jump-mm {v}: not a distance in millimetres"
+            )),
+            v => Ok(v.map(|v| v / 1e3)),
+        }
     }
 }
 
@@ -197,6 +210,14 @@ pub struct Detection {
     /// (`camera_from_object` is then the refined one).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub refinement: Option<Refinement>,
+    /// Other instances joined into this one because ICP put them on the same object
+    /// ([`SAME_OBJECT_FRACTION`]); its pixels, box and depth are then those of all of them.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub joined_parts: u32,
+}
+
+fn is_zero(n: &u32) -> bool {
+    *n == 0
 }
 
 /// How ICP changed a pose ([`crate::refine`]).
@@ -582,6 +603,21 @@ impl Perception {
                 &mut warnings,
             );
         }
+        if let (Some(refine), Some(scale)) = (
+            options.refine.as_ref(),
+            rule.filter(|_| depth_fits).map(|_| frame.depth_scale_m),
+        ) {
+            if refine.join_same_object {
+                join_same_objects(
+                    &self.models,
+                    &mut instances,
+                    &mut self.components,
+                    (&frame.depth, DepthRule::new(scale)),
+                    &intrinsics,
+                    &mut self.depth_scratch,
+                );
+            }
+        }
         times.refine_ms = ms(t);
         for d in instances.iter_mut() {
             let model = self.models.get(usize::from(d.class_id).wrapping_sub(1));
@@ -630,6 +666,19 @@ fn usable_intrinsics(
     Some(k)
 }
 
+/// The camera-frame point on `pixel`'s ray at depth `depth_m` (`None` without either, or
+/// when not finite).
+fn ray_point(
+    pixel: [f64; 2],
+    depth_m: Option<f64>,
+    intrinsics: &Option<kreisel_hal::geometry::Intrinsics>,
+) -> Option<[f64; 3]> {
+    let (z, k) = (depth_m?, intrinsics.as_ref()?);
+    let p = k.backproject(pixel[0], pixel[1], z);
+    let v = [p.x, p.y, p.z];
+    v.iter().all(|v| v.is_finite()).then_some(v)
+}
+
 fn detection(
     c: &Component,
     classes: &[String],
@@ -637,16 +686,7 @@ fn detection(
     coverage: f64,
     intrinsics: &Option<kreisel_hal::geometry::Intrinsics>,
 ) -> Detection {
-    let position_m = match (depth_m, intrinsics) {
-        (Some(z), Some(k)) => {
-            let p = k.backproject(c.centroid_px[0], c.centroid_px[1], z);
-            [p.x, p.y, p.z]
-                .iter()
-                .all(|v| v.is_finite())
-                .then_some([p.x, p.y, p.z])
-        }
-        _ => None,
-    };
+    let position_m = ray_point(c.centroid_px, depth_m, intrinsics);
     let status = PoseStatus::NoPoseNet;
     Detection {
         class: classes
@@ -669,6 +709,7 @@ fn detection(
         up_to_symmetry: false,
         centre_m: None,
         refinement: None,
+        joined_parts: 0,
     }
 }
 
@@ -765,6 +806,115 @@ fn refine_stage(
                 points: r.points,
             });
         }
+    }
+}
+
+/// Instances of one class whose refined poses put the object's centre closer than this share
+/// of its diameter are one object (two objects that close would interpenetrate): the depth cut
+/// parts a dumbbell's disc from its bar, and ICP on either part finds the same dumbbell.
+pub const SAME_OBJECT_FRACTION: f64 = 0.2;
+
+/// Joins refined instances of one class that ICP put on the same object
+/// ([`SAME_OBJECT_FRACTION`]): the one explaining most observed points (pixels × inlier
+/// fraction) keeps its pose and takes the others' pixels; the instance map is renumbered and
+/// the joined instances' depth and position are taken again over all their pixels.
+fn join_same_objects(
+    models: &[Option<ModelIndex>],
+    instances: &mut Vec<Detection>,
+    components: &mut Components,
+    (depth, rule): (&kreisel_hal::frame::DepthImage, Option<DepthRule>),
+    intrinsics: &Option<kreisel_hal::geometry::Intrinsics>,
+    scratch: &mut Vec<Vec<f64>>,
+) {
+    let n = instances.len();
+    // (support, centre, diameter) of each refined instance with a model.
+    let placed: Vec<Option<(f64, nalgebra::Point3<f64>, f64)>> = instances
+        .iter()
+        .map(|d| {
+            let r = d.refinement.as_ref()?;
+            let m = d.camera_from_object?;
+            let model = models
+                .get(usize::from(d.class_id).wrapping_sub(1))?
+                .as_ref()?;
+            let support = d.pixels as f64 * r.inlier_fraction;
+            Some((support, pose_of(&m) * model.centre(), model.diameter_m()))
+        })
+        .collect();
+    let mut order: Vec<usize> = (0..n).filter(|&i| placed[i].is_some()).collect();
+    order.sort_by(|&a, &b| {
+        let (sa, sb) = (
+            placed[a].map_or(0.0, |p| p.0),
+            placed[b].map_or(0.0, |p| p.0),
+        );
+        sb.total_cmp(&sa).then(a.cmp(&b))
+    });
+    let mut into: Vec<usize> = (0..n).collect();
+    let mut kept: Vec<usize> = Vec::new();
+    for &i in &order {
+        let Some((_, c, diameter)) = placed[i] else {
+            continue;
+        };
+        let same = kept.iter().copied().find(|&k| {
+            instances[k].class_id == instances[i].class_id
+                && placed[k]
+                    .is_some_and(|(_, ck, _)| (ck - c).norm() < SAME_OBJECT_FRACTION * diameter)
+        });
+        match same {
+            Some(k) => into[i] = k,
+            None => kept.push(i),
+        }
+    }
+    if (0..n).all(|i| into[i] == i) {
+        return;
+    }
+    for i in 0..n {
+        let k = into[i];
+        if k == i {
+            continue;
+        }
+        let part = instances[i].clone();
+        let d = &mut instances[k];
+        let total = (d.pixels + part.pixels) as f64;
+        for a in 0..2 {
+            d.centroid_px[a] = (d.centroid_px[a] * d.pixels as f64
+                + part.centroid_px[a] * part.pixels as f64)
+                / total;
+        }
+        d.pixels += part.pixels;
+        d.bbox = [
+            d.bbox[0].min(part.bbox[0]),
+            d.bbox[1].min(part.bbox[1]),
+            d.bbox[2].max(part.bbox[2]),
+            d.bbox[3].max(part.bbox[3]),
+        ];
+        d.touches_border |= part.touches_border;
+        d.joined_parts += 1 + part.joined_parts;
+    }
+    let mut new_id = vec![0u32; n];
+    let mut next = 0;
+    for i in 0..n {
+        if into[i] == i {
+            next += 1;
+            new_id[i] = next;
+        }
+    }
+    for i in 0..n {
+        new_id[i] = new_id[into[i]];
+    }
+    components.renumber(&new_id);
+    let mut i = 0;
+    instances.retain(|_| {
+        i += 1;
+        into[i - 1] == i - 1
+    });
+    let depths = median_depths(components.map(), instances.len(), depth, rule, scratch);
+    for (d, (depth_m, coverage)) in instances.iter_mut().zip(depths) {
+        if d.joined_parts == 0 {
+            continue;
+        }
+        d.depth_m = depth_m;
+        d.depth_coverage = coverage;
+        d.position_m = ray_point(d.centroid_px, depth_m, intrinsics);
     }
 }
 
@@ -921,4 +1071,72 @@ pub fn throughput(
         Ok(())
     })?;
     Ok(frames as f64 / start.elapsed().as_secs_f64())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use kreisel_hal::frame::DepthImage;
+    use nalgebra::{Isometry3, Translation3, UnitQuaternion};
+
+    /// Three parts of one class; ICP put the largest and the second on the same object, the
+    /// smallest 10 cm away: the second joins the largest, which explains more points.
+    #[test]
+    fn parts_icp_put_on_one_object_become_one_instance() {
+        let (w, h) = (9u32, 2u32);
+        // Parts of 6, 2 and 4 pixels in columns 0–2, 4, 6–7 (found largest first).
+        #[rustfmt::skip]
+        let labels = [
+            1, 1, 1, 0, 1, 0, 1, 1, 0,
+            1, 1, 1, 0, 1, 0, 1, 1, 0,
+        ];
+        let mut components = Components::default();
+        let found = components.find(&labels, w, h, 1, None);
+        assert_eq!(found.len(), 3);
+        let model =
+            ModelIndex::new(&crate::refine::tests::box_points([0.1, 0.1, 0.1]), 0.15).unwrap();
+        let classes = vec!["background".to_string(), "box".to_string()];
+        let at = |x: f64| {
+            matrix_of(&Isometry3::from_parts(
+                Translation3::new(x, 0.0, 0.6),
+                UnitQuaternion::identity(),
+            ))
+        };
+        let mut instances: Vec<Detection> = found
+            .iter()
+            .zip([0.0, 0.01, 0.1])
+            .map(|(c, x)| {
+                let mut d = detection(c, &classes, Some(0.6), 1.0, &None);
+                d.camera_from_object = Some(at(x));
+                d.refinement = Some(Refinement {
+                    net_camera_from_object: at(0.0),
+                    rms_mm: 1.0,
+                    inlier_fraction: 0.9,
+                    free_space_fraction: 0.0,
+                    hypothesis: 0,
+                    points: c.pixels as usize,
+                });
+                d
+            })
+            .collect();
+        let depth = DepthImage::from_raw(w, h, vec![4800; (w * h) as usize]).unwrap();
+        let rule = DepthRule::new(0.000125);
+        let mut scratch = Vec::new();
+        join_same_objects(
+            &[Some(model)],
+            &mut instances,
+            &mut components,
+            (&depth, rule),
+            &None,
+            &mut scratch,
+        );
+        assert_eq!(instances.len(), 2, "{instances:?}");
+        assert_eq!((instances[0].pixels, instances[0].joined_parts), (10, 1));
+        assert_eq!(instances[0].bbox, [0, 0, 7, 1]);
+        assert_eq!(instances[0].camera_from_object, Some(at(0.0)));
+        assert_eq!((instances[1].pixels, instances[1].joined_parts), (2, 0));
+        assert!((instances[0].depth_m.unwrap() - 0.6).abs() < 1e-9);
+        let map = components.map();
+        assert_eq!((map[0], map[4], map[6], map[8]), (1, 2, 1, 0));
+    }
 }

@@ -60,6 +60,11 @@ pub struct RefineOptions {
     /// step 5) are tried and polished by the score.
     #[serde(default = "polish_by_default")]
     pub polish: bool,
+    /// Whether instances of one class whose refined poses put the object's centre within
+    /// [`crate::perception::SAME_OBJECT_FRACTION`] of its diameter are joined into one (parts
+    /// of one object the depth cut parted).
+    #[serde(default = "polish_by_default")]
+    pub join_same_object: bool,
 }
 
 fn polish_by_default() -> bool {
@@ -73,6 +78,7 @@ impl Default for RefineOptions {
             max_points: 500,
             iterations: 30,
             polish: true,
+            join_same_object: true,
         }
     }
 }
@@ -169,6 +175,11 @@ impl ModelIndex {
     /// The model points, object frame, metres.
     pub fn points(&self) -> &[Point3<f64>] {
         &self.points
+    }
+
+    /// The model's diameter, metres.
+    pub fn diameter_m(&self) -> f64 {
+        self.diameter_m
     }
 
     /// The centre of the points' bounding box, object frame.
@@ -682,7 +693,7 @@ pub fn spread_rotations(n: usize) -> Vec<UnitQuaternion<f64>> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     /// A closed box's surface points with outward normals, 5 mm apart.

@@ -34,7 +34,7 @@ use kreisel_hal::frame::RgbdFrame;
 use kreisel_hal::fsutil::{write_json_atomic, write_png_atomic};
 use kreisel_runtime::input::{capture_frame, read_frame, CameraFile};
 use kreisel_runtime::overlay::overlay;
-use kreisel_runtime::perception::depth_jump_from_flags;
+use kreisel_runtime::perception::InstanceFlags;
 use kreisel_runtime::refine::RefineOptions;
 use kreisel_runtime::{Detections, Perception, RunOptions, StageTimes};
 use serde::Serialize;
@@ -63,16 +63,8 @@ struct Nets {
     /// Components smaller than this many pixels are not instances.
     #[arg(long)]
     min_pixels: Option<u64>,
-    /// Neighbouring pixels of one class whose depths differ by more than this many
-    /// millimetres are two instances (default 20).
-    #[arg(long, conflicts_with = "no_depth_cut")]
-    depth_jump_mm: Option<f64>,
-    /// Instances are the label map's components as they are, not cut at depth edges.
-    #[arg(long)]
-    no_depth_cut: bool,
-    /// Parts of a depth cut under this many pixels join the part beside them (default 1000).
-    #[arg(long)]
-    fragment_pixels: Option<u64>,
+    #[command(flatten)]
+    instances: InstanceFlags,
     /// Pose only these classes, comma-separated (default: every class the pose net knows).
     #[arg(long, value_delimiter = ',')]
     pose: Option<Vec<String>>,
@@ -86,6 +78,9 @@ struct Nets {
     /// the net's rotation is no start for objects heaped in a bin; 0: the net's pose only).
     #[arg(long, default_value_t = kreisel_runtime::refine::DEFAULT_HYPOTHESES)]
     icp_hypotheses: usize,
+    /// With `--icp`: keep instances apart that ICP put on the same object.
+    #[arg(long)]
+    icp_no_join: bool,
 }
 
 #[derive(Args)]
@@ -176,13 +171,13 @@ fn open(nets: &Nets) -> Result<(Perception, RunOptions)> {
     let options = RunOptions {
         present,
         min_pixels: nets.min_pixels,
-        depth_jump_m: depth_jump_from_flags(nets.depth_jump_mm, nets.no_depth_cut)
-            .map_err(anyhow::Error::msg)?,
-        fragment_pixels: nets.fragment_pixels,
+        depth_jump_m: nets.instances.depth_jump_m().map_err(anyhow::Error::msg)?,
+        fragment_pixels: nets.instances.fragment_pixels,
         pose_classes,
         max_poses: nets.max_poses,
         refine: nets.icp.then(|| RefineOptions {
             hypotheses: nets.icp_hypotheses,
+            join_same_object: !nets.icp_no_join,
             ..RefineOptions::default()
         }),
     };
