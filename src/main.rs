@@ -1511,11 +1511,12 @@ fn eval(a: EvalArgs) -> Result<()> {
     );
     for (name, c) in &report.per_class {
         println!(
-            "  {name:<14} IoU {}  informed {}  instances {:>3}  recall {}",
+            "  {name:<14} IoU {}  informed {}  instances {:>3}  recall {}  false detections {:>3}",
             fmt_opt(c.iou),
             fmt_opt(c.iou_informed),
             c.instances,
-            fmt_opt(c.instance_recall)
+            fmt_opt(c.instance_recall),
+            c.false_detections
         );
     }
     for (status, n) in &report.pose_status {

@@ -16,7 +16,9 @@
 //!   when posed `camera_from_object` (4 × 4 row-major, metres; the model frame's origin is the
 //!   capture turntable's centre) and `centre_m` (the object's centre, camera frame), and with
 //!   `--icp` its `refinement` (the net's pose before ICP, the fit: `rms_mm`,
-//!   `inlier_fraction`, `free_space_fraction`); `warnings`; `times` (ms per stage);
+//!   `inlier_fraction`, `free_space_fraction`) and, where instances that ICP put on the same
+//!   object were joined into this one, `joined_parts` (their number); `warnings`; `times` (ms
+//!   per stage);
 //! - `labels.png`: 8-bit class ids at the frame's size (0 = background);
 //! - `overlay.png`: the frame with the instances tinted, boxed and named.
 //!
