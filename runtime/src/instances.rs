@@ -313,8 +313,7 @@ impl Components {
             edges[i] = (ra, rb, len);
             edges.push((rb, ra, len));
         }
-        let size = &self.size;
-        edges.retain(|&(a, b, _)| a != b && size[a as usize] > 0);
+        edges.retain(|&(a, b, _)| a != b);
         edges.sort_unstable();
         edges.dedup_by(|next, kept| {
             let same = (next.0, next.1) == (kept.0, kept.1);

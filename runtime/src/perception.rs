@@ -583,14 +583,15 @@ impl Perception {
         }
         times.pose_ms = ms(t);
         let t = Instant::now();
-        if let (Some(refine), Some(k), Some(scale)) = (
+        let mut join_with = None;
+        if let (Some(refine), Some(k), Some(rule)) = (
             options.refine.as_ref(),
             intrinsics.as_ref(),
-            rule.filter(|_| depth_fits).map(|_| frame.depth_scale_m),
+            rule.filter(|_| depth_fits),
         ) {
             let view = DepthView {
                 depth: &frame.depth,
-                scale_m: scale,
+                scale_m: rule.scale_m,
                 intrinsics: k,
             };
             refine_stage(
@@ -602,23 +603,8 @@ impl Perception {
                 refine,
                 &mut warnings,
             );
+            join_with = refine.join_same_object.then_some(rule);
         }
-        if let (Some(refine), Some(scale)) = (
-            options.refine.as_ref(),
-            rule.filter(|_| depth_fits).map(|_| frame.depth_scale_m),
-        ) {
-            if refine.join_same_object {
-                join_same_objects(
-                    &self.models,
-                    &mut instances,
-                    &mut self.components,
-                    (&frame.depth, DepthRule::new(scale)),
-                    &intrinsics,
-                    &mut self.depth_scratch,
-                );
-            }
-        }
-        times.refine_ms = ms(t);
         for d in instances.iter_mut() {
             let model = self.models.get(usize::from(d.class_id).wrapping_sub(1));
             if let (Some(m), Some(Some(model))) = (d.camera_from_object, model) {
@@ -626,6 +612,17 @@ impl Perception {
                 d.centre_m = Some([c.x, c.y, c.z]);
             }
         }
+        if let Some(rule) = join_with {
+            join_same_objects(
+                &self.models,
+                &mut instances,
+                &mut self.components,
+                (&frame.depth, rule),
+                &intrinsics,
+                &mut self.depth_scratch,
+            );
+        }
+        times.refine_ms = ms(t);
         times.total_ms = ms(start);
         Ok(Detections {
             width: fw,
@@ -815,29 +812,29 @@ fn refine_stage(
 pub const SAME_OBJECT_FRACTION: f64 = 0.2;
 
 /// Joins refined instances of one class that ICP put on the same object
-/// ([`SAME_OBJECT_FRACTION`]): the one explaining most observed points (pixels × inlier
+/// ([`SAME_OBJECT_FRACTION`], measured between their `centre_m`): the one explaining most observed points (pixels × inlier
 /// fraction) keeps its pose and takes the others' pixels; the instance map is renumbered and
 /// the joined instances' depth and position are taken again over all their pixels.
 fn join_same_objects(
     models: &[Option<ModelIndex>],
     instances: &mut Vec<Detection>,
     components: &mut Components,
-    (depth, rule): (&kreisel_hal::frame::DepthImage, Option<DepthRule>),
+    (depth, rule): (&kreisel_hal::frame::DepthImage, DepthRule),
     intrinsics: &Option<kreisel_hal::geometry::Intrinsics>,
     scratch: &mut Vec<Vec<f64>>,
 ) {
     let n = instances.len();
-    // (support, centre, diameter) of each refined instance with a model.
+    // (support, centre, diameter) of each refined instance with a model (`centre_m` is set).
     let placed: Vec<Option<(f64, nalgebra::Point3<f64>, f64)>> = instances
         .iter()
         .map(|d| {
             let r = d.refinement.as_ref()?;
-            let m = d.camera_from_object?;
+            let c = d.centre_m?;
             let model = models
                 .get(usize::from(d.class_id).wrapping_sub(1))?
                 .as_ref()?;
             let support = d.pixels as f64 * r.inlier_fraction;
-            Some((support, pose_of(&m) * model.centre(), model.diameter_m()))
+            Some((support, c.into(), model.diameter_m()))
         })
         .collect();
     let mut order: Vec<usize> = (0..n).filter(|&i| placed[i].is_some()).collect();
@@ -907,7 +904,13 @@ fn join_same_objects(
         i += 1;
         into[i - 1] == i - 1
     });
-    let depths = median_depths(components.map(), instances.len(), depth, rule, scratch);
+    let depths = median_depths(
+        components.map(),
+        instances.len(),
+        depth,
+        Some(rule),
+        scratch,
+    );
     for (d, (depth_m, coverage)) in instances.iter_mut().zip(depths) {
         if d.joined_parts == 0 {
             continue;
@@ -1108,6 +1111,8 @@ mod tests {
             .map(|(c, x)| {
                 let mut d = detection(c, &classes, Some(0.6), 1.0, &None);
                 d.camera_from_object = Some(at(x));
+                // As `run` sets it: the box's centre is its origin.
+                d.centre_m = Some([x, 0.0, 0.6]);
                 d.refinement = Some(Refinement {
                     net_camera_from_object: at(0.0),
                     rms_mm: 1.0,
@@ -1120,7 +1125,7 @@ mod tests {
             })
             .collect();
         let depth = DepthImage::from_raw(w, h, vec![4800; (w * h) as usize]).unwrap();
-        let rule = DepthRule::new(0.000125);
+        let rule = DepthRule::new(0.000125).unwrap();
         let mut scratch = Vec::new();
         join_same_objects(
             &[Some(model)],

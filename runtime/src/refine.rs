@@ -413,13 +413,19 @@ pub fn refine(
             gate = (gate * GATE_SHRINK.powi(iterations as i32)).max(FINAL_GATE_M);
         }
     }
+    let all = Scoring {
+        model,
+        observed,
+        chroma,
+        view,
+    };
     let scored = pool;
     let mut best: Option<Refined> = None;
     for &(_, h, ref pose) in scored.iter().take(FINALISTS) {
         let Some(pose) = icp(model, observed, pose, options.iterations, gate) else {
             continue;
         };
-        let parts = score(model, observed, chroma, view, &pose);
+        let parts = all.score(&pose);
         if best
             .as_ref()
             .is_none_or(|b| parts.0 > b.inlier_fraction - b.free_space_fraction)
@@ -427,12 +433,6 @@ pub fn refine(
             best = Some(Refined::new(pose, parts, h, observed.len()));
         }
     }
-    let all = Scoring {
-        model,
-        observed,
-        chroma,
-        view,
-    };
     match (best, chroma) {
         (Some(b), Some(_)) if options.polish => Some(polish_and_twins(
             &all,
