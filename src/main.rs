@@ -1511,13 +1511,19 @@ fn eval(a: EvalArgs) -> Result<()> {
     );
     for (name, c) in &report.per_class {
         println!(
-            "  {name:<14} IoU {}  informed {}  instances {:>3}  recall {}  false detections {:>3}",
+            "  {name:<14} IoU {}  informed {}  instances {:>3}  recall {}  false detections {:>3}  AP {}  (score ≥ 0.5: recall {}, false {:>3})",
             fmt_opt(c.iou),
             fmt_opt(c.iou_informed),
             c.instances,
             fmt_opt(c.instance_recall),
-            c.false_detections
+            c.false_detections,
+            fmt_opt(c.average_precision),
+            fmt_opt(c.instance_recall_score_half),
+            c.false_detections_score_half
         );
+    }
+    if let Some(map) = report.mean_average_precision {
+        println!("  mean average precision (mask IoU ≥ 0.5, ranked by score) {map:.3}");
     }
     for (status, n) in &report.pose_status {
         println!("  pose: {n} instances {status}");

@@ -37,6 +37,83 @@ pub fn argmax(
     }
 }
 
+/// The softmax probability of each class at each net pixel into `probs` (`classes × pixels`,
+/// channel-major like `logits`); with `allowed`, over the classes marked there (class 0
+/// always) and 0 for the others, as the informed argmax sees them. A pixel with no finite
+/// logit gets 0 everywhere.
+pub fn softmax(logits: &[f32], classes: usize, allowed: Option<&[bool]>, probs: &mut [f32]) {
+    let pixels = probs.len() / classes.max(1);
+    probs.iter_mut().for_each(|p| *p = 0.0);
+    let counts = |c: usize| c == 0 || allowed.is_none_or(|a| a.get(c).copied().unwrap_or(false));
+    for i in 0..pixels {
+        let at = |c: usize| {
+            logits
+                .get(c * pixels + i)
+                .copied()
+                .filter(|v| v.is_finite())
+        };
+        let Some(max) = (0..classes)
+            .filter(|&c| counts(c))
+            .filter_map(at)
+            .reduce(f32::max)
+        else {
+            continue;
+        };
+        let mut sum = 0.0;
+        for c in (0..classes).filter(|&c| counts(c)) {
+            if let Some(v) = at(c) {
+                let e = (v - max).exp();
+                probs[c * pixels + i] = e;
+                sum += e;
+            }
+        }
+        for c in 0..classes {
+            probs[c * pixels + i] /= sum;
+        }
+    }
+}
+
+/// Per instance of `map` (index + 1 per frame pixel, 0 none; `frame` its size) of class
+/// `class_of[index]`: the mean over its pixels of that class's probability at the net pixel
+/// nearest each one (`probs` of [`softmax`] at `net` size). `sums` is scratch.
+pub fn instance_scores(
+    map: &[u32],
+    frame: (u32, u32),
+    probs: &[f32],
+    net: (u32, u32),
+    class_of: &[u8],
+    sums: &mut Vec<(f64, u64)>,
+) -> Vec<f64> {
+    let (fw, fh) = (frame.0 as usize, frame.1 as usize);
+    let (nw, nh) = (net.0 as usize, net.1 as usize);
+    let pixels = nw * nh;
+    sums.clear();
+    sums.resize(class_of.len(), (0.0, 0));
+    if fw == 0 || nw == 0 || nh == 0 || map.len() < fw * fh {
+        return vec![0.0; class_of.len()];
+    }
+    // The net pixel whose area holds the frame pixel's centre.
+    let near = |i: usize, n: usize, f: usize| ((2 * i + 1) * n / (2 * f)).min(n - 1);
+    let columns: Vec<usize> = (0..fw).map(|x| near(x, nw, fw)).collect();
+    for y in 0..fh {
+        let row = near(y, nh, fh) * nw;
+        for (x, &id) in map[y * fw..(y + 1) * fw].iter().enumerate() {
+            let Some(k) = (id as usize).checked_sub(1) else {
+                continue;
+            };
+            let (Some(&c), Some(s)) = (class_of.get(k), sums.get_mut(k)) else {
+                continue;
+            };
+            let p = probs.get(usize::from(c) * pixels + row + columns[x]);
+            s.0 += f64::from(p.copied().unwrap_or(0.0));
+            s.1 += 1;
+        }
+    }
+    sums.iter()
+        .map(|&(sum, n)| if n == 0 { 0.0 } else { sum / n as f64 })
+        .collect()
+}
+
 /// One axis of the upsampling: for each frame coordinate the two net coordinates around it
 /// and the weight of the second.
 #[derive(Debug, Clone)]
@@ -183,6 +260,47 @@ impl Upsampler {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn softmax_sums_to_one_over_the_classes_that_compete() {
+        // 3 classes × 2 pixels; the second pixel has a NaN for class 1.
+        let logits = [0.0, 1.0, 1.0, f32::NAN, 2.0, 1.0];
+        let mut p = [0.0f32; 6];
+        softmax(&logits, 3, None, &mut p);
+        let e = [1.0f32, 1f32.exp(), 2f32.exp()];
+        let s = e.iter().sum::<f32>();
+        for c in 0..3 {
+            assert!((p[c * 2] - e[c] / s).abs() < 1e-6, "{p:?}");
+        }
+        // Pixel 1: classes 0 and 2 only (logits 1, 1).
+        assert!((p[1] - 0.5).abs() < 1e-6 && p[3] == 0.0 && (p[5] - 0.5).abs() < 1e-6);
+        // Informed: class 2 left out.
+        softmax(&logits, 3, Some(&[true, true, false]), &mut p);
+        assert!((p[0] + p[2] - 1.0).abs() < 1e-6 && p[4] == 0.0, "{p:?}");
+        // No finite logit at all: zeros, no NaN.
+        softmax(&[f32::NAN; 6], 3, None, &mut p);
+        assert!(p.iter().all(|&v| v == 0.0));
+    }
+
+    #[test]
+    fn an_instance_scores_its_classes_mean_probability() {
+        // Net 2 × 1, frame 4 × 2: the left half of the frame sees net pixel 0, the right 1.
+        // Class 1's probability: 0.9 at pixel 0, 0.3 at pixel 1.
+        let probs = [0.1, 0.7, 0.9, 0.3];
+        // Instance 1: the left half (4 px); instance 2: one pixel on the right.
+        let map = [1, 1, 0, 2, 1, 1, 0, 0];
+        let mut sums = Vec::new();
+        let s = instance_scores(&map, (4, 2), &probs, (2, 1), &[1, 1], &mut sums);
+        assert!(
+            (s[0] - 0.9).abs() < 1e-6 && (s[1] - 0.3).abs() < 1e-6,
+            "{s:?}"
+        );
+        // A map of the wrong size, or an instance with no pixel, scores 0 without panicking.
+        let s = instance_scores(&map[..3], (4, 2), &probs, (2, 1), &[1, 1], &mut sums);
+        assert_eq!(s, vec![0.0, 0.0]);
+        let s = instance_scores(&map, (4, 2), &probs, (2, 1), &[1, 1, 1], &mut sums);
+        assert_eq!(s[2], 0.0);
+    }
 
     #[test]
     fn informed_argmax_only_lets_present_classes_compete() {

@@ -61,9 +61,11 @@ pub fn overlay(
         ] {
             draw::line(&mut out, a, b, c, 1);
         }
+        // Class, confidence (the instance's score) and depth.
+        let confidence = (d.score * 100.0).round();
         let text = match d.depth_m {
-            Some(z) => format!("{} {:.2}M", d.class.to_uppercase(), z),
-            None => d.class.to_uppercase(),
+            Some(z) => format!("{} {confidence}% {:.2}M", d.class.to_uppercase(), z),
+            None => format!("{} {confidence}%", d.class.to_uppercase()),
         };
         draw::label(
             &mut out,

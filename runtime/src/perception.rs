@@ -20,11 +20,11 @@
 
 use crate::error::{Result, RuntimeError};
 use crate::instances::{median_depths, Component, Components, DepthCut, DepthRule};
-use crate::labels::{argmax, Upsampler};
+use crate::labels::{argmax, instance_scores, softmax, Upsampler};
 use crate::net::{SegNet, SegSession};
 use crate::pose::{crop_window, depth_near, pose_matrix, CropRefusal, PoseNet, PoseSession};
 use crate::refine::{
-    observed_points, refine, DepthView, ModelIndex, Observed, RefineOptions, Refined,
+    observed_points, refine, DepthView, ModelIndex, NoFit, Observed, RefineOptions, Refined,
 };
 use crate::resample::Resampler;
 use image::GrayImage;
@@ -183,6 +183,11 @@ pub struct Detection {
     pub depth_m: Option<f64>,
     /// Share of its pixels with a valid depth reading.
     pub depth_coverage: f64,
+    /// Confidence in [0, 1]: the mean over its pixels of the segmentation net's softmax
+    /// probability for its class (informed: over the present classes). Spilt bands, specks
+    /// and the net's guesses on the bin floor score low; a robot picks the highest first.
+    #[serde(default)]
+    pub score: f64,
     /// The centroid's ray at the median depth, camera frame, metres.
     pub position_m: Option<[f64; 3]>,
     pub pose_status: PoseStatus,
@@ -210,6 +215,11 @@ pub struct Detection {
     /// (`camera_from_object` is then the refined one).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub refinement: Option<Refinement>,
+    /// When ICP was asked for but found no fit: why, in words. `camera_from_object` is then
+    /// the pose net's alone (centimetres and tens of degrees off on the zoo's nets): an
+    /// instance that is often not the object it is labelled (a shadow, the bin's floor).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub refinement_failure: Option<String>,
     /// Other instances joined into this one because ICP put them on the same object
     /// ([`SAME_OBJECT_FRACTION`]); its pixels, box and depth are then those of all of them.
     #[serde(default, skip_serializing_if = "is_zero")]
@@ -306,6 +316,9 @@ pub struct Perception {
     session: SegSession,
     net_labels: Vec<u8>,
     best: Vec<f32>,
+    /// Softmax per class and net pixel of the last frame ([`softmax`]).
+    probs: Vec<f32>,
+    score_sums: Vec<(f64, u64)>,
     allowed: Vec<bool>,
     frame: Option<FrameBuffers>,
     components: Components,
@@ -376,6 +389,8 @@ impl Perception {
             session,
             net_labels: vec![0; n],
             best: vec![0.0; n],
+            probs: vec![0.0; n * classes],
+            score_sums: Vec::new(),
             allowed: vec![false; classes],
             frame: None,
             components: Components::default(),
@@ -507,11 +522,12 @@ impl Perception {
         let t = Instant::now();
         let classes = meta.classes.len();
         let allowed = present.as_ref().map(|_| self.allowed.as_slice());
-        let (net_labels, best) = (&mut self.net_labels, &mut self.best);
+        let (net_labels, best, probs) = (&mut self.net_labels, &mut self.best, &mut self.probs);
         let mut seg_ms = 0.0;
         let boundary = self.session.run(|logits| {
             seg_ms = ms(t);
             argmax(logits, classes, allowed, net_labels, best);
+            softmax(logits, classes, allowed, probs);
             buffers
                 .upsampler
                 .run(logits, net_labels, &mut buffers.labels)
@@ -567,6 +583,18 @@ impl Perception {
                 detection(c, &meta.classes, depth_m, coverage, &intrinsics)
             })
             .collect();
+        let class_of: Vec<u8> = found.iter().map(|c| c.class_id).collect();
+        let scores = instance_scores(
+            self.components.map(),
+            (fw, fh),
+            &self.probs,
+            self.seg.logits_size(),
+            &class_of,
+            &mut self.score_sums,
+        );
+        for (d, score) in instances.iter_mut().zip(scores) {
+            d.score = score;
+        }
         times.instances_ms = ms(t);
         let t = Instant::now();
         if !self.pose.is_empty() {
@@ -697,6 +725,7 @@ fn detection(
         touches_border: c.touches_border,
         depth_m,
         depth_coverage: coverage,
+        score: 0.0,
         position_m,
         pose_status: status,
         pose_reason: status.reason().to_string(),
@@ -706,6 +735,7 @@ fn detection(
         up_to_symmetry: false,
         centre_m: None,
         refinement: None,
+        refinement_failure: None,
         joined_parts: 0,
     }
 }
@@ -756,7 +786,7 @@ fn refine_stage(
         ));
     }
     let workers = POSE_WORKERS.min(jobs.len()).max(1);
-    let results: Vec<Vec<(usize, Option<Refined>)>> = std::thread::scope(|scope| {
+    let results: Vec<Vec<(usize, Result<Refined, NoFit>)>> = std::thread::scope(|scope| {
         let handles: Vec<_> = (0..workers)
             .map(|w| {
                 let mine: Vec<_> = jobs
@@ -792,19 +822,34 @@ fn refine_stage(
     });
     for (i, r) in results.into_iter().flatten() {
         let d = &mut instances[i];
-        if let (Some(r), Some(net)) = (r, d.camera_from_object) {
-            d.camera_from_object = Some(matrix_of(&r.camera_from_object));
-            d.refinement = Some(Refinement {
-                net_camera_from_object: net,
-                rms_mm: r.rms_mm,
-                inlier_fraction: r.inlier_fraction,
-                free_space_fraction: r.free_space_fraction,
-                hypothesis: r.hypothesis,
-                points: r.points,
-            });
+        let Some(net) = d.camera_from_object else {
+            continue;
+        };
+        match r {
+            Ok(r) => {
+                d.camera_from_object = Some(matrix_of(&r.camera_from_object));
+                d.refinement = Some(Refinement {
+                    net_camera_from_object: net,
+                    rms_mm: r.rms_mm,
+                    inlier_fraction: r.inlier_fraction,
+                    free_space_fraction: r.free_space_fraction,
+                    hypothesis: r.hypothesis,
+                    points: r.points,
+                });
+                d.pose_reason = REFINED_REASON.to_string();
+            }
+            Err(why) => {
+                let why = why.to_string();
+                d.pose_reason = format!("{}; ICP found no fit: {why}", d.pose_reason);
+                d.refinement_failure = Some(why);
+            }
         }
     }
 }
+
+/// `pose_reason` of a pose ICP refined.
+pub const REFINED_REASON: &str =
+    "posed by the pose net and refined by ICP against the observed depth";
 
 /// Instances of one class whose refined poses put the object's centre closer than this share
 /// of its diameter are one object (two objects that close would interpenetrate): the depth cut
@@ -872,6 +917,7 @@ fn join_same_objects(
         let part = instances[i].clone();
         let d = &mut instances[k];
         let total = (d.pixels + part.pixels) as f64;
+        d.score = (d.score * d.pixels as f64 + part.score * part.pixels as f64) / total;
         for a in 0..2 {
             d.centroid_px[a] = (d.centroid_px[a] * d.pixels as f64
                 + part.centroid_px[a] * part.pixels as f64)
@@ -1081,6 +1127,69 @@ mod tests {
     use super::*;
     use kreisel_hal::frame::DepthImage;
     use nalgebra::{Isometry3, Translation3, UnitQuaternion};
+
+    /// ICP asked for on an instance with too few depth readings: the net's pose stays, and the
+    /// instance says why it was not refined.
+    #[test]
+    fn an_instance_icp_cannot_fit_says_why() {
+        let (w, h) = (8u32, 6u32);
+        // A 4 × 3 instance (12 pixels, under MIN_REFINE_POINTS) at 0.6 m.
+        let labels: Vec<u8> = (0..w * h)
+            .map(|i| u8::from((2..6).contains(&(i % w)) && (1..4).contains(&(i / w))))
+            .collect();
+        let mut components = Components::default();
+        let found = components.find(&labels, w, h, 1, None);
+        assert_eq!(found.len(), 1);
+        let classes = vec!["background".to_string(), "box".to_string()];
+        let net = matrix_of(&Isometry3::from_parts(
+            Translation3::new(0.0, 0.0, 0.6),
+            UnitQuaternion::identity(),
+        ));
+        let mut instances = vec![detection(&found[0], &classes, Some(0.6), 1.0, &None)];
+        instances[0].camera_from_object = Some(net);
+        instances[0].pose_status = PoseStatus::Posed;
+        instances[0].pose_reason = PoseStatus::Posed.reason().to_string();
+        let model =
+            ModelIndex::new(&crate::refine::tests::box_points([0.1, 0.1, 0.1]), 0.15).unwrap();
+        let depth = DepthImage::from_raw(w, h, vec![4800; (w * h) as usize]).unwrap();
+        let k = kreisel_hal::geometry::Intrinsics {
+            width: w,
+            height: h,
+            fx: 600.0,
+            fy: 600.0,
+            cx: 4.0,
+            cy: 3.0,
+            distortion: Default::default(),
+        };
+        let view = DepthView {
+            depth: &depth,
+            scale_m: 0.000125,
+            intrinsics: &k,
+        };
+        let colour = image::RgbImage::new(w, h);
+        let mut warnings = Vec::new();
+        refine_stage(
+            &[Some(model)],
+            &mut instances,
+            &colour,
+            &view,
+            components.map(),
+            &RefineOptions::default(),
+            &mut warnings,
+        );
+        let d = &instances[0];
+        assert_eq!(d.pose_status, PoseStatus::Posed);
+        assert_eq!(d.camera_from_object, Some(net), "the net's pose stays");
+        assert!(d.refinement.is_none());
+        let why = d.refinement_failure.as_deref().expect("a reason");
+        assert!(why.starts_with("12 observed points"), "{why}");
+        assert!(
+            d.pose_reason.contains("ICP found no fit"),
+            "{}",
+            d.pose_reason
+        );
+        assert!(warnings.is_empty(), "{warnings:?}");
+    }
 
     /// Three parts of one class; ICP put the largest and the second on the same object, the
     /// smallest 10 cm away: the second joins the largest, which explains more points.

@@ -360,19 +360,48 @@ impl Scoring<'_> {
     }
 }
 
-/// Refines `initial` (`camera_from_object`) against `observed` (camera frame); `None` when
-/// too few points (under 20) or no hypothesis keeps enough correspondences.
+/// Fewest observed points ICP refines a pose from.
+pub const MIN_REFINE_POINTS: usize = 20;
+
+/// Why [`refine`] gave no pose.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NoFit {
+    /// Fewer than [`MIN_REFINE_POINTS`] observed points with depth (the count).
+    TooFewPoints(usize),
+    /// ICP from every start lost its correspondences (the observed points lie farther from
+    /// the model than its gate, whatever the start: often not this object's surface at all).
+    NoCorrespondences(usize),
+}
+
+impl std::fmt::Display for NoFit {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            NoFit::TooFewPoints(n) => write!(
+                f,
+                "{n} observed points with depth (ICP needs {MIN_REFINE_POINTS})"
+            ),
+            NoFit::NoCorrespondences(n) => write!(
+                f,
+                "no start kept the model on the {n} observed points (none lies near enough \
+                 to the model's surface)"
+            ),
+        }
+    }
+}
+
+/// Refines `initial` (`camera_from_object`) against `observed` (camera frame); [`NoFit`] when
+/// too few points or no hypothesis keeps enough correspondences.
 pub fn refine(
     model: &ModelIndex,
     observed: &Observed,
     view: &DepthView,
     initial: &Pose,
     options: &RefineOptions,
-) -> Option<Refined> {
+) -> Result<Refined, NoFit> {
     let chroma = observed.chroma_for(model);
     let observed = observed.points.as_slice();
-    if observed.len() < 20 {
-        return None;
+    if observed.len() < MIN_REFINE_POINTS {
+        return Err(NoFit::TooFewPoints(observed.len()));
     }
     let centroid =
         observed.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / observed.len() as f64;
@@ -433,16 +462,17 @@ pub fn refine(
             best = Some(Refined::new(pose, parts, h, observed.len()));
         }
     }
-    match (best, chroma) {
-        (Some(b), Some(_)) if options.polish => Some(polish_and_twins(
+    let best = best.ok_or(NoFit::NoCorrespondences(observed.len()))?;
+    Ok(match chroma {
+        Some(_) if options.polish => polish_and_twins(
             &all,
             &centroid,
-            b,
+            best,
             (options.iterations, gate),
             starts.len(),
-        )),
+        ),
         _ => best,
-    }
+    })
 }
 
 /// Step 5 (module docs): the winner and its three twins — turned 180° about each principal
@@ -1066,7 +1096,10 @@ pub(crate) mod tests {
             points: vec![Point3::new(0.0, 0.0, 0.6); 5],
             chroma: Vec::new(),
         };
-        assert!(refine(&model, &pts, &view, &truth(), &RefineOptions::default()).is_none());
+        assert_eq!(
+            refine(&model, &pts, &view, &truth(), &RefineOptions::default()).err(),
+            Some(NoFit::TooFewPoints(5))
+        );
     }
 
     #[test]

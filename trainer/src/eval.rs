@@ -30,7 +30,8 @@
 //! between the two for every class captured on the simulated rig
 //! ([`crate::object_model::sim_from_model`]), and the errors are taken in the simulator's frame:
 //! translation at the object's centre, rotation up to the simulator's symmetry. A class without
-//! that transform has no pose figures. `pose_status` counts how instances were posed or why not.
+//! that transform has no pose figures. `pose_status` counts how instances were posed or why not
+//! (`posed (ICP found no fit)`: ICP was asked for and kept the net's pose).
 
 use crate::error::{Result, TrainError};
 use crate::synth::background::{render_bin_frame, BinFrame};
@@ -78,6 +79,16 @@ pub struct ClassFigures {
     pub instance_recall: Option<f64>,
     /// Detections of the class matching no instance (uninformed).
     pub false_detections: usize,
+    /// Average precision of the class's detections ranked by their `score` (mask IoU ≥ 0.5,
+    /// all-point interpolation: [`average_precision`]), uninformed.
+    #[serde(default)]
+    pub average_precision: Option<f64>,
+    /// Detections of the class matching no instance among those scoring at least 0.5.
+    #[serde(default)]
+    pub false_detections_score_half: usize,
+    /// Share of the instances found by a detection scoring at least 0.5.
+    #[serde(default)]
+    pub instance_recall_score_half: Option<f64>,
     #[serde(flatten)]
     pub pose: PoseFigures,
 }
@@ -105,6 +116,9 @@ pub struct EvalReport {
     pub per_class_iou: BTreeMap<String, f64>,
     pub per_class_iou_informed: BTreeMap<String, f64>,
     pub per_class: BTreeMap<String, ClassFigures>,
+    /// Mean of the classes' `average_precision`.
+    #[serde(default)]
+    pub mean_average_precision: Option<f64>,
     pub overall: PoseFigures,
     pub groups: BTreeMap<String, GroupFigures>,
     /// Why instances were not posed: status → count (uninformed runs).
@@ -241,6 +255,36 @@ impl PoseTally {
             add_s_recall_icp: ai,
         }
     }
+}
+
+/// Average precision of detections `ranked` as `(score, matches an instance)` against
+/// `instances` true ones: the area under the precision–recall curve, precision taken as its
+/// best at that recall or beyond (PASCAL VOC's all-point interpolation, as BOP and COCO use).
+/// `None` without instances.
+pub fn average_precision(ranked: &[(f64, bool)], instances: usize) -> Option<f64> {
+    if instances == 0 {
+        return None;
+    }
+    let mut order: Vec<&(f64, bool)> = ranked.iter().collect();
+    order.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let mut recall = Vec::with_capacity(order.len());
+    let mut precision = Vec::with_capacity(order.len());
+    let mut hits = 0usize;
+    for (k, &&(_, hit)) in order.iter().enumerate() {
+        hits += usize::from(hit);
+        recall.push(hits as f64 / instances as f64);
+        precision.push(hits as f64 / (k + 1) as f64);
+    }
+    for k in (0..precision.len().saturating_sub(1)).rev() {
+        precision[k] = precision[k].max(precision[k + 1]);
+    }
+    let mut before = 0.0;
+    let mut ap = 0.0;
+    for (r, p) in recall.into_iter().zip(precision) {
+        ap += (r - before) * p;
+        before = r;
+    }
+    Some(ap)
 }
 
 /// Matches detections to ground-truth instances by mask IoU ≥ 0.5 (same class); adds per
@@ -465,6 +509,8 @@ pub fn evaluate(
     let mut uninformed = Confusion::new(n);
     let mut informed = Confusion::new(n);
     let mut tally: BTreeMap<u8, (usize, usize, usize)> = BTreeMap::new();
+    // Per class: every detection's (score, matches an instance), for the average precision.
+    let mut ranked: BTreeMap<u8, Vec<(f64, bool)>> = BTreeMap::new();
     let mut pose_status: BTreeMap<String, usize> = BTreeMap::new();
     let mut times = Vec::with_capacity(scenes);
     let mut rows: Vec<RgbImage> = Vec::new();
@@ -498,6 +544,13 @@ pub fn evaluate(
             ));
         }
         let pairs = match_instances(&bin, &d, perception.instance_map(), &mut tally);
+        for (di, det) in d.instances.iter().enumerate() {
+            let hit = pairs.iter().any(|&(k, _)| k == di);
+            ranked
+                .entry(det.class_id)
+                .or_default()
+                .push((det.score, hit));
+        }
         for (di, ti) in pairs {
             let det = &d.instances[di];
             let truth = &bin.instances[ti];
@@ -565,6 +618,7 @@ pub fn evaluate(
                         &truth_pose,
                         &alone,
                     )
+                    .ok()
                     // ICP's fit of its result is `fit` there, already computed.
                     .map(|r| {
                         let (i, f) = (r.inlier_fraction, r.free_space_fraction);
@@ -587,9 +641,11 @@ pub fn evaluate(
             });
         }
         for inst in &d.instances {
-            *pose_status
-                .entry(inst.pose_status.name().to_string())
-                .or_insert(0) += 1;
+            let name = match inst.refinement_failure {
+                Some(_) => format!("{} (ICP found no fit)", inst.pose_status.name()),
+                None => inst.pose_status.name().to_string(),
+            };
+            *pose_status.entry(name).or_insert(0) += 1;
         }
         times.push(d.times);
         let mut present: Vec<u8> = bin
@@ -627,6 +683,11 @@ pub fn evaluate(
         if iou.is_none() && total == 0 {
             continue;
         }
+        let dets = ranked
+            .get(&(id as u8))
+            .map(Vec::as_slice)
+            .unwrap_or_default();
+        let confident = || dets.iter().filter(|(score, _)| *score >= 0.5);
         per_class.insert(
             name.clone(),
             ClassFigures {
@@ -635,6 +696,12 @@ pub fn evaluate(
                 instances: total,
                 instance_recall: recall(found, total),
                 false_detections: false_det,
+                average_precision: average_precision(dets, total),
+                false_detections_score_half: confident().filter(|(_, hit)| !hit).count(),
+                instance_recall_score_half: recall(
+                    confident().filter(|(_, hit)| *hit).count(),
+                    total,
+                ),
                 pose: pose_tally
                     .get(&(id as u8))
                     .map(|t| t.figures(with_icp))
@@ -698,6 +765,13 @@ pub fn evaluate(
         miou_informed: informed.miou(),
         per_class_iou: per(&uninformed),
         per_class_iou_informed: per(&informed),
+        mean_average_precision: {
+            let v: Vec<f64> = per_class
+                .values()
+                .filter_map(|c| c.average_precision)
+                .collect();
+            (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+        },
         per_class,
         overall: all_poses.figures(with_icp),
         groups: out_groups,
@@ -707,4 +781,26 @@ pub fn evaluate(
         instances: instance_evals,
     };
     Ok((report, sheet))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::average_precision;
+
+    #[test]
+    fn average_precision_is_the_area_under_the_interpolated_curve() {
+        // Hit, miss, hit of 3 instances: recall 1/3, 1/3, 2/3; precision 1, 1/2, 2/3, whose
+        // envelope is 1, 2/3, 2/3: AP = 1/3 · 1 + 1/3 · 2/3.
+        let ap = average_precision(&[(0.7, true), (0.9, true), (0.8, false)], 3).unwrap();
+        assert!((ap - 5.0 / 9.0).abs() < 1e-12, "{ap}");
+        // Every hit ranked first and all found: 1; the same hits ranked last: less.
+        let first = [(0.9, true), (0.8, true), (0.2, false)];
+        assert_eq!(average_precision(&first, 2), Some(1.0));
+        // A miss ranked first: precision 1/2 at recall 1/2, 2/3 at 1, whose envelope is 2/3.
+        let last = [(0.1, true), (0.2, true), (0.9, false)];
+        let ap = average_precision(&last, 2).unwrap();
+        assert!((ap - 2.0 / 3.0).abs() < 1e-12, "{ap}");
+        assert_eq!(average_precision(&[], 4), Some(0.0));
+        assert_eq!(average_precision(&[(0.5, false)], 0), None);
+    }
 }

@@ -12,11 +12,14 @@
 //! - `detections.json`: [`Detections`] — `width`, `height`, `classes`, `present`, and per
 //!   instance `class`, `class_id`, `pixels`, `box` (`[x_min, y_min, x_max, y_max]`, inclusive),
 //!   `centroid_px`, `touches_border`, `depth_m` (median observed depth), `depth_coverage`,
+//!   `score` (confidence in [0, 1]: the net's mean softmax probability of the class over the
+//!   instance's pixels; drawn as a percentage on the overlay),
 //!   `position_m` (the centroid's 3D point, camera frame), `pose_status` and `pose_reason`, and
 //!   when posed `camera_from_object` (4 × 4 row-major, metres; the model frame's origin is the
 //!   capture turntable's centre) and `centre_m` (the object's centre, camera frame), and with
 //!   `--icp` its `refinement` (the net's pose before ICP, the fit: `rms_mm`,
-//!   `inlier_fraction`, `free_space_fraction`) and, where instances that ICP put on the same
+//!   `inlier_fraction`, `free_space_fraction`) or, where ICP found no fit, `refinement_failure`
+//!   (why, in words: the pose is then the net's alone and seldom to be trusted) and, where instances that ICP put on the same
 //!   object were joined into this one, `joined_parts` (their number); `warnings`; `times` (ms
 //!   per stage);
 //! - `labels.png`: 8-bit class ids at the frame's size (0 = background);
