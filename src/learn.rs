@@ -138,11 +138,11 @@ impl LearnSizes {
             }
         } else {
             LearnSizes {
-                seg_scenes: 320,
+                seg_scenes: 1280,
                 pose_per_view: 12,
                 pose_size: 320,
                 scene,
-                bin_backgrounds: 12,
+                bin_backgrounds: 48,
                 seg_epochs: 40,
                 seg_minutes: Some(3.75),
                 seg_batch: 8,
@@ -170,6 +170,11 @@ pub struct LearnRun<'a> {
     pub nets: &'a Path,
     /// Stage names begin with this (`known`, `onboard`).
     pub phase: &'a str,
+    /// Procedural objects kept out of the rendered bin backgrounds: the new objects of an
+    /// onboarding. A newly captured object exists only in its capture, so its class must be
+    /// learnt from the pasted views alone; rendering the simulator's own mesh of it into the
+    /// training backgrounds would feed the evaluation's ground truth into the training.
+    pub bin_exclude: &'a [String],
 }
 
 /// Synthetic data, segmentation net and pose net of `run.models` into `run.nets`.
@@ -192,6 +197,7 @@ pub fn learn(run: &LearnRun, stages: &mut Stages) -> Result<()> {
         (config.seg.width_px, config.seg.height_px) = sizes.scene;
         config.backgrounds.bin_scenes = sizes.bin_backgrounds;
         config.backgrounds.photo_dirs = run.backgrounds.to_vec();
+        config.backgrounds.bin_exclude = run.bin_exclude.to_vec();
         // An unfinished dataset (a killed run) is made again from nothing.
         run_synth(run.models, data, &config, true, &Quiet)
             .with_context(|| format!("synthetic data into {}", data.display()))?;

@@ -318,6 +318,12 @@ pub fn onboard(o: &OnboardOptions, say: &mut dyn FnMut(&str)) -> Result<OnboardR
 
     let models: Vec<PathBuf> = known_models.iter().chain(&new_models).cloned().collect();
     let nets = work.join("nets");
+    let procedural = kreisel_sim::objects::procedural_names();
+    let bin_exclude: Vec<String> = captures
+        .iter()
+        .filter(|c| procedural.contains(&c.name.as_str()))
+        .map(|c| c.name.clone())
+        .collect();
     learn(
         &LearnRun {
             models: &models,
@@ -328,6 +334,7 @@ pub fn onboard(o: &OnboardOptions, say: &mut dyn FnMut(&str)) -> Result<OnboardR
             data: &work.join("data"),
             nets: &nets,
             phase: "onboard",
+            bin_exclude: &bin_exclude,
         },
         &mut stages,
     )?;

@@ -176,6 +176,7 @@ pub fn make_zoo(o: &ZooOptions, say: &mut dyn FnMut(&str)) -> Result<MadeZoo> {
             data: &o.work.join("data"),
             nets: &nets,
             phase: "known",
+            bin_exclude: &[],
         },
         &mut stages,
     )?;
