@@ -41,34 +41,50 @@ pub fn argmax(
 /// channel-major like `logits`); with `allowed`, over the classes marked there (class 0
 /// always) and 0 for the others, as the informed argmax sees them. A pixel with no finite
 /// logit gets 0 everywhere.
-pub fn softmax(logits: &[f32], classes: usize, allowed: Option<&[bool]>, probs: &mut [f32]) {
+pub fn softmax(
+    logits: &[f32],
+    classes: usize,
+    allowed: Option<&[bool]>,
+    probs: &mut [f32],
+    scratch: &mut Vec<f32>,
+) {
     let pixels = probs.len() / classes.max(1);
     probs.iter_mut().for_each(|p| *p = 0.0);
     let counts = |c: usize| c == 0 || allowed.is_none_or(|a| a.get(c).copied().unwrap_or(false));
-    for i in 0..pixels {
-        let at = |c: usize| {
-            logits
-                .get(c * pixels + i)
-                .copied()
-                .filter(|v| v.is_finite())
-        };
-        let Some(max) = (0..classes)
-            .filter(|&c| counts(c))
-            .filter_map(at)
-            .reduce(f32::max)
-        else {
-            continue;
-        };
-        let mut sum = 0.0;
-        for c in (0..classes).filter(|&c| counts(c)) {
-            if let Some(v) = at(c) {
-                let e = (v - max).exp();
-                probs[c * pixels + i] = e;
-                sum += e;
+    let rows = |c: usize| logits.get(c * pixels..(c + 1) * pixels);
+    // Row by row (class by class) so that each loop runs over contiguous pixels.
+    scratch.clear();
+    scratch.resize(2 * pixels, 0.0);
+    let (max, sum) = scratch.split_at_mut(pixels);
+    max.iter_mut().for_each(|m| *m = f32::NEG_INFINITY);
+    for row in (0..classes).filter(|&c| counts(c)).filter_map(rows) {
+        for (m, &v) in max.iter_mut().zip(row) {
+            if v.is_finite() && v > *m {
+                *m = v;
             }
         }
-        for c in 0..classes {
-            probs[c * pixels + i] /= sum;
+    }
+    for c in (0..classes).filter(|&c| counts(c)) {
+        let Some(row) = rows(c) else {
+            continue;
+        };
+        let out = &mut probs[c * pixels..(c + 1) * pixels];
+        for (((p, s), &v), &m) in out.iter_mut().zip(sum.iter_mut()).zip(row).zip(max.iter()) {
+            // No finite logit at the pixel (m = −∞) or this one not finite: no share.
+            if v.is_finite() && m.is_finite() {
+                *p = (v - m).exp();
+                *s += *p;
+            }
+        }
+    }
+    for c in 0..classes {
+        for (p, &s) in probs[c * pixels..(c + 1) * pixels]
+            .iter_mut()
+            .zip(sum.iter())
+        {
+            if s > 0.0 {
+                *p /= s;
+            }
         }
     }
 }
@@ -266,7 +282,8 @@ mod tests {
         // 3 classes × 2 pixels; the second pixel has a NaN for class 1.
         let logits = [0.0, 1.0, 1.0, f32::NAN, 2.0, 1.0];
         let mut p = [0.0f32; 6];
-        softmax(&logits, 3, None, &mut p);
+        let mut scratch = Vec::new();
+        softmax(&logits, 3, None, &mut p, &mut scratch);
         let e = [1.0f32, 1f32.exp(), 2f32.exp()];
         let s = e.iter().sum::<f32>();
         for c in 0..3 {
@@ -275,10 +292,10 @@ mod tests {
         // Pixel 1: classes 0 and 2 only (logits 1, 1).
         assert!((p[1] - 0.5).abs() < 1e-6 && p[3] == 0.0 && (p[5] - 0.5).abs() < 1e-6);
         // Informed: class 2 left out.
-        softmax(&logits, 3, Some(&[true, true, false]), &mut p);
+        softmax(&logits, 3, Some(&[true, true, false]), &mut p, &mut scratch);
         assert!((p[0] + p[2] - 1.0).abs() < 1e-6 && p[4] == 0.0, "{p:?}");
         // No finite logit at all: zeros, no NaN.
-        softmax(&[f32::NAN; 6], 3, None, &mut p);
+        softmax(&[f32::NAN; 6], 3, None, &mut p, &mut scratch);
         assert!(p.iter().all(|&v| v == 0.0));
     }
 

@@ -318,6 +318,7 @@ pub struct Perception {
     best: Vec<f32>,
     /// Softmax per class and net pixel of the last frame ([`softmax`]).
     probs: Vec<f32>,
+    softmax_scratch: Vec<f32>,
     score_sums: Vec<(f64, u64)>,
     allowed: Vec<bool>,
     frame: Option<FrameBuffers>,
@@ -390,6 +391,7 @@ impl Perception {
             net_labels: vec![0; n],
             best: vec![0.0; n],
             probs: vec![0.0; n * classes],
+            softmax_scratch: Vec::with_capacity(2 * n),
             score_sums: Vec::new(),
             allowed: vec![false; classes],
             frame: None,
@@ -522,12 +524,13 @@ impl Perception {
         let t = Instant::now();
         let classes = meta.classes.len();
         let allowed = present.as_ref().map(|_| self.allowed.as_slice());
-        let (net_labels, best, probs) = (&mut self.net_labels, &mut self.best, &mut self.probs);
+        let (net_labels, best) = (&mut self.net_labels, &mut self.best);
+        let (probs, softmax_scratch) = (&mut self.probs, &mut self.softmax_scratch);
         let mut seg_ms = 0.0;
         let boundary = self.session.run(|logits| {
             seg_ms = ms(t);
             argmax(logits, classes, allowed, net_labels, best);
-            softmax(logits, classes, allowed, probs);
+            softmax(logits, classes, allowed, probs, softmax_scratch);
             buffers
                 .upsampler
                 .run(logits, net_labels, &mut buffers.labels)
