@@ -1525,6 +1525,9 @@ fn eval(a: EvalArgs) -> Result<()> {
     if let Some(map) = report.mean_average_precision {
         println!("  mean average precision (mask IoU ≥ 0.5, ranked by score) {map:.3}");
     }
+    if let Some(map) = report.mean_average_precision_icp {
+        println!("  … ranked by score × ICP's fit {map:.3}");
+    }
     for (status, n) in &report.pose_status {
         println!("  pose: {n} instances {status}");
     }

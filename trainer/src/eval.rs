@@ -83,6 +83,10 @@ pub struct ClassFigures {
     /// all-point interpolation: [`average_precision`]), uninformed.
     #[serde(default)]
     pub average_precision: Option<f64>,
+    /// With ICP: the same, the detections ranked by `score` × ICP's fit (inlier fraction minus
+    /// free-space fraction, [`verified_score`]): geometry checks what the net is sure of.
+    #[serde(default)]
+    pub average_precision_icp: Option<f64>,
     /// Detections of the class matching no instance among those scoring at least 0.5.
     #[serde(default)]
     pub false_detections_score_half: usize,
@@ -119,6 +123,9 @@ pub struct EvalReport {
     /// Mean of the classes' `average_precision`.
     #[serde(default)]
     pub mean_average_precision: Option<f64>,
+    /// Mean of the classes' `average_precision_icp`.
+    #[serde(default)]
+    pub mean_average_precision_icp: Option<f64>,
     pub overall: PoseFigures,
     pub groups: BTreeMap<String, GroupFigures>,
     /// Why instances were not posed: status → count (uninformed runs).
@@ -254,6 +261,23 @@ impl PoseTally {
             median_rotation_deg_icp: ri,
             add_s_recall_icp: ai,
         }
+    }
+}
+
+/// The mean of the values that are there (`None` for none).
+fn mean_of(values: impl Iterator<Item = Option<f64>>) -> Option<f64> {
+    let v: Vec<f64> = values.flatten().collect();
+    (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+}
+
+/// A detection's score checked by its ICP refinement: `score` × the fit (inlier fraction minus
+/// free-space fraction, clamped to [0, 1]); 0 when ICP found no fit; `score` when no ICP ran on
+/// it (not posed).
+pub fn verified_score(d: &kreisel_runtime::perception::Detection) -> f64 {
+    match (&d.refinement, &d.refinement_failure) {
+        (Some(r), _) => d.score * (r.inlier_fraction - r.free_space_fraction).clamp(0.0, 1.0),
+        (None, Some(_)) => 0.0,
+        (None, None) => d.score,
     }
 }
 
@@ -511,6 +535,7 @@ pub fn evaluate(
     let mut tally: BTreeMap<u8, (usize, usize, usize)> = BTreeMap::new();
     // Per class: every detection's (score, matches an instance), for the average precision.
     let mut ranked: BTreeMap<u8, Vec<(f64, bool)>> = BTreeMap::new();
+    let mut ranked_icp: BTreeMap<u8, Vec<(f64, bool)>> = BTreeMap::new();
     let mut pose_status: BTreeMap<String, usize> = BTreeMap::new();
     let mut times = Vec::with_capacity(scenes);
     let mut rows: Vec<RgbImage> = Vec::new();
@@ -550,6 +575,10 @@ pub fn evaluate(
                 .entry(det.class_id)
                 .or_default()
                 .push((det.score, hit));
+            ranked_icp
+                .entry(det.class_id)
+                .or_default()
+                .push((verified_score(det), hit));
         }
         for (di, ti) in pairs {
             let det = &d.instances[di];
@@ -697,6 +726,10 @@ pub fn evaluate(
                 instance_recall: recall(found, total),
                 false_detections: false_det,
                 average_precision: average_precision(dets, total),
+                average_precision_icp: ranked_icp
+                    .get(&(id as u8))
+                    .filter(|_| with_icp)
+                    .and_then(|v| average_precision(v, total)),
                 false_detections_score_half: confident().filter(|(_, hit)| !hit).count(),
                 instance_recall_score_half: recall(
                     confident().filter(|(_, hit)| *hit).count(),
@@ -765,13 +798,8 @@ pub fn evaluate(
         miou_informed: informed.miou(),
         per_class_iou: per(&uninformed),
         per_class_iou_informed: per(&informed),
-        mean_average_precision: {
-            let v: Vec<f64> = per_class
-                .values()
-                .filter_map(|c| c.average_precision)
-                .collect();
-            (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
-        },
+        mean_average_precision: mean_of(per_class.values().map(|c| c.average_precision)),
+        mean_average_precision_icp: mean_of(per_class.values().map(|c| c.average_precision_icp)),
         per_class,
         overall: all_poses.figures(with_icp),
         groups: out_groups,
@@ -785,7 +813,31 @@ pub fn evaluate(
 
 #[cfg(test)]
 mod tests {
-    use super::average_precision;
+    use super::{average_precision, verified_score};
+
+    #[test]
+    fn icp_checks_the_score_and_a_failed_fit_zeroes_it() {
+        let mut d: kreisel_runtime::perception::Detection =
+            serde_json::from_value(serde_json::json!({
+                "class": "box", "class_id": 1, "pixels": 100, "box": [0, 0, 9, 9],
+                "centroid_px": [5.0, 5.0], "touches_border": false, "depth_m": 0.6,
+                "depth_coverage": 1.0, "position_m": null, "pose_status": "posed",
+                "pose_reason": "", "score": 0.8
+            }))
+            .unwrap();
+        assert_eq!(verified_score(&d), 0.8, "no ICP ran: the net's score");
+        d.refinement_failure = Some("no fit".into());
+        assert_eq!(verified_score(&d), 0.0);
+        d.refinement = Some(kreisel_runtime::perception::Refinement {
+            net_camera_from_object: [[0.0; 4]; 4],
+            rms_mm: 1.0,
+            inlier_fraction: 0.9,
+            free_space_fraction: 0.4,
+            hypothesis: 0,
+            points: 100,
+        });
+        assert!((verified_score(&d) - 0.4).abs() < 1e-12);
+    }
 
     #[test]
     fn average_precision_is_the_area_under_the_interpolated_curve() {
