@@ -89,47 +89,6 @@ pub fn softmax(
     }
 }
 
-/// Per instance of `map` (index + 1 per frame pixel, 0 none; `frame` its size) of class
-/// `class_of[index]`: the mean over its pixels of that class's probability at the net pixel
-/// nearest each one (`probs` of [`softmax`] at `net` size). `sums` is scratch.
-pub fn instance_scores(
-    map: &[u32],
-    frame: (u32, u32),
-    probs: &[f32],
-    net: (u32, u32),
-    class_of: &[u8],
-    sums: &mut Vec<(f64, u64)>,
-) -> Vec<f64> {
-    let (fw, fh) = (frame.0 as usize, frame.1 as usize);
-    let (nw, nh) = (net.0 as usize, net.1 as usize);
-    let pixels = nw * nh;
-    sums.clear();
-    sums.resize(class_of.len(), (0.0, 0));
-    if fw == 0 || nw == 0 || nh == 0 || map.len() < fw * fh {
-        return vec![0.0; class_of.len()];
-    }
-    // The net pixel whose area holds the frame pixel's centre.
-    let near = |i: usize, n: usize, f: usize| ((2 * i + 1) * n / (2 * f)).min(n - 1);
-    let columns: Vec<usize> = (0..fw).map(|x| near(x, nw, fw)).collect();
-    for y in 0..fh {
-        let row = near(y, nh, fh) * nw;
-        for (x, &id) in map[y * fw..(y + 1) * fw].iter().enumerate() {
-            let Some(k) = (id as usize).checked_sub(1) else {
-                continue;
-            };
-            let (Some(&c), Some(s)) = (class_of.get(k), sums.get_mut(k)) else {
-                continue;
-            };
-            let p = probs.get(usize::from(c) * pixels + row + columns[x]);
-            s.0 += f64::from(p.copied().unwrap_or(0.0));
-            s.1 += 1;
-        }
-    }
-    sums.iter()
-        .map(|&(sum, n)| if n == 0 { 0.0 } else { sum / n as f64 })
-        .collect()
-}
-
 /// One axis of the upsampling: for each frame coordinate the two net coordinates around it
 /// and the weight of the second.
 #[derive(Debug, Clone)]
@@ -156,6 +115,15 @@ impl Axis {
             axis.t.push(u - lo);
         }
         axis
+    }
+
+    /// The net coordinate nearest frame coordinate `i` (the one whose pixel holds its centre).
+    fn nearest(&self, i: usize) -> usize {
+        (if self.t[i] >= 0.5 {
+            self.hi[i]
+        } else {
+            self.lo[i]
+        }) as usize
     }
 }
 
@@ -214,6 +182,44 @@ impl Upsampler {
                     .join()
                     .unwrap_or_else(|e| std::panic::resume_unwind(e))
         })
+    }
+
+    /// Per instance of `map` (index + 1 per frame pixel, 0 none) of class `class_of[index]`:
+    /// the mean over its pixels of that class's probability at the net pixel nearest each one
+    /// (`probs` of [`softmax`] at the net's size). `sums` is scratch. A map of another size
+    /// scores every instance 0.
+    pub fn instance_scores(
+        &self,
+        map: &[u32],
+        probs: &[f32],
+        class_of: &[u8],
+        sums: &mut Vec<(f64, u64)>,
+    ) -> Vec<f64> {
+        let (fw, fh) = (self.frame.0 as usize, self.frame.1 as usize);
+        let nw = self.net.0 as usize;
+        let plane = nw * self.net.1 as usize;
+        sums.clear();
+        sums.resize(class_of.len(), (0.0, 0));
+        if map.len() != fw * fh {
+            return vec![0.0; class_of.len()];
+        }
+        for (fy, row) in map.chunks_exact(fw).enumerate() {
+            let net_row = self.y.nearest(fy) * nw;
+            for (fx, &id) in row.iter().enumerate() {
+                let Some(k) = (id as usize).checked_sub(1) else {
+                    continue;
+                };
+                let (Some(&c), Some(s)) = (class_of.get(k), sums.get_mut(k)) else {
+                    continue;
+                };
+                let p = probs.get(usize::from(c) * plane + net_row + self.x.nearest(fx));
+                s.0 += f64::from(p.copied().unwrap_or(0.0));
+                s.1 += 1;
+            }
+        }
+        sums.iter()
+            .map(|&(sum, n)| if n == 0 { 0.0 } else { sum / n as f64 })
+            .collect()
     }
 
     /// Frame rows `first..` (as many as `out` holds) of [`Upsampler::run`]; returns the
@@ -307,15 +313,16 @@ mod tests {
         // Instance 1: the left half (4 px); instance 2: one pixel on the right.
         let map = [1, 1, 0, 2, 1, 1, 0, 0];
         let mut sums = Vec::new();
-        let s = instance_scores(&map, (4, 2), &probs, (2, 1), &[1, 1], &mut sums);
+        let up = Upsampler::new((2, 1), (4, 2));
+        let s = up.instance_scores(&map, &probs, &[1, 1], &mut sums);
         assert!(
             (s[0] - 0.9).abs() < 1e-6 && (s[1] - 0.3).abs() < 1e-6,
             "{s:?}"
         );
         // A map of the wrong size, or an instance with no pixel, scores 0 without panicking.
-        let s = instance_scores(&map[..3], (4, 2), &probs, (2, 1), &[1, 1], &mut sums);
+        let s = up.instance_scores(&map[..3], &probs, &[1, 1], &mut sums);
         assert_eq!(s, vec![0.0, 0.0]);
-        let s = instance_scores(&map, (4, 2), &probs, (2, 1), &[1, 1, 1], &mut sums);
+        let s = up.instance_scores(&map, &probs, &[1, 1, 1], &mut sums);
         assert_eq!(s[2], 0.0);
     }
 

@@ -20,7 +20,7 @@
 
 use crate::error::{Result, RuntimeError};
 use crate::instances::{median_depths, Component, Components, DepthCut, DepthRule};
-use crate::labels::{argmax, instance_scores, softmax, Upsampler};
+use crate::labels::{argmax, softmax, Upsampler};
 use crate::net::{SegNet, SegSession};
 use crate::pose::{crop_window, depth_near, pose_matrix, CropRefusal, PoseNet, PoseSession};
 use crate::refine::{
@@ -587,11 +587,9 @@ impl Perception {
             })
             .collect();
         let class_of: Vec<u8> = found.iter().map(|c| c.class_id).collect();
-        let scores = instance_scores(
+        let scores = buffers.upsampler.instance_scores(
             self.components.map(),
-            (fw, fh),
             &self.probs,
-            self.seg.logits_size(),
             &class_of,
             &mut self.score_sums,
         );

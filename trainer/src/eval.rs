@@ -742,14 +742,8 @@ pub fn evaluate(
             },
         );
     }
-    let group_miou = |c: &Confusion, ids: &[usize]| {
-        let v: Vec<f64> = ids.iter().filter_map(|&i| c.iou(i)).collect();
-        if v.is_empty() {
-            0.0
-        } else {
-            v.iter().sum::<f64>() / v.len() as f64
-        }
-    };
+    let group_miou =
+        |c: &Confusion, ids: &[usize]| mean_of(ids.iter().map(|&i| c.iou(i))).unwrap_or(0.0);
     let mut out_groups = BTreeMap::new();
     for (name, members) in groups {
         let ids: Vec<usize> = members
@@ -845,7 +839,7 @@ mod tests {
         // envelope is 1, 2/3, 2/3: AP = 1/3 · 1 + 1/3 · 2/3.
         let ap = average_precision(&[(0.7, true), (0.9, true), (0.8, false)], 3).unwrap();
         assert!((ap - 5.0 / 9.0).abs() < 1e-12, "{ap}");
-        // Every hit ranked first and all found: 1; the same hits ranked last: less.
+        // Every hit ranked first and all found: 1.
         let first = [(0.9, true), (0.8, true), (0.2, false)];
         assert_eq!(average_precision(&first, 2), Some(1.0));
         // A miss ranked first: precision 1/2 at recall 1/2, 2/3 at 1, whose envelope is 2/3.
