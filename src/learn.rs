@@ -175,6 +175,10 @@ pub struct LearnRun<'a> {
     /// learnt from the pasted views alone; rendering the simulator's own mesh of it into the
     /// training backgrounds would feed the evaluation's ground truth into the training.
     pub bin_exclude: &'a [String],
+    /// Object model folders whose captured clouds are heaped into the rendered bin backgrounds
+    /// (as surfels, labelled with their class): the new objects of an onboarding, shown lying in
+    /// a bin as the known objects are, from what their capture holds and nothing else.
+    pub bin_models: &'a [PathBuf],
 }
 
 /// Synthetic data, segmentation net and pose net of `run.models` into `run.nets`.
@@ -198,6 +202,7 @@ pub fn learn(run: &LearnRun, stages: &mut Stages) -> Result<()> {
         config.backgrounds.bin_scenes = sizes.bin_backgrounds;
         config.backgrounds.photo_dirs = run.backgrounds.to_vec();
         config.backgrounds.bin_exclude = run.bin_exclude.to_vec();
+        config.backgrounds.bin_models = run.bin_models.to_vec();
         // An unfinished dataset (a killed run) is made again from nothing.
         run_synth(run.models, data, &config, true, &Quiet)
             .with_context(|| format!("synthetic data into {}", data.display()))?;

@@ -444,6 +444,12 @@ struct SynthArgs {
     /// among them are only pasted, as a newly captured object is.
     #[arg(long, value_delimiter = ',')]
     bin_exclude: Vec<String>,
+    /// Object model folders (comma-separated; `kreisel train model`) whose captured clouds are
+    /// heaped into the bin-scene backgrounds too, drawn as surfels and labelled with their
+    /// class: a captured object shown lying in a bin, as the procedural ones are. A procedural
+    /// object of the same name is then left out of the bins.
+    #[arg(long, value_delimiter = ',')]
+    bin_models: Vec<PathBuf>,
     /// Chance that a pose sample gets a synthetic occluder.
     #[arg(long, default_value_t = 0.5)]
     occlusion: f64,
@@ -1299,6 +1305,7 @@ fn train_synth(a: SynthArgs) -> Result<()> {
     config.backgrounds.bin_scenes = a.bin_backgrounds;
     config.backgrounds.built_in_photos = !a.no_built_in_photos;
     config.backgrounds.bin_exclude = a.bin_exclude.clone();
+    config.backgrounds.bin_models = a.bin_models.clone();
     config.backgrounds.photo_dirs = a.backgrounds.clone();
     if a.pose_per_view == 0 {
         bail!("--pose-per-view 0: at least one sample per view");

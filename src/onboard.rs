@@ -335,6 +335,7 @@ pub fn onboard(o: &OnboardOptions, say: &mut dyn FnMut(&str)) -> Result<OnboardR
             nets: &nets,
             phase: "onboard",
             bin_exclude: &bin_exclude,
+            bin_models: &new_models,
         },
         &mut stages,
     )?;

@@ -177,6 +177,7 @@ pub fn make_zoo(o: &ZooOptions, say: &mut dyn FnMut(&str)) -> Result<MadeZoo> {
             nets: &nets,
             phase: "known",
             bin_exclude: &[],
+            bin_models: &[],
         },
         &mut stages,
     )?;

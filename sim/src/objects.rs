@@ -128,6 +128,16 @@ pub fn load_object(name_or_path: &str) -> Result<SimObject> {
     }
 }
 
+impl SimObject {
+    /// An object from a mesh built elsewhere (for example the surfels of a captured cloud):
+    /// centred on its bounding box, resting on each of its six bounding-box faces, with no
+    /// source file. The mesh is checked ([`Mesh::validate`], naming `name`).
+    pub fn from_mesh(name: &str, mesh: Mesh, symmetry: Symmetry) -> Result<SimObject> {
+        mesh.validate(name)?;
+        Ok(finish(name.to_string(), mesh, symmetry, &all_faces()))
+    }
+}
+
 fn load_object_file(path: &Path) -> Result<SimObject> {
     let text = std::fs::read_to_string(path).map_err(|e| HalError::file("read", path, e))?;
     let file: ObjectFile =

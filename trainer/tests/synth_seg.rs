@@ -48,6 +48,7 @@ fn fixture() -> &'static Fixture {
                 built_in_photos: true,
                 photo_dirs: vec![],
                 bin_exclude: vec![],
+                bin_models: vec![],
             },
             &classes,
             9,
@@ -447,4 +448,97 @@ fn pasted_depth_is_the_view_depth_moved_to_the_new_distance() {
     }
     assert!(scenes_with_depth >= 2, "{scenes_with_depth}");
     assert!(checked > 1000, "{checked}");
+}
+
+/// The captured cloud as surfels ([`kreisel_trainer::synth::surfels`]) renders where the
+/// simulator's own mesh of the object renders, in about its colours: the same silhouette from
+/// the bin camera's side of it (no holes, no fringe) at three views of the object lying in a
+/// bin. The cloud comes from the real capture → object model pipeline; the simulator's mesh and
+/// `sim_from_model` (the capture's ground truth) only measure it.
+#[test]
+fn captured_cloud_surfels_render_like_the_objects_mesh() {
+    use kreisel_hal::geometry::look_at;
+    use kreisel_sim::mesh::{Instance, Scene};
+    use kreisel_sim::objects::load_object;
+    use kreisel_sim::raster::render;
+    use kreisel_sim::sensors::Sr300Model;
+    use kreisel_trainer::align::read_ply;
+    use kreisel_trainer::object_model::sim_from_model;
+    use kreisel_trainer::synth::surfels::{object_of_model, surfel_mesh};
+    use nalgebra::{Point3, Vector3};
+    use std::sync::Arc;
+
+    let dir = common::model_dir("spray_bottle", 8);
+    let truth = load_object("spray_bottle").unwrap();
+    let sim_from_model = sim_from_model(&dir).unwrap().expect("simulated capture");
+    let cloud = read_ply(&dir.join("cloud.ply")).unwrap();
+    let surfels = Arc::new(surfel_mesh(&cloud, "cloud.ply").unwrap());
+    // The whole object as the bins get it: named after the model, resting poses of its own.
+    let object = object_of_model(&dir).unwrap();
+    assert_eq!(object.name, "spray_bottle");
+    assert!(object.resting_poses.len() >= 2);
+
+    let intrinsics = Sr300Model::default().intrinsics;
+    for (k, (rest, eye)) in [
+        (0, Point3::new(0.0, -0.05, 0.7)),
+        (1, Point3::new(0.05, -0.3, 0.6)),
+        (2, Point3::new(-0.2, 0.1, 0.8)),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let world_from_object = truth.resting_poses[rest % truth.resting_poses.len()];
+        let scene = |mesh: Arc<kreisel_sim::mesh::Mesh>, pose| Scene {
+            instances: vec![Instance {
+                mesh,
+                world_from_object: pose,
+                instance_id: 1,
+                label: 1,
+            }],
+            light_position_world: [0.1, -0.25, 1.3],
+            light_intensity: 1.4,
+            ambient: 0.25,
+            background: [0, 0, 0],
+        };
+        let camera_from_world = look_at(&eye, &Point3::new(0.0, 0.0, 0.04), &Vector3::z());
+        let a = render(
+            &scene(truth.mesh.clone(), world_from_object),
+            &camera_from_world,
+            &intrinsics,
+        );
+        let b = render(
+            &scene(surfels.clone(), world_from_object * sim_from_model),
+            &camera_from_world,
+            &intrinsics,
+        );
+        let (mut both, mut either) = (0usize, 0usize);
+        let (mut sum_a, mut sum_b) = ([0.0f64; 3], [0.0f64; 3]);
+        for (i, (&ia, &ib)) in a.instance.iter().zip(&b.instance).enumerate() {
+            let (x, y) = (i as u32 % a.width, i as u32 / a.width);
+            if ia == 1 && ib == 1 {
+                both += 1;
+                for c in 0..3 {
+                    sum_a[c] += f64::from(a.colour.get_pixel(x, y)[c]);
+                    sum_b[c] += f64::from(b.colour.get_pixel(x, y)[c]);
+                }
+            }
+            if ia == 1 || ib == 1 {
+                either += 1;
+            }
+        }
+        let iou = both as f64 / either.max(1) as f64;
+        assert!(both > 2000, "view {k}: {both} pixels of the object");
+        assert!(iou > 0.9, "view {k}: silhouette IoU {iou:.3}");
+        let mean = |s: [f64; 3]| s.map(|v| v / both as f64);
+        let (ma, mb) = (mean(sum_a), mean(sum_b));
+        for c in 0..3 {
+            assert!(
+                (ma[c] - mb[c]).abs() < 25.0,
+                "view {k}: channel {c} mean {:.0} (surfels) against {:.0} (mesh)",
+                mb[c],
+                ma[c]
+            );
+        }
+        eprintln!("view {k}: IoU {iou:.3}, mean colour {ma:.0?} (mesh) {mb:.0?} (surfels)");
+    }
 }

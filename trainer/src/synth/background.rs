@@ -101,6 +101,12 @@ pub struct BackgroundConfig {
     /// object is, and the honest test of the segmentation net.
     #[serde(default)]
     pub bin_exclude: Vec<String>,
+    /// Object model folders (`kreisel train model`) whose captured clouds are heaped into the
+    /// bin scenes as well, as surfels ([`super::surfels`]), labelled with the class of the
+    /// model's name. A procedural object of the same name is then left out of the bins: the
+    /// capture stands for it.
+    #[serde(default)]
+    pub bin_models: Vec<PathBuf>,
 }
 
 impl Default for BackgroundConfig {
@@ -110,6 +116,7 @@ impl Default for BackgroundConfig {
             built_in_photos: true,
             photo_dirs: Vec::new(),
             bin_exclude: Vec::new(),
+            bin_models: Vec::new(),
         }
     }
 }
@@ -148,11 +155,18 @@ impl BackgroundBank {
                 ));
             }
         }
-        let objects = procedural_names()
+        let captured = config
+            .bin_models
+            .iter()
+            .map(|dir| super::surfels::object_of_model(dir).map_err(|e| TrainError::within(dir, e)))
+            .collect::<Result<Vec<_>>>()?;
+        let mut objects = procedural_names()
             .iter()
             .filter(|n| !config.bin_exclude.iter().any(|e| e == *n))
+            .filter(|n| !captured.iter().any(|c| c.name == **n))
             .map(|n| load_object(n).map_err(TrainError::from))
             .collect::<Result<Vec<_>>>()?;
+        objects.extend(captured);
         let class_of: Vec<u8> = objects
             .iter()
             .map(|o| classes.id_of(&o.name).unwrap_or(BACKGROUND_ID))
@@ -714,6 +728,7 @@ mod tests {
                 built_in_photos: true,
                 photo_dirs: vec![],
                 bin_exclude: vec![],
+                bin_models: vec![],
             },
             &ClassList::from_names(&["drill_1"]).unwrap(),
             2,
@@ -743,6 +758,7 @@ mod tests {
             built_in_photos: true,
             photo_dirs: vec![],
             bin_exclude: vec![],
+            bin_models: vec![],
         };
         let bank = BackgroundBank::build(&config, &classes, 3).unwrap();
         assert_eq!(bank.items.len(), 2 + BUILT_IN_PHOTOS.len());

@@ -51,6 +51,7 @@ pub mod run;
 pub mod seg;
 pub mod sheet;
 pub mod source;
+pub mod surfels;
 pub mod warp;
 
 use rand::SeedableRng;

@@ -522,6 +522,7 @@ mod tests {
                 built_in_photos: true,
                 photo_dirs: vec![],
                 bin_exclude: vec![],
+                bin_models: vec![],
             },
             &ClassList::from_names(&["drill_1"]).unwrap(),
             2,
