@@ -450,6 +450,9 @@ struct SynthArgs {
     /// object of the same name is then left out of the bins.
     #[arg(long, value_delimiter = ',')]
     bin_models: Vec<PathBuf>,
+    /// About this share of each bin scene's heap are the --bin-models (0–1, exclusive).
+    #[arg(long, default_value_t = 0.5)]
+    bin_model_share: f64,
     /// Chance that a pose sample gets a synthetic occluder.
     #[arg(long, default_value_t = 0.5)]
     occlusion: f64,
@@ -1306,6 +1309,7 @@ fn train_synth(a: SynthArgs) -> Result<()> {
     config.backgrounds.built_in_photos = !a.no_built_in_photos;
     config.backgrounds.bin_exclude = a.bin_exclude.clone();
     config.backgrounds.bin_models = a.bin_models.clone();
+    config.backgrounds.bin_model_share = a.bin_model_share;
     config.backgrounds.photo_dirs = a.backgrounds.clone();
     if a.pose_per_view == 0 {
         bail!("--pose-per-view 0: at least one sample per view");

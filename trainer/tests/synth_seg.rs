@@ -49,6 +49,7 @@ fn fixture() -> &'static Fixture {
                 photo_dirs: vec![],
                 bin_exclude: vec![],
                 bin_models: vec![],
+                bin_model_share: 0.5,
             },
             &classes,
             9,

@@ -107,6 +107,27 @@ pub struct BackgroundConfig {
     /// capture stands for it.
     #[serde(default)]
     pub bin_models: Vec<PathBuf>,
+    /// About this share of a bin scene's heap are `bin_models` (the rest the procedural
+    /// objects): the heap draws uniformly from its list of objects, so each captured model is
+    /// listed [`model_copies`] times. Measured (`BENCHMARKS.md`, "Demo"): onboarding two new
+    /// objects among eight procedural ones, 0.5 gave both the new and the known objects more
+    /// than the uniform draw (0.2) and more than 0.75.
+    #[serde(default = "default_bin_model_share")]
+    pub bin_model_share: f64,
+}
+
+fn default_bin_model_share() -> f64 {
+    0.5
+}
+
+/// How many times each of `captured` models is listed beside `procedural` objects so that about
+/// `share` of a uniform draw from the list is a captured one (at least once each).
+pub fn model_copies(procedural: usize, captured: usize, share: f64) -> usize {
+    if procedural == 0 || captured == 0 {
+        return 1;
+    }
+    let copies = share / (1.0 - share) * procedural as f64 / captured as f64;
+    (copies.round() as usize).max(1)
 }
 
 impl Default for BackgroundConfig {
@@ -117,6 +138,7 @@ impl Default for BackgroundConfig {
             photo_dirs: Vec::new(),
             bin_exclude: Vec::new(),
             bin_models: Vec::new(),
+            bin_model_share: default_bin_model_share(),
         }
     }
 }
@@ -155,6 +177,12 @@ impl BackgroundBank {
                 ));
             }
         }
+        if !(config.bin_model_share > 0.0 && config.bin_model_share < 1.0) {
+            return Err(TrainError::invalid(
+                "bin_model_share",
+                format!("{} is not a share in (0, 1)", config.bin_model_share),
+            ));
+        }
         let captured = config
             .bin_models
             .iter()
@@ -166,7 +194,10 @@ impl BackgroundBank {
             .filter(|n| !captured.iter().any(|c| c.name == **n))
             .map(|n| load_object(n).map_err(TrainError::from))
             .collect::<Result<Vec<_>>>()?;
-        objects.extend(captured);
+        let copies = model_copies(objects.len(), captured.len(), config.bin_model_share);
+        for _ in 0..copies {
+            objects.extend(captured.iter().cloned());
+        }
         let class_of: Vec<u8> = objects
             .iter()
             .map(|o| classes.id_of(&o.name).unwrap_or(BACKGROUND_ID))
@@ -721,6 +752,21 @@ mod tests {
     }
 
     #[test]
+    fn captured_models_are_listed_often_enough_for_their_share() {
+        // Two models among eight procedural objects at half the heap: four copies each.
+        assert_eq!(model_copies(8, 2, 0.5), 4);
+        let share = |p: usize, c: usize, s: f64| {
+            let k = model_copies(p, c, s) * c;
+            k as f64 / (k + p) as f64
+        };
+        for (p, c, s) in [(8, 2, 0.5), (8, 1, 0.3), (9, 3, 0.75), (2, 5, 0.5)] {
+            assert!((share(p, c, s) - s).abs() < 0.15 || model_copies(p, c, s) == 1);
+        }
+        assert_eq!(model_copies(0, 2, 0.5), 1);
+        assert_eq!(model_copies(8, 0, 0.5), 1);
+    }
+
+    #[test]
     fn fast_patch_lookups_match_the_per_pixel_ones() {
         let bank = BackgroundBank::build(
             &BackgroundConfig {
@@ -729,6 +775,7 @@ mod tests {
                 photo_dirs: vec![],
                 bin_exclude: vec![],
                 bin_models: vec![],
+                bin_model_share: 0.5,
             },
             &ClassList::from_names(&["drill_1"]).unwrap(),
             2,
@@ -759,6 +806,7 @@ mod tests {
             photo_dirs: vec![],
             bin_exclude: vec![],
             bin_models: vec![],
+            bin_model_share: 0.5,
         };
         let bank = BackgroundBank::build(&config, &classes, 3).unwrap();
         assert_eq!(bank.items.len(), 2 + BUILT_IN_PHOTOS.len());

@@ -523,6 +523,7 @@ mod tests {
                 photo_dirs: vec![],
                 bin_exclude: vec![],
                 bin_models: vec![],
+                bin_model_share: 0.5,
             },
             &ClassList::from_names(&["drill_1"]).unwrap(),
             2,
