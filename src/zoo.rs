@@ -177,7 +177,10 @@ pub fn make_zoo(o: &ZooOptions, say: &mut dyn FnMut(&str)) -> Result<MadeZoo> {
             nets: &nets,
             phase: "known",
             bin_exclude: &[],
-            bin_models: &[],
+            // The known objects lie in the training bins as their captures show them (their
+            // clouds as surfels), never as the simulator's meshes that the card's bins render:
+            // what a real rig would have, and no ground truth in the training.
+            bin_models: &object_models,
         },
         &mut stages,
     )?;
@@ -307,7 +310,8 @@ pub fn card_markdown(c: &ZooCard) -> String {
     ));
     s.push_str(&format!(
         "**Objects** (class ids 1…): {}. Captured on the simulated rig ({} placements × {} \
-         stops, seed {}), object models built, {} segmentation scenes of {}×{} synthesised, \
+         stops, seed {}), object models built, {} segmentation scenes of {}×{} synthesised \
+         (the captured views pasted, the captured clouds heaped into {} rendered bin scenes), \
          segmentation trained {} epochs (batch {}), pose {} epochs on {}-px crops.\n\n",
         c.known.join(", "),
         2,
@@ -316,6 +320,7 @@ pub fn card_markdown(c: &ZooCard) -> String {
         c.sizes.seg_scenes,
         c.sizes.scene.0,
         c.sizes.scene.1,
+        c.sizes.bin_backgrounds,
         c.sizes.seg_epochs,
         c.sizes.seg_batch,
         c.sizes.pose_epochs,

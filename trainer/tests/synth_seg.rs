@@ -543,3 +543,50 @@ fn captured_cloud_surfels_render_like_the_objects_mesh() {
         eprintln!("view {k}: IoU {iou:.3}, mean colour {ma:.0?} (mesh) {mb:.0?} (surfels)");
     }
 }
+
+/// A captured model in `bin_models` lies in the rendered bins labelled with its class, in place
+/// of the simulator's mesh of that name; a model that is no class, or no model at all, is
+/// refused naming it.
+#[test]
+fn bin_models_lie_in_the_bins_labelled_with_their_class() {
+    let dir = common::model_dir("spray_bottle", 8);
+    let classes = ClassList::from_names(&["spray_bottle"]).unwrap();
+    let config = |models: Vec<std::path::PathBuf>, exclude: Vec<String>| BackgroundConfig {
+        bin_scenes: 3,
+        built_in_photos: false,
+        photo_dirs: vec![],
+        bin_exclude: exclude,
+        bin_models: models,
+        bin_model_share: 0.5,
+    };
+    let labelled = |bank: &BackgroundBank| -> usize {
+        bank.items
+            .iter()
+            .filter_map(|b| b.labels.as_ref())
+            .map(|l| l.pixels().filter(|p| p[0] == 1).count())
+            .sum()
+    };
+    let without =
+        BackgroundBank::build(&config(vec![], vec!["spray_bottle".into()]), &classes, 9).unwrap();
+    assert_eq!(labelled(&without), 0, "the mesh is left out");
+    let with = BackgroundBank::build(&config(vec![dir.clone()], vec![]), &classes, 9).unwrap();
+    assert!(
+        labelled(&with) > 3000,
+        "{} pixels of the captured spray_bottle in 3 bins",
+        labelled(&with)
+    );
+
+    let other = ClassList::from_names(&["brush"]).unwrap();
+    let e = BackgroundBank::build(&config(vec![dir.clone()], vec![]), &other, 9)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("spray_bottle") && e.contains("not one of the classes"),
+        "{e}"
+    );
+    let missing = dir.join("nothing_here");
+    let e = BackgroundBank::build(&config(vec![missing], vec![]), &classes, 9)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("nothing_here"), "{e}");
+}

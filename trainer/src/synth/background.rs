@@ -164,7 +164,9 @@ pub struct Patch {
 impl BackgroundBank {
     /// Renders the bin scenes (in parallel) and decodes the photos. Class objects that appear in
     /// a bin scene (same name as a class) are labelled with their class id; the other objects
-    /// there are clutter (label 0).
+    /// there are clutter (label 0). The heaps draw from the procedural objects less
+    /// `bin_exclude` and those the `bin_models` stand for, and from the `bin_models`' surfels;
+    /// a bin model that is not a class is refused.
     pub fn build(config: &BackgroundConfig, classes: &ClassList, seed: u64) -> Result<Self> {
         for name in &config.bin_exclude {
             if !procedural_names().contains(&name.as_str()) {
@@ -188,6 +190,24 @@ impl BackgroundBank {
             .iter()
             .map(|dir| super::surfels::object_of_model(dir).map_err(|e| TrainError::within(dir, e)))
             .collect::<Result<Vec<_>>>()?;
+        for (dir, c) in config.bin_models.iter().zip(&captured) {
+            if classes.id_of(&c.name).is_none() {
+                return Err(TrainError::invalid(
+                    "bin_models",
+                    format!(
+                        "{}: `{}` is not one of the classes ({})",
+                        dir.display(),
+                        c.name,
+                        classes
+                            .classes
+                            .iter()
+                            .map(|e| e.name.as_str())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    ),
+                ));
+            }
+        }
         let mut objects = procedural_names()
             .iter()
             .filter(|n| !config.bin_exclude.iter().any(|e| e == *n))
