@@ -1,6 +1,7 @@
 //! Segmentation scenes (thesis 3.1.4): object cut-outs pasted onto annotated
-//! background scenes (the simulator's bin scenes with exact labels, operator photos with a label
-//! map) and unlabelled photos.
+//! background scenes (the simulator's bin scenes with exact labels, their heaps holding the
+//! captured clouds of [`super::background::BackgroundConfig::bin_models`] as surfels; operator
+//! photos with a label map) and unlabelled photos.
 //!
 //! Why this module exists: the segmentation network needs thousands of labelled scenes and a
 //! person cannot annotate them in the capture window. Pasting the captured views gives scenes
