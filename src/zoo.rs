@@ -35,14 +35,28 @@ use std::time::Instant;
 /// Version of `card.json`.
 pub const CARD_VERSION: u32 = 1;
 
+/// The card's file name in a zoo folder; written last, so its presence marks a complete zoo.
+pub const CARD_FILE: &str = "card.json";
+
 /// The known objects of the shipped zoo.
 pub const ZOO_KNOWN: [&str; 4] = ["spray_bottle", "paper_roll", "epsom_salts", "dumbbell"];
 
 /// Bin scenes the card's figures are measured on.
 pub const CARD_BINS: usize = 20;
 
-/// Where the shipped zoo is: `models/zoo` of this repository.
+/// Where the shipped zoo is: `models/zoo` of the checkout in the current directory when it
+/// holds one (a `card.json`), else `models/zoo` of the checkout this binary was built from.
+///
+/// The current directory comes first because a build folder outlives its checkout: a target
+/// folder shared by several clones (CI's cache) may hold a binary built in another clone, whose
+/// compile-time path is gone.
 pub fn shipped_zoo() -> PathBuf {
+    let here = Path::new("models").join("zoo");
+    if here.join(CARD_FILE).is_file() {
+        if let Ok(absolute) = std::path::absolute(&here) {
+            return absolute;
+        }
+    }
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("models")
         .join("zoo")
@@ -142,7 +156,7 @@ pub fn make_zoo(o: &ZooOptions, say: &mut dyn FnMut(&str)) -> Result<MadeZoo> {
             bail!("--backgrounds {}: not a folder", d.display());
         }
     }
-    if o.out.join("card.json").exists() {
+    if o.out.join(CARD_FILE).exists() {
         bail!(
             "{}: a zoo is already there (card.json); remove it or choose another --out",
             o.out.display()
@@ -229,7 +243,7 @@ pub fn make_zoo(o: &ZooOptions, say: &mut dyn FnMut(&str)) -> Result<MadeZoo> {
     };
     let md = card_markdown(&card);
     kreisel_hal::fsutil::write_atomic(&o.out.join("CARD.md"), md.as_bytes())?;
-    kreisel_hal::fsutil::write_json_atomic(&o.out.join("card.json"), &card)?;
+    kreisel_hal::fsutil::write_json_atomic(&o.out.join(CARD_FILE), &card)?;
     Ok(MadeZoo {
         zoo: Zoo {
             dir: o.out.clone(),
@@ -252,7 +266,7 @@ fn file_record(dir: &Path, name: &str) -> Result<ZooFile> {
 
 /// Opens the zoo in `dir`: its card read and every file it lists present with its sha256.
 pub fn load_zoo(dir: &Path) -> Result<Zoo> {
-    let card_path = dir.join("card.json");
+    let card_path = dir.join(CARD_FILE);
     if !card_path.is_file() {
         bail!(
             "{}: no zoo here (card.json is missing; `kreisel zoo make --out {}` makes one)",

@@ -43,4 +43,21 @@ impl PointIndex {
             .map(|r| (r.item as usize, r.distance))
             .collect()
     }
+
+    /// The neighbours of the indexed point `p` (its `k` nearest others, nearest first; `p`
+    /// itself, found first at distance 0, left out) and their mean distance to it: the local
+    /// point spacing that outlier removal and surfel sizes are judged by. A point with no
+    /// neighbour has spacing 0.
+    pub fn neighbours_of_member(&self, p: &Point3<f64>, k: usize) -> (Vec<(usize, f64)>, f64) {
+        let mut nn = self.nearest_k(p, k + 1);
+        if !nn.is_empty() {
+            nn.remove(0);
+        }
+        let spacing = if nn.is_empty() {
+            0.0
+        } else {
+            nn.iter().map(|(_, d2)| d2.sqrt()).sum::<f64>() / nn.len() as f64
+        };
+        (nn, spacing)
+    }
 }

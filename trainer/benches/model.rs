@@ -11,7 +11,7 @@ use kreisel_trainer::mask::pipeline::Masker;
 use kreisel_trainer::mask::{mask_capture, write_capture_masks, MaskSettings};
 use std::time::Instant;
 
-#[path = "../tests/common/mod.rs"]
+#[path = "../tests/stages/common/mod.rs"]
 mod common;
 
 fn main() {

@@ -29,7 +29,7 @@ use kreisel_trainer::train::seg::{train_seg, SegReport, SegTrainConfig};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-#[path = "../tests/common/mod.rs"]
+#[path = "../tests/stages/common/mod.rs"]
 mod common;
 
 const OBJECTS: [&str; 10] = [

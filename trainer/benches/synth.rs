@@ -18,7 +18,7 @@ use rayon::prelude::*;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-#[path = "../tests/common/mod.rs"]
+#[path = "../tests/stages/common/mod.rs"]
 mod common;
 
 fn model(dir: &Path, object: &str, stops: u32) -> PathBuf {

@@ -356,11 +356,7 @@ fn inliers(points: &[Point3<f64>], k: usize, sigma: f64) -> Vec<bool> {
     let index = PointIndex::new(points);
     let mean_d: Vec<f64> = points
         .iter()
-        .map(|p| {
-            let nn = index.nearest_k(p, k + 1);
-            let s: f64 = nn.iter().skip(1).map(|(_, d2)| d2.sqrt()).sum();
-            s / (nn.len().saturating_sub(1).max(1)) as f64
-        })
+        .map(|p| index.neighbours_of_member(p, k).1)
         .collect();
     let n = mean_d.len() as f64;
     let mu = mean_d.iter().sum::<f64>() / n;

@@ -75,20 +75,17 @@ pub fn surfel_mesh(cloud: &PointCloud, what: &str) -> Result<Mesh> {
     let (spacing, colours): (Vec<f64>, Vec<[u8; 3]>) = cloud
         .points_m
         .iter()
-        .map(|p| {
-            let nn = index.nearest_k(p, NEIGHBOURS + 1);
-            let s: f64 = nn.iter().skip(1).map(|(_, d2)| d2.sqrt()).sum();
+        .enumerate()
+        .map(|(i, p)| {
+            let (nn, spacing) = index.neighbours_of_member(p, NEIGHBOURS);
             let mut c = [0.0f64; 3];
-            for (j, _) in &nn {
-                for (ck, v) in c.iter_mut().zip(cloud.colours_rgb[*j]) {
+            for j in nn.iter().map(|(j, _)| *j).chain([i]) {
+                for (ck, v) in c.iter_mut().zip(cloud.colours_rgb[j]) {
                     *ck += f64::from(v);
                 }
             }
-            let m = nn.len().max(1) as f64;
-            (
-                s / nn.len().saturating_sub(1).max(1) as f64,
-                c.map(|v| (v / m).round().clamp(0.0, 255.0) as u8),
-            )
+            let m = (nn.len() + 1) as f64;
+            (spacing, c.map(|v| (v / m).round().clamp(0.0, 255.0) as u8))
         })
         .unzip();
     let mut sorted = spacing.clone();

@@ -11,7 +11,7 @@ use kreisel_trainer::nets::onnx::{encode, GraphBuilder, ResizeMode};
 use kreisel_trainer::nets::parity;
 use std::collections::BTreeMap;
 
-mod peer;
+use crate::peer;
 use peer::peer_check;
 
 /// A small deterministic generator (no dependency needed for test data).

@@ -4,7 +4,7 @@
 //! larger budget resumes from the checkpoint, `--from` grows the net for a new class, and bad
 //! datasets are refused naming the file.
 
-mod common;
+use crate::common;
 
 use kreisel_trainer::synth::run::{run_synth, Quiet, SynthConfig};
 use kreisel_trainer::train::seg::{train_seg, SegReport, SegTrainConfig, TrainState};

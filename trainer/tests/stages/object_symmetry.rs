@@ -3,7 +3,7 @@
 //! the dumbbell lies on its side on the turntable, so its axis is horizontal in the model frame.
 //! The simulator's truth (`sim_from_model`) only measures.
 
-mod common;
+use crate::common;
 
 use kreisel_trainer::object_model::{sim_from_model, ObjectModelRecord};
 

@@ -1,7 +1,7 @@
 //! End to end: a simulated capture → `kreisel train model` → the object model folder, measured
 //! against the simulator's ground truth.
 
-mod common;
+use crate::common;
 
 use common::{json, run_err, run_ok};
 

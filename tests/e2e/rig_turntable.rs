@@ -1,6 +1,6 @@
 //! `kreisel rig turntable` on the simulated turntable (firmware on a pseudo-terminal).
 
-mod common;
+use crate::common;
 
 use common::{run_err, run_ok};
 

@@ -7,7 +7,7 @@
 //! for every procedural object, symmetric ones up to their declared symmetry; failures
 //! reported as failed with their residual.
 
-mod common;
+use crate::common;
 
 use kreisel_capture::calibration::format::Calibration;
 use kreisel_hal::capture::CaptureFolder;

@@ -6,7 +6,7 @@
 //! The quick sizes prove the plumbing (classes grown, blocks copied, files deployed, times
 //! reported); accuracy is measured by the demo and the shipped zoo's test.
 
-mod common;
+use crate::common;
 
 use common::{json, kreisel, run_err, run_ok};
 use std::io::{BufRead, BufReader};

@@ -4,7 +4,7 @@
 //! a Python with numpy and Pillow is available (`KREISEL_PEER_PYTHON`, else `python3`) — checked
 //! by the independent peer `tools/bop_check.py`.
 
-mod common;
+use crate::common;
 
 use image::{GrayImage, Luma, Rgb, RgbImage};
 use kreisel_hal::geometry::{quaternion_wxyz, PoseRecord};

@@ -1,7 +1,7 @@
 //! End-to-end tests of the capture rig through the `kreisel` binary, on the simulated rig:
 //! capture, resume after a real kill, overwrite protection, and the render command.
 
-mod common;
+use crate::common;
 
 use common::{json, kreisel, run_err, run_ok};
 use kreisel_hal::fsutil::{is_temp_file_name, PAUSE_BEFORE_RENAME_ENV};

@@ -8,7 +8,7 @@
 //! The quick sizes (6 stops, 40 scenes, 2 epochs) prove the pipeline, not accuracy: the floor
 //! here is the background's IoU; the accuracy floors of the issue need the full demo.
 
-mod common;
+use crate::common;
 
 use common::{json, run_err, run_ok};
 use std::time::Instant;

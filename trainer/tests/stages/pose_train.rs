@@ -5,8 +5,8 @@
 //! onnxruntime and reads back into the `kreisel-models` contract, the feature cache is reused,
 //! `--from` adds a class keeping the old blocks, and bad input is refused naming the file.
 
-mod common;
-mod peer;
+use crate::common;
+use crate::peer;
 
 use kreisel_models::onnx::{NetKind, NetMetadata, POSE_OUTPUT_NAME};
 use kreisel_models::pose::PoseBlocks;

@@ -1,7 +1,7 @@
 //! Segmentation scenes from a real (simulated-capture) object model: labels re-derived from the
 //! scene records, determinism of the written files, the split, depth, missing views.
 
-mod common;
+use crate::common;
 
 use image::{GrayImage, RgbaImage};
 use kreisel_models::classes::ClassList;

@@ -5,9 +5,8 @@
 //! `seg_report.json` with the fields the issue names, and the curves PNG. Bad input is
 //! refused naming the file.
 
-mod common;
-#[path = "../trainer/tests/peer/mod.rs"]
-mod peer;
+use crate::common;
+use crate::peer;
 
 use common::{json, kreisel, object_model as model, run_err, run_ok};
 use kreisel_trainer::nets::parity::run_tract;

@@ -1,7 +1,7 @@
 //! End-to-end tests of `kreisel rig calibrate` on the simulated rig (SR300 noise, the board
 //! laid off-centre on the platter), against the simulator's ground truth.
 
-mod common;
+use crate::common;
 
 use common::{json, run as kreisel};
 use serde_json::Value;
@@ -89,7 +89,7 @@ fn calibration_on_the_simulated_rig_meets_the_accuracy_targets() {
 fn a_wrong_board_file_is_refused_not_calibrated() {
     let dir = tempfile::tempdir().unwrap();
     // The rig's board, but with tags 1.25× too large: every pose reprojects badly.
-    let mut board: Value = serde_json::from_str(include_str!("../hal/data/board.json")).unwrap();
+    let mut board: Value = serde_json::from_str(include_str!("../../hal/data/board.json")).unwrap();
     for t in board["tags"].as_array_mut().unwrap() {
         let s = t["size_m"].as_f64().unwrap();
         t["size_m"] = (s * 1.25).into();

@@ -2,7 +2,7 @@
 //! command outside checks run), its summary against the files on disk, the pose set through the
 //! independent BOP peer check, the same seed giving the same bytes.
 
-mod common;
+use crate::common;
 
 use common::{json, object_model as model, run_err, run_ok};
 use std::collections::BTreeMap;

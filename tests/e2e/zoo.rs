@@ -1,9 +1,9 @@
 //! The shipped default nets (`models/zoo`): their files match their card, and they still meet
 //! the card's figures on fresh rendered bin scenes. That the card's command reproduces them bit
-//! for bit is tested in `tests/onboard.rs` (its quick version, run twice) and was checked at
+//! for bit is tested in `tests/e2e/onboard.rs` (its quick version, run twice) and was checked at
 //! full size (`BENCHMARKS.md` "Demo").
 
-mod common;
+use crate::common;
 
 use common::{json, run_ok};
 use kreisel::zoo::{load_zoo, shipped_zoo};

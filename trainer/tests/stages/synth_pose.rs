@@ -2,7 +2,7 @@
 //! pose and crop intrinsics lands on the pasted object's pixels; turning a sample back by its
 //! in-plane angle gives the captured view's pose; seeds decide every byte.
 
-mod common;
+use crate::common;
 
 use image::GrayImage;
 use kreisel_hal::fsutil::encode_png;

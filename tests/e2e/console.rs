@@ -9,7 +9,7 @@
 //! `CARGO_TARGET_TMPDIR/console-screenshots/`. Without chromium and chromedriver it says so
 //! and passes, except in CI (`CI` set), where it fails.
 
-mod common;
+use crate::common;
 
 use base64::Engine;
 use serde_json::{json, Value};

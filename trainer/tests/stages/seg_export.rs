@@ -5,7 +5,7 @@
 //! ~100; `seg_train` checks 1e-4 absolute on a trained net) and on at least 99.99 % of the
 //! argmax pixels; the metadata reads back into the `kreisel-models` contract.
 
-mod peer;
+use crate::peer;
 
 use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};

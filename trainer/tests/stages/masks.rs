@@ -319,7 +319,7 @@ fn thread_cpu_s() -> f64 {
     ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
 }
 
-/// Throughput of one thread: `cargo test --release -p kreisel-trainer --test masks
+/// Throughput of one thread: `cargo test --release -p kreisel-trainer --test stages masks::
 /// throughput -- --ignored --nocapture`.
 #[test]
 #[ignore]

@@ -1,0 +1,23 @@
+//! The trainer's integration tests, one module per stage (alignment, masks, synthesis, the
+//! segmentation and pose trainers, the ONNX writer and its peers), each fed with what the stage
+//! before it really produces.
+//!
+//! One test binary instead of one per file, so the stages' tests share the two cores and the
+//! crate links one binary. Run one module with `cargo test -p kreisel-trainer --test stages
+//! seg_train::`.
+
+mod align;
+mod backbone_weights;
+mod common;
+mod conv_grad;
+mod masks;
+mod object_symmetry;
+mod onnx_writer;
+mod peer;
+mod pool_grad;
+mod pose_train;
+mod seg_export;
+mod seg_train;
+mod synth_bop;
+mod synth_pose;
+mod synth_seg;
