@@ -397,6 +397,11 @@ struct SegArgs {
     /// Validate on at most this many scenes.
     #[arg(long)]
     val_limit: Option<usize>,
+    /// Keep the backbone as it is (with --from: the starting net's; running batch-norm
+    /// statistics) and train the refinement and the classifier only: no gradients through the
+    /// backbone, so each step is cheaper.
+    #[arg(long)]
+    freeze_backbone: bool,
     /// Compute threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
@@ -1144,6 +1149,7 @@ fn train_seg(a: SegArgs) -> Result<()> {
         backbone,
         backbone_weights: a.backbone_weights.clone(),
         val_limit: a.val_limit,
+        freeze_backbone: a.freeze_backbone,
         ..SegTrainConfig::default()
     };
     let bars = SynthBars {

@@ -133,7 +133,29 @@ impl SegNet {
 
     /// [`SegNet::features_at`] with the backbone's batch norms in `mode`.
     pub fn features_with(&self, x: Tensor<4>, level: u8, mode: BatchNormMode) -> Tensor<4> {
-        let [f1, f2, f3, f4] = self.backbone.forward_with(x, mode);
+        let f = self.backbone.forward_with(x, mode);
+        self.refine(f, level)
+    }
+
+    /// Logits at 1/4 of the input with the backbone held fixed: it runs outside autodiff (its
+    /// weights without gradients, its batch norms on their running statistics, which stay as
+    /// they are) and its maps enter the graph as constants, so a loss on these logits trains
+    /// only the refinement, the head and the classifier, and its backward pass stops where the
+    /// backbone ends. (Detaching the backbone's outputs instead would still record its forward
+    /// pass: burn keeps such a graph, never reached by a backward pass, alive, ~10 GB within
+    /// an epoch here.)
+    pub fn coarse_logits_frozen_backbone(&self, x: Tensor<4>) -> Tensor<4> {
+        let f = self
+            .backbone
+            .valid()
+            .forward_with(x.inner(), BatchNormMode::Frozen)
+            .map(Tensor::autodiff);
+        let y = self.head.forward(self.refine(f, 1));
+        self.classifier.forward(relu(y))
+    }
+
+    /// The refine blocks from the backbone's maps `[f1, f2, f3, f4]` up to `level`.
+    fn refine(&self, [f1, f2, f3, f4]: [Tensor<4>; 4], level: u8) -> Tensor<4> {
         let y = self.refine4.forward(vec![f4]);
         if level >= 4 {
             return y;
@@ -299,6 +321,32 @@ mod tests {
         let out = net.forward(x.clone());
         assert_eq!(out.dims(), [1, 3, 30, 40]);
         assert_parity(&[x], out, |g, xs| net.onnx(g, &xs[0]));
+    }
+
+    /// The frozen-backbone logits are the inference net's, and a loss on them reaches the
+    /// classifier and the refinement but no backbone weight; the backbone's statistics stay.
+    #[test]
+    fn a_frozen_backbone_gets_no_gradient_and_keeps_its_statistics() {
+        let infer = Device::flex();
+        let x = random_input([2, 3, 30, 40], 5, &infer);
+        let train = infer.clone().autodiff();
+        let net = SegNet::new(&tiny(3), &train);
+        let want = net.valid().coarse_logits(x.clone());
+        let want = want.into_data().try_to_vec::<f32>().unwrap();
+        let xt = Tensor::<4>::from_data(x.to_data(), &train);
+        let y = net.coarse_logits_frozen_backbone(xt);
+        let got = y.clone().into_data().try_to_vec::<f32>().unwrap();
+        let diff = want
+            .iter()
+            .zip(&got)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(diff < 1e-5, "frozen logits differ from inference by {diff}");
+        let grads = y.sum().backward();
+        assert!(net.classifier.weight.val().grad(&grads).is_some());
+        assert!(net.refine4.out.conv1.weight.val().grad(&grads).is_some());
+        assert!(net.backbone.conv1.weight.val().grad(&grads).is_none());
+        assert!(net.backbone.bn1.gamma.val().grad(&grads).is_none());
     }
 
     #[test]

@@ -10,6 +10,9 @@
 //! `--from NETS_DIR` (thesis 7.2.1) starts from a trained net whose classes are the first
 //! classes of the dataset: the classifier grows for the new ones, every other weight is kept,
 //! and each epoch takes every scene holding a new class plus `old_share` of the others.
+//! `--freeze-backbone` keeps the starting net's backbone as it is (weights and batch-norm
+//! statistics: [`SegNet::coarse_logits_frozen_backbone`]) and trains the refinement, the head
+//! and the classifier only; a step then has no backward pass through the backbone.
 //!
 //! # The nets folder
 //!
@@ -84,6 +87,11 @@ pub struct SegTrainConfig {
     pub checkpoint_every_s: f64,
     /// Validate on at most this many scenes (all when `None`).
     pub val_limit: Option<usize>,
+    /// Train the refinement and the classifier only: the backbone keeps its weights and its
+    /// running batch-norm statistics ([`SegNet::coarse_logits_frozen_backbone`]), and no
+    /// gradient flows through it.
+    #[serde(default)]
+    pub freeze_backbone: bool,
 }
 
 impl Default for SegTrainConfig {
@@ -106,6 +114,7 @@ impl Default for SegTrainConfig {
             backbone_weights: None,
             checkpoint_every_s: 120.0,
             val_limit: None,
+            freeze_backbone: false,
         }
     }
 }
@@ -147,6 +156,8 @@ pub struct RunIdentity {
     pub from: Option<PathBuf>,
     pub old_share: f64,
     pub backbone_weights: Option<PathBuf>,
+    #[serde(default)]
+    pub freeze_backbone: bool,
 }
 
 /// `checkpoint/state.json`.
@@ -552,6 +563,12 @@ pub fn train_seg(
     if !(0.0..=1.0).contains(&config.old_share) {
         return Err(TrainError::invalid("old_share", "must be in [0, 1]"));
     }
+    if config.freeze_backbone && config.from.is_none() && config.backbone_weights.is_none() {
+        return Err(TrainError::invalid(
+            "freeze_backbone",
+            "needs a trained backbone to keep: --from NETS_DIR or --backbone-weights",
+        ));
+    }
     let dataset = SegDataset::open(dataset_dir)?;
     let dataset_abs = std::fs::canonicalize(dataset_dir)
         .map_err(|e| TrainError::file("resolve", dataset_dir, e))?;
@@ -605,6 +622,7 @@ pub fn train_seg(
             .map(|p| std::fs::canonicalize(p).unwrap_or_else(|_| p.clone())),
         old_share: config.old_share,
         backbone_weights: config.backbone_weights.clone(),
+        freeze_backbone: config.freeze_backbone,
     };
     let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
     let state_path = ckpt_dir.join("state.json");
@@ -748,7 +766,12 @@ pub fn train_seg(
             }
             let (x, y, valid) =
                 batch_tensors(&batch, &input, Some(coarse), Some(&weights), &device);
-            let loss = cross_entropy(model.coarse_logits(x), y, valid);
+            let logits = if config.freeze_backbone {
+                model.coarse_logits_frozen_backbone(x)
+            } else {
+                model.coarse_logits(x)
+            };
+            let loss = cross_entropy(logits, y, valid);
             let loss_value = f64::from(loss.clone().into_scalar::<f32>());
             if !loss_value.is_finite() {
                 return Err(TrainError::invalid(

@@ -159,6 +159,38 @@ fn training_learns_resumes_and_grows() {
         g.curve.validations[0]
     );
 
+    // --freeze-backbone: the same growth, the backbone's weights and statistics exactly the
+    // starting net's, the rest trained. Without a trained backbone to keep it is refused.
+    let frozen_dir = tmp.path().join("frozen");
+    let mut frozen = small(1);
+    frozen.from = Some(nets.clone());
+    frozen.freeze_backbone = true;
+    train_seg(&three, &frozen_dir, &frozen, &Quiet).expect("frozen-backbone training");
+    let start = std::fs::read(nets.join("seg.safetensors")).unwrap();
+    let after = std::fs::read(frozen_dir.join("seg.safetensors")).unwrap();
+    let (start, after) = (
+        safetensors::SafeTensors::deserialize(&start).unwrap(),
+        safetensors::SafeTensors::deserialize(&after).unwrap(),
+    );
+    let (mut kept, mut trained) = (0, 0);
+    for (name, t) in after.tensors() {
+        let Ok(s) = start.tensor(&name) else { continue };
+        if name.starts_with("backbone.") {
+            assert_eq!(s.data(), t.data(), "{name} moved with a frozen backbone");
+            kept += 1;
+        } else if s.data() != t.data() {
+            trained += 1;
+        }
+    }
+    assert!(kept > 10 && trained > 10, "kept {kept}, trained {trained}");
+    let mut unfrozen = small(1);
+    unfrozen.freeze_backbone = true;
+    let e = format!(
+        "{:#}",
+        anyhow_like(train_seg(&three, &tmp.path().join("y"), &unfrozen, &Quiet).unwrap_err())
+    );
+    assert!(e.contains("freeze_backbone") && e.contains("--from"), "{e}");
+
     // The classes of --from must begin the dataset's: the two-class net cannot grow into a
     // dataset that starts with another class.
     let swapped = tmp.path().join("swapped");
