@@ -3,8 +3,9 @@
 //! before it really produces.
 //!
 //! One test binary instead of one per file, so the stages' tests share the two cores and the
-//! crate links one binary. Run one module with `cargo test -p kreisel-trainer --test stages
-//! seg_train::`.
+//! crate links one binary. Run one module with `cargo test --workspace --test stages seg_train::`
+//! (`--workspace`, not `-p kreisel-trainer`: selecting the trainer alone resolves burn's features
+//! differently, and cargo rebuilds burn's whole stack for it).
 
 mod align;
 mod backbone_weights;
