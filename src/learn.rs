@@ -73,10 +73,6 @@ pub struct LearnSizes {
     /// that each epoch also takes (thesis 7.2.1: the old data in reduced share).
     #[serde(default = "default_old_share")]
     pub old_share: f64,
-    /// Onboarding (`--from`): train the segmentation net's refinement and classifier only,
-    /// keeping the starting net's backbone ([`SegTrainConfig::freeze_backbone`]).
-    #[serde(default)]
-    pub seg_freeze_backbone: bool,
 }
 
 fn default_old_share() -> f64 {
@@ -102,7 +98,6 @@ impl LearnSizes {
                 pose_px: 32,
                 pose_batch: 8,
                 old_share: 0.25,
-                seg_freeze_backbone: false,
             }
         } else {
             LearnSizes {
@@ -118,7 +113,6 @@ impl LearnSizes {
                 pose_px: 96,
                 pose_batch: 32,
                 old_share: 0.25,
-                seg_freeze_backbone: false,
             }
         }
     }
@@ -141,7 +135,6 @@ impl LearnSizes {
                 pose_px,
                 pose_batch: 8,
                 old_share: 0.25,
-                seg_freeze_backbone: false,
             }
         } else {
             LearnSizes {
@@ -157,7 +150,6 @@ impl LearnSizes {
                 pose_px,
                 pose_batch: 32,
                 old_share: 0.25,
-                seg_freeze_backbone: false,
             }
         }
     }
@@ -224,7 +216,6 @@ pub fn learn(run: &LearnRun, stages: &mut Stages) -> Result<()> {
         batch: sizes.seg_batch,
         from: run.from.map(Path::to_path_buf),
         old_share: sizes.old_share,
-        freeze_backbone: sizes.seg_freeze_backbone && run.from.is_some(),
         ..SegTrainConfig::default()
     };
     train_seg(data, nets, &seg, &Quiet)

@@ -150,8 +150,7 @@ impl SegNet {
             .valid()
             .forward_with(x.inner(), BatchNormMode::Frozen)
             .map(Tensor::autodiff);
-        let y = self.head.forward(self.refine(f, 1));
-        self.classifier.forward(relu(y))
+        self.logits_of(self.refine(f, 1))
     }
 
     /// The refine blocks from the backbone's maps `[f1, f2, f3, f4]` up to `level`.
@@ -173,8 +172,12 @@ impl SegNet {
 
     /// Logits at 1/4 of the input.
     pub fn coarse_logits(&self, x: Tensor<4>) -> Tensor<4> {
-        let y = self.head.forward(self.features(x));
-        self.classifier.forward(relu(y))
+        self.logits_of(self.features(x))
+    }
+
+    /// The head and the classifier on the last refined maps.
+    fn logits_of(&self, features: Tensor<4>) -> Tensor<4> {
+        self.classifier.forward(relu(self.head.forward(features)))
     }
 
     /// Per-pixel class logits `[batch, classes, height, width]` at the input's size.
