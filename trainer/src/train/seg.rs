@@ -284,23 +284,35 @@ pub fn coarse_size(input: &InputSpec) -> [usize; 2] {
 pub fn coarse_labels(labels: &[u8], width: usize, height: usize, size: [usize; 2]) -> Vec<u8> {
     let [ch, cw] = size;
     let mut out = vec![IGNORE_ID; ch * cw];
+    // Votes of the block's labels; only the labels seen are counted, compared and reset (this
+    // runs on the training thread, once per image and step).
     let mut votes = [0u16; 256];
+    let mut seen = Vec::with_capacity(16);
     for cy in 0..ch {
         for cx in 0..cw {
-            votes.iter_mut().for_each(|v| *v = 0);
+            seen.clear();
+            let (x0, x1) = ((cx * 4).min(width), ((cx + 1) * 4).min(width));
             for y in cy * 4..((cy + 1) * 4).min(height) {
-                for x in cx * 4..((cx + 1) * 4).min(width) {
-                    votes[usize::from(labels[y * width + x])] += 1;
+                for &l in &labels[y * width + x0..y * width + x1] {
+                    if l == IGNORE_ID {
+                        continue;
+                    }
+                    if votes[usize::from(l)] == 0 {
+                        seen.push(l);
+                    }
+                    votes[usize::from(l)] += 1;
                 }
             }
-            votes[usize::from(IGNORE_ID)] = 0;
-            let (best, n) = votes
-                .iter()
-                .enumerate()
-                .max_by_key(|(i, &n)| (n, std::cmp::Reverse(*i)))
-                .expect("256 entries");
-            if *n > 0 {
-                out[cy * cw + cx] = best as u8;
+            // The most frequent label, the smallest id among equals.
+            let mut best: Option<(u16, u8)> = None;
+            for &l in &seen {
+                let n = std::mem::take(&mut votes[usize::from(l)]);
+                if best.is_none_or(|(bn, bl)| n > bn || (n == bn && l < bl)) {
+                    best = Some((n, l));
+                }
+            }
+            if let Some((_, l)) = best {
+                out[cy * cw + cx] = l;
             }
         }
     }
@@ -1074,5 +1086,43 @@ mod tests {
         }
         let c = coarse_labels(&l, 10, 6, [2, 3]);
         assert_eq!(c, vec![1, 0, 2, IGNORE_ID, IGNORE_ID, IGNORE_ID]);
+    }
+
+    #[test]
+    fn coarse_labels_match_a_full_vote_count_on_ragged_mixed_labels() {
+        // The reference: count all 256 labels per block, the most votes, the smallest id.
+        let reference = |labels: &[u8], w: usize, h: usize, [ch, cw]: [usize; 2]| {
+            let mut out = vec![IGNORE_ID; ch * cw];
+            for cy in 0..ch {
+                for cx in 0..cw {
+                    let mut votes = [0u32; 256];
+                    for y in cy * 4..((cy + 1) * 4).min(h) {
+                        for x in cx * 4..((cx + 1) * 4).min(w) {
+                            votes[usize::from(labels[y * w + x])] += 1;
+                        }
+                    }
+                    votes[usize::from(IGNORE_ID)] = 0;
+                    let n = *votes.iter().max().unwrap();
+                    if n > 0 {
+                        out[cy * cw + cx] = votes.iter().position(|&v| v == n).unwrap() as u8;
+                    }
+                }
+            }
+            out
+        };
+        let (w, h): (usize, usize) = (23, 14);
+        let mut state = 12345u32;
+        let l: Vec<u8> = (0..w * h)
+            .map(|_| {
+                state = state.wrapping_mul(1_103_515_245).wrapping_add(12_345);
+                match (state >> 16) % 9 {
+                    0 => IGNORE_ID,
+                    k => (k % 4) as u8,
+                }
+            })
+            .collect();
+        let size = [h.div_ceil(4), w.div_ceil(4)];
+        let got = coarse_labels(&l, w, h, size);
+        assert_eq!(got, reference(&l, w, h, size));
     }
 }

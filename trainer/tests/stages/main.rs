@@ -9,6 +9,7 @@
 
 mod align;
 mod backbone_weights;
+mod batch_norm;
 mod common;
 mod conv_grad;
 mod masks;

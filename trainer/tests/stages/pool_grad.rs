@@ -1,7 +1,8 @@
 //! The training backend's 2D max pool, forward and gradient, against direct maxima.
 //!
 //! Kreisel builds burn's CPU backend from `vendor/burn-flex`, whose max pool computes each
-//! axis's window bounds once per call instead of per output element. This checks it through
+//! axis's window bounds once per call instead of per output element, and pools a 2D map along
+//! one axis with stride 1 (`1 × k`, `k × 1`) in loops of its own. This checks it through
 //! burn's public API and autodiff, on the pools the nets use: the stem's 3 × 3 stride 2 with
 //! padding 1, and the chained residual pooling's separable 5 × 1 and 1 × 5 with "same" padding.
 
@@ -34,10 +35,19 @@ fn max_pool_and_its_gradient_match_direct_maxima() {
         (1, 5, 15, 20, [1, 5], [1, 1], [0, 2]),
         (2, 2, 7, 9, [3, 2], [2, 3], [1, 0]),
     ];
-    for (n, c, h, w, k, s, p) in cases {
+    // With ties too (values on a coarse grid): the first maximum in window order wins, so
+    // the gradient goes where burn's generic loop sends it.
+    for ((n, c, h, w, k, s, p), ties) in cases
+        .iter()
+        .copied()
+        .flat_map(|case| [(case, false), (case, true)])
+    {
         let out = |i: usize, size: usize| (size + 2 * p[i] - k[i]) / s[i] + 1;
         let (oh, ow) = (out(0, h), out(1, w));
-        let xv = distinct(n * c * h * w, 7);
+        let mut xv = distinct(n * c * h * w, 7);
+        if ties {
+            xv.iter_mut().for_each(|v| *v = (*v * 6.0).round());
+        }
         let rv = distinct(n * c * oh * ow, 11);
         let x =
             Tensor::<4>::from_data(TensorData::new(xv.clone(), [n, c, h, w]), &d).require_grad();
@@ -80,7 +90,8 @@ fn max_pool_and_its_gradient_match_direct_maxima() {
                 }
             }
         }
-        let case = format!("{n}×{c}×{h}×{w}, kernel {k:?}, stride {s:?}, padding {p:?}");
+        let case =
+            format!("{n}×{c}×{h}×{w}, kernel {k:?}, stride {s:?}, padding {p:?}, ties {ties}");
         assert_eq!(got_y, want_y, "forward, {case}");
         for (i, (g, e)) in got_dx.iter().zip(&want_dx).enumerate() {
             assert!((g - e).abs() <= 1e-6, "dx[{i}] = {g}, want {e}, {case}");
