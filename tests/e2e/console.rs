@@ -66,6 +66,16 @@ impl Drop for Console {
 
 /// One HTTP/1.1 request on a fresh connection, exactly as given (no normalisation).
 fn http(addr: &str, method: &str, target: &str, body: &[u8]) -> (u16, String, Vec<u8>) {
+    try_http(addr, method, target, body).unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// [`http`], with "no answer" (the connection closed, or nothing within 120 s) as an error.
+fn try_http(
+    addr: &str,
+    method: &str,
+    target: &str,
+    body: &[u8],
+) -> Result<(u16, String, Vec<u8>), String> {
     let mut s = TcpStream::connect(addr).unwrap();
     s.set_read_timeout(Some(Duration::from_secs(120))).unwrap();
     let head = format!(
@@ -83,7 +93,16 @@ fn http(addr: &str, method: &str, target: &str, body: &[u8]) -> (u16, String, Ve
             break p;
         }
         match s.read(&mut buf) {
-            Ok(0) | Err(_) => panic!("no HTTP answer to {method} {target}: {raw:?}"),
+            Ok(0) => {
+                return Err(format!(
+                    "no HTTP answer to {method} {target} (closed): {raw:?}"
+                ))
+            }
+            Err(e) => {
+                return Err(format!(
+                    "no HTTP answer to {method} {target} ({e}): {raw:?}"
+                ))
+            }
             Ok(n) => raw.extend_from_slice(&buf[..n]),
         }
     };
@@ -115,7 +134,7 @@ fn http(addr: &str, method: &str, target: &str, body: &[u8]) -> (u16, String, Ve
     if lower.contains("transfer-encoding: chunked") {
         body = dechunk(&body);
     }
-    (status, head, body)
+    Ok((status, head, body))
 }
 
 fn dechunk(mut b: &[u8]) -> Vec<u8> {
@@ -341,47 +360,67 @@ impl Browser {
             eprintln!("SKIPPED the browser test: {msg}");
             return None;
         }
-        let port = std::net::TcpListener::bind("127.0.0.1:0")
-            .unwrap()
-            .local_addr()
-            .unwrap()
-            .port();
-        let driver = Command::new(CHROMEDRIVER)
-            .arg(format!("--port={port}"))
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("start chromedriver");
-        let addr = format!("127.0.0.1:{port}");
-        let t = Instant::now();
-        while TcpStream::connect(&addr).is_err() {
-            assert!(
-                t.elapsed() < Duration::from_secs(30),
-                "chromedriver never listened"
-            );
-            std::thread::sleep(Duration::from_millis(100));
-        }
-        let mut b = Browser {
-            driver,
-            addr,
-            session: String::new(),
-            shots,
-        };
-        let v = b.call(
-            "POST",
-            "/session",
-            json!({"capabilities": {"alwaysMatch": {
+        // A browser that starts too slowly on a loaded machine (both cores busy with the other
+        // tests) can leave the session request unanswered: one retry with a fresh ChromeDriver.
+        let mut last = String::new();
+        for attempt in 1..=2 {
+            let port = std::net::TcpListener::bind("127.0.0.1:0")
+                .unwrap()
+                .local_addr()
+                .unwrap()
+                .port();
+            let mut driver = Command::new(CHROMEDRIVER)
+                .arg(format!("--port={port}"))
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .spawn()
+                .expect("start chromedriver");
+            let addr = format!("127.0.0.1:{port}");
+            let t = Instant::now();
+            while TcpStream::connect(&addr).is_err() {
+                assert!(
+                    t.elapsed() < Duration::from_secs(30),
+                    "chromedriver never listened"
+                );
+                std::thread::sleep(Duration::from_millis(100));
+            }
+            let caps = json!({"capabilities": {"alwaysMatch": {
                 "browserName": "chrome",
                 "goog:chromeOptions": {
                     "binary": CHROMIUM,
                     "args": ["--headless=new", "--no-sandbox", "--disable-gpu",
                              "--disable-dev-shm-usage", "--window-size=1400,1000"]
                 }
-            }}}),
-        );
-        b.session = v["sessionId"].as_str().expect("a session id").to_string();
-        std::fs::create_dir_all(&b.shots).unwrap();
-        Some(b)
+            }}});
+            match try_http(&addr, "POST", "/session", caps.to_string().as_bytes()) {
+                Ok((200, _, bytes)) => {
+                    let v: Value = serde_json::from_slice(&bytes).unwrap_or(Value::Null);
+                    let session = v["value"]["sessionId"]
+                        .as_str()
+                        .expect("a session id")
+                        .to_string();
+                    let b = Browser {
+                        driver,
+                        addr,
+                        session,
+                        shots,
+                    };
+                    std::fs::create_dir_all(&b.shots).unwrap();
+                    return Some(b);
+                }
+                Ok((status, _, bytes)) => {
+                    last = format!(
+                        "WebDriver POST /session: {status} {}",
+                        String::from_utf8_lossy(&bytes)
+                    )
+                }
+                Err(e) => last = e,
+            }
+            eprintln!("browser session, attempt {attempt}: {last}");
+            let _ = driver.kill();
+            let _ = driver.wait();
+        }
+        panic!("{last}");
     }
 
     fn call(&self, method: &str, path: &str, body: Value) -> Value {
