@@ -402,6 +402,11 @@ struct SegArgs {
     /// backbone, so each step is cheaper.
     #[arg(long)]
     freeze_backbone: bool,
+    /// Bootstrapped cross-entropy: only pixels whose true class gets less than PROBABILITY
+    /// enter the loss, but at least the SHARE of them the net is least sure of
+    /// (`PROBABILITY,SHARE`), or `off` for the plain cross-entropy over all pixels.
+    #[arg(long, default_value = "0.7,0.25")]
+    hard_pixels: String,
     /// Compute threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
@@ -1150,6 +1155,13 @@ fn train_seg(a: SegArgs) -> Result<()> {
         backbone_weights: a.backbone_weights.clone(),
         val_limit: a.val_limit,
         freeze_backbone: a.freeze_backbone,
+        hard_pixels: match a.hard_pixels.as_str() {
+            "off" => None,
+            v => Some(
+                v.parse()
+                    .map_err(|e| anyhow::anyhow!("--hard-pixels {e}"))?,
+            ),
+        },
         ..SegTrainConfig::default()
     };
     let bars = SynthBars {

@@ -13,7 +13,10 @@ half-pixel centres, chained residual pooling with 5x5 stride-1 max pools), a res
 ReLU, a 1x1 classifier (and, at inference, a bilinear resize to the input). As in Kreisel's
 trainer, the loss is taken on the 1/4-resolution logits against majority-vote labels. Scenes
 are decoded once before the timing (the Kreisel figure includes its loader threads; they are
-not its bottleneck). Kreisel's trainer also weights classes; that costs nothing measurable.
+not its bottleneck). Kreisel's trainer also weights classes and, by default, keeps only the
+hard pixels in the loss (`--hard-pixels`: one copy of the 1/4-resolution log-probabilities to
+the host and a selection per step, well under a millisecond of a ~450-ms step); neither costs
+anything measurable, so the peer takes the plain cross-entropy.
 """
 import argparse
 import json

@@ -1,7 +1,9 @@
 //! `kreisel train seg`: the segmentation net ([`crate::nets::seg`]) trained on the synthetic
 //! scenes of a dataset folder, exported as ONNX.
 //!
-//! Pixelwise cross-entropy on the 1/4-resolution logits ([`coarse_labels`]), Adam with a short warm-up and a cosine decay over the budget
+//! Pixelwise class-weighted cross-entropy on the 1/4-resolution logits ([`coarse_labels`]),
+//! bootstrapped over the hard pixels ([`HardPixels`], `--hard-pixels`), Adam with a short
+//! warm-up and a cosine decay over the budget
 //! (`--epochs`, `--minutes`, whichever ends first), augmentation in the loader threads
 //! ([`super::data`]), validation every epoch on the held-out split, uninformed and informed
 //! ([`super::metrics`]). A rerun of the same command resumes from the checkpoint
@@ -92,6 +94,9 @@ pub struct SegTrainConfig {
     /// gradient flows through it.
     #[serde(default)]
     pub freeze_backbone: bool,
+    /// Bootstrapped cross-entropy: only the hard pixels enter the loss ([`HardPixels`]).
+    #[serde(default)]
+    pub hard_pixels: Option<HardPixels>,
 }
 
 impl Default for SegTrainConfig {
@@ -115,6 +120,7 @@ impl Default for SegTrainConfig {
             checkpoint_every_s: 120.0,
             val_limit: None,
             freeze_backbone: false,
+            hard_pixels: Some(HardPixels::default()),
         }
     }
 }
@@ -139,7 +145,8 @@ pub struct EpochPoint {
 /// The learning curve.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Curve {
-    /// `(training seconds, mean loss of the last steps)`.
+    /// `(training seconds, mean loss of the last steps)`: the cross-entropy over all weighted
+    /// pixels, also when only the hard ones are trained on ([`HardPixels`]).
     pub loss: Vec<(f64, f64)>,
     pub validations: Vec<EpochPoint>,
 }
@@ -158,6 +165,8 @@ pub struct RunIdentity {
     pub backbone_weights: Option<PathBuf>,
     #[serde(default)]
     pub freeze_backbone: bool,
+    #[serde(default)]
+    pub hard_pixels: Option<HardPixels>,
 }
 
 /// `checkpoint/state.json`.
@@ -237,12 +246,122 @@ pub(crate) fn devices() -> (Device, Device) {
 }
 
 /// Pixelwise cross-entropy, each pixel weighted by `weight` (its class's weight; 0 where
-/// ignored), normalised by the weights' sum.
-fn cross_entropy(logits: Tensor<4>, labels: Tensor<4, Int>, weight: Tensor<4>) -> Tensor<1> {
+/// ignored), normalised by the weights' sum; with `hard`, over the hard pixels only
+/// ([`HardPixels`]). Returns the loss to differentiate and the cross-entropy over all
+/// weighted pixels (what the curves show, comparable from step to step whether or not
+/// pixels are mined).
+fn cross_entropy(
+    logits: Tensor<4>,
+    labels: Tensor<4, Int>,
+    weight: Tensor<4>,
+    hard: Option<HardPixels>,
+) -> (Tensor<1>, f64) {
     let logp = log_softmax(logits, 1);
     let picked = logp.gather(1, labels);
-    let n = weight.clone().sum().clamp_min(1e-6);
-    (picked * weight).sum().neg() / n
+    let Some(hard) = hard else {
+        let n = weight.clone().sum().clamp_min(1e-6);
+        let loss = (picked * weight).sum().neg() / n;
+        let value = f64::from(loss.clone().into_scalar::<f32>());
+        return (loss, value);
+    };
+    let dims = weight.dims();
+    let device = weight.device();
+    let logp_true = picked
+        .clone()
+        .into_data()
+        .try_into_vec::<f32>()
+        .unwrap_or_default();
+    let w = weight.into_data().try_into_vec::<f32>().unwrap_or_default();
+    let (sum, n) = logp_true
+        .iter()
+        .zip(&w)
+        .fold((0.0f64, 0.0f64), |(s, n), (&l, &w)| {
+            (s - f64::from(w) * f64::from(l), n + f64::from(w))
+        });
+    let kept = Tensor::from_data(TensorData::new(hard.weights(&logp_true, &w), dims), &device);
+    let n_kept = kept.clone().sum().clamp_min(1e-6);
+    ((picked * kept).sum().neg() / n_kept, sum / n.max(1e-6))
+}
+
+/// Bootstrapped cross-entropy (online hard pixel mining; Wu, Shen & van den Hengel 2016, as
+/// PSPNet's and OCNet's trainers use it): of the pixels that count, only those whose true
+/// class the net gives less than `probability` enter the loss, but never fewer than the
+/// `min_share` of them with the lowest probability. Pixels the net already gets right stop
+/// pulling the gradient towards themselves: boundaries, small and dark objects take it over.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct HardPixels {
+    /// Pixels at or above this probability of their true class are easy.
+    pub probability: f64,
+    /// The least share of the counted pixels kept, the hardest first.
+    pub min_share: f64,
+}
+
+impl Default for HardPixels {
+    /// PSPNet's setting: pixels under 0.7, at least a quarter of them (session 16's
+    /// onboarding runs: +0.01 mIoU on the bin scenes at the same cost; `BENCHMARKS.md`).
+    fn default() -> Self {
+        Self {
+            probability: 0.7,
+            min_share: 0.25,
+        }
+    }
+}
+
+impl std::str::FromStr for HardPixels {
+    type Err = String;
+
+    /// `PROBABILITY,SHARE`, e.g. `0.7,0.25`.
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        let bad = || format!("`{s}`: want PROBABILITY,SHARE (e.g. 0.7,0.25) or `off`");
+        let (p, share) = s.split_once(',').ok_or_else(bad)?;
+        let (probability, min_share) = (
+            p.trim().parse::<f64>().map_err(|_| bad())?,
+            share.trim().parse::<f64>().map_err(|_| bad())?,
+        );
+        if !(probability > 0.0 && probability <= 1.0 && (0.0..=1.0).contains(&min_share)) {
+            return Err(format!(
+                "`{s}`: the probability must be in (0, 1] and the share in [0, 1]"
+            ));
+        }
+        Ok(Self {
+            probability,
+            min_share,
+        })
+    }
+}
+
+impl HardPixels {
+    /// `weight` with the easy pixels zeroed: `logp_true[i]` is pixel `i`'s log-probability
+    /// of its true class, `weight[i]` its class weight (0: not counted).
+    pub fn weights(&self, logp_true: &[f32], weight: &[f32]) -> Vec<f32> {
+        let counted: Vec<f32> = logp_true
+            .iter()
+            .zip(weight)
+            .filter(|&(_, &w)| w > 0.0)
+            .map(|(&l, _)| l)
+            .collect();
+        if counted.is_empty() || logp_true.len() != weight.len() {
+            return weight.to_vec();
+        }
+        let min_kept = ((self.min_share.clamp(0.0, 1.0) * counted.len() as f64).ceil() as usize)
+            .clamp(1, counted.len());
+        // The log-probability below which a pixel is kept: the threshold's, or the
+        // `min_kept`-th lowest when fewer than `min_kept` pixels fall under it.
+        let mut threshold = self.probability.clamp(1e-12, 1.0).ln() as f32;
+        let under = counted.iter().filter(|&&l| l < threshold).count();
+        if under < min_kept {
+            let mut sorted = counted;
+            let (_, kth, _) = sorted.select_nth_unstable_by(min_kept - 1, |a, b| a.total_cmp(b));
+            // Kept: strictly below the next value up, so exactly the lowest `min_kept`
+            // (ties at the k-th value all stay).
+            threshold = kth.next_up();
+        }
+        logp_true
+            .iter()
+            .zip(weight)
+            .map(|(&l, &w)| if w > 0.0 && l < threshold { w } else { 0.0 })
+            .collect()
+    }
 }
 
 /// Class weights of the loss: `sqrt(median frequency / frequency)`, clamped to [0.05, 20]
@@ -619,6 +738,18 @@ pub fn train_seg(
         (e, m) => (e, m.map(|m| m * 60.0)),
     };
 
+    let hard_pixels = config.hard_pixels;
+    if let Some(h) = hard_pixels {
+        if !(h.probability > 0.0 && h.probability <= 1.0 && (0.0..=1.0).contains(&h.min_share)) {
+            return Err(TrainError::invalid(
+                "hard_pixels",
+                format!(
+                    "probability {} must be in (0, 1] and the least share {} in [0, 1]",
+                    h.probability, h.min_share
+                ),
+            ));
+        }
+    }
     std::fs::create_dir_all(out).map_err(|e| TrainError::file("create", out, e))?;
     let ckpt_dir = out.join("checkpoint");
     let identity = RunIdentity {
@@ -635,6 +766,7 @@ pub fn train_seg(
         old_share: config.old_share,
         backbone_weights: config.backbone_weights.clone(),
         freeze_backbone: config.freeze_backbone,
+        hard_pixels,
     };
     let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
     let state_path = ckpt_dir.join("state.json");
@@ -783,8 +915,7 @@ pub fn train_seg(
             } else {
                 model.coarse_logits(x)
             };
-            let loss = cross_entropy(logits, y, valid);
-            let loss_value = f64::from(loss.clone().into_scalar::<f32>());
+            let (loss, loss_value) = cross_entropy(logits, y, valid, hard_pixels);
             if !loss_value.is_finite() {
                 return Err(TrainError::invalid(
                     "training",
@@ -1063,6 +1194,49 @@ mod tests {
         assert_eq!(w[4], 1.0);
     }
 
+    #[test]
+    fn hard_pixels_keep_the_unsure_ones_and_at_least_their_share() {
+        let hard = HardPixels {
+            probability: 0.7,
+            min_share: 0.25,
+        };
+        // Probabilities of the true class; pixel 5 is not counted (weight 0).
+        let p = [0.99f32, 0.5, 0.95, 0.2, 0.9, 0.01, 0.8, 0.6];
+        let logp: Vec<f32> = p.iter().map(|p| p.ln()).collect();
+        let w = [1.0f32, 2.0, 1.0, 0.5, 1.0, 0.0, 1.0, 1.0];
+        // Three counted pixels are under 0.7 (more than a quarter of seven): those stay,
+        // with their class weights.
+        assert_eq!(
+            hard.weights(&logp, &w),
+            vec![0.0, 2.0, 0.0, 0.5, 0.0, 0.0, 0.0, 1.0]
+        );
+        // A net sure of everything still learns from its least sure quarter (2 of 7).
+        let sure = [0.99f32, 0.98, 0.97, 0.9, 0.95, 0.01, 0.999, 0.96];
+        let logp: Vec<f32> = sure.iter().map(|p| p.ln()).collect();
+        assert_eq!(
+            hard.weights(&logp, &w),
+            vec![0.0, 0.0, 0.0, 0.5, 1.0, 0.0, 0.0, 0.0]
+        );
+        // Ties at the k-th value all stay; nothing counted gives the weights back.
+        let tied = [0.9f32.ln(); 4];
+        assert_eq!(hard.weights(&tied, &[1.0; 4]), vec![1.0; 4]);
+        assert_eq!(hard.weights(&tied, &[0.0; 4]), vec![0.0; 4]);
+        let all = HardPixels {
+            probability: 1.0,
+            min_share: 0.0,
+        };
+        let logp: Vec<f32> = p.iter().map(|p| p.ln()).collect();
+        assert_eq!(all.weights(&logp, &w)[..5], [1.0, 2.0, 1.0, 0.5, 1.0]);
+        // The command line's form.
+        assert_eq!(
+            " 0.7, 0.25".parse::<HardPixels>(),
+            Ok(HardPixels::default())
+        );
+        for bad in ["0.7", "0.7,x", "1.5,0.25", "0,0.25", "0.7,1.5", "off"] {
+            let e = bad.parse::<HardPixels>().unwrap_err();
+            assert!(e.contains(bad), "{bad}: {e}");
+        }
+    }
     #[test]
     fn coarse_labels_take_the_majority_and_round_up_the_size() {
         let input = InputSpec {
