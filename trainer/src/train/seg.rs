@@ -318,19 +318,31 @@ impl std::str::FromStr for HardPixels {
             p.trim().parse::<f64>().map_err(|_| bad())?,
             share.trim().parse::<f64>().map_err(|_| bad())?,
         );
-        if !(probability > 0.0 && probability <= 1.0 && (0.0..=1.0).contains(&min_share)) {
-            return Err(format!(
-                "`{s}`: the probability must be in (0, 1] and the share in [0, 1]"
-            ));
-        }
-        Ok(Self {
+        let hard = Self {
             probability,
             min_share,
-        })
+        };
+        hard.check().map_err(|e| format!("`{s}`: {e}"))?;
+        Ok(hard)
     }
 }
 
 impl HardPixels {
+    /// Whether the probability is in (0, 1] and the least share in [0, 1].
+    pub fn check(&self) -> std::result::Result<(), String> {
+        if self.probability > 0.0
+            && self.probability <= 1.0
+            && (0.0..=1.0).contains(&self.min_share)
+        {
+            Ok(())
+        } else {
+            Err(format!(
+                "the probability {} must be in (0, 1] and the least share {} in [0, 1]",
+                self.probability, self.min_share
+            ))
+        }
+    }
+
     /// `weight` with the easy pixels zeroed: `logp_true[i]` is pixel `i`'s log-probability
     /// of its true class, `weight[i]` its class weight (0: not counted).
     pub fn weights(&self, logp_true: &[f32], weight: &[f32]) -> Vec<f32> {
@@ -740,15 +752,8 @@ pub fn train_seg(
 
     let hard_pixels = config.hard_pixels;
     if let Some(h) = hard_pixels {
-        if !(h.probability > 0.0 && h.probability <= 1.0 && (0.0..=1.0).contains(&h.min_share)) {
-            return Err(TrainError::invalid(
-                "hard_pixels",
-                format!(
-                    "probability {} must be in (0, 1] and the least share {} in [0, 1]",
-                    h.probability, h.min_share
-                ),
-            ));
-        }
+        h.check()
+            .map_err(|e| TrainError::invalid("hard_pixels", e))?;
     }
     std::fs::create_dir_all(out).map_err(|e| TrainError::file("create", out, e))?;
     let ckpt_dir = out.join("checkpoint");
