@@ -64,6 +64,10 @@ pub struct LearnSizes {
     pub seg_epochs: u32,
     /// … or minutes, whichever ends first.
     pub seg_minutes: Option<f64>,
+    /// Validations before the segmentation training's last on at most this many scenes
+    /// (`SegTrainConfig::progress_val_scenes`): under a time budget they cost training.
+    #[serde(default)]
+    pub seg_progress_val_scenes: Option<usize>,
     pub seg_batch: usize,
     pub pose_epochs: u32,
     /// The pose net's crop size (pixels).
@@ -93,6 +97,7 @@ impl LearnSizes {
                 bin_backgrounds: 2,
                 seg_epochs: 2,
                 seg_minutes: None,
+                seg_progress_val_scenes: None,
                 seg_batch: 4,
                 pose_epochs: 2,
                 pose_px: 32,
@@ -108,6 +113,7 @@ impl LearnSizes {
                 bin_backgrounds: 24,
                 seg_epochs: 20,
                 seg_minutes: None,
+                seg_progress_val_scenes: None,
                 seg_batch: 8,
                 pose_epochs: 8,
                 pose_px: 96,
@@ -130,6 +136,7 @@ impl LearnSizes {
                 bin_backgrounds: 2,
                 seg_epochs: 2,
                 seg_minutes: None,
+                seg_progress_val_scenes: None,
                 seg_batch: 4,
                 pose_epochs: 2,
                 pose_px,
@@ -145,6 +152,7 @@ impl LearnSizes {
                 bin_backgrounds: 48,
                 seg_epochs: 40,
                 seg_minutes: Some(3.75),
+                seg_progress_val_scenes: Some(64),
                 seg_batch: 8,
                 pose_epochs: 6,
                 pose_px,
@@ -213,6 +221,7 @@ pub fn learn(run: &LearnRun, stages: &mut Stages) -> Result<()> {
         seed: run.seed,
         epochs: Some(sizes.seg_epochs),
         minutes: sizes.seg_minutes,
+        progress_val_scenes: sizes.seg_progress_val_scenes,
         batch: sizes.seg_batch,
         from: run.from.map(Path::to_path_buf),
         old_share: sizes.old_share,

@@ -397,6 +397,10 @@ struct SegArgs {
     /// Validate on at most this many scenes.
     #[arg(long)]
     val_limit: Option<usize>,
+    /// Validations before the final one (the curve's points) on at most this many scenes:
+    /// under --minutes they are time taken from training.
+    #[arg(long, value_name = "N")]
+    progress_val_scenes: Option<usize>,
     /// Keep the backbone as it is (with --from: the starting net's; running batch-norm
     /// statistics) and train the refinement and the classifier only: no gradients through the
     /// backbone, so each step is cheaper.
@@ -1154,6 +1158,7 @@ fn train_seg(a: SegArgs) -> Result<()> {
         backbone,
         backbone_weights: a.backbone_weights.clone(),
         val_limit: a.val_limit,
+        progress_val_scenes: a.progress_val_scenes,
         freeze_backbone: a.freeze_backbone,
         hard_pixels: match a.hard_pixels.as_str() {
             "off" => None,

@@ -12,6 +12,7 @@
 //! | --- | --- |
 //! | `miou`, `miou_informed` | mean IoU over the classes that occur (background included), full frame resolution |
 //! | `per_class_iou`, `per_class_iou_informed` | class name → IoU |
+//! | `confusion` | true class name → predicted class name → share of the true class's pixels (uninformed; shares below 0.001 left out) |
 //! | `per_class` | class name → [`ClassFigures`]: IoU, visible instances, instance recall (a detection of the class with mask IoU ≥ 0.5), and the pose figures |
 //! | `overall` | the pose figures over every class |
 //! | `groups` | named sets of classes (e.g. `known` / `new`) → their mIoU and pose figures |
@@ -119,6 +120,10 @@ pub struct EvalReport {
     pub miou_informed: f64,
     pub per_class_iou: BTreeMap<String, f64>,
     pub per_class_iou_informed: BTreeMap<String, f64>,
+    /// True class → predicted class → share of the true class's pixels (uninformed): what
+    /// each class is taken for.
+    #[serde(default)]
+    pub confusion: BTreeMap<String, BTreeMap<String, f64>>,
     pub per_class: BTreeMap<String, ClassFigures>,
     /// Mean of the classes' `average_precision`.
     #[serde(default)]
@@ -792,6 +797,20 @@ pub fn evaluate(
         miou_informed: informed.miou(),
         per_class_iou: per(&uninformed),
         per_class_iou_informed: per(&informed),
+        confusion: classes
+            .iter()
+            .enumerate()
+            .filter_map(|(t, name)| {
+                let shares = uninformed.taken_for(t)?;
+                let row = classes
+                    .iter()
+                    .zip(shares)
+                    .filter(|(_, v)| *v >= 0.001)
+                    .map(|(p, v)| (p.clone(), v))
+                    .collect();
+                Some((name.clone(), row))
+            })
+            .collect(),
         mean_average_precision: mean_of(per_class.values().map(|c| c.average_precision)),
         mean_average_precision_icp: mean_of(per_class.values().map(|c| c.average_precision_icp)),
         per_class,

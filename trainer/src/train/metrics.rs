@@ -16,12 +16,16 @@ pub fn argmax(logits: &[f32], classes: usize, allowed: Option<&[bool]>, out: &mu
     kreisel_runtime::labels::argmax(logits, classes, allowed, out, &mut best);
 }
 
-/// True positives, false positives and false negatives per class.
+/// True positives, false positives and false negatives per class, and which class the
+/// pixels of each class were taken for.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Confusion {
     pub tp: Vec<u64>,
     pub fp: Vec<u64>,
     pub fn_: Vec<u64>,
+    /// Pixels by true class (row) and predicted class (column), `classes × classes`.
+    #[serde(default)]
+    pub counts: Vec<u64>,
 }
 
 impl Confusion {
@@ -30,6 +34,7 @@ impl Confusion {
             tp: vec![0; classes],
             fp: vec![0; classes],
             fn_: vec![0; classes],
+            counts: vec![0; classes * classes],
         }
     }
 
@@ -40,6 +45,10 @@ impl Confusion {
                 continue;
             }
             let (p, t) = (usize::from(p), usize::from(t));
+            let n = self.tp.len();
+            if p < n && t < n {
+                self.counts[t * n + p] += 1;
+            }
             if p == t {
                 self.tp[t] += 1;
             } else {
@@ -57,6 +66,15 @@ impl Confusion {
     pub fn iou(&self, c: usize) -> Option<f64> {
         let union = self.tp[c] + self.fp[c] + self.fn_[c];
         (union > 0).then(|| self.tp[c] as f64 / union as f64)
+    }
+
+    /// Of the pixels of true class `t`, the share predicted as each class (`None`: no pixel of
+    /// class `t` was seen).
+    pub fn taken_for(&self, t: usize) -> Option<Vec<f64>> {
+        let n = self.tp.len();
+        let row = self.counts.get(t * n..(t + 1) * n)?;
+        let all: u64 = row.iter().sum();
+        (all > 0).then(|| row.iter().map(|&k| k as f64 / all as f64).collect())
     }
 
     /// Mean IoU over the classes that occur (background included).
@@ -105,5 +123,9 @@ mod tests {
         assert_eq!(c.iou(2), None);
         assert!((c.miou() - 1.0 / 3.0).abs() < 1e-12);
         assert!((c.pixel_accuracy() - 0.5).abs() < 1e-12);
+        // Truth 0 → predicted 0 once, 1 once; truth 1 → 1 once, 0 once.
+        assert_eq!(c.taken_for(0), Some(vec![0.5, 0.5, 0.0]));
+        assert_eq!(c.taken_for(1), Some(vec![0.5, 0.5, 0.0]));
+        assert_eq!(c.taken_for(2), None);
     }
 }

@@ -89,6 +89,12 @@ pub struct SegTrainConfig {
     pub checkpoint_every_s: f64,
     /// Validate on at most this many scenes (all when `None`).
     pub val_limit: Option<usize>,
+    /// The validations before the final one (the curve's points, the starting net's figure)
+    /// use at most this many of those scenes; the final one, whose figures the report gives,
+    /// uses `val_limit`. Under a time budget every validation is time not spent training: a
+    /// short onboarding spends a sixth of its budget validating 256 scenes five times.
+    #[serde(default)]
+    pub progress_val_scenes: Option<usize>,
     /// Train the refinement and the classifier only: the backbone keeps its weights and its
     /// running batch-norm statistics ([`SegNet::coarse_logits_frozen_backbone`]), and no
     /// gradient flows through it.
@@ -119,6 +125,7 @@ impl Default for SegTrainConfig {
             backbone_weights: None,
             checkpoint_every_s: 120.0,
             val_limit: None,
+            progress_val_scenes: None,
             freeze_backbone: false,
             hard_pixels: Some(HardPixels::default()),
         }
@@ -140,6 +147,10 @@ pub struct EpochPoint {
     pub train_loss: Option<f64>,
     pub val_miou: f64,
     pub val_miou_informed: f64,
+    /// Validation scenes scored (fewer than the report's before the final point when
+    /// [`SegTrainConfig::progress_val_scenes`] is set; 0 in reports written before it was).
+    #[serde(default)]
+    pub val_scenes: usize,
 }
 
 /// The learning curve.
@@ -839,7 +850,11 @@ pub fn train_seg(
         let by_time = max_seconds.map_or(0.0, |m| s.train_seconds / m);
         by_epochs.max(by_time)
     };
-    let validate = |model: &SegNet| -> Result<Evaluation> {
+    let progress_limit = match (config.val_limit, config.progress_val_scenes) {
+        (Some(a), Some(b)) => Some(a.min(b)),
+        (a, b) => a.or(b),
+    };
+    let validate = |model: &SegNet, limit: Option<usize>| -> Result<Evaluation> {
         if val_scenes.is_empty() {
             return Err(TrainError::bad_file(
                 dataset.root.join("summary.json"),
@@ -853,17 +868,18 @@ pub fn train_seg(
             &input,
             classes,
             config.loader_threads,
-            config.val_limit,
+            limit,
             &infer_device,
         )
         .map_err(|e| TrainError::within(dataset.root.join("seg").join("val"), e))
     };
 
-    let mut last_eval: Option<(u64, Evaluation)> = None;
+    // The last validation: its step, and whether it ran on the final validation's scenes.
+    let mut last_eval: Option<(u64, Evaluation, bool)> = None;
     if state.steps == 0 && state.curve.validations.is_empty() {
         // Where the net starts (for `--from`: what it already knows).
         let t = Instant::now();
-        let eval = validate(&model)?;
+        let eval = validate(&model, progress_limit)?;
         state.train_seconds += t.elapsed().as_secs_f64();
         state.curve.validations.push(EpochPoint {
             epoch: 0.0,
@@ -872,13 +888,15 @@ pub fn train_seg(
             train_loss: None,
             val_miou: eval.uninformed.miou(),
             val_miou_informed: eval.informed.miou(),
+            val_scenes: eval.scenes,
         });
         progress.note(&format!(
-            "before training: val mIoU {:.4} (informed {:.4})",
+            "before training: val mIoU {:.4} (informed {:.4}, {} scenes)",
             eval.uninformed.miou(),
-            eval.informed.miou()
+            eval.informed.miou(),
+            eval.scenes
         ));
-        last_eval = Some((0, eval));
+        last_eval = Some((0, eval, progress_limit == config.val_limit));
     }
     let mut loss_since = (0.0f64, 0u64);
     let mut loss_window = (0.0f64, 0u64);
@@ -965,8 +983,15 @@ pub fn train_seg(
             state.epoch += 1;
             state.batch_in_epoch = 0;
         }
+        // The last validation of the run scores on the report's scenes, the others on fewer.
+        let last = stopped_early || budget_spent(&state);
+        let limit = if last {
+            config.val_limit
+        } else {
+            progress_limit
+        };
         let t = Instant::now();
-        let eval = validate(&model)?;
+        let eval = validate(&model, limit)?;
         state.train_seconds += t.elapsed().as_secs_f64();
         let point = EpochPoint {
             epoch: state.epoch as f64 + state.batch_in_epoch as f64 / batches_per_epoch as f64,
@@ -975,20 +1000,22 @@ pub fn train_seg(
             train_loss: (loss_since.1 > 0).then(|| loss_since.0 / loss_since.1 as f64),
             val_miou: eval.uninformed.miou(),
             val_miou_informed: eval.informed.miou(),
+            val_scenes: eval.scenes,
         };
         progress.note(&format!(
-            "epoch {:.2}: loss {:.4}, val mIoU {:.4} (informed {:.4}), {:.0} s",
+            "epoch {:.2}: loss {:.4}, val mIoU {:.4} (informed {:.4}, {} scenes), {:.0} s",
             point.epoch,
             point.train_loss.unwrap_or(f64::NAN),
             point.val_miou,
             point.val_miou_informed,
+            point.val_scenes,
             point.seconds
         ));
         state.curve.validations.push(point);
         loss_since = (0.0, 0);
         save_checkpoint(&ckpt_dir, &mut state, &model, &optim)?;
         since_checkpoint = Instant::now();
-        last_eval = Some((state.steps, eval));
+        last_eval = Some((state.steps, eval, limit == config.val_limit));
         if stopped_early {
             break;
         }
@@ -996,8 +1023,8 @@ pub fn train_seg(
 
     // The final net: evaluated (again only if the checkpoint's step was not), exported, checked.
     let eval = match last_eval {
-        Some((steps, e)) if steps == state.steps => e,
-        _ => validate(&model)?,
+        Some((steps, e, true)) if steps == state.steps => e,
+        _ => validate(&model, config.val_limit)?,
     };
     let valid = model.valid();
     let onnx = encode(&valid.export(&net_config)?);

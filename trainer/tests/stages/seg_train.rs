@@ -161,11 +161,17 @@ fn training_learns_resumes_and_grows() {
 
     // --freeze-backbone: the same growth, the backbone's weights and statistics exactly the
     // starting net's, the rest trained. Without a trained backbone to keep it is refused.
+    // The validation before training runs on 4 scenes (`progress_val_scenes`), the final one
+    // on all of them.
     let frozen_dir = tmp.path().join("frozen");
     let mut frozen = small(1);
     frozen.from = Some(nets.clone());
     frozen.freeze_backbone = true;
-    train_seg(&three, &frozen_dir, &frozen, &Quiet).expect("frozen-backbone training");
+    frozen.progress_val_scenes = Some(4);
+    let f = train_seg(&three, &frozen_dir, &frozen, &Quiet).expect("frozen-backbone training");
+    let scenes: Vec<usize> = f.curve.validations.iter().map(|p| p.val_scenes).collect();
+    assert_eq!(scenes, vec![4, f.val_scenes], "validations' scenes");
+    assert!(f.val_scenes > 4);
     let start = std::fs::read(nets.join("seg.safetensors")).unwrap();
     let after = std::fs::read(frozen_dir.join("seg.safetensors")).unwrap();
     let (start, after) = (
