@@ -18,6 +18,7 @@ mod onnx_writer;
 mod peer;
 mod pool_grad;
 mod pose_train;
+mod resize_grad;
 mod seg_export;
 mod seg_train;
 mod synth_bop;
