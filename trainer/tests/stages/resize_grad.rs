@@ -13,7 +13,11 @@ use kreisel_trainer::nets::layers::resize;
 fn taps(o: usize, n_in: usize, n_out: usize) -> (usize, usize, f32) {
     let c = (o as f64 + 0.5) * (n_in as f64 / n_out as f64) - 0.5;
     let low = c.floor().max(0.0) as usize;
-    (low, (low + 1).min(n_in - 1), (c - low as f64).max(0.0) as f32)
+    (
+        low,
+        (low + 1).min(n_in - 1),
+        (c - low as f64).max(0.0) as f32,
+    )
 }
 
 #[test]
