@@ -6,9 +6,9 @@
 //! burn's public API and autodiff, on the pools the nets use: the stem's 3 × 3 stride 2 with
 //! padding 1, and the chained residual pooling's separable 5 × 1 and 1 × 5 with "same" padding.
 
+use crate::common;
 use burn::tensor::module::max_pool2d;
 use burn::tensor::ops::MaxPoolOptions;
-use burn::tensor::{Device, Tensor, TensorData};
 
 /// Distinct values (a shuffled ramp): no ties, so the argmax is unique.
 fn distinct(len: usize, seed: u64) -> Vec<f32> {
@@ -27,7 +27,6 @@ fn distinct(len: usize, seed: u64) -> Vec<f32> {
 
 #[test]
 fn max_pool_and_its_gradient_match_direct_maxima() {
-    let d = Device::flex().autodiff();
     // (n, c, h, w, kernel, stride, padding)
     let cases = [
         (2, 3, 12, 16, [3, 3], [2, 2], [1, 1]),
@@ -49,21 +48,9 @@ fn max_pool_and_its_gradient_match_direct_maxima() {
             xv.iter_mut().for_each(|v| *v = (*v * 6.0).round());
         }
         let rv = distinct(n * c * oh * ow, 11);
-        let x =
-            Tensor::<4>::from_data(TensorData::new(xv.clone(), [n, c, h, w]), &d).require_grad();
-        let r = Tensor::<4>::from_data(TensorData::new(rv.clone(), [n, c, oh, ow]), &d);
-        let y = max_pool2d(
-            x.clone(),
-            MaxPoolOptions::new(k).with_stride(s).with_padding(p),
-        );
-        let grads = (y.clone() * r).sum().backward();
-        let got_y = y.into_data().try_to_vec::<f32>().expect("f32");
-        let got_dx = x
-            .grad(&grads)
-            .expect("x has a gradient")
-            .into_data()
-            .try_to_vec::<f32>()
-            .expect("f32");
+        let (got_y, got_dx) = common::values_and_gradient(&xv, [n, c, h, w], &rv, |x| {
+            max_pool2d(x, MaxPoolOptions::new(k).with_stride(s).with_padding(p))
+        });
         let mut want_y = vec![f32::NEG_INFINITY; n * c * oh * ow];
         let mut want_dx = vec![0.0f32; xv.len()];
         for plane in 0..n * c {

@@ -6,7 +6,7 @@
 //! once per output element; the arithmetic per element is upstream's, in upstream's order, so
 //! the forward pass must agree bit for bit and the gradient's sums to rounding.
 
-use burn::tensor::{Device, Tensor, TensorData};
+use crate::common;
 use kreisel_trainer::nets::layers::resize;
 
 /// Source taps and the second tap's weight of output coordinate `o` (upstream's formula).
@@ -22,7 +22,6 @@ fn taps(o: usize, n_in: usize, n_out: usize) -> (usize, usize, f32) {
 
 #[test]
 fn bilinear_resize_and_its_gradient_match_the_definition() {
-    let d = Device::flex().autodiff();
     // (n, c, h, w) → (out h, out w): up ×2 and ×4 as the refinement and the logits use it, a
     // shrink, and sizes that are no multiple of each other.
     let cases = [
@@ -38,18 +37,8 @@ fn bilinear_resize_and_its_gradient_match_the_definition() {
         let rv: Vec<f32> = (0..n * c * oh * ow)
             .map(|i| (i * 53 % 97) as f32 / 97.0 - 0.4)
             .collect();
-        let x =
-            Tensor::<4>::from_data(TensorData::new(xv.clone(), [n, c, h, w]), &d).require_grad();
-        let r = Tensor::<4>::from_data(TensorData::new(rv.clone(), [n, c, oh, ow]), &d);
-        let y = resize(x.clone(), [oh, ow]);
-        let grads = (y.clone() * r).sum().backward();
-        let got_y = y.into_data().try_to_vec::<f32>().expect("f32");
-        let got_dx = x
-            .grad(&grads)
-            .expect("x has a gradient")
-            .into_data()
-            .try_to_vec::<f32>()
-            .expect("f32");
+        let (got_y, got_dx) =
+            common::values_and_gradient(&xv, [n, c, h, w], &rv, |x| resize(x, [oh, ow]));
         let mut want_y = vec![0.0f32; n * c * oh * ow];
         let mut want_dx = vec![0.0f32; xv.len()];
         for plane in 0..n * c {

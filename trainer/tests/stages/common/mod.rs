@@ -125,3 +125,28 @@ fn capture_with(
     };
     run_capture(&mut r, &mut op, &config, dir, &mut |_| {}).expect("capture");
 }
+
+/// `op` applied on the training backend (autodiff) to `x` (`[n, c, h, w]` = `shape`), and the
+/// gradient of `Σ op(x) · r` with respect to `x`: the op's values and its vector-Jacobian
+/// product with `r`, as the backend computes them.
+pub fn values_and_gradient(
+    x: &[f32],
+    shape: [usize; 4],
+    r: &[f32],
+    op: impl Fn(burn::tensor::Tensor<4>) -> burn::tensor::Tensor<4>,
+) -> (Vec<f32>, Vec<f32>) {
+    use burn::tensor::{Device, Tensor, TensorData};
+    let d = Device::flex().autodiff();
+    let x = Tensor::<4>::from_data(TensorData::new(x.to_vec(), shape), &d).require_grad();
+    let y = op(x.clone());
+    let r = Tensor::<4>::from_data(TensorData::new(r.to_vec(), y.dims()), &d);
+    let grads = (y.clone() * r).sum().backward();
+    let values = y.into_data().try_to_vec::<f32>().expect("f32");
+    let dx = x
+        .grad(&grads)
+        .expect("x has a gradient")
+        .into_data()
+        .try_to_vec::<f32>()
+        .expect("f32");
+    (values, dx)
+}
