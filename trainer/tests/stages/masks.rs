@@ -13,9 +13,7 @@ use kreisel_hal::board::BoardLayout;
 use kreisel_hal::capture::{stop_dir, CaptureFolder};
 use kreisel_sim::objects::procedural_names;
 use kreisel_sim::rig::{SimRig, SimRigConfig};
-use kreisel_trainer::mask::capture::{load_background, load_stop};
 use kreisel_trainer::mask::morph::convex_hull_mask;
-use kreisel_trainer::mask::pipeline::{Masker, StopImages};
 use kreisel_trainer::mask::settings::ThresholdChoice;
 use kreisel_trainer::mask::*;
 use std::path::{Path, PathBuf};
@@ -306,65 +304,4 @@ fn operator_settings_contact_sheet_and_bad_folders() {
     let err =
         kreisel_trainer::error::chain(&mask_capture(&folder, &calibration, &settings).unwrap_err());
     assert!(err.contains("background"), "{err}");
-}
-
-/// CPU time of the calling thread, seconds (wall time lies on a shared machine).
-fn thread_cpu_s() -> f64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: clock_gettime writes into the timespec we own.
-    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
-    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
-}
-
-/// Throughput of one thread: `cargo test --release -p kreisel-trainer --test stages masks::
-/// throughput -- --ignored --nocapture`.
-#[test]
-#[ignore]
-fn throughput() {
-    let (_keep, dir) = captures_dir();
-    let root = dir.join("drill_1");
-    capture("drill_1", &root, 3, None);
-    let folder = CaptureFolder::open(&root).unwrap();
-    let calibration =
-        Calibration::load(&root.join("calibration").join("calibration.json")).unwrap();
-    let (masker, _) = Masker::new(
-        &calibration,
-        load_background(&folder).unwrap(),
-        folder.session.depth_scale_m,
-        &MaskSettings::default(),
-    )
-    .unwrap();
-    let stops: Vec<StopImages> = folder
-        .frames()
-        .unwrap()
-        .iter()
-        .map(|f| load_stop(f).unwrap())
-        .collect();
-    let rounds = 3;
-    let (mut rgbd_s, mut still_s) = (0.0, 0.0);
-    for _ in 0..rounds {
-        for s in &stops {
-            let t = thread_cpu_s();
-            let a = masker.analyse_rgbd(s).unwrap();
-            let m = masker.rgbd_mask(&a, 17.5);
-            let t1 = thread_cpu_s();
-            let st = masker.analyse_still(s, &a, &m).unwrap();
-            let _ = masker.still_mask(&st, 17.5);
-            let t2 = thread_cpu_s();
-            rgbd_s += t1 - t;
-            still_s += t2 - t1;
-        }
-    }
-    let n = (rounds * stops.len()) as f64;
-    println!(
-        "one thread, images decoded: SR300 640×480 mask {:.1} ms ({:.1} masks/s); \
-         still 1200×800 mask {:.1} ms ({:.1} masks/s)",
-        rgbd_s / n * 1e3,
-        n / rgbd_s,
-        still_s / n * 1e3,
-        n / still_s
-    );
 }
