@@ -1,7 +1,7 @@
 //! Object-model benchmark: masks per second (SR300 640×480 colour + depth, and the DSLR still)
 //! and alignment time per sequence pair, on a capture of the simulated rig.
 //!
-//! `cargo bench -p kreisel-trainer --bench model` (`-- --quick` for a smaller capture).
+//! `cargo bench --workspace --bench model` (`-- --quick` for a smaller capture).
 
 use kreisel_capture::calibration::format::Calibration;
 use kreisel_hal::capture::CaptureFolder;

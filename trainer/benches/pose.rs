@@ -2,7 +2,7 @@
 //! Kreisel's head (burn `flex`), and PyTorch training the same head on the same cached
 //! features in the same run (`tools/pose_torch_peer.py`), with the ratio.
 //!
-//! `cargo bench -p kreisel-trainer --bench pose -- --data DATASET --seg NETS --work DIR
+//! `cargo bench --workspace --bench pose -- --data DATASET --seg NETS --work DIR
 //! [--epochs N] [--input-px S] [--feature-level L] [--peer PYTHON] [--rebuild]`
 //!
 //! `DIR` receives the nets (`DIR/pose.onnx`, `pose_report.json`, the feature cache); with

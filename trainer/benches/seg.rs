@@ -2,7 +2,7 @@
 //! the mIoU after the budget, training images/s at the default input (320 × 240), peak memory,
 //! and `--from` growth by two objects against a full retrain.
 //!
-//! `cargo bench -p kreisel-trainer --bench seg -- [--minutes M] [--objects N] [--scenes S]
+//! `cargo bench --workspace --bench seg -- [--minutes M] [--objects N] [--scenes S]
 //! [--work DIR] [--grow] [--stops K] [--bin-exclude NAME,...] [--bins B]`
 //!
 //! Object models are built from simulated captures (2 sequences × `--stops` stops) into

@@ -1,7 +1,7 @@
 //! Where the segmentation net's training time goes on burn's CPU backend: forward + backward
 //! of each part at the default input (320 × 240, batch 8).
 //!
-//! `cargo bench -p kreisel-trainer --bench seg_ops`
+//! `cargo bench --workspace --bench seg_ops`
 
 use burn::tensor::{Device, Distribution, Tensor};
 use kreisel_models::onnx::InputSpec;

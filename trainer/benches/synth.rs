@@ -2,7 +2,7 @@
 //! alone and with PNG encoding, on one thread and on all cores, plus a whole `run_synth` to
 //! disk; object models built from simulated captures first.
 //!
-//! `cargo bench -p kreisel-trainer --bench synth` (`-- --quick` for smaller models and counts).
+//! `cargo bench --workspace --bench synth` (`-- --quick` for smaller models and counts).
 
 use kreisel_hal::fsutil::encode_png;
 use kreisel_models::classes::ClassList;
