@@ -223,6 +223,10 @@ struct EvalArgs {
     /// Keep instances apart that ICP put on the same object.
     #[arg(long)]
     icp_no_join: bool,
+    /// Keep the net's masks as they are (no completion from the refined poses; `miou` is
+    /// then `miou_net`).
+    #[arg(long)]
+    icp_no_complete: bool,
     #[command(flatten)]
     instances: kreisel_trainer::eval::InstanceFlags,
 }
@@ -1521,6 +1525,7 @@ fn eval(a: EvalArgs) -> Result<()> {
             hypotheses: a.icp_hypotheses,
             polish: !a.icp_no_polish,
             join_same_object: !a.icp_no_join,
+            complete_masks: !a.icp_no_complete,
             ..Default::default()
         }),
         depth_jump_m: a.instances.depth_jump_m().map_err(anyhow::Error::msg)?,

@@ -380,6 +380,11 @@ impl Components {
     pub fn map(&self) -> &[u32] {
         &self.map
     }
+
+    /// The map, for a later stage that adds pixels to its instances ([`crate::complete`]).
+    pub(crate) fn map_mut(&mut self) -> &mut [u32] {
+        &mut self.map
+    }
 }
 
 /// Depth readings that count: not 0 (no depth), not the sensor's saturated 65535, and in

@@ -184,6 +184,20 @@ impl Upsampler {
         })
     }
 
+    /// `class`'s probability (`probs` of [`softmax`] at the net's size) at the net pixel
+    /// nearest frame pixel `(fx, fy)`; 0 outside.
+    pub fn probability(&self, probs: &[f32], class: u8, fx: usize, fy: usize) -> f32 {
+        let nw = self.net.0 as usize;
+        let plane = nw * self.net.1 as usize;
+        if fx >= self.frame.0 as usize || fy >= self.frame.1 as usize {
+            return 0.0;
+        }
+        probs
+            .get(usize::from(class) * plane + self.y.nearest(fy) * nw + self.x.nearest(fx))
+            .copied()
+            .unwrap_or(0.0)
+    }
+
     /// Per instance of `map` (index + 1 per frame pixel, 0 none) of class `class_of[index]`:
     /// the mean over its pixels of that class's probability at the net pixel nearest each one
     /// (`probs` of [`softmax`] at the net's size). `sums` is scratch. A map of another size

@@ -11,6 +11,7 @@
 //! - [`instances`]: connected components per class, observed depth per instance;
 //! - [`pose`]: the pose net, the crop of an instance and its `camera_from_object`;
 //! - [`refine`]: ICP of the model points against the observed depth (optional);
+//! - [`complete`]: masks completed from the refined poses where the depth agrees (or is missing);
 //! - [`kdtree`]: nearest neighbours among 3-D points (kiddo);
 //! - [`perception`]: the whole pipeline, [`Perception::run`] → [`Detections`];
 //! - [`input`]: frames from image files (`CAMERA.json`) and capture folders;
@@ -19,6 +20,7 @@
 //! The binary `kreisel-perceive` runs it over image files and capture folders and measures
 //! each stage (`src/bin/kreisel-perceive.rs` documents its output files).
 
+pub mod complete;
 pub mod error;
 pub mod input;
 pub mod instances;

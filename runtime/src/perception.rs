@@ -18,6 +18,7 @@
 //! off: on these small convolutions its per-operator dispatch kept 1.15 cores busy and the
 //! segmentation no faster (BENCHMARKS.md, "Runtime").
 
+use crate::complete::{complete_masks, Masks, Splats};
 use crate::error::{Result, RuntimeError};
 use crate::instances::{median_depths, Component, Components, DepthCut, DepthRule};
 use crate::labels::{argmax, softmax, Upsampler};
@@ -224,9 +225,18 @@ pub struct Detection {
     /// ([`SAME_OBJECT_FRACTION`]); its pixels, box and depth are then those of all of them.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub joined_parts: u32,
+    /// Pixels the net called background that the refined pose's model covers where the
+    /// observed depth agrees or is missing, added to this instance ([`crate::complete`];
+    /// counted in `pixels`).
+    #[serde(default, skip_serializing_if = "is_zero_u64")]
+    pub completed_pixels: u64,
 }
 
 fn is_zero(n: &u32) -> bool {
+    *n == 0
+}
+
+fn is_zero_u64(n: &u64) -> bool {
     *n == 0
 }
 
@@ -263,6 +273,9 @@ pub struct StageTimes {
     /// ICP refinement of the poses (0 when not asked for).
     #[serde(default)]
     pub refine_ms: f64,
+    /// Masks completed from the refined poses (0 when not asked for).
+    #[serde(default)]
+    pub complete_ms: f64,
     pub total_ms: f64,
 }
 
@@ -278,6 +291,7 @@ impl StageTimes {
             m.instances_ms += t.instances_ms / n;
             m.pose_ms += t.pose_ms / n;
             m.refine_ms += t.refine_ms / n;
+            m.complete_ms += t.complete_ms / n;
             m.total_ms += t.total_ms / n;
         }
         m
@@ -307,6 +321,8 @@ struct FrameBuffers {
     resampler: Resampler,
     upsampler: Upsampler,
     labels: GrayImage,
+    /// The net's labels before [`crate::complete`] changed `labels` (only then filled).
+    net_labels: GrayImage,
 }
 
 /// The robot's perception: the nets and every buffer a frame needs.
@@ -327,6 +343,9 @@ pub struct Perception {
     pose: Vec<PoseSession>,
     /// Per class (index = id − 1): the pose net's model points, indexed for ICP.
     models: Vec<Option<ModelIndex>>,
+    splats: Splats,
+    /// The last frame's masks were completed from poses (`net_labels` holds the net's).
+    completed: bool,
 }
 
 impl Perception {
@@ -399,6 +418,8 @@ impl Perception {
             depth_scratch: Vec::new(),
             pose: Vec::new(),
             models: Vec::new(),
+            splats: Splats::default(),
+            completed: false,
         })
     }
 
@@ -438,9 +459,22 @@ impl Perception {
             .collect()
     }
 
-    /// The labels of the last frame (class id per pixel, the frame's size).
+    /// The labels of the last frame (class id per pixel, the frame's size), with the masks
+    /// completed from the refined poses when that was asked for ([`crate::complete`]).
     pub fn labels(&self) -> Option<&GrayImage> {
         self.frame.as_ref().map(|f| &f.labels)
+    }
+
+    /// The segmentation net's own labels of the last frame, before any completion from poses
+    /// (the same as [`Self::labels`] when none was asked for).
+    pub fn net_labels(&self) -> Option<&GrayImage> {
+        self.frame.as_ref().map(|f| {
+            if self.completed {
+                &f.net_labels
+            } else {
+                &f.labels
+            }
+        })
     }
 
     /// The last frame's instance map: per pixel the index + 1 of its instance in
@@ -452,6 +486,7 @@ impl Perception {
     /// Runs the pipeline on `frame`.
     pub fn run(&mut self, frame: &RgbdFrame, options: &RunOptions) -> Result<Detections> {
         let start = Instant::now();
+        self.completed = false;
         let (fw, fh) = frame.colour.dimensions();
         if fw == 0 || fh == 0 {
             return Err(RuntimeError::invalid(
@@ -504,6 +539,7 @@ impl Perception {
                 resampler: Resampler::new((fw, fh), (nw, nh)),
                 upsampler: Upsampler::new(self.seg.logits_size(), (fw, fh)),
                 labels: GrayImage::new(fw, fh),
+                net_labels: GrayImage::new(fw, fh),
             });
         }
         let Some(buffers) = self.frame.as_mut() else {
@@ -652,6 +688,37 @@ impl Perception {
             );
         }
         times.refine_ms = ms(t);
+        let t = Instant::now();
+        if let (Some(refine), Some(k), Some(rule)) = (
+            options.refine.as_ref(),
+            intrinsics.as_ref(),
+            rule.filter(|_| depth_fits),
+        ) {
+            if refine.complete_masks {
+                buffers.net_labels.clone_from(&buffers.labels);
+                self.completed = true;
+                let view = DepthView {
+                    depth: &frame.depth,
+                    scale_m: rule.scale_m,
+                    intrinsics: k,
+                };
+                let (upsampler, probs) = (&buffers.upsampler, &self.probs);
+                let probability =
+                    |c: u8, x: u32, y: u32| upsampler.probability(probs, c, x as usize, y as usize);
+                complete_masks(
+                    &self.models,
+                    &mut instances,
+                    Masks {
+                        labels: &mut buffers.labels,
+                        map: self.components.map_mut(),
+                        probability: &probability,
+                    },
+                    &view,
+                    &mut self.splats,
+                );
+            }
+        }
+        times.complete_ms = ms(t);
         times.total_ms = ms(start);
         Ok(Detections {
             width: fw,
@@ -738,6 +805,7 @@ fn detection(
         refinement: None,
         refinement_failure: None,
         joined_parts: 0,
+        completed_pixels: 0,
     }
 }
 

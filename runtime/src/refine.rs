@@ -65,6 +65,10 @@ pub struct RefineOptions {
     /// of one object the depth cut parted).
     #[serde(default = "polish_by_default")]
     pub join_same_object: bool,
+    /// Whether the masks of well-fitted instances are completed from their posed models
+    /// where the observed depth agrees or is missing ([`crate::complete`]).
+    #[serde(default = "polish_by_default")]
+    pub complete_masks: bool,
 }
 
 fn polish_by_default() -> bool {
@@ -79,6 +83,7 @@ impl Default for RefineOptions {
             iterations: 30,
             polish: true,
             join_same_object: true,
+            complete_masks: true,
         }
     }
 }
@@ -111,6 +116,8 @@ pub struct ModelIndex {
     axes: [Vector3<f64>; 3],
     index: PointIndex,
     diameter_m: f64,
+    /// Mean distance from a point to its nearest other point, metres.
+    spacing_m: f64,
 }
 
 impl std::fmt::Debug for ModelIndex {
@@ -157,10 +164,17 @@ impl ModelIndex {
                 .try_normalize(1e-12)
                 .unwrap_or_else(|| Vector3::ith(k, 1.0))
         });
+        let index = PointIndex::new(&pts);
+        let spacing_m = pts
+            .iter()
+            .filter_map(|p| index.nearest_k(p, 2).get(1).map(|&(_, d2)| d2.sqrt()))
+            .sum::<f64>()
+            / pts.len() as f64;
         Some(ModelIndex {
             centre: Point3::from(std::array::from_fn(|k| (lo[k] + hi[k]) / 2.0)),
             axes,
-            index: PointIndex::new(&pts),
+            index,
+            spacing_m,
             points: pts,
             normals,
             chroma: points
@@ -175,6 +189,17 @@ impl ModelIndex {
     /// The model points, object frame, metres.
     pub fn points(&self) -> &[Point3<f64>] {
         &self.points
+    }
+
+    /// The model points' normals (unit, object frame), one per point.
+    pub fn normals(&self) -> &[Vector3<f64>] {
+        &self.normals
+    }
+
+    /// Mean distance from a model point to its nearest other one, metres (0 for one point):
+    /// how densely the points sample the surface.
+    pub fn spacing_m(&self) -> f64 {
+        self.spacing_m
     }
 
     /// The model's diameter, metres.
@@ -224,7 +249,7 @@ pub struct DepthView<'a> {
 
 impl DepthView<'_> {
     /// Depth at pixel `(x, y)`, metres (`None`: no reading or outside).
-    fn at(&self, x: i64, y: i64) -> Option<f64> {
+    pub(crate) fn at(&self, x: i64, y: i64) -> Option<f64> {
         let (w, h) = self.depth.dimensions();
         if x < 0 || y < 0 || x >= i64::from(w) || y >= i64::from(h) {
             return None;
@@ -753,7 +778,7 @@ pub(crate) mod tests {
     }
 
     /// Depth image of the box under `pose` seen by `k` (ray casting against its 6 faces).
-    fn render_box(
+    pub(crate) fn render_box(
         k: &Intrinsics,
         size: [f64; 3],
         pose: &Pose,
@@ -817,7 +842,7 @@ pub(crate) mod tests {
         (depth, map, colour)
     }
 
-    fn camera() -> Intrinsics {
+    pub(crate) fn camera() -> Intrinsics {
         Intrinsics {
             width: 320,
             height: 240,

@@ -10,7 +10,8 @@
 //!
 //! | field | meaning |
 //! | --- | --- |
-//! | `miou`, `miou_informed` | mean IoU over the classes that occur (background included), full frame resolution |
+//! | `miou`, `miou_informed` | mean IoU over the classes that occur (background included), full frame resolution, of the runtime's labels: with ICP, the masks completed from the refined poses ([`kreisel_runtime::complete`]) |
+//! | `miou_net`, `per_class_iou_net` | the same of the segmentation net's own labels, before any completion from poses |
 //! | `per_class_iou`, `per_class_iou_informed` | class name → IoU |
 //! | `confusion` | true class name → predicted class name → share of the true class's pixels (uninformed; shares below 0.001 left out) |
 //! | `per_class` | class name → [`ClassFigures`]: IoU, visible instances, instance recall (a detection of the class with mask IoU ≥ 0.5), and the pose figures |
@@ -104,6 +105,9 @@ pub struct GroupFigures {
     pub classes: Vec<String>,
     pub miou: f64,
     pub miou_informed: f64,
+    /// `miou` of the net's own labels, before the completion from poses.
+    #[serde(default)]
+    pub miou_net: Option<f64>,
     pub instance_recall: Option<f64>,
     #[serde(flatten)]
     pub pose: PoseFigures,
@@ -118,8 +122,13 @@ pub struct EvalReport {
     pub objects: Vec<String>,
     pub miou: f64,
     pub miou_informed: f64,
+    /// `miou` of the segmentation net's own labels (before the completion from poses).
+    #[serde(default)]
+    pub miou_net: Option<f64>,
     pub per_class_iou: BTreeMap<String, f64>,
     pub per_class_iou_informed: BTreeMap<String, f64>,
+    #[serde(default)]
+    pub per_class_iou_net: BTreeMap<String, f64>,
     /// True class → predicted class → share of the true class's pixels (uninformed): what
     /// each class is taken for.
     #[serde(default)]
@@ -537,6 +546,7 @@ pub fn evaluate(
     let n = classes.len();
     let mut uninformed = Confusion::new(n);
     let mut informed = Confusion::new(n);
+    let mut net_only = Confusion::new(n);
     let mut tally: BTreeMap<u8, (usize, usize, usize)> = BTreeMap::new();
     // Per class: every detection's (score, matches an instance), for the average precision.
     let mut ranked: BTreeMap<u8, Vec<(f64, bool)>> = BTreeMap::new();
@@ -562,6 +572,10 @@ pub fn evaluate(
             .labels()
             .ok_or_else(|| TrainError::invalid("eval", "the runtime gave no labels"))?;
         uninformed.add(labels.as_raw(), bin.labels.as_raw());
+        let net_labels = perception
+            .net_labels()
+            .ok_or_else(|| TrainError::invalid("eval", "the runtime gave no labels"))?;
+        net_only.add(net_labels.as_raw(), bin.labels.as_raw());
         if i < examples {
             rows.push(example_row(
                 &bin,
@@ -771,6 +785,7 @@ pub fn evaluate(
                 classes: members.clone(),
                 miou: group_miou(&uninformed, &ids),
                 miou_informed: group_miou(&informed, &ids),
+                miou_net: Some(group_miou(&net_only, &ids)),
                 instance_recall: recall(found, total),
                 pose: group_poses.figures(with_icp),
             },
@@ -795,8 +810,10 @@ pub fn evaluate(
         objects: objects.iter().map(|o| o.name.clone()).collect(),
         miou: uninformed.miou(),
         miou_informed: informed.miou(),
+        miou_net: Some(net_only.miou()),
         per_class_iou: per(&uninformed),
         per_class_iou_informed: per(&informed),
+        per_class_iou_net: per(&net_only),
         confusion: classes
             .iter()
             .enumerate()

@@ -86,6 +86,9 @@ struct Nets {
     /// With `--icp`: keep instances apart that ICP put on the same object.
     #[arg(long)]
     icp_no_join: bool,
+    /// With `--icp`: keep the net's masks as they are (no completion from the refined poses).
+    #[arg(long)]
+    icp_no_complete: bool,
 }
 
 #[derive(Args)]
@@ -183,6 +186,7 @@ fn open(nets: &Nets) -> Result<(Perception, RunOptions)> {
         refine: nets.icp.then(|| RefineOptions {
             hypotheses: nets.icp_hypotheses,
             join_same_object: !nets.icp_no_join,
+            complete_masks: !nets.icp_no_complete,
             ..RefineOptions::default()
         }),
     };
