@@ -10,7 +10,8 @@
 //!
 //! | field | meaning |
 //! | --- | --- |
-//! | `miou`, `miou_informed` | mean IoU over the classes that occur (background included), full frame resolution, of the runtime's labels: with ICP, the masks completed from the refined poses ([`kreisel_runtime::complete`]) |
+//! | `miou` | mean IoU over the classes that occur (background included), full frame resolution, of the runtime's labels: with ICP, the masks completed from the refined poses ([`kreisel_runtime::complete`]) |
+//! | `miou_informed` | the same of a second run told the scene's classes, without poses (so the net's own labels, argmax over the present classes) |
 //! | `miou_net`, `per_class_iou_net` | the same of the segmentation net's own labels, before any completion from poses |
 //! | `per_class_iou`, `per_class_iou_informed` | class name → IoU |
 //! | `confusion` | true class name → predicted class name → share of the true class's pixels (uninformed; shares below 0.001 left out) |
