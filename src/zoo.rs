@@ -16,7 +16,8 @@
 //!
 //! The work (captures, object models, datasets, checkpoints) stays in `W` (default: the
 //! system's temporary folder), so a killed run resumes there and the zoo folder only ever holds
-//! complete nets: `card.json` is written last.
+//! complete nets: `card.json` is written last. A run that found earlier work in `W` says so
+//! (`resumed` in the card): its stage times are then its own, not the whole work's.
 //!
 //! The card records what made the nets (objects, seed, sizes, the command), how long each stage
 //! took, the nets' figures on the bin scenes, and each file's size and sha256; [`load_zoo`]
@@ -97,6 +98,10 @@ pub struct ZooCard {
     pub stages: Vec<Stage>,
     /// Sum of the stages' seconds.
     pub total_seconds: f64,
+    /// The work folder held an earlier run's work, and this run went on from it: the stages'
+    /// seconds are this run's alone, not what the whole work cost.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub resumed: bool,
     /// Logical cores of the machine that made them.
     pub cores: usize,
     /// `kreisel eval` of the nets on [`CARD_BINS`] fresh bin scenes holding the known objects
@@ -164,8 +169,15 @@ pub fn make_zoo(o: &ZooOptions, say: &mut dyn FnMut(&str)) -> Result<MadeZoo> {
     }
     let capture = CaptureSizes::of(o.quick);
     let sizes = LearnSizes::zoo(o.quick);
+    let resumed = std::fs::read_dir(&o.work).is_ok_and(|mut d| d.next().is_some());
     std::fs::create_dir_all(&o.work).with_context(|| format!("create {}", o.work.display()))?;
     let mut stages = Stages::new(say);
+    if resumed {
+        stages.note(&format!(
+            "{}: an earlier run's work is there and is gone on from; the card's timings will be              this run's alone (remove the folder, or pass another --work, to time the whole)",
+            o.work.display()
+        ));
+    }
 
     let t = Instant::now();
     let calibration = calibrate(&o.work.join("calibration"), o.seed, &capture)?;
@@ -237,6 +249,7 @@ pub fn make_zoo(o: &ZooOptions, say: &mut dyn FnMut(&str)) -> Result<MadeZoo> {
         sizes,
         stages: stages.done,
         total_seconds,
+        resumed,
         cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
         eval,
         files,
@@ -316,11 +329,16 @@ pub fn card_markdown(c: &ZooCard) -> String {
     let mut s = String::new();
     s.push_str("# Kreisel default nets (zoo)\n\n");
     s.push_str(&format!(
-        "Made by `{}`{} on {} logical cores in {:.0} s. `card.json` holds everything below.\n\n",
+        "Made by `{}`{} on {} logical cores in {:.0} s{}. `card.json` holds everything below.\n\n",
         c.command,
         if c.quick { " (quick sizes)" } else { "" },
         c.cores,
-        c.total_seconds
+        c.total_seconds,
+        if c.resumed {
+            " (resumed from an earlier run's work: the times are this run's alone)"
+        } else {
+            ""
+        }
     ));
     s.push_str(&format!(
         "**Objects** (class ids 1…): {}. Captured on the simulated rig ({} placements × {} \

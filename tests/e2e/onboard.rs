@@ -48,8 +48,9 @@ fn zoo() -> &'static (PathBuf, Vec<PathBuf>) {
 }
 
 /// The card's command reproduces its nets bit for bit: the same command again gives
-/// byte-identical ONNX files and identical figures (the full-size command, 22 minutes, was
-/// checked the same way: `BENCHMARKS.md` "Demo"). An existing zoo is not overwritten.
+/// byte-identical ONNX files and identical figures (the full-size command, 9 minutes, was
+/// checked the same way: `BENCHMARKS.md` "Zoo"). An existing zoo is not overwritten; a run
+/// that goes on from an earlier run's work folder says so in its card.
 #[test]
 fn the_zoo_command_reproduces_its_nets() {
     let (a, _) = zoo();
@@ -80,6 +81,28 @@ fn the_zoo_command_reproduces_its_nets() {
         tmp.path().join("again/zoo").to_str().unwrap(),
     ]);
     assert!(again.contains("card.json"), "{again}");
+    // Made again from the same work folder, the run goes on from the finished work: the same
+    // nets, and a card that says its times are that run's alone.
+    assert!(!a.resumed && !b.resumed);
+    let resumed_zoo = tmp.path().join("again/zoo_resumed");
+    run_ok(&[
+        "zoo",
+        "make",
+        "--quick",
+        "--known",
+        "spray_bottle,paper_roll",
+        "--out",
+        resumed_zoo.to_str().unwrap(),
+        "--work",
+        tmp.path().join("again/work").to_str().unwrap(),
+    ]);
+    let c = kreisel::zoo::load_zoo(&resumed_zoo).unwrap().card;
+    assert!(c.resumed);
+    for n in ["seg.onnx", "pose.onnx"] {
+        assert_eq!(sha(&c, n), sha(&b, n), "{n}");
+    }
+    let md = std::fs::read_to_string(resumed_zoo.join("CARD.md")).unwrap();
+    assert!(md.contains("resumed from an earlier run's work"), "{md}");
 }
 
 /// A quick simulated capture of `object` into `dir` (as the rig does it).
