@@ -22,6 +22,16 @@ fn make_zoo(root: &Path) -> (PathBuf, Vec<PathBuf>) {
         std::fs::remove_dir_all(root).unwrap();
     }
     let (zoo, work) = (root.join("zoo"), root.join("work"));
+    zoo_make(&zoo, &work);
+    let models = ["spray_bottle", "paper_roll"]
+        .iter()
+        .map(|n| work.join("models").join(n))
+        .collect();
+    (zoo, models)
+}
+
+/// `kreisel zoo make --quick` of spray_bottle and paper_roll into `zoo`, working in `work`.
+fn zoo_make(zoo: &Path, work: &Path) {
     run_ok(&[
         "zoo",
         "make",
@@ -33,11 +43,6 @@ fn make_zoo(root: &Path) -> (PathBuf, Vec<PathBuf>) {
         "--work",
         work.to_str().unwrap(),
     ]);
-    let models = ["spray_bottle", "paper_roll"]
-        .iter()
-        .map(|n| work.join("models").join(n))
-        .collect();
-    (zoo, models)
 }
 
 /// The quick zoo, made once for this file's tests (under cargo's temporary folder for
@@ -85,17 +90,7 @@ fn the_zoo_command_reproduces_its_nets() {
     // nets, and a card that says its times are that run's alone.
     assert!(!a.resumed && !b.resumed);
     let resumed_zoo = tmp.path().join("again/zoo_resumed");
-    run_ok(&[
-        "zoo",
-        "make",
-        "--quick",
-        "--known",
-        "spray_bottle,paper_roll",
-        "--out",
-        resumed_zoo.to_str().unwrap(),
-        "--work",
-        tmp.path().join("again/work").to_str().unwrap(),
-    ]);
+    zoo_make(&resumed_zoo, &tmp.path().join("again/work"));
     let c = kreisel::zoo::load_zoo(&resumed_zoo).unwrap().card;
     assert!(c.resumed);
     for n in ["seg.onnx", "pose.onnx"] {
