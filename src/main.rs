@@ -208,7 +208,8 @@ struct EvalArgs {
     #[arg(long)]
     out: PathBuf,
     /// Also write the first N scenes as `DIR/scenes/scene_NNN/{rgb.png, depth.png,
-    /// camera.json, truth_labels.png}` (inputs of `kreisel-perceive image`).
+    /// camera.json, truth_labels.png}` (inputs of `kreisel-perceive image`), with the
+    /// runtime's labels beside them (`labels.png`, and the net's own `net_labels.png`).
     #[arg(long, default_value_t = 0)]
     save_frames: usize,
     /// Rotations spread over SO(3) the ICP starts from besides the net's pose (`*_icp`).
@@ -223,8 +224,8 @@ struct EvalArgs {
     /// Keep instances apart that ICP put on the same object.
     #[arg(long)]
     icp_no_join: bool,
-    /// Keep the net's masks as they are (no completion from the refined poses; `miou` is
-    /// then `miou_net`).
+    /// No completion of the masks from the refined poses (the labels as the depth edges left
+    /// them; with `--edge-band-px 0` too, `miou` is `miou_net`).
     #[arg(long)]
     icp_no_complete: bool,
     #[command(flatten)]
@@ -1530,6 +1531,7 @@ fn eval(a: EvalArgs) -> Result<()> {
         }),
         depth_jump_m: a.instances.depth_jump_m().map_err(anyhow::Error::msg)?,
         fragment_pixels: a.instances.fragment_pixels,
+        edge_band_px: a.instances.edge_band_px,
     };
     let (report, sheet) =
         kreisel_trainer::eval::evaluate(&a.models, &objects, &options, &mut |i, _| {
@@ -1559,6 +1561,16 @@ fn eval(a: EvalArgs) -> Result<()> {
             fmt_opt(c.average_precision),
             fmt_opt(c.instance_recall_score_half),
             c.false_detections_score_half
+        );
+    }
+    for (name, l) in report
+        .iou_losses
+        .iter()
+        .filter(|(n, _)| n.as_str() != "background")
+    {
+        println!(
+            "  {name:<14} IoU lost to: false positives at the edge {:.3}, farther {:.3}; false negatives at the edge {:.3}, farther {:.3}",
+            l.fp_near, l.fp_far, l.fn_near, l.fn_far
         );
     }
     if let Some(map) = report.mean_average_precision {

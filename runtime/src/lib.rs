@@ -8,6 +8,7 @@
 //! - [`net`]: a network file loaded into tract, checked against the `kreisel-models` contract;
 //! - [`resample`]: the colour frame scaled and normalised into the input tensor;
 //! - [`labels`]: argmax (uninformed or informed) and labels at the frame's size;
+//! - [`snap`]: label edges snapped to the depth edges;
 //! - [`instances`]: connected components per class, observed depth per instance;
 //! - [`pose`]: the pose net, the crop of an instance and its `camera_from_object`;
 //! - [`refine`]: ICP of the model points against the observed depth (optional);
@@ -32,6 +33,7 @@ pub mod perception;
 pub mod pose;
 pub mod refine;
 pub mod resample;
+pub mod snap;
 
 pub use error::{Result, RuntimeError};
 pub use perception::{Detection, Detections, Perception, PoseStatus, RunOptions, StageTimes};

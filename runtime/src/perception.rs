@@ -28,6 +28,7 @@ use crate::refine::{
     observed_points, refine, DepthView, ModelIndex, NoFit, Observed, RefineOptions, Refined,
 };
 use crate::resample::Resampler;
+use crate::snap::{EdgeSnap, DEFAULT_EDGE_BAND_PX};
 use image::GrayImage;
 use kreisel_hal::frame::RgbdFrame;
 use serde::{Deserialize, Serialize};
@@ -54,6 +55,10 @@ pub struct RunOptions {
     /// Parts of that cut under this many pixels join the part beside them (default
     /// [`DEFAULT_FRAGMENT_PIXELS`]).
     pub fragment_pixels: Option<u64>,
+    /// Object pixels within this many pixels of a label edge are checked against the depth
+    /// edges ([`crate::snap`], with the depth jump above; default
+    /// [`crate::snap::DEFAULT_EDGE_BAND_PX`], 0: the net's labels as they are).
+    pub edge_band_px: Option<u32>,
     /// Class ids to pose (`None`: every class the pose net knows).
     pub pose_classes: Option<Vec<u8>>,
     /// Pose at most this many instances, the largest first (`None`: all).
@@ -88,6 +93,10 @@ pub struct InstanceFlags {
     /// Parts of a depth cut under this many pixels join the part beside them (default 1000).
     #[arg(long)]
     pub fragment_pixels: Option<u64>,
+    /// Object pixels within this many pixels of a label edge are checked against the depth
+    /// edges (default 20; 0: the net's labels as they are; off with `--no-depth-cut`).
+    #[arg(long)]
+    pub edge_band_px: Option<u32>,
 }
 
 impl InstanceFlags {
@@ -266,7 +275,8 @@ pub struct StageTimes {
     pub segmentation_ms: f64,
     /// Argmax and labels at the frame's size.
     pub labels_ms: f64,
-    /// Connected components and depth per instance.
+    /// Label edges snapped to the depth ([`crate::snap`]), connected components and depth per
+    /// instance.
     pub instances_ms: f64,
     /// The pose network and the 6D poses.
     pub pose_ms: f64,
@@ -310,6 +320,9 @@ pub struct Detections {
     pub instances: Vec<Detection>,
     /// Frame pixels whose label came from interpolated logits (class boundaries).
     pub boundary_pixels: usize,
+    /// Frame pixels whose label the depth edges changed ([`crate::snap`]).
+    #[serde(default)]
+    pub snapped_pixels: u64,
     /// Problems with the frame that did not stop it (no depth, intrinsics of another size).
     pub warnings: Vec<String>,
     pub times: StageTimes,
@@ -344,7 +357,9 @@ pub struct Perception {
     /// Per class (index = id − 1): the pose net's model points, indexed for ICP.
     models: Vec<Option<ModelIndex>>,
     splats: Splats,
-    /// The last frame's masks were completed from poses (`net_labels` holds the net's).
+    snap: EdgeSnap,
+    /// The last frame's labels were changed after the net (edges snapped to the depth, masks
+    /// completed from poses): `net_labels` holds the net's.
     completed: bool,
 }
 
@@ -419,6 +434,7 @@ impl Perception {
             pose: Vec::new(),
             models: Vec::new(),
             splats: Splats::default(),
+            snap: EdgeSnap::default(),
             completed: false,
         })
     }
@@ -459,14 +475,15 @@ impl Perception {
             .collect()
     }
 
-    /// The labels of the last frame (class id per pixel, the frame's size), with the masks
-    /// completed from the refined poses when that was asked for ([`crate::complete`]).
+    /// The labels of the last frame (class id per pixel, the frame's size), with their edges
+    /// snapped to the depth ([`crate::snap`]) and the masks completed from the refined poses
+    /// when that was asked for ([`crate::complete`]).
     pub fn labels(&self) -> Option<&GrayImage> {
         self.frame.as_ref().map(|f| &f.labels)
     }
 
-    /// The segmentation net's own labels of the last frame, before any completion from poses
-    /// (the same as [`Self::labels`] when none was asked for).
+    /// The segmentation net's own labels of the last frame, before the depth and the poses
+    /// changed them (the same as [`Self::labels`] when nothing did).
     pub fn net_labels(&self) -> Option<&GrayImage> {
         self.frame.as_ref().map(|f| {
             if self.completed {
@@ -604,6 +621,20 @@ impl Perception {
                 jump_m,
                 fragment_pixels: options.fragment_pixels.unwrap_or(DEFAULT_FRAGMENT_PIXELS),
             });
+        let band = options.edge_band_px.unwrap_or(DEFAULT_EDGE_BAND_PX);
+        let mut snapped_pixels = 0;
+        if let Some(cut) = cut.as_ref().filter(|c| c.jump_m.is_finite() && band > 0) {
+            buffers.net_labels.clone_from(&buffers.labels);
+            self.completed = true;
+            snapped_pixels = self.snap.run(
+                &mut buffers.labels,
+                fw as usize,
+                cut.raw,
+                cut.rule,
+                cut.jump_m,
+                band,
+            );
+        }
         let found = self
             .components
             .find(buffers.labels.as_raw(), fw, fh, min_pixels, cut);
@@ -695,8 +726,10 @@ impl Perception {
             rule.filter(|_| depth_fits),
         ) {
             if refine.complete_masks {
-                buffers.net_labels.clone_from(&buffers.labels);
-                self.completed = true;
+                if !self.completed {
+                    buffers.net_labels.clone_from(&buffers.labels);
+                    self.completed = true;
+                }
                 let view = DepthView {
                     depth: &frame.depth,
                     scale_m: rule.scale_m,
@@ -727,6 +760,7 @@ impl Perception {
             present,
             instances,
             boundary_pixels: boundary,
+            snapped_pixels,
             warnings,
             times,
         })

@@ -131,3 +131,72 @@ fn depth_edges_part_heaped_instances_of_one_class() {
         "a 1-m jump cuts nothing: {looser} against {plain}"
     );
 }
+
+/// The runtime snaps the net's label edges to the depth edges (`runtime/src/snap.rs`): on
+/// fresh bin scenes, with the shipped nets and no ICP (so nothing else changes the labels), the
+/// snapped labels score higher than the net's own, the share of the objects' unions lost to
+/// false positives at their edges falls, and with the band at 0 the labels are the net's.
+#[test]
+fn depth_edges_mend_the_nets_swollen_masks() {
+    let zoo = load_zoo(&shipped_zoo()).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let eval = |name: &str, extra: &[&str]| {
+        let out = tmp.path().join(name);
+        let objects = zoo.card.known.join(",");
+        let models = shipped_zoo();
+        let mut args = vec![
+            "eval",
+            "--models",
+            models.to_str().unwrap(),
+            "--objects",
+            &objects,
+            "--bins",
+            "4",
+            "--seed",
+            "777",
+            "--no-icp",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        run_ok(&args);
+        json(&out.join("eval.json"))
+    };
+    let edge_fp = |e: &serde_json::Value, key: &str| -> f64 {
+        let losses = e[key].as_object().unwrap();
+        let objects: Vec<_> = losses.iter().filter(|(c, _)| *c != "background").collect();
+        for (class, l) in &objects {
+            let sum: f64 = ["iou", "fp_near", "fp_far", "fn_near", "fn_far"]
+                .iter()
+                .map(|k| l[*k].as_f64().unwrap())
+                .sum();
+            assert!((sum - 1.0).abs() < 1e-9, "{class}: the shares sum to {sum}");
+        }
+        objects
+            .iter()
+            .map(|(_, l)| l["fp_near"].as_f64().unwrap())
+            .sum::<f64>()
+            / objects.len() as f64
+    };
+    let snapped = eval("snapped", &[]);
+    let (miou, net) = (
+        snapped["miou"].as_f64().unwrap(),
+        snapped["miou_net"].as_f64().unwrap(),
+    );
+    // Measured on 20 scenes of another seed: 0.779 → 0.81 (BENCHMARKS.md, "Runtime").
+    assert!(miou >= net + 0.01, "mIoU {miou} snapped, {net} the net's");
+    let (after, before) = (
+        edge_fp(&snapped, "iou_losses"),
+        edge_fp(&snapped, "iou_losses_net"),
+    );
+    assert!(
+        after < before,
+        "false positives at the edges: {after} snapped, {before} before"
+    );
+    let off = eval("off", &["--edge-band-px", "0"]);
+    assert_eq!(off["miou"], off["miou_net"]);
+    assert_eq!(
+        off["miou_net"], snapped["miou_net"],
+        "the net's own labels are the same"
+    );
+}

@@ -194,6 +194,7 @@ fn main() {
         refine: None,
         depth_jump_m: None,
         fragment_pixels: None,
+        edge_band_px: None,
     };
     let (eval, sheet) = evaluate(&nets, &objects, &options, &mut |_, _| {}).expect("bin scenes");
     if let Some(sheet) = sheet {

@@ -10,11 +10,12 @@
 //!
 //! | field | meaning |
 //! | --- | --- |
-//! | `miou` | mean IoU over the classes that occur (background included), full frame resolution, of the runtime's labels: with ICP, the masks completed from the refined poses ([`kreisel_runtime::complete`]) |
+//! | `miou` | mean IoU over the classes that occur (background included), full frame resolution, of the runtime's labels: their edges snapped to the depth edges ([`kreisel_runtime::snap`]) and, with ICP, the masks completed from the refined poses ([`kreisel_runtime::complete`]) |
 //! | `miou_informed` | the same of a second run told the scene's classes, without poses (so the net's own labels, argmax over the present classes) |
-//! | `miou_net`, `per_class_iou_net` | the same of the segmentation net's own labels, before any completion from poses |
+//! | `miou_net`, `per_class_iou_net` | the same of the segmentation net's own labels, before the runtime snapped their edges to the depth ([`kreisel_runtime::snap`]) and completed them from poses |
 //! | `per_class_iou`, `per_class_iou_informed` | class name → IoU |
 //! | `confusion` | true class name → predicted class name → share of the true class's pixels (uninformed; shares below 0.001 left out) |
+//! | `iou_losses`, `iou_losses_net` | class name → where its IoU is lost ([`IouLoss`], of the runtime's labels and of the net's own): shares of the class's union of truth and prediction that are false positives within [`BOUNDARY_BAND_PX`] of its true pixels (`fp_near`: past the object's edge) or farther (`fp_far`: specks, other objects), and false negatives within the band of its predicted pixels (`fn_near`: short of the edge) or farther (`fn_far`: parts and objects missed); with `iou` they sum to 1 |
 //! | `per_class` | class name → [`ClassFigures`]: IoU, visible instances, instance recall (a detection of the class with mask IoU ≥ 0.5), and the pose figures |
 //! | `overall` | the pose figures over every class |
 //! | `groups` | named sets of classes (e.g. `known` / `new`) → their mIoU and pose figures |
@@ -38,7 +39,7 @@
 
 use crate::error::{Result, TrainError};
 use crate::synth::background::{render_bin_frame, BinFrame};
-use crate::train::metrics::Confusion;
+use crate::train::metrics::{Confusion, IouLoss, IouLosses, BOUNDARY_BAND_PX};
 use image::RgbImage;
 use kreisel_hal::geometry::Pose;
 use kreisel_runtime::overlay::{class_colour, overlay};
@@ -106,7 +107,7 @@ pub struct GroupFigures {
     pub classes: Vec<String>,
     pub miou: f64,
     pub miou_informed: f64,
-    /// `miou` of the net's own labels, before the completion from poses.
+    /// `miou` of the net's own labels, before the depth edges and the poses changed them.
     #[serde(default)]
     pub miou_net: Option<f64>,
     pub instance_recall: Option<f64>,
@@ -123,7 +124,8 @@ pub struct EvalReport {
     pub objects: Vec<String>,
     pub miou: f64,
     pub miou_informed: f64,
-    /// `miou` of the segmentation net's own labels (before the completion from poses).
+    /// `miou` of the segmentation net's own labels (before the depth edges and the poses
+    /// changed them).
     #[serde(default)]
     pub miou_net: Option<f64>,
     pub per_class_iou: BTreeMap<String, f64>,
@@ -134,6 +136,12 @@ pub struct EvalReport {
     /// each class is taken for.
     #[serde(default)]
     pub confusion: BTreeMap<String, BTreeMap<String, f64>>,
+    /// Class name → where its IoU is lost (uninformed, the runtime's labels).
+    #[serde(default)]
+    pub iou_losses: BTreeMap<String, IouLoss>,
+    /// The same of the segmentation net's own labels.
+    #[serde(default)]
+    pub iou_losses_net: BTreeMap<String, IouLoss>,
     pub per_class: BTreeMap<String, ClassFigures>,
     /// Mean of the classes' `average_precision`.
     #[serde(default)]
@@ -418,6 +426,8 @@ pub struct EvalOptions {
     pub depth_jump_m: Option<f64>,
     /// [`RunOptions::fragment_pixels`] (`None`: the runtime's default).
     pub fragment_pixels: Option<u64>,
+    /// [`RunOptions::edge_band_px`] (`None`: the runtime's default).
+    pub edge_band_px: Option<u32>,
 }
 
 /// Per class name: `sim_from_model` from the nets' `pose_net.json` (empty without one).
@@ -548,6 +558,8 @@ pub fn evaluate(
     let mut uninformed = Confusion::new(n);
     let mut informed = Confusion::new(n);
     let mut net_only = Confusion::new(n);
+    let mut losses = IouLosses::new(n, BOUNDARY_BAND_PX);
+    let mut losses_net = IouLosses::new(n, BOUNDARY_BAND_PX);
     let mut tally: BTreeMap<u8, (usize, usize, usize)> = BTreeMap::new();
     // Per class: every detection's (score, matches an instance), for the average precision.
     let mut ranked: BTreeMap<u8, Vec<(f64, bool)>> = BTreeMap::new();
@@ -566,17 +578,28 @@ pub fn evaluate(
             refine: options.refine,
             depth_jump_m: options.depth_jump_m,
             fragment_pixels: options.fragment_pixels,
+            edge_band_px: options.edge_band_px,
             ..RunOptions::default()
         };
         let d = perception.run(&bin.frame, &run_options)?;
         let labels = perception
             .labels()
             .ok_or_else(|| TrainError::invalid("eval", "the runtime gave no labels"))?;
+        let width = bin.labels.width() as usize;
         uninformed.add(labels.as_raw(), bin.labels.as_raw());
+        losses.add(labels.as_raw(), bin.labels.as_raw(), width);
         let net_labels = perception
             .net_labels()
             .ok_or_else(|| TrainError::invalid("eval", "the runtime gave no labels"))?;
         net_only.add(net_labels.as_raw(), bin.labels.as_raw());
+        losses_net.add(net_labels.as_raw(), bin.labels.as_raw(), width);
+        if let Some((dir, n)) = &options.save_frames {
+            if i < *n {
+                let dir = dir.join(format!("scene_{i:03}"));
+                kreisel_hal::fsutil::write_png_atomic(&dir.join("labels.png"), labels)?;
+                kreisel_hal::fsutil::write_png_atomic(&dir.join("net_labels.png"), net_labels)?;
+            }
+        }
         if i < examples {
             rows.push(example_row(
                 &bin,
@@ -707,6 +730,9 @@ pub fn evaluate(
         present.dedup();
         let options = RunOptions {
             present: Some(present),
+            depth_jump_m: options.depth_jump_m,
+            fragment_pixels: options.fragment_pixels,
+            edge_band_px: options.edge_band_px,
             ..RunOptions::default()
         };
         perception.run(&bin.frame, &options)?;
@@ -722,6 +748,13 @@ pub fn evaluate(
             .iter()
             .enumerate()
             .filter_map(|(i, name)| c.iou(i).map(|v| (name.clone(), v)))
+            .collect()
+    };
+    let per_loss = |l: &IouLosses| -> BTreeMap<String, IouLoss> {
+        classes
+            .iter()
+            .enumerate()
+            .filter_map(|(i, name)| l.loss(i).map(|v| (name.clone(), v)))
             .collect()
     };
     let recall = |found: usize, total: usize| (total > 0).then(|| found as f64 / total as f64);
@@ -829,6 +862,8 @@ pub fn evaluate(
                 Some((name.clone(), row))
             })
             .collect(),
+        iou_losses: per_loss(&losses),
+        iou_losses_net: per_loss(&losses_net),
         mean_average_precision: mean_of(per_class.values().map(|c| c.average_precision)),
         mean_average_precision_icp: mean_of(per_class.values().map(|c| c.average_precision_icp)),
         per_class,

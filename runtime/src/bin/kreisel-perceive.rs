@@ -20,8 +20,10 @@
 //!   `--icp` its `refinement` (the net's pose before ICP, the fit: `rms_mm`,
 //!   `inlier_fraction`, `free_space_fraction`) or, where ICP found no fit, `refinement_failure`
 //!   (why, in words: the pose is then the net's alone and seldom to be trusted) and, where instances that ICP put on the same
-//!   object were joined into this one, `joined_parts` (their number); `warnings`; `times` (ms
-//!   per stage);
+//!   object were joined into this one, `joined_parts` (their number), and with `--icp`
+//!   `completed_pixels` (pixels its refined pose added, `kreisel_runtime::complete`);
+//!   `snapped_pixels` (pixels whose label the depth edges changed, `kreisel_runtime::snap`;
+//!   their time is part of `times.instances_ms`); `warnings`; `times` (ms per stage);
 //! - `labels.png`: 8-bit class ids at the frame's size (0 = background);
 //! - `overlay.png`: the frame with the instances tinted, boxed and named.
 //!
@@ -181,6 +183,7 @@ fn open(nets: &Nets) -> Result<(Perception, RunOptions)> {
         min_pixels: nets.min_pixels,
         depth_jump_m: nets.instances.depth_jump_m().map_err(anyhow::Error::msg)?,
         fragment_pixels: nets.instances.fragment_pixels,
+        edge_band_px: nets.instances.edge_band_px,
         pose_classes,
         max_poses: nets.max_poses,
         refine: nets.icp.then(|| RefineOptions {

@@ -99,6 +99,163 @@ impl Confusion {
     }
 }
 
+/// Where each class's IoU is lost: its false positives and false negatives split by whether
+/// they lie within [`BOUNDARY_BAND_PX`] pixels (chessboard distance) of the other mask — for
+/// a false positive, of the class's true pixels (a mask reaching past the object's edge); for
+/// a false negative, of the class's predicted pixels (an edge falling short) — or farther
+/// (specks and whole parts or objects missed). Over a class's union of truth and prediction,
+/// `IoU + fp_near + fp_far + fn_near + fn_far = 1`.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct IouLosses {
+    /// Per class: true positives, false positives near / far, false negatives near / far.
+    counts: Vec<[u64; 5]>,
+    band: usize,
+    scratch: Vec<u8>,
+    near: Vec<u8>,
+}
+
+/// The band around a mask, in frame pixels, inside which an error counts as the mask's edge
+/// ([`IouLosses`]): one output pixel of the segmentation net at 640 × 480 (its logits are
+/// 1/4 of a 320 × 240 input).
+pub const BOUNDARY_BAND_PX: usize = 8;
+
+/// A class's IoU and where the rest of its union went ([`IouLosses`]), as shares of the union.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct IouLoss {
+    pub iou: f64,
+    /// Predicted pixels of the class within the band of its true pixels.
+    pub fp_near: f64,
+    /// Predicted pixels of the class farther from every true pixel of it.
+    pub fp_far: f64,
+    /// True pixels of the class within the band of its predicted pixels.
+    pub fn_near: f64,
+    /// True pixels of the class farther from every predicted pixel of it.
+    pub fn_far: f64,
+}
+
+impl IouLosses {
+    pub fn new(classes: usize, band: usize) -> Self {
+        Self {
+            counts: vec![[0; 5]; classes],
+            band,
+            scratch: Vec::new(),
+            near: Vec::new(),
+        }
+    }
+
+    /// Adds one `width`-wide image (`IGNORE_ID` truth pixels are skipped).
+    pub fn add(&mut self, predicted: &[u8], truth: &[u8], width: usize) {
+        if width == 0 || predicted.len() != truth.len() {
+            return;
+        }
+        for c in 0..self.counts.len() {
+            let c8 = c as u8;
+            if !truth.contains(&c8) && !predicted.contains(&c8) {
+                continue;
+            }
+            dilate(
+                truth,
+                c8,
+                width,
+                self.band,
+                &mut self.scratch,
+                &mut self.near,
+            );
+            let mut k = self.counts[c];
+            for ((&p, &t), &near_truth) in predicted.iter().zip(truth).zip(&self.near) {
+                if t == IGNORE_ID {
+                    continue;
+                }
+                match (p == c8, t == c8) {
+                    (true, true) => k[0] += 1,
+                    (true, false) => k[if near_truth == 1 { 1 } else { 2 }] += 1,
+                    _ => {}
+                }
+            }
+            dilate(
+                predicted,
+                c8,
+                width,
+                self.band,
+                &mut self.scratch,
+                &mut self.near,
+            );
+            for ((&p, &t), &near_pred) in predicted.iter().zip(truth).zip(&self.near) {
+                if t == c8 && p != c8 {
+                    k[if near_pred == 1 { 3 } else { 4 }] += 1;
+                }
+            }
+            self.counts[c] = k;
+        }
+    }
+
+    /// Class `c`'s shares (`None`: the class was neither true nor predicted anywhere).
+    pub fn loss(&self, c: usize) -> Option<IouLoss> {
+        let k = self.counts.get(c)?;
+        let union: u64 = k.iter().sum();
+        let share = |i: usize| k[i] as f64 / union as f64;
+        (union > 0).then(|| IouLoss {
+            iou: share(0),
+            fp_near: share(1),
+            fp_far: share(2),
+            fn_near: share(3),
+            fn_far: share(4),
+        })
+    }
+}
+
+/// `out[i]` = 1 where a pixel of `class` lies within `band` pixels (chessboard distance) of
+/// pixel `i` in `labels` (`width` wide), else 0: a square dilation, separable, by running
+/// counts.
+fn dilate(
+    labels: &[u8],
+    class: u8,
+    width: usize,
+    band: usize,
+    row: &mut Vec<u8>,
+    out: &mut Vec<u8>,
+) {
+    let height = labels.len() / width;
+    row.clear();
+    row.resize(labels.len(), 0);
+    out.clear();
+    out.resize(labels.len(), 0);
+    // Horizontal: row[y, x] = any pixel of `class` in labels[y, x - band ..= x + band].
+    for y in 0..height {
+        let line = &labels[y * width..(y + 1) * width];
+        let dst = &mut row[y * width..(y + 1) * width];
+        let mut count = 0usize;
+        for x in 0..width.min(band) {
+            count += usize::from(line[x] == class);
+        }
+        for x in 0..width {
+            if x + band < width {
+                count += usize::from(line[x + band] == class);
+            }
+            if x > band {
+                count -= usize::from(line[x - band - 1] == class);
+            }
+            dst[x] = u8::from(count > 0);
+        }
+    }
+    // Vertical over `row`.
+    for x in 0..width {
+        let mut count = 0usize;
+        for y in 0..height.min(band) {
+            count += usize::from(row[y * width + x]);
+        }
+        for y in 0..height {
+            if y + band < height {
+                count += usize::from(row[(y + band) * width + x]);
+            }
+            if y > band {
+                count -= usize::from(row[(y - band - 1) * width + x]);
+            }
+            out[y * width + x] = u8::from(count > 0);
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -127,5 +284,59 @@ mod tests {
         assert_eq!(c.taken_for(0), Some(vec![0.5, 0.5, 0.0]));
         assert_eq!(c.taken_for(1), Some(vec![0.5, 0.5, 0.0]));
         assert_eq!(c.taken_for(2), None);
+    }
+
+    #[test]
+    fn iou_losses_split_edges_from_specks() {
+        // 40 × 20: truth a 10 × 10 square at (10, 5); the prediction the same square shifted
+        // right by 2 (2 columns past the edge, 2 short) and a 2 × 2 speck at (36, 16).
+        let (w, h) = (40, 20);
+        let mut truth = vec![0u8; w * h];
+        let mut pred = vec![0u8; w * h];
+        for y in 5..15 {
+            for x in 10..20 {
+                truth[y * w + x] = 1;
+                pred[y * w + x + 2] = 1;
+            }
+        }
+        for y in 16..18 {
+            for x in 36..38 {
+                pred[y * w + x] = 1;
+            }
+        }
+        let mut losses = IouLosses::new(2, 3);
+        losses.add(&pred, &truth, w);
+        let l = losses.loss(1).unwrap();
+        let union = 80.0 + 20.0 + 4.0 + 20.0;
+        assert!((l.iou - 80.0 / union).abs() < 1e-12);
+        assert!((l.fp_near - 20.0 / union).abs() < 1e-12);
+        assert!((l.fp_far - 4.0 / union).abs() < 1e-12);
+        assert!((l.fn_near - 20.0 / union).abs() < 1e-12);
+        assert_eq!(l.fn_far, 0.0);
+        let mut c = Confusion::new(2);
+        c.add(&pred, &truth);
+        assert!((c.iou(1).unwrap() - l.iou).abs() < 1e-12);
+        let sum = l.iou + l.fp_near + l.fp_far + l.fn_near + l.fn_far;
+        assert!((sum - 1.0).abs() < 1e-12);
+        // A class nowhere has no figures; a missed object is all far.
+        assert_eq!(losses.loss(2), None);
+        let mut missed = IouLosses::new(2, 3);
+        missed.add(&vec![0u8; w * h], &truth, w);
+        assert_eq!(missed.loss(1).unwrap().fn_far, 1.0);
+    }
+
+    #[test]
+    fn dilation_reaches_exactly_the_band() {
+        let (w, h) = (9, 7);
+        let mut labels = vec![0u8; w * h];
+        labels[3 * w + 4] = 5;
+        let (mut row, mut out) = (Vec::new(), Vec::new());
+        dilate(&labels, 5, w, 2, &mut row, &mut out);
+        for y in 0..h {
+            for x in 0..w {
+                let inside = x.abs_diff(4) <= 2 && y.abs_diff(3) <= 2;
+                assert_eq!(out[y * w + x] == 1, inside, "({x}, {y})");
+            }
+        }
     }
 }
