@@ -59,6 +59,8 @@ impl EdgeSnap {
     /// Snaps `labels` (`w` wide, class ids, 0 background) to the edges of `depth` (raw
     /// readings, the same size); returns how many pixels changed label. Only the box around
     /// the object pixels (one pixel wider) is read or written.
+    // The loops index several per-pixel buffers by the pixel's index, as the queues do.
+    #[allow(clippy::needless_range_loop)]
     pub fn run(
         &mut self,
         labels: &mut [u8],
@@ -69,7 +71,13 @@ impl EdgeSnap {
         band: u32,
     ) -> u64 {
         let n = labels.len();
-        if band == 0 || w == 0 || depth.len() != n || n % w != 0 || !(jump_m >= 0.0) {
+        if band == 0
+            || w == 0
+            || depth.len() != n
+            || !n.is_multiple_of(w)
+            || jump_m.is_nan()
+            || jump_m < 0.0
+        {
             return 0;
         }
         let h = n / w;
@@ -134,7 +142,7 @@ impl EdgeSnap {
                 if state[m] == 0
                     && labels[m] == labels[k]
                     && dist[m] < band
-                    && !((z[m] - along[k]).abs() > jump)
+                    && within(z[m], along[k], jump)
                 {
                     state[m] = KEPT;
                     if z[m].is_nan() {
@@ -361,6 +369,14 @@ impl Region {
             y1: (b.y1 + 1).min(h - 1),
         })
     }
+}
+
+/// Whether depths `a` and `b` lie within `jump` of each other, or either is unknown (NaN):
+/// no contradiction.
+#[inline]
+fn within(a: f32, b: f32, jump: f32) -> bool {
+    let d = (a - b).abs();
+    d.is_nan() || d <= jump
 }
 
 /// A pixel `(x, y)` in a queue (frames under 65 536 pixels a side: the runtime's are 640 ×

@@ -224,10 +224,10 @@ fn dilate(
     for y in 0..height {
         let line = &labels[y * width..(y + 1) * width];
         let dst = &mut row[y * width..(y + 1) * width];
-        let mut count = 0usize;
-        for x in 0..width.min(band) {
-            count += usize::from(line[x] == class);
-        }
+        let mut count = line[..width.min(band)]
+            .iter()
+            .filter(|&&l| l == class)
+            .count();
         for x in 0..width {
             if x + band < width {
                 count += usize::from(line[x + band] == class);
