@@ -245,46 +245,8 @@ impl EdgeSnap {
                 }
             }
         }
-        for y in r.y0..=r.y1 {
-            for x in r.x0..=r.x1 {
-                let k = y * w + x;
-                let mut v = d[k];
-                if x > r.x0 {
-                    v = v.min(d[k - 1] + 1);
-                }
-                if y > r.y0 {
-                    let up = k - w;
-                    v = v.min(d[up] + 1);
-                    if x > r.x0 {
-                        v = v.min(d[up - 1] + 1);
-                    }
-                    if x < r.x1 {
-                        v = v.min(d[up + 1] + 1);
-                    }
-                }
-                d[k] = v;
-            }
-        }
-        for y in (r.y0..=r.y1).rev() {
-            for x in (r.x0..=r.x1).rev() {
-                let k = y * w + x;
-                let mut v = d[k];
-                if x < r.x1 {
-                    v = v.min(d[k + 1] + 1);
-                }
-                if y < r.y1 {
-                    let down = k + w;
-                    v = v.min(d[down] + 1);
-                    if x > r.x0 {
-                        v = v.min(d[down - 1] + 1);
-                    }
-                    if x < r.x1 {
-                        v = v.min(d[down + 1] + 1);
-                    }
-                }
-                d[k] = v;
-            }
-        }
+        chamfer_pass(d, w, r, false);
+        chamfer_pass(d, w, r, true);
     }
 
     /// Walks `start`'s same-label component (4-neighbourhood) until it meets a core pixel:
@@ -368,6 +330,39 @@ impl Region {
             x1: (b.x1 + 1).min(w - 1),
             y1: (b.y1 + 1).min(h - 1),
         })
+    }
+}
+
+/// One pass of the chessboard distance transform over `r`: forward (top-left to bottom-right,
+/// from the left and upper neighbours) or backward (the mirror).
+fn chamfer_pass(d: &mut [u16], w: usize, r: &Region, backward: bool) {
+    let rows: Box<dyn Iterator<Item = usize>> = if backward {
+        Box::new((r.y0..=r.y1).rev())
+    } else {
+        Box::new(r.y0..=r.y1)
+    };
+    for y in rows {
+        // The row already passed over (above going forward, below going backward).
+        let before = if backward {
+            (y < r.y1).then(|| y + 1)
+        } else {
+            (y > r.y0).then(|| y - 1)
+        };
+        for i in 0..=r.x1 - r.x0 {
+            let x = if backward { r.x1 - i } else { r.x0 + i };
+            let k = y * w + x;
+            let mut v = d[k];
+            let prev = if backward { x + 1 } else { x.wrapping_sub(1) };
+            if (r.x0..=r.x1).contains(&prev) {
+                v = v.min(d[y * w + prev] + 1);
+            }
+            if let Some(yb) = before {
+                for xx in x.saturating_sub(1).max(r.x0)..=(x + 1).min(r.x1) {
+                    v = v.min(d[yb * w + xx] + 1);
+                }
+            }
+            d[k] = v;
+        }
     }
 }
 

@@ -76,6 +76,36 @@ fn the_shipped_nets_still_meet_their_card_on_fresh_bin_scenes() {
     );
 }
 
+/// `kreisel eval` of the shipped nets on `bins` fresh scenes of their objects without ICP, with
+/// `extra` flags, into `out`: its `eval.json`.
+fn eval_without_icp(
+    out: &std::path::Path,
+    bins: usize,
+    seed: u64,
+    extra: &[&str],
+) -> serde_json::Value {
+    let zoo = load_zoo(&shipped_zoo()).unwrap();
+    let (objects, models) = (zoo.card.known.join(","), shipped_zoo());
+    let (bins, seed) = (bins.to_string(), seed.to_string());
+    let mut args = vec![
+        "eval",
+        "--models",
+        models.to_str().unwrap(),
+        "--objects",
+        &objects,
+        "--bins",
+        &bins,
+        "--seed",
+        &seed,
+        "--no-icp",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    run_ok(&args);
+    json(&out.join("eval.json"))
+}
+
 /// Instances found (mask IoU ≥ 0.5 with a true one) and false detections, over all classes.
 fn found_and_false(eval: &serde_json::Value) -> (f64, f64) {
     let mut sums = (0.0, 0.0);
@@ -94,29 +124,9 @@ fn found_and_false(eval: &serde_json::Value) -> (f64, f64) {
 /// shipped nets, the depth cut finds far more whole instances than the label map's components.
 #[test]
 fn depth_edges_part_heaped_instances_of_one_class() {
-    let zoo = load_zoo(&shipped_zoo()).unwrap();
     let tmp = tempfile::tempdir().unwrap();
     let eval = |name: &str, extra: &[&str]| {
-        let out = tmp.path().join(name);
-        let objects = zoo.card.known.join(",");
-        let models = shipped_zoo();
-        let mut args = vec![
-            "eval",
-            "--models",
-            models.to_str().unwrap(),
-            "--objects",
-            &objects,
-            "--bins",
-            "6",
-            "--seed",
-            "4242",
-            "--no-icp",
-            "--out",
-            out.to_str().unwrap(),
-        ];
-        args.extend_from_slice(extra);
-        run_ok(&args);
-        found_and_false(&json(&out.join("eval.json")))
+        found_and_false(&eval_without_icp(&tmp.path().join(name), 6, 4242, extra))
     };
     let (plain, plain_false) = eval("plain", &["--no-depth-cut"]);
     let (cut, cut_false) = eval("cut", &[]);
@@ -138,30 +148,8 @@ fn depth_edges_part_heaped_instances_of_one_class() {
 /// false positives at their edges falls, and with the band at 0 the labels are the net's.
 #[test]
 fn depth_edges_mend_the_nets_swollen_masks() {
-    let zoo = load_zoo(&shipped_zoo()).unwrap();
     let tmp = tempfile::tempdir().unwrap();
-    let eval = |name: &str, extra: &[&str]| {
-        let out = tmp.path().join(name);
-        let objects = zoo.card.known.join(",");
-        let models = shipped_zoo();
-        let mut args = vec![
-            "eval",
-            "--models",
-            models.to_str().unwrap(),
-            "--objects",
-            &objects,
-            "--bins",
-            "4",
-            "--seed",
-            "777",
-            "--no-icp",
-            "--out",
-            out.to_str().unwrap(),
-        ];
-        args.extend_from_slice(extra);
-        run_ok(&args);
-        json(&out.join("eval.json"))
-    };
+    let eval = |name: &str, extra: &[&str]| eval_without_icp(&tmp.path().join(name), 4, 777, extra);
     let edge_fp = |e: &serde_json::Value, key: &str| -> f64 {
         let losses = e[key].as_object().unwrap();
         let objects: Vec<_> = losses.iter().filter(|(c, _)| *c != "background").collect();

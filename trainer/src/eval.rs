@@ -743,20 +743,8 @@ pub fn evaluate(
         progress(i, &d);
     }
     let with_icp = options.refine.is_some();
-    let per = |c: &Confusion| -> BTreeMap<String, f64> {
-        classes
-            .iter()
-            .enumerate()
-            .filter_map(|(i, name)| c.iou(i).map(|v| (name.clone(), v)))
-            .collect()
-    };
-    let per_loss = |l: &IouLosses| -> BTreeMap<String, IouLoss> {
-        classes
-            .iter()
-            .enumerate()
-            .filter_map(|(i, name)| l.loss(i).map(|v| (name.clone(), v)))
-            .collect()
-    };
+    let per = |c: &Confusion| by_class(&classes, |i| c.iou(i));
+    let per_loss = |l: &IouLosses| by_class(&classes, |i| l.loss(i));
     let recall = |found: usize, total: usize| (total > 0).then(|| found as f64 / total as f64);
     let mut per_class = BTreeMap::new();
     for (id, name) in classes.iter().enumerate().skip(1) {
@@ -875,6 +863,15 @@ pub fn evaluate(
         instances: instance_evals,
     };
     Ok((report, sheet))
+}
+
+/// Class name → `figure(class id)`, for the classes that have one.
+fn by_class<T>(classes: &[String], figure: impl Fn(usize) -> Option<T>) -> BTreeMap<String, T> {
+    classes
+        .iter()
+        .enumerate()
+        .filter_map(|(i, name)| figure(i).map(|v| (name.clone(), v)))
+        .collect()
 }
 
 #[cfg(test)]
