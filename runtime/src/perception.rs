@@ -360,7 +360,7 @@ pub struct Perception {
     snap: EdgeSnap,
     /// The last frame's labels were changed after the net (edges snapped to the depth, masks
     /// completed from poses): `net_labels` holds the net's.
-    completed: bool,
+    labels_changed: bool,
 }
 
 impl Perception {
@@ -435,7 +435,7 @@ impl Perception {
             models: Vec::new(),
             splats: Splats::default(),
             snap: EdgeSnap::default(),
-            completed: false,
+            labels_changed: false,
         })
     }
 
@@ -486,7 +486,7 @@ impl Perception {
     /// changed them (the same as [`Self::labels`] when nothing did).
     pub fn net_labels(&self) -> Option<&GrayImage> {
         self.frame.as_ref().map(|f| {
-            if self.completed {
+            if self.labels_changed {
                 &f.net_labels
             } else {
                 &f.labels
@@ -503,7 +503,7 @@ impl Perception {
     /// Runs the pipeline on `frame`.
     pub fn run(&mut self, frame: &RgbdFrame, options: &RunOptions) -> Result<Detections> {
         let start = Instant::now();
-        self.completed = false;
+        self.labels_changed = false;
         let (fw, fh) = frame.colour.dimensions();
         if fw == 0 || fh == 0 {
             return Err(RuntimeError::invalid(
@@ -623,9 +623,9 @@ impl Perception {
             });
         let band = options.edge_band_px.unwrap_or(DEFAULT_EDGE_BAND_PX);
         let mut snapped_pixels = 0;
-        if let Some(cut) = cut.as_ref().filter(|c| c.jump_m.is_finite() && band > 0) {
+        if let Some(cut) = cut.as_ref().filter(|_| band > 0) {
             buffers.net_labels.clone_from(&buffers.labels);
-            self.completed = true;
+            self.labels_changed = true;
             snapped_pixels = self.snap.run(
                 &mut buffers.labels,
                 fw as usize,
@@ -726,9 +726,9 @@ impl Perception {
             rule.filter(|_| depth_fits),
         ) {
             if refine.complete_masks {
-                if !self.completed {
+                if !self.labels_changed {
                     buffers.net_labels.clone_from(&buffers.labels);
-                    self.completed = true;
+                    self.labels_changed = true;
                 }
                 let view = DepthView {
                     depth: &frame.depth,

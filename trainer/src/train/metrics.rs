@@ -2,6 +2,8 @@
 //! informed (only the classes known to be present, thesis 7.2) — and intersection over union
 //! per class accumulated over a whole split.
 
+use crate::mask::morph::dilate_square;
+use image::GrayImage;
 use kreisel_models::classes::IGNORE_ID;
 use serde::{Deserialize, Serialize};
 
@@ -110,8 +112,6 @@ pub struct IouLosses {
     /// Per class: true positives, false positives near / far, false negatives near / far.
     counts: Vec<[u64; 5]>,
     band: usize,
-    scratch: Vec<u8>,
-    near: Vec<u8>,
 }
 
 /// The band around a mask, in frame pixels, inside which an error counts as the mask's edge
@@ -138,8 +138,6 @@ impl IouLosses {
         Self {
             counts: vec![[0; 5]; classes],
             band,
-            scratch: Vec::new(),
-            near: Vec::new(),
         }
     }
 
@@ -153,36 +151,22 @@ impl IouLosses {
             if !truth.contains(&c8) && !predicted.contains(&c8) {
                 continue;
             }
-            dilate(
-                truth,
-                c8,
-                width,
-                self.band,
-                &mut self.scratch,
-                &mut self.near,
-            );
+            let near = near_class(truth, c8, width, self.band);
             let mut k = self.counts[c];
-            for ((&p, &t), &near_truth) in predicted.iter().zip(truth).zip(&self.near) {
+            for ((&p, &t), &near_truth) in predicted.iter().zip(truth).zip(near.as_raw()) {
                 if t == IGNORE_ID {
                     continue;
                 }
                 match (p == c8, t == c8) {
                     (true, true) => k[0] += 1,
-                    (true, false) => k[if near_truth == 1 { 1 } else { 2 }] += 1,
+                    (true, false) => k[if near_truth != 0 { 1 } else { 2 }] += 1,
                     _ => {}
                 }
             }
-            dilate(
-                predicted,
-                c8,
-                width,
-                self.band,
-                &mut self.scratch,
-                &mut self.near,
-            );
-            for ((&p, &t), &near_pred) in predicted.iter().zip(truth).zip(&self.near) {
+            let near = near_class(predicted, c8, width, self.band);
+            for ((&p, &t), &near_pred) in predicted.iter().zip(truth).zip(near.as_raw()) {
                 if t == c8 && p != c8 {
-                    k[if near_pred == 1 { 3 } else { 4 }] += 1;
+                    k[if near_pred != 0 { 3 } else { 4 }] += 1;
                 }
             }
             self.counts[c] = k;
@@ -204,56 +188,14 @@ impl IouLosses {
     }
 }
 
-/// `out[i]` = 1 where a pixel of `class` lies within `band` pixels (chessboard distance) of
-/// pixel `i` in `labels` (`width` wide), else 0: a square dilation, separable, by running
-/// counts.
-fn dilate(
-    labels: &[u8],
-    class: u8,
-    width: usize,
-    band: usize,
-    row: &mut Vec<u8>,
-    out: &mut Vec<u8>,
-) {
+/// Whether each pixel of `labels` (`width` wide) lies within `band` pixels (chessboard
+/// distance) of a pixel of `class`: the mask's square dilation ([`dilate_square`]).
+fn near_class(labels: &[u8], class: u8, width: usize, band: usize) -> GrayImage {
     let height = labels.len() / width;
-    row.clear();
-    row.resize(labels.len(), 0);
-    out.clear();
-    out.resize(labels.len(), 0);
-    // Horizontal: row[y, x] = any pixel of `class` in labels[y, x - band ..= x + band].
-    for y in 0..height {
-        let line = &labels[y * width..(y + 1) * width];
-        let dst = &mut row[y * width..(y + 1) * width];
-        let mut count = line[..width.min(band)]
-            .iter()
-            .filter(|&&l| l == class)
-            .count();
-        for x in 0..width {
-            if x + band < width {
-                count += usize::from(line[x + band] == class);
-            }
-            if x > band {
-                count -= usize::from(line[x - band - 1] == class);
-            }
-            dst[x] = u8::from(count > 0);
-        }
-    }
-    // Vertical over `row`.
-    for x in 0..width {
-        let mut count = 0usize;
-        for y in 0..height.min(band) {
-            count += usize::from(row[y * width + x]);
-        }
-        for y in 0..height {
-            if y + band < height {
-                count += usize::from(row[(y + band) * width + x]);
-            }
-            if y > band {
-                count -= usize::from(row[(y - band - 1) * width + x]);
-            }
-            out[y * width + x] = u8::from(count > 0);
-        }
-    }
+    let mask: Vec<u8> = labels.iter().map(|&l| u8::from(l == class)).collect();
+    GrayImage::from_raw(width as u32, height as u32, mask)
+        .map(|m| dilate_square(&m, band as u32))
+        .unwrap_or_else(|| GrayImage::new(0, 0))
 }
 
 #[cfg(test)]
@@ -323,20 +265,5 @@ mod tests {
         let mut missed = IouLosses::new(2, 3);
         missed.add(&vec![0u8; w * h], &truth, w);
         assert_eq!(missed.loss(1).unwrap().fn_far, 1.0);
-    }
-
-    #[test]
-    fn dilation_reaches_exactly_the_band() {
-        let (w, h) = (9, 7);
-        let mut labels = vec![0u8; w * h];
-        labels[3 * w + 4] = 5;
-        let (mut row, mut out) = (Vec::new(), Vec::new());
-        dilate(&labels, 5, w, 2, &mut row, &mut out);
-        for y in 0..h {
-            for x in 0..w {
-                let inside = x.abs_diff(4) <= 2 && y.abs_diff(3) <= 2;
-                assert_eq!(out[y * w + x] == 1, inside, "({x}, {y})");
-            }
-        }
     }
 }
