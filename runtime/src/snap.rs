@@ -30,37 +30,53 @@ use crate::instances::DepthRule;
 /// objects; a too wide one leaves the masks of small objects without a core.
 pub const DEFAULT_EDGE_BAND_PX: u32 = 20;
 
-/// Buffers kept between frames.
+/// Buffers kept between frames. The snap works on a grid of its own: the box around the
+/// frame's object pixels (one pixel wider, within the frame) with a pad of one background cell
+/// on every side, whose depth is unknown, so that a cell's 4-neighbours always lie at ± 1 and
+/// ± the grid's width and no step checks the frame's bounds.
 #[derive(Debug, Default)]
-pub(crate) struct EdgeSnap {
-    /// Chessboard distance to the nearest label edge, capped at the band + 1 (so the core's
-    /// rim, at exactly the band, is told from its inside).
-    dist: Vec<u16>,
-    /// Depth in metres (NaN: no reading).
+pub struct EdgeSnap {
+    /// Class ids in the grid (the pad: background).
+    labels: Vec<u8>,
+    /// Depth in metres (NaN: no reading, and the pad).
     z: Vec<f32>,
-    /// The depth a reached pixel passes on: its own, else the last one on the way to it.
+    /// The depth a reached pixel passes on: its own, else the last one on the way to it
+    /// (written when the pixel is reached, read only after).
     along: Vec<f32>,
-    /// Per pixel: 0 not reached, [`KEPT`], [`TAKEN`].
+    /// Per cell: [`OTHER`] (background, the pad), [`CORE`], [`BAND`] (an object pixel within
+    /// the band of an edge, not reached yet), [`KEPT`] or [`TAKEN`].
     state: Vec<u8>,
-    /// Per pixel: 0 unknown, [`ANCHORED`] or [`ADRIFT`]: whether its same-label component
+    /// Per cell: 0 unknown, [`ANCHORED`] or [`ADRIFT`]: whether its same-label component
     /// (4-neighbourhood) holds a core pixel, found out only for the pixels that need it.
     anchor: Vec<u8>,
+    /// Summed-area table of the label-edge pixels over the box, (box width + 1) × (box
+    /// height + 1): a pixel is in its mask's core when the square of the band around it holds
+    /// no edge pixel.
+    sat: Vec<u32>,
+    /// One row's edge pixels (1) while the table is summed.
+    edge: Vec<u8>,
+    /// One row's edge pixels per column within the band above and below.
+    columns: Vec<u32>,
     queue: Vec<u32>,
     component: Vec<u32>,
     taken: Vec<u32>,
 }
 
-const KEPT: u8 = 1;
-const TAKEN: u8 = 2;
+const OTHER: u8 = 0;
+const CORE: u8 = 1;
+const BAND: u8 = 2;
+const KEPT: u8 = 3;
+const TAKEN: u8 = 4;
 const ANCHORED: u8 = 1;
 const ADRIFT: u8 = 2;
 
 impl EdgeSnap {
     /// Snaps `labels` (`w` wide, class ids, 0 background) to the edges of `depth` (raw
-    /// readings, the same size); returns how many pixels changed label. Only the box around
-    /// the object pixels (one pixel wider) is read or written.
-    // The loops index several per-pixel buffers by the pixel's index, as the queues do.
-    #[allow(clippy::needless_range_loop)]
+    /// readings, the same size, read by `rule`) within `band` pixels (chessboard distance) of
+    /// a label edge, with depth steps of at most `jump_m`; returns how many pixels it took
+    /// off their mask. Only the box around the object pixels (one pixel wider) is read or
+    /// written. Frames of 65 536 pixels or more a side, a depth of another size, band 0 or a
+    /// jump that is not a distance leave the labels as they are.
     pub fn run(
         &mut self,
         labels: &mut [u8],
@@ -81,106 +97,92 @@ impl EdgeSnap {
             return 0;
         }
         let h = n / w;
-        if w > 1 << 16 || h > 1 << 16 {
+        if w >= 1 << 16 || h >= 1 << 16 {
             return 0;
         }
         let Some(r) = Region::around_objects(labels, w, h) else {
             return 0;
         };
-        let band = band.min(u32::from(u16::MAX - 2)) as u16;
+        let (bw, bh) = (r.x1 - r.x0 + 1, r.y1 - r.y0 + 1);
+        let gw = bw + 2;
+        let cells = gw * (bh + 2);
         let jump = jump_m as f32;
-        for v in [&mut self.z, &mut self.along] {
-            if v.len() != n {
-                v.clear();
-                v.resize(n, f32::NAN);
-            }
+        self.labels.clear();
+        self.labels.resize(cells, 0);
+        self.z.clear();
+        self.z.resize(cells, f32::NAN);
+        self.state.clear();
+        self.state.resize(cells, OTHER);
+        self.anchor.clear();
+        self.anchor.resize(cells, 0);
+        if self.along.len() < cells {
+            self.along.resize(cells, f32::NAN);
         }
-        for v in [&mut self.state, &mut self.anchor] {
-            if v.len() != n {
-                v.clear();
-                v.resize(n, 0);
-            }
-        }
-        if self.dist.len() != n {
-            self.dist.clear();
-            self.dist.resize(n, 0);
-        }
-        for y in r.y0..=r.y1 {
-            let row = y * w + r.x0..=y * w + r.x1;
-            for (z, &raw) in self.z[row.clone()].iter_mut().zip(&depth[row.clone()]) {
+        for y in 0..bh {
+            let src = (r.y0 + y) * w + r.x0;
+            let dst = (y + 1) * gw + 1;
+            self.labels[dst..dst + bw].copy_from_slice(&labels[src..src + bw]);
+            for (z, &raw) in self.z[dst..dst + bw].iter_mut().zip(&depth[src..src + bw]) {
                 *z = rule.metres(raw).map_or(f32::NAN, |m| m as f32);
             }
-            self.along[row.clone()].copy_from_slice(&self.z[row.clone()]);
-            self.state[row.clone()].fill(0);
-            self.anchor[row].fill(0);
         }
-        self.distances(labels, w, &r, band + 1);
+        self.classify(bw, bh, band as usize);
         // The cores reach into the band through depth-continuous steps of their label: only
-        // the core's rim (at exactly the band) borders band pixels.
-        self.queue.clear();
-        for y in r.y0..=r.y1 {
-            for k in y * w + r.x0..=y * w + r.x1 {
-                if labels[k] != 0 && self.dist[k] >= band {
-                    self.state[k] = KEPT;
-                    if self.dist[k] == band {
-                        self.queue.push(pack(k - y * w, y));
-                    }
+        // the core pixels beside band pixels start, in pixel order.
+        let (grid, z, state, along) = (&self.labels, &self.z, &mut self.state, &mut self.along);
+        let queue = &mut self.queue;
+        queue.clear();
+        for y in 1..=bh {
+            for k in y * gw + 1..=y * gw + bw {
+                if state[k] == CORE
+                    && [k - 1, k + 1, k - gw, k + gw]
+                        .iter()
+                        .any(|&m| state[m] == BAND)
+                {
+                    along[k] = z[k];
+                    queue.push(k as u32);
                 }
             }
         }
-        let (dist, z, state, queue) = (&self.dist, &self.z, &mut self.state, &mut self.queue);
-        let along = &mut self.along;
         let mut head = 0;
         while head < queue.len() {
-            let (kx, ky) = unpack(queue[head]);
-            let k = ky * w + kx;
+            let k = queue[head] as usize;
             head += 1;
-            for (mx, my) in neighbours(kx, ky, w, h) {
-                let m = my * w + mx;
+            let (l, last) = (grid[k], along[k]);
+            for m in [k - 1, k + 1, k - gw, k + gw] {
                 // A pixel without a reading passes on the last depth on the way to it; from
                 // no depth at all, any step is no contradiction.
-                if state[m] == 0
-                    && labels[m] == labels[k]
-                    && dist[m] < band
-                    && within(z[m], along[k], jump)
-                {
+                if state[m] == BAND && grid[m] == l && within(z[m], last, jump) {
                     state[m] = KEPT;
-                    if z[m].is_nan() {
-                        along[m] = along[k];
-                    }
-                    queue.push(pack(mx, my));
+                    along[m] = if z[m].is_nan() { last } else { z[m] };
+                    queue.push(m as u32);
                 }
             }
         }
         // Band pixels left over, with a reading and a core in their mask, are taken off.
         self.taken.clear();
-        for y in r.y0..=r.y1 {
-            for k in y * w + r.x0..=y * w + r.x1 {
-                if labels[k] != 0
-                    && self.state[k] == 0
-                    && self.dist[k] < band
-                    && !self.z[k].is_nan()
-                {
+        for y in 1..=bh {
+            for k in y * gw + 1..=y * gw + bw {
+                if self.state[k] == BAND && !self.z[k].is_nan() {
                     if self.anchor[k] == 0 {
-                        self.find_anchor(labels, w, h, (k - y * w, y), band);
+                        self.find_anchor(gw, k);
                     }
                     if self.anchor[k] == ANCHORED {
                         self.state[k] = TAKEN;
-                        self.taken.push(pack(k - y * w, y));
+                        self.taken.push(k as u32);
                     }
                 }
             }
         }
         // They join the depth-continuous region beside them, else the background: spread from
         // the pixels beside them, in pixel order.
-        let (z, state, queue) = (&self.z, &mut self.state, &mut self.queue);
+        let (grid, z, state, queue) = (&mut self.labels, &self.z, &mut self.state, &mut self.queue);
         queue.clear();
         for &t in &self.taken {
-            let (tx, ty) = unpack(t);
-            for (mx, my) in neighbours(tx, ty, w, h) {
-                let m = my * w + mx;
+            let t = t as usize;
+            for m in [t - 1, t + 1, t - gw, t + gw] {
                 if state[m] != TAKEN && !z[m].is_nan() {
-                    queue.push(pack(mx, my));
+                    queue.push(m as u32);
                 }
             }
         }
@@ -188,106 +190,142 @@ impl EdgeSnap {
         queue.dedup();
         let mut head = 0;
         while head < queue.len() {
-            let (kx, ky) = unpack(queue[head]);
-            let k = ky * w + kx;
+            let k = queue[head] as usize;
             head += 1;
-            for (mx, my) in neighbours(kx, ky, w, h) {
-                let m = my * w + mx;
+            for m in [k - 1, k + 1, k - gw, k + gw] {
                 if state[m] == TAKEN && (z[m] - z[k]).abs() <= jump {
                     state[m] = KEPT;
-                    labels[m] = labels[k];
-                    queue.push(pack(mx, my));
+                    grid[m] = grid[k];
+                    queue.push(m as u32);
                 }
             }
         }
         for &t in &self.taken {
-            let (tx, ty) = unpack(t);
-            let t = ty * w + tx;
-            if state[t] == TAKEN {
-                labels[t] = 0;
-            }
-            // No TAKEN is left for the next frame, whose box may not cover this one's.
-            state[t] = 0;
+            let t = t as usize;
+            let (x, y) = (t % gw - 1, t / gw - 1);
+            labels[(r.y0 + y) * w + r.x0 + x] = if state[t] == TAKEN { 0 } else { grid[t] };
         }
         self.taken.len() as u64
     }
 
-    /// `dist` over `r`: chessboard distance from each pixel to the nearest pixel with an
-    /// 8-neighbour of another label, capped at `cap` (edges marked pair by pair, then two
-    /// passes). Pixels outside `r` are background, as is `r`'s rim.
-    fn distances(&mut self, labels: &[u8], w: usize, r: &Region, cap: u16) {
-        let d = &mut self.dist;
-        for y in r.y0..=r.y1 {
-            d[y * w + r.x0..=y * w + r.x1].fill(cap);
-        }
-        for y in r.y0..=r.y1 {
-            for x in r.x0..=r.x1 {
-                let k = y * w + x;
-                let l = labels[k];
-                if x < r.x1 && labels[k + 1] != l {
-                    d[k] = 0;
-                    d[k + 1] = 0;
-                }
-                if y < r.y1 {
-                    let below = k + w;
-                    if labels[below] != l {
-                        d[k] = 0;
-                        d[below] = 0;
-                    }
-                    if x < r.x1 && labels[below + 1] != l {
-                        d[k] = 0;
-                        d[below + 1] = 0;
-                    }
-                    if x > r.x0 && labels[below - 1] != l {
-                        d[k] = 0;
-                        d[below - 1] = 0;
+    /// Marks every object pixel of the `bw` × `bh` box [`CORE`] when no label-edge pixel (one
+    /// with an 8-neighbour of another label in the box) lies within `band - 1` of it
+    /// (chessboard distance: its distance to the edges is at least `band`), else [`BAND`].
+    fn classify(&mut self, bw: usize, bh: usize, band: usize) {
+        let (gw, sw) = (bw + 2, bw + 1);
+        let (grid, sat) = (&self.labels, &mut self.sat);
+        sat.clear();
+        sat.resize(sw * (bh + 1), 0);
+        // Rows and columns beyond the box repeat its last ones: a pixel is compared with its
+        // neighbours in the box only.
+        let row = |y: usize| &grid[(y + 1) * gw + 1..(y + 1) * gw + 1 + bw];
+        let edge = &mut self.edge;
+        edge.clear();
+        edge.resize(bw, 0);
+        for y in 0..bh {
+            let (up, mid, down) = (row(y.saturating_sub(1)), row(y), row((y + 1).min(bh - 1)));
+            let differs = |x: usize| {
+                let (xl, xr) = (x.saturating_sub(1), (x + 1).min(bw - 1));
+                let l = mid[x];
+                [
+                    up[xl], up[x], up[xr], mid[xl], mid[xr], down[xl], down[x], down[xr],
+                ]
+                .iter()
+                .any(|&o| o != l)
+            };
+            edge[0] = u8::from(differs(0));
+            edge[bw - 1] = u8::from(differs(bw - 1));
+            if bw > 2 {
+                // The inside of the row, in slices of one length (the compiler vectorises it).
+                let m = bw - 2;
+                let l = &mid[1..=m];
+                let around = [
+                    &up[..m],
+                    &up[1..=m],
+                    &up[2..],
+                    &mid[..m],
+                    &mid[2..],
+                    &down[..m],
+                    &down[1..=m],
+                    &down[2..],
+                ];
+                let e = &mut edge[1..=m];
+                e.fill(0);
+                for o in around {
+                    for ((e, &a), &c) in e.iter_mut().zip(o).zip(l) {
+                        *e |= u8::from(a != c);
                     }
                 }
             }
+            let (above, this) = sat[y * sw..(y + 2) * sw].split_at_mut(sw);
+            let mut run = 0u32;
+            for ((s, &a), &e) in this[1..].iter_mut().zip(&above[1..]).zip(edge.iter()) {
+                run += u32::from(e);
+                *s = a.wrapping_add(run);
+            }
         }
-        chamfer_pass(d, w, r, false);
-        chamfer_pass(d, w, r, true);
+        // Per row, the edge pixels of each column within the band above and below, then of
+        // the columns within the band beside.
+        let reach = band - 1;
+        let state = &mut self.state;
+        let columns = &mut self.columns;
+        columns.clear();
+        columns.resize(sw, 0);
+        for y in 0..bh {
+            let (y0, y1) = (y.saturating_sub(reach) * sw, (y + band).min(bh) * sw);
+            for ((c, &lo), &hi) in columns
+                .iter_mut()
+                .zip(&sat[y0..y0 + sw])
+                .zip(&sat[y1..y1 + sw])
+            {
+                *c = hi.wrapping_sub(lo);
+            }
+            let cells = &grid[(y + 1) * gw + 1..(y + 1) * gw + 1 + bw];
+            let marks = &mut state[(y + 1) * gw + 1..(y + 1) * gw + 1 + bw];
+            for (x, (m, &l)) in marks.iter_mut().zip(cells).enumerate() {
+                if l != 0 {
+                    let (x0, x1) = (x.saturating_sub(reach), (x + band).min(bw));
+                    *m = if columns[x1] == columns[x0] {
+                        CORE
+                    } else {
+                        BAND
+                    };
+                }
+            }
+        }
     }
 
-    /// Walks `start`'s same-label component (4-neighbourhood) until it meets a core pixel:
-    /// marks what it walked [`ANCHORED`] then, or [`ADRIFT`] when the component has none.
-    fn find_anchor(
-        &mut self,
-        labels: &[u8],
-        w: usize,
-        h: usize,
-        (sx, sy): (usize, usize),
-        band: u16,
-    ) {
-        let l = labels[sy * w + sx];
+    /// Walks the same-label component (4-neighbourhood) of grid cell `start` until it meets
+    /// a core pixel or one the cores reached: marks what it walked [`ANCHORED`] then, or
+    /// [`ADRIFT`] when the component has none.
+    fn find_anchor(&mut self, gw: usize, start: usize) {
+        let l = self.labels[start];
         self.component.clear();
-        self.component.push(pack(sx, sy));
+        self.component.push(start as u32);
         // Pixels being walked are marked ADRIFT until a core or an anchored pixel is met.
-        self.anchor[sy * w + sx] = ADRIFT;
+        self.anchor[start] = ADRIFT;
         let mut head = 0;
         let mut found = false;
         'walk: while head < self.component.len() {
-            let (kx, ky) = unpack(self.component[head]);
+            let k = self.component[head] as usize;
             head += 1;
-            for (mx, my) in neighbours(kx, ky, w, h) {
-                let m = my * w + mx;
-                if labels[m] != l {
+            for m in [k - 1, k + 1, k - gw, k + gw] {
+                if self.labels[m] != l {
                     continue;
                 }
-                if self.dist[m] >= band || self.anchor[m] == ANCHORED {
+                if matches!(self.state[m], CORE | KEPT) || self.anchor[m] == ANCHORED {
                     found = true;
                     break 'walk;
                 }
                 if self.anchor[m] == 0 {
                     self.anchor[m] = ADRIFT;
-                    self.component.push(pack(mx, my));
+                    self.component.push(m as u32);
                 }
             }
         }
         if found {
-            for &p in &self.component {
-                let (x, y) = unpack(p);
-                self.anchor[y * w + x] = ANCHORED;
+            for &k in &self.component {
+                self.anchor[k as usize] = ANCHORED;
             }
         }
     }
@@ -305,6 +343,10 @@ impl Region {
     fn around_objects(labels: &[u8], w: usize, h: usize) -> Option<Region> {
         let mut r: Option<Region> = None;
         for (y, line) in labels.chunks_exact(w).enumerate() {
+            // Most rows of a frame hold no object: told by one pass the compiler vectorises.
+            if line.iter().fold(0, |a, &l| a | l) == 0 {
+                continue;
+            }
             let Some(first) = line.iter().position(|&l| l != 0) else {
                 continue;
             };
@@ -333,70 +375,12 @@ impl Region {
     }
 }
 
-/// One pass of the chessboard distance transform over `r`: forward (top-left to bottom-right,
-/// from the left and upper neighbours) or backward (the mirror).
-fn chamfer_pass(d: &mut [u16], w: usize, r: &Region, backward: bool) {
-    let rows: Box<dyn Iterator<Item = usize>> = if backward {
-        Box::new((r.y0..=r.y1).rev())
-    } else {
-        Box::new(r.y0..=r.y1)
-    };
-    for y in rows {
-        // The row already passed over (above going forward, below going backward).
-        let before = if backward {
-            (y < r.y1).then(|| y + 1)
-        } else {
-            (y > r.y0).then(|| y - 1)
-        };
-        for i in 0..=r.x1 - r.x0 {
-            let x = if backward { r.x1 - i } else { r.x0 + i };
-            let k = y * w + x;
-            let mut v = d[k];
-            let prev = if backward { x + 1 } else { x.wrapping_sub(1) };
-            if (r.x0..=r.x1).contains(&prev) {
-                v = v.min(d[y * w + prev] + 1);
-            }
-            if let Some(yb) = before {
-                for xx in x.saturating_sub(1).max(r.x0)..=(x + 1).min(r.x1) {
-                    v = v.min(d[yb * w + xx] + 1);
-                }
-            }
-            d[k] = v;
-        }
-    }
-}
-
 /// Whether depths `a` and `b` lie within `jump` of each other, or either is unknown (NaN):
 /// no contradiction.
 #[inline]
 fn within(a: f32, b: f32, jump: f32) -> bool {
     let d = (a - b).abs();
     d.is_nan() || d <= jump
-}
-
-/// A pixel `(x, y)` in a queue (frames under 65 536 pixels a side: the runtime's are 640 ×
-/// 480), so that no step divides by the width.
-#[inline]
-fn pack(x: usize, y: usize) -> u32 {
-    x as u32 | (y as u32) << 16
-}
-
-#[inline]
-fn unpack(p: u32) -> (usize, usize) {
-    ((p & 0xFFFF) as usize, (p >> 16) as usize)
-}
-
-/// The 4-neighbours of pixel `(x, y)` in a `w` × `h` image.
-#[inline]
-fn neighbours(x: usize, y: usize, w: usize, h: usize) -> impl Iterator<Item = (usize, usize)> {
-    [
-        (x > 0).then(|| (x - 1, y)),
-        (x + 1 < w).then(|| (x + 1, y)),
-        (y > 0).then(|| (x, y - 1)),
-        (y + 1 < h).then(|| (x, y + 1)),
-    ]
-    .into_iter()
-    .flatten()
 }
 
 #[cfg(test)]
@@ -441,6 +425,35 @@ mod tests {
             .count();
         assert_eq!(wrong, 0);
         assert_eq!(changed, 26 * 26 - 20 * 20);
+    }
+
+    #[test]
+    fn the_frame_border_is_no_edge() {
+        // Boxes cut by the frame's corners (top left, bottom right), each swollen by 3 pixels
+        // where the frame goes on: the border is no label edge (the first mask, 14 pixels
+        // tall, would have no core if it were), the swollen rim goes back to the floor.
+        let (w, h) = (60, 40);
+        let mut depth = vec![800u16; w * h];
+        let mut truth = vec![0u8; w * h];
+        let mut labels = vec![0u8; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                let k = y * w + x;
+                if x < 20 && y < 11 {
+                    (depth[k], truth[k]) = (750, 1);
+                } else if x >= 42 && y >= 22 {
+                    (depth[k], truth[k]) = (760, 2);
+                }
+                if x < 23 && y < 14 {
+                    labels[k] = 1;
+                } else if x >= 39 && y >= 19 {
+                    labels[k] = 2;
+                }
+            }
+        }
+        let changed = EdgeSnap::default().run(&mut labels, w, &depth, rule(), 0.02, 8);
+        assert_eq!(labels, truth);
+        assert_eq!(changed, (23 * 14 - 20 * 11) + (21 * 21 - 18 * 18));
     }
 
     #[test]
