@@ -1124,37 +1124,41 @@ fn pose_stage(
         }
     }
     let workers = sessions.len().min(jobs.len()).max(1);
-    let results: Vec<Result<PoseResults>> = std::thread::scope(|scope| {
-        let handles: Vec<_> = sessions
-            .iter_mut()
-            .take(workers)
-            .enumerate()
-            .map(|(w, session)| {
-                let mine: Vec<(usize, crate::pose::CropWindow, u8)> = jobs
-                    .iter()
-                    .skip(w)
-                    .step_by(workers)
-                    .map(|&(i, win)| (i, win, instances[i].class_id))
-                    .collect();
-                scope.spawn(move || {
-                    mine.into_iter()
-                        .map(|(i, win, class)| {
-                            session
-                                .run(&frame.colour, map, i as u32 + 1, class, win)
-                                .map(|p| (i, win, p))
-                        })
-                        .collect::<Result<Vec<_>>>()
-                })
-            })
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| {
-                h.join().unwrap_or_else(|_| {
-                    Err(RuntimeError::invalid("pose", "a pose thread panicked"))
-                })
-            })
+    let share = |w: usize| -> Vec<(usize, crate::pose::CropWindow, u8)> {
+        jobs.iter()
+            .skip(w)
+            .step_by(workers)
+            .map(|&(i, win)| (i, win, instances[i].class_id))
             .collect()
+    };
+    let shares: Vec<_> = (0..workers).map(share).collect();
+    let run_share = |session: &mut PoseSession, mine: Vec<(usize, crate::pose::CropWindow, u8)>| {
+        mine.into_iter()
+            .map(|(i, win, class)| {
+                session
+                    .run(&frame.colour, map, i as u32 + 1, class, win)
+                    .map(|p| (i, win, p))
+            })
+            .collect::<Result<PoseResults>>()
+    };
+    // The calling thread runs the first share itself: a thread started for the frame finds
+    // tract's scratch buffers cold (about 0.5 ms a crop measured on the pose net).
+    let results: Vec<Result<PoseResults>> = std::thread::scope(|scope| {
+        let mut shares = shares.into_iter();
+        let mut sessions = sessions.iter_mut().take(workers);
+        let (Some(first_share), Some(first_session)) = (shares.next(), sessions.next()) else {
+            return Vec::new();
+        };
+        let handles: Vec<_> = sessions
+            .zip(shares)
+            .map(|(session, mine)| scope.spawn(move || run_share(session, mine)))
+            .collect();
+        let mut results = vec![run_share(first_session, first_share)];
+        results.extend(handles.into_iter().map(|h| {
+            h.join()
+                .unwrap_or_else(|_| Err(RuntimeError::invalid("pose", "a pose thread panicked")))
+        }));
+        results
     });
     let mut scratch = Vec::new();
     for r in results {
