@@ -155,6 +155,12 @@ impl Components {
         let mut prev = 0..0;
         for y in 0..h {
             let row = &labels[y * w..(y + 1) * w];
+            // A row without object pixels has no runs, and its depth is never read: not even
+            // by the row below, which finds no runs above to join.
+            if row.iter().fold(0, |a, &l| a | l) == 0 {
+                prev = self.runs.len()..self.runs.len();
+                continue;
+            }
             // This row's filled depth in one half of `rows`, the row above's in the other.
             let (cur, above): (&[f32], &[f32]) = match depth {
                 Some(d) => {
