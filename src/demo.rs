@@ -73,7 +73,16 @@ pub struct DemoSummary {
     /// class and their mean.
     pub zoo_known_iou: BTreeMap<String, f64>,
     pub zoo_known_miou: f64,
-    /// `kreisel eval` of the onboarded nets (groups `known` and `new`).
+    /// The onboarded nets on the zoo card's own scenes (its seed, its number of bins, the
+    /// known objects alone; `eval/known_on_zoo_scenes.json`): IoU per known class and their
+    /// mean, to be read beside `zoo_known_iou`, which those scenes gave the zoo's nets.
+    pub known_on_zoo_scenes_iou: BTreeMap<String, f64>,
+    pub known_on_zoo_scenes_miou: f64,
+    /// `known_on_zoo_scenes_miou` over `zoo_known_miou`: the share of the known objects'
+    /// accuracy onboarding kept (the goal: at least 0.95). `None` without the card's figures.
+    pub known_retained: Option<f64>,
+    /// `kreisel eval` of the onboarded nets (groups `known` and `new`) on fresh bin scenes
+    /// holding old and new objects together.
     pub eval: EvalReport,
 }
 
@@ -244,6 +253,25 @@ pub fn run_demo(o: &DemoOptions, say: &mut dyn FnMut(&str)) -> Result<DemoSummar
     }
     kreisel_hal::fsutil::write_json_atomic(&eval_dir.join("eval.json"), &eval)?;
     stages.record("evaluation on fresh bin scenes".into(), t);
+    // The known objects alone on the very scenes the zoo card scored (its seed and count; the
+    // quick demo its first two): what onboarding kept of them, told apart from what the new
+    // objects' company costs them.
+    let t = Instant::now();
+    let card_scenes = EvalOptions {
+        scenes: if o.quick {
+            zoo.card.eval.scenes.min(bins(true))
+        } else {
+            zoo.card.eval.scenes
+        },
+        seed: zoo.card.eval.seed,
+        groups: vec![],
+        examples: 0,
+        ..options
+    };
+    let (on_card, _) = evaluate(&nets, &known_objects, &card_scenes, &mut |_, _| {})
+        .context("evaluating the onboarded nets on the zoo card's scenes")?;
+    kreisel_hal::fsutil::write_json_atomic(&eval_dir.join("known_on_zoo_scenes.json"), &on_card)?;
+    stages.record("known objects on the zoo card's scenes".into(), t);
     let zoo_known_iou: BTreeMap<String, f64> = zoo
         .card
         .eval
@@ -257,6 +285,17 @@ pub fn run_demo(o: &DemoOptions, say: &mut dyn FnMut(&str)) -> Result<DemoSummar
     } else {
         zoo_known_iou.values().sum::<f64>() / zoo_known_iou.len() as f64
     };
+    let known_on_zoo_scenes_iou: BTreeMap<String, f64> = on_card
+        .per_class_iou
+        .iter()
+        .filter(|(k, _)| zoo_known_iou.contains_key(*k))
+        .map(|(k, v)| (k.clone(), *v))
+        .collect();
+    let known_on_zoo_scenes_miou = if known_on_zoo_scenes_iou.is_empty() {
+        0.0
+    } else {
+        known_on_zoo_scenes_iou.values().sum::<f64>() / known_on_zoo_scenes_iou.len() as f64
+    };
     let summary = DemoSummary {
         quick: o.quick,
         from_scratch: o.from_scratch,
@@ -268,6 +307,9 @@ pub fn run_demo(o: &DemoOptions, say: &mut dyn FnMut(&str)) -> Result<DemoSummar
         onboarding_seconds: report.onboarding_seconds,
         zoo_known_iou,
         zoo_known_miou,
+        known_on_zoo_scenes_iou,
+        known_on_zoo_scenes_miou,
+        known_retained: (zoo_known_miou > 0.0).then(|| known_on_zoo_scenes_miou / zoo_known_miou),
         eval,
     };
     kreisel_hal::fsutil::write_json_atomic(&o.out.join("summary.json"), &summary)?;

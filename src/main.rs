@@ -836,6 +836,13 @@ fn demo(a: DemoArgs) -> Result<()> {
         "{:<10} {:>6.3}   (the zoo card's, bins of known objects alone)",
         "known/zoo", s.zoo_known_miou
     );
+    println!(
+        "{:<10} {:>6.3}   (the onboarded nets on the card's bins: {} of the zoo's)",
+        "known/kept",
+        s.known_on_zoo_scenes_miou,
+        s.known_retained
+            .map_or("n/a".to_string(), |r| format!("{:.1} %", 100.0 * r))
+    );
     for (name, g) in &s.eval.groups {
         println!(
             "{name:<10} {:>6.3} {:>9} {:>10} {:>10} {:>10}",

@@ -176,6 +176,15 @@ fn the_quick_demo_from_the_shipped_zoo_keeps_the_old_objects_and_learns_the_new_
         "known objects' mIoU {known}, the zoo's {zoo_known}"
     );
     assert!(new >= NEW_FLOOR, "new object's mIoU {new}");
+    // The known objects alone on the card's first scenes, beside the card's figure.
+    let kept = s["known_on_zoo_scenes_miou"].as_f64().unwrap();
+    assert!(kept >= KNOWN_KEPT * zoo_known, "{kept} against {zoo_known}");
+    let ratio = s["known_retained"].as_f64().unwrap();
+    assert!((ratio - kept / zoo_known).abs() < 1e-9, "{ratio}");
+    let on_card = json(&out.join("eval/known_on_zoo_scenes.json"));
+    assert_eq!(on_card["seed"], serde_json::json!(zoo.card.eval.seed));
+    assert_eq!(on_card["scenes"], 2);
+    assert!(on_card["per_class_iou"].get("brush").is_none(), "{on_card}");
     let seg_net = json(&out.join("onboard/seg_net.json"));
     let mut classes = vec!["background".to_string()];
     classes.extend(zoo.card.known.iter().cloned());

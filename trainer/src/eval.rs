@@ -10,7 +10,7 @@
 //!
 //! | field | meaning |
 //! | --- | --- |
-//! | `miou` | mean IoU over the classes that occur (background included), full frame resolution, of the runtime's labels: their edges snapped to the depth edges ([`kreisel_runtime::snap`]) and, with ICP, the masks completed from the refined poses ([`kreisel_runtime::complete`]) |
+//! | `miou` | mean IoU over the classes in the scenes' truth (background included; a class the net only predicted has no IoU: its pixels count against the true classes they cover), full frame resolution, of the runtime's labels: their edges snapped to the depth edges ([`kreisel_runtime::snap`]) and, with ICP, the masks completed from the refined poses ([`kreisel_runtime::complete`]) |
 //! | `miou_informed` | the same of a second run told the scene's classes, without poses (so the net's own labels, argmax over the present classes) |
 //! | `miou_net`, `per_class_iou_net` | the same of the segmentation net's own labels, before the runtime snapped their edges to the depth ([`kreisel_runtime::snap`]) and completed them from poses |
 //! | `per_class_iou`, `per_class_iou_informed` | class name → IoU |

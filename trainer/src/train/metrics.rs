@@ -64,10 +64,13 @@ impl Confusion {
         }
     }
 
-    /// IoU of class `c`; `None` if it was neither in the truth nor predicted.
+    /// IoU of class `c`; `None` if it was not in the truth. A class only predicted has no
+    /// IoU of its own: its false positives are counted where they fall, as false negatives of
+    /// the true classes they cover (a net that knows six objects, scored on scenes of four,
+    /// is not charged twice for calling a pixel of one of them a fifth).
     pub fn iou(&self, c: usize) -> Option<f64> {
-        let union = self.tp[c] + self.fp[c] + self.fn_[c];
-        (union > 0).then(|| self.tp[c] as f64 / union as f64)
+        let truth = self.tp[c] + self.fn_[c];
+        (truth > 0).then(|| self.tp[c] as f64 / (truth + self.fp[c]) as f64)
     }
 
     /// Of the pixels of true class `t`, the share predicted as each class (`None`: no pixel of
@@ -79,7 +82,7 @@ impl Confusion {
         (all > 0).then(|| row.iter().map(|&k| k as f64 / all as f64).collect())
     }
 
-    /// Mean IoU over the classes that occur (background included).
+    /// Mean IoU over the classes in the truth (background included).
     pub fn miou(&self) -> f64 {
         let ious: Vec<f64> = (0..self.tp.len()).filter_map(|c| self.iou(c)).collect();
         if ious.is_empty() {
@@ -173,12 +176,12 @@ impl IouLosses {
         }
     }
 
-    /// Class `c`'s shares (`None`: the class was neither true nor predicted anywhere).
+    /// Class `c`'s shares (`None`: the class was in no truth, as for [`Confusion::iou`]).
     pub fn loss(&self, c: usize) -> Option<IouLoss> {
         let k = self.counts.get(c)?;
         let union: u64 = k.iter().sum();
         let share = |i: usize| k[i] as f64 / union as f64;
-        (union > 0).then(|| IouLoss {
+        (k[0] + k[3] + k[4] > 0).then(|| IouLoss {
             iou: share(0),
             fp_near: share(1),
             fp_far: share(2),
@@ -226,6 +229,11 @@ mod tests {
         assert_eq!(c.taken_for(0), Some(vec![0.5, 0.5, 0.0]));
         assert_eq!(c.taken_for(1), Some(vec![0.5, 0.5, 0.0]));
         assert_eq!(c.taken_for(2), None);
+        // Class 2 predicted where class 1 lies: class 1's false negative, no IoU of class 2.
+        c.add(&[2], &[1]);
+        assert_eq!(c.iou(1), Some(1.0 / 4.0));
+        assert_eq!(c.iou(2), None);
+        assert!((c.miou() - (1.0 / 3.0 + 1.0 / 4.0) / 2.0).abs() < 1e-12);
     }
 
     #[test]
