@@ -272,30 +272,22 @@ pub fn run_demo(o: &DemoOptions, say: &mut dyn FnMut(&str)) -> Result<DemoSummar
         .context("evaluating the onboarded nets on the zoo card's scenes")?;
     kreisel_hal::fsutil::write_json_atomic(&eval_dir.join("known_on_zoo_scenes.json"), &on_card)?;
     stages.record("known objects on the zoo card's scenes".into(), t);
-    let zoo_known_iou: BTreeMap<String, f64> = zoo
-        .card
-        .eval
-        .per_class_iou
-        .iter()
-        .filter(|(k, _)| known.contains(k))
-        .map(|(k, v)| (k.clone(), *v))
-        .collect();
-    let zoo_known_miou = if zoo_known_iou.is_empty() {
-        0.0
-    } else {
-        zoo_known_iou.values().sum::<f64>() / zoo_known_iou.len() as f64
+    // The known classes' IoUs in a report, and their mean.
+    let known_of = |per_class: &BTreeMap<String, f64>| -> (BTreeMap<String, f64>, f64) {
+        let iou: BTreeMap<String, f64> = per_class
+            .iter()
+            .filter(|(k, _)| known.contains(k))
+            .map(|(k, v)| (k.clone(), *v))
+            .collect();
+        let mean = if iou.is_empty() {
+            0.0
+        } else {
+            iou.values().sum::<f64>() / iou.len() as f64
+        };
+        (iou, mean)
     };
-    let known_on_zoo_scenes_iou: BTreeMap<String, f64> = on_card
-        .per_class_iou
-        .iter()
-        .filter(|(k, _)| zoo_known_iou.contains_key(*k))
-        .map(|(k, v)| (k.clone(), *v))
-        .collect();
-    let known_on_zoo_scenes_miou = if known_on_zoo_scenes_iou.is_empty() {
-        0.0
-    } else {
-        known_on_zoo_scenes_iou.values().sum::<f64>() / known_on_zoo_scenes_iou.len() as f64
-    };
+    let (zoo_known_iou, zoo_known_miou) = known_of(&zoo.card.eval.per_class_iou);
+    let (known_on_zoo_scenes_iou, known_on_zoo_scenes_miou) = known_of(&on_card.per_class_iou);
     let summary = DemoSummary {
         quick: o.quick,
         from_scratch: o.from_scratch,
