@@ -10,7 +10,9 @@
 //! without it every instance says so in its `pose_status`, and still carries its observed depth
 //! and the 3D point of its centroid. With it, each instance asked for (all by default) is
 //! cropped and posed; the crops of a frame are shared between two tract states on two threads
-//! (tract runs one plan on one core). An instance that cannot be posed says why.
+//! (tract runs one plan on one core), the calling thread running the first share itself (tract
+//! keeps its scratch buffers per thread: a thread started for the frame starts them cold). An
+//! instance that cannot be posed says why.
 //!
 //! The work around the nets uses the second core too: the frame's scaling into the input
 //! tensor and its labelling at the frame's size each run as two bands of rows on two threads
