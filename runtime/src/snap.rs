@@ -75,7 +75,7 @@ impl EdgeSnap {
     /// readings, the same size, read by `rule`) within `band` pixels (chessboard distance) of
     /// a label edge, with depth steps of at most `jump_m`; returns how many pixels it took
     /// off their mask. Only the box around the object pixels (one pixel wider) is read or
-    /// written. Frames of 65 536 pixels or more a side, a depth of another size, band 0 or a
+    /// written. A box of 2³² cells or more, a depth of another size, band 0 or a
     /// jump that is not a distance leave the labels as they are.
     pub fn run(
         &mut self,
@@ -97,15 +97,16 @@ impl EdgeSnap {
             return 0;
         }
         let h = n / w;
-        if w >= 1 << 16 || h >= 1 << 16 {
-            return 0;
-        }
         let Some(r) = Region::around_objects(labels, w, h) else {
             return 0;
         };
         let (bw, bh) = (r.x1 - r.x0 + 1, r.y1 - r.y0 + 1);
         let gw = bw + 2;
         let cells = gw * (bh + 2);
+        // The queues hold grid indices, the table edge counts, both as u32.
+        if u32::try_from(cells).is_err() {
+            return 0;
+        }
         let jump = jump_m as f32;
         self.labels.clear();
         self.labels.resize(cells, 0);
