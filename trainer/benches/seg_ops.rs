@@ -24,6 +24,8 @@ fn time(name: &str, reps: usize, f: impl Fn()) {
 }
 
 fn main() {
+    // As the `kreisel` command does (`kreisel_trainer::memory`).
+    kreisel_trainer::memory::keep_freed_memory();
     let d = Device::flex().autodiff();
     let b = 8;
     let x = |c: usize, h: usize, w: usize| {

@@ -1,0 +1,95 @@
+//! The C allocator's settings for training: freed buffers are kept for the next step.
+//!
+//! burn's CPU backend gives every tensor an operation makes a buffer of its own: a training step
+//! of the segmentation net at 320 × 240, batch 8, allocates and frees some hundred buffers of
+//! 0.1–10 MB. glibc's `malloc` serves a buffer above its mmap threshold (128 KiB at start,
+//! raised as large blocks are freed, 32 MiB at most) with a fresh mapping that `free` unmaps,
+//! and gives the heap's free top back to the system past 128 KiB: each step then faults its
+//! pages in again, and the kernel zeroes them. [`keep_freed_memory`] fixes the threshold at
+//! 32 MiB (the most glibc's own raising reaches; larger buffers are rare), stops the trimming
+//! and lets the heap grow in steps of 256 MiB (address space; pages count once touched), so the
+//! freed buffers serve the next step.
+//!
+//! Measured on the project's 2-core machine (`BENCHMARKS.md`, "Segmentation training"): one
+//! epoch of the demo's onboarding training 83.8 → 72.1 s (14.7 → 17.5 images/s), minor page
+//! faults 2.70 M → 63 k, system time 12.8 → 3.4 s, peak memory 266 → 278 MB, the trained net
+//! byte-identical. The runtime's stages (tract keeps its own buffers) measured no different:
+//! the workstation's `kreisel` command sets it at its start, the robot's `kreisel-perceive` does
+//! not. `KREISEL_MALLOC=default` leaves glibc's settings as they are (to measure one against the
+//! other); so does any of glibc's own `MALLOC_MMAP_THRESHOLD_`, `MALLOC_TRIM_THRESHOLD_` or
+//! `MALLOC_TOP_PAD_` in the environment, which glibc has applied already. On other C libraries
+//! and systems it does nothing.
+
+/// The mmap threshold: the most glibc's dynamic threshold reaches on 64-bit systems.
+pub const MMAP_THRESHOLD: i32 = 32 << 20;
+/// The heap grows by this much beyond a request.
+pub const TOP_PAD: i32 = 256 << 20;
+
+/// What [`keep_freed_memory`] did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MallocSettings {
+    /// The settings above are in force.
+    Kept,
+    /// Left as they were: asked for by the environment.
+    Default,
+    /// Not glibc (or glibc refused a setting): left as they were.
+    Unsupported,
+}
+
+/// Sets glibc's `malloc` to keep freed memory for reuse (see the module's documentation).
+/// Call it once, at the start of a process that trains, before its threads start.
+pub fn keep_freed_memory() -> MallocSettings {
+    let env = |k: &str| std::env::var_os(k).is_some();
+    if std::env::var("KREISEL_MALLOC").is_ok_and(|v| v == "default")
+        || env("MALLOC_MMAP_THRESHOLD_")
+        || env("MALLOC_TRIM_THRESHOLD_")
+        || env("MALLOC_TOP_PAD_")
+    {
+        return MallocSettings::Default;
+    }
+    set()
+}
+
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn set() -> MallocSettings {
+    // SAFETY: mallopt only changes the allocator's parameters; it is safe to call at any time.
+    let ok = unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD) == 1
+            && libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX) == 1
+            && libc::mallopt(libc::M_TOP_PAD, TOP_PAD) == 1
+    };
+    if ok {
+        MallocSettings::Kept
+    } else {
+        MallocSettings::Unsupported
+    }
+}
+
+#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+fn set() -> MallocSettings {
+    MallocSettings::Unsupported
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    fn glibc_takes_the_settings() {
+        let asked_default = std::env::var("KREISEL_MALLOC").is_ok_and(|v| v == "default")
+            || [
+                "MALLOC_MMAP_THRESHOLD_",
+                "MALLOC_TRIM_THRESHOLD_",
+                "MALLOC_TOP_PAD_",
+            ]
+            .iter()
+            .any(|k| std::env::var_os(k).is_some());
+        let expected = if asked_default {
+            MallocSettings::Default
+        } else {
+            MallocSettings::Kept
+        };
+        assert_eq!(keep_freed_memory(), expected);
+    }
+}
