@@ -17,8 +17,6 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 fn main() {
-    // As the `kreisel` command does (`kreisel_trainer::memory`).
-    kreisel_trainer::memory::keep_freed_memory();
     let (Some(data), Some(seg), Some(work)) = (
         arg::<PathBuf>("--data"),
         arg::<PathBuf>("--seg"),

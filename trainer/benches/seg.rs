@@ -124,8 +124,6 @@ fn show(name: &str, r: &SegReport) {
 }
 
 fn main() {
-    // As the `kreisel` command does (`kreisel_trainer::memory`).
-    kreisel_trainer::memory::keep_freed_memory();
     let minutes: f64 = arg("--minutes").unwrap_or(15.0);
     let n: usize = arg::<usize>("--objects").unwrap_or(10).clamp(1, 10);
     let scenes: u32 = arg("--scenes").unwrap_or(1000);

@@ -24,7 +24,7 @@ fn time(name: &str, reps: usize, f: impl Fn()) {
 }
 
 fn main() {
-    // As the `kreisel` command does (`kreisel_trainer::memory`).
+    // As `train_seg` does (`kreisel_trainer::memory`).
     kreisel_trainer::memory::keep_freed_memory();
     let d = Device::flex().autodiff();
     let b = 8;

@@ -13,9 +13,12 @@
 //! Measured on the project's 2-core machine (`BENCHMARKS.md`, "Segmentation training"): one
 //! epoch of the demo's onboarding training 83.8 → 72.1 s (14.7 → 17.5 images/s), minor page
 //! faults 2.70 M → 63 k, system time 12.8 → 3.4 s, peak memory 266 → 278 MB, the trained net
-//! byte-identical. The runtime's stages (tract keeps its own buffers) measured no different:
-//! the workstation's `kreisel` command sets it at its start, the robot's `kreisel-perceive` does
-//! not. `KREISEL_MALLOC=default` leaves glibc's settings as they are (to measure one against the
+//! byte-identical. [`train_seg`](crate::train::seg::train_seg) and
+//! [`train_pose`](crate::train::pose::train_pose) set it as they start; nothing else does: the
+//! runtime's stages (tract keeps its own buffers) measured no different, and a demo that set it
+//! at the process's start synthesised its data in 46 s against 28.5 and 30.6 s without (one run each;
+//! a standalone synthesis measured no different, so it may be noise, but synthesis and capture
+//! keep glibc's defaults until a training starts). `KREISEL_MALLOC=default` leaves glibc's settings as they are (to measure one against the
 //! other); so does any of glibc's own `MALLOC_MMAP_THRESHOLD_`, `MALLOC_TRIM_THRESHOLD_` or
 //! `MALLOC_TOP_PAD_` in the environment, which glibc has applied already. On other C libraries
 //! and systems it does nothing.
@@ -36,8 +39,8 @@ pub enum MallocSettings {
     Unsupported,
 }
 
-/// Sets glibc's `malloc` to keep freed memory for reuse (see the module's documentation).
-/// Call it once, at the start of a process that trains, before its threads start.
+/// Sets glibc's `malloc` to keep freed memory for reuse (see the module's documentation). The
+/// settings hold for the rest of the process; calling it again changes nothing.
 pub fn keep_freed_memory() -> MallocSettings {
     let env = |k: &str| std::env::var_os(k).is_some();
     if std::env::var("KREISEL_MALLOC").is_ok_and(|v| v == "default")

@@ -1038,6 +1038,8 @@ pub fn train_pose(
     config: &PoseTrainConfig,
     progress: &dyn Progress,
 ) -> Result<PoseReport> {
+    // A training step allocates and frees hundreds of MB (`crate::memory`).
+    crate::memory::keep_freed_memory();
     check_config(config)?;
     std::fs::create_dir_all(out).map_err(|e| TrainError::file("create", out, e))?;
     let report_path = out.join("pose_report.json");

@@ -705,6 +705,8 @@ pub fn train_seg(
     config: &SegTrainConfig,
     progress: &dyn Progress,
 ) -> Result<SegReport> {
+    // A training step allocates and frees hundreds of MB (`crate::memory`).
+    crate::memory::keep_freed_memory();
     if config.batch == 0 || config.batch > 256 {
         return Err(TrainError::invalid("batch", "must be 1 ..= 256"));
     }
