@@ -13,13 +13,15 @@
 //! Measured on the project's 2-core machine (`BENCHMARKS.md`, "Segmentation training"): one
 //! epoch of the demo's onboarding training 83.8 → 72.1 s (14.7 → 17.5 images/s), minor page
 //! faults 2.70 M → 63 k, system time 12.8 → 3.4 s, peak memory 266 → 278 MB, the trained net
-//! byte-identical. [`train_seg`](crate::train::seg::train_seg) and
-//! [`train_pose`](crate::train::pose::train_pose) set it as they start; nothing else does: the
-//! runtime's stages (tract keeps its own buffers) measured no different, and a demo that set it
-//! at the process's start synthesised its data in 46 s against 28.5 and 30.6 s without (one run each;
-//! a standalone synthesis measured no different, so it may be noise, but synthesis and capture
-//! keep glibc's defaults until a training starts). `KREISEL_MALLOC=default` leaves glibc's settings as they are (to measure one against the
-//! other); so does any of glibc's own `MALLOC_MMAP_THRESHOLD_`, `MALLOC_TRIM_THRESHOLD_` or
+//! byte-identical.
+//!
+//! [`train_seg`](crate::train::seg::train_seg) and [`train_pose`](crate::train::pose::train_pose)
+//! set it as they start; nothing else does. The runtime's stages (tract keeps its own buffers)
+//! measured no different, and a demo that set it at the process's start synthesised its data in
+//! 46 s against 28.5 and 30.6 s without (one run each; a standalone synthesis measured no
+//! different, so it may be noise): synthesis and capture keep glibc's defaults until a training
+//! starts. `KREISEL_MALLOC=default` leaves glibc's settings as they are (to measure one against
+//! the other); so does any of glibc's own `MALLOC_MMAP_THRESHOLD_`, `MALLOC_TRIM_THRESHOLD_` or
 //! `MALLOC_TOP_PAD_` in the environment, which glibc has applied already. On other C libraries
 //! and systems it does nothing.
 
