@@ -44,15 +44,23 @@ pub enum MallocSettings {
 /// Sets glibc's `malloc` to keep freed memory for reuse (see the module's documentation). The
 /// settings hold for the rest of the process; calling it again changes nothing.
 pub fn keep_freed_memory() -> MallocSettings {
-    let env = |k: &str| std::env::var_os(k).is_some();
-    if std::env::var("KREISEL_MALLOC").is_ok_and(|v| v == "default")
-        || env("MALLOC_MMAP_THRESHOLD_")
-        || env("MALLOC_TRIM_THRESHOLD_")
-        || env("MALLOC_TOP_PAD_")
-    {
+    if defaults_asked() {
         return MallocSettings::Default;
     }
     set()
+}
+
+/// Whether the environment asks for glibc's settings as they are: `KREISEL_MALLOC=default`, or
+/// glibc's own variables (which glibc has applied already).
+fn defaults_asked() -> bool {
+    std::env::var("KREISEL_MALLOC").is_ok_and(|v| v == "default")
+        || [
+            "MALLOC_MMAP_THRESHOLD_",
+            "MALLOC_TRIM_THRESHOLD_",
+            "MALLOC_TOP_PAD_",
+        ]
+        .iter()
+        .any(|k| std::env::var_os(k).is_some())
 }
 
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
@@ -82,15 +90,7 @@ mod tests {
     #[test]
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     fn glibc_takes_the_settings() {
-        let asked_default = std::env::var("KREISEL_MALLOC").is_ok_and(|v| v == "default")
-            || [
-                "MALLOC_MMAP_THRESHOLD_",
-                "MALLOC_TRIM_THRESHOLD_",
-                "MALLOC_TOP_PAD_",
-            ]
-            .iter()
-            .any(|k| std::env::var_os(k).is_some());
-        let expected = if asked_default {
+        let expected = if defaults_asked() {
             MallocSettings::Default
         } else {
             MallocSettings::Kept
