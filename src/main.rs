@@ -327,6 +327,10 @@ struct PoseArgs {
     /// Adam's peak learning rate of the fine-tuning.
     #[arg(long, default_value_t = 3e-4)]
     fine_tune_learning_rate: f64,
+    /// Feed the crops as they are, not turned upright by their mask's orientation first (the
+    /// net then learns the in-plane rotation itself, as the thesis's did; for comparing).
+    #[arg(long)]
+    no_upright: bool,
     /// Compute threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
@@ -1262,6 +1266,7 @@ fn train_pose(a: PoseArgs) -> Result<()> {
         old_share: a.old_share,
         fine_tune_epochs: a.fine_tune_epochs,
         fine_tune_learning_rate: a.fine_tune_learning_rate,
+        upright: !a.no_upright,
         ..PoseTrainConfig::default()
     };
     compute_threads(a.threads)?;

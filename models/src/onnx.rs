@@ -385,6 +385,7 @@ mod tests {
             pose: Some(PoseSpec {
                 blocks: PoseBlocks::Multi,
                 xy: XyScaling::Unit,
+                upright: true,
                 objects: vec![object("drill_1"), object("brush")],
             }),
             ..meta()

@@ -220,6 +220,12 @@ impl ModelPoints {
 pub struct PoseSpec {
     pub blocks: PoseBlocks,
     pub xy: XyScaling,
+    /// The crop is turned upright before the net ([`Upright`]): the input is the crop turned by
+    /// `−φ` about its centre, `φ` the visible mask's [`MaskMoments::orientation`], and the
+    /// output is in the turned crop (bring it back with [`Upright::origin_unit`] and
+    /// [`Upright::rotation`]). Files written before it existed have none (`false`).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub upright: bool,
     /// Index = class id − 1: every class of `kreisel.classes` but the background.
     pub objects: Vec<PoseObject>,
 }
@@ -280,9 +286,226 @@ impl PoseSpec {
     }
 }
 
+/// Moments of a mask's pixels up to the third order, summed pixel by pixel around a reference
+/// point (any point near the mask: it keeps the sums small); image axes, `x` right, `y` down.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct MaskMoments {
+    n: f64,
+    s: [f64; 9],
+}
+
+impl MaskMoments {
+    /// Adds the pixel whose centre is `(x, y)`, relative to the reference point.
+    pub fn add(&mut self, x: f64, y: f64) {
+        let (xx, yy, xy) = (x * x, y * y, x * y);
+        self.n += 1.0;
+        for (s, v) in self
+            .s
+            .iter_mut()
+            .zip([x, y, xx, xy, yy, xx * x, xx * y, x * yy, yy * y])
+        {
+            *s += v;
+        }
+    }
+
+    /// Pixels added.
+    pub fn count(&self) -> f64 {
+        self.n
+    }
+
+    /// The direction `φ` (radians, in `(−π, π]`; a positive angle turns `+x` towards `+y`) of
+    /// the mask's major axis, pointing to the side the mask's third central moment along the
+    /// axis is positive (its longer tail); `None` for fewer than three pixels. Equivariant:
+    /// the mask turned by `a` about any point has orientation `φ + a`. Nearly round or nearly
+    /// symmetric masks have an unstable orientation, which costs the net nothing but data (the
+    /// turn is the same in training and at run time).
+    pub fn orientation(&self) -> Option<f64> {
+        if self.n < 3.0 {
+            return None;
+        }
+        let n = self.n;
+        let [sx, sy, sxx, sxy, syy, sxxx, sxxy, sxyy, syyy] = self.s.map(|v| v / n);
+        let (mx, my) = (sx, sy);
+        let m20 = sxx - mx * mx;
+        let m02 = syy - my * my;
+        let m11 = sxy - mx * my;
+        let m30 = sxxx - 3.0 * mx * sxx + 2.0 * mx.powi(3);
+        let m03 = syyy - 3.0 * my * syy + 2.0 * my.powi(3);
+        let m21 = sxxy - 2.0 * mx * sxy - my * sxx + 2.0 * mx * mx * my;
+        let m12 = sxyy - 2.0 * my * sxy - mx * syy + 2.0 * mx * my * my;
+        let phi = 0.5 * (2.0 * m11).atan2(m20 - m02);
+        let (c, s) = (phi.cos(), phi.sin());
+        let skew =
+            c.powi(3) * m30 + 3.0 * c * c * s * m21 + 3.0 * c * s * s * m12 + s.powi(3) * m03;
+        let phi = if skew < 0.0 {
+            phi + std::f64::consts::PI
+        } else {
+            phi
+        };
+        let phi = if phi > std::f64::consts::PI {
+            phi - std::f64::consts::TAU
+        } else {
+            phi
+        };
+        phi.is_finite().then_some(phi)
+    }
+}
+
+/// A crop turned upright ([`PoseSpec::upright`]): the net's input is the crop turned by `−φ`
+/// about its centre, so the visible mask's [`MaskMoments::orientation`] points along `+x`; a
+/// turned-crop pixel `q` shows the crop's pixel `c + R(φ)·(q − c)` (pixels that fall outside
+/// the crop are mid grey pushed towards red). Turning the image about the optical axis by `−φ`
+/// is the rotation `R_z(−φ)` of the camera frame (`x` right, `y` down, `z` forward), so the
+/// targets in the turned crop are the origin's `[-1, 1]` coordinates turned by `−φ` and
+/// `R_z(−φ)·camera_from_object`; the methods here go both ways.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Upright {
+    /// `φ`, radians.
+    pub angle: f64,
+}
+
+impl Upright {
+    /// The turned crop's pixel `(qx, qy)` (relative to the crop's centre) as the crop's pixel
+    /// (relative to the same centre).
+    pub fn source_of(&self, qx: f64, qy: f64) -> (f64, f64) {
+        let (s, c) = self.angle.sin_cos();
+        (c * qx - s * qy, s * qx + c * qy)
+    }
+
+    /// `[-1, 1]` coordinates (centred on the crop) of the crop as those of the turned crop.
+    pub fn to_turned(&self, unit: [f64; 2]) -> [f64; 2] {
+        let (s, c) = self.angle.sin_cos();
+        [c * unit[0] + s * unit[1], -s * unit[0] + c * unit[1]]
+    }
+
+    /// `[-1, 1]` coordinates of the turned crop (the net's output) as those of the crop.
+    pub fn origin_unit(&self, turned: [f64; 2]) -> [f64; 2] {
+        let (x, y) = self.source_of(turned[0], turned[1]);
+        [x, y]
+    }
+
+    /// `camera_from_object`'s rotation as the turned crop's target, `(w, x, y, z)`.
+    pub fn to_turned_rotation(&self, wxyz: [f64; 4]) -> [f64; 4] {
+        quaternion_times_z(-self.angle, wxyz)
+    }
+
+    /// The net's rotation in the turned crop, `(w, x, y, z)`, as `camera_from_object`'s.
+    pub fn rotation(&self, turned_wxyz: [f64; 4]) -> [f64; 4] {
+        quaternion_times_z(self.angle, turned_wxyz)
+    }
+}
+
+/// `q_z(a) ⊗ q` for the turn `q_z(a)` about `+z` by `a` radians, quaternions `(w, x, y, z)`.
+fn quaternion_times_z(a: f64, q: [f64; 4]) -> [f64; 4] {
+    let (s, c) = (a / 2.0).sin_cos();
+    let [w, x, y, z] = q;
+    [c * w - s * z, c * x - s * y, c * y + s * x, c * z + s * w]
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::{Point3, Quaternion, UnitQuaternion, Vector3};
+
+    fn moments(pixels: &[(f64, f64)]) -> MaskMoments {
+        let mut m = MaskMoments::default();
+        for &(x, y) in pixels {
+            m.add(x, y);
+        }
+        m
+    }
+
+    /// An L-shaped mask: asymmetric, so its orientation is well defined.
+    fn l_shape() -> Vec<(f64, f64)> {
+        let mut p = Vec::new();
+        for y in 0..8 {
+            for x in 0..40 {
+                p.push((f64::from(x) + 0.5, f64::from(y) + 0.5));
+            }
+        }
+        for y in 8..20 {
+            for x in 0..8 {
+                p.push((f64::from(x) + 0.5, f64::from(y) + 0.5));
+            }
+        }
+        p
+    }
+
+    #[test]
+    fn the_orientation_turns_with_the_mask_and_ignores_the_reference_point() {
+        let base = l_shape();
+        let phi0 = moments(&base).orientation().unwrap();
+        for a in [0.3f64, -1.2, 2.5, 3.0] {
+            let (s, c) = a.sin_cos();
+            for shift in [(0.0, 0.0), (-100.0, 37.0)] {
+                let turned: Vec<(f64, f64)> = base
+                    .iter()
+                    .map(|&(x, y)| (c * x - s * y + shift.0, s * x + c * y + shift.1))
+                    .collect();
+                let phi = moments(&turned).orientation().unwrap();
+                let d = (phi - phi0 - a).rem_euclid(std::f64::consts::TAU);
+                let d = d.min(std::f64::consts::TAU - d);
+                assert!(d < 1e-9, "turn {a}, shift {shift:?}: {phi} against {phi0}");
+            }
+        }
+        // A bar along the diagonal, thicker towards +x +y: its tail points the other way.
+        let mut bar = Vec::new();
+        for k in 0..30 {
+            let t = f64::from(k);
+            bar.push((t, t));
+            if k > 20 {
+                bar.push((t + 1.0, t));
+            }
+        }
+        let phi = moments(&bar).orientation().unwrap();
+        assert!(
+            (phi + 3.0 * std::f64::consts::FRAC_PI_4).abs() < 0.1,
+            "{phi}"
+        );
+        assert_eq!(moments(&[(0.0, 0.0), (1.0, 1.0)]).orientation(), None);
+    }
+
+    #[test]
+    fn upright_targets_are_the_turned_camera_and_come_back() {
+        // A camera (fx = fy, principal point at the crop centre) sees a point; turning the image
+        // by −φ about the centre moves its pixel where the camera turned by R_z(−φ) sees it.
+        let f = 300.0;
+        let r = UnitQuaternion::from_euler_angles(0.4, -0.7, 1.9);
+        let t = Vector3::new(0.05, -0.03, 0.6);
+        let project = |p: Vector3<f64>| (f * p.x / p.z, f * p.y / p.z);
+        for angle in [0.0, 0.8, -2.2, 3.1] {
+            let up = Upright { angle };
+            let q = r.into_inner();
+            let turned = up.to_turned_rotation([q.w, q.i, q.j, q.k]);
+            let rt = UnitQuaternion::from_quaternion(Quaternion::new(
+                turned[0], turned[1], turned[2], turned[3],
+            ));
+            let rz = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), -angle);
+            for local in [[0.0, 0.0, 0.0], [0.03, 0.01, -0.02], [-0.02, 0.04, 0.01]] {
+                let p = Point3::from(Vector3::from(local));
+                let cam = r * p.coords + t;
+                let (u, v) = project(cam);
+                // where the turned crop shows it: the q with source_of(q) = (u, v)
+                let back = Upright { angle: -angle }.source_of(u, v);
+                let cam_turned = rt * p.coords + rz * t;
+                let (ut, vt) = project(cam_turned);
+                assert!((back.0 - ut).abs() < 1e-9 && (back.1 - vt).abs() < 1e-9);
+                let (su, sv) = up.source_of(ut, vt);
+                assert!((su - u).abs() < 1e-9 && (sv - v).abs() < 1e-9);
+            }
+            let unit = [0.3, -0.6];
+            let there = up.to_turned(unit);
+            let again = up.origin_unit(there);
+            assert!((again[0] - unit[0]).abs() < 1e-12 && (again[1] - unit[1]).abs() < 1e-12);
+            let q2 = up.rotation(turned);
+            let d: f64 = q2
+                .iter()
+                .zip([q.w, q.i, q.j, q.k])
+                .map(|(a, b)| (a - b).abs())
+                .sum();
+            assert!(d < 1e-12, "{q2:?}");
+        }
+    }
 
     #[test]
     fn red_push_table_is_push_towards_red() {

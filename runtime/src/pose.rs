@@ -7,7 +7,10 @@
 //! Pixels of the crop outside the instance's mask are pushed towards red
 //! ([`push_towards_red`]); crop pixels beyond the frame are mid grey, pushed the same way.
 //! The crop is sampled (nearest pixel) at most [`CROP_SAMPLE_PX`] wide and scaled to the net's
-//! input with the same triangle filter the trainer used.
+//! input with the same triangle filter the trainer used. A net whose `kreisel.pose` says
+//! `upright` reads the crop turned upright (`kreisel_models::pose::Upright`): by `−φ` about
+//! its centre, `φ` the orientation of the instance's pixels in the window
+//! ([`instance_upright`]); its output is turned back.
 //!
 //! The net gives the object origin's pixel in the crop and the rotation. The origin's pixel in
 //! the frame, the median valid depth of the instance's pixels in a 7 × 7 window around it (the
@@ -23,7 +26,9 @@ use crate::resample::Resampler;
 use image::RgbImage;
 use kreisel_hal::geometry::Intrinsics;
 use kreisel_models::onnx::{NetKind, NetMetadata, INPUT_NAME, POSE_OUTPUT_NAME};
-use kreisel_models::pose::{push_towards_red, red_push_table, PoseObject, PoseSpec};
+use kreisel_models::pose::{
+    push_towards_red, red_push_table, MaskMoments, PoseObject, PoseSpec, Upright,
+};
 use nalgebra::{Quaternion, UnitQuaternion};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -178,6 +183,36 @@ pub fn crop_window(
     })
 }
 
+/// The turn that sets the crop of instance `instance` (its value in `instance_map`, frame
+/// `width` pixels wide) in `window` upright: the orientation of its pixels whose centres lie
+/// in the window (moments about the window's centre); no turn with fewer than three.
+pub fn instance_upright(
+    instance_map: &[u32],
+    width: u32,
+    instance: u32,
+    window: CropWindow,
+) -> Upright {
+    let mut m = MaskMoments::default();
+    let height = instance_map.len() / (width as usize).max(1);
+    let (cx, cy) = (window.x0 + window.side / 2.0, window.y0 + window.side / 2.0);
+    let span = |lo: f64, n: usize| {
+        let a = (lo - 0.5).ceil().clamp(0.0, n as f64) as usize;
+        let b = (lo + window.side - 0.5).ceil().clamp(0.0, n as f64) as usize;
+        a..b
+    };
+    for y in span(window.y0, height) {
+        let row = &instance_map[y * width as usize..(y + 1) * width as usize];
+        for x in span(window.x0, width as usize) {
+            if row[x] == instance {
+                m.add(x as f64 + 0.5 - cx, y as f64 + 0.5 - cy);
+            }
+        }
+    }
+    Upright {
+        angle: m.orientation().unwrap_or(0.0),
+    }
+}
+
 /// A posed instance: the origin's pixel in the frame and the rotation.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RawPose {
@@ -264,6 +299,62 @@ impl CropBuilder {
         }
         side_px
     }
+
+    /// [`CropBuilder::build`] turned upright by `turn` (`kreisel_models::pose::Upright`): crop
+    /// pixel `q` shows the frame pixel nearest to `c + R(φ)·(q − c)`, `c` the window's centre,
+    /// mid grey pushed towards red where that point lies outside the window or the frame.
+    pub fn build_upright(
+        &mut self,
+        colour: &RgbImage,
+        instance_map: &[u32],
+        instance: u32,
+        window: CropWindow,
+        turn: Upright,
+    ) -> u32 {
+        let (fw, fh) = colour.dimensions();
+        let side_px = window.side.min(CROP_SAMPLE_PX).round().max(1.0) as u32;
+        if self.image.dimensions() != (side_px, side_px) {
+            self.image = RgbImage::new(side_px, side_px);
+        }
+        let step = window.side / f64::from(side_px);
+        let half = window.side / 2.0;
+        let (cx, cy) = (window.x0 + half, window.y0 + half);
+        let red = &self.red;
+        let outside = push_towards_red([128, 128, 128]);
+        let (fwu, src) = (fw as usize, colour.as_raw());
+        let rows = self.image.chunks_exact_mut(side_px as usize * 3);
+        for (j, out) in (0..side_px).zip(rows) {
+            let qy = (f64::from(j) + 0.5) * step - half;
+            for (i, px) in (0..side_px).zip(out.chunks_exact_mut(3)) {
+                let qx = (f64::from(i) + 0.5) * step - half;
+                let (dx, dy) = turn.source_of(qx, qy);
+                let (sx, sy) = ((cx + dx).floor(), (cy + dy).floor());
+                let inside = (-half..half).contains(&dx)
+                    && (-half..half).contains(&dy)
+                    && sx >= 0.0
+                    && sy >= 0.0
+                    && sx < f64::from(fw)
+                    && sy < f64::from(fh);
+                let p = if inside {
+                    let k = sy as usize * fwu + sx as usize;
+                    let p = [src[3 * k], src[3 * k + 1], src[3 * k + 2]];
+                    if instance_map.get(k) == Some(&instance) {
+                        p
+                    } else {
+                        [
+                            red[0][usize::from(p[0])],
+                            red[1][usize::from(p[1])],
+                            red[2][usize::from(p[2])],
+                        ]
+                    }
+                } else {
+                    outside
+                };
+                px.copy_from_slice(&p);
+            }
+        }
+        side_px
+    }
 }
 
 /// One thread's way of running a [`PoseNet`].
@@ -292,7 +383,17 @@ impl PoseSession {
         class_id: u8,
         window: CropWindow,
     ) -> Result<Option<RawPose>> {
-        let side_px = self.crop.build(colour, instance_map, instance, window);
+        let turn = self
+            .net
+            .spec
+            .upright
+            .then(|| instance_upright(instance_map, colour.width(), instance, window));
+        let side_px = match turn {
+            Some(t) => self
+                .crop
+                .build_upright(colour, instance_map, instance, window, t),
+            None => self.crop.build(colour, instance_map, instance, window),
+        };
         let s = self.net.side();
         let resampler = self
             .resamplers
@@ -331,9 +432,17 @@ impl PoseSession {
         if !v.iter().all(|x| x.is_finite()) {
             return Ok(None);
         }
-        let xu = self.net.spec.xy.to_unit(v[0], s);
-        let yu = self.net.spec.xy.to_unit(v[1], s);
-        let q = Quaternion::new(v[2], v[3], v[4], v[5]);
+        let mut unit = [
+            self.net.spec.xy.to_unit(v[0], s),
+            self.net.spec.xy.to_unit(v[1], s),
+        ];
+        let mut wxyz = [v[2], v[3], v[4], v[5]];
+        if let Some(t) = turn {
+            unit = t.origin_unit(unit);
+            wxyz = t.rotation(wxyz);
+        }
+        let [xu, yu] = unit;
+        let q = Quaternion::new(wxyz[0], wxyz[1], wxyz[2], wxyz[3]);
         if q.norm() < 1e-6 {
             return Ok(None);
         }
@@ -423,6 +532,95 @@ mod tests {
                 image::Rgb(push_towards_red(p))
             }
         })
+    }
+
+    #[test]
+    fn upright_crops_turn_the_plain_crop() {
+        let (fw, fh) = (80u32, 60u32);
+        let colour = RgbImage::from_fn(fw, fh, |x, y| {
+            image::Rgb([(x * 3) as u8, (y * 4) as u8, ((x * y) % 256) as u8])
+        });
+        let map: Vec<u32> = (0..fw * fh)
+            .map(|k| u32::from((k % fw) < 45 && (k / fw) > 12))
+            .collect();
+        let mut plain = CropBuilder::new();
+        let mut turned = CropBuilder::new();
+        // No turn: the plain crop.
+        for (x0, y0, side) in [(10.0, 5.0, 30.0), (-7.3, -4.9, 25.5), (50.2, 40.7, 21.0)] {
+            let w = CropWindow { x0, y0, side };
+            plain.build(&colour, &map, 1, w);
+            turned.build_upright(&colour, &map, 1, w, Upright { angle: 0.0 });
+            assert_eq!(plain.image, turned.image, "{w:?}");
+        }
+        // A quarter turn of a crop sampled pixel for pixel: turned (i, j) = plain (side−1−j, i).
+        let w = CropWindow {
+            x0: 12.0,
+            y0: 8.0,
+            side: 40.0,
+        };
+        plain.build(&colour, &map, 1, w);
+        turned.build_upright(
+            &colour,
+            &map,
+            1,
+            w,
+            Upright {
+                angle: std::f64::consts::FRAC_PI_2,
+            },
+        );
+        for j in 0..40 {
+            for i in 0..40 {
+                assert_eq!(
+                    turned.image.get_pixel(i, j),
+                    plain.image.get_pixel(39 - j, i),
+                    "{i} {j}"
+                );
+            }
+        }
+        // An eighth turn leaves the corners outside the window: mid grey pushed.
+        turned.build_upright(
+            &colour,
+            &map,
+            1,
+            w,
+            Upright {
+                angle: std::f64::consts::FRAC_PI_4,
+            },
+        );
+        assert_eq!(
+            turned.image.get_pixel(0, 0).0,
+            push_towards_red([128, 128, 128])
+        );
+    }
+
+    #[test]
+    fn the_upright_turn_follows_the_instance() {
+        let (fw, fh) = (120u32, 100u32);
+        // A bar through (60, 50) along `a`, thicker at one end.
+        for a in [0.0f64, 0.7, 2.0, -2.6] {
+            let (s, c) = a.sin_cos();
+            let map: Vec<u32> = (0..fw * fh)
+                .map(|k| {
+                    let (x, y) = (
+                        f64::from(k % fw) + 0.5 - 60.0,
+                        f64::from(k / fw) + 0.5 - 50.0,
+                    );
+                    let (u, v) = (c * x + s * y, -s * x + c * y);
+                    let half_width = if u > 0.0 { 3.0 } else { 7.0 };
+                    u32::from(u.abs() < 30.0 && v.abs() < half_width) * 3
+                })
+                .collect();
+            let w = CropWindow {
+                x0: 10.0,
+                y0: 0.0,
+                side: 100.0,
+            };
+            let t = instance_upright(&map, fw, 3, w);
+            // The thin end is the tail: the turn points at it.
+            let d = (t.angle - a).rem_euclid(std::f64::consts::TAU);
+            assert!(d.min(std::f64::consts::TAU - d) < 0.05, "{a}: {}", t.angle);
+            assert_eq!(instance_upright(&map, fw, 9, w).angle, 0.0);
+        }
     }
 
     #[test]

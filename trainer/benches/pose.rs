@@ -33,13 +33,24 @@ fn main() {
         let _ = std::fs::remove_dir_all(&cache);
     }
     let t = Instant::now();
-    let prepared = prepare(&data, &seg, &cache, input_px, level, None, &Log).expect("features");
+    let prepared = prepare(
+        &data,
+        &seg,
+        &cache,
+        input_px,
+        level,
+        !std::env::args().any(|a| a == "--no-upright"),
+        None,
+        &Log,
+    )
+    .expect("features");
     let prepare_s = t.elapsed().as_secs_f64();
     let samples: usize = prepared.set.scenes.iter().map(|s| s.records.len()).sum();
     let config = PoseTrainConfig {
         epochs: Some(epochs),
         input_px,
         feature_level: level,
+        upright: prepared.upright,
         ..PoseTrainConfig::default()
     };
     let trained = train_prepared(&prepared, &config, &Log).expect("training");

@@ -261,6 +261,7 @@ pub fn pose_net_with_points(
     let spec = PoseSpec {
         blocks: PoseBlocks::Multi,
         xy: XyScaling::Unit,
+        upright: false,
         objects: names[1..]
             .iter()
             .map(|n| PoseObject {

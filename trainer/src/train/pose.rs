@@ -64,7 +64,7 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 use kreisel_hal::fsutil::{read_json, write_atomic, write_json_atomic, write_png_atomic};
 use kreisel_hal::geometry::PoseRecord;
 use kreisel_models::onnx::InputSpec;
-use kreisel_models::pose::{unit_to_xy, PoseBlocks, PoseSpec, XyScaling};
+use kreisel_models::pose::{unit_to_xy, PoseBlocks, PoseSpec, Upright, XyScaling};
 use kreisel_models::symmetry::Symmetry;
 use nalgebra::{Matrix3, Point3, Quaternion, UnitQuaternion, Vector3};
 use rand::seq::SliceRandom;
@@ -143,6 +143,15 @@ pub struct PoseTrainConfig {
     /// Adam's peak learning rate of the fine-tuning (warm-up and cosine decay over its epochs).
     #[serde(default = "fine_tune_rate")]
     pub fine_tune_learning_rate: f64,
+    /// Crops turned upright before the net (`kreisel_models::pose::Upright`): the in-plane
+    /// rotation is then the mask's, not the net's to learn. With `from`, that net's choice
+    /// holds.
+    #[serde(default = "upright_default")]
+    pub upright: bool,
+}
+
+fn upright_default() -> bool {
+    true
 }
 
 fn fine_tune_rate() -> f64 {
@@ -175,6 +184,7 @@ impl Default for PoseTrainConfig {
             canonical: true,
             fine_tune_epochs: 0,
             fine_tune_learning_rate: fine_tune_rate(),
+            upright: upright_default(),
         }
     }
 }
@@ -368,8 +378,8 @@ fn target(
     xy: XyScaling,
     input_px: u32,
     canonical: bool,
+    turn: Option<Upright>,
 ) -> [f32; 6] {
-    let [x, y] = record.origin_unit;
     let q = if canonical {
         record.quaternion_wxyz
     } else {
@@ -379,6 +389,10 @@ fn target(
         } else {
             q
         }
+    };
+    let ([x, y], q) = match turn {
+        Some(t) => (t.to_turned(record.origin_unit), t.to_turned_rotation(q)),
+        None => (record.origin_unit, q),
     };
     [
         xy.from_unit(x, input_px) as f32,
@@ -577,6 +591,8 @@ pub struct Prepared {
     pub input: InputSpec,
     /// The refine block the features come from.
     pub level: u8,
+    /// The crops are turned upright before the net (the set's turns are found).
+    pub upright: bool,
     /// When `seg` is not the segmentation net's extractor but a fine-tuned pose net's
     /// (`--from` a fine-tuned net): its file's entry and bytes.
     pub tuned: Option<(TunedFeatures, Vec<u8>)>,
@@ -625,15 +641,18 @@ pub fn load_tuned_features(
     Ok(Some((net, tuned, bytes)))
 }
 
-/// Opens the dataset, checks it against the segmentation net and opens or builds the
-/// feature cache in `cache_dir`. With `features_from` (a nets folder whose pose net was
-/// fine-tuned), the features are that pose net's own extractor's, not the segmentation net's.
+/// Opens the dataset, checks it against the segmentation net, finds the crops' upright turns
+/// when `upright` says, and opens or builds the feature cache in `cache_dir`. With
+/// `features_from` (a nets folder whose pose net was fine-tuned), the features are that pose
+/// net's own extractor's, not the segmentation net's.
+#[allow(clippy::too_many_arguments)]
 pub fn prepare(
     dataset_dir: &Path,
     seg_dir: &Path,
     cache_dir: &Path,
     input_px: u32,
     level: u8,
+    upright: bool,
     features_from: Option<&Path>,
     progress: &dyn Progress,
 ) -> Result<Prepared> {
@@ -649,7 +668,10 @@ pub fn prepare(
             "a multiple of 4 in 32 ..= 512",
         ));
     }
-    let set = PoseSet::open(dataset_dir)?;
+    let mut set = PoseSet::open(dataset_dir)?;
+    if upright {
+        set.find_upright(progress)?;
+    }
     let (_, infer) = devices();
     let (seg, seg_config, seg_sha) = load_seg(seg_dir, &infer)?;
     if seg_config.classes != set.classes {
@@ -690,6 +712,7 @@ pub fn prepare(
             seg_weights_sha256: seg_sha.clone(),
             input_px,
             level,
+            upright,
             input: input.clone(),
             features_onnx,
         },
@@ -703,6 +726,7 @@ pub fn prepare(
         seg_sha,
         input,
         level,
+        upright,
         tuned,
     })
 }
@@ -756,13 +780,15 @@ pub fn predict(
             };
             let v = &y[(k * nb + b) * BLOCK..(k * nb + b + 1) * BLOCK];
             let s_px = prepared.input.width;
-            out.push((
-                [
-                    xy.to_unit(f64::from(v[0]), s_px),
-                    xy.to_unit(f64::from(v[1]), s_px),
-                ],
-                [v[2], v[3], v[4], v[5]].map(f64::from),
-            ));
+            let unit = [
+                xy.to_unit(f64::from(v[0]), s_px),
+                xy.to_unit(f64::from(v[1]), s_px),
+            ];
+            let q = [v[2], v[3], v[4], v[5]].map(f64::from);
+            out.push(match prepared.set.upright(*s) {
+                Some(t) => (t.origin_unit(unit), t.rotation(q)),
+                None => (unit, q),
+            });
         }
     }
     Ok(out)
@@ -900,7 +926,13 @@ fn batch_loss(
     let mut idx = Vec::with_capacity(b * BLOCK);
     for s in batch {
         let r = set.record(*s);
-        tv.extend_from_slice(&target(r, config.xy, s_px, config.canonical));
+        tv.extend_from_slice(&target(
+            r,
+            config.xy,
+            s_px,
+            config.canonical,
+            set.upright(*s),
+        ));
         let block = match config.blocks {
             PoseBlocks::Single => 0,
             PoseBlocks::Multi => i64::from(r.class_id) - 1,
@@ -1048,12 +1080,29 @@ pub fn train_pose(
         std::fs::remove_file(&report_path)
             .map_err(|e| TrainError::file("remove", &report_path, e))?;
     }
+    // Nets grown from an earlier one read crops as it did.
+    let upright = match &config.from {
+        Some(from) => {
+            read_json::<PoseNetFile>(&from.join("pose_net.json"))?
+                .spec
+                .upright
+        }
+        None => config.upright,
+    };
+    if upright != config.upright {
+        progress.note(&format!(
+            "crops {}turned upright, as the pose net in {} was trained",
+            if upright { "" } else { "not " },
+            config.from.as_deref().unwrap_or(out).display()
+        ));
+    }
     let prepared = prepare(
         dataset_dir,
         seg_dir,
         &out.join("pose_features"),
         config.input_px,
         config.feature_level,
+        upright,
         config.from.as_deref(),
         progress,
     )?;
@@ -1433,6 +1482,7 @@ pub fn train_prepared_from(
     let spec = PoseSpec {
         blocks: config.blocks,
         xy: config.xy,
+        upright: prepared.upright,
         objects: set.objects.clone(),
     };
     let epochs_done = curve.last().map_or(0.0, |p| p.epoch);
@@ -1564,7 +1614,8 @@ fn check_export(net: &PoseNet, bytes: &[u8], prepared: &Prepared) -> Result<Pose
     for sref in val.iter().take(crops) {
         let r = prepared.set.record(*sref);
         let path = crate::synth::bop::rgb_path(&prepared.set.scenes[sref.scene].dir, r.image_id);
-        let x = super::pose_data::read_crop_input(&path, &prepared.input)?;
+        let x =
+            super::pose_data::read_crop_input(&path, &prepared.input, prepared.set.upright(*sref))?;
         let (tract, _) = run_tract(bytes, &[(&x, [1, 3, side, side])])?;
         let t = Tensor::<4>::from_data(TensorData::new(x, [1, 3, side, side]), &infer);
         let burn = values(net.forward(t), "pose")?;

@@ -32,7 +32,7 @@ use half::f16;
 use kreisel_hal::fsutil::{read_json, write_atomic, write_json_atomic};
 use kreisel_models::classes::ClassList;
 use kreisel_models::onnx::{InputSpec, BACKGROUND_NAME};
-use kreisel_models::pose::{ModelPoints, PoseObject};
+use kreisel_models::pose::{push_towards_red, MaskMoments, ModelPoints, PoseObject, Upright};
 use kreisel_models::symmetry::Symmetry;
 use nalgebra::Point3;
 use rayon::prelude::*;
@@ -89,6 +89,9 @@ pub struct PoseScene {
     pub dir: PathBuf,
     /// `samples.json`, ordered by image id.
     pub records: Vec<PoseSampleRecord>,
+    /// Per record, the turn that sets its crop upright ([`PoseSet::find_upright`]); empty
+    /// until it is found.
+    pub upright: Vec<Upright>,
 }
 
 /// A sample: its scene and its index there.
@@ -201,6 +204,7 @@ impl PoseSet {
                     class_id: id as u8,
                     dir,
                     records,
+                    upright: Vec::new(),
                 });
             }
         }
@@ -227,6 +231,36 @@ impl PoseSet {
 
     pub fn record(&self, s: SampleRef) -> &PoseSampleRecord {
         &self.scenes[s.scene].records[s.index]
+    }
+
+    /// Finds every sample's upright turn ([`Upright`], `kreisel_models::pose`) from its visible
+    /// mask (`mask_visib/`, on all cores); a sample whose mask is empty is not turned. Errors
+    /// name the mask file.
+    pub fn find_upright(&mut self, progress: &dyn Progress) -> Result<()> {
+        let total: usize = self.scenes.iter().map(|s| s.records.len()).sum();
+        progress.stage("upright turns of the pose crops", total as u64);
+        for scene in &mut self.scenes {
+            let dir = &scene.dir;
+            let turns: Vec<Result<Upright>> = scene
+                .records
+                .par_iter()
+                .map(|r| {
+                    let path = crate::synth::bop::mask_path(dir, r.image_id, true);
+                    let mask = image::open(&path)
+                        .map_err(|e| TrainError::bad_file(&path, format!("not an image: {e}")))?
+                        .to_luma8();
+                    progress.advance(1);
+                    Ok(mask_upright(&mask))
+                })
+                .collect();
+            scene.upright = turns.into_iter().collect::<Result<_>>()?;
+        }
+        Ok(())
+    }
+
+    /// The upright turn of sample `s`, once [`PoseSet::find_upright`] found it.
+    pub fn upright(&self, s: SampleRef) -> Option<Upright> {
+        self.scenes[s.scene].upright.get(s.index).copied()
     }
 
     /// The symmetry of class `class_id`.
@@ -257,6 +291,9 @@ pub struct CacheManifest {
     /// The refine block the features come from (1: the last, at 1/4).
     #[serde(default = "first_level")]
     pub level: u8,
+    /// The crops were turned upright ([`PoseSet::find_upright`]) before the features.
+    #[serde(default)]
+    pub upright: bool,
     /// `[channels, height, width]` of each sample's features.
     pub dims: [usize; 3],
     pub scenes: Vec<CacheScene>,
@@ -304,6 +341,8 @@ pub struct CacheSource<'a> {
     pub input_px: u32,
     /// The refine block the features come from.
     pub level: u8,
+    /// Turn the crops upright first (the set's turns must have been found).
+    pub upright: bool,
     /// The segmentation net's normalisation (its `kreisel.input`), at `input_px`.
     pub input: InputSpec,
     /// The feature graph's bytes (`image` `[1, 3, S, S]` → `features`).
@@ -332,13 +371,14 @@ impl FeatureCache {
                 && m.seg_weights_sha256 == source.seg_weights_sha256
                 && m.input_px == source.input_px
                 && m.level == source.level
+                && m.upright == source.upright
             {
                 let cache = Self::open(dir, m)?;
                 cache.check_against(source.set)?;
                 return Ok(cache);
             }
             progress.note(&format!(
-                "{} is for other segmentation weights, input size, feature level or dataset: rebuilding",
+                "{} is for other segmentation weights, input size, feature level, turning or dataset: rebuilding",
                 manifest_path.display()
             ));
             std::fs::remove_file(&manifest_path)
@@ -353,13 +393,27 @@ impl FeatureCache {
         let mut scenes = Vec::new();
         // Per-channel sums over the training split (f64: millions of values).
         let mut sums: Vec<(f64, f64, u64)> = Vec::new();
+        if source.upright
+            && source
+                .set
+                .scenes
+                .iter()
+                .any(|s| s.upright.len() != s.records.len())
+        {
+            return Err(TrainError::invalid(
+                "feature cache",
+                "upright crops asked for, but the pose set's turns were not found",
+            ));
+        }
         for scene in &source.set.scenes {
             let results: Vec<Result<(Vec<u8>, [usize; 3])>> = scene
                 .records
                 .par_iter()
-                .map(|r| {
+                .enumerate()
+                .map(|(j, r)| {
                     let path = crate::synth::bop::rgb_path(&scene.dir, r.image_id);
-                    let x = read_crop_input(&path, &source.input)?;
+                    let turn = source.upright.then(|| scene.upright[j]);
+                    let x = read_crop_input(&path, &source.input, turn)?;
                     let (values, d) = plan.run(&x).map_err(|e| TrainError::within(&path, e))?;
                     progress.advance(1);
                     let bytes: Vec<u8> = values
@@ -406,6 +460,7 @@ impl FeatureCache {
             seg_weights_sha256: source.seg_weights_sha256.clone(),
             input_px: source.input_px,
             level: source.level,
+            upright: source.upright,
             dims: dims.unwrap_or([0, 0, 0]),
             scenes,
             channel_mean: sums
@@ -569,12 +624,50 @@ fn read_sample(
 /// Batches of features in the order they were asked for.
 pub type FeatureLoader = super::data::RoundRobin<Vec<f32>>;
 
-/// The pose crop PNG at `path` as the net's input tensor: scaled to `input`'s (square) side
-/// with the runtime's resampler and normalised as `input` says (`3 × S × S`).
-pub fn read_crop_input(path: &Path, input: &InputSpec) -> Result<Vec<f32>> {
+/// The turn that sets a crop upright: the orientation of its mask's non-zero pixels (moments
+/// about the crop's centre); no turn for an empty mask.
+pub fn mask_upright(mask: &image::GrayImage) -> Upright {
+    let (w, h) = mask.dimensions();
+    let (cx, cy) = (f64::from(w) / 2.0, f64::from(h) / 2.0);
+    let mut m = MaskMoments::default();
+    for (x, y, p) in mask.enumerate_pixels() {
+        if p[0] != 0 {
+            m.add(f64::from(x) + 0.5 - cx, f64::from(y) + 0.5 - cy);
+        }
+    }
+    Upright {
+        angle: m.orientation().unwrap_or(0.0),
+    }
+}
+
+/// The crop `rgb` turned upright by `turn` (the definition at [`Upright`]): each pixel the
+/// nearest crop pixel of its source, mid grey pushed towards red where that falls outside.
+pub fn turn_crop(rgb: &image::RgbImage, turn: Upright) -> image::RgbImage {
+    let (w, h) = rgb.dimensions();
+    let (cx, cy) = (f64::from(w) / 2.0, f64::from(h) / 2.0);
+    let outside = image::Rgb(push_towards_red([128, 128, 128]));
+    image::RgbImage::from_fn(w, h, |x, y| {
+        let (sx, sy) = turn.source_of(f64::from(x) + 0.5 - cx, f64::from(y) + 0.5 - cy);
+        let (sx, sy) = ((sx + cx).floor(), (sy + cy).floor());
+        if sx >= 0.0 && sy >= 0.0 && sx < f64::from(w) && sy < f64::from(h) {
+            *rgb.get_pixel(sx as u32, sy as u32)
+        } else {
+            outside
+        }
+    })
+}
+
+/// The pose crop PNG at `path` as the net's input tensor: turned upright when `turn` says
+/// ([`turn_crop`]), scaled to `input`'s (square) side with the runtime's resampler and
+/// normalised as `input` says (`3 × S × S`).
+pub fn read_crop_input(path: &Path, input: &InputSpec, turn: Option<Upright>) -> Result<Vec<f32>> {
     let rgb = image::open(path)
         .map_err(|e| TrainError::bad_file(path, format!("not an image: {e}")))?
         .to_rgb8();
+    let rgb = match turn {
+        Some(t) => turn_crop(&rgb, t),
+        None => rgb,
+    };
     let s = input.width;
     let mut x = vec![0f32; 3 * (s as usize) * (s as usize)];
     let mut resampler = kreisel_runtime::resample::Resampler::new(rgb.dimensions(), (s, s));
@@ -614,7 +707,7 @@ impl CropStore {
                     let r = set.record(*s);
                     let path = crate::synth::bop::rgb_path(&set.scenes[s.scene].dir, r.image_id);
                     out.extend(
-                        read_crop_input(&path, input)?
+                        read_crop_input(&path, input, set.upright(*s))?
                             .into_iter()
                             .map(f16::from_f32),
                     );
@@ -691,5 +784,73 @@ impl FeaturePlan {
             .map_err(tract_err)?
             .to_vec();
         Ok((values, [shape[1], shape[2], shape[3]]))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use image::{GrayImage, Luma, Rgb, RgbImage};
+    use kreisel_runtime::pose::{instance_upright, CropBuilder, CropWindow};
+
+    /// The trainer turns its stored crops, the runtime turns while it samples the frame: with a
+    /// crop sampled pixel for pixel the two are the same image, and the turn found from the
+    /// crop's mask is the one found from the frame's instance.
+    #[test]
+    fn trainer_and_runtime_turn_crops_alike() {
+        let (fw, fh) = (400u32, 360u32);
+        let colour = RgbImage::from_fn(fw, fh, |x, y| {
+            Rgb([
+                (x % 251) as u8,
+                (y % 241) as u8,
+                ((x * 7 + y * 3) % 256) as u8,
+            ])
+        });
+        // An L-shaped instance 1 near the middle, instance 2 beside it.
+        let map: Vec<u32> = (0..fw * fh)
+            .map(|k| {
+                let (x, y) = (k % fw, k / fw);
+                if (150..260).contains(&x) && (150..175).contains(&y)
+                    || (150..175).contains(&x) && (175..230).contains(&y)
+                {
+                    1
+                } else {
+                    u32::from(x > 300) * 2
+                }
+            })
+            .collect();
+        let w = CropWindow {
+            x0: 40.0,
+            y0: 20.0,
+            side: 320.0,
+        };
+        let mut b = CropBuilder::new();
+        assert_eq!(b.build(&colour, &map, 1, w), 320);
+        let crop = b.image.clone();
+        let mask = GrayImage::from_fn(320, 320, |x, y| {
+            Luma([u8::from(map[((y + 20) * fw + x + 40) as usize] == 1) * 255])
+        });
+        let turn = mask_upright(&mask);
+        let frame_turn = instance_upright(&map, fw, 1, w);
+        assert!((turn.angle - frame_turn.angle).abs() < 1e-9);
+        assert!(
+            turn.angle.abs() > 0.1,
+            "the L is not upright: {}",
+            turn.angle
+        );
+        b.build_upright(&colour, &map, 1, w, turn);
+        assert_eq!(turn_crop(&crop, turn), b.image);
+        // Turned upright, the mask's own orientation is about zero.
+        let turned_mask = GrayImage::from_fn(320, 320, |x, y| {
+            let (sx, sy) = turn.source_of(f64::from(x) + 0.5 - 160.0, f64::from(y) + 0.5 - 160.0);
+            let (sx, sy) = ((sx + 160.0).floor(), (sy + 160.0).floor());
+            let inside = (0.0..320.0).contains(&sx) && (0.0..320.0).contains(&sy);
+            Luma([if inside {
+                mask.get_pixel(sx as u32, sy as u32)[0]
+            } else {
+                0
+            }])
+        });
+        assert!(mask_upright(&turned_mask).angle.abs() < 0.02);
     }
 }

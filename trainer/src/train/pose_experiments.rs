@@ -113,6 +113,7 @@ pub fn run_experiments(
         &out.join("pose_features"),
         config.input_px,
         config.feature_level,
+        PoseTrainConfig::default().upright,
         None,
         progress,
     )?;
