@@ -373,6 +373,7 @@ mod tests {
             symmetry: crate::symmetry::Symmetry::none(),
             diameter_m: 0.2,
             model_points: Default::default(),
+            point_m: [0.01, -0.02, 0.05],
         };
         NetMetadata {
             kind: NetKind::Pose,

@@ -7,8 +7,8 @@
 //! scales the crop by `reference / z`), resized to the network's input size. Pixels outside the object's mask are pushed towards red
 //! ([`push_towards_red`]) so the network sees which pixels the segmentation gave it.
 //!
-//! Target: the pixel of the object origin in the resized crop, scaled to `[-1, 1]`
-//! ([`xy_to_unit`]), and the unit quaternion `(w, x, y, z)`, `w ≥ 0`, of `camera_from_object`'s
+//! Target: the pixel of the object's point ([`PoseObject::point_m`]: its model's centre; the
+//! origin in files before it) in the resized crop, scaled to `[-1, 1]` ([`xy_to_unit`]), and the unit quaternion `(w, x, y, z)`, `w ≥ 0`, of `camera_from_object`'s
 //! rotation (canonicalised over the object's symmetry by the trainer). Depth is not predicted:
 //! the runtime takes it from the depth image along the ray through the predicted pixel.
 //!
@@ -121,6 +121,17 @@ pub struct PoseObject {
     /// the net.
     #[serde(default, skip_serializing_if = "ModelPoints::is_empty")]
     pub model_points: ModelPoints,
+    /// The object-frame point (metres) whose pixel the net's `x, y` give: the centre of the
+    /// model's bounding box, which lies on a symmetric object's axes (its origin, often at the
+    /// base, need not: two poses that look alike would put the origin at two places). Files
+    /// written before it existed locate the origin (`[0, 0, 0]`). The pose's translation is
+    /// `t = p − R·point_m`, `p` the point's position from its pixel and depth.
+    #[serde(default, skip_serializing_if = "is_origin")]
+    pub point_m: [f64; 3],
+}
+
+fn is_origin(p: &[f64; 3]) -> bool {
+    *p == [0.0; 3]
 }
 
 /// Points on an object model's surface with their outward unit normals, object frame.
@@ -277,6 +288,9 @@ impl PoseSpec {
                      must be positive",
                     o.name
                 ));
+            }
+            if !o.point_m.iter().all(|v| v.is_finite()) {
+                return Err(format!("objects[{i}] ({}).point_m is not finite", o.name));
             }
             o.model_points
                 .validate()

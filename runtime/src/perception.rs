@@ -208,7 +208,8 @@ pub struct Detection {
     /// The full 6D pose when posed: 4 × 4 row-major, metres.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub camera_from_object: Option<[[f64; 4]; 4]>,
-    /// When posed: the object origin's pixel in the frame.
+    /// When posed: the pixel in the frame the pose net located: its class's `point_m`
+    /// (`kreisel.pose`; the model's centre, the object origin for nets written before it).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub origin_px: Option<[f64; 2]>,
     /// When posed: the crop `[x0, y0, side]` in frame pixels.
@@ -1178,7 +1179,7 @@ fn pose_stage(
                         &mut scratch,
                     )
                     .or(d.depth_m);
-                    match z.and_then(|z| pose_matrix(k, p.origin_px, z, &p.rotation)) {
+                    match z.and_then(|z| pose_matrix(k, p.origin_px, z, &p.rotation, p.point_m)) {
                         Some(m) => {
                             d.camera_from_object = Some(m);
                             d.origin_px = Some(p.origin_px);

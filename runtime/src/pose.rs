@@ -12,12 +12,13 @@
 //! its centre, `φ` the orientation of the instance's pixels in the window
 //! ([`instance_upright`]); its output is turned back.
 //!
-//! The net gives the object origin's pixel in the crop and the rotation. The origin's pixel in
-//! the frame, the median valid depth of the instance's pixels in a 7 × 7 window around it (the
-//! instance's median depth when there are none) and the intrinsics give the translation; the
-//! quaternion the rotation. That depth is the visible surface's: the origin lies behind it by
-//! up to the object's radius, which ICP against the model points (not yet in the runtime)
-//! removes. Symmetric objects' rotations are canonical over their symmetry
+//! The net gives the pixel in the crop of its class's point (`PoseObject::point_m`: the
+//! model's centre; the origin for nets written before it) and the rotation. That pixel in the
+//! frame, the median valid depth of the instance's pixels in a 7 × 7 window around it (the
+//! instance's median depth when there are none) and the intrinsics give the point's position
+//! `p`, the quaternion the rotation `R`, and the translation is `p − R·point_m`. That depth is
+//! the visible surface's: the point lies behind it by up to the object's radius, which ICP
+//! against the model points removes. Symmetric objects' rotations are canonical over their symmetry
 //! (`kreisel_models::symmetry`), so any symmetric equivalent is as right.
 
 use crate::error::{Result, RuntimeError};
@@ -213,11 +214,13 @@ pub fn instance_upright(
     }
 }
 
-/// A posed instance: the origin's pixel in the frame and the rotation.
+/// A posed instance: the pixel of its class's point in the frame, the rotation, and that
+/// point (object frame, metres; `PoseObject::point_m`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RawPose {
     pub origin_px: [f64; 2],
     pub rotation: UnitQuaternion<f64>,
+    pub point_m: [f64; 3],
 }
 
 /// Builds an instance's crop, sampled from the frame (nearest pixel), with the pixels of other
@@ -452,6 +455,12 @@ impl PoseSession {
                 window.y0 + (yu + 1.0) / 2.0 * window.side,
             ],
             rotation: UnitQuaternion::from_quaternion(q),
+            point_m: self
+                .net
+                .spec
+                .objects
+                .get(usize::from(class_id).saturating_sub(1))
+                .map_or([0.0; 3], |o| o.point_m),
         }))
     }
 }
@@ -488,15 +497,18 @@ pub fn depth_near(
     Some(scratch[scratch.len() / 2])
 }
 
-/// `camera_from_object` as a 4 × 4 row-major matrix from the origin's pixel, its depth and
-/// the rotation; `None` when not finite.
+/// `camera_from_object` as a 4 × 4 row-major matrix from the pixel of the object's point
+/// `point_m` (object frame, metres), the point's depth and the rotation: the point's position
+/// `p` from pixel and depth, the translation `p − R·point_m`; `None` when not finite.
 pub fn pose_matrix(
     k: &Intrinsics,
-    origin_px: [f64; 2],
+    point_px: [f64; 2],
     depth_m: f64,
     rotation: &UnitQuaternion<f64>,
+    point_m: [f64; 3],
 ) -> Option<[[f64; 4]; 4]> {
-    let t = k.backproject(origin_px[0], origin_px[1], depth_m);
+    let t = k.backproject(point_px[0], point_px[1], depth_m).coords
+        - rotation * nalgebra::Vector3::from(point_m);
     let r = rotation.to_rotation_matrix();
     let m = r.matrix();
     let rows = [
@@ -684,6 +696,7 @@ mod tests {
             symmetry: Default::default(),
             diameter_m: 0.2,
             model_points: Default::default(),
+            point_m: [0.0; 3],
         }
     }
 
@@ -721,10 +734,19 @@ mod tests {
             distortion: Default::default(),
         };
         let r = UnitQuaternion::from_euler_angles(0.1, 0.2, 0.3);
-        let m = pose_matrix(&k, [380.0, 240.0], 0.6, &r).unwrap();
+        let m = pose_matrix(&k, [380.0, 240.0], 0.6, &r, [0.0; 3]).unwrap();
         assert!((m[0][3] - 0.06).abs() < 1e-12 && m[1][3].abs() < 1e-12 && m[2][3] == 0.6);
         let back = r.to_rotation_matrix();
         assert!((m[1][2] - back[(1, 2)]).abs() < 1e-12);
-        assert!(pose_matrix(&k, [f64::NAN, 0.0], 0.6, &r).is_none());
+        assert!(pose_matrix(&k, [f64::NAN, 0.0], 0.6, &r, [0.0; 3]).is_none());
+        // A point off the origin: it lands at the ray's point, the origin behind it by R·point.
+        let point = [0.01, -0.02, 0.05];
+        let m = pose_matrix(&k, [380.0, 240.0], 0.6, &r, point).unwrap();
+        let at =
+            r * nalgebra::Vector3::from(point) + nalgebra::Vector3::new(m[0][3], m[1][3], m[2][3]);
+        assert!(
+            (at - nalgebra::Vector3::new(0.06, 0.0, 0.6)).norm() < 1e-12,
+            "{at:?}"
+        );
     }
 }

@@ -272,6 +272,7 @@ pub fn pose_net_with_points(
                 symmetry: Default::default(),
                 diameter_m: 0.15,
                 model_points: points.clone(),
+                point_m: [0.0; 3],
             })
             .collect(),
     };

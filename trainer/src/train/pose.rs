@@ -21,11 +21,19 @@
 //! holds it, `pose_features.safetensors` keeps its weights, `pose_net.json` names them
 //! (`tuned_features`) and the report gains `fine_tune`.
 //!
+//! Two departures from the thesis, both recorded in `kreisel.pose`: the net locates the centre
+//! of the model's bounding box (`PoseObject::point_m`), not the object origin, which on a
+//! symmetric object is ambiguous (the procedural objects' origins lie at their base: two poses
+//! that look alike put it at two places); and the crops are turned upright by their visible
+//! mask's orientation first (`PoseTrainConfig::upright`, `kreisel_models::pose::Upright`), so
+//! the in-plane rotation is the mask's and the net learns only what the mask does not say.
+//!
 //! Errors (thesis 5.2) are measured on the validation split at the thesis's 320-px crop scale:
-//! the origin's pixel error, the quaternion's norm error and the angle `2·acos(|<q1, q2>|)` up to
-//! the symmetry, and BOP's MSPD (pixels) and MSSD (mm) on the object's model points. For those
-//! 6D errors the depth of the object origin is the true one: the net predicts no depth, the
-//! runtime reads it from the depth image.
+//! the located point's pixel error (the origin's for the thesis's target), the quaternion's norm
+//! error and the angle `2·acos(|<q1, q2>|)` up to the symmetry, and BOP's MSPD (pixels) and MSSD
+//! (mm) on the object's model points, the symmetry taken about the located point. For those 6D
+//! errors the point's depth is the true one: the net predicts no depth, the runtime reads it
+//! from the depth image.
 //!
 //! # Files written to the nets folder
 //!
@@ -64,7 +72,7 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 use kreisel_hal::fsutil::{read_json, write_atomic, write_json_atomic, write_png_atomic};
 use kreisel_hal::geometry::PoseRecord;
 use kreisel_models::onnx::InputSpec;
-use kreisel_models::pose::{unit_to_xy, PoseBlocks, PoseSpec, Upright, XyScaling};
+use kreisel_models::pose::{unit_to_xy, xy_to_unit, PoseBlocks, PoseSpec, Upright, XyScaling};
 use kreisel_models::symmetry::Symmetry;
 use nalgebra::{Matrix3, Point3, Quaternion, UnitQuaternion, Vector3};
 use rand::seq::SliceRandom;
@@ -373,12 +381,36 @@ pub fn load_seg(nets: &Path, device: &Device) -> Result<(SegNet, SegNetConfig, S
 
 /// The target of a record: `x, y` (as `xy` scales them for an `input_px` crop) and the
 /// quaternion.
+/// Where the object's point `point_m` (object frame, metres) lies in a sample's written crop,
+/// `[-1, 1]` (the origin's `origin_unit` for the origin).
+pub fn point_unit(record: &crate::synth::pose::PoseSampleRecord, point_m: [f64; 3]) -> [f64; 2] {
+    if point_m == [0.0; 3] {
+        return record.origin_unit;
+    }
+    let p = camera_point(record, point_m);
+    let k = &record.cam_k;
+    let size = record.size_px;
+    [
+        xy_to_unit(k[0] * p.x / p.z + k[2], size),
+        xy_to_unit(k[4] * p.y / p.z + k[5], size),
+    ]
+}
+
+/// The object-frame point `point_m` in the sample's camera frame, metres.
+fn camera_point(record: &crate::synth::pose::PoseSampleRecord, point_m: [f64; 3]) -> Vector3<f64> {
+    let truth = &record.camera_from_object;
+    let w = truth.rotation_wxyz;
+    let r = UnitQuaternion::from_quaternion(Quaternion::new(w[0], w[1], w[2], w[3]));
+    r * Vector3::from(point_m) + Vector3::from(truth.translation_m)
+}
+
 fn target(
     record: &crate::synth::pose::PoseSampleRecord,
     xy: XyScaling,
     input_px: u32,
     canonical: bool,
     turn: Option<Upright>,
+    point_m: [f64; 3],
 ) -> [f32; 6] {
     let q = if canonical {
         record.quaternion_wxyz
@@ -390,9 +422,10 @@ fn target(
             q
         }
     };
+    let unit = point_unit(record, point_m);
     let ([x, y], q) = match turn {
-        Some(t) => (t.to_turned(record.origin_unit), t.to_turned_rotation(q)),
-        None => (record.origin_unit, q),
+        Some(t) => (t.to_turned(unit), t.to_turned_rotation(q)),
+        None => (unit, q),
     };
     [
         xy.from_unit(x, input_px) as f32,
@@ -424,18 +457,20 @@ pub fn symmetry_rotations(symmetry: &Symmetry, step_deg: f64) -> Vec<UnitQuatern
     }
 }
 
-/// The errors of one prediction (`pred`: `x, y` as `[-1, 1]` of the crop and a unit
-/// quaternion) against its record (see the module docs).
+/// The errors of one prediction (`pred`: `x, y` of the object's point `point_m` as `[-1, 1]`
+/// of the crop and a unit quaternion) against its record (see the module docs). The symmetry
+/// is taken about `point_m` (the model's centre, on a symmetric object's axes).
 pub fn sample_error(
     record: &crate::synth::pose::PoseSampleRecord,
     pred_unit: [f64; 2],
     pred_q: [f64; 4],
     symmetry: &Symmetry,
+    point_m: [f64; 3],
     rotations: &[UnitQuaternion<f64>],
     points: &[Point3<f64>],
 ) -> SampleError {
     let size = record.size_px;
-    let [tx, ty] = record.origin_unit;
+    let [tx, ty] = point_unit(record, point_m);
     let du = (pred_unit[0] - tx).hypot(pred_unit[1] - ty);
     let px = du * THESIS_CROP_PX / 2.0;
     let q_hat = UnitQuaternion::from_quaternion(Quaternion::new(
@@ -447,7 +482,8 @@ pub fn sample_error(
     let c = symmetry.canonical(&q_hat);
     let (a, b) = (c.into_inner().coords, q_true.into_inner().coords);
     let quat_norm = (a - b).norm().min((a + b).norm());
-    // 6D: the predicted origin pixel back-projected at the true depth.
+    // 6D: the predicted pixel of the point back-projected at the point's true depth, the
+    // origin behind it by the predicted rotation.
     let k = Matrix3::from_row_slice(&record.cam_k);
     let truth = &record.camera_from_object;
     let t_true = Vector3::from(truth.translation_m);
@@ -461,12 +497,13 @@ pub fn sample_error(
         unit_to_xy(pred_unit[0], size),
         unit_to_xy(pred_unit[1], size),
     );
-    let z = t_true.z;
+    let centre = Vector3::from(point_m);
+    let z = camera_point(record, point_m).z;
     let t_hat = Vector3::new(
         (u - k[(0, 2)]) / k[(0, 0)] * z,
         (v - k[(1, 2)]) / k[(1, 1)] * z,
         z,
-    );
+    ) - q_hat * centre;
     // The predicted rotation is the canonical one; the true pose is the uncanonicalised one:
     // both are compared up to the symmetry.
     let project = |p: &Vector3<f64>| {
@@ -477,11 +514,11 @@ pub fn sample_error(
     let mut mspd = f64::INFINITY;
     let scale = THESIS_CROP_PX / f64::from(size);
     for s in rotations {
-        let r_sym = r_true * s;
         let (mut d3, mut d2) = (0f64, 0f64);
         for p in points {
             let a = q_hat * p.coords + t_hat;
-            let b = r_sym * p.coords + t_true;
+            // the symmetric equivalent of the true pose, turned about the centre
+            let b = r_true * (centre + s * (p.coords - centre)) + t_true;
             d3 = d3.max((a - b).norm());
             d2 = d2.max((project(&a) - project(&b)).norm());
         }
@@ -824,11 +861,13 @@ pub fn evaluate(
         .map(|(s, (u, q))| {
             let r = prepared.set.record(*s);
             let id = usize::from(r.class_id) - 1;
+            let o = &prepared.set.objects[id];
             sample_error(
                 r,
                 *u,
                 *q,
-                &prepared.set.objects[id].symmetry,
+                &o.symmetry,
+                o.point_m,
                 &rotations[id],
                 &prepared.set.points[id],
             )
@@ -932,6 +971,7 @@ fn batch_loss(
             s_px,
             config.canonical,
             set.upright(*s),
+            set.objects[usize::from(r.class_id) - 1].point_m,
         ));
         let block = match config.blocks {
             PoseBlocks::Single => 0,
@@ -1080,15 +1120,12 @@ pub fn train_pose(
         std::fs::remove_file(&report_path)
             .map_err(|e| TrainError::file("remove", &report_path, e))?;
     }
-    // Nets grown from an earlier one read crops as it did.
-    let upright = match &config.from {
-        Some(from) => {
-            read_json::<PoseNetFile>(&from.join("pose_net.json"))?
-                .spec
-                .upright
-        }
-        None => config.upright,
+    // Nets grown from an earlier one read crops as it did, and locate its classes' points.
+    let from_spec = match &config.from {
+        Some(from) => Some(read_json::<PoseNetFile>(&from.join("pose_net.json"))?.spec),
+        None => None,
     };
+    let upright = from_spec.as_ref().map_or(config.upright, |s| s.upright);
     if upright != config.upright {
         progress.note(&format!(
             "crops {}turned upright, as the pose net in {} was trained",
@@ -1096,7 +1133,7 @@ pub fn train_pose(
             config.from.as_deref().unwrap_or(out).display()
         ));
     }
-    let prepared = prepare(
+    let mut prepared = prepare(
         dataset_dir,
         seg_dir,
         &out.join("pose_features"),
@@ -1106,6 +1143,13 @@ pub fn train_pose(
         config.from.as_deref(),
         progress,
     )?;
+    if let Some(old) = &from_spec {
+        for (o, was) in prepared.set.objects.iter_mut().zip(&old.objects) {
+            if o.name == was.name {
+                o.point_m = was.point_m;
+            }
+        }
+    }
     let trained = train_prepared(&prepared, config, progress)?;
     write_outputs(
         out,
@@ -1686,6 +1730,85 @@ mod tests {
         .unwrap();
         assert_eq!(symmetry_rotations(&s, 10.0).len(), 72);
         assert_eq!(symmetry_rotations(&Symmetry::none(), 10.0).len(), 1);
+    }
+
+    /// A dumbbell-like object symmetric about its centre, the frame's origin at its base: the
+    /// truth's symmetric twin, located by the centre's pixel, is no error at all.
+    #[test]
+    fn errors_take_the_symmetry_about_the_located_point() {
+        use crate::synth::pose::PoseSampleRecord;
+        use kreisel_hal::geometry::{quaternion_wxyz, PoseRecord};
+        use kreisel_models::symmetry::DiscreteGenerator;
+        let centre = [0.0, 0.0, 0.05];
+        let flip = DiscreteGenerator {
+            axis: [1.0, 0.0, 0.0],
+            order: 2,
+        };
+        let symmetry = Symmetry::new(Some([0.0, 0.0, 1.0]), &[flip]).unwrap();
+        // Two discs of points at z = 0.01 and z = 0.09: symmetric about the centre.
+        let points: Vec<Point3<f64>> = (0..24)
+            .flat_map(|k| {
+                let a = f64::from(k) * std::f64::consts::TAU / 24.0;
+                [0.01, 0.09].map(|z| Point3::new(0.03 * a.cos(), 0.03 * a.sin(), z))
+            })
+            .collect();
+        let r = UnitQuaternion::from_euler_angles(0.4, -0.3, 1.2);
+        let pose =
+            nalgebra::Isometry3::from_parts(nalgebra::Translation3::new(0.02, -0.01, 0.7), r);
+        let cam_k = [500.0, 0.0, 160.0, 0.0, 500.0, 160.0, 0.0, 0.0, 1.0];
+        let project = |p: Vector3<f64>| {
+            [
+                xy_to_unit(500.0 * p.x / p.z + 160.0, 320),
+                xy_to_unit(500.0 * p.y / p.z + 160.0, 320),
+            ]
+        };
+        let t = pose.translation.vector;
+        let record = PoseSampleRecord {
+            image_id: 0,
+            class_id: 1,
+            object: "dumbbell".into(),
+            split: Split::Val,
+            view: "seq_00_stop_000".into(),
+            rotation_index: 0,
+            in_plane_deg: 0.0,
+            window_px: [0.0, 0.0, 320.0],
+            size_px: 320,
+            origin_px: [500.0 * t.x / t.z + 160.0, 500.0 * t.y / t.z + 160.0],
+            origin_unit: project(t),
+            quaternion_wxyz: quaternion_wxyz(&symmetry.canonical(&r)),
+            camera_from_object: PoseRecord::from(&pose),
+            cam_k,
+            occlusion: 0.0,
+            occluder_px: None,
+            px_count_all: 1,
+            px_count_visib: 1,
+            bbox_obj: [0, 0, 1, 1],
+            bbox_visib: [0, 0, 1, 1],
+            background: "photo".into(),
+        };
+        let at_centre = project(r * Vector3::from(centre) + t);
+        assert_eq!(point_unit(&record, centre), at_centre);
+        assert_eq!(point_unit(&record, [0.0; 3]), record.origin_unit);
+        let rotations = symmetry_rotations(&symmetry, 5.0);
+        // The twin turned end over end: the same looks, the origin elsewhere.
+        let twin = r * flip.rotation();
+        let q = quaternion_wxyz(&twin);
+        let e = sample_error(
+            &record, at_centre, q, &symmetry, centre, &rotations, &points,
+        );
+        assert!(e.px < 1e-9 && e.deg < 1e-6, "{e:?}");
+        assert!(e.mssd_mm < 1e-6 && e.mspd_px < 1e-6, "{e:?}");
+        // Located at the origin's pixel instead, the twin is 10 cm off.
+        let e = sample_error(
+            &record,
+            record.origin_unit,
+            q,
+            &symmetry,
+            centre,
+            &rotations,
+            &points,
+        );
+        assert!(e.px > 10.0 && e.mssd_mm > 10.0, "{e:?}");
     }
 
     #[test]

@@ -101,6 +101,27 @@ pub struct SampleRef {
     pub index: usize,
 }
 
+/// The centre of the bounding box of a BOP model `cloud` (millimetres), metres: the point the
+/// pose net locates (`PoseObject::point_m`).
+pub fn box_centre_m(cloud: &PointCloud) -> [f64; 3] {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in &cloud.points_m {
+        for k in 0..3 {
+            lo[k] = lo[k].min(p[k]);
+            hi[k] = hi[k].max(p[k]);
+        }
+    }
+    std::array::from_fn(|k| {
+        let c = (lo[k] + hi[k]) / 2000.0;
+        if c.is_finite() {
+            c
+        } else {
+            0.0
+        }
+    })
+}
+
 /// The pose part of a dataset folder.
 #[derive(Debug, Clone)]
 pub struct PoseSet {
@@ -162,6 +183,7 @@ impl PoseSet {
                 symmetry: c.symmetry.clone(),
                 diameter_m: info.diameter / 1000.0,
                 model_points: travelling_points(&cloud, &ply)?,
+                point_m: box_centre_m(&cloud),
             });
             let stride = cloud.points_m.len().div_ceil(METRIC_POINTS).max(1);
             points.push(
