@@ -262,11 +262,7 @@ impl CropBuilder {
         window: CropWindow,
     ) -> u32 {
         let (fw, fh) = colour.dimensions();
-        let side_px = window.side.min(CROP_SAMPLE_PX).round().max(1.0) as u32;
-        if self.image.dimensions() != (side_px, side_px) {
-            self.image = RgbImage::new(side_px, side_px);
-        }
-        let step = window.side / f64::from(side_px);
+        let (side_px, step) = self.size_for(window);
         let column = |i: u32| {
             let sx = (window.x0 + (f64::from(i) + 0.5) * step).floor();
             (sx >= 0.0 && sx < f64::from(fw)).then_some(sx as usize)
@@ -282,25 +278,22 @@ impl CropBuilder {
             let row = (sy >= 0.0 && sy < f64::from(fh)).then_some(sy as usize);
             for (px, col) in out.chunks_exact_mut(3).zip(&self.columns) {
                 let p = match (row, *col) {
-                    (Some(y), Some(x)) => {
-                        let k = y * fw + x;
-                        let p = [src[3 * k], src[3 * k + 1], src[3 * k + 2]];
-                        if instance_map.get(k) == Some(&instance) {
-                            p
-                        } else {
-                            [
-                                red[0][usize::from(p[0])],
-                                red[1][usize::from(p[1])],
-                                red[2][usize::from(p[2])],
-                            ]
-                        }
-                    }
+                    (Some(y), Some(x)) => frame_pixel(red, src, instance_map, instance, y * fw + x),
                     _ => outside,
                 };
                 px.copy_from_slice(&p);
             }
         }
         side_px
+    }
+
+    /// Sizes [`CropBuilder::image`] for `window`: its side and the frame pixels per crop pixel.
+    fn size_for(&mut self, window: CropWindow) -> (u32, f64) {
+        let side_px = window.side.min(CROP_SAMPLE_PX).round().max(1.0) as u32;
+        if self.image.dimensions() != (side_px, side_px) {
+            self.image = RgbImage::new(side_px, side_px);
+        }
+        (side_px, window.side / f64::from(side_px))
     }
 
     /// [`CropBuilder::build`] turned upright by `turn` (`kreisel_models::pose::Upright`): crop
@@ -315,11 +308,7 @@ impl CropBuilder {
         turn: Upright,
     ) -> u32 {
         let (fw, fh) = colour.dimensions();
-        let side_px = window.side.min(CROP_SAMPLE_PX).round().max(1.0) as u32;
-        if self.image.dimensions() != (side_px, side_px) {
-            self.image = RgbImage::new(side_px, side_px);
-        }
-        let step = window.side / f64::from(side_px);
+        let (side_px, step) = self.size_for(window);
         let half = window.side / 2.0;
         let (cx, cy) = (window.x0 + half, window.y0 + half);
         let red = &self.red;
@@ -340,16 +329,7 @@ impl CropBuilder {
                     && sy < f64::from(fh);
                 let p = if inside {
                     let k = sy as usize * fwu + sx as usize;
-                    let p = [src[3 * k], src[3 * k + 1], src[3 * k + 2]];
-                    if instance_map.get(k) == Some(&instance) {
-                        p
-                    } else {
-                        [
-                            red[0][usize::from(p[0])],
-                            red[1][usize::from(p[1])],
-                            red[2][usize::from(p[2])],
-                        ]
-                    }
+                    frame_pixel(red, src, instance_map, instance, k)
                 } else {
                     outside
                 };
@@ -357,6 +337,28 @@ impl CropBuilder {
             }
         }
         side_px
+    }
+}
+
+/// Frame pixel `k` of `src` (RGB bytes) as a crop shows it: as it is on instance `instance`,
+/// pushed towards red (`red`, [`red_push_table`]) elsewhere.
+#[inline]
+fn frame_pixel(
+    red: &[[u8; 256]; 3],
+    src: &[u8],
+    instance_map: &[u32],
+    instance: u32,
+    k: usize,
+) -> [u8; 3] {
+    let p = [src[3 * k], src[3 * k + 1], src[3 * k + 2]];
+    if instance_map.get(k) == Some(&instance) {
+        p
+    } else {
+        [
+            red[0][usize::from(p[0])],
+            red[1][usize::from(p[1])],
+            red[2][usize::from(p[2])],
+        ]
     }
 }
 

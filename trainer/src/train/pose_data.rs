@@ -104,14 +104,7 @@ pub struct SampleRef {
 /// The centre of the bounding box of a BOP model `cloud` (millimetres), metres: the point the
 /// pose net locates (`PoseObject::point_m`).
 pub fn box_centre_m(cloud: &PointCloud) -> [f64; 3] {
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for p in &cloud.points_m {
-        for k in 0..3 {
-            lo[k] = lo[k].min(p[k]);
-            hi[k] = hi[k].max(p[k]);
-        }
-    }
+    let (lo, hi) = crate::object_model::cloud_bounds(cloud);
     std::array::from_fn(|k| {
         let c = (lo[k] + hi[k]) / 2000.0;
         if c.is_finite() {
