@@ -261,6 +261,12 @@ impl PoseSet {
                 .par_iter()
                 .map(|r| {
                     let path = crate::synth::bop::mask_path(dir, r.image_id, true);
+                    if !path.is_file() {
+                        return Err(TrainError::bad_file(
+                            &path,
+                            "missing: the crop's upright turn is found from its visible mask",
+                        ));
+                    }
                     let mask = image::open(&path)
                         .map_err(|e| TrainError::bad_file(&path, format!("not an image: {e}")))?
                         .to_luma8();

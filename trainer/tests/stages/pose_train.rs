@@ -359,6 +359,16 @@ fn bad_pose_sets_and_caches_are_refused_naming_the_file() {
     assert!(e.to_string().contains("samples.json"), "{e}");
     std::fs::rename(tmp.path().join("aside.json"), &samples).unwrap();
 
+    // A visible mask gone: the upright turn cannot be found, the mask is named.
+    let mask = data.join("pose/val/000002/mask_visib/000000_000000.png");
+    std::fs::rename(&mask, tmp.path().join("aside.png")).unwrap();
+    let e = train_pose(&data, &seg, &tmp.path().join("n6"), &small(1), &Quiet).unwrap_err();
+    assert!(
+        e.to_string().contains("000000_000000.png") && e.to_string().contains("missing"),
+        "{e}"
+    );
+    std::fs::rename(tmp.path().join("aside.png"), &mask).unwrap();
+
     // Bad options are named.
     let mut c = small(1);
     c.beta = 2.0;
