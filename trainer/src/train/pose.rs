@@ -1700,7 +1700,7 @@ pub fn curves_image(report: &PoseReport) -> image::RgbImage {
             y_range: None,
             series: vec![
                 Series {
-                    name: "origin [px]",
+                    name: "centre [px]",
                     colour: [30, 90, 200],
                     points: &px,
                 },

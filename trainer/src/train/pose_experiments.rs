@@ -334,7 +334,7 @@ pub fn run_experiments(
                 &out.join("occlusion.png"),
                 &curves_png(&[
                     (
-                        "median origin error [px] by occlusion",
+                        "median centre error [px] by occlusion",
                         "occluded fraction [%]",
                         series(&px_series),
                     ),
@@ -680,7 +680,7 @@ pub fn run_experiments(
         write_png_atomic(
             &out.join("retain.png"),
             &curves_png(&[
-                ("new object: median origin error [px]", "epoch", pick(true)),
+                ("new object: median centre error [px]", "epoch", pick(true)),
                 (
                     "new object: median rotation error [deg]",
                     "epoch",
