@@ -382,8 +382,14 @@ impl Upright {
     /// The turned crop's pixel `(qx, qy)` (relative to the crop's centre) as the crop's pixel
     /// (relative to the same centre).
     pub fn source_of(&self, qx: f64, qy: f64) -> (f64, f64) {
+        self.sampler().source_of(qx, qy)
+    }
+
+    /// [`Upright::source_of`] with the sine and cosine taken once, for code that turns every
+    /// pixel of a crop.
+    pub fn sampler(&self) -> UprightSampler {
         let (s, c) = self.angle.sin_cos();
-        (c * qx - s * qy, s * qx + c * qy)
+        UprightSampler { s, c }
     }
 
     /// `[-1, 1]` coordinates (centred on the crop) of the crop as those of the turned crop.
@@ -406,6 +412,21 @@ impl Upright {
     /// The net's rotation in the turned crop, `(w, x, y, z)`, as `camera_from_object`'s.
     pub fn rotation(&self, turned_wxyz: [f64; 4]) -> [f64; 4] {
         quaternion_times_z(self.angle, turned_wxyz)
+    }
+}
+
+/// An [`Upright`] turn's sine and cosine ([`Upright::sampler`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct UprightSampler {
+    s: f64,
+    c: f64,
+}
+
+impl UprightSampler {
+    /// [`Upright::source_of`].
+    #[inline]
+    pub fn source_of(&self, qx: f64, qy: f64) -> (f64, f64) {
+        (self.c * qx - self.s * qy, self.s * qx + self.c * qy)
     }
 }
 

@@ -311,6 +311,7 @@ impl CropBuilder {
         let (side_px, step) = self.size_for(window);
         let half = window.side / 2.0;
         let (cx, cy) = (window.x0 + half, window.y0 + half);
+        let sampler = turn.sampler();
         let red = &self.red;
         let outside = push_towards_red([128, 128, 128]);
         let (fwu, src) = (fw as usize, colour.as_raw());
@@ -319,7 +320,7 @@ impl CropBuilder {
             let qy = (f64::from(j) + 0.5) * step - half;
             for (i, px) in (0..side_px).zip(out.chunks_exact_mut(3)) {
                 let qx = (f64::from(i) + 0.5) * step - half;
-                let (dx, dy) = turn.source_of(qx, qy);
+                let (dx, dy) = sampler.source_of(qx, qy);
                 let (sx, sy) = ((cx + dx).floor(), (cy + dy).floor());
                 let inside = (-half..half).contains(&dx)
                     && (-half..half).contains(&dy)

@@ -667,8 +667,9 @@ pub fn turn_crop(rgb: &image::RgbImage, turn: Upright) -> image::RgbImage {
     let (w, h) = rgb.dimensions();
     let (cx, cy) = (f64::from(w) / 2.0, f64::from(h) / 2.0);
     let outside = image::Rgb(push_towards_red([128, 128, 128]));
+    let sampler = turn.sampler();
     image::RgbImage::from_fn(w, h, |x, y| {
-        let (sx, sy) = turn.source_of(f64::from(x) + 0.5 - cx, f64::from(y) + 0.5 - cy);
+        let (sx, sy) = sampler.source_of(f64::from(x) + 0.5 - cx, f64::from(y) + 0.5 - cy);
         let (sx, sy) = ((sx + cx).floor(), (sy + cy).floor());
         if sx >= 0.0 && sy >= 0.0 && sx < f64::from(w) && sy < f64::from(h) {
             *rgb.get_pixel(sx as u32, sy as u32)
