@@ -428,6 +428,14 @@ impl UprightSampler {
     pub fn source_of(&self, qx: f64, qy: f64) -> (f64, f64) {
         (self.c * qx - self.s * qy, self.s * qx + self.c * qy)
     }
+
+    /// `(cos φ · v, sin φ · v)`: with `(cx, sx)` of `qx` and `(cy, sy)` of `qy`,
+    /// [`UprightSampler::source_of`] is `(cx − sy, sx + cy)`, the same values, for loops that
+    /// take a row's and a column's products once.
+    #[inline]
+    pub fn scaled(&self, v: f64) -> (f64, f64) {
+        (self.c * v, self.s * v)
+    }
 }
 
 /// `q_z(a) ⊗ q` for the turn `q_z(a)` about `+z` by `a` radians, quaternions `(w, x, y, z)`.

@@ -231,6 +231,8 @@ pub struct CropBuilder {
     pub image: RgbImage,
     /// Per crop column, its frame column (`None`: beyond the frame).
     columns: Vec<Option<usize>>,
+    /// Per crop column of an upright crop, `UprightSampler::scaled` of its offset.
+    turned: Vec<(f64, f64)>,
     /// [`push_towards_red`] per channel and value.
     red: [[u8; 256]; 3],
 }
@@ -246,6 +248,7 @@ impl CropBuilder {
         CropBuilder {
             image: RgbImage::new(1, 1),
             columns: Vec::new(),
+            turned: Vec::new(),
             red: red_push_table(),
         }
     }
@@ -315,19 +318,22 @@ impl CropBuilder {
         let red = &self.red;
         let outside = push_towards_red([128, 128, 128]);
         let (fwu, src) = (fw as usize, colour.as_raw());
+        // Each column's products once; a pixel is then two sums (the same values as
+        // `source_of`), and the frame pixel the truncation of a point checked to be inside.
+        self.turned.clear();
+        self.turned
+            .extend((0..side_px).map(|i| sampler.scaled((f64::from(i) + 0.5) * step - half)));
+        let (w, h) = (f64::from(fw), f64::from(fh));
         let rows = self.image.chunks_exact_mut(side_px as usize * 3);
         for (j, out) in (0..side_px).zip(rows) {
-            let qy = (f64::from(j) + 0.5) * step - half;
-            for (i, px) in (0..side_px).zip(out.chunks_exact_mut(3)) {
-                let qx = (f64::from(i) + 0.5) * step - half;
-                let (dx, dy) = sampler.source_of(qx, qy);
-                let (sx, sy) = ((cx + dx).floor(), (cy + dy).floor());
+            let (cqy, sqy) = sampler.scaled((f64::from(j) + 0.5) * step - half);
+            for (&(cqx, sqx), px) in self.turned.iter().zip(out.chunks_exact_mut(3)) {
+                let (dx, dy) = (cqx - sqy, sqx + cqy);
+                let (sx, sy) = (cx + dx, cy + dy);
                 let inside = (-half..half).contains(&dx)
                     && (-half..half).contains(&dy)
-                    && sx >= 0.0
-                    && sy >= 0.0
-                    && sx < f64::from(fw)
-                    && sy < f64::from(fh);
+                    && (0.0..w).contains(&sx)
+                    && (0.0..h).contains(&sy);
                 let p = if inside {
                     let k = sy as usize * fwu + sx as usize;
                     frame_pixel(red, src, instance_map, instance, k)
