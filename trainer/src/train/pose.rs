@@ -398,10 +398,18 @@ pub fn point_unit(record: &crate::synth::pose::PoseSampleRecord, point_m: [f64; 
 
 /// The object-frame point `point_m` in the sample's camera frame, metres.
 fn camera_point(record: &crate::synth::pose::PoseSampleRecord, point_m: [f64; 3]) -> Vector3<f64> {
+    let (r, t) = true_pose(record);
+    r * Vector3::from(point_m) + t
+}
+
+/// The sample's true `camera_from_object` (before canonicalisation): rotation, translation.
+fn true_pose(record: &crate::synth::pose::PoseSampleRecord) -> (UnitQuaternion<f64>, Vector3<f64>) {
     let truth = &record.camera_from_object;
     let w = truth.rotation_wxyz;
-    let r = UnitQuaternion::from_quaternion(Quaternion::new(w[0], w[1], w[2], w[3]));
-    r * Vector3::from(point_m) + Vector3::from(truth.translation_m)
+    (
+        UnitQuaternion::from_quaternion(Quaternion::new(w[0], w[1], w[2], w[3])),
+        Vector3::from(truth.translation_m),
+    )
 }
 
 fn target(
@@ -485,20 +493,13 @@ pub fn sample_error(
     // 6D: the predicted pixel of the point back-projected at the point's true depth, the
     // origin behind it by the predicted rotation.
     let k = Matrix3::from_row_slice(&record.cam_k);
-    let truth = &record.camera_from_object;
-    let t_true = Vector3::from(truth.translation_m);
-    let r_true = UnitQuaternion::from_quaternion(Quaternion::new(
-        truth.rotation_wxyz[0],
-        truth.rotation_wxyz[1],
-        truth.rotation_wxyz[2],
-        truth.rotation_wxyz[3],
-    ));
+    let (r_true, t_true) = true_pose(record);
     let (u, v) = (
         unit_to_xy(pred_unit[0], size),
         unit_to_xy(pred_unit[1], size),
     );
     let centre = Vector3::from(point_m);
-    let z = camera_point(record, point_m).z;
+    let z = (r_true * centre + t_true).z;
     let t_hat = Vector3::new(
         (u - k[(0, 2)]) / k[(0, 0)] * z,
         (v - k[(1, 2)]) / k[(1, 1)] * z,
