@@ -442,6 +442,11 @@ struct SynthArgs {
     /// In-plane rotations per captured view for the pose set (the thesis's K: 24, 36, 60).
     #[arg(long, default_value_t = 60)]
     pose_per_view: u32,
+    /// Views rendered from each object model's cloud (directions spread over the whole
+    /// sphere) added to the captured training views of the pose set, with `--pose-per-view`
+    /// samples each: directions between the turntable's stops and beyond its placements.
+    #[arg(long, default_value_t = 0)]
+    pose_rendered_views: u32,
     /// Size of the segmentation scenes, `WIDTHxHEIGHT` pixels: the segmentation net's input, a
     /// whole SR300 frame scaled down (a bare `WIDTH` keeps the SR300's 4:3).
     #[arg(long, default_value = "320x240", value_parser = parse_scene_size)]
@@ -1342,6 +1347,7 @@ fn train_synth(a: SynthArgs) -> Result<()> {
         ..SynthConfig::default()
     };
     config.pose.per_view = a.pose_per_view;
+    config.pose.rendered_views = a.pose_rendered_views;
     config.pose.size_px = a.pose_size;
     config.pose.occlusion_probability = a.occlusion;
     (config.seg.width_px, config.seg.height_px) = a.size;

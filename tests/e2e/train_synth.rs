@@ -61,7 +61,9 @@ fn synthetic_dataset_from_two_object_models() {
     let drill = model(dir.path(), "drill_1");
     let roll = model(dir.path(), "paper_roll");
     let out = dir.path().join("data");
-    let stdout = synth(&[&drill, &roll], &out, 7, &[]);
+    // Four views per object rendered from its model besides the captured ones.
+    let rendered = ["--pose-rendered-views", "4"];
+    let stdout = synth(&[&drill, &roll], &out, 7, &rendered);
     assert!(stdout.contains("pose samples/s"), "{stdout}");
 
     let summary = json(&out.join("summary.json"));
@@ -89,7 +91,8 @@ fn synthetic_dataset_from_two_object_models() {
         );
         assert_eq!(train_views + val_views, 12, "{c}");
         assert!(val_views >= 1, "{c}");
-        for (split, views) in [("train", train_views), ("val", val_views)] {
+        assert_eq!(c["rendered_views"], 4, "{c}");
+        for (split, views) in [("train", train_views + 4), ("val", val_views)] {
             // K samples per view, all written, as many as the summary says.
             let n = c["pose_samples"][split].as_u64().unwrap();
             assert_eq!(n, 3 * views, "{c}");
@@ -135,6 +138,13 @@ fn synthetic_dataset_from_two_object_models() {
         for s in train_samples.as_array().unwrap() {
             assert!(!val.contains(&s["view"].as_str().unwrap()), "{s}");
         }
+        let rendered_samples = train_samples
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|s| s["view"].as_str().unwrap().starts_with("render_"))
+            .count();
+        assert_eq!(rendered_samples, 4 * 3, "{}", c["name"]);
     }
 
     // The BOP peer check on the real generator's output.
@@ -167,7 +177,12 @@ fn synthetic_dataset_from_two_object_models() {
 
     // Same seed, same bytes (with another thread count too); another seed, other data.
     let again = dir.path().join("again");
-    synth(&[&drill, &roll], &again, 7, &["--threads", "1"]);
+    synth(
+        &[&drill, &roll],
+        &again,
+        7,
+        &[rendered[0], rendered[1], "--threads", "1"],
+    );
     let (a, b) = (files(&out), files(&again));
     assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>());
     for (k, v) in &a {
@@ -178,7 +193,7 @@ fn synthetic_dataset_from_two_object_models() {
         );
     }
     let other = dir.path().join("other");
-    synth(&[&drill, &roll], &other, 8, &[]);
+    synth(&[&drill, &roll], &other, 8, &rendered);
     let c = files(&other);
     let differing = a
         .iter()

@@ -37,6 +37,10 @@
 //!                           in-plane angle, source view, occlusion fraction ([`pose::PoseSampleRecord`])
 //! ```
 //!
+//! With `pose.rendered_views` > 0 ([`rendered`]), each class's training scene also holds samples
+//! of views rendered from its object model's cloud (source view `render_NNNN` in `samples.json`,
+//! ids after the captured views'); the validation scenes stay captured views only.
+//!
 //! The split is by captured view, never by sample: every sample made from a view lands in that
 //! view's split, so validation views are unseen in training (segmentation scenes of the
 //! validation split paste only validation views).
@@ -47,6 +51,7 @@
 pub mod background;
 pub mod bop;
 pub mod pose;
+pub mod rendered;
 pub mod run;
 pub mod seg;
 pub mod sheet;
@@ -92,6 +97,7 @@ pub enum Stream {
     SegTrain = 4,
     SegVal = 5,
     Pose = 6,
+    Rendered = 7,
 }
 
 /// The generator of sample `index` of `stream` under `seed`.

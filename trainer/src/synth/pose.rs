@@ -89,6 +89,11 @@ pub struct PoseConfig {
     pub max_occlusion: f64,
     /// The object's brightness is scaled by a factor in `1 ± this`.
     pub brightness_jitter: f32,
+    /// Views rendered from each object model's cloud, evenly spread over the sphere, added to
+    /// the training split's captured views, `per_view` samples each ([`super::rendered`]; 0:
+    /// captured views only, as the thesis, and as datasets written before this option).
+    #[serde(default)]
+    pub rendered_views: u32,
 }
 
 impl Default for PoseConfig {
@@ -99,6 +104,7 @@ impl Default for PoseConfig {
             occlusion_probability: 0.5,
             max_occlusion: 0.5,
             brightness_jitter: 0.15,
+            rendered_views: 0,
         }
     }
 }
@@ -193,7 +199,12 @@ pub fn generate_pose_sample(
     image_id: u32,
     backgrounds: &BackgroundBank,
 ) -> Result<(PoseSample, u32)> {
-    let view = &model.views[view_index];
+    let view = model.pose_view(view_index).ok_or_else(|| {
+        TrainError::invalid(
+            model.dir.display().to_string(),
+            format!("no pose view {view_index}"),
+        )
+    })?;
     let mut rng = pose_rng(seed, model.class_id, view_index, rotation_index);
     let k = config.per_view.max(1);
     let angle = std::f64::consts::TAU * (rotation_index as f64 + rng.random::<f64>()) / k as f64;

@@ -4,10 +4,11 @@
 use super::background::{BackgroundBank, BackgroundConfig};
 use super::bop;
 use super::pose::{generate_pose_sample, PoseConfig, PoseSampleRecord};
+use super::rendered::rendered_views;
 use super::seg::distractors::DistractorBank;
 use super::seg::{generate_scene, write_scene, SegConfig, SegContext, SegSceneRecord};
 use super::sheet;
-use super::source::{load_model, ObjectModel, SplitRecord};
+use super::source::{load_model, ObjectModel, SplitRecord, View};
 use super::{Split, SYNTH_FORMAT_VERSION};
 use crate::error::{Result, TrainError};
 use kreisel_hal::fsutil::write_json_atomic;
@@ -106,6 +107,10 @@ pub struct ClassSummary {
     pub pose_reference_distance_m: f64,
     /// Captured views per split.
     pub views: PerSplit,
+    /// Views rendered from the object model for the pose samples (training split; fewer than
+    /// asked when some left the image).
+    #[serde(default)]
+    pub rendered_views: u32,
     /// Pasted instances in segmentation scenes.
     pub seg_instances: PerSplit,
     /// Labelled pixels in segmentation scenes (pasted and annotated in bin backgrounds).
@@ -140,6 +145,9 @@ pub struct Timings {
     pub backgrounds_s: f64,
     pub seg_s: f64,
     pub pose_s: f64,
+    /// Rendering the pose set's views from the object models (part of `pose_s`).
+    #[serde(default)]
+    pub rendered_views_s: f64,
     pub sheets_s: f64,
     pub seg_scenes_per_s: f64,
     pub pose_samples_per_s: f64,
@@ -194,6 +202,12 @@ pub fn run_synth(
             "must be 1 ..= 16777215",
         ));
     }
+    if config.pose.rendered_views > 100_000 {
+        return Err(TrainError::invalid(
+            "pose.rendered_views",
+            "at most 100000 per object",
+        ));
+    }
     if !(0.0..=1.0).contains(&config.pose.occlusion_probability)
         || !(0.0..=1.0).contains(&config.pose.max_occlusion)
     {
@@ -211,7 +225,7 @@ pub fn run_synth(
 
     let t = Instant::now();
     progress.stage("loading models", model_dirs.len() as u64);
-    let models: Vec<ObjectModel> = model_dirs
+    let mut models: Vec<ObjectModel> = model_dirs
         .par_iter()
         .enumerate()
         .map(|(i, dir)| {
@@ -257,6 +271,7 @@ pub fn run_synth(
                 pose_crop_px: m.pose_crop_px,
                 pose_reference_distance_m: m.reference_distance_m,
                 views,
+                rendered_views: 0,
                 seg_instances: PerSplit::default(),
                 seg_pixels: PerSplit::default(),
                 pose_samples: PerSplit::default(),
@@ -336,13 +351,43 @@ pub fn run_synth(
 
     // Pose samples: one BOP scene per class and split, K per view, ids in (view, rotation) order.
     let t = Instant::now();
+    if config.pose.rendered_views > 0 {
+        let t_render = Instant::now();
+        progress.stage("rendering pose views", models.len() as u64);
+        let rendered: Vec<Vec<View>> = models
+            .par_iter()
+            .map(|m| {
+                let what = m.dir.join("cloud.ply").display().to_string();
+                let views = rendered_views(
+                    &m.cloud,
+                    &what,
+                    &m.intrinsics,
+                    config.seed,
+                    m.class_id,
+                    config.pose.rendered_views,
+                    m.reference_distance_m,
+                )?;
+                progress.advance(1);
+                Ok(views)
+            })
+            .collect::<Result<_>>()?;
+        for ((m, views), c) in models
+            .iter_mut()
+            .zip(rendered)
+            .zip(class_summaries.iter_mut())
+        {
+            c.rendered_views = views.len() as u32;
+            m.rendered = views;
+        }
+        timings.rendered_views_s = t_render.elapsed().as_secs_f64();
+    }
     let pose_root = out.join("pose");
     bop::write_root(&pose_root, &models)?;
     let k = config.pose.per_view;
     let mut jobs = Vec::new();
     for (mi, m) in models.iter().enumerate() {
         for s in Split::ALL {
-            for (position, (view_index, _)) in m.views_of(s).enumerate() {
+            for (position, (view_index, _)) in m.pose_views_of(s).enumerate() {
                 for r in 0..k {
                     jobs.push((mi, s, view_index, r, position as u32 * k + r));
                 }

@@ -63,6 +63,10 @@ pub struct ObjectModel {
     pub intrinsics: Intrinsics,
     pub symmetry: Symmetry,
     pub views: Vec<View>,
+    /// Views rendered from the model's cloud for the pose samples, training split only
+    /// ([`super::rendered`]); empty unless asked for. Indexed after `views` by
+    /// [`ObjectModel::pose_view`].
+    pub rendered: Vec<View>,
     /// The fused cloud of the model folder (object frame, metres).
     pub cloud: PointCloud,
     /// Side of the square pose crop in camera pixels: the largest rotated extent of any view
@@ -81,6 +85,27 @@ impl ObjectModel {
             .iter()
             .enumerate()
             .filter(move |(_, v)| v.split == split)
+    }
+
+    /// The views pose samples are made from: the captured ones of `split`, then (training
+    /// only) the rendered ones, each with its index for [`ObjectModel::pose_view`].
+    pub fn pose_views_of(&self, split: Split) -> impl Iterator<Item = (usize, &View)> {
+        let n = self.views.len();
+        self.views_of(split).chain(
+            self.rendered
+                .iter()
+                .enumerate()
+                .filter(move |(_, v)| v.split == split)
+                .map(move |(i, v)| (n + i, v)),
+        )
+    }
+
+    /// View `index` of [`ObjectModel::pose_views_of`]: a captured view below `views.len()`, a
+    /// rendered one from there.
+    pub fn pose_view(&self, index: usize) -> Option<&View> {
+        self.views
+            .get(index)
+            .or_else(|| self.rendered.get(index.checked_sub(self.views.len())?))
     }
 }
 
@@ -174,6 +199,7 @@ pub fn load_model(dir: &Path, class_id: u8, seed: u64, val_fraction: f64) -> Res
         symmetry: record.symmetry.clone(),
         intrinsics,
         views,
+        rendered: Vec::new(),
         cloud,
         pose_crop_px: (extent * 1.1).ceil().max(8.0) as u32,
         reference_distance_m,

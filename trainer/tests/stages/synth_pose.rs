@@ -11,9 +11,13 @@ use kreisel_models::classes::ClassList;
 use kreisel_trainer::mask::morph::dilate_square;
 use kreisel_trainer::synth::background::{BackgroundBank, BackgroundConfig};
 use kreisel_trainer::synth::pose::*;
-use kreisel_trainer::synth::source::{load_model, ObjectModel};
+use kreisel_trainer::synth::rendered::{render_view, rendered_views};
+use kreisel_trainer::synth::source::{load_model, ObjectModel, View};
+use kreisel_trainer::synth::surfels::surfel_mesh;
 use kreisel_trainer::synth::warp::Affine2;
+use kreisel_trainer::synth::Split;
 use nalgebra::{Matrix3, Point3};
+use std::sync::Arc;
 
 fn setup(object: &str) -> (ObjectModel, BackgroundBank) {
     let dir = common::model_dir(object, 8);
@@ -96,44 +100,7 @@ fn reprojected_ground_truth_lands_on_the_pasted_object_and_turning_back_recovers
             assert!((p.x / p.z - r.origin_px[0]).abs() < 1e-9);
             assert!((p.y / p.z - r.origin_px[1]).abs() < 1e-9);
             assert!((r.origin_unit[0] - (2.0 * r.origin_px[0] / 320.0 - 1.0)).abs() < 1e-12);
-            // The model cloud, projected, lands on the object's mask.
-            let mask = dilate(&sample.mask);
-            let (mut inside_image, mut on_mask) = (0usize, 0usize);
-            for pt in model.cloud.points_m.iter().step_by(7) {
-                let c = pose(r) * Point3::from(pt.coords);
-                let h = cam_k(r) * c.coords;
-                let (u, v) = (h.x / h.z, h.y / h.z);
-                if u < 0.0 || v < 0.0 || u >= 320.0 || v >= 320.0 {
-                    continue;
-                }
-                inside_image += 1;
-                if mask.get_pixel(u as u32, v as u32)[0] != 0 {
-                    on_mask += 1;
-                }
-            }
-            let frac = on_mask as f64 / inside_image as f64;
-            assert!(
-                inside_image > 500 && frac > 0.97,
-                "view {view_index} k {k}: {frac}"
-            );
-            // And conversely the object's pixels are covered by projected cloud points (all of
-            // them: the cloud's spacing is about a millimetre, two crop pixels here).
-            let mut hit = GrayImage::new(320, 320);
-            for pt in &model.cloud.points_m {
-                let h = cam_k(r) * (pose(r) * Point3::from(pt.coords)).coords;
-                let (u, v) = (h.x / h.z, h.y / h.z);
-                if u >= 0.0 && v >= 0.0 && u < 320.0 && v < 320.0 {
-                    hit.put_pixel(u as u32, v as u32, image::Luma([255]));
-                }
-            }
-            let hit = dilate(&dilate(&hit));
-            let covered = sample
-                .mask
-                .enumerate_pixels()
-                .filter(|(x, y, p)| p[0] != 0 && hit.get_pixel(*x, *y)[0] != 0)
-                .count();
-            let cover = covered as f64 / r.px_count_all as f64;
-            assert!(cover > 0.95, "view {view_index} k {k}: cover {cover}");
+            assert_cloud_matches_mask(&model, &sample, &format!("view {view_index} k {k}"));
             // Occlusion bookkeeping.
             assert!(r.occlusion <= config.max_occlusion + 1e-9);
             let expect = 1.0 - r.px_count_visib as f64 / r.px_count_all as f64;
@@ -151,6 +118,134 @@ fn reprojected_ground_truth_lands_on_the_pasted_object_and_turning_back_recovers
         }
     }
     assert!(occluded > 0, "no sample of 12 got an occluder");
+}
+
+/// The model cloud projected with the sample's pose and crop intrinsics lands on the object's
+/// mask, and covers it (the cloud's spacing is about a millimetre, two crop pixels here).
+fn assert_cloud_matches_mask(model: &ObjectModel, sample: &PoseSample, what: &str) {
+    let r = &sample.record;
+    let size = r.size_px;
+    let inside = |u: f64, v: f64| u >= 0.0 && v >= 0.0 && u < size as f64 && v < size as f64;
+    let mask = dilate(&sample.mask);
+    let (mut inside_image, mut on_mask) = (0usize, 0usize);
+    for pt in model.cloud.points_m.iter().step_by(7) {
+        let h = cam_k(r) * (pose(r) * Point3::from(pt.coords)).coords;
+        let (u, v) = (h.x / h.z, h.y / h.z);
+        if !inside(u, v) {
+            continue;
+        }
+        inside_image += 1;
+        if mask.get_pixel(u as u32, v as u32)[0] != 0 {
+            on_mask += 1;
+        }
+    }
+    let frac = on_mask as f64 / inside_image as f64;
+    assert!(inside_image > 500 && frac > 0.97, "{what}: {frac}");
+    let mut hit = GrayImage::new(size, size);
+    for pt in &model.cloud.points_m {
+        let h = cam_k(r) * (pose(r) * Point3::from(pt.coords)).coords;
+        let (u, v) = (h.x / h.z, h.y / h.z);
+        if inside(u, v) {
+            hit.put_pixel(u as u32, v as u32, image::Luma([255]));
+        }
+    }
+    let hit = dilate(&dilate(&hit));
+    let covered = sample
+        .mask
+        .enumerate_pixels()
+        .filter(|(x, y, p)| p[0] != 0 && hit.get_pixel(*x, *y)[0] != 0)
+        .count();
+    let cover = covered as f64 / r.px_count_all as f64;
+    assert!(cover > 0.95, "{what}: cover {cover}");
+}
+
+#[test]
+fn views_rendered_from_the_model_look_like_its_captures_and_their_samples_keep_the_truth() {
+    let (mut model, bank) = setup("drill_1");
+    let what = model.dir.join("cloud.ply").display().to_string();
+    // Rendered from a captured view's own pose, the model looks like that capture: the same
+    // silhouette (IoU 0.97 here) and, where both show the object, nearly the same colours (a
+    // mean difference of 10 levels of 255: the surfels average their points' sensor noise).
+    let mesh = Arc::new(surfel_mesh(&model.cloud, &what).unwrap());
+    for view in model.views.iter().step_by(5) {
+        let rendered = render_view(&mesh, view.camera_from_object, &model.intrinsics, 0)
+            .expect("the captured view's pose keeps the object in the image");
+        let at = |v: &View, x: u32, y: u32| {
+            let (ox, oy) = (
+                x.checked_sub(v.offset_px[0])?,
+                y.checked_sub(v.offset_px[1])?,
+            );
+            (ox < v.rgba.width() && oy < v.rgba.height())
+                .then(|| *v.rgba.get_pixel(ox, oy))
+                .filter(|p| p[3] != 0)
+        };
+        let (mut both, mut either, mut diff) = (0usize, 0usize, 0.0f64);
+        for y in 0..model.intrinsics.height {
+            for x in 0..model.intrinsics.width {
+                match (at(view, x, y), at(&rendered, x, y)) {
+                    (Some(a), Some(b)) => {
+                        both += 1;
+                        either += 1;
+                        diff += (0..3)
+                            .map(|c| (a[c] as f64 - b[c] as f64).abs())
+                            .sum::<f64>()
+                            / 3.0;
+                    }
+                    (None, None) => {}
+                    _ => either += 1,
+                }
+            }
+        }
+        let iou = both as f64 / either as f64;
+        let mean_diff = diff / both as f64;
+        assert!(iou > 0.93, "{}: silhouette IoU {iou}", view.name);
+        assert!(
+            mean_diff < 15.0,
+            "{}: mean colour difference {mean_diff}",
+            view.name
+        );
+    }
+    // Samples of rendered views: training only, their truth consistent with their pixels.
+    model.rendered = rendered_views(
+        &model.cloud,
+        &what,
+        &model.intrinsics,
+        3,
+        1,
+        8,
+        model.reference_distance_m,
+    )
+    .unwrap();
+    assert!(
+        model.rendered.len() >= 6,
+        "{} of 8 views inside the image",
+        model.rendered.len()
+    );
+    let config = PoseConfig {
+        per_view: 4,
+        rendered_views: 8,
+        ..PoseConfig::default()
+    };
+    let n = model.views.len();
+    let pose_views: Vec<usize> = model.pose_views_of(Split::Train).map(|(i, _)| i).collect();
+    assert_eq!(
+        pose_views.len(),
+        model.views_of(Split::Train).count() + model.rendered.len()
+    );
+    assert!(model.pose_views_of(Split::Val).all(|(i, _)| i < n));
+    for view_index in (n..n + model.rendered.len()).step_by(2) {
+        let (sample, _) =
+            generate_pose_sample(3, &config, &model, view_index, 1, 0, &bank).unwrap();
+        let r = &sample.record;
+        assert!(r.view.starts_with("render_") && r.split == Split::Train);
+        assert_cloud_matches_mask(&model, &sample, &r.view);
+    }
+    let past = n + model.rendered.len();
+    let e = generate_pose_sample(3, &config, &model, past, 0, 0, &bank).unwrap_err();
+    assert!(
+        e.to_string().contains(&format!("no pose view {past}")),
+        "{e}"
+    );
 }
 
 #[test]
