@@ -27,13 +27,28 @@ fn object_model_from_a_simulated_capture() {
         "--out",
         cap.to_str().unwrap(),
     ]);
-    let stdout = run_ok(&[
-        "train",
-        "model",
-        cap.to_str().unwrap(),
-        "--out",
-        model.to_str().unwrap(),
-    ]);
+    // Relative paths, from the folder above them: the model must still find its capture.
+    let out = common::kreisel()
+        .current_dir(dir.path())
+        .args(["train", "model", "cap", "--out", "model"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    let recorded = json(&model.join("model.json"))["capture"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let recorded = std::path::Path::new(&recorded);
+    assert!(
+        recorded.is_absolute() && recorded.join("session.json").is_file(),
+        "{}",
+        recorded.display()
+    );
     let report = json(&model.join("report.json"));
     let iou = &report["mask_iou"];
     assert!(

@@ -68,7 +68,8 @@ pub struct ObjectModelRecord {
     /// The square crop (pixels) that holds the object in every SR300 / DSLR view.
     pub rgbd_crop_px: u32,
     pub still_crop_px: u32,
-    /// The capture and calibration the model was built from.
+    /// The capture (an absolute path; models written before session 24 may hold the path as it
+    /// was given) and calibration the model was built from.
     pub capture: PathBuf,
     pub calibration: Calibration,
     /// `object_from_seq0` and `seq0_from_seq` of every sequence with its status.
@@ -306,7 +307,9 @@ pub fn build_object_model(
         symmetry: declared,
         rgbd_crop_px: rgbd_crop,
         still_crop_px: still_crop,
-        capture: capture_dir.to_path_buf(),
+        // Absolute: a relative path given on the command line names the capture from the
+        // caller's folder, which readers of the model folder cannot know.
+        capture: std::path::absolute(capture_dir).unwrap_or_else(|_| capture_dir.to_path_buf()),
         calibration,
         alignment: aligned.report.clone(),
         views,
