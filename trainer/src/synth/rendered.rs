@@ -320,15 +320,8 @@ mod tests {
     #[test]
     fn rendered_views_show_the_cloud_in_its_colours_where_the_pose_projects_it() {
         let cloud = box_cloud([0.08, 0.05, 0.03]);
-        let k = Intrinsics {
-            width: 320,
-            height: 240,
-            fx: 300.0,
-            fy: 300.0,
-            cx: 160.0,
-            cy: 120.0,
-            distortion: Default::default(),
-        };
+        // f = 300 px.
+        let k = Intrinsics::from_hfov(320, 240, 2.0 * (160.0f64 / 300.0).atan());
         let views = rendered_views(&cloud, "box", &k, 1, 1, 12, 0.5).unwrap();
         assert_eq!(
             views.len(),
@@ -365,7 +358,7 @@ mod tests {
             }
             // Its size: the box's extent at 0.5 m is at most its diagonal × f / z.
             let diagonal = (0.08f64.powi(2) + 0.05f64.powi(2) + 0.03f64.powi(2)).sqrt();
-            assert!(v.rotated_extent_px <= diagonal * 300.0 / 0.45 + 4.0);
+            assert!(v.rotated_extent_px <= diagonal * k.fx / 0.45 + 4.0);
             assert!(v.mask_px > 200);
         }
         // A box larger than the image at this distance gives no views.
