@@ -373,8 +373,8 @@ struct SegArgs {
     /// Where the nets go.
     #[arg(long)]
     out: PathBuf,
-    /// Train for at most this many minutes (validation included; default 15 when --epochs is
-    /// not given either).
+    /// Train for at most this many minutes (the validations included, the last one too; the
+    /// export's few seconds follow; default 15 when --epochs is not given either).
     #[arg(long)]
     minutes: Option<f64>,
     /// Train for at most this many epochs.

@@ -68,7 +68,8 @@ pub struct SegTrainConfig {
     pub seed: u64,
     /// Stop after this many epochs …
     pub epochs: Option<u32>,
-    /// … or this many minutes of training (validation included), whichever comes first.
+    /// … or this many minutes of training (validations included, the last one too: the steps
+    /// stop early enough for it), whichever comes first.
     pub minutes: Option<f64>,
     pub batch: usize,
     pub learning_rate: f64,
@@ -225,7 +226,9 @@ pub struct SegReport {
     pub absent_classes: Vec<String>,
     pub val_pixel_accuracy: f64,
     pub val_scenes: usize,
-    /// Seconds of training (steps and validation, every session of a resumed run).
+    /// Seconds of training (steps and validation, every session of a resumed run). Under a
+    /// `--minutes` budget this includes the last validation: the steps stop early enough for
+    /// it, so the figure ends near the budget, not past it.
     pub train_seconds: f64,
     /// Training images per second of step time.
     pub images_per_s: f64,
@@ -238,6 +241,10 @@ pub struct SegReport {
     pub train_scenes_per_epoch: usize,
     pub parameters: usize,
     pub export: ExportCheck,
+    /// Seconds after the training: the export, its check against tract, the files and the
+    /// examples picture (0 in reports written before it was recorded).
+    #[serde(default)]
+    pub export_seconds: f64,
     pub config: SegTrainConfig,
     pub net: SegNetConfig,
     pub curve: Curve,
@@ -698,6 +705,21 @@ fn initial_net(
     }
 }
 
+/// Seconds a time budget of `budget_s` keeps for its last validation on `final_scenes` scenes,
+/// from a validation that took `seconds` on `scenes`: at the same rate, at most half the budget
+/// (0 when nothing was measured).
+pub fn final_validation_reserve(
+    budget_s: f64,
+    seconds: f64,
+    scenes: usize,
+    final_scenes: usize,
+) -> f64 {
+    if scenes == 0 || !seconds.is_finite() || seconds <= 0.0 {
+        return 0.0;
+    }
+    (seconds / scenes as f64 * final_scenes as f64).min(budget_s / 2.0)
+}
+
 /// Trains on the dataset at `dataset_dir` into `out` (see the module docs).
 pub fn train_seg(
     dataset_dir: &Path,
@@ -841,9 +863,26 @@ pub fn train_seg(
     progress.note(&format!("class weights of the loss: {weights:.2?}"));
     let train_scenes = Arc::new(dataset.train.clone());
     let val_scenes = Arc::new(dataset.val.clone());
+    // Under a time budget the last validation (on the report's scenes) comes after the last
+    // step and counts in the budget: the steps stop that much early, as the validations so far
+    // measured it (at most half the budget, so a short one still trains).
+    let final_val_scenes = config
+        .val_limit
+        .map_or(dataset.val.len(), |l| l.min(dataset.val.len()));
+    let reserve = std::cell::Cell::new(0.0f64);
+    let measured = |seconds: f64, scenes: usize| {
+        if let Some(m) = max_seconds {
+            reserve.set(final_validation_reserve(
+                m,
+                seconds,
+                scenes,
+                final_val_scenes,
+            ));
+        }
+    };
     let budget_spent = |s: &TrainState| {
         max_epochs.is_some_and(|e| s.epoch >= e)
-            || max_seconds.is_some_and(|m| s.train_seconds >= m)
+            || max_seconds.is_some_and(|m| s.train_seconds + reserve.get() >= m)
     };
     let progress_of = |s: &TrainState| {
         let by_epochs = max_epochs.map_or(0.0, |e| {
@@ -883,6 +922,7 @@ pub fn train_seg(
         let t = Instant::now();
         let eval = validate(&model, progress_limit)?;
         state.train_seconds += t.elapsed().as_secs_f64();
+        measured(t.elapsed().as_secs_f64(), eval.scenes);
         state.curve.validations.push(EpochPoint {
             epoch: 0.0,
             steps: 0,
@@ -995,6 +1035,7 @@ pub fn train_seg(
         let t = Instant::now();
         let eval = validate(&model, limit)?;
         state.train_seconds += t.elapsed().as_secs_f64();
+        measured(t.elapsed().as_secs_f64(), eval.scenes);
         let point = EpochPoint {
             epoch: state.epoch as f64 + state.batch_in_epoch as f64 / batches_per_epoch as f64,
             steps: state.steps,
@@ -1018,7 +1059,8 @@ pub fn train_seg(
         save_checkpoint(&ckpt_dir, &mut state, &model, &optim)?;
         since_checkpoint = Instant::now();
         last_eval = Some((state.steps, eval, limit == config.val_limit));
-        if stopped_early {
+        // Once the last validation ran, the reserve it measured anew must not start more steps.
+        if last {
             break;
         }
     }
@@ -1028,6 +1070,7 @@ pub fn train_seg(
         Some((steps, e, true)) if steps == state.steps => e,
         _ => validate(&model, config.val_limit)?,
     };
+    let export_start = Instant::now();
     let valid = model.valid();
     let onnx = encode(&valid.export(&net_config)?);
     let export = check_export(&valid, &onnx, &val_scenes, &input, classes, &infer_device)?;
@@ -1068,6 +1111,7 @@ pub fn train_seg(
         train_scenes_per_epoch: batches_per_epoch * config.batch,
         parameters: valid.num_params(),
         export,
+        export_seconds: 0.0,
         config: config.clone(),
         net: net_config,
         curve: state.curve.clone(),
@@ -1081,6 +1125,10 @@ pub fn train_seg(
         &infer_device,
     )?;
     write_png_atomic(&out.join("seg_examples.png"), &examples)?;
+    let report = SegReport {
+        export_seconds: export_start.elapsed().as_secs_f64(),
+        ..report
+    };
     write_json_atomic(&out.join("seg_report.json"), &report)?;
     Ok(report)
 }
@@ -1218,6 +1266,17 @@ pub fn curves_image(curve: &Curve) -> image::RgbImage {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_last_validation_is_reserved_at_the_measured_rate_within_half_the_budget() {
+        // 64 scenes in 2 s, the last validation on 256: 8 s kept of a 225-s budget.
+        assert!((final_validation_reserve(225.0, 2.0, 64, 256) - 8.0).abs() < 1e-12);
+        // A validation slower than half the budget leaves the other half to training.
+        assert_eq!(final_validation_reserve(10.0, 20.0, 4, 4), 5.0);
+        // Nothing measured: nothing kept.
+        assert_eq!(final_validation_reserve(225.0, 2.0, 0, 256), 0.0);
+        assert_eq!(final_validation_reserve(225.0, f64::NAN, 64, 256), 0.0);
+    }
 
     #[test]
     fn rare_classes_weigh_more_and_absent_ones_are_neutral() {
