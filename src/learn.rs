@@ -86,7 +86,10 @@ fn default_old_share() -> f64 {
 impl LearnSizes {
     /// The default nets of `models/zoo` (`quick`: the tests' small version). Segmentation is
     /// bounded by epochs, not minutes, so that the nets do not depend on how busy the machine
-    /// is.
+    /// is. The zoo is made once, so it takes the onboarding's amount of data (1280 scenes, 48
+    /// rendered bin backgrounds) for its 20 epochs: against 480 scenes and 24 bins, a
+    /// segmentation three times as long (about 20 minutes on 2 cores) and the card's mIoU 0.811
+    /// → 0.862 (BENCHMARKS.md, "Zoo").
     pub fn zoo(quick: bool) -> Self {
         if quick {
             LearnSizes {
@@ -106,11 +109,11 @@ impl LearnSizes {
             }
         } else {
             LearnSizes {
-                seg_scenes: 480,
+                seg_scenes: 1280,
                 pose_per_view: 12,
                 pose_size: 320,
                 scene: (320, 240),
-                bin_backgrounds: 24,
+                bin_backgrounds: 48,
                 seg_epochs: 20,
                 seg_minutes: None,
                 seg_progress_val_scenes: None,
