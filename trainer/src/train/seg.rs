@@ -921,8 +921,9 @@ pub fn train_seg(
         // Where the net starts (for `--from`: what it already knows).
         let t = Instant::now();
         let eval = validate(&model, progress_limit)?;
-        state.train_seconds += t.elapsed().as_secs_f64();
-        measured(t.elapsed().as_secs_f64(), eval.scenes);
+        let seconds = t.elapsed().as_secs_f64();
+        state.train_seconds += seconds;
+        measured(seconds, eval.scenes);
         state.curve.validations.push(EpochPoint {
             epoch: 0.0,
             steps: 0,
@@ -1034,8 +1035,9 @@ pub fn train_seg(
         };
         let t = Instant::now();
         let eval = validate(&model, limit)?;
-        state.train_seconds += t.elapsed().as_secs_f64();
-        measured(t.elapsed().as_secs_f64(), eval.scenes);
+        let seconds = t.elapsed().as_secs_f64();
+        state.train_seconds += seconds;
+        measured(seconds, eval.scenes);
         let point = EpochPoint {
             epoch: state.epoch as f64 + state.batch_in_epoch as f64 / batches_per_epoch as f64,
             steps: state.steps,
