@@ -3,6 +3,7 @@
 
 use anyhow::{Context, Result};
 use kreisel_trainer::synth::run::{run_synth, Quiet, SynthConfig};
+use kreisel_trainer::train::data::{Augment, Crop};
 use kreisel_trainer::train::pose::{train_pose, PoseTrainConfig};
 use kreisel_trainer::train::seg::{train_seg, SegTrainConfig};
 use serde::{Deserialize, Serialize};
@@ -68,7 +69,14 @@ pub struct LearnSizes {
     /// (`SegTrainConfig::progress_val_scenes`): under a time budget they cost training.
     #[serde(default)]
     pub seg_progress_val_scenes: Option<usize>,
+    /// … at least this many seconds of training apart (`SegTrainConfig::progress_val_every_s`).
+    #[serde(default)]
+    pub seg_progress_val_every_s: Option<f64>,
     pub seg_batch: usize,
+    /// Segmentation trained on windows of the scenes (`kreisel train seg --crop`), centred
+    /// on the new classes' pixels under `--from`; `None`: whole frames.
+    #[serde(default)]
+    pub seg_crop: Option<Crop>,
     pub pose_epochs: u32,
     /// The pose net's crop size (pixels).
     pub pose_px: u32,
@@ -101,7 +109,9 @@ impl LearnSizes {
                 seg_epochs: 2,
                 seg_minutes: None,
                 seg_progress_val_scenes: None,
+                seg_progress_val_every_s: None,
                 seg_batch: 4,
+                seg_crop: None,
                 pose_epochs: 2,
                 pose_px: 32,
                 pose_batch: 8,
@@ -117,7 +127,9 @@ impl LearnSizes {
                 seg_epochs: 20,
                 seg_minutes: None,
                 seg_progress_val_scenes: None,
+                seg_progress_val_every_s: None,
                 seg_batch: 8,
+                seg_crop: None,
                 pose_epochs: 8,
                 pose_px: 96,
                 pose_batch: 32,
@@ -128,8 +140,21 @@ impl LearnSizes {
 
     /// Onboarding new objects onto nets whose input is `scene` and pose crop `pose_px`
     /// (`quick`: the tests' small version). Segmentation gets a time budget: onboarding must
-    /// end within minutes.
+    /// end within minutes. It trains on windows of half the scene's width and a little over
+    /// half its height (160 × 128 of 320 × 240), three quarters of them centred on a new
+    /// object, in batches of 16: against whole frames in batches of 8, 75 instead of 17 images
+    /// per second and the new objects' mIoU 0.62 → 0.65 on average over single runs
+    /// (BENCHMARKS.md, "Demo").
     pub fn onboard(quick: bool, scene: (u32, u32), pose_px: u32) -> Self {
+        let crop = Some(Crop {
+            width: (scene.0 / 2).max(32).min(scene.0),
+            height: (scene.1 / 2)
+                .div_ceil(16)
+                .saturating_mul(16)
+                .max(32)
+                .min(scene.1),
+            focus: Crop::DEFAULT_FOCUS,
+        });
         if quick {
             LearnSizes {
                 seg_scenes: 40,
@@ -140,7 +165,9 @@ impl LearnSizes {
                 seg_epochs: 2,
                 seg_minutes: None,
                 seg_progress_val_scenes: None,
+                seg_progress_val_every_s: None,
                 seg_batch: 4,
+                seg_crop: crop,
                 pose_epochs: 2,
                 pose_px,
                 pose_batch: 8,
@@ -156,7 +183,9 @@ impl LearnSizes {
                 seg_epochs: 40,
                 seg_minutes: Some(3.75),
                 seg_progress_val_scenes: Some(64),
-                seg_batch: 8,
+                seg_progress_val_every_s: None,
+                seg_batch: 16,
+                seg_crop: crop,
                 pose_epochs: 6,
                 pose_px,
                 pose_batch: 32,
@@ -225,9 +254,14 @@ pub fn learn(run: &LearnRun, stages: &mut Stages) -> Result<()> {
         epochs: Some(sizes.seg_epochs),
         minutes: sizes.seg_minutes,
         progress_val_scenes: sizes.seg_progress_val_scenes,
+        progress_val_every_s: sizes.seg_progress_val_every_s,
         batch: sizes.seg_batch,
         from: run.from.map(Path::to_path_buf),
         old_share: sizes.old_share,
+        augment: Augment {
+            crop: sizes.seg_crop,
+            ..Augment::default()
+        },
         ..SegTrainConfig::default()
     };
     train_seg(data, nets, &seg, &Quiet)

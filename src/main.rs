@@ -410,6 +410,10 @@ struct SegArgs {
     /// under --minutes they are time taken from training.
     #[arg(long, value_name = "N")]
     progress_val_scenes: Option<usize>,
+    /// Validations before the final one at least SECONDS of training apart (an epoch ending
+    /// sooner ends without one; default: after every epoch).
+    #[arg(long, value_name = "SECONDS")]
+    progress_val_every: Option<f64>,
     /// Keep the backbone as it is (with --from: the starting net's; running batch-norm
     /// statistics) and train the refinement and the classifier only: no gradients through the
     /// backbone, so each step is cheaper.
@@ -420,6 +424,15 @@ struct SegArgs {
     /// (`PROBABILITY,SHARE`), or `off` for the plain cross-entropy over all pixels.
     #[arg(long, default_value = "0.7,0.25")]
     hard_pixels: String,
+    /// Train on windows of WIDTHxHEIGHT pixels of each scene instead of the whole frame (the
+    /// net applies what it learns to the whole frame): a step costs about the window's share
+    /// of the pixels.
+    #[arg(long, value_name = "WIDTHxHEIGHT")]
+    crop: Option<String>,
+    /// With --crop: probability that a window is centred on a pixel of a new class (with
+    /// --from) or of any object (without).
+    #[arg(long, default_value_t = kreisel_trainer::train::data::Crop::DEFAULT_FOCUS)]
+    crop_focus: f64,
     /// Compute threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
@@ -1162,6 +1175,7 @@ impl kreisel_trainer::synth::run::Progress for SynthBars {
 
 fn train_seg(a: SegArgs) -> Result<()> {
     use kreisel_trainer::nets::backbone::BackboneConfig;
+    use kreisel_trainer::train::data::{Augment, Crop};
     use kreisel_trainer::train::seg::{train_seg, SegTrainConfig};
     let backbone = match a.backbone.as_str() {
         "light" => BackboneConfig::light(),
@@ -1180,6 +1194,7 @@ fn train_seg(a: SegArgs) -> Result<()> {
         backbone_weights: a.backbone_weights.clone(),
         val_limit: a.val_limit,
         progress_val_scenes: a.progress_val_scenes,
+        progress_val_every_s: a.progress_val_every,
         freeze_backbone: a.freeze_backbone,
         hard_pixels: match a.hard_pixels.as_str() {
             "off" => None,
@@ -1187,6 +1202,17 @@ fn train_seg(a: SegArgs) -> Result<()> {
                 v.parse()
                     .map_err(|e| anyhow::anyhow!("--hard-pixels {e}"))?,
             ),
+        },
+        augment: Augment {
+            crop: match &a.crop {
+                None => None,
+                Some(c) => Some(Crop {
+                    focus: a.crop_focus,
+                    ..c.parse::<Crop>()
+                        .map_err(|e| anyhow::anyhow!("--crop {e}"))?
+                }),
+            },
+            ..Augment::default()
         },
         ..SegTrainConfig::default()
     };

@@ -3,7 +3,8 @@
 //! and `--from` growth by two objects against a full retrain.
 //!
 //! `cargo bench --workspace --bench seg -- [--minutes M] [--objects N] [--scenes S]
-//! [--work DIR] [--grow] [--stops K] [--bin-exclude NAME,...] [--bins B]`
+//! [--work DIR] [--grow] [--stops K] [--bin-exclude NAME,...] [--bins B] [--crop WxH]
+//! [--crop-focus P] [--batch N]`
 //!
 //! Object models are built from simulated captures (2 sequences × `--stops` stops) into
 //! `--work` (kept between runs when given), a dataset is synthesised (`run_synth`, default
@@ -16,7 +17,7 @@
 //! (`kreisel_trainer::eval`, as `kreisel eval`; `WORK/nets*/bin_eval.json`, `bin_examples.png`,
 //! and the first three scenes as `kreisel-perceive image` inputs in `bin_scenes/`); classes named
 //! in `--bin-exclude` are kept out of the training backgrounds, so they were only ever pasted,
-//! and are reported apart.
+//! and are reported apart. `--crop`, `--crop-focus` and `--batch` are `kreisel train seg`'s.
 
 #[path = "common/mod.rs"]
 mod bench_common;
@@ -25,6 +26,7 @@ use bench_common::{arg, Log};
 use kreisel_trainer::eval::evaluate;
 use kreisel_trainer::object_model::{build_object_model, ObjectModelOptions};
 use kreisel_trainer::synth::run::{run_synth, SynthConfig};
+use kreisel_trainer::train::data::{Augment, Crop};
 use kreisel_trainer::train::seg::{train_seg, SegReport, SegTrainConfig};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -163,9 +165,19 @@ fn main() {
         format!("_x{}", exclude.len())
     };
     let all = dataset(&work, &format!("data_{n}{tag}"), &models, scenes, &exclude);
+    let defaults = SegTrainConfig::default();
+    let crop = arg::<Crop>("--crop").map(|c| Crop {
+        focus: arg("--crop-focus").unwrap_or(c.focus),
+        ..c
+    });
     let config = SegTrainConfig {
         minutes: Some(minutes),
-        ..SegTrainConfig::default()
+        batch: arg("--batch").unwrap_or(defaults.batch),
+        augment: Augment {
+            crop,
+            ..Augment::default()
+        },
+        ..defaults
     };
     let nets = work.join(format!("nets_{n}{tag}"));
     let full = train_seg(&all, &nets, &config, &Log).expect("training");
@@ -241,7 +253,7 @@ fn main() {
         let grow_config = SegTrainConfig {
             minutes: Some(minutes * 0.25),
             from: Some(work.join(format!("nets_{}{tag}", n - 2))),
-            ..SegTrainConfig::default()
+            ..config.clone()
         };
         let grown = train_seg(
             &all,

@@ -163,6 +163,82 @@ pub struct Augment {
     pub channel: f32,
     /// Contrast about the image mean `1 ± contrast`.
     pub contrast: f32,
+    /// Train on windows of the scenes instead of whole frames ([`Crop`]).
+    #[serde(default)]
+    pub crop: Option<Crop>,
+}
+
+/// A window of each training scene instead of the whole frame: a step on a window of a
+/// quarter of the pixels costs about a quarter, so a time budget takes four times the steps,
+/// and a window centred on a focus class (under `--from`, the new classes) holds more of the
+/// pixels that must be learnt than the whole frame does. The net is fully convolutional: what
+/// it learns on windows it applies to the whole frame.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Crop {
+    pub width: u32,
+    pub height: u32,
+    /// Probability that the window is centred on a pixel of a focus class (one drawn
+    /// uniformly from the scene's pixels of those classes); otherwise, or when the scene holds
+    /// none, the window lies anywhere in the frame.
+    pub focus: f64,
+}
+
+impl Crop {
+    /// The CLI's focus when none is given.
+    pub const DEFAULT_FOCUS: f64 = 0.75;
+
+    /// Checks the window against the frame `width × height`.
+    pub fn check(&self, width: u32, height: u32) -> std::result::Result<(), String> {
+        if self.width < 32 || self.height < 32 || self.width > width || self.height > height {
+            return Err(format!(
+                "{}×{}: must be at least 32×32 and within the net's input {width}×{height}",
+                self.width, self.height
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.focus) {
+            return Err(format!("focus {}: must be in [0, 1]", self.focus));
+        }
+        Ok(())
+    }
+
+    /// The window's corner in a `width × height` frame of `labels`, with class ids from
+    /// `focus_from` on (the background and [`IGNORE_ID`] never) as the focus classes.
+    fn corner(
+        &self,
+        labels: &[u8],
+        width: u32,
+        height: u32,
+        focus_from: u8,
+        rng: &mut Pcg64Mcg,
+    ) -> (u32, u32) {
+        let (cw, ch) = (self.width.min(width), self.height.min(height));
+        let is_focus = |l: u8| l >= focus_from.max(1) && l != IGNORE_ID;
+        let centre = if rng.random_bool(self.focus.clamp(0.0, 1.0)) {
+            let count = labels.iter().filter(|&&l| is_focus(l)).count();
+            (count > 0).then(|| {
+                let k = rng.random_range(0..count);
+                let i = labels
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, &l)| is_focus(l))
+                    .nth(k)
+                    .map_or(0, |(i, _)| i);
+                ((i as u32 % width) as i64, (i as u32 / width) as i64)
+            })
+        } else {
+            None
+        };
+        match centre {
+            Some((x, y)) => (
+                (x - i64::from(cw / 2)).clamp(0, i64::from(width - cw)) as u32,
+                (y - i64::from(ch / 2)).clamp(0, i64::from(height - ch)) as u32,
+            ),
+            None => (
+                rng.random_range(0..=width - cw),
+                rng.random_range(0..=height - ch),
+            ),
+        }
+    }
 }
 
 impl Default for Augment {
@@ -172,6 +248,7 @@ impl Default for Augment {
             gain: (0.75, 1.25),
             channel: 0.08,
             contrast: 0.2,
+            crop: None,
         }
     }
 }
@@ -181,6 +258,9 @@ impl Default for Augment {
 pub struct Sample {
     /// Index in its split.
     pub index: usize,
+    /// The sample's size: the net's input, or the [`Crop`]'s window.
+    pub width: u32,
+    pub height: u32,
     /// `3 × height × width`, normalised as the net's input spec says.
     pub image: Vec<f32>,
     /// `height × width` class ids.
@@ -204,13 +284,38 @@ fn read_labels(path: &Path) -> Result<GrayImage> {
     }
 }
 
-/// Decodes scene `index` of `scenes`; with `augment`, varies it with `rng`.
+/// `WIDTHxHEIGHT` (`160x128`), with [`Crop::DEFAULT_FOCUS`].
+impl std::str::FromStr for Crop {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        let (w, h) = s
+            .split_once('x')
+            .and_then(|(w, h)| Some((w.trim().parse().ok()?, h.trim().parse().ok()?)))
+            .ok_or_else(|| format!("{s}: WIDTHxHEIGHT in pixels, e.g. 160x128"))?;
+        Ok(Crop {
+            width: w,
+            height: h,
+            focus: Self::DEFAULT_FOCUS,
+        })
+    }
+}
+
+/// How one training sample is varied: the augmentation, the first focus class of its
+/// [`Crop`] and the generator.
+pub struct Variation<'a> {
+    pub augment: &'a Augment,
+    pub focus_from: u8,
+    pub rng: &'a mut Pcg64Mcg,
+}
+
+/// Decodes scene `index` of `scenes`; with `vary`, varies it.
 pub fn load_sample(
     scenes: &[SceneFiles],
     index: usize,
     input: &InputSpec,
     classes: usize,
-    augment: Option<(&Augment, &mut Pcg64Mcg)>,
+    vary: Option<Variation>,
 ) -> Result<Sample> {
     let files = &scenes[index];
     let rgb = read_rgb(&files.rgb)?;
@@ -228,8 +333,12 @@ pub fn load_sample(
             ),
         ));
     }
-    let (flip, gains, contrast) = match augment {
-        Some((a, rng)) => {
+    let (flip, gains, contrast, window) = match vary {
+        Some(Variation {
+            augment: a,
+            focus_from,
+            rng,
+        }) => {
             let flip = rng.random_bool(a.flip.clamp(0.0, 1.0));
             let g = rng.random_range(a.gain.0..=a.gain.1.max(a.gain.0));
             let mut gains = [g; 3];
@@ -237,11 +346,17 @@ pub fn load_sample(
                 *c *= 1.0 + rng.random_range(-a.channel..=a.channel);
             }
             let contrast = 1.0 + rng.random_range(-a.contrast..=a.contrast);
-            (flip, gains, contrast)
+            // Drawn last, so that without a crop the draws are those of the augmentation before.
+            let window = a.crop.map(|c| {
+                let (x0, y0) = c.corner(labels.as_raw(), w, h, focus_from, rng);
+                (x0, y0, c.width.min(w), c.height.min(h))
+            });
+            (flip, gains, contrast, window)
         }
-        None => (false, [1.0; 3], 1.0),
+        None => (false, [1.0; 3], 1.0, None),
     };
-    let n = (w * h) as usize;
+    let (x0, y0, ow, oh) = window.unwrap_or((0, 0, w, h));
+    let n = (ow * oh) as usize;
     let mut image = vec![0f32; 3 * n];
     let mut out_labels = vec![0u8; n];
     let raw = rgb.as_raw();
@@ -252,22 +367,23 @@ pub fn load_sample(
                 s[c] += f64::from(p[c]);
             }
         }
-        s.map(|v| (v / n as f64) as f32)
+        s.map(|v| (v / (w * h) as f64) as f32)
     } else {
         [0.0; 3]
     };
-    for y in 0..h as usize {
-        for x in 0..w as usize {
-            let sx = if flip { w as usize - 1 - x } else { x };
-            let src = y * w as usize + sx;
-            let dst = y * w as usize + x;
+    for y in 0..oh as usize {
+        for x in 0..ow as usize {
+            let sx = x0 as usize + if flip { ow as usize - 1 - x } else { x };
+            let sy = y0 as usize + y;
+            let src = sy * w as usize + sx;
+            let dst = y * ow as usize + x;
             let l = labels.as_raw()[src];
             out_labels[dst] = if usize::from(l) < classes || l == IGNORE_ID {
                 l
             } else {
                 return Err(TrainError::bad_file(
                     &files.labels,
-                    format!("label {l} at ({sx}, {y}): the dataset has {classes} classes"),
+                    format!("label {l} at ({sx}, {sy}): the dataset has {classes} classes"),
                 ));
             };
             let p = &raw[src * 3..src * 3 + 3];
@@ -292,6 +408,8 @@ pub fn load_sample(
         .all(|&l| l == BACKGROUND_ID || usize::from(l) < classes || l == IGNORE_ID));
     Ok(Sample {
         index,
+        width: ow,
+        height: oh,
         image,
         labels: out_labels,
     })
@@ -345,6 +463,9 @@ pub struct LoaderSpec {
     /// `(augmentation, seed)`: scene `i` is varied with a generator of `(seed, i)` (the
     /// trainer mixes the epoch into the seed, so a resumed epoch sees the same variations).
     pub augment: Option<(Augment, u64)>,
+    /// The first focus class of the augmentation's [`Crop`] (under `--from`, the first new
+    /// class; otherwise 1, every object class).
+    pub focus_from: u8,
     pub threads: usize,
     /// Samples each thread may have decoded ahead.
     pub depth: usize,
@@ -376,7 +497,11 @@ impl RoundRobin<Sample> {
                                     order[p],
                                     &spec.input,
                                     spec.classes,
-                                    Some((a, &mut rng)),
+                                    Some(Variation {
+                                        augment: a,
+                                        focus_from: spec.focus_from,
+                                        rng: &mut rng,
+                                    }),
                                 )
                             }
                             None => {
@@ -423,9 +548,15 @@ mod tests {
             gain: (1.0, 1.0),
             channel: 0.0,
             contrast: 0.0,
+            crop: None,
         };
         let mut rng = Pcg64Mcg::seed_from_u64(1);
-        let s = load_sample(&scenes, 0, &input, 2, Some((&always, &mut rng))).unwrap();
+        let vary = |rng| Variation {
+            augment: &always,
+            focus_from: 1,
+            rng,
+        };
+        let s = load_sample(&scenes, 0, &input, 2, Some(vary(&mut rng))).unwrap();
         assert_eq!(s.labels, vec![0, 0, 0, 1, 0, 0, 0, 0]);
         assert_eq!(s.image[3], input.normalise([200, 10, 10])[0]);
         // A label beyond the class list names the file.
@@ -433,6 +564,113 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("l.png") && e.contains("label 1"), "{e}");
+    }
+
+    #[test]
+    fn a_focused_crop_is_centred_on_the_focus_class_and_keeps_labels_with_pixels() {
+        let dir = tempfile::tempdir().unwrap();
+        // A 64 × 48 scene: class 1 fills the left columns, class 2 a 4 × 4 square at (50, 30);
+        // each pixel's red value encodes its column, green its row.
+        let (w, h) = (64u32, 48u32);
+        let rgb = RgbImage::from_fn(w, h, |x, y| image::Rgb([x as u8 * 3, y as u8 * 5, 0]));
+        let labels = GrayImage::from_fn(w, h, |x, y| {
+            image::Luma([if (50..54).contains(&x) && (30..34).contains(&y) {
+                2
+            } else if x < 8 {
+                1
+            } else {
+                0
+            }])
+        });
+        rgb.save(dir.path().join("r.png")).unwrap();
+        labels.save(dir.path().join("l.png")).unwrap();
+        let scenes = vec![SceneFiles {
+            rgb: dir.path().join("r.png"),
+            labels: dir.path().join("l.png"),
+            present: vec![0, 1, 2],
+        }];
+        let input = InputSpec {
+            width: w,
+            height: h,
+            mean: [0.0; 3],
+            std: [1.0; 3],
+            ..InputSpec::default()
+        };
+        let augment = Augment {
+            flip: 0.5,
+            gain: (1.0, 1.0),
+            channel: 0.0,
+            contrast: 0.0,
+            crop: Some(Crop {
+                width: 32,
+                height: 32,
+                focus: 1.0,
+            }),
+        };
+        let scale = input.normalise([255, 0, 0])[0] / 255.0;
+        let mut flips = [0; 2];
+        for seed in 0..40 {
+            let mut rng = Pcg64Mcg::seed_from_u64(seed);
+            let vary = Variation {
+                augment: &augment,
+                focus_from: 2,
+                rng: &mut rng,
+            };
+            let s = load_sample(&scenes, 0, &input, 3, Some(vary)).unwrap();
+            assert_eq!((s.width, s.height, s.labels.len()), (32, 32, 32 * 32));
+            // Always the focus square (class 1 is not a focus class), whole within the window.
+            assert_eq!(
+                s.labels.iter().filter(|&&l| l == 2).count(),
+                16,
+                "seed {seed}"
+            );
+            // Each label sits with its own pixel: the decoded column and row say where from.
+            let n = 32 * 32;
+            let (mut xs, mut ys) = (vec![], vec![]);
+            for (i, &l) in s.labels.iter().enumerate() {
+                let sx = (s.image[i] / scale / 3.0).round() as u32;
+                let sy = (s.image[n + i] / scale / 5.0).round() as u32;
+                let want = labels.get_pixel(sx, sy)[0];
+                assert_eq!(l, want, "seed {seed}: pixel {i} from ({sx}, {sy})");
+                xs.push(sx);
+                ys.push(sy);
+            }
+            // A window of 32 × 32 distinct source pixels, flipped or not.
+            let flipped = xs[0] > xs[1];
+            flips[usize::from(flipped)] += 1;
+            assert_eq!(xs.iter().max().unwrap() - xs.iter().min().unwrap(), 31);
+            assert_eq!(ys.iter().max().unwrap() - ys.iter().min().unwrap(), 31);
+        }
+        assert!(flips[0] > 5 && flips[1] > 5, "{flips:?}");
+        // Without focus the windows spread over the frame, and mostly miss the square.
+        let anywhere = Augment {
+            crop: Some(Crop {
+                focus: 0.0,
+                ..augment.crop.unwrap()
+            }),
+            ..augment.clone()
+        };
+        let mut missed = 0;
+        for seed in 0..40 {
+            let mut rng = Pcg64Mcg::seed_from_u64(seed);
+            let vary = Variation {
+                augment: &anywhere,
+                focus_from: 2,
+                rng: &mut rng,
+            };
+            let s = load_sample(&scenes, 0, &input, 3, Some(vary)).unwrap();
+            missed += usize::from(!s.labels.contains(&2));
+        }
+        assert!(missed > 10, "{missed} of 40 windows missed the square");
+        // A window larger than the frame is refused, naming its size.
+        let e = Crop {
+            width: 65,
+            height: 32,
+            focus: 0.5,
+        }
+        .check(w, h)
+        .unwrap_err();
+        assert!(e.contains("65×32"), "{e}");
     }
 
     #[test]
@@ -460,6 +698,7 @@ mod tests {
             },
             classes: 2,
             augment: None,
+            focus_from: 1,
             threads: 3,
             depth: 1,
         };

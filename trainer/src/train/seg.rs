@@ -15,6 +15,10 @@
 //! `--freeze-backbone` keeps the starting net's backbone as it is (weights and batch-norm
 //! statistics: [`SegNet::coarse_logits_frozen_backbone`]) and trains the refinement, the head
 //! and the classifier only; a step then has no backward pass through the backbone.
+//! `--crop WxH` trains on windows of the scenes ([`super::data::Crop`]), most of them centred on
+//! a pixel of a new class (`--crop-focus`): onboarding's time budget then takes about four
+//! times the steps, each holding more of what is new; validation and export stay on whole
+//! frames. `--progress-val-every S` spaces the validations by S seconds of training.
 //!
 //! # The nets folder
 //!
@@ -96,6 +100,12 @@ pub struct SegTrainConfig {
     /// short onboarding spends a sixth of its budget validating 256 scenes five times.
     #[serde(default)]
     pub progress_val_scenes: Option<usize>,
+    /// Validations before the final one come at least this many seconds of training apart:
+    /// an epoch that ends sooner after the previous validation ends without one. Short epochs
+    /// (a [`super::data::Crop`]'s windows train an onboarding's epoch in ten seconds) would
+    /// otherwise spend a quarter of a time budget validating. `None`: after every epoch.
+    #[serde(default)]
+    pub progress_val_every_s: Option<f64>,
     /// Train the refinement and the classifier only: the backbone keeps its weights and its
     /// running batch-norm statistics ([`SegNet::coarse_logits_frozen_backbone`]), and no
     /// gradient flows through it.
@@ -127,6 +137,7 @@ impl Default for SegTrainConfig {
             checkpoint_every_s: 120.0,
             val_limit: None,
             progress_val_scenes: None,
+            progress_val_every_s: None,
             freeze_backbone: false,
             hard_pixels: Some(HardPixels::default()),
         }
@@ -421,8 +432,13 @@ pub fn class_weights(pixels: &[u64]) -> Vec<f32> {
 /// The size of the net's coarse logits (1/4 of the input, rounded up as the strided stem and
 /// pool round).
 pub fn coarse_size(input: &InputSpec) -> [usize; 2] {
+    coarse_size_of(input.width, input.height)
+}
+
+/// [`coarse_size`] of an input `width × height` (a [`super::data::Crop`]'s window).
+pub fn coarse_size_of(width: u32, height: u32) -> [usize; 2] {
     let quarter = |n: u32| (n as usize).div_ceil(2).div_ceil(2);
-    [quarter(input.height), quarter(input.width)]
+    [quarter(height), quarter(width)]
 }
 
 /// Labels of `width × height` reduced to `size` (`[height, width]`): each coarse pixel takes
@@ -469,17 +485,23 @@ pub fn coarse_labels(labels: &[u8], width: usize, height: usize, size: [usize; 2
 }
 
 /// A batch as tensors: images, labels (ignored pixels as 0) and each pixel's loss weight
-/// (`weights[label]`, 0 where ignored; 1 without weights); with `coarse`, the labels at that
-/// size ([`coarse_labels`]).
+/// (`weights[label]`, 0 where ignored; 1 without weights); with `coarse`, the labels at the
+/// coarse size of the samples ([`coarse_labels`]). The samples are all of one size (the net's
+/// input or one crop's).
 fn batch_tensors(
     samples: &[Sample],
-    input: &InputSpec,
-    coarse: Option<[usize; 2]>,
+    coarse: bool,
     weights: Option<&[f32]>,
     device: &Device,
 ) -> (Tensor<4>, Tensor<4, Int>, Tensor<4>) {
-    let (w, h) = (input.width as usize, input.height as usize);
-    let [lh, lw] = coarse.unwrap_or([h, w]);
+    let (w, h) = samples
+        .first()
+        .map_or((0, 0), |s| (s.width as usize, s.height as usize));
+    debug_assert!(samples
+        .iter()
+        .all(|s| (s.width as usize, s.height as usize) == (w, h)));
+    let size = coarse.then(|| coarse_size_of(w as u32, h as u32));
+    let [lh, lw] = size.unwrap_or([h, w]);
     let b = samples.len();
     let mut images = Vec::with_capacity(b * 3 * w * h);
     let mut labels = Vec::with_capacity(b * lw * lh);
@@ -487,7 +509,7 @@ fn batch_tensors(
     for s in samples {
         images.extend_from_slice(&s.image);
         let reduced;
-        let ls: &[u8] = match coarse {
+        let ls: &[u8] = match size {
             Some(size) => {
                 reduced = coarse_labels(&s.labels, w, h, size);
                 &reduced
@@ -531,6 +553,7 @@ pub fn evaluate(
         input: input.clone(),
         classes,
         augment: None,
+        focus_from: 1,
         threads,
         depth: 4,
     };
@@ -547,7 +570,7 @@ pub fn evaluate(
         if batch.is_empty() {
             break;
         }
-        let (x, _, _) = batch_tensors(&batch, input, None, None, device);
+        let (x, _, _) = batch_tensors(&batch, false, None, device);
         let logits = crate::nets::layers::values(net.forward(x), "logits")?;
         for (k, s) in batch.iter().enumerate() {
             let l = &logits[k * classes * pixels..(k + 1) * classes * pixels];
@@ -858,7 +881,16 @@ pub fn train_seg(
         }
     };
 
-    let coarse = coarse_size(&input);
+    if let Some(crop) = &config.augment.crop {
+        crop.check(input.width, input.height)
+            .map_err(|e| TrainError::invalid("crop", e))?;
+    }
+    // The crop's focus: the new classes under `--from`, every object class otherwise.
+    let focus_from = if new_classes.is_empty() {
+        1
+    } else {
+        u8::try_from(classes - new_classes.len()).unwrap_or(1)
+    };
     let weights = class_weights(&dataset.train_pixels);
     progress.note(&format!("class weights of the loss: {weights:.2?}"));
     let train_scenes = Arc::new(dataset.train.clone());
@@ -956,6 +988,7 @@ pub fn train_seg(
                 config.augment.clone(),
                 config.seed ^ (u64::from(epoch) << 40),
             )),
+            focus_from,
             threads: config.loader_threads,
             depth: config.batch,
         };
@@ -974,8 +1007,7 @@ pub fn train_seg(
             for s in loader.by_ref().take(config.batch) {
                 batch.push(s?);
             }
-            let (x, y, valid) =
-                batch_tensors(&batch, &input, Some(coarse), Some(&weights), &device);
+            let (x, y, valid) = batch_tensors(&batch, true, Some(&weights), &device);
             let logits = if config.freeze_backbone {
                 model.coarse_logits_frozen_backbone(x)
             } else {
@@ -1028,6 +1060,15 @@ pub fn train_seg(
         }
         // The last validation of the run scores on the report's scenes, the others on fewer.
         let last = stopped_early || budget_spent(&state);
+        let since_validation =
+            state.train_seconds - state.curve.validations.last().map_or(0.0, |p| p.seconds);
+        if !last
+            && config
+                .progress_val_every_s
+                .is_some_and(|s| since_validation < s)
+        {
+            continue;
+        }
         let limit = if last {
             config.val_limit
         } else {
@@ -1145,7 +1186,7 @@ fn check_export(
     device: &Device,
 ) -> Result<ExportCheck> {
     let sample = super::data::load_sample(scenes, 0, input, classes, None)?;
-    let (x, _, _) = batch_tensors(std::slice::from_ref(&sample), input, None, None, device);
+    let (x, _, _) = batch_tensors(std::slice::from_ref(&sample), false, None, device);
     let burn = crate::nets::layers::values(net.forward(x), "logits")?;
     let (tract, _) = run_tract(
         onnx,
@@ -1184,7 +1225,7 @@ fn examples_image(
         let rgb = image::open(&scenes[i].rgb)
             .map_err(|e| TrainError::image(&scenes[i].rgb, e))?
             .to_rgb8();
-        let (x, _, _) = batch_tensors(std::slice::from_ref(&sample), input, None, None, device);
+        let (x, _, _) = batch_tensors(std::slice::from_ref(&sample), false, None, device);
         let logits = crate::nets::layers::values(net.forward(x), "logits")?;
         argmax(&logits, classes.len(), None, &mut pred);
         for (col, labels) in [(0u32, None), (1, Some(&pred)), (2, Some(&sample.labels))] {
