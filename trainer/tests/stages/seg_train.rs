@@ -7,6 +7,7 @@
 use crate::common;
 
 use kreisel_trainer::synth::run::{run_synth, Quiet, SynthConfig};
+use kreisel_trainer::train::data::Crop;
 use kreisel_trainer::train::seg::{train_seg, SegReport, SegTrainConfig, TrainState};
 use std::path::{Path, PathBuf};
 
@@ -196,6 +197,47 @@ fn training_learns_resumes_and_grows() {
         anyhow_like(train_seg(&three, &tmp.path().join("y"), &unfrozen, &Quiet).unwrap_err())
     );
     assert!(e.contains("freeze_backbone") && e.contains("--from"), "{e}");
+
+    // --crop: the growth on windows of 80 × 64 centred on the new class, validated and
+    // exported on whole frames; validations at least 1e6 s apart leave the one before
+    // training and the last. A window larger than the frame is refused naming the option.
+    let mut cropped = small(2);
+    cropped.from = Some(nets.clone());
+    cropped.augment.crop = Some(Crop {
+        width: 80,
+        height: 64,
+        focus: 1.0,
+    });
+    cropped.progress_val_every_s = Some(1e6);
+    let c = train_seg(&three, &tmp.path().join("cropped"), &cropped, &Quiet)
+        .expect("training on windows");
+    assert_eq!(
+        c.curve
+            .validations
+            .iter()
+            .map(|p| p.epoch)
+            .collect::<Vec<_>>(),
+        vec![0.0, 2.0],
+        "validations"
+    );
+    assert!(c.per_class_iou.contains_key("paper_roll"));
+    assert!(
+        c.export.max_abs_diff <= 1e-4 && c.export.argmax_agreement >= 0.9999,
+        "{:?}",
+        c.export
+    );
+    assert_eq!(c.config.augment.crop, cropped.augment.crop);
+    let mut too_wide = cropped.clone();
+    too_wide.augment.crop = Some(Crop {
+        width: 200,
+        height: 64,
+        focus: 0.5,
+    });
+    let e = format!(
+        "{:#}",
+        anyhow_like(train_seg(&three, &tmp.path().join("w"), &too_wide, &Quiet).unwrap_err())
+    );
+    assert!(e.contains("crop") && e.contains("200×64"), "{e}");
 
     // The classes of --from must begin the dataset's: the two-class net cannot grow into a
     // dataset that starts with another class.
