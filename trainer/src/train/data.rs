@@ -607,16 +607,19 @@ mod tests {
                 focus: 1.0,
             }),
         };
-        let scale = input.normalise([255, 0, 0])[0] / 255.0;
-        let mut flips = [0; 2];
-        for seed in 0..40 {
+        let sample = |augment: &Augment, seed: u64| {
             let mut rng = Pcg64Mcg::seed_from_u64(seed);
             let vary = Variation {
-                augment: &augment,
+                augment,
                 focus_from: 2,
                 rng: &mut rng,
             };
-            let s = load_sample(&scenes, 0, &input, 3, Some(vary)).unwrap();
+            load_sample(&scenes, 0, &input, 3, Some(vary)).unwrap()
+        };
+        let scale = input.normalise([255, 0, 0])[0] / 255.0;
+        let mut flips = [0; 2];
+        for seed in 0..40 {
+            let s = sample(&augment, seed);
             assert_eq!((s.width, s.height, s.labels.len()), (32, 32, 32 * 32));
             // Always the focus square (class 1 is not a focus class), whole within the window.
             assert_eq!(
@@ -650,17 +653,9 @@ mod tests {
             }),
             ..augment.clone()
         };
-        let mut missed = 0;
-        for seed in 0..40 {
-            let mut rng = Pcg64Mcg::seed_from_u64(seed);
-            let vary = Variation {
-                augment: &anywhere,
-                focus_from: 2,
-                rng: &mut rng,
-            };
-            let s = load_sample(&scenes, 0, &input, 3, Some(vary)).unwrap();
-            missed += usize::from(!s.labels.contains(&2));
-        }
+        let missed = (0..40)
+            .filter(|&seed| !sample(&anywhere, seed).labels.contains(&2))
+            .count();
         assert!(missed > 10, "{missed} of 40 windows missed the square");
         // A window larger than the frame is refused, naming its size.
         let e = Crop {
