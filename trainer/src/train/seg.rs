@@ -813,6 +813,10 @@ pub fn train_seg(
         h.check()
             .map_err(|e| TrainError::invalid("hard_pixels", e))?;
     }
+    if let Some(crop) = &config.augment.crop {
+        crop.check(input.width, input.height)
+            .map_err(|e| TrainError::invalid("crop", e))?;
+    }
     std::fs::create_dir_all(out).map_err(|e| TrainError::file("create", out, e))?;
     let ckpt_dir = out.join("checkpoint");
     let identity = RunIdentity {
@@ -881,10 +885,6 @@ pub fn train_seg(
         }
     };
 
-    if let Some(crop) = &config.augment.crop {
-        crop.check(input.width, input.height)
-            .map_err(|e| TrainError::invalid("crop", e))?;
-    }
     // The crop's focus: the new classes under `--from`, every object class otherwise.
     let focus_from = if new_classes.is_empty() {
         1

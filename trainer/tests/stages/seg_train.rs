@@ -238,6 +238,7 @@ fn training_learns_resumes_and_grows() {
         anyhow_like(train_seg(&three, &tmp.path().join("w"), &too_wide, &Quiet).unwrap_err())
     );
     assert!(e.contains("crop") && e.contains("200×64"), "{e}");
+    assert!(!tmp.path().join("w").exists(), "refused before writing");
 
     // The classes of --from must begin the dataset's: the two-class net cannot grow into a
     // dataset that starts with another class.
