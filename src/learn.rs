@@ -95,9 +95,12 @@ impl LearnSizes {
     /// The default nets of `models/zoo` (`quick`: the tests' small version). Segmentation is
     /// bounded by epochs, not minutes, so that the nets do not depend on how busy the machine
     /// is. The zoo is made once, so it takes the onboarding's amount of data (1280 scenes, 48
-    /// rendered bin backgrounds) for its 20 epochs: against 480 scenes and 24 bins, a
-    /// segmentation three times as long (about 20 minutes on 2 cores) and the card's mIoU 0.811
-    /// → 0.862 (BENCHMARKS.md, "Zoo").
+    /// rendered bin backgrounds): against 480 scenes and 24 bins, the card's mIoU 0.811 →
+    /// 0.862 (BENCHMARKS.md, "Zoo"). It trains on windows of the scenes as onboarding does
+    /// ([`half_scene_crop`], three quarters centred on an object), in batches of 16: an epoch is
+    /// one window per scene, and 60 of them took four fifths of the time of 20 epochs of whole
+    /// frames in batches of 8 (980 s against 1224 s) for the card's mIoU 0.862 → 0.877. The
+    /// validations before the last take 64 scenes (`seg_progress_val_scenes`); the last, all.
     pub fn zoo(quick: bool) -> Self {
         if quick {
             LearnSizes {
@@ -106,12 +109,12 @@ impl LearnSizes {
                 pose_size: 64,
                 scene: (160, 120),
                 bin_backgrounds: 2,
-                seg_epochs: 2,
+                seg_epochs: 4,
                 seg_minutes: None,
                 seg_progress_val_scenes: None,
                 seg_progress_val_every_s: None,
                 seg_batch: 4,
-                seg_crop: None,
+                seg_crop: Some(half_scene_crop((160, 120))),
                 pose_epochs: 2,
                 pose_px: 32,
                 pose_batch: 8,
@@ -124,12 +127,12 @@ impl LearnSizes {
                 pose_size: 320,
                 scene: (320, 240),
                 bin_backgrounds: 48,
-                seg_epochs: 20,
+                seg_epochs: 60,
                 seg_minutes: None,
-                seg_progress_val_scenes: None,
+                seg_progress_val_scenes: Some(64),
                 seg_progress_val_every_s: None,
-                seg_batch: 8,
-                seg_crop: None,
+                seg_batch: 16,
+                seg_crop: Some(half_scene_crop((320, 240))),
                 pose_epochs: 8,
                 pose_px: 96,
                 pose_batch: 32,
@@ -140,21 +143,12 @@ impl LearnSizes {
 
     /// Onboarding new objects onto nets whose input is `scene` and pose crop `pose_px`
     /// (`quick`: the tests' small version). Segmentation gets a time budget: onboarding must
-    /// end within minutes. It trains on windows of half the scene's width and a little over
-    /// half its height (160 × 128 of 320 × 240), three quarters of them centred on a new
-    /// object, in batches of 16: against whole frames in batches of 8, 75 instead of 17 images
+    /// end within minutes. It trains on windows ([`half_scene_crop`]), three quarters of them
+    /// centred on a new object, in batches of 16: against whole frames in batches of 8, 75 instead of 17 images
     /// per second and the new objects' mIoU 0.62 → 0.65 on average over single runs
     /// (BENCHMARKS.md, "Demo").
     pub fn onboard(quick: bool, scene: (u32, u32), pose_px: u32) -> Self {
-        let crop = Some(Crop {
-            width: (scene.0 / 2).max(32).min(scene.0),
-            height: (scene.1 / 2)
-                .div_ceil(16)
-                .saturating_mul(16)
-                .max(32)
-                .min(scene.1),
-            focus: Crop::DEFAULT_FOCUS,
-        });
+        let crop = Some(half_scene_crop(scene));
         if quick {
             LearnSizes {
                 seg_scenes: 40,
@@ -192,6 +186,21 @@ impl LearnSizes {
                 old_share: 0.25,
             }
         }
+    }
+}
+
+/// The segmentation training's window on scenes of `scene` (width, height): half the width
+/// and half the height rounded up to a multiple of 16 (160 × 128 of 320 × 240), at least 32 and
+/// at most the scene; [`Crop::DEFAULT_FOCUS`] of them centred on a focus class's pixel.
+pub fn half_scene_crop(scene: (u32, u32)) -> Crop {
+    Crop {
+        width: (scene.0 / 2).max(32).min(scene.0),
+        height: (scene.1 / 2)
+            .div_ceil(16)
+            .saturating_mul(16)
+            .max(32)
+            .min(scene.1),
+        focus: Crop::DEFAULT_FOCUS,
     }
 }
 

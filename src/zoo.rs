@@ -345,7 +345,7 @@ pub fn card_markdown(c: &ZooCard) -> String {
         "**Objects** (class ids 1…): {}. Captured on the simulated rig ({} placements × {} \
          stops, seed {}), object models built, {} segmentation scenes of {}×{} synthesised \
          (the captured views pasted, the captured clouds heaped into {} rendered bin scenes), \
-         segmentation trained {} epochs (batch {}), pose {} epochs on {}-px crops.\n\n",
+         segmentation trained {} epochs (batch {}{}), pose {} epochs on {}-px crops.\n\n",
         c.known.join(", "),
         2,
         c.capture.stops,
@@ -356,6 +356,15 @@ pub fn card_markdown(c: &ZooCard) -> String {
         c.sizes.bin_backgrounds,
         c.sizes.seg_epochs,
         c.sizes.seg_batch,
+        match &c.sizes.seg_crop {
+            Some(w) => format!(
+                " of {}×{} windows, {:.0} % centred on an object",
+                w.width,
+                w.height,
+                100.0 * w.focus
+            ),
+            None => String::new(),
+        },
         c.sizes.pose_epochs,
         c.sizes.pose_px
     ));
