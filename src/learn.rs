@@ -346,6 +346,27 @@ mod tests {
     use super::*;
 
     #[test]
+    fn the_window_is_half_the_scene_in_rows_of_16_and_the_zoo_and_onboarding_share_it() {
+        for (scene, want) in [
+            ((320, 240), (160, 128)),
+            ((160, 120), (80, 64)),
+            ((640, 480), (320, 240)),
+            ((48, 40), (32, 32)),
+        ] {
+            let c = half_scene_crop(scene);
+            assert_eq!((c.width, c.height), want, "{scene:?}");
+            assert_eq!(c.focus, Crop::DEFAULT_FOCUS);
+            c.check(scene.0, scene.1).unwrap();
+        }
+        for quick in [false, true] {
+            let zoo = LearnSizes::zoo(quick);
+            assert_eq!(zoo.seg_crop, Some(half_scene_crop(zoo.scene)), "{quick}");
+            let onboard = LearnSizes::onboard(quick, zoo.scene, zoo.pose_px);
+            assert_eq!(onboard.seg_crop, zoo.seg_crop, "{quick}");
+        }
+    }
+
+    #[test]
     fn deploy_copies_every_file_with_seg_onnx_last_and_names_a_missing_one() {
         let tmp = tempfile::tempdir().unwrap();
         let (from, to) = (tmp.path().join("nets"), tmp.path().join("out"));
