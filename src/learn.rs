@@ -144,9 +144,9 @@ impl LearnSizes {
     /// Onboarding new objects onto nets whose input is `scene` and pose crop `pose_px`
     /// (`quick`: the tests' small version). Segmentation gets a time budget: onboarding must
     /// end within minutes. It trains on windows ([`half_scene_crop`]), three quarters of them
-    /// centred on a new object, in batches of 16: against whole frames in batches of 8, 75 instead of 17 images
-    /// per second and the new objects' mIoU 0.62 → 0.65 on average over single runs
-    /// (BENCHMARKS.md, "Demo").
+    /// centred on a new object, in batches of 16: against whole frames in batches of 8, 75
+    /// instead of 17 images per second and the new objects' mIoU 0.62 → 0.65 on average over
+    /// single runs (BENCHMARKS.md, "Demo").
     pub fn onboard(quick: bool, scene: (u32, u32), pose_px: u32) -> Self {
         let crop = Some(half_scene_crop(scene));
         if quick {
