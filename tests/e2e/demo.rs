@@ -5,8 +5,8 @@
 //! `summary.json` holds the stages, the onboarding time and the evaluation with `known` and
 //! `new` groups. Bad input is refused before anything long starts.
 //!
-//! The quick sizes (6 stops, 40 scenes, 2–4 short epochs) prove the pipeline, not accuracy: the floor
-//! here is the background's IoU; the accuracy floors of the issue need the full demo.
+//! The quick sizes (6 stops, 40 scenes, 2–4 short epochs) prove the pipeline, not accuracy:
+//! the floor here is the background's IoU; the accuracy floors of the issue need the full demo.
 
 use crate::common;
 
