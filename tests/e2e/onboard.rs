@@ -13,7 +13,7 @@ use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
 use std::sync::OnceLock;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 /// `kreisel zoo make --quick` of spray_bottle and paper_roll into `root/{zoo,work}`: `(zoo,
 /// its object models)`.
@@ -195,7 +195,9 @@ fn a_killed_onboarding_leaves_no_complete_looking_nets_and_resumes() {
     let out = tmp.path().join("nets");
     let mut args = onboard_args(zoo, models, &out);
     args.extend(["--new".to_string(), cap.display().to_string()]);
-    // Killed while the segmentation net trains.
+    // Killed as the segmentation net starts to train: at once, since the quick onboarding's
+    // trainings and deployment can end within a second of the dataset (a kill 1.5 s later found
+    // finished nets on an idle machine).
     let mut child = kreisel()
         .args(&args)
         .stderr(Stdio::piped())
@@ -209,7 +211,6 @@ fn a_killed_onboarding_leaves_no_complete_looking_nets_and_resumes() {
         seen.push_str(&line);
         seen.push('\n');
         if line.starts_with("onboard: synthetic data") {
-            std::thread::sleep(Duration::from_millis(1500));
             child.kill().unwrap();
             break;
         }
