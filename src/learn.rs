@@ -101,6 +101,8 @@ impl LearnSizes {
     /// one window per scene, and 60 of them took four fifths of the time of 20 epochs of whole
     /// frames in batches of 8 (980 s against 1224 s) for the card's mIoU 0.862 → 0.877. The
     /// validations before the last take 64 scenes (`seg_progress_val_scenes`); the last, all.
+    /// Its pose net takes 20 samples of each of the 72 captured views (36 stops × 2
+    /// placements) for 20 epochs, about a minute: the zoo has no time budget.
     pub fn zoo(quick: bool) -> Self {
         if quick {
             LearnSizes {
@@ -123,7 +125,7 @@ impl LearnSizes {
         } else {
             LearnSizes {
                 seg_scenes: 1280,
-                pose_per_view: 12,
+                pose_per_view: 20,
                 pose_size: 320,
                 scene: (320, 240),
                 bin_backgrounds: 48,
@@ -133,7 +135,7 @@ impl LearnSizes {
                 seg_progress_val_every_s: None,
                 seg_batch: 16,
                 seg_crop: Some(half_scene_crop((320, 240))),
-                pose_epochs: 8,
+                pose_epochs: 20,
                 pose_px: 96,
                 pose_batch: 32,
                 old_share: 0.25,
@@ -146,7 +148,9 @@ impl LearnSizes {
     /// end within minutes. It trains on windows ([`half_scene_crop`]), three quarters of them
     /// centred on a new object, in batches of 16: against whole frames in batches of 8, 75
     /// instead of 17 images per second and the new objects' mIoU 0.62 → 0.65 on average over
-    /// single runs (BENCHMARKS.md, "Demo").
+    /// single runs (BENCHMARKS.md, "Demo"). Its pose set takes 4 samples of each captured
+    /// view: with the 72 views of 36 stops as many as 12 of the 24 views of 12 stops took, in
+    /// the same seconds.
     pub fn onboard(quick: bool, scene: (u32, u32), pose_px: u32) -> Self {
         let crop = Some(half_scene_crop(scene));
         if quick {
@@ -170,7 +174,7 @@ impl LearnSizes {
         } else {
             LearnSizes {
                 seg_scenes: 1280,
-                pose_per_view: 12,
+                pose_per_view: 4,
                 pose_size: 320,
                 scene,
                 bin_backgrounds: 48,

@@ -30,8 +30,12 @@ impl CaptureSizes {
                 calibration_stops: 12,
             }
         } else {
+            // 36 stops, 10° apart: the pose net's unseen views lie between captured ones
+            // 10° away. Against 12 stops (30°) the same number of pose samples gave validation
+            // medians of 11.7° against 23.4° (BENCHMARKS.md, "Pose training", session 28);
+            // an object model takes about 6 s more to build.
             CaptureSizes {
-                stops: 12,
+                stops: 36,
                 calibration_stops: 24,
             }
         }
