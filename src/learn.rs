@@ -150,7 +150,7 @@ impl LearnSizes {
     /// instead of 17 images per second and the new objects' mIoU 0.62 → 0.65 on average over
     /// single runs (BENCHMARKS.md, "Demo"). Its pose set takes 4 samples of each captured
     /// view: with the 72 views of 36 stops as many as 12 of the 24 views of 12 stops took, in
-    /// the same seconds.
+    /// the same seconds; [`LearnSizes::fit_pose_views`] fits that to captures of other stops.
     pub fn onboard(quick: bool, scene: (u32, u32), pose_px: u32) -> Self {
         let crop = Some(half_scene_crop(scene));
         if quick {
@@ -189,6 +189,22 @@ impl LearnSizes {
                 pose_batch: 32,
                 old_share: 0.25,
             }
+        }
+    }
+}
+
+impl LearnSizes {
+    /// Onboarding's pose samples per new object (full size): 4 of each of the 72 views that
+    /// 36 stops in two sequences give, the set the onboarding's pose stage is timed on.
+    pub const ONBOARD_POSE_SAMPLES: u32 = 288;
+
+    /// Fits `pose_per_view` to captures of `views` views (the fewest of the new objects'), so
+    /// that each new object gets about [`Self::ONBOARD_POSE_SAMPLES`] pose samples however
+    /// many stops its capture made: 4 per view of 72 views, 12 of 24, 1 of 288 or more. The
+    /// quick sizes keep theirs. `views` of 0 (no view) leaves the sizes as they are.
+    pub fn fit_pose_views(&mut self, quick: bool, views: u32) {
+        if !quick && views > 0 {
+            self.pose_per_view = Self::ONBOARD_POSE_SAMPLES.div_ceil(views).clamp(1, 60);
         }
     }
 }
@@ -348,6 +364,29 @@ pub fn deploy(from: &Path, to: &Path) -> Result<Vec<String>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn onboarding_fits_its_pose_samples_per_view_to_the_captures_views() {
+        let full = |views| {
+            let mut s = LearnSizes::onboard(false, (320, 240), 96);
+            s.fit_pose_views(false, views);
+            s.pose_per_view
+        };
+        // The default captures (36 stops, two sequences) keep the timed 4 per view.
+        assert_eq!(
+            full(72),
+            LearnSizes::onboard(false, (320, 240), 96).pose_per_view
+        );
+        assert_eq!(full(72), 4);
+        assert_eq!(full(24), 12);
+        assert_eq!(full(25), 12);
+        assert_eq!(full(1000), 1);
+        assert_eq!(full(2), 60);
+        assert_eq!(full(0), 4);
+        let mut quick = LearnSizes::onboard(true, (160, 120), 64);
+        quick.fit_pose_views(true, 24);
+        assert_eq!(quick, LearnSizes::onboard(true, (160, 120), 64));
+    }
 
     #[test]
     fn the_window_is_half_the_scene_in_rows_of_16_and_the_zoo_and_onboarding_share_it() {

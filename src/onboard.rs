@@ -317,6 +317,14 @@ pub fn onboard(o: &OnboardOptions, say: &mut dyn FnMut(&str)) -> Result<OnboardR
         .context("no new capture")?;
 
     let models: Vec<PathBuf> = known_models.iter().chain(&new_models).cloned().collect();
+    let mut fewest_views = None::<u32>;
+    for m in &new_models {
+        let path = m.join("model.json");
+        let record: ObjectModelRecord = kreisel_hal::fsutil::read_json(&path)
+            .with_context(|| format!("object model {}", path.display()))?;
+        fewest_views = Some(fewest_views.map_or(record.views, |v| v.min(record.views)));
+    }
+    sizes.fit_pose_views(o.quick, fewest_views.unwrap_or(0));
     let nets = work.join("nets");
     let procedural = kreisel_sim::objects::procedural_names();
     let bin_exclude: Vec<String> = captures

@@ -169,10 +169,16 @@ fn train_seg_resumes_after_a_kill_and_writes_the_nets_folder() {
         "--batch",
         "8",
         "--only",
-        "scaling",
+        "scaling,orientations",
     ]);
     let md = std::fs::read_to_string(exp.join("report.md")).unwrap();
     assert!(md.contains("table 7.5") && md.contains("unscaled"), "{md}");
+    // The set holds 4 in-plane samples per view: K = 24 and 36 would be the whole set again.
+    assert!(
+        md.contains("holds 4 in-plane samples per view, so K = 24, 36")
+            && md.contains("| 4 (all the set holds) |"),
+        "{md}"
+    );
 
     // The trained nets through the robot's pipeline on fresh bin scenes (`kreisel eval`).
     let eval = tmp.path().join("eval");

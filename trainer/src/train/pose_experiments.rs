@@ -25,6 +25,7 @@ use super::pose::{
 };
 use crate::error::{Result, TrainError};
 use crate::synth::run::Progress;
+use crate::synth::Split;
 use kreisel_hal::fsutil::{write_atomic, write_json_atomic, write_png_atomic};
 use kreisel_models::pose::{PoseBlocks, XyScaling};
 use std::fmt::Write as _;
@@ -349,8 +350,22 @@ pub fn run_experiments(
     }
 
     if wants("orientations") {
+        // The in-plane samples each view of the set holds: a K at or above it keeps the whole
+        // set, the same run as the last row's.
+        let held = prepared
+            .set
+            .samples(Split::Train)
+            .iter()
+            .map(|s| prepared.set.record(*s).rotation_index.saturating_add(1))
+            .max()
+            .unwrap_or(0);
         let mut rows = Vec::new();
+        let mut left_out = Vec::new();
         for k in [24u32, 36, 60] {
+            if k < 60 && k >= held {
+                left_out.push(k.to_string());
+                continue;
+            }
             let c = PoseTrainConfig {
                 per_view: (k < 60).then_some(k),
                 ..base.clone()
@@ -362,7 +377,11 @@ pub fn run_experiments(
             };
             let r = run(&name, &c, None)?;
             rows.push(vec![
-                k.to_string(),
+                if k == 60 && held < 60 {
+                    format!("{held} (all the set holds)")
+                } else {
+                    k.to_string()
+                },
                 r.report.train_samples_per_epoch.to_string(),
                 f(r.report.train_overall.median_px),
                 f(r.report.overall.all.median_px),
@@ -371,6 +390,9 @@ pub fn run_experiments(
             ]);
         }
         let _ = writeln!(md, "## In-plane samples per view (figure 7.1)\n\nThe thesis: with 24 and 36 the validation loss stays well above the training loss; 60 closes the gap (no numbers printed).\n");
+        if !left_out.is_empty() {
+            let _ = writeln!(md, "The dataset holds {held} in-plane samples per view, so K = {} would train on the whole set, the last row's run, and are left out; a set made with `kreisel train synth … --pose-per-view 60` has every row.\n", left_out.join(", "));
+        }
         table(
             &mut md,
             &[
