@@ -42,12 +42,25 @@ pub struct JobView {
     pub message: String,
     /// The newest frame written, relative to the data folder.
     pub latest_frame: Option<String>,
+    /// The last [`RECENT_FRAMES`] frames this job wrote, newest first (the latest among them),
+    /// so that a page polling now and then still shows them all.
+    pub recent_frames: Vec<String>,
     /// A question for the person at a real rig (answered by `POST /api/operator/continue`).
     pub prompt: Option<String>,
     /// The whole error chain of a failed job.
     pub error: Option<String>,
     /// Seconds since it started.
     pub seconds: f64,
+}
+
+/// How many of a job's newest frames [`JobView::recent_frames`] keeps.
+pub const RECENT_FRAMES: usize = 6;
+
+/// `frame` first in `recent` (once), at most [`RECENT_FRAMES`] kept.
+fn push_recent(recent: &mut Vec<String>, frame: &str) {
+    recent.retain(|f| f != frame);
+    recent.insert(0, frame.to_string());
+    recent.truncate(RECENT_FRAMES);
 }
 
 /// The one job slot.
@@ -75,6 +88,7 @@ impl Job {
                 total: 0,
                 message: message.into(),
                 latest_frame: None,
+                recent_frames: Vec::new(),
                 prompt: None,
                 error: None,
                 seconds: 0.0,
@@ -275,6 +289,9 @@ fn run(job: &Arc<Job>, mut request: CaptureJob) -> anyhow::Result<String> {
             job.update(|v| {
                 v.done += 1;
                 v.message = format!("sequence {sequence} stop {stop}");
+                if let Some(r) = &rel {
+                    push_recent(&mut v.recent_frames, r);
+                }
                 v.latest_frame = rel;
             });
         }
@@ -346,5 +363,21 @@ impl Operator for PageOperator {
         } else {
             format!("Sequence {sequence}: put the object on the turntable with a new face up.")
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn recent_frames_keep_the_newest_first_once_and_at_most_six() {
+        let mut r = Vec::new();
+        for i in 0..8 {
+            push_recent(&mut r, &format!("f{i}"));
+        }
+        assert_eq!(r, ["f7", "f6", "f5", "f4", "f3", "f2"]);
+        push_recent(&mut r, "f4");
+        assert_eq!(r, ["f4", "f7", "f6", "f5", "f3", "f2"]);
     }
 }

@@ -633,8 +633,8 @@ fn the_page_drives_a_capture_masks_alignment_training_and_perception_on_the_simu
         30,
     );
     browser.wait(
-        "the earlier frames beside it",
-        "return Array.from(document.querySelectorAll('#recent-frames img')).filter(i => i.complete && i.naturalWidth > 0).length >= 2",
+        "the five earlier frames beside it (the job lists its last six, however seldom the page polls)",
+        "return Array.from(document.querySelectorAll('#recent-frames img')).filter(i => i.complete && i.naturalWidth > 0).length === 5",
         30,
     );
     browser.screenshot("capture");
