@@ -92,6 +92,20 @@ fn default_old_share() -> f64 {
 }
 
 impl LearnSizes {
+    /// Onboarding's pose samples per new object (full size): 4 of each of the 72 views that
+    /// 36 stops in two sequences give, the set the onboarding's pose stage is timed on.
+    pub const ONBOARD_POSE_SAMPLES: u32 = 288;
+
+    /// Fits `pose_per_view` to captures of `views` views (the fewest of the new objects'), so
+    /// that each new object gets about [`Self::ONBOARD_POSE_SAMPLES`] pose samples however
+    /// many stops its capture made: 4 per view of 72 views, 12 of 24, 1 of 288 or more. The
+    /// quick sizes keep theirs. `views` of 0 (no view) leaves the sizes as they are.
+    pub fn fit_pose_views(&mut self, quick: bool, views: u32) {
+        if !quick && views > 0 {
+            self.pose_per_view = Self::ONBOARD_POSE_SAMPLES.div_ceil(views).clamp(1, 60);
+        }
+    }
+
     /// The default nets of `models/zoo` (`quick`: the tests' small version). Segmentation is
     /// bounded by epochs, not minutes, so that the nets do not depend on how busy the machine
     /// is. The zoo is made once, so it takes the onboarding's amount of data (1280 scenes, 48
@@ -189,22 +203,6 @@ impl LearnSizes {
                 pose_batch: 32,
                 old_share: 0.25,
             }
-        }
-    }
-}
-
-impl LearnSizes {
-    /// Onboarding's pose samples per new object (full size): 4 of each of the 72 views that
-    /// 36 stops in two sequences give, the set the onboarding's pose stage is timed on.
-    pub const ONBOARD_POSE_SAMPLES: u32 = 288;
-
-    /// Fits `pose_per_view` to captures of `views` views (the fewest of the new objects'), so
-    /// that each new object gets about [`Self::ONBOARD_POSE_SAMPLES`] pose samples however
-    /// many stops its capture made: 4 per view of 72 views, 12 of 24, 1 of 288 or more. The
-    /// quick sizes keep theirs. `views` of 0 (no view) leaves the sizes as they are.
-    pub fn fit_pose_views(&mut self, quick: bool, views: u32) {
-        if !quick && views > 0 {
-            self.pose_per_view = Self::ONBOARD_POSE_SAMPLES.div_ceil(views).clamp(1, 60);
         }
     }
 }

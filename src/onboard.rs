@@ -140,9 +140,13 @@ fn model_name(dir: &Path) -> Result<String> {
             dir.display()
         );
     }
-    let record: ObjectModelRecord = kreisel_hal::fsutil::read_json(&dir.join("model.json"))
-        .with_context(|| format!("--objects {}", dir.display()))?;
+    let record = model_record(dir).with_context(|| format!("--objects {}", dir.display()))?;
     Ok(record.name)
+}
+
+/// The `model.json` of the object model in `dir`.
+fn model_record(dir: &Path) -> Result<ObjectModelRecord> {
+    Ok(kreisel_hal::fsutil::read_json(&dir.join("model.json"))?)
 }
 
 /// The known object models in the nets' class order; refuses any other set.
@@ -317,14 +321,15 @@ pub fn onboard(o: &OnboardOptions, say: &mut dyn FnMut(&str)) -> Result<OnboardR
         .context("no new capture")?;
 
     let models: Vec<PathBuf> = known_models.iter().chain(&new_models).cloned().collect();
-    let mut fewest_views = None::<u32>;
-    for m in &new_models {
-        let path = m.join("model.json");
-        let record: ObjectModelRecord = kreisel_hal::fsutil::read_json(&path)
-            .with_context(|| format!("object model {}", path.display()))?;
-        fewest_views = Some(fewest_views.map_or(record.views, |v| v.min(record.views)));
-    }
-    sizes.fit_pose_views(o.quick, fewest_views.unwrap_or(0));
+    let views = new_models
+        .iter()
+        .map(|m| {
+            let record =
+                model_record(m).with_context(|| format!("object model {}", m.display()))?;
+            Ok(record.views)
+        })
+        .collect::<Result<Vec<u32>>>()?;
+    sizes.fit_pose_views(o.quick, views.into_iter().min().unwrap_or(0));
     let nets = work.join("nets");
     let procedural = kreisel_sim::objects::procedural_names();
     let bin_exclude: Vec<String> = captures
