@@ -460,6 +460,11 @@ struct SynthArgs {
     /// samples each: directions between the turntable's stops and beyond its placements.
     #[arg(long, default_value_t = 0)]
     pose_rendered_views: u32,
+    /// Views of each object cut from simulated heaps of the object models (their captured
+    /// clouds as surfels, lying any way up, seen from the bin camera, hidden in part by their
+    /// neighbours) added to the pose set's training views, with `--pose-per-view` samples each.
+    #[arg(long, default_value_t = 0)]
+    pose_bin_views: u32,
     /// Size of the segmentation scenes, `WIDTHxHEIGHT` pixels: the segmentation net's input, a
     /// whole SR300 frame scaled down (a bare `WIDTH` keeps the SR300's 4:3).
     #[arg(long, default_value = "320x240", value_parser = parse_scene_size)]
@@ -1374,6 +1379,7 @@ fn train_synth(a: SynthArgs) -> Result<()> {
     };
     config.pose.per_view = a.pose_per_view;
     config.pose.rendered_views = a.pose_rendered_views;
+    config.pose.bin_views = a.pose_bin_views;
     config.pose.size_px = a.pose_size;
     config.pose.occlusion_probability = a.occlusion;
     (config.seg.width_px, config.seg.height_px) = a.size;

@@ -606,7 +606,19 @@ pub fn render_bin_frame(
     seed: u64,
     index: u64,
 ) -> BinFrame {
-    let mut rng = sample_rng(seed, Stream::Backgrounds, index);
+    render_bin_frame_in(objects, class_of, seed, Stream::Backgrounds, index)
+}
+
+/// [`render_bin_frame`] drawing from random stream `stream` (the pose set's bin views have
+/// their own, so their heaps are not the backgrounds').
+pub fn render_bin_frame_in(
+    objects: &[kreisel_sim::objects::SimObject],
+    class_of: &[u8],
+    seed: u64,
+    stream: Stream,
+    index: u64,
+) -> BinFrame {
+    let mut rng = sample_rng(seed, stream, index);
     let count = rng.random_range(6..=18);
     let scene_seed: u64 = rng.random();
     let bin = bin_scene(objects, count, scene_seed);

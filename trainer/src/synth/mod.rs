@@ -39,7 +39,9 @@
 //!
 //! With `pose.rendered_views` > 0 ([`rendered`]), each class's training scene also holds samples
 //! of views rendered from its object model's cloud (source view `render_NNNN` in `samples.json`,
-//! ids after the captured views'); the validation scenes stay captured views only.
+//! ids after the captured views'); with `pose.bin_views` > 0 ([`bin_views`]) also samples of
+//! views cut from simulated heaps of the object models (source view `bin_NNNN`, after the
+//! rendered ones); the validation scenes stay captured views only.
 //!
 //! The split is by captured view, never by sample: every sample made from a view lands in that
 //! view's split, so validation views are unseen in training (segmentation scenes of the
@@ -49,6 +51,7 @@
 //! so output does not depend on thread scheduling: the same seed gives the same bytes.
 
 pub mod background;
+pub mod bin_views;
 pub mod bop;
 pub mod pose;
 pub mod rendered;
@@ -98,6 +101,7 @@ pub enum Stream {
     SegVal = 5,
     Pose = 6,
     Rendered = 7,
+    BinViews = 8,
 }
 
 /// The generator of sample `index` of `stream` under `seed`.

@@ -94,6 +94,12 @@ pub struct PoseConfig {
     /// captured views only, as the thesis, and as datasets written before this option).
     #[serde(default)]
     pub rendered_views: u32,
+    /// Views of each object model cut from simulated heaps of the models' surfels, added to the
+    /// training split's views, `per_view` samples each ([`super::bin_views`]: the object lying
+    /// any way up, seen from the bin camera, partly hidden by its neighbours; 0: none, as
+    /// datasets written before this option).
+    #[serde(default)]
+    pub bin_views: u32,
 }
 
 impl Default for PoseConfig {
@@ -105,6 +111,7 @@ impl Default for PoseConfig {
             max_occlusion: 0.5,
             brightness_jitter: 0.15,
             rendered_views: 0,
+            bin_views: 0,
         }
     }
 }

@@ -221,7 +221,7 @@ fn cut_out(
         name: rendered_view_name(index),
         record,
         split: Split::Train,
-        offset_px: [cx0, cy0],
+        offset_px: [cx0 as i32, cy0 as i32],
         mask_px: pixels.len() as u32,
         rotated_extent_px: rotated_extent(&pixels, intrinsics),
         rgba,

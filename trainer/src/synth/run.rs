@@ -2,6 +2,7 @@
 //! [`crate::synth`] for the folder it writes).
 
 use super::background::{BackgroundBank, BackgroundConfig};
+use super::bin_views::bin_views;
 use super::bop;
 use super::pose::{generate_pose_sample, PoseConfig, PoseSampleRecord};
 use super::rendered::rendered_views;
@@ -111,6 +112,10 @@ pub struct ClassSummary {
     /// asked when some left the image).
     #[serde(default)]
     pub rendered_views: u32,
+    /// Views cut from simulated heaps of the object models for the pose samples (training
+    /// split; fewer than asked when the heaps did not show the object often enough).
+    #[serde(default)]
+    pub bin_views: u32,
     /// Pasted instances in segmentation scenes.
     pub seg_instances: PerSplit,
     /// Labelled pixels in segmentation scenes (pasted and annotated in bin backgrounds).
@@ -148,6 +153,9 @@ pub struct Timings {
     /// Rendering the pose set's views from the object models (part of `pose_s`).
     #[serde(default)]
     pub rendered_views_s: f64,
+    /// Cutting the pose set's views from simulated heaps (part of `pose_s`).
+    #[serde(default)]
+    pub bin_views_s: f64,
     pub sheets_s: f64,
     pub seg_scenes_per_s: f64,
     pub pose_samples_per_s: f64,
@@ -200,6 +208,12 @@ pub fn run_synth(
         return Err(TrainError::invalid(
             "pose.per_view",
             "must be 1 ..= 16777215",
+        ));
+    }
+    if config.pose.bin_views > 100_000 {
+        return Err(TrainError::invalid(
+            "pose.bin_views",
+            "at most 100000 per object",
         ));
     }
     if config.pose.rendered_views > 100_000 {
@@ -272,6 +286,7 @@ pub fn run_synth(
                 pose_reference_distance_m: m.reference_distance_m,
                 views,
                 rendered_views: 0,
+                bin_views: 0,
                 seg_instances: PerSplit::default(),
                 seg_pixels: PerSplit::default(),
                 pose_samples: PerSplit::default(),
@@ -380,6 +395,19 @@ pub fn run_synth(
             m.rendered = views;
         }
         timings.rendered_views_s = t_render.elapsed().as_secs_f64();
+    }
+    if config.pose.bin_views > 0 {
+        let t_bin = Instant::now();
+        progress.stage("cutting pose views from heaps", 1);
+        // enough frames for every class, with room for the ones the heaps seldom show whole
+        let max_frames = 8 + u64::from(config.pose.bin_views) * (models.len() as u64).max(4);
+        let views = bin_views(&models, config.pose.bin_views, config.seed, max_frames)?;
+        progress.advance(1);
+        for ((m, views), c) in models.iter_mut().zip(views).zip(class_summaries.iter_mut()) {
+            c.bin_views = views.len() as u32;
+            m.rendered.extend(views);
+        }
+        timings.bin_views_s = t_bin.elapsed().as_secs_f64();
     }
     let pose_root = out.join("pose");
     bop::write_root(&pose_root, &models)?;

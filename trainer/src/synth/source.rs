@@ -27,7 +27,7 @@ pub struct View {
     pub record: ViewRecord,
     pub split: Split,
     /// Where the cut-out's top-left pixel sits in the camera image.
-    pub offset_px: [u32; 2],
+    pub offset_px: [i32; 2],
     /// The cut-out: colour, alpha 255 on the object's mask and 0 elsewhere.
     pub rgba: RgbaImage,
     /// Depth in metres per cut-out pixel (0: none), when the model has depth cut-outs.
@@ -63,8 +63,9 @@ pub struct ObjectModel {
     pub intrinsics: Intrinsics,
     pub symmetry: Symmetry,
     pub views: Vec<View>,
-    /// Views rendered from the model's cloud for the pose samples, training split only
-    /// ([`super::rendered`]); empty unless asked for. Indexed after `views` by
+    /// Views rendered from the model's cloud ([`super::rendered`]), then views cut from
+    /// simulated heaps of the models ([`super::bin_views`]), for the pose samples, training
+    /// split only; empty unless asked for. Indexed after `views` by
     /// [`ObjectModel::pose_view`].
     pub rendered: Vec<View>,
     /// The fused cloud of the model folder (object frame, metres).
@@ -287,7 +288,7 @@ fn load_view(dir: &Path, name: &str, intrinsics: &Intrinsics) -> Result<View> {
     Ok(View {
         name: name.to_string(),
         split: Split::Train,
-        offset_px: [x0, y0],
+        offset_px: [x0 as i32, y0 as i32],
         mask_px: pixels.len() as u32,
         rotated_extent_px: rotated_extent(&pixels, intrinsics),
         depth_m,

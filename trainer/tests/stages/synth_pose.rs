@@ -10,6 +10,7 @@ use kreisel_hal::geometry::{quaternion_from_wxyz, Pose};
 use kreisel_models::classes::ClassList;
 use kreisel_trainer::mask::morph::dilate_square;
 use kreisel_trainer::synth::background::{BackgroundBank, BackgroundConfig};
+use kreisel_trainer::synth::bin_views::{bin_views, MIN_AREA_SHARE};
 use kreisel_trainer::synth::pose::*;
 use kreisel_trainer::synth::rendered::{render_view, rendered_views};
 use kreisel_trainer::synth::source::{load_model, ObjectModel, View};
@@ -77,8 +78,8 @@ fn reprojected_ground_truth_lands_on_the_pasted_object_and_turning_back_recovers
                     continue;
                 }
                 let cam = (
-                    (x + view.offset_px[0]) as f64 + 0.5,
-                    (y + view.offset_px[1]) as f64 + 0.5,
+                    (x as i32 + view.offset_px[0]) as f64 + 0.5,
+                    (y as i32 + view.offset_px[1]) as f64 + 0.5,
                 );
                 let (u, v) = h.apply(cam.0, cam.1);
                 let (u, v) = ((u - r.window_px[0]) * sigma, (v - r.window_px[1]) * sigma);
@@ -172,8 +173,8 @@ fn views_rendered_from_the_model_look_like_its_captures_and_their_samples_keep_t
             .expect("the captured view's pose keeps the object in the image");
         let at = |v: &View, x: u32, y: u32| {
             let (ox, oy) = (
-                x.checked_sub(v.offset_px[0])?,
-                y.checked_sub(v.offset_px[1])?,
+                u32::try_from(x as i32 - v.offset_px[0]).ok()?,
+                u32::try_from(y as i32 - v.offset_px[1]).ok()?,
             );
             (ox < v.rgba.width() && oy < v.rgba.height())
                 .then(|| *v.rgba.get_pixel(ox, oy))
@@ -246,6 +247,103 @@ fn views_rendered_from_the_model_look_like_its_captures_and_their_samples_keep_t
         e.to_string().contains(&format!("no pose view {past}")),
         "{e}"
     );
+}
+
+#[test]
+fn views_cut_from_heaps_lie_where_their_pose_puts_the_model() {
+    let (mut model, bank) = setup("brush");
+    let what = model.dir.join("cloud.ply").display().to_string();
+    let views = bin_views(std::slice::from_ref(&model), 6, 3, 64).unwrap();
+    let views = views.into_iter().next().unwrap();
+    assert_eq!(views.len(), 6, "64 heaps show the brush six times");
+    let again = bin_views(std::slice::from_ref(&model), 6, 3, 64).unwrap();
+    assert_eq!(again[0][0].rgba, views[0].rgba, "same seed, same views");
+    let mut areas: Vec<u32> = model.views.iter().map(|v| v.mask_px).collect();
+    areas.sort_unstable();
+    let median_area = areas[areas.len() / 2] as f64;
+    // Each view's mask is the visible part of the model rendered alone at the view's pose (the
+    // heap hides some of it, never adds to it), at the captures' scale.
+    let mesh = Arc::new(surfel_mesh(&model.cloud, &what).unwrap());
+    let (mut compared, mut shares) = (0, Vec::new());
+    for (i, v) in views.iter().enumerate() {
+        assert_eq!(v.name, format!("bin_{i:04}"));
+        assert_eq!(v.split, Split::Train);
+        assert!(
+            v.mask_px as f64 >= 0.9 * MIN_AREA_SHARE * median_area,
+            "{}: {} px against the captures' median {median_area}",
+            v.name,
+            v.mask_px
+        );
+        let Some(alone) = render_view(&mesh, v.camera_from_object, &model.intrinsics, 0) else {
+            continue;
+        };
+        compared += 1;
+        let alone_at = |x: i32, y: i32| {
+            let (ax, ay) = (x - alone.offset_px[0], y - alone.offset_px[1]);
+            (0..alone.rgba.width() as i32).contains(&ax)
+                && (0..alone.rgba.height() as i32).contains(&ay)
+                && alone.alpha(ax as u32, ay as u32) != 0
+        };
+        let near_alone =
+            |x: i32, y: i32| (-2..=2).any(|dy| (-2..=2).any(|dx| alone_at(x + dx, y + dy)));
+        let (mut on, mut inside) = (0usize, 0usize);
+        for (x, y, p) in v.rgba.enumerate_pixels() {
+            if p[3] == 0 {
+                continue;
+            }
+            on += 1;
+            if near_alone(x as i32 + v.offset_px[0], y as i32 + v.offset_px[1]) {
+                inside += 1;
+            }
+        }
+        let frac = inside as f64 / on as f64;
+        assert!(
+            frac > 0.95,
+            "{}: {frac} of its mask on the model alone",
+            v.name
+        );
+        shares.push(v.mask_px as f64 / alone.mask_px as f64);
+    }
+    assert!(compared >= 3, "{compared} of 6 views rendered alone");
+    assert!(
+        shares.iter().all(|s| *s < 1.1),
+        "visible shares {shares:?}: a view larger than the model at its pose"
+    );
+    assert!(
+        shares.iter().sum::<f64>() / shares.len() as f64 > 0.5,
+        "visible shares {shares:?}: the views are smaller than the model at their pose"
+    );
+    // Their samples: training only, the mask covered by the model at the sample's pose.
+    let n = model.views.len();
+    model.rendered = views;
+    let config = PoseConfig {
+        per_view: 4,
+        bin_views: 6,
+        ..PoseConfig::default()
+    };
+    for view_index in n..n + model.rendered.len() {
+        let (sample, _) =
+            generate_pose_sample(3, &config, &model, view_index, 2, 0, &bank).unwrap();
+        let r = &sample.record;
+        assert!(r.view.starts_with("bin_") && r.split == Split::Train);
+        let size = r.size_px;
+        let mut hit = GrayImage::new(size, size);
+        for pt in &model.cloud.points_m {
+            let h = cam_k(r) * (pose(r) * Point3::from(pt.coords)).coords;
+            let (u, v) = (h.x / h.z, h.y / h.z);
+            if u >= 0.0 && v >= 0.0 && u < size as f64 && v < size as f64 {
+                hit.put_pixel(u as u32, v as u32, image::Luma([255]));
+            }
+        }
+        let hit = dilate(&dilate(&hit));
+        let covered = sample
+            .mask
+            .enumerate_pixels()
+            .filter(|(x, y, p)| p[0] != 0 && hit.get_pixel(*x, *y)[0] != 0)
+            .count();
+        let cover = covered as f64 / r.px_count_all.max(1) as f64;
+        assert!(cover > 0.95, "{}: cover {cover}", r.view);
+    }
 }
 
 #[test]
