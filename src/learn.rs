@@ -81,11 +81,25 @@ pub struct LearnSizes {
     /// The pose net's crop size (pixels).
     pub pose_px: u32,
     pub pose_batch: usize,
+    /// Training views per object cut from simulated heaps of the object models for the pose
+    /// set (`kreisel train synth --pose-bin-views`; 0: none, as cards written before it).
+    #[serde(default)]
+    pub pose_bin_views: u32,
     /// Onboarding (`--from`): the share of the scenes and pose samples without a new object
     /// that each epoch also takes (thesis 7.2.1: the old data in reduced share).
     #[serde(default = "default_old_share")]
     pub old_share: f64,
 }
+
+/// Pose training views cut from heaps per object ([`LearnSizes::pose_bin_views`]) in the zoo:
+/// with 40, the zoo pose net's own rotation on 40 fresh bin scenes 60.7° → 47.3° (BENCHMARKS.md,
+/// "Views cut from heaps") …
+pub const ZOO_BIN_VIEWS: u32 = 40;
+/// … and in its quick version (the tests': the path taken, and reproduced, in a second).
+/// Onboarding cuts none: with 20 per object its six-epoch pose net gained nothing measurable
+/// on the demo's bins (the net's own angle and ADD(-S) after ICP moved either way by more
+/// than the views could explain) for 29 s more, past its 300-s goal ("Views cut from heaps").
+pub const QUICK_BIN_VIEWS: u32 = 2;
 
 fn default_old_share() -> f64 {
     0.25
@@ -116,7 +130,8 @@ impl LearnSizes {
     /// frames in batches of 8 (980 s against 1224 s) for the card's mIoU 0.862 → 0.877. The
     /// validations before the last take 64 scenes (`seg_progress_val_scenes`); the last, all.
     /// Its pose net takes 20 samples of each of the 72 captured views (36 stops × 2
-    /// placements) for 20 epochs, about a minute: the zoo has no time budget.
+    /// placements) and of [`ZOO_BIN_VIEWS`] views per object cut from heaps, for 20 epochs, a
+    /// few minutes: the zoo has no time budget.
     pub fn zoo(quick: bool) -> Self {
         if quick {
             LearnSizes {
@@ -134,6 +149,7 @@ impl LearnSizes {
                 pose_epochs: 2,
                 pose_px: 32,
                 pose_batch: 8,
+                pose_bin_views: QUICK_BIN_VIEWS,
                 old_share: 0.25,
             }
         } else {
@@ -152,6 +168,7 @@ impl LearnSizes {
                 pose_epochs: 20,
                 pose_px: 96,
                 pose_batch: 32,
+                pose_bin_views: ZOO_BIN_VIEWS,
                 old_share: 0.25,
             }
         }
@@ -165,6 +182,7 @@ impl LearnSizes {
     /// single runs (BENCHMARKS.md, "Demo"). Its pose set takes 4 samples of each captured
     /// view: with the 72 views of 36 stops as many as 12 of the 24 views of 12 stops took, in
     /// the same seconds; [`LearnSizes::fit_pose_views`] fits that to captures of other stops.
+    /// No views cut from heaps (see [`QUICK_BIN_VIEWS`]).
     pub fn onboard(quick: bool, scene: (u32, u32), pose_px: u32) -> Self {
         let crop = Some(half_scene_crop(scene));
         if quick {
@@ -183,6 +201,7 @@ impl LearnSizes {
                 pose_epochs: 2,
                 pose_px,
                 pose_batch: 8,
+                pose_bin_views: 0,
                 old_share: 0.25,
             }
         } else {
@@ -201,6 +220,7 @@ impl LearnSizes {
                 pose_epochs: 6,
                 pose_px,
                 pose_batch: 32,
+                pose_bin_views: 0,
                 old_share: 0.25,
             }
         }
@@ -264,6 +284,7 @@ pub fn learn(run: &LearnRun, stages: &mut Stages) -> Result<()> {
             ..SynthConfig::default()
         };
         config.pose.per_view = sizes.pose_per_view;
+        config.pose.bin_views = sizes.pose_bin_views;
         config.pose.size_px = sizes.pose_size;
         (config.seg.width_px, config.seg.height_px) = sizes.scene;
         config.backgrounds.bin_scenes = sizes.bin_backgrounds;

@@ -345,7 +345,7 @@ pub fn card_markdown(c: &ZooCard) -> String {
         "**Objects** (class ids 1…): {}. Captured on the simulated rig ({} placements × {} \
          stops, seed {}), object models built, {} segmentation scenes of {}×{} synthesised \
          (the captured views pasted, the captured clouds heaped into {} rendered bin scenes), \
-         segmentation trained {} epochs (batch {}{}), pose {} epochs on {}-px crops.\n\n",
+         segmentation trained {} epochs (batch {}{}), pose {} epochs on {}-px crops{}.\n\n",
         c.known.join(", "),
         2,
         c.capture.stops,
@@ -366,7 +366,15 @@ pub fn card_markdown(c: &ZooCard) -> String {
             None => String::new(),
         },
         c.sizes.pose_epochs,
-        c.sizes.pose_px
+        c.sizes.pose_px,
+        match c.sizes.pose_bin_views {
+            0 => String::new(),
+            n => format!(
+                " ({} samples per captured view, and {n} views per object cut from \
+                 heaps of the object models)",
+                c.sizes.pose_per_view
+            ),
+        }
     ));
     s.push_str("| stage | seconds |\n|---|---:|\n");
     for st in &c.stages {
