@@ -147,6 +147,26 @@ fn cut_views(
 ) -> Vec<(usize, View)> {
     let f = &bin.frame;
     let (w, h) = (f.colour.width(), f.colour.height());
+    // every instance's pixels and valid depths, in raster order, and whether it touches the
+    // border: one pass over the frame
+    let n = bin.instances.len();
+    let mut pixels: Vec<Vec<(u32, u32)>> = vec![Vec::new(); n];
+    let mut depths: Vec<Vec<f64>> = vec![Vec::new(); n];
+    let mut touches = vec![false; n];
+    for y in 0..h {
+        for x in 0..w {
+            let id = bin.instance_map[(y * w + x) as usize] as usize;
+            let Some(i) = id.checked_sub(1).filter(|&i| i < n) else {
+                continue;
+            };
+            touches[i] |= x == 0 || y == 0 || x + 1 == w || y + 1 == h;
+            pixels[i].push((x, y));
+            let d = f.depth.get_pixel(x, y).0[0];
+            if d != 0 && d != u16::MAX {
+                depths[i].push(f64::from(d) * f.depth_scale_m);
+            }
+        }
+    }
     let mut views = Vec::new();
     for (i, inst) in bin.instances.iter().enumerate() {
         let Some(k) = inst.object.checked_sub(clutter).map(|k| k % models.len()) else {
@@ -154,24 +174,8 @@ fn cut_views(
         };
         let id = i as u32 + 1;
         let (m, ho) = (&models[k], &heap[k]);
-        // the instance's pixels; none on the border
-        let mut pixels = Vec::new();
-        let mut depths = Vec::new();
-        let mut touches = false;
-        for y in 0..h {
-            for x in 0..w {
-                if bin.instance_map[(y * w + x) as usize] != id {
-                    continue;
-                }
-                touches |= x == 0 || y == 0 || x + 1 == w || y + 1 == h;
-                pixels.push((x, y));
-                let d = f.depth.get_pixel(x, y).0[0];
-                if d != 0 && d != u16::MAX {
-                    depths.push(f64::from(d) * f.depth_scale_m);
-                }
-            }
-        }
-        if touches || pixels.is_empty() {
+        let (pixels, depths) = (&pixels[i], &mut depths[i]);
+        if touches[i] || pixels.is_empty() {
             continue;
         }
         let camera_from_model = inst.camera_from_object * Translation3::from(ho.offset_m);
@@ -194,7 +198,7 @@ fn cut_views(
         let Some(p0) = f.intrinsics.project(&c) else {
             continue;
         };
-        if let Some(v) = scaled_view(bin, id, &pixels, p0, s, camera_from_model, c.coords, m) {
+        if let Some(v) = scaled_view(bin, id, pixels, p0, s, camera_from_model, c.coords, m) {
             views.push((k, v));
         }
     }

@@ -142,6 +142,15 @@ fn assert_cloud_matches_mask(model: &ObjectModel, sample: &PoseSample, what: &st
     }
     let frac = on_mask as f64 / inside_image as f64;
     assert!(inside_image > 500 && frac > 0.97, "{what}: {frac}");
+    assert_mask_covered_by_cloud(model, sample, what);
+}
+
+/// The sample's mask is covered by the model cloud projected with the sample's pose and crop
+/// intrinsics (true of a mask hidden in part, too).
+fn assert_mask_covered_by_cloud(model: &ObjectModel, sample: &PoseSample, what: &str) {
+    let r = &sample.record;
+    let size = r.size_px;
+    let inside = |u: f64, v: f64| u >= 0.0 && v >= 0.0 && u < size as f64 && v < size as f64;
     let mut hit = GrayImage::new(size, size);
     for pt in &model.cloud.points_m {
         let h = cam_k(r) * (pose(r) * Point3::from(pt.coords)).coords;
@@ -156,7 +165,7 @@ fn assert_cloud_matches_mask(model: &ObjectModel, sample: &PoseSample, what: &st
         .enumerate_pixels()
         .filter(|(x, y, p)| p[0] != 0 && hit.get_pixel(*x, *y)[0] != 0)
         .count();
-    let cover = covered as f64 / r.px_count_all as f64;
+    let cover = covered as f64 / r.px_count_all.max(1) as f64;
     assert!(cover > 0.95, "{what}: cover {cover}");
 }
 
@@ -326,23 +335,7 @@ fn views_cut_from_heaps_lie_where_their_pose_puts_the_model() {
             generate_pose_sample(3, &config, &model, view_index, 2, 0, &bank).unwrap();
         let r = &sample.record;
         assert!(r.view.starts_with("bin_") && r.split == Split::Train);
-        let size = r.size_px;
-        let mut hit = GrayImage::new(size, size);
-        for pt in &model.cloud.points_m {
-            let h = cam_k(r) * (pose(r) * Point3::from(pt.coords)).coords;
-            let (u, v) = (h.x / h.z, h.y / h.z);
-            if u >= 0.0 && v >= 0.0 && u < size as f64 && v < size as f64 {
-                hit.put_pixel(u as u32, v as u32, image::Luma([255]));
-            }
-        }
-        let hit = dilate(&dilate(&hit));
-        let covered = sample
-            .mask
-            .enumerate_pixels()
-            .filter(|(x, y, p)| p[0] != 0 && hit.get_pixel(*x, *y)[0] != 0)
-            .count();
-        let cover = covered as f64 / r.px_count_all.max(1) as f64;
-        assert!(cover > 0.95, "{}: cover {cover}", r.view);
+        assert_mask_covered_by_cloud(&model, &sample, &r.view);
     }
 }
 
