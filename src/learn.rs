@@ -96,9 +96,6 @@ pub struct LearnSizes {
 /// "Views cut from heaps") …
 pub const ZOO_BIN_VIEWS: u32 = 40;
 /// … and in its quick version (the tests': the path taken, and reproduced, in a second).
-/// Onboarding cuts none: with 20 per object its six-epoch pose net gained nothing measurable
-/// on the demo's bins (the net's own angle and ADD(-S) after ICP moved either way by more
-/// than the views could explain) for 29 s more, past its 300-s goal ("Views cut from heaps").
 pub const QUICK_BIN_VIEWS: u32 = 2;
 
 fn default_old_share() -> f64 {
@@ -182,7 +179,10 @@ impl LearnSizes {
     /// single runs (BENCHMARKS.md, "Demo"). Its pose set takes 4 samples of each captured
     /// view: with the 72 views of 36 stops as many as 12 of the 24 views of 12 stops took, in
     /// the same seconds; [`LearnSizes::fit_pose_views`] fits that to captures of other stops.
-    /// No views cut from heaps (see [`QUICK_BIN_VIEWS`]).
+    /// No views cut from heaps: with 20 per object its six-epoch pose net gained nothing
+    /// measurable on the demo's bins (the net's own angle and ADD(-S) after ICP moved either way
+    /// by more than the views could explain) for 29 s more, past its 300-s goal (BENCHMARKS.md,
+    /// "Views cut from heaps").
     pub fn onboard(quick: bool, scene: (u32, u32), pose_px: u32) -> Self {
         let crop = Some(half_scene_crop(scene));
         if quick {

@@ -62,6 +62,8 @@ struct HeapObject {
     object: SimObject,
     /// `centred = model + offset` (metres).
     offset_m: Vector3<f64>,
+    /// The centre of the cloud's bounding box, model frame (the point the pose net locates).
+    centre_m: Point3<f64>,
 }
 
 fn heap_object(m: &ObjectModel) -> Result<HeapObject> {
@@ -73,7 +75,13 @@ fn heap_object(m: &ObjectModel) -> Result<HeapObject> {
     let offset_m = Vector3::from_fn(|k, _| -(f64::from(lo[k]) + f64::from(hi[k])) / 2.0);
     let object = SimObject::from_mesh(&m.name, mesh, m.symmetry.clone())
         .map_err(|e| TrainError::invalid(&what, e.to_string()))?;
-    Ok(HeapObject { object, offset_m })
+    let (lo, hi) = cloud_bounds(&m.cloud);
+    let centre_m = Point3::from(Vector3::from_fn(|j, _| (lo[j] + hi[j]) / 2.0));
+    Ok(HeapObject {
+        object,
+        offset_m,
+        centre_m,
+    })
 }
 
 /// Up to `count` bin views of each of `models` (in their order; see the module documentation),
@@ -192,9 +200,7 @@ fn cut_views(
         if pixels.len() as f64 * s * s < min_area[k] {
             continue;
         }
-        let (lo, hi) = cloud_bounds(&m.cloud);
-        let centre = Point3::from(Vector3::from_fn(|j, _| (lo[j] + hi[j]) / 2.0));
-        let c = camera_from_model * centre;
+        let c = camera_from_model * ho.centre_m;
         let Some(p0) = f.intrinsics.project(&c) else {
             continue;
         };
