@@ -11,6 +11,7 @@ use burn::tensor::module::conv2d;
 use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Device, Tensor, TensorData};
 
+#[derive(Clone, Copy)]
 struct Case {
     n: usize,
     ci: usize,
@@ -205,12 +206,19 @@ fn convolutions_and_their_gradients_match_direct_sums() {
         bias: true,
         ..case(8, 6, 3, 1, 1)
     });
-    cases.push(Case {
+    // A 3 × 5 kernel with uneven padding, stride 2 down the rows (im2col) and stride 1
+    // (the shifted products, `conv_gemm.rs`).
+    let uneven = Case {
         k: [3, 5],
         stride: [2, 1],
         pad: [(0, 2), (1, 3)],
         bias: true,
         ..case(5, 4, 3, 1, 1)
+    };
+    cases.push(uneven);
+    cases.push(Case {
+        stride: [1, 1],
+        ..uneven
     });
     cases.push(Case {
         n: 1,
@@ -218,29 +226,22 @@ fn convolutions_and_their_gradients_match_direct_sums() {
         w: 4,
         ..case(4, 3, 3, 1, 1)
     });
-    // Stride 1 takes the shifted products (`conv_gemm.rs`): no padding, padding wider than
-    // the kernel needs, uneven padding on a 3 × 5 kernel, and a map larger than one block of
-    // the products (100 × 102 padded positions, 5 461 a block for 12 channels).
+    // More of the shifted products: no padding, padding wider than the kernel needs, a map
+    // larger than one block of the products (100 × 102 padded positions, 5 461 a block for 12
+    // channels), and 24 input channels (the weight gradient keeps im2col above 16).
     cases.push(case(5, 6, 3, 1, 0));
-    // Above 16 input channels the weight gradient keeps im2col, the rest is shifted.
-    cases.push(Case {
-        n: 2,
-        h: 9,
-        w: 11,
-        ..case(24, 8, 3, 1, 1)
-    });
     cases.push(case(5, 6, 3, 1, 2));
-    cases.push(Case {
-        k: [3, 5],
-        pad: [(0, 2), (1, 3)],
-        bias: true,
-        ..case(5, 4, 3, 1, 1)
-    });
     cases.push(Case {
         n: 2,
         h: 100,
         w: 100,
         ..case(12, 12, 3, 1, 1)
+    });
+    cases.push(Case {
+        n: 2,
+        h: 9,
+        w: 11,
+        ..case(24, 8, 3, 1, 1)
     });
     for (i, c) in cases.iter().enumerate() {
         burn_run(c, false, 7 + i as u64);
