@@ -331,6 +331,11 @@ struct PoseArgs {
     /// net then learns the in-plane rotation itself, as the thesis's did; for comparing).
     #[arg(long)]
     no_upright: bool,
+    /// Hold the last M in-plane samples of every captured training view out of training and
+    /// score them apart (`seen_views` in the report): the thesis's split, whose validation
+    /// drew from the frames it trained on, beside the held-out views of the main figures
+    #[arg(long, default_value_t = 0)]
+    seen_view_samples: u32,
     /// Compute threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
@@ -1303,6 +1308,7 @@ fn train_pose(a: PoseArgs) -> Result<()> {
         fine_tune_epochs: a.fine_tune_epochs,
         fine_tune_learning_rate: a.fine_tune_learning_rate,
         upright: !a.no_upright,
+        seen_view_samples: a.seen_view_samples,
         ..PoseTrainConfig::default()
     };
     compute_threads(a.threads)?;
@@ -1340,6 +1346,17 @@ fn train_pose(a: PoseArgs) -> Result<()> {
         report.export.max_abs_diff,
         a.out.join("pose.onnx").display()
     );
+    if let Some(seen) = &report.seen_views {
+        println!(
+            "seen views ({} held-back samples per training view, {} samples): median {} px, {}°; unoccluded {} px, {}°",
+            seen.per_view,
+            seen.overall.all.samples,
+            f(seen.overall.all.median_px),
+            f(seen.overall.all.median_deg),
+            f(seen.overall.unoccluded.median_px),
+            f(seen.overall.unoccluded.median_deg)
+        );
+    }
     Ok(())
 }
 

@@ -90,6 +90,13 @@ impl Split {
     }
 }
 
+/// Whether a pose sample's view (`PoseSampleRecord::view`) is a captured one (`seq_SS_stop_MMM`,
+/// the object model's views) rather than one rendered from the model
+/// ([`rendered::rendered_view_name`]) or cut from a heap ([`bin_views::bin_view_name`]).
+pub fn is_captured_view(view: &str) -> bool {
+    view.starts_with("seq_")
+}
+
 /// Random streams: each kind of sample draws from its own.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[repr(u64)]

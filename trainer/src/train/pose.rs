@@ -35,6 +35,15 @@
 //! errors the point's depth is the true one: the net predicts no depth, the runtime reads it
 //! from the depth image.
 //!
+//! The validation split holds whole captured views out (a fifth of them, chosen by the
+//! synthesiser): each validation sample shows the object from a turntable angle the net never
+//! saw. The thesis's figures (7.1) come from a different split: its validation drew from the
+//! same captured frames as its training, at new in-plane rotations (more in-plane samples per
+//! frame closed its validation gap, figure 7.1, which held-out views cannot show).
+//! `seen_view_samples` (`--seen-view-samples M`) holds the last M samples of every captured
+//! training view out of training and scores them as [`PoseReport::seen_views`], so both
+//! figures stand side by side.
+//!
 //! # Files written to the nets folder
 //!
 //! ```text
@@ -43,7 +52,8 @@
 //!                       metadata kreisel.kind = pose, kreisel.classes, kreisel.input,
 //!                       kreisel.pose (kreisel_models::pose::PoseSpec)
 //!   pose_report.json    [`PoseReport`]: per class and overall `median_px`, `median_deg`, …,
-//!                       `epoch_seconds`, the curve, the export check; written last
+//!                       `epoch_seconds`, the curve, the export check, `seen_views` (with
+//!                       `--seen-view-samples`); written last
 //!   pose_curves.png     training loss and validation medians against training time
 //!   pose_net.json       [`PoseNetFile`]: head architecture, crop input, spec
 //!   pose_head.safetensors  the head's weights (for `--from`)
@@ -65,7 +75,7 @@ use crate::nets::parity::{max_abs_diff, run_tract};
 use crate::nets::pose::{features_model, PoseHead, PoseHeadConfig, PoseNet, TunedPose, BLOCK};
 use crate::nets::seg::{SegNet, SegNetConfig};
 use crate::synth::run::Progress;
-use crate::synth::Split;
+use crate::synth::{is_captured_view, Split};
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Device, Int, Tensor, TensorData};
@@ -156,6 +166,13 @@ pub struct PoseTrainConfig {
     /// holds.
     #[serde(default = "upright_default")]
     pub upright: bool,
+    /// The last M in-plane samples of every captured training view are held out of training
+    /// and scored as a second validation, [`PoseReport::seen_views`]: the thesis's split
+    /// (its 7.1 validation drew from the same captured frames as its training; more in-plane
+    /// samples per frame closed its gap, figure 7.1), beside the held-out views of
+    /// [`PoseReport::per_class`]. 0: none.
+    #[serde(default)]
+    pub seen_view_samples: u32,
 }
 
 fn upright_default() -> bool {
@@ -193,6 +210,7 @@ impl Default for PoseTrainConfig {
             fine_tune_epochs: 0,
             fine_tune_learning_rate: fine_tune_rate(),
             upright: upright_default(),
+            seen_view_samples: 0,
         }
     }
 }
@@ -322,6 +340,11 @@ pub struct PoseReport {
     pub per_class: BTreeMap<String, ClassFigures>,
     /// Over every validation sample of the trained classes.
     pub overall: ClassFigures,
+    /// The held-back samples of the training views ([`PoseTrainConfig::seen_view_samples`]),
+    /// per class and overall: views the net trained on, at in-plane rotations, backgrounds and
+    /// occluders it did not. Absent without held-back samples.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seen_views: Option<SeenViews>,
     /// Training-split figures (on up to [`TRAIN_FIGURE_SAMPLES`] samples), per class and overall.
     pub train_per_class: BTreeMap<String, Figures>,
     pub train_overall: Figures,
@@ -347,6 +370,15 @@ pub struct PoseReport {
     pub curve: Vec<PosePoint>,
     /// `(seconds, loss)` every few steps.
     pub loss: Vec<(f64, f64)>,
+}
+
+/// [`PoseReport::seen_views`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SeenViews {
+    /// Held-back samples per captured training view.
+    pub per_view: u32,
+    pub per_class: BTreeMap<String, ClassFigures>,
+    pub overall: ClassFigures,
 }
 
 /// [`PoseReport::fine_tune`].
@@ -1235,13 +1267,51 @@ pub fn train_prepared_from(
     };
     let first_new = set.classes.len() - new_classes.len();
     let unseen = |id: u8| config.unseen.contains(&set.classes[usize::from(id)]);
+    let occlusion_ok =
+        |s: &SampleRef| config.train_occlusion == Occlusion::All || set.record(*s).occlusion <= 0.0;
+    // The thesis's split (`seen_view_samples`): the last M in-plane samples of each captured
+    // training view are held back from training and scored on their own.
+    let mut view_samples: BTreeMap<(u8, &str), u32> = BTreeMap::new();
+    for s in set.samples(Split::Train) {
+        let r = set.record(s);
+        let n = view_samples
+            .entry((r.class_id, r.view.as_str()))
+            .or_default();
+        *n = (*n).max(r.rotation_index + 1);
+    }
+    if let Some(((class_id, view), n)) = view_samples
+        .iter()
+        .find(|((_, v), n)| is_captured_view(v) && **n <= config.seen_view_samples)
+    {
+        return Err(TrainError::invalid(
+            "seen_view_samples",
+            format!(
+                "{} of the {n} samples of {}'s view {view} would leave it none to train on",
+                config.seen_view_samples,
+                set.classes[usize::from(*class_id)]
+            ),
+        ));
+    }
+    let held_back = |s: &SampleRef| {
+        let r = set.record(*s);
+        config.seen_view_samples > 0
+            && is_captured_view(&r.view)
+            && r.rotation_index + config.seen_view_samples
+                >= view_samples[&(r.class_id, r.view.as_str())]
+    };
     let keep = |s: &SampleRef| {
         let r = set.record(*s);
         !unseen(r.class_id)
-            && (config.train_occlusion == Occlusion::All || r.occlusion <= 0.0)
+            && occlusion_ok(s)
             && config.per_view.is_none_or(|k| r.rotation_index < k)
+            && !held_back(s)
     };
     let all_train: Vec<SampleRef> = set.samples(Split::Train).into_iter().filter(keep).collect();
+    let held: Vec<SampleRef> = set
+        .samples(Split::Train)
+        .into_iter()
+        .filter(|s| held_back(s) && occlusion_ok(s) && !unseen(set.record(*s).class_id))
+        .collect();
     let train: Vec<SampleRef> = all_train
         .iter()
         .copied()
@@ -1416,6 +1486,7 @@ pub fn train_prepared_from(
         let mut need = train.clone();
         need.extend_from_slice(&val);
         need.extend_from_slice(&train_fig);
+        need.extend_from_slice(&held);
         let crops = CropStore::load(set, &need, &prepared.input, progress)?;
         let crop_seconds = t.elapsed().as_secs_f64();
         train_seconds += crop_seconds;
@@ -1524,6 +1595,17 @@ pub fn train_prepared_from(
     let overall = class_figures(&seen.iter().collect::<Vec<_>>());
     let train_errors = evaluate(predictor, prepared, &train_fig, config, &infer)?;
     let (train_per_class, train_overall) = per_class(&train_errors, &set.classes, figures);
+    let seen_views = if held.is_empty() {
+        None
+    } else {
+        let e = evaluate(predictor, prepared, &held, config, &infer)?;
+        let (per_class, overall) = per_class(&e, &set.classes, class_figures);
+        Some(SeenViews {
+            per_view: config.seen_view_samples,
+            per_class,
+            overall,
+        })
+    };
     let spec = PoseSpec {
         blocks: config.blocks,
         xy: config.xy,
@@ -1534,6 +1616,7 @@ pub fn train_prepared_from(
     let report = PoseReport {
         per_class: per,
         overall,
+        seen_views,
         train_per_class,
         train_overall,
         epoch_seconds: if epoch_seconds.is_empty() {

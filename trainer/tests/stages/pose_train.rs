@@ -218,6 +218,40 @@ fn pose_training_learns_exports_and_grows() {
     assert!(again.is_ok());
     let cached = train_pose(&two, &seg, &nets, &small(1), &Quiet).unwrap();
     assert!(cached.feature_cache_reused && cached.feature_seconds == 0.0);
+    assert!(cached.seen_views.is_none());
+
+    // The thesis's split: the last 3 of each captured training view's 12 samples are held out
+    // of training and scored apart; the held-out views' figures stay where they were.
+    let mut thesis = small(1);
+    thesis.seen_view_samples = 3;
+    let h = train_pose(&two, &seg, &tmp.path().join("nets_seen"), &thesis, &Quiet).unwrap();
+    let splits: serde_json::Value =
+        kreisel_hal::fsutil::read_json(&two.join("splits.json")).unwrap();
+    let train_views: usize = splits["classes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["train"].as_array().unwrap().len())
+        .sum();
+    let seen = h.seen_views.as_ref().expect("seen-view figures");
+    assert_eq!(seen.per_view, 3);
+    assert_eq!(seen.overall.all.samples, 3 * train_views);
+    assert_eq!(
+        seen.per_class.keys().collect::<Vec<_>>(),
+        ["brush", "spray_bottle"]
+    );
+    assert!(seen.overall.all.median_deg.is_some());
+    let trained = h.train_samples_per_epoch;
+    assert!(
+        trained <= 9 * train_views && trained + 16 > 9 * train_views,
+        "{trained} samples an epoch of the {} left",
+        9 * train_views
+    );
+    assert_eq!(h.overall.all.samples, cached.overall.all.samples);
+    // Holding back every sample of a view is refused.
+    thesis.seen_view_samples = 12;
+    let e = train_pose(&two, &seg, &tmp.path().join("z"), &thesis, &Quiet).unwrap_err();
+    assert!(e.to_string().contains("seen_view_samples"), "{e}");
 
     // --from: a third class gets its own block; the others are kept.
     let roll = common::model_dir("paper_roll", 8);
