@@ -172,6 +172,7 @@ pub fn run_demo(o: &DemoOptions, say: &mut dyn FnMut(&str)) -> Result<DemoSummar
                     seed: o.seed,
                     quick: o.quick,
                     backgrounds: o.backgrounds.clone(),
+                    unseen: new.clone(),
                 },
                 &mut |line| (stages.say)(line),
             )?;

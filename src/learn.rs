@@ -257,10 +257,11 @@ pub struct LearnRun<'a> {
     pub nets: &'a Path,
     /// Stage names begin with this (`known`, `onboard`).
     pub phase: &'a str,
-    /// Procedural objects kept out of the rendered bin backgrounds: the new objects of an
-    /// onboarding. A newly captured object exists only in its capture, so its class must be
-    /// learnt from the pasted views alone; rendering the simulator's own mesh of it into the
-    /// training backgrounds would feed the evaluation's ground truth into the training.
+    /// Procedural objects kept out of the rendered bin backgrounds and the distractors: the new
+    /// objects of an onboarding (a newly captured object exists only in its capture, so its
+    /// class must be learnt from its captured views and cloud alone; rendering the simulator's
+    /// own mesh of it into the training backgrounds would feed the evaluation's ground truth
+    /// into the training), and for the zoo the objects it is to be taught later.
     pub bin_exclude: &'a [String],
     /// Object model folders whose captured clouds are heaped into the rendered bin backgrounds
     /// (as surfels, labelled with their class): the new objects of an onboarding, shown lying in

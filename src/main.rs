@@ -491,10 +491,15 @@ struct SynthArgs {
     /// Leave out the built-in CC0 photos.
     #[arg(long)]
     no_built_in_photos: bool,
-    /// Procedural objects kept out of the bin-scene backgrounds (comma-separated): classes
-    /// among them are only pasted, as a newly captured object is.
+    /// Procedural objects kept out of the bin-scene backgrounds and the distractors
+    /// (comma-separated): classes among them are only pasted, as a newly captured object is.
     #[arg(long, value_delimiter = ',')]
     bin_exclude: Vec<String>,
+    /// Heap the procedural objects that are not classes into the bin scenes as unlabelled
+    /// clutter too (by default a bin holds the classes only; other objects come as pasted
+    /// distractors)
+    #[arg(long)]
+    bin_clutter: bool,
     /// Object model folders (comma-separated; `kreisel train model`) whose captured clouds are
     /// heaped into the bin-scene backgrounds too, drawn as surfels and labelled with their
     /// class: a captured object shown lying in a bin, as the procedural ones are. A procedural
@@ -936,6 +941,11 @@ fn zoo_make(a: ZooMakeArgs) -> Result<()> {
         seed: a.learn.seed,
         quick: a.learn.quick,
         backgrounds: a.learn.backgrounds,
+        // The zoo never sees the objects `kreisel demo` teaches it by default.
+        unseen: kreisel::demo::DEFAULT_NEW
+            .iter()
+            .map(|s| s.to_string())
+            .collect(),
     };
     let made = kreisel::zoo::make_zoo(&options, &mut |line| eprintln!("{line}"))?;
     print!("{}", kreisel::zoo::card_markdown(&made.zoo.card));
@@ -1403,6 +1413,7 @@ fn train_synth(a: SynthArgs) -> Result<()> {
     config.backgrounds.bin_scenes = a.bin_backgrounds;
     config.backgrounds.built_in_photos = !a.no_built_in_photos;
     config.backgrounds.bin_exclude = a.bin_exclude.clone();
+    config.backgrounds.bin_clutter = a.bin_clutter;
     config.backgrounds.bin_models = a.bin_models.clone();
     config.backgrounds.bin_model_share = a.bin_model_share;
     config.backgrounds.photo_dirs = a.backgrounds.clone();

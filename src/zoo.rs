@@ -72,6 +72,10 @@ pub struct ZooOptions {
     pub seed: u64,
     pub quick: bool,
     pub backgrounds: Vec<PathBuf>,
+    /// Procedural objects the zoo never sees, neither in its bins nor among its distractors:
+    /// the ones it is to be taught later (`kreisel zoo make`: the demo's default new objects),
+    /// so that onboarding them starts from nets that never called them background.
+    pub unseen: Vec<String>,
 }
 
 /// One file of the zoo.
@@ -91,6 +95,9 @@ pub struct ZooCard {
     pub quick: bool,
     /// Class names, in class order (id = index + 1).
     pub known: Vec<String>,
+    /// [`ZooOptions::unseen`].
+    #[serde(default)]
+    pub unseen: Vec<String>,
     pub seed: u64,
     pub capture: CaptureSizes,
     pub sizes: LearnSizes,
@@ -115,6 +122,16 @@ pub struct ZooCard {
 pub struct Zoo {
     pub dir: PathBuf,
     pub card: ZooCard,
+}
+
+/// The procedural objects of `unseen` that are not `known` (those a zoo can keep out).
+pub fn unseen_of(unseen: &[String], known: &[String]) -> Vec<String> {
+    let procedural = kreisel_sim::objects::procedural_names();
+    unseen
+        .iter()
+        .filter(|n| procedural.contains(&n.as_str()) && !known.contains(n))
+        .cloned()
+        .collect()
 }
 
 /// The command line that makes a zoo like `o`.
@@ -192,6 +209,7 @@ pub fn make_zoo(o: &ZooOptions, say: &mut dyn FnMut(&str)) -> Result<MadeZoo> {
         &mut stages,
     )?;
     let nets = o.work.join("nets");
+    let unseen = unseen_of(&o.unseen, &o.known);
     learn(
         &LearnRun {
             models: &object_models,
@@ -202,7 +220,7 @@ pub fn make_zoo(o: &ZooOptions, say: &mut dyn FnMut(&str)) -> Result<MadeZoo> {
             data: &o.work.join("data"),
             nets: &nets,
             phase: "known",
-            bin_exclude: &[],
+            bin_exclude: &unseen,
             // The known objects lie in the training bins as their captures show them (their
             // clouds as surfels), never as the simulator's meshes that the card's bins render:
             // what a real rig would have, and no ground truth in the training.
@@ -245,6 +263,7 @@ pub fn make_zoo(o: &ZooOptions, say: &mut dyn FnMut(&str)) -> Result<MadeZoo> {
         command: command_of(o),
         quick: o.quick,
         known: objects.iter().map(|o| o.name.clone()).collect(),
+        unseen: unseen.clone(),
         seed: o.seed,
         capture,
         sizes,
@@ -376,6 +395,14 @@ pub fn card_markdown(c: &ZooCard) -> String {
             ),
         }
     ));
+    if !c.unseen.is_empty() {
+        s.push_str(&format!(
+            "Never shown to these nets, not even as background (the bins hold the known \
+             objects only, and these are no distractors): {}, the objects `kreisel demo` \
+             teaches them by default.\n\n",
+            c.unseen.join(", ")
+        ));
+    }
     s.push_str("| stage | seconds |\n|---|---:|\n");
     for st in &c.stages {
         s.push_str(&format!("| {} | {:.1} |\n", st.name, st.seconds));

@@ -54,7 +54,8 @@ fn main() {
     let t = Instant::now();
     let backgrounds =
         BackgroundBank::build(&BackgroundConfig::default(), &classes, 0).expect("backgrounds");
-    let distractors = DistractorBank::build(&classes, &backgrounds, 0, 24).expect("distractors");
+    let distractors =
+        DistractorBank::build(&classes, &backgrounds, 0, 24, &[]).expect("distractors");
     let bank_s = t.elapsed().as_secs_f64();
     let seg_config = SegConfig::default();
     let ctx = SegContext {

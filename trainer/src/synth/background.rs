@@ -96,11 +96,21 @@ pub struct BackgroundConfig {
     pub built_in_photos: bool,
     /// Folders of extra photos (PNG / JPEG; unlabelled).
     pub photo_dirs: Vec<PathBuf>,
-    /// Procedural objects left out of the bin scenes (by name): classes among them are then
-    /// only ever pasted, never rendered into a training background — what a newly captured
-    /// object is, and the honest test of the segmentation net.
+    /// Procedural objects left out of the bin scenes and of the distractors (by name): classes
+    /// among them are then only ever pasted, never rendered into a training background — what
+    /// a newly captured object is, and the honest test of the segmentation net; other objects
+    /// among them are never seen at all (the zoo keeps the demo's new objects out so).
     #[serde(default)]
     pub bin_exclude: Vec<String>,
+    /// Heap the procedural objects that are not classes into the bin scenes too, as unlabelled
+    /// clutter. Off (the default), a bin holds the dataset's classes only, as the thesis's
+    /// annotated scenes held the known objects; objects that are not classes still reach the
+    /// scenes as pasted distractors. Measured (`BENCHMARKS.md`, "Demo"): with the clutter, four
+    /// drills like drill_1 lay in every onboarding bin as background, and drill_1's IoU on
+    /// the evaluation's bins was 0.62 against 0.74 without. When no class can be heaped
+    /// (neither a procedural class nor a `bin_models` entry), the clutter fills the bins.
+    #[serde(default = "clutter_of_old_datasets")]
+    pub bin_clutter: bool,
     /// Object model folders (`kreisel train model`) whose captured clouds are heaped into the
     /// bin scenes as well, as surfels ([`super::surfels`]), labelled with the class of the
     /// model's name. A procedural object of the same name is then left out of the bins: the
@@ -120,6 +130,11 @@ fn default_bin_model_share() -> f64 {
     0.5
 }
 
+/// Datasets written before [`BackgroundConfig::bin_clutter`] had the clutter.
+fn clutter_of_old_datasets() -> bool {
+    true
+}
+
 /// How many times each of `captured` models is listed beside `procedural` objects so that about
 /// `share` of a uniform draw from the list is a captured one (at least once each).
 pub fn model_copies(procedural: usize, captured: usize, share: f64) -> usize {
@@ -137,6 +152,7 @@ impl Default for BackgroundConfig {
             built_in_photos: true,
             photo_dirs: Vec::new(),
             bin_exclude: Vec::new(),
+            bin_clutter: false,
             bin_models: Vec::new(),
             bin_model_share: default_bin_model_share(),
         }
@@ -164,9 +180,9 @@ pub struct Patch {
 impl BackgroundBank {
     /// Renders the bin scenes (in parallel) and decodes the photos. Class objects that appear in
     /// a bin scene (same name as a class) are labelled with their class id; the other objects
-    /// there are clutter (label 0). The heaps draw from the procedural objects less
-    /// `bin_exclude` and those the `bin_models` stand for, and from the `bin_models`' surfels;
-    /// a bin model that is not a class is refused.
+    /// there are clutter (label 0). The heaps draw from the procedural classes (all procedural
+    /// objects with `bin_clutter`) less `bin_exclude` and those the `bin_models` stand for, and
+    /// from the `bin_models`' surfels; a bin model that is not a class is refused.
     pub fn build(config: &BackgroundConfig, classes: &ClassList, seed: u64) -> Result<Self> {
         for name in &config.bin_exclude {
             if !procedural_names().contains(&name.as_str()) {
@@ -208,10 +224,21 @@ impl BackgroundBank {
                 ));
             }
         }
-        let mut objects = procedural_names()
-            .iter()
-            .filter(|n| !config.bin_exclude.iter().any(|e| e == *n))
-            .filter(|n| !captured.iter().any(|c| c.name == **n))
+        let heaped = |clutter: bool| {
+            procedural_names()
+                .iter()
+                .filter(|n| !config.bin_exclude.iter().any(|e| e == *n))
+                .filter(|n| !captured.iter().any(|c| c.name == **n))
+                .filter(|n| clutter || classes.id_of(n).is_some())
+                .copied()
+                .collect::<Vec<&str>>()
+        };
+        let mut names = heaped(config.bin_clutter);
+        if names.is_empty() && captured.is_empty() {
+            names = heaped(true);
+        }
+        let mut objects = names
+            .into_iter()
             .map(|n| load_object(n).map_err(TrainError::from))
             .collect::<Result<Vec<_>>>()?;
         let copies = model_copies(objects.len(), captured.len(), config.bin_model_share);
@@ -806,6 +833,7 @@ mod tests {
                 built_in_photos: true,
                 photo_dirs: vec![],
                 bin_exclude: vec![],
+                bin_clutter: true,
                 bin_models: vec![],
                 bin_model_share: 0.5,
             },
@@ -837,6 +865,7 @@ mod tests {
             built_in_photos: true,
             photo_dirs: vec![],
             bin_exclude: vec![],
+            bin_clutter: true,
             bin_models: vec![],
             bin_model_share: 0.5,
         };
@@ -850,6 +879,35 @@ mod tests {
         // The same seed renders the same backgrounds.
         let again = BackgroundBank::build(&config, &classes, 3).unwrap();
         assert_eq!(bank.items[1].rgb, again.items[1].rgb);
+        // Without the clutter every heaped object is a class: far more labelled pixels.
+        let labelled = |bank: &BackgroundBank| -> usize {
+            bank.items[..2]
+                .iter()
+                .map(|b| {
+                    b.labels
+                        .as_ref()
+                        .unwrap()
+                        .pixels()
+                        .filter(|p| p[0] > 0)
+                        .count()
+                })
+                .sum()
+        };
+        let classes_only = BackgroundBank::build(
+            &BackgroundConfig {
+                bin_clutter: false,
+                ..config.clone()
+            },
+            &classes,
+            3,
+        )
+        .unwrap();
+        assert!(
+            labelled(&classes_only) > 2 * labelled(&bank),
+            "{} labelled pixels without the clutter, {} with",
+            labelled(&classes_only),
+            labelled(&bank)
+        );
         let mut rng = sample_rng(1, Stream::SegTrain, 0);
         for _ in 0..20 {
             let p = bank.random_patch(&mut rng, 320, 320);

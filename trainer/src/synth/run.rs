@@ -265,8 +265,13 @@ pub fn run_synth(
     let t = Instant::now();
     progress.stage("backgrounds", 1);
     let backgrounds = BackgroundBank::build(&config.backgrounds, &classes, config.seed)?;
-    let distractors =
-        DistractorBank::build(&classes, &backgrounds, config.seed, config.distractors)?;
+    let distractors = DistractorBank::build(
+        &classes,
+        &backgrounds,
+        config.seed,
+        config.distractors,
+        &config.backgrounds.bin_exclude,
+    )?;
     progress.advance(1);
     timings.backgrounds_s = t.elapsed().as_secs_f64();
 

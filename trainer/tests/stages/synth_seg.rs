@@ -48,6 +48,7 @@ fn fixture() -> &'static Fixture {
                 built_in_photos: true,
                 photo_dirs: vec![],
                 bin_exclude: vec![],
+                bin_clutter: true,
                 bin_models: vec![],
                 bin_model_share: 0.5,
             },
@@ -55,7 +56,7 @@ fn fixture() -> &'static Fixture {
             9,
         )
         .expect("backgrounds");
-        let distractors = DistractorBank::build(&classes, &backgrounds, 9, 12).expect("bank");
+        let distractors = DistractorBank::build(&classes, &backgrounds, 9, 12, &[]).expect("bank");
         Fixture {
             classes,
             models: vec![first, second, third],
@@ -556,6 +557,7 @@ fn bin_models_lie_in_the_bins_labelled_with_their_class() {
         built_in_photos: false,
         photo_dirs: vec![],
         bin_exclude: exclude,
+        bin_clutter: true,
         bin_models: models,
         bin_model_share: 0.5,
     };

@@ -68,7 +68,8 @@ pub struct DistractorBank {
 
 impl DistractorBank {
     /// `count` distractors: renders of the procedural simulator objects whose names are not in
-    /// `classes` (each at a random rotation, [`DISTRACTOR_DISTANCE_M`] in front of the SR300),
+    /// `classes` nor in `exclude` (each at a random rotation, [`DISTRACTOR_DISTANCE_M`] in front
+    /// of the SR300),
     /// and, when fewer than [`MIN_DISTINCT_DISTRACTORS`] such objects exist, textured polygons
     /// cut from the photos of `backgrounds` (from the bin scenes' colour when there are no
     /// photos) for the missing share: item `i` is a render when `i mod 8` is below the number of
@@ -78,10 +79,11 @@ impl DistractorBank {
         backgrounds: &BackgroundBank,
         seed: u64,
         count: usize,
+        exclude: &[String],
     ) -> Result<Self> {
         let objects = procedural_names()
             .iter()
-            .filter(|n| classes.id_of(n).is_none())
+            .filter(|n| classes.id_of(n).is_none() && !exclude.iter().any(|e| e == *n))
             .map(|n| load_object(n).map_err(TrainError::from))
             .collect::<Result<Vec<_>>>()?;
         let photos: Vec<usize> = {

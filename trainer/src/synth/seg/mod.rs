@@ -523,6 +523,7 @@ mod tests {
                 built_in_photos: true,
                 photo_dirs: vec![],
                 bin_exclude: vec![],
+                bin_clutter: true,
                 bin_models: vec![],
                 bin_model_share: 0.5,
             },
@@ -651,7 +652,7 @@ mod tests {
         let bank = photo_bank();
         // Seven classes leave three simulator objects: 3 of every 8 items are renders.
         let seven = ClassList::from_names(&procedural_names()[..7]).unwrap();
-        let d = DistractorBank::build(&seven, &bank, 6, 16).unwrap();
+        let d = DistractorBank::build(&seven, &bank, 6, 16, &[]).unwrap();
         assert_eq!(d.len(), 16);
         let rendered: Vec<&Distractor> = d
             .items
@@ -680,7 +681,7 @@ mod tests {
         }
         // Every simulator object a class: all polygons, textured (not one flat colour).
         let all = ClassList::from_names(procedural_names()).unwrap();
-        let d = DistractorBank::build(&all, &bank, 6, 8).unwrap();
+        let d = DistractorBank::build(&all, &bank, 6, 8, &[]).unwrap();
         assert_eq!(d.len(), 8);
         for x in &d.items {
             assert!(
@@ -693,7 +694,7 @@ mod tests {
             assert!(on.iter().any(|p| p.0[..3] != on[0].0[..3]));
         }
         // Same seed, same bank.
-        let again = DistractorBank::build(&all, &bank, 6, 8).unwrap();
+        let again = DistractorBank::build(&all, &bank, 6, 8, &[]).unwrap();
         assert!(d
             .items
             .iter()
