@@ -398,8 +398,8 @@ pub fn card_markdown(c: &ZooCard) -> String {
     if !c.unseen.is_empty() {
         s.push_str(&format!(
             "Never shown to these nets, not even as background (the bins hold the known \
-             objects only, and these are no distractors): {}, the objects `kreisel demo` \
-             teaches them by default.\n\n",
+             objects only, and these are no distractors): {}, the objects they are to be \
+             taught later (`kreisel demo`'s new ones).\n\n",
             c.unseen.join(", ")
         ));
     }
