@@ -125,7 +125,7 @@ pub struct Zoo {
 }
 
 /// The procedural objects of `unseen` that are not `known` (those a zoo can keep out).
-pub fn unseen_of(unseen: &[String], known: &[String]) -> Vec<String> {
+fn unseen_of(unseen: &[String], known: &[String]) -> Vec<String> {
     let procedural = kreisel_sim::objects::procedural_names();
     unseen
         .iter()

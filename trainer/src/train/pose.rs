@@ -1272,12 +1272,14 @@ pub fn train_prepared_from(
     // The thesis's split (`seen_view_samples`): the last M in-plane samples of each captured
     // training view are held back from training and scored on their own.
     let mut view_samples: BTreeMap<(u8, &str), u32> = BTreeMap::new();
-    for s in set.samples(Split::Train) {
-        let r = set.record(s);
-        let n = view_samples
-            .entry((r.class_id, r.view.as_str()))
-            .or_default();
-        *n = (*n).max(r.rotation_index + 1);
+    if config.seen_view_samples > 0 {
+        for s in set.samples(Split::Train) {
+            let r = set.record(s);
+            let n = view_samples
+                .entry((r.class_id, r.view.as_str()))
+                .or_default();
+            *n = (*n).max(r.rotation_index + 1);
+        }
     }
     if let Some(((class_id, view), n)) = view_samples
         .iter()
@@ -1326,7 +1328,7 @@ pub fn train_prepared_from(
     let val: Vec<SampleRef> = set
         .samples(Split::Val)
         .into_iter()
-        .filter(|s| config.train_occlusion == Occlusion::All || set.record(*s).occlusion <= 0.0)
+        .filter(occlusion_ok)
         .collect();
     if train.len() < config.batch {
         return Err(TrainError::invalid(
