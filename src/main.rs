@@ -11,6 +11,7 @@ use kreisel_hal::board::BoardLayout;
 use kreisel_hal::capture::CaptureFolder;
 use kreisel_hal::clock::Clock;
 use kreisel_hal::device::Turntable;
+use kreisel_models::pose::CropBackground;
 use kreisel_sim::rig::{SimRig, SimRigConfig};
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -331,6 +332,11 @@ struct PoseArgs {
     /// net then learns the in-plane rotation itself, as the thesis's did; for comparing).
     #[arg(long)]
     no_upright: bool,
+    /// Show the crops' pixels outside the object's mask pushed towards red, as the thesis did,
+    /// instead of one flat colour (for comparing: the head then learns the samples'
+    /// surroundings). With --from, that net's choice holds.
+    #[arg(long)]
+    pushed_background: bool,
     /// Hold the last M in-plane samples of every captured training view out of training and
     /// score them apart (`seen_views` in the report): the thesis's split, whose validation
     /// drew from the frames it trained on, beside the held-out views of the main figures
@@ -1318,6 +1324,11 @@ fn train_pose(a: PoseArgs) -> Result<()> {
         fine_tune_epochs: a.fine_tune_epochs,
         fine_tune_learning_rate: a.fine_tune_learning_rate,
         upright: !a.no_upright,
+        background: if a.pushed_background {
+            CropBackground::Pushed
+        } else {
+            CropBackground::Flat
+        },
         seen_view_samples: a.seen_view_samples,
         ..PoseTrainConfig::default()
     };

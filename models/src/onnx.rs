@@ -364,7 +364,7 @@ mod tests {
     }
 
     fn pose_meta() -> NetMetadata {
-        use crate::pose::{PoseBlocks, PoseObject, PoseSpec, XyScaling};
+        use crate::pose::{CropBackground, PoseBlocks, PoseObject, PoseSpec, XyScaling};
         let object = |name: &str| PoseObject {
             name: name.into(),
             crop_px: 300.0,
@@ -387,6 +387,7 @@ mod tests {
                 blocks: PoseBlocks::Multi,
                 xy: XyScaling::Unit,
                 upright: true,
+                background: CropBackground::Flat,
                 objects: vec![object("drill_1"), object("brush")],
             }),
             ..meta()

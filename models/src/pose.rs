@@ -5,7 +5,9 @@
 //! largest view under any in-plane rotation fits ("expected size of the object") at the class's
 //! reference distance (the captured views' median; a runtime seeing the object at depth `z`
 //! scales the crop by `reference / z`), resized to the network's input size. Pixels outside the object's mask are pushed towards red
-//! ([`push_towards_red`]) so the network sees which pixels the segmentation gave it.
+//! ([`push_towards_red`]) so the network sees which pixels the segmentation gave it, or
+//! replaced by one colour ([`CropBackground::Flat`]: Kreisel's default since session 33, the
+//! head then cannot learn a sample's surroundings by heart).
 //!
 //! Target: the pixel of the object's point ([`PoseObject::point_m`]: its model's centre; the
 //! origin in files before it) in the resized crop, scaled to `[-1, 1]` ([`xy_to_unit`]), and the unit quaternion `(w, x, y, z)`, `w ≥ 0`, of `camera_from_object`'s
@@ -47,6 +49,45 @@ pub fn red_push_table() -> [[u8; 256]; 3] {
     }
     t
 }
+
+/// What a pose crop shows outside the object's mask ([`PoseSpec::background`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CropBackground {
+    /// The frame's pixels [`push_towards_red`] (the thesis's crops; files written before the
+    /// field existed).
+    #[default]
+    Pushed,
+    /// One colour, [`FLAT_BACKGROUND`]: the net sees the mask's shape and nothing of what lies
+    /// around it (neighbours in a heap, the bin, a synthetic sample's background photo).
+    Flat,
+}
+
+impl CropBackground {
+    pub fn is_pushed(&self) -> bool {
+        *self == CropBackground::Pushed
+    }
+
+    /// A non-object pixel `rgb` as the crop shows it.
+    pub fn pixel(self, rgb: [u8; 3]) -> [u8; 3] {
+        match self {
+            CropBackground::Pushed => push_towards_red(rgb),
+            CropBackground::Flat => FLAT_BACKGROUND,
+        }
+    }
+
+    /// [`CropBackground::pixel`] as a table per channel (`table[channel][value]`).
+    pub fn table(self) -> [[u8; 256]; 3] {
+        match self {
+            CropBackground::Pushed => red_push_table(),
+            CropBackground::Flat => FLAT_BACKGROUND.map(|c| [c; 256]),
+        }
+    }
+}
+
+/// The colour of [`CropBackground::Flat`]'s non-object pixels, and of every crop's pixels
+/// beyond the frame: mid grey pushed towards red.
+pub const FLAT_BACKGROUND: [u8; 3] = [192, 64, 64];
 
 /// A pixel coordinate of a `size`-pixel crop (pixel-corner origin, `0..size`) as `[-1, 1]`.
 pub fn xy_to_unit(px: f64, size: u32) -> f64 {
@@ -223,9 +264,9 @@ impl ModelPoints {
 /// The output tensor `pose` is `1 × blocks × 6`: per block `x, y` of the object origin in the
 /// crop (scaled as [`PoseSpec::xy`] says) and the unit quaternion `w, x, y, z` of
 /// `camera_from_object`'s rotation (normalised in the graph; canonical over the symmetry, so
-/// the sign of `w` is not meaningful). The input `image` is the red-pushed crop
-/// ([`push_towards_red`] outside the object's mask) scaled to `kreisel.input`'s square size
-/// and normalised as it says.
+/// the sign of `w` is not meaningful). The input `image` is the crop, outside the object's
+/// mask as [`PoseSpec::background`] says ([`push_towards_red`] or [`FLAT_BACKGROUND`]), scaled
+/// to `kreisel.input`'s square size and normalised as it says.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PoseSpec {
@@ -237,6 +278,10 @@ pub struct PoseSpec {
     /// [`Upright::rotation`]). Files written before it existed have none (`false`).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub upright: bool,
+    /// What the crop shows outside the object's mask. Files written before it existed have
+    /// none (`pushed`).
+    #[serde(default, skip_serializing_if = "CropBackground::is_pushed")]
+    pub background: CropBackground,
     /// Index = class id − 1: every class of `kreisel.classes` but the background.
     pub objects: Vec<PoseObject>,
 }
@@ -567,6 +612,28 @@ mod tests {
             }
         }
         assert_eq!(push_towards_red([0, 255, 255]), [128, 128, 128]);
+    }
+
+    #[test]
+    fn crop_backgrounds_tables_are_their_pixels_and_flat_is_pushed_grey() {
+        assert_eq!(FLAT_BACKGROUND, push_towards_red([128, 128, 128]));
+        for bg in [CropBackground::Pushed, CropBackground::Flat] {
+            let t = bg.table();
+            for v in (0..=255u8).step_by(5) {
+                let (r, g, b) = (v, v.wrapping_mul(7), v.wrapping_add(90));
+                let got = [
+                    t[0][usize::from(r)],
+                    t[1][usize::from(g)],
+                    t[2][usize::from(b)],
+                ];
+                assert_eq!(got, bg.pixel([r, g, b]), "{bg:?} {r} {g} {b}");
+            }
+        }
+        assert_eq!(CropBackground::Flat.pixel([3, 200, 17]), FLAT_BACKGROUND);
+        assert_eq!(
+            serde_json::to_string(&CropBackground::Flat).unwrap(),
+            "\"flat\""
+        );
     }
 
     #[test]

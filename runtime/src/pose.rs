@@ -5,7 +5,9 @@
 //! mask box, of side `crop_px(c) · reference_distance_m(c) / z · fx / focal_px(c)` camera
 //! pixels (`kreisel.pose`, [`PoseObject`]): the object appears at the scale it was trained at.
 //! Pixels of the crop outside the instance's mask are pushed towards red
-//! ([`push_towards_red`]); crop pixels beyond the frame are mid grey, pushed the same way.
+//! ([`kreisel_models::pose::push_towards_red`]), or all one colour where `kreisel.pose` says `background: flat`
+//! ([`CropBackground`]); crop pixels beyond the frame are mid grey pushed
+//! ([`FLAT_BACKGROUND`]).
 //! The crop is sampled (nearest pixel) at most [`CROP_SAMPLE_PX`] wide and scaled to the net's
 //! input with the same triangle filter the trainer used. A net whose `kreisel.pose` says
 //! `upright` reads the crop turned upright (`kreisel_models::pose::Upright`): by `−φ` about
@@ -28,7 +30,7 @@ use image::RgbImage;
 use kreisel_hal::geometry::Intrinsics;
 use kreisel_models::onnx::{NetKind, NetMetadata, INPUT_NAME, POSE_OUTPUT_NAME};
 use kreisel_models::pose::{
-    push_towards_red, red_push_table, MaskMoments, PoseObject, PoseSpec, Upright,
+    CropBackground, MaskMoments, PoseObject, PoseSpec, Upright, FLAT_BACKGROUND,
 };
 use nalgebra::{Quaternion, UnitQuaternion};
 use std::collections::HashMap;
@@ -138,7 +140,7 @@ impl PoseNet {
             net: self.clone(),
             state: self.plan.spawn().map_err(err)?,
             input: Arc::new(Tensor::zero::<f32>(&[1, 3, s, s]).map_err(err)?),
-            crop: CropBuilder::new(),
+            crop: CropBuilder::with_background(self.spec.background),
             resamplers: HashMap::new(),
         })
     }
@@ -224,7 +226,8 @@ pub struct RawPose {
 }
 
 /// Builds an instance's crop, sampled from the frame (nearest pixel), with the pixels of other
-/// instances and the background pushed towards red; its buffers are reused crop after crop.
+/// instances and the background pushed towards red or replaced by one colour
+/// ([`CropBackground`]); its buffers are reused crop after crop.
 #[derive(Debug, Clone)]
 pub struct CropBuilder {
     /// The last crop built.
@@ -233,7 +236,7 @@ pub struct CropBuilder {
     columns: Vec<Option<usize>>,
     /// Per crop column of an upright crop, `UprightSampler::scaled` of its offset.
     turned: Vec<(f64, f64)>,
-    /// [`push_towards_red`] per channel and value.
+    /// A non-object pixel per channel and value ([`CropBackground::table`]).
     red: [[u8; 256]; 3],
 }
 
@@ -244,19 +247,25 @@ impl Default for CropBuilder {
 }
 
 impl CropBuilder {
+    /// A builder of the thesis's crops ([`CropBackground::Pushed`]).
     pub fn new() -> Self {
+        Self::with_background(CropBackground::Pushed)
+    }
+
+    /// A builder whose crops show `background` outside the instance.
+    pub fn with_background(background: CropBackground) -> Self {
         CropBuilder {
             image: RgbImage::new(1, 1),
             columns: Vec::new(),
             turned: Vec::new(),
-            red: red_push_table(),
+            red: background.table(),
         }
     }
 
     /// Samples `window` of `colour` into [`CropBuilder::image`] at its side, at most
     /// [`CROP_SAMPLE_PX`]: the pixels of instance `instance` (its value in `instance_map`) as
-    /// they are, the others pushed towards red, those beyond the frame mid grey pushed the
-    /// same way. Returns the side.
+    /// they are, the others pushed towards red (or flat, [`CropBuilder::with_background`]),
+    /// those beyond the frame [`FLAT_BACKGROUND`]. Returns the side.
     pub fn build(
         &mut self,
         colour: &RgbImage,
@@ -273,7 +282,7 @@ impl CropBuilder {
         self.columns.clear();
         self.columns.extend((0..side_px).map(column));
         let red = &self.red;
-        let outside = push_towards_red([128, 128, 128]);
+        let outside = FLAT_BACKGROUND;
         let (fw, src) = (fw as usize, colour.as_raw());
         let rows = self.image.chunks_exact_mut(side_px as usize * 3);
         for (j, out) in (0..side_px).zip(rows) {
@@ -316,7 +325,7 @@ impl CropBuilder {
         let (cx, cy) = (window.x0 + half, window.y0 + half);
         let sampler = turn.sampler();
         let red = &self.red;
-        let outside = push_towards_red([128, 128, 128]);
+        let outside = FLAT_BACKGROUND;
         let (fwu, src) = (fw as usize, colour.as_raw());
         // Each column's products once; a pixel is then two sums (the same values as
         // `source_of`), and the frame pixel the truncation of a point checked to be inside.
@@ -348,7 +357,7 @@ impl CropBuilder {
 }
 
 /// Frame pixel `k` of `src` (RGB bytes) as a crop shows it: as it is on instance `instance`,
-/// pushed towards red (`red`, [`red_push_table`]) elsewhere.
+/// through `red` ([`CropBackground::table`]) elsewhere.
 #[inline]
 fn frame_pixel(
     red: &[[u8; 256]; 3],
@@ -532,6 +541,42 @@ pub fn pose_matrix(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use kreisel_models::pose::push_towards_red;
+
+    #[test]
+    fn flat_crops_keep_the_instance_and_nothing_around_it() {
+        let (fw, fh) = (60u32, 50u32);
+        let colour =
+            RgbImage::from_fn(fw, fh, |x, y| image::Rgb([(x * 4) as u8, (y * 5) as u8, 7]));
+        let map: Vec<u32> = (0..fw * fh).map(|k| 2 - u32::from((k % fw) < 30)).collect();
+        let w = CropWindow {
+            x0: -5.0,
+            y0: 10.0,
+            side: 40.0,
+        };
+        let mut flat = CropBuilder::with_background(CropBackground::Flat);
+        let mut pushed = CropBuilder::new();
+        flat.build(&colour, &map, 1, w);
+        pushed.build(&colour, &map, 1, w);
+        let mut kept = 0;
+        for (i, j, p) in flat.image.enumerate_pixels() {
+            let q = pushed.image.get_pixel(i, j);
+            let (x, y) = (i as i64 - 5, j as i64 + 10);
+            if x >= 0 && x < 30 {
+                assert_eq!(p, q, "the instance's pixel {x} {y}");
+                assert_eq!(p.0, colour.get_pixel(x as u32, y as u32).0);
+                kept += 1;
+            } else {
+                assert_eq!(p.0, FLAT_BACKGROUND, "{x} {y}");
+            }
+        }
+        assert_eq!(kept, 30 * 40);
+        // The pushed crop shows the other instance's pixels.
+        assert_eq!(
+            pushed.image.get_pixel(39, 0).0,
+            push_towards_red(colour.get_pixel(34, 10).0)
+        );
+    }
 
     /// The crop pixel by pixel, as the pose trainer's crops are defined: nearest frame pixel,
     /// non-instance pixels pushed towards red, beyond the frame mid grey pushed.

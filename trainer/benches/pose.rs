@@ -12,6 +12,7 @@
 mod common;
 
 use common::{arg, Log};
+use kreisel_models::pose::CropBackground;
 use kreisel_trainer::train::pose::{prepare, train_prepared, write_outputs, PoseTrainConfig};
 use std::path::PathBuf;
 use std::time::Instant;
@@ -22,7 +23,7 @@ fn main() {
         arg::<PathBuf>("--seg"),
         arg::<PathBuf>("--work"),
     ) else {
-        eprintln!("usage: --data DATASET --seg NETS --work DIR [--epochs N] [--input-px S] [--peer PYTHON] [--rebuild]");
+        eprintln!("usage: --data DATASET --seg NETS --work DIR [--epochs N] [--input-px S] [--peer PYTHON] [--rebuild] [--no-upright] [--pushed]");
         return;
     };
     let epochs: u32 = arg("--epochs").unwrap_or(3);
@@ -40,6 +41,11 @@ fn main() {
         input_px,
         level,
         !std::env::args().any(|a| a == "--no-upright"),
+        if std::env::args().any(|a| a == "--pushed") {
+            CropBackground::Pushed
+        } else {
+            CropBackground::Flat
+        },
         None,
         &Log,
     )
@@ -51,6 +57,7 @@ fn main() {
         input_px,
         feature_level: level,
         upright: prepared.upright,
+        background: prepared.background,
         ..PoseTrainConfig::default()
     };
     let trained = train_prepared(&prepared, &config, &Log).expect("training");

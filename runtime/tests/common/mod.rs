@@ -262,6 +262,7 @@ pub fn pose_net_with_points(
         blocks: PoseBlocks::Multi,
         xy: XyScaling::Unit,
         upright: false,
+        background: Default::default(),
         objects: names[1..]
             .iter()
             .map(|n| PoseObject {

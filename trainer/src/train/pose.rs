@@ -82,7 +82,9 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 use kreisel_hal::fsutil::{read_json, write_atomic, write_json_atomic, write_png_atomic};
 use kreisel_hal::geometry::PoseRecord;
 use kreisel_models::onnx::InputSpec;
-use kreisel_models::pose::{unit_to_xy, xy_to_unit, PoseBlocks, PoseSpec, Upright, XyScaling};
+use kreisel_models::pose::{
+    unit_to_xy, xy_to_unit, CropBackground, PoseBlocks, PoseSpec, Upright, XyScaling,
+};
 use kreisel_models::symmetry::Symmetry;
 use nalgebra::{Matrix3, Point3, Quaternion, UnitQuaternion, Vector3};
 use rand::seq::SliceRandom;
@@ -166,6 +168,13 @@ pub struct PoseTrainConfig {
     /// holds.
     #[serde(default = "upright_default")]
     pub upright: bool,
+    /// What the crops show outside the object's mask: [`CropBackground::Flat`] by default (one
+    /// colour; with the synthesiser's pushed backgrounds the head learnt each sample's
+    /// surroundings and missed new samples of the views it trained on by twice its training
+    /// error, BENCHMARKS "Crops without their surroundings"). With `from`, that net's choice
+    /// holds.
+    #[serde(default)]
+    pub background: CropBackground,
     /// The last M in-plane samples of every captured training view are held out of training
     /// and scored as a second validation, [`PoseReport::seen_views`]: the thesis's split
     /// (its 7.1 validation drew from the same captured frames as its training; more in-plane
@@ -210,6 +219,7 @@ impl Default for PoseTrainConfig {
             fine_tune_epochs: 0,
             fine_tune_learning_rate: fine_tune_rate(),
             upright: upright_default(),
+            background: CropBackground::Flat,
             seen_view_samples: 0,
         }
     }
@@ -663,6 +673,8 @@ pub struct Prepared {
     pub level: u8,
     /// The crops are turned upright before the net (the set's turns are found).
     pub upright: bool,
+    /// What the crops show outside the object's mask.
+    pub background: CropBackground,
     /// When `seg` is not the segmentation net's extractor but a fine-tuned pose net's
     /// (`--from` a fine-tuned net): its file's entry and bytes.
     pub tuned: Option<(TunedFeatures, Vec<u8>)>,
@@ -723,6 +735,7 @@ pub fn prepare(
     input_px: u32,
     level: u8,
     upright: bool,
+    background: CropBackground,
     features_from: Option<&Path>,
     progress: &dyn Progress,
 ) -> Result<Prepared> {
@@ -783,6 +796,7 @@ pub fn prepare(
             input_px,
             level,
             upright,
+            background,
             input: input.clone(),
             features_onnx,
         },
@@ -797,6 +811,7 @@ pub fn prepare(
         input,
         level,
         upright,
+        background,
         tuned,
     })
 }
@@ -1166,6 +1181,19 @@ pub fn train_pose(
             config.from.as_deref().unwrap_or(out).display()
         ));
     }
+    let background = from_spec
+        .as_ref()
+        .map_or(config.background, |s| s.background);
+    if background != config.background {
+        progress.note(&format!(
+            "crops {} outside the mask, as the pose net in {} was trained",
+            match background {
+                CropBackground::Pushed => "pushed towards red",
+                CropBackground::Flat => "flat",
+            },
+            config.from.as_deref().unwrap_or(out).display()
+        ));
+    }
     let mut prepared = prepare(
         dataset_dir,
         seg_dir,
@@ -1173,6 +1201,7 @@ pub fn train_pose(
         config.input_px,
         config.feature_level,
         upright,
+        background,
         config.from.as_deref(),
         progress,
     )?;
@@ -1489,7 +1518,7 @@ pub fn train_prepared_from(
         need.extend_from_slice(&val);
         need.extend_from_slice(&train_fig);
         need.extend_from_slice(&held);
-        let crops = CropStore::load(set, &need, &prepared.input, progress)?;
+        let crops = CropStore::load(set, &need, &prepared.input, prepared.background, progress)?;
         let crop_seconds = t.elapsed().as_secs_f64();
         train_seconds += crop_seconds;
         let mut seg = ids_from_paths(SegNet::new(&prepared.seg_config, &device));
@@ -1612,6 +1641,7 @@ pub fn train_prepared_from(
         blocks: config.blocks,
         xy: config.xy,
         upright: prepared.upright,
+        background: prepared.background,
         objects: set.objects.clone(),
     };
     let epochs_done = curve.last().map_or(0.0, |p| p.epoch);
@@ -1743,9 +1773,13 @@ fn check_export(net: &PoseNet, bytes: &[u8], prepared: &Prepared) -> Result<Pose
     let crops = val.len().min(2);
     for sref in val.iter().take(crops) {
         let r = prepared.set.record(*sref);
-        let path = crate::synth::bop::rgb_path(&prepared.set.scenes[sref.scene].dir, r.image_id);
-        let x =
-            super::pose_data::read_crop_input(&path, &prepared.input, prepared.set.upright(*sref))?;
+        let x = super::pose_data::read_sample_crop(
+            &prepared.set.scenes[sref.scene].dir,
+            r.image_id,
+            &prepared.input,
+            prepared.set.upright(*sref),
+            prepared.background,
+        )?;
         let (tract, _) = run_tract(bytes, &[(&x, [1, 3, side, side])])?;
         let t = Tensor::<4>::from_data(TensorData::new(x, [1, 3, side, side]), &infer);
         let burn = values(net.forward(t), "pose")?;

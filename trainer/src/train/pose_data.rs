@@ -32,7 +32,9 @@ use half::f16;
 use kreisel_hal::fsutil::{read_json, write_atomic, write_json_atomic};
 use kreisel_models::classes::ClassList;
 use kreisel_models::onnx::{InputSpec, BACKGROUND_NAME};
-use kreisel_models::pose::{push_towards_red, MaskMoments, ModelPoints, PoseObject, Upright};
+use kreisel_models::pose::{
+    push_towards_red, CropBackground, MaskMoments, ModelPoints, PoseObject, Upright,
+};
 use kreisel_models::symmetry::Symmetry;
 use nalgebra::Point3;
 use rayon::prelude::*;
@@ -315,6 +317,9 @@ pub struct CacheManifest {
     /// The crops were turned upright ([`PoseSet::find_upright`]) before the features.
     #[serde(default)]
     pub upright: bool,
+    /// What the crops showed outside the object's mask (files before it: `pushed`).
+    #[serde(default)]
+    pub background: CropBackground,
     /// `[channels, height, width]` of each sample's features.
     pub dims: [usize; 3],
     pub scenes: Vec<CacheScene>,
@@ -364,6 +369,8 @@ pub struct CacheSource<'a> {
     pub level: u8,
     /// Turn the crops upright first (the set's turns must have been found).
     pub upright: bool,
+    /// What the crops show outside the object's mask.
+    pub background: CropBackground,
     /// The segmentation net's normalisation (its `kreisel.input`), at `input_px`.
     pub input: InputSpec,
     /// The feature graph's bytes (`image` `[1, 3, S, S]` → `features`).
@@ -393,13 +400,14 @@ impl FeatureCache {
                 && m.input_px == source.input_px
                 && m.level == source.level
                 && m.upright == source.upright
+                && m.background == source.background
             {
                 let cache = Self::open(dir, m)?;
                 cache.check_against(source.set)?;
                 return Ok(cache);
             }
             progress.note(&format!(
-                "{} is for other segmentation weights, input size, feature level, turning or dataset: rebuilding",
+                "{} is for other segmentation weights, input size, feature level, turning, crop background or dataset: rebuilding",
                 manifest_path.display()
             ));
             std::fs::remove_file(&manifest_path)
@@ -434,7 +442,13 @@ impl FeatureCache {
                 .map(|(j, r)| {
                     let path = crate::synth::bop::rgb_path(&scene.dir, r.image_id);
                     let turn = source.upright.then(|| scene.upright[j]);
-                    let x = read_crop_input(&path, &source.input, turn)?;
+                    let x = read_sample_crop(
+                        &scene.dir,
+                        r.image_id,
+                        &source.input,
+                        turn,
+                        source.background,
+                    )?;
                     let (values, d) = plan.run(&x).map_err(|e| TrainError::within(&path, e))?;
                     progress.advance(1);
                     let bytes: Vec<u8> = values
@@ -482,6 +496,7 @@ impl FeatureCache {
             input_px: source.input_px,
             level: source.level,
             upright: source.upright,
+            background: source.background,
             dims: dims.unwrap_or([0, 0, 0]),
             scenes,
             channel_mean: sums
@@ -679,13 +694,67 @@ pub fn turn_crop(rgb: &image::RgbImage, turn: Upright) -> image::RgbImage {
     })
 }
 
-/// The pose crop PNG at `path` as the net's input tensor: turned upright when `turn` says
-/// ([`turn_crop`]), scaled to `input`'s (square) side with the runtime's resampler and
-/// normalised as `input` says (`3 × S × S`).
-pub fn read_crop_input(path: &Path, input: &InputSpec, turn: Option<Upright>) -> Result<Vec<f32>> {
-    let rgb = image::open(path)
+/// The crop of sample `image_id` in `scene_dir` as the net's input tensor
+/// ([`read_crop_input`]), with what `background` says outside its visible mask: the pushed
+/// pixels the synthesiser wrote, or [`CropBackground::Flat`]'s one colour wherever
+/// `mask_visib` is zero.
+pub fn read_sample_crop(
+    scene_dir: &Path,
+    image_id: u32,
+    input: &InputSpec,
+    turn: Option<Upright>,
+    background: CropBackground,
+) -> Result<Vec<f32>> {
+    let path = crate::synth::bop::rgb_path(scene_dir, image_id);
+    let mask = match background {
+        CropBackground::Pushed => None,
+        CropBackground::Flat => Some(crate::synth::bop::mask_path(scene_dir, image_id, true)),
+    };
+    read_crop_input(&path, mask.as_deref(), input, turn)
+}
+
+/// Sets every pixel of `rgb` where `mask` (the same size) is zero to
+/// [`CropBackground::Flat`]'s colour: a crop the synthesiser wrote, as the runtime's flat crops
+/// show it.
+pub fn flatten_outside(rgb: &mut image::RgbImage, mask: &image::GrayImage) {
+    let flat = image::Rgb(CropBackground::Flat.pixel([0; 3]));
+    for (p, m) in rgb.pixels_mut().zip(mask.pixels()) {
+        if m[0] == 0 {
+            *p = flat;
+        }
+    }
+}
+
+/// The pose crop PNG at `path` as the net's input tensor: every pixel where the mask PNG
+/// `flat_outside` (if given, the crop's size) is zero set to [`CropBackground::Flat`]'s
+/// colour, then turned upright when `turn` says ([`turn_crop`]), scaled to `input`'s (square)
+/// side with the runtime's resampler and normalised as `input` says (`3 × S × S`).
+pub fn read_crop_input(
+    path: &Path,
+    flat_outside: Option<&Path>,
+    input: &InputSpec,
+    turn: Option<Upright>,
+) -> Result<Vec<f32>> {
+    let mut rgb = image::open(path)
         .map_err(|e| TrainError::bad_file(path, format!("not an image: {e}")))?
         .to_rgb8();
+    if let Some(mask_path) = flat_outside {
+        let mask = image::open(mask_path)
+            .map_err(|e| TrainError::bad_file(mask_path, format!("not an image: {e}")))?
+            .to_luma8();
+        if mask.dimensions() != rgb.dimensions() {
+            return Err(TrainError::bad_file(
+                mask_path,
+                format!(
+                    "{:?} pixels, its crop {} has {:?}",
+                    mask.dimensions(),
+                    path.display(),
+                    rgb.dimensions()
+                ),
+            ));
+        }
+        flatten_outside(&mut rgb, &mask);
+    }
     let rgb = match turn {
         Some(t) => turn_crop(&rgb, t),
         None => rgb,
@@ -699,7 +768,7 @@ pub fn read_crop_input(path: &Path, input: &InputSpec, turn: Option<Upright>) ->
     Ok(x)
 }
 
-/// The crops of a list of samples as the net's input tensors ([`read_crop_input`]), decoded
+/// The crops of a list of samples as the net's input tensors ([`read_sample_crop`]), decoded
 /// once (on all cores) and held in memory as f16 (`3 × S × S` values each): what the pose
 /// net's end-to-end fine-tuning reads every epoch.
 pub struct CropStore {
@@ -714,6 +783,7 @@ impl CropStore {
         set: &PoseSet,
         samples: &[SampleRef],
         input: &InputSpec,
+        background: CropBackground,
         progress: &dyn Progress,
     ) -> Result<Self> {
         let mut unique: Vec<SampleRef> = samples.to_vec();
@@ -727,9 +797,9 @@ impl CropStore {
                 let mut out = Vec::with_capacity(chunk.len() * len);
                 for s in chunk {
                     let r = set.record(*s);
-                    let path = crate::synth::bop::rgb_path(&set.scenes[s.scene].dir, r.image_id);
+                    let dir = &set.scenes[s.scene].dir;
                     out.extend(
-                        read_crop_input(&path, input, set.upright(*s))?
+                        read_sample_crop(dir, r.image_id, input, set.upright(*s), background)?
                             .into_iter()
                             .map(f16::from_f32),
                     );
@@ -784,7 +854,7 @@ impl FeaturePlan {
         Ok(Self { plan, side })
     }
 
-    /// The features of a crop's input tensor ([`read_crop_input`]): values and `[C, H, W]`.
+    /// The features of a crop's input tensor ([`read_sample_crop`]): values and `[C, H, W]`.
     pub fn run(&self, x: &[f32]) -> Result<(Vec<f32>, [usize; 3])> {
         use tract_onnx::prelude::*;
         let tract_err = |e: TractError| TrainError::invalid("feature graph", format!("{e:#}"));
@@ -813,6 +883,7 @@ impl FeaturePlan {
 mod tests {
     use super::*;
     use image::{GrayImage, Luma, Rgb, RgbImage};
+    use kreisel_models::pose::FLAT_BACKGROUND;
     use kreisel_runtime::pose::{instance_upright, CropBuilder, CropWindow};
 
     /// The trainer turns its stored crops, the runtime turns while it samples the frame: with a
@@ -862,6 +933,16 @@ mod tests {
         );
         b.build_upright(&colour, &map, 1, w, turn);
         assert_eq!(turn_crop(&crop, turn), b.image);
+        // Flat crops: the pushed crop flattened outside the mask is the runtime's flat crop,
+        // upright or not.
+        let mut flat = CropBuilder::with_background(CropBackground::Flat);
+        flat.build(&colour, &map, 1, w);
+        let mut flattened = crop.clone();
+        flatten_outside(&mut flattened, &mask);
+        assert_eq!(flattened, flat.image);
+        assert!(flat.image.pixels().any(|p| p.0 == FLAT_BACKGROUND));
+        flat.build_upright(&colour, &map, 1, w, turn);
+        assert_eq!(turn_crop(&flattened, turn), flat.image);
         // Turned upright, the mask's own orientation is about zero.
         let turned_mask = GrayImage::from_fn(320, 320, |x, y| {
             let (sx, sy) = turn.source_of(f64::from(x) + 0.5 - 160.0, f64::from(y) + 0.5 - 160.0);

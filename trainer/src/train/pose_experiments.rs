@@ -115,6 +115,7 @@ pub fn run_experiments(
         config.input_px,
         config.feature_level,
         PoseTrainConfig::default().upright,
+        PoseTrainConfig::default().background,
         None,
         progress,
     )?;
