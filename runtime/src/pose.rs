@@ -562,7 +562,7 @@ mod tests {
         for (i, j, p) in flat.image.enumerate_pixels() {
             let q = pushed.image.get_pixel(i, j);
             let (x, y) = (i as i64 - 5, j as i64 + 10);
-            if x >= 0 && x < 30 {
+            if (0..30).contains(&x) {
                 assert_eq!(p, q, "the instance's pixel {x} {y}");
                 assert_eq!(p.0, colour.get_pixel(x as u32, y as u32).0);
                 kept += 1;
