@@ -237,7 +237,7 @@ pub struct CropBuilder {
     /// Per crop column of an upright crop, `UprightSampler::scaled` of its offset.
     turned: Vec<(f64, f64)>,
     /// A non-object pixel per channel and value ([`CropBackground::table`]).
-    red: [[u8; 256]; 3],
+    others: [[u8; 256]; 3],
 }
 
 impl Default for CropBuilder {
@@ -258,7 +258,7 @@ impl CropBuilder {
             image: RgbImage::new(1, 1),
             columns: Vec::new(),
             turned: Vec::new(),
-            red: background.table(),
+            others: background.table(),
         }
     }
 
@@ -281,7 +281,7 @@ impl CropBuilder {
         };
         self.columns.clear();
         self.columns.extend((0..side_px).map(column));
-        let red = &self.red;
+        let others = &self.others;
         let outside = FLAT_BACKGROUND;
         let (fw, src) = (fw as usize, colour.as_raw());
         let rows = self.image.chunks_exact_mut(side_px as usize * 3);
@@ -290,7 +290,9 @@ impl CropBuilder {
             let row = (sy >= 0.0 && sy < f64::from(fh)).then_some(sy as usize);
             for (px, col) in out.chunks_exact_mut(3).zip(&self.columns) {
                 let p = match (row, *col) {
-                    (Some(y), Some(x)) => frame_pixel(red, src, instance_map, instance, y * fw + x),
+                    (Some(y), Some(x)) => {
+                        frame_pixel(others, src, instance_map, instance, y * fw + x)
+                    }
                     _ => outside,
                 };
                 px.copy_from_slice(&p);
@@ -324,7 +326,7 @@ impl CropBuilder {
         let half = window.side / 2.0;
         let (cx, cy) = (window.x0 + half, window.y0 + half);
         let sampler = turn.sampler();
-        let red = &self.red;
+        let others = &self.others;
         let outside = FLAT_BACKGROUND;
         let (fwu, src) = (fw as usize, colour.as_raw());
         // Each column's products once; a pixel is then two sums (the same values as
@@ -345,7 +347,7 @@ impl CropBuilder {
                     && (0.0..h).contains(&sy);
                 let p = if inside {
                     let k = sy as usize * fwu + sx as usize;
-                    frame_pixel(red, src, instance_map, instance, k)
+                    frame_pixel(others, src, instance_map, instance, k)
                 } else {
                     outside
                 };
@@ -357,10 +359,10 @@ impl CropBuilder {
 }
 
 /// Frame pixel `k` of `src` (RGB bytes) as a crop shows it: as it is on instance `instance`,
-/// through `red` ([`CropBackground::table`]) elsewhere.
+/// through `others` ([`CropBackground::table`]) elsewhere.
 #[inline]
 fn frame_pixel(
-    red: &[[u8; 256]; 3],
+    others: &[[u8; 256]; 3],
     src: &[u8],
     instance_map: &[u32],
     instance: u32,
@@ -371,9 +373,9 @@ fn frame_pixel(
         p
     } else {
         [
-            red[0][usize::from(p[0])],
-            red[1][usize::from(p[1])],
-            red[2][usize::from(p[2])],
+            others[0][usize::from(p[0])],
+            others[1][usize::from(p[1])],
+            others[2][usize::from(p[2])],
         ]
     }
 }

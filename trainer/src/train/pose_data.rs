@@ -34,6 +34,7 @@ use kreisel_models::classes::ClassList;
 use kreisel_models::onnx::{InputSpec, BACKGROUND_NAME};
 use kreisel_models::pose::{
     push_towards_red, CropBackground, MaskMoments, ModelPoints, PoseObject, Upright,
+    FLAT_BACKGROUND,
 };
 use kreisel_models::symmetry::Symmetry;
 use nalgebra::Point3;
@@ -717,7 +718,7 @@ pub fn read_sample_crop(
 /// [`CropBackground::Flat`]'s colour: a crop the synthesiser wrote, as the runtime's flat crops
 /// show it.
 pub fn flatten_outside(rgb: &mut image::RgbImage, mask: &image::GrayImage) {
-    let flat = image::Rgb(CropBackground::Flat.pixel([0; 3]));
+    let flat = image::Rgb(FLAT_BACKGROUND);
     for (p, m) in rgb.pixels_mut().zip(mask.pixels()) {
         if m[0] == 0 {
             *p = flat;
@@ -883,7 +884,6 @@ impl FeaturePlan {
 mod tests {
     use super::*;
     use image::{GrayImage, Luma, Rgb, RgbImage};
-    use kreisel_models::pose::FLAT_BACKGROUND;
     use kreisel_runtime::pose::{instance_upright, CropBuilder, CropWindow};
 
     /// The trainer turns its stored crops, the runtime turns while it samples the frame: with a
