@@ -285,7 +285,8 @@ struct PoseArgs {
     #[arg(long, value_enum, default_value = "multi")]
     variant: Variant,
     /// Start from the pose net in this nets folder (its classes must begin the dataset's):
-    /// its weights are retained, new blocks copied from the old ones.
+    /// its weights are retained, each new block copied from the old block that fits the new
+    /// object's samples best (or the old blocks' mean).
     #[arg(long)]
     from: Option<PathBuf>,
     /// With --from: share of the old classes' samples used per epoch.

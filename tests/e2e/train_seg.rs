@@ -169,10 +169,22 @@ fn train_seg_resumes_after_a_kill_and_writes_the_nets_folder() {
         "--batch",
         "8",
         "--only",
-        "scaling,orientations",
+        "scaling,orientations,retain",
     ]);
     let md = std::fs::read_to_string(exp.join("report.md")).unwrap();
     assert!(md.contains("table 7.5") && md.contains("unscaled"), "{md}");
+    // Adding brush to a net of spray_bottle: its block copied from the block that fits its
+    // samples best and from the old blocks' mean, each retained run beside one from scratch.
+    for row in [
+        "| multi retained + copied from ",
+        "| multi retained + mean of the old blocks |",
+        "| multi from scratch |",
+        "| single retained |",
+    ] {
+        assert!(md.contains(row), "{row}: {md}");
+    }
+    assert!(md.contains("mean loss per sample: "), "{md}");
+    assert!(image::open(exp.join("retain.png")).is_ok());
     // The set holds 4 in-plane samples per view: K = 24 and 36 would be the whole set again.
     assert!(
         md.contains("holds 4 in-plane samples per view, so K = 24, 36")

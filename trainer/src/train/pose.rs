@@ -145,7 +145,8 @@ pub struct PoseTrainConfig {
     /// Classes left out of training (evaluated only: thesis 7.1.6's unseen drill).
     pub unseen: Vec<String>,
     /// Start from the pose net in this folder: its head's weights are kept; a multi-block head
-    /// gets a block per new class, copied from the old blocks' mean.
+    /// gets a block per new class, copied from the old block that fits its samples best (or
+    /// the old blocks' mean: [`nearest_block`]).
     pub from: Option<PathBuf>,
     /// With `from`: share of the old classes' samples used in each epoch.
     pub old_share: f64,
@@ -370,6 +371,9 @@ pub struct PoseReport {
     pub feature_cache_reused: bool,
     /// Classes added to `from`'s net.
     pub new_classes: Vec<String>,
+    /// Where each new class's block was copied from (multi block, [`nearest_block`]).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub copied_blocks: Vec<BlockCopy>,
     /// The end-to-end fine-tuning, when there was one (its epochs are the curve's last).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fine_tune: Option<FineTuneFigures>,
@@ -1047,11 +1051,7 @@ fn batch_loss(
         .min_pair((dp.clone() * dp).sum_dim(1));
     let exy_sum = e_xy.sum();
     let eq_sum = e_q.sum();
-    let beta = config.beta as f32;
-    let (w_xy, w_q) = match config.loss {
-        LossForm::Weighted => (beta, 1.0 - beta),
-        LossForm::Inverse => (1.0 / beta, 1.0),
-    };
+    let (w_xy, w_q) = loss_weights(config);
     let loss = exy_sum.clone().mul_scalar(w_xy) + eq_sum.clone().mul_scalar(w_q);
     let lv = f64::from(loss.clone().into_scalar::<f32>());
     if !lv.is_finite() {
@@ -1066,6 +1066,137 @@ fn batch_loss(
         f64::from(exy_sum.into_scalar::<f32>()),
         f64::from(eq_sum.into_scalar::<f32>()),
     ))
+}
+
+/// The block a new class's block was copied from ([`nearest_block`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BlockCopy {
+    /// The new class.
+    pub class: String,
+    /// The class whose block it copied, or [`MEAN_BLOCK`].
+    pub from: String,
+    /// Each candidate's mean loss on the new class's training samples (the training's
+    /// weighted form, per sample), by the name [`BlockCopy::from`] would take.
+    pub losses: BTreeMap<String, f64>,
+    /// The samples it was measured on.
+    pub samples: usize,
+}
+
+/// [`BlockCopy::from`] of a block that kept the old blocks' mean.
+pub const MEAN_BLOCK: &str = "mean of the old blocks";
+
+/// At most this many of the new class's training samples choose its block's copy.
+pub const COPY_CHOICE_SAMPLES: usize = 512;
+
+/// Which candidate block to copy into class `class_id`'s block (multi block, never trained
+/// on it): the one that already predicts the class's training samples best (thesis 7.1.8 copied the block of the
+/// drill it had for a new drill; here the features say which object is alike): each block of
+/// `candidates` (0-based, the old classes' blocks, and the class's own block to keep it as it
+/// is: the old blocks' mean after [`PoseHead::grow_blocks`]) is scored by the training's loss on
+/// up to [`COPY_CHOICE_SAMPLES`] of the class's training samples, spread over them, and the
+/// lowest taken (`None`: keep the class's own block). `head` is the inference copy; errors
+/// name the feature cache.
+pub fn nearest_block(
+    head: &PoseHead,
+    prepared: &Prepared,
+    config: &PoseTrainConfig,
+    class_id: u8,
+    candidates: &[usize],
+    device: &Device,
+) -> Result<(Option<usize>, BlockCopy)> {
+    let set = &prepared.set;
+    let own = usize::from(class_id).wrapping_sub(1);
+    let nb = head.blocks();
+    if own >= nb || candidates.is_empty() || candidates.iter().any(|&b| b >= nb) {
+        return Err(TrainError::invalid(
+            "copy_block",
+            format!("class {class_id} from blocks {candidates:?} of {nb}"),
+        ));
+    }
+    let all: Vec<SampleRef> = set
+        .samples(Split::Train)
+        .into_iter()
+        .filter(|s| set.record(*s).class_id == class_id)
+        .collect();
+    let stride = all.len().div_ceil(COPY_CHOICE_SAMPLES).max(1);
+    let samples: Vec<SampleRef> = all.into_iter().step_by(stride).collect();
+    let name_of = |b: usize| {
+        if b == own {
+            MEAN_BLOCK.to_string()
+        } else {
+            set.classes
+                .get(b + 1)
+                .cloned()
+                .unwrap_or_else(|| format!("block {b}"))
+        }
+    };
+    if samples.is_empty() {
+        return Ok((
+            None,
+            BlockCopy {
+                class: set.classes[own + 1].clone(),
+                from: MEAN_BLOCK.to_string(),
+                losses: BTreeMap::new(),
+                samples: 0,
+            },
+        ));
+    }
+    let [c, h, w] = prepared.cache.manifest.dims;
+    let (w_xy, w_q) = loss_weights(config);
+    let s_px = prepared.input.width;
+    let batches: Vec<Vec<SampleRef>> = samples.chunks(64).map(|c| c.to_vec()).collect();
+    let mut sums = vec![0f64; candidates.len()];
+    let loader = prepared
+        .cache
+        .loader(batches.clone(), config.loader_threads, 2);
+    for (batch, x) in batches.iter().zip(loader) {
+        let t = Tensor::<4>::from_data(TensorData::new(x?, [batch.len(), c, h, w]), device);
+        let y = values(head.forward(t), "pose")?;
+        for (k, s) in batch.iter().enumerate() {
+            let r = set.record(*s);
+            let tg = target(
+                r,
+                config.xy,
+                s_px,
+                config.canonical,
+                set.upright(*s),
+                set.objects[own].point_m,
+            );
+            for (sum, &b) in sums.iter_mut().zip(candidates) {
+                let v = &y[(k * nb + b) * BLOCK..(k * nb + b + 1) * BLOCK];
+                let e_xy = (v[0] - tg[0]).powi(2) + (v[1] - tg[1]).powi(2);
+                let dm: f32 = (2..BLOCK).map(|i| (v[i] - tg[i]).powi(2)).sum();
+                let dp: f32 = (2..BLOCK).map(|i| (v[i] + tg[i]).powi(2)).sum();
+                *sum += f64::from(w_xy * e_xy + w_q * dm.min(dp));
+            }
+        }
+    }
+    let n = samples.len() as f64;
+    let losses: Vec<f64> = sums.iter().map(|s| s / n).collect();
+    let best = candidates
+        .iter()
+        .zip(&losses)
+        .filter(|(_, l)| l.is_finite())
+        .min_by(|a, b| a.1.total_cmp(b.1))
+        .map_or(own, |(&b, _)| b);
+    Ok((
+        (best != own).then_some(best),
+        BlockCopy {
+            class: set.classes[own + 1].clone(),
+            from: name_of(best),
+            losses: candidates.iter().map(|&b| name_of(b)).zip(losses).collect(),
+            samples: samples.len(),
+        },
+    ))
+}
+
+/// The weights of the loss's two sums (`e_xy`, `e_q`) as `config.loss` and `config.beta` say.
+fn loss_weights(config: &PoseTrainConfig) -> (f32, f32) {
+    let beta = config.beta as f32;
+    match config.loss {
+        LossForm::Weighted => (beta, 1.0 - beta),
+        LossForm::Inverse => (1.0 / beta, 1.0),
+    }
 }
 
 fn check_config(config: &PoseTrainConfig) -> Result<()> {
@@ -1295,6 +1426,25 @@ pub fn train_prepared_from(
         None => initial_head(config, &head_config, &set.classes, &device)?,
     };
     let first_new = set.classes.len() - new_classes.len();
+    // Each new block (grown as the old blocks' mean) takes the old block that fits it best.
+    let mut copied_blocks = Vec::new();
+    if config.blocks == PoseBlocks::Multi && !new_classes.is_empty() {
+        for id in first_new..set.classes.len() {
+            let candidates: Vec<usize> = (0..first_new - 1).chain([id - 1]).collect();
+            let (best, copy) = nearest_block(
+                &head.valid(),
+                prepared,
+                config,
+                id as u8,
+                &candidates,
+                &infer,
+            )?;
+            if let Some(b) = best {
+                head = head.copy_block(id - 1, &[b])?;
+            }
+            copied_blocks.push(copy);
+        }
+    }
     let unseen = |id: u8| config.unseen.contains(&set.classes[usize::from(id)]);
     let occlusion_ok =
         |s: &SampleRef| config.train_occlusion == Occlusion::All || set.record(*s).occlusion <= 0.0;
@@ -1672,6 +1822,7 @@ pub fn train_prepared_from(
         },
         feature_cache_reused: !prepared.cache.built,
         new_classes,
+        copied_blocks,
         fine_tune,
         parameters: valid.num_params(),
         export: PoseExportCheck {

@@ -574,6 +574,7 @@ pub fn run_experiments(
         let old: Vec<String> = names[..names.len() - 1].to_vec();
         let mut curves: Vec<(String, Points, Points)> = Vec::new();
         let mut rows = Vec::new();
+        let mut copied_from: Option<super::pose::BlockCopy> = None;
         for blocks in [PoseBlocks::Multi, PoseBlocks::Single] {
             let tag = if blocks == PoseBlocks::Multi {
                 "multi"
@@ -586,44 +587,72 @@ pub fn run_experiments(
                 ..base.clone()
             };
             let first = run(&format!("{tag}_without_{new}"), &initial, None)?;
-            let mut weights = out
+            let all = PoseTrainConfig {
+                blocks,
+                ..base.clone()
+            };
+            let without = out
                 .join("runs")
                 .join(format!("{tag}_without_{new}.safetensors"));
+            let mut variants = Vec::new();
             if blocks == PoseBlocks::Multi {
-                // Copy: the new object's (never trained) block takes the old blocks' mean.
+                // Copy: the new object's (never trained) block takes the old blocks' mean …
                 let device = burn::tensor::Device::flex();
                 let mut head = super::checkpoint::ids_from_paths(crate::nets::pose::PoseHead::new(
                     &first.report.net.head,
                     &device,
                 ));
-                super::checkpoint::load_weights(&mut head, &weights)?;
-                let head =
-                    head.copy_block(names.len() - 1, &(0..names.len() - 1).collect::<Vec<_>>())?;
-                weights = out
+                super::checkpoint::load_weights(&mut head, &without)?;
+                let n_old = names.len() - 1;
+                let mean = head.copy_block(n_old, &(0..n_old).collect::<Vec<_>>())?;
+                // … or the old block that fits the new object's samples best, if one beats the
+                // mean (`nearest_block`: the thesis copied its other drill's block), as
+                // `kreisel train pose --from` does.
+                let candidates: Vec<usize> = (0..=n_old).collect();
+                let (best, copy) = super::pose::nearest_block(
+                    &mean,
+                    &prepared,
+                    &all,
+                    names.len() as u8,
+                    &candidates,
+                    &device,
+                )?;
+                progress.note(&format!(
+                    "{new}'s block copied from {} (losses {:?})",
+                    copy.from, copy.losses
+                ));
+                let mean_path = out
                     .join("runs")
-                    .join(format!("{tag}_copied_{new}.safetensors"));
-                save_weights(&head, &weights)?;
-            }
-            let all = PoseTrainConfig {
-                blocks,
-                ..base.clone()
-            };
-            let retained = run(&format!("{tag}_retained_{new}"), &all, Some(&weights))?;
-            let mut variants = vec![(
-                format!(
-                    "{tag} retained{}",
-                    if blocks == PoseBlocks::Multi {
-                        " + copied"
-                    } else {
-                        ""
-                    }
-                ),
-                retained,
-            )];
-            if blocks == PoseBlocks::Multi {
+                    .join(format!("{tag}_mean_{new}.safetensors"));
+                save_weights(&mean, &mean_path)?;
+                if let Some(b) = best {
+                    let nearest = mean.copy_block(n_old, &[b])?;
+                    let path = out
+                        .join("runs")
+                        .join(format!("{tag}_copied_{new}.safetensors"));
+                    save_weights(&nearest, &path)?;
+                    variants.push((
+                        format!("multi retained + copied from {}", copy.from),
+                        run(&format!("{tag}_retained_{new}"), &all, Some(&path))?,
+                    ));
+                }
+                copied_from = Some(copy);
+                variants.push((
+                    "multi retained + mean of the old blocks".to_string(),
+                    run(
+                        &format!("{tag}_retained_mean_{new}"),
+                        &all,
+                        Some(&mean_path),
+                    )?,
+                ));
                 variants.push((
                     "multi from scratch".to_string(),
                     run("multi_occluded", &all, None)?,
+                ));
+            } else {
+                variants.push((
+                    "single retained".to_string(),
+                    run(&format!("{tag}_retained_{new}"), &all, Some(&without))?,
                 ));
             }
             for (label, r) in variants {
@@ -649,12 +678,6 @@ pub fn run_experiments(
                             .map(|v| (p.epoch, v))
                     })
                     .collect();
-                let to = |limit: f64| {
-                    px.iter()
-                        .zip(&deg)
-                        .find(|(p, d)| p.1 <= limit && d.1 <= limit)
-                        .map(|(p, _)| p.0)
-                };
                 let (_, old_fig) = per_class(
                     &r.errors
                         .iter()
@@ -670,14 +693,40 @@ pub fn run_experiments(
                     f(deg.first().map(|p| p.1)),
                     f(px.last().map(|p| p.1)),
                     f(deg.last().map(|p| p.1)),
-                    f(to(10.0)),
                     f(old_fig.median_px),
                     f(old_fig.median_deg),
                 ]);
                 curves.push((label, px, deg));
             }
         }
-        let _ = writeln!(md, "## Adding an object: retained / copied weights against scratch (figures 7.22–7.26)\n\nFirst trained without `{new}` ({} other classes), then on all classes for {} epochs: retaining the weights (multi block: the new block copied from the old blocks' mean) against a multi-block net from scratch. Errors of `{new}`; curves: `retain.png`. The thesis: retained weights reach the accuracy in fewer epochs.\n", old.len(), config.epochs);
+        // "Fewer epochs" (the thesis): the first epoch each run is at least as good as the run
+        // from scratch at its end, in pixels and in degrees.
+        let scratch_end = curves
+            .iter()
+            .find(|(l, _, _)| l == "multi from scratch")
+            .and_then(|(_, px, deg)| Some((px.last()?.1, deg.last()?.1)));
+        for (row, (_, px, deg)) in rows.iter_mut().zip(&curves) {
+            let at = scratch_end.and_then(|(end_px, end_deg)| {
+                px.iter()
+                    .zip(deg)
+                    .find(|(p, d)| p.1 <= end_px && d.1 <= end_deg)
+                    .map(|(p, _)| p.0)
+            });
+            row.insert(5, f(at));
+        }
+        let copied = match &copied_from {
+            Some(c) => format!(
+                "multi block: the new block copied from the old blocks' mean, and from the candidate whose outputs fit `{new}`'s training samples best, **{}** (mean loss per sample: {})",
+                c.from,
+                c.losses
+                    .iter()
+                    .map(|(k, v)| format!("{k} {v:.4}"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+            None => "multi block: the new block copied from the old blocks' mean".to_string(),
+        };
+        let _ = writeln!(md, "## Adding an object: retained / copied weights against scratch (figures 7.22–7.26)\n\nFirst trained without `{new}` ({} other classes), then on all classes for {} epochs: retaining the weights ({copied}) against a multi-block net from scratch. Errors of `{new}`; curves: `retain.png`. The thesis (which copied the block of the drill it had to a new drill): retained weights reach the accuracy in fewer epochs.\n", old.len(), config.epochs);
         table(
             &mut md,
             &[
@@ -686,7 +735,7 @@ pub fn run_experiments(
                 "new deg at start",
                 "new px at end",
                 "new deg at end",
-                "epochs to ≤ 10 px and ≤ 10°",
+                "epochs to the scratch run's end (px and °)",
                 "all classes px at end",
                 "all classes deg at end",
             ],

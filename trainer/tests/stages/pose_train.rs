@@ -12,7 +12,7 @@ use kreisel_models::onnx::{NetKind, NetMetadata, POSE_OUTPUT_NAME};
 use kreisel_models::pose::PoseBlocks;
 use kreisel_trainer::nets::parity::{metadata_props, run_tract};
 use kreisel_trainer::synth::run::{run_synth, Quiet, SynthConfig};
-use kreisel_trainer::train::pose::{train_pose, PoseReport, PoseTrainConfig};
+use kreisel_trainer::train::pose::{train_pose, PoseReport, PoseTrainConfig, MEAN_BLOCK};
 use kreisel_trainer::train::seg::{train_seg, SegTrainConfig};
 use std::path::{Path, PathBuf};
 
@@ -268,6 +268,24 @@ fn pose_training_learns_exports_and_grows() {
     let g = train_pose(&three, &seg3, &tmp.path().join("grown"), &grow, &Quiet).expect("grow");
     assert_eq!(g.new_classes, ["paper_roll"]);
     assert_eq!(g.net.head.blocks, 3);
+    // Its block starts from whichever candidate fits its samples best: an old class's block
+    // or the old blocks' mean, each scored on the new class's training samples.
+    let [copy] = &g.copied_blocks[..] else {
+        panic!("one copied block: {:?}", g.copied_blocks);
+    };
+    assert_eq!(copy.class, "paper_roll");
+    assert!(copy.samples > 0);
+    assert_eq!(
+        copy.losses.keys().map(String::as_str).collect::<Vec<_>>(),
+        ["brush", MEAN_BLOCK, "spray_bottle"]
+    );
+    assert!(copy.losses.values().all(|l| l.is_finite() && *l > 0.0));
+    let lowest = copy
+        .losses
+        .iter()
+        .min_by(|a, b| a.1.total_cmp(b.1))
+        .map(|(k, _)| k.clone());
+    assert_eq!(Some(&copy.from), lowest.as_ref(), "{copy:?}");
     // Classes of --from that do not begin the dataset's are refused.
     let mut wrong = small(1);
     wrong.from = Some(tmp.path().join("grown"));
