@@ -6,6 +6,16 @@
 //! frame pixel agree, and, on class boundaries only, from the argmax of the bilinearly
 //! interpolated logits (half-pixel centres, as the trainer's `Resize`) of the classes those
 //! four pixels hold: the full-resolution argmax at a fraction of its cost.
+//!
+//! With the frame's colour ([`Upsampler::run_guided`], what the pipeline uses) the boundaries
+//! follow the image instead: a joint bilateral upsampling (Kopf et al. 2007) of the logits,
+//! each frame pixel's logits the mean of the [`GUIDE_TAPS`]² net pixels around it weighted by
+//! their distance ([`GUIDE_SIGMA_NET_PX`]) and by how far the frame pixel's colour lies from
+//! each net pixel's mean colour ([`GUIDE_SIGMA_RGB`]). A net pixel covers 8 × 8 frame pixels of
+//! a 640 × 480 frame through a 320 × 240 net; where an object's edge crosses it, the colour says
+//! on which side a frame pixel lies. Only pixels whose taps hold more than one class are
+//! computed: where every tap's argmax is one class, so is that of any weighted mean of their
+//! logits.
 
 /// Class per pixel of `logits` (`classes × pixels`, channel-major as the net writes them);
 /// with `allowed`, only the classes marked there compete (class 0 always does). `best` is
@@ -89,13 +99,37 @@ pub fn softmax(
     }
 }
 
+/// Net pixels per axis that [`Upsampler::run_guided`] mixes for a frame pixel: the two around
+/// it, the bilinear resize's support. Measured (BENCHMARKS.md "Runtime", labels guided by the
+/// colour; a demo's onboarded nets, 20 bin scenes of six objects) on the net's labels: mIoU
+/// 0.806 bilinear, 0.834 with 2 × 2 taps, 0.847 with 4 × 4, 0.851 with 6 × 6 (a Python probe);
+/// in the runtime 2 × 2 costs about 1.3 ms more per 640 × 480 frame than the bilinear
+/// boundaries and 4 × 4 about 15 ms, beyond the frame's budget.
+pub const GUIDE_TAPS: usize = 2;
+
+/// Spatial spread of [`Upsampler::run_guided`]'s weights, in net pixels (the probe: 0.5 and
+/// 1.0 alike with two taps).
+pub const GUIDE_SIGMA_NET_PX: f32 = 1.0;
+
+/// Colour spread of [`Upsampler::run_guided`]'s weights: the Euclidean distance in 8-bit RGB
+/// at which a tap's weight falls to `e^-1/2` (the probe, two taps: 8 → 0.830, 12 → 0.834,
+/// 20 → 0.836; spatial weights alone, no colour, lose instead of gain).
+pub const GUIDE_SIGMA_RGB: f32 = 15.0;
+
+/// Squared colour distances per step of [`Upsampler`]'s range-weight table, which ends where
+/// the weight is below `e^-12`.
+const RANGE_STEP: f32 = 4.0;
+
 /// One axis of the upsampling: for each frame coordinate the two net coordinates around it
-/// and the weight of the second.
+/// and the weight of the second; and the [`GUIDE_TAPS`] net coordinates of the guided
+/// upsampling (clamped to the net) with their spatial weights.
 #[derive(Debug, Clone)]
 struct Axis {
     lo: Vec<u32>,
     hi: Vec<u32>,
     t: Vec<f32>,
+    taps: Vec<[u32; GUIDE_TAPS]>,
+    spatial: Vec<[f32; GUIDE_TAPS]>,
 }
 
 impl Axis {
@@ -106,13 +140,29 @@ impl Axis {
             lo: Vec::with_capacity(frame as usize),
             hi: Vec::with_capacity(frame as usize),
             t: Vec::with_capacity(frame as usize),
+            taps: Vec::with_capacity(frame as usize),
+            spatial: Vec::with_capacity(frame as usize),
         };
+        let spread = 2.0 * GUIDE_SIGMA_NET_PX * GUIDE_SIGMA_NET_PX;
         for i in 0..frame {
-            let u = ((i as f32 + 0.5) * scale - 0.5).clamp(0.0, last);
+            let free = (i as f32 + 0.5) * scale - 0.5;
+            let u = free.clamp(0.0, last);
             let lo = u.floor();
             axis.lo.push(lo as u32);
             axis.hi.push((lo as u32 + 1).min(net.saturating_sub(1)));
             axis.t.push(u - lo);
+            // Taps floor(free) − 1 … floor(free) + 2, weighed by their distance from the
+            // pixel's centre and clamped into the net (a border tap repeats).
+            let base = free.floor();
+            let mut taps = [0u32; GUIDE_TAPS];
+            let mut spatial = [0f32; GUIDE_TAPS];
+            for (k, (t, w)) in taps.iter_mut().zip(&mut spatial).enumerate() {
+                let j = base + k as f32 - (GUIDE_TAPS / 2 - 1) as f32;
+                *t = j.clamp(0.0, last) as u32;
+                *w = (-(free - j) * (free - j) / spread).exp();
+            }
+            axis.taps.push(taps);
+            axis.spatial.push(spatial);
         }
         axis
     }
@@ -137,6 +187,8 @@ pub struct Upsampler {
     frame: (u32, u32),
     x: Axis,
     y: Axis,
+    /// The colour weight `exp(−d² / 2σ²)` per [`RANGE_STEP`] of squared distance `d²`.
+    range: Vec<f32>,
 }
 
 impl Upsampler {
@@ -149,6 +201,7 @@ impl Upsampler {
             frame,
             x: Axis::new(net.0, frame.0),
             y: Axis::new(net.1, frame.1),
+            range: range_table(),
         }
     }
 
@@ -182,6 +235,124 @@ impl Upsampler {
                     .join()
                     .unwrap_or_else(|e| std::panic::resume_unwind(e))
         })
+    }
+
+    /// [`Upsampler::run`] with the class boundaries guided by `colour`, the frame's RGB bytes
+    /// (`frame width × height × 3`): the joint bilateral upsampling of the module docs. A
+    /// colour of another size labels as [`Upsampler::run`] does. Returns how many pixels were
+    /// decided from the logits (their taps holding more than one class).
+    pub fn run_guided(
+        &self,
+        logits: &[f32],
+        net_labels: &[u8],
+        colour: &[u8],
+        out: &mut [u8],
+    ) -> usize {
+        let (nw, nh) = (self.net.0 as usize, self.net.1 as usize);
+        let (fw, fh) = (self.frame.0 as usize, self.frame.1 as usize);
+        let plane = nw * nh;
+        if colour.len() != fw * fh * 3 {
+            return self.run(logits, net_labels, out);
+        }
+        if net_labels.len() != plane || out.len() != fw * fh || logits.len() < plane {
+            return 0;
+        }
+        let classes = logits.len() / plane;
+        let guide = Guide::new(self, net_labels, colour);
+        let job = GuidedJob {
+            logits,
+            net_labels,
+            classes,
+            guide: &guide,
+            colour,
+        };
+        if fw * fh < PARALLEL_PIXELS || fh < 2 {
+            return self.guided_band(&job, 0, out);
+        }
+        // Two bands of frame rows, one per thread.
+        let (top, bottom) = out.split_at_mut(fh / 2 * fw);
+        std::thread::scope(|scope| {
+            let lower = scope.spawn(|| self.guided_band(&job, fh / 2, bottom));
+            let upper = self.guided_band(&job, 0, top);
+            upper
+                + lower
+                    .join()
+                    .unwrap_or_else(|e| std::panic::resume_unwind(e))
+        })
+    }
+
+    /// Frame rows `first..` (as many as `out` holds) of [`Upsampler::run_guided`]; returns
+    /// the pixels decided from the logits among them.
+    fn guided_band(&self, job: &GuidedJob, first: usize, out: &mut [u8]) -> usize {
+        let nw = self.net.0 as usize;
+        let fw = self.frame.0 as usize;
+        let plane = nw * self.net.1 as usize;
+        let mut decided = 0;
+        let mut held: Vec<u8> = Vec::with_capacity(GUIDE_TAPS * GUIDE_TAPS);
+        let mut cells = [0usize; GUIDE_TAPS * GUIDE_TAPS];
+        let mut weights = [0f32; GUIDE_TAPS * GUIDE_TAPS];
+        for (i, row) in out.chunks_exact_mut(fw).enumerate() {
+            let fy = first + i;
+            let (ty, wy) = (&self.y.taps[fy], &self.y.spatial[fy]);
+            for (fx, o) in row.iter_mut().enumerate() {
+                let (tx, wx) = (&self.x.taps[fx], &self.x.spatial[fx]);
+                let window = job.guide.window[ty[0] as usize * nw + tx[0] as usize];
+                if let Some(c) = window {
+                    *o = c;
+                    continue;
+                }
+                decided += 1;
+                let k = 3 * (fy * fw + fx);
+                let p = [job.colour[k], job.colour[k + 1], job.colour[k + 2]].map(f32::from);
+                let mut total = 0.0;
+                held.clear();
+                for (a, (&r, &sy)) in ty.iter().zip(wy).enumerate() {
+                    for (b, (&c, &sx)) in tx.iter().zip(wx).enumerate() {
+                        let q = r as usize * nw + c as usize;
+                        let m = job.guide.mean[q];
+                        let d2 =
+                            (p[0] - m[0]).powi(2) + (p[1] - m[1]).powi(2) + (p[2] - m[2]).powi(2);
+                        let wr = self
+                            .range
+                            .get((d2 / RANGE_STEP) as usize)
+                            .copied()
+                            .unwrap_or(0.0);
+                        let t = a * GUIDE_TAPS + b;
+                        cells[t] = q;
+                        weights[t] = sy * sx * wr;
+                        total += weights[t];
+                        let l = job.net_labels[q];
+                        if usize::from(l) < job.classes && !held.contains(&l) {
+                            held.push(l);
+                        }
+                    }
+                }
+                // A colour unlike every tap's: the distances alone decide.
+                if total < 1e-6 {
+                    for (a, &sy) in wy.iter().enumerate() {
+                        for (b, &sx) in wx.iter().enumerate() {
+                            weights[a * GUIDE_TAPS + b] = sy * sx;
+                        }
+                    }
+                }
+                let (mut best_c, mut best_v) =
+                    (held.first().copied().unwrap_or(0), f32::NEG_INFINITY);
+                for &c in &held {
+                    let base = usize::from(c) * plane;
+                    let v: f32 = cells
+                        .iter()
+                        .zip(&weights)
+                        .map(|(&q, &w)| w * job.logits[base + q])
+                        .sum();
+                    if v > best_v {
+                        best_v = v;
+                        best_c = c;
+                    }
+                }
+                *o = best_c;
+            }
+        }
+        decided
     }
 
     /// `class`'s probability (`probs` of [`softmax`] at the net's size) at the net pixel
@@ -291,6 +462,74 @@ impl Upsampler {
         }
         boundary
     }
+}
+
+/// [`Upsampler::run_guided`]'s inputs, shared by its two bands.
+struct GuidedJob<'a> {
+    logits: &'a [f32],
+    net_labels: &'a [u8],
+    classes: usize,
+    guide: &'a Guide,
+    colour: &'a [u8],
+}
+
+/// What [`Upsampler::run_guided`] reads per net pixel of one frame.
+struct Guide {
+    /// The mean colour of the frame pixels whose nearest net pixel it is, over every other
+    /// row and column (8-bit RGB).
+    mean: Vec<[f32; 3]>,
+    /// For the [`GUIDE_TAPS`] × [`GUIDE_TAPS`] window of net pixels whose first row and column
+    /// it is (cut at the net's edge): its one class, or `None` when it holds several. A frame
+    /// pixel's taps lie within the window of its first tap (they equal it but at the net's
+    /// top and left edges, where they are fewer).
+    window: Vec<Option<u8>>,
+}
+
+impl Guide {
+    fn new(up: &Upsampler, net_labels: &[u8], colour: &[u8]) -> Self {
+        let (nw, nh) = (up.net.0 as usize, up.net.1 as usize);
+        let fw = up.frame.0 as usize;
+        // Every other frame pixel in each direction (16 of an 8 × 8 block) gives the mean.
+        let columns: Vec<usize> = (0..fw).step_by(2).map(|fx| up.x.nearest(fx)).collect();
+        let mut sums = vec![([0f32; 3], 0u32); nw * nh];
+        for (fy, row) in colour.chunks_exact(3 * fw).enumerate().step_by(2) {
+            let net_row = up.y.nearest(fy) * nw;
+            for (&nx, px) in columns.iter().zip(row.chunks_exact(6)) {
+                let s = &mut sums[net_row + nx];
+                for (a, &v) in s.0.iter_mut().zip(px) {
+                    *a += f32::from(v);
+                }
+                s.1 += 1;
+            }
+        }
+        let mean = sums
+            .iter()
+            .map(|(s, n)| s.map(|v| v / (*n).max(1) as f32))
+            .collect();
+        let mut window = vec![None; nw * nh];
+        for r in 0..nh {
+            for c in 0..nw {
+                let first = net_labels[r * nw + c];
+                let one = (r..(r + GUIDE_TAPS).min(nh)).all(|y| {
+                    net_labels[y * nw + c..(c + GUIDE_TAPS).min(nw) + y * nw]
+                        .iter()
+                        .all(|&l| l == first)
+                });
+                window[r * nw + c] = one.then_some(first);
+            }
+        }
+        Guide { mean, window }
+    }
+}
+
+/// [`Upsampler`]'s colour weights: `exp(−d² / 2σ²)` at `d² = i ·` [`RANGE_STEP`], σ
+/// [`GUIDE_SIGMA_RGB`], up to where they fall below `e^-12`.
+fn range_table() -> Vec<f32> {
+    let spread = 2.0 * GUIDE_SIGMA_RGB * GUIDE_SIGMA_RGB;
+    let len = (12.0 * spread / RANGE_STEP).ceil() as usize;
+    (0..len)
+        .map(|i| (-(i as f32 * RANGE_STEP) / spread).exp())
+        .collect()
 }
 
 #[cfg(test)]
@@ -403,6 +642,93 @@ mod tests {
                 let ramp = 3.3 - u + 0.3 * v;
                 let want = u8::from(ramp < 0.0);
                 assert_eq!(out[fy * fw + fx], want, "pixel ({fx}, {fy}) ramp {ramp}");
+            }
+        }
+    }
+
+    #[test]
+    fn guided_boundaries_follow_the_colour_edge_within_a_net_pixel() {
+        // Net 8 × 6, frame 64 × 48 (8 frame pixels per net pixel). Class 1 (an object) on the
+        // left three net columns, the background on the rest: the logits alone cross at
+        // x = 24, between net columns 2 and 3. The frame is dark up to x = 21 and bright
+        // from x = 22, inside net column 2 (frame x 16 … 23).
+        let (nw, nh, fw, fh) = (8usize, 6usize, 64usize, 48usize);
+        let mut logits = vec![0f32; 2 * nw * nh];
+        for y in 0..nh {
+            for x in 0..nw {
+                logits[nw * nh + y * nw + x] = if x <= 2 { 1.0 } else { -1.0 };
+            }
+        }
+        let (mut net, mut best) = (vec![0u8; nw * nh], vec![0f32; nw * nh]);
+        argmax(&logits, 2, None, &mut net, &mut best);
+        let colour: Vec<u8> = (0..fw * fh)
+            .flat_map(|i| {
+                if i % fw < 22 {
+                    [20, 15, 10]
+                } else {
+                    [120, 110, 100]
+                }
+            })
+            .collect();
+        let up = Upsampler::new((nw as u32, nh as u32), (fw as u32, fh as u32));
+        let mut guided = vec![9u8; fw * fh];
+        let decided = up.run_guided(&logits, &net, &colour, &mut guided);
+        assert!(decided > 0, "no pixel decided from the logits");
+        for (i, &l) in guided.iter().enumerate() {
+            assert_eq!(l, u8::from(i % fw < 22), "pixel ({}, {})", i % fw, i / fw);
+        }
+        // The logits alone put the edge elsewhere.
+        let mut plain = vec![0u8; fw * fh];
+        up.run(&logits, &net, &mut plain);
+        assert_ne!(plain, guided);
+        // A colour of another size: the plain labels.
+        let mut fallback = vec![0u8; fw * fh];
+        up.run_guided(&logits, &net, &colour[3..], &mut fallback);
+        assert_eq!(fallback, plain);
+    }
+
+    #[test]
+    fn guided_labels_are_the_same_on_two_bands_and_keep_agreeing_pixels() {
+        let (nw, nh, fw, fh) = (40usize, 30usize, 320usize, 240usize);
+        let logits: Vec<f32> = (0..3 * nw * nh)
+            .map(|i| {
+                let (c, p) = (i / (nw * nh), i % (nw * nh));
+                let (x, y) = ((p % nw) as f32, (p / nw) as f32);
+                (x * 0.4 + c as f32 * 2.1).sin() + (y * 0.3 - c as f32).cos()
+            })
+            .collect();
+        let (mut net, mut best) = (vec![0u8; nw * nh], vec![0f32; nw * nh]);
+        argmax(&logits, 3, None, &mut net, &mut best);
+        let colour: Vec<u8> = (0..fw * fh * 3).map(|i| (i * 7 % 251) as u8).collect();
+        let up = Upsampler::new((nw as u32, nh as u32), (fw as u32, fh as u32));
+        let mut two = vec![0u8; fw * fh];
+        let d2 = up.run_guided(&logits, &net, &colour, &mut two);
+        let guide = Guide::new(&up, &net, &colour);
+        let job = GuidedJob {
+            logits: &logits,
+            net_labels: &net,
+            classes: 3,
+            guide: &guide,
+            colour: &colour,
+        };
+        let mut one = vec![0u8; fw * fh];
+        let d1 = up.guided_band(&job, 0, &mut one);
+        assert_eq!((d1, &one), (d2, &two));
+        assert!(d2 > 1000, "{d2} pixels decided");
+        // Where the four net pixels around a frame pixel agree, it keeps their class; elsewhere
+        // it takes one of theirs.
+        let mut plain = vec![0u8; fw * fh];
+        up.run(&logits, &net, &mut plain);
+        for fy in 0..fh {
+            for fx in 0..fw {
+                let cells = [up.y.lo[fy], up.y.hi[fy]]
+                    .map(|y| [up.x.lo[fx], up.x.hi[fx]].map(|x| net[y as usize * nw + x as usize]));
+                let held: Vec<u8> = cells.iter().flatten().copied().collect();
+                let got = two[fy * fw + fx];
+                assert!(held.contains(&got), "({fx}, {fy}): {got} not in {held:?}");
+                if held.iter().all(|&l| l == held[0]) {
+                    assert_eq!(got, held[0]);
+                }
             }
         }
     }

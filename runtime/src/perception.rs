@@ -587,9 +587,12 @@ impl Perception {
             seg_ms = ms(t);
             argmax(logits, classes, allowed, net_labels, best);
             softmax(logits, classes, allowed, probs, softmax_scratch);
-            buffers
-                .upsampler
-                .run(logits, net_labels, &mut buffers.labels)
+            buffers.upsampler.run_guided(
+                logits,
+                net_labels,
+                frame.colour.as_raw(),
+                &mut buffers.labels,
+            )
         })?;
         times.segmentation_ms = seg_ms;
         times.labels_ms = ms(t) - seg_ms;
