@@ -7,7 +7,7 @@
 //! interpolated logits (half-pixel centres, as the trainer's `Resize`) of the classes those
 //! four pixels hold: the full-resolution argmax at a fraction of its cost.
 //!
-//! With the frame's colour ([`Upsampler::run_guided`], what the pipeline uses) the boundaries
+//! With the frame's colour ([`Upsampler::run_guided`], the pipeline's `colour_guided_labels`) the boundaries
 //! follow the image instead: a joint bilateral upsampling (Kopf et al. 2007) of the logits,
 //! each frame pixel's logits the mean of the [`GUIDE_TAPS`]² net pixels around it weighted by
 //! their distance ([`GUIDE_SIGMA_NET_PX`]) and by how far the frame pixel's colour lies from

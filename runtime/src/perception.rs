@@ -1,5 +1,7 @@
 //! The pipeline of one RGB-D frame (thesis figure 6.1): resize + normalise → segmentation
-//! logits (tract) → argmax, uninformed or informed → labels at the frame's size → connected
+//! logits (tract) → argmax, uninformed or informed → labels at the frame's size (their class
+//! boundaries guided by the frame's colour where [`RunOptions::colour_guided_labels`] asks) →
+//! connected
 //! components per class, cut at depth edges, into instances ([`crate::instances`]: a heap of
 //! one class is one component of the label map) → observed depth over each → the pose stage.
 //!
@@ -61,6 +63,12 @@ pub struct RunOptions {
     /// edges ([`crate::snap`], with the depth jump above; default
     /// [`crate::snap::DEFAULT_EDGE_BAND_PX`], 0: the net's labels as they are).
     pub edge_band_px: Option<u32>,
+    /// Class boundaries guided by the frame's colour
+    /// ([`crate::labels::Upsampler::run_guided`]); off: the bilinear logits'. On the nets
+    /// measured (BENCHMARKS.md "Runtime") the net's labels gain 0.03 mIoU and the pipeline's
+    /// 0.005–0.018, but thin and dark parts come apart into more instances (mAP 0.02–0.04
+    /// lower), so it is off by default.
+    pub colour_guided_labels: bool,
     /// Class ids to pose (`None`: every class the pose net knows).
     pub pose_classes: Option<Vec<u8>>,
     /// Pose at most this many instances, the largest first (`None`: all).
@@ -99,6 +107,10 @@ pub struct InstanceFlags {
     /// edges (default 20; 0: the net's labels as they are; off with `--no-depth-cut`).
     #[arg(long)]
     pub edge_band_px: Option<u32>,
+    /// Class boundaries follow the frame's colour (a joint bilateral upsampling of the logits):
+    /// better masks, but thin and dark parts split into more instances.
+    #[arg(long)]
+    pub colour_guided_labels: bool,
 }
 
 impl InstanceFlags {
@@ -587,12 +599,18 @@ impl Perception {
             seg_ms = ms(t);
             argmax(logits, classes, allowed, net_labels, best);
             softmax(logits, classes, allowed, probs, softmax_scratch);
-            buffers.upsampler.run_guided(
-                logits,
-                net_labels,
-                frame.colour.as_raw(),
-                &mut buffers.labels,
-            )
+            if options.colour_guided_labels {
+                buffers.upsampler.run_guided(
+                    logits,
+                    net_labels,
+                    frame.colour.as_raw(),
+                    &mut buffers.labels,
+                )
+            } else {
+                buffers
+                    .upsampler
+                    .run(logits, net_labels, &mut buffers.labels)
+            }
         })?;
         times.segmentation_ms = seg_ms;
         times.labels_ms = ms(t) - seg_ms;
