@@ -536,6 +536,36 @@ fn range_table() -> Vec<f32> {
 mod tests {
     use super::*;
 
+    /// Three classes' logits as waves of different phase over a `nw × nh` net: many
+    /// boundaries.
+    fn waves(nw: usize, nh: usize) -> Vec<f32> {
+        (0..3 * nw * nh)
+            .map(|i| {
+                let (c, p) = (i / (nw * nh), i % (nw * nh));
+                let (x, y) = ((p % nw) as f32, (p / nw) as f32);
+                (x * 0.4 + c as f32 * 2.1).sin() + (y * 0.3 - c as f32).cos()
+            })
+            .collect()
+    }
+
+    /// Two classes' logits over a `nw × nh` net, `at(x, y)` giving both at a net pixel.
+    fn two_classes(nw: usize, nh: usize, at: impl Fn(usize, usize) -> (f32, f32)) -> Vec<f32> {
+        let mut logits = vec![0f32; 2 * nw * nh];
+        for y in 0..nh {
+            for x in 0..nw {
+                (logits[y * nw + x], logits[nw * nh + y * nw + x]) = at(x, y);
+            }
+        }
+        logits
+    }
+
+    /// The uninformed argmax of `logits` over `pixels` net pixels.
+    fn net_labels(logits: &[f32], classes: usize, pixels: usize) -> Vec<u8> {
+        let (mut net, mut best) = (vec![0u8; pixels], vec![0f32; pixels]);
+        argmax(logits, classes, None, &mut net, &mut best);
+        net
+    }
+
     #[test]
     fn softmax_sums_to_one_over_the_classes_that_compete() {
         // 3 classes × 2 pixels; the second pixel has a NaN for class 1.
@@ -599,15 +629,8 @@ mod tests {
         let (nw, nh, fw, fh) = (40usize, 30usize, 320usize, 240usize);
         assert!(fw * fh >= PARALLEL_PIXELS);
         // Three classes whose logits are waves of different phase: many boundaries.
-        let logits: Vec<f32> = (0..3 * nw * nh)
-            .map(|i| {
-                let (c, p) = (i / (nw * nh), i % (nw * nh));
-                let (x, y) = ((p % nw) as f32, (p / nw) as f32);
-                (x * 0.4 + c as f32 * 2.1).sin() + (y * 0.3 - c as f32).cos()
-            })
-            .collect();
-        let (mut net, mut best) = (vec![0u8; nw * nh], vec![0f32; nw * nh]);
-        argmax(&logits, 3, None, &mut net, &mut best);
+        let logits = waves(nw, nh);
+        let net = net_labels(&logits, 3, nw * nh);
         let up = Upsampler::new((nw as u32, nh as u32), (fw as u32, fh as u32));
         let mut two = vec![0u8; fw * fh];
         let b2 = up.run(&logits, &net, &mut two);
@@ -621,15 +644,8 @@ mod tests {
     fn upsampling_matches_full_resolution_argmax_of_interpolated_logits() {
         // Two classes whose logits are smooth ramps: the boundary lies between net pixels.
         let (nw, nh, fw, fh) = (8usize, 6usize, 16usize, 12usize);
-        let mut logits = vec![0f32; 2 * nw * nh];
-        for y in 0..nh {
-            for x in 0..nw {
-                logits[y * nw + x] = 3.3 - x as f32 + 0.3 * y as f32;
-                logits[nw * nh + y * nw + x] = 0.0;
-            }
-        }
-        let (mut net, mut best) = (vec![0u8; nw * nh], vec![0f32; nw * nh]);
-        argmax(&logits, 2, None, &mut net, &mut best);
+        let logits = two_classes(nw, nh, |x, y| (3.3 - x as f32 + 0.3 * y as f32, 0.0));
+        let net = net_labels(&logits, 2, nw * nh);
         let up = Upsampler::new((nw as u32, nh as u32), (fw as u32, fh as u32));
         let mut out = vec![0u8; fw * fh];
         let boundary = up.run(&logits, &net, &mut out);
@@ -653,14 +669,8 @@ mod tests {
         // x = 24, between net columns 2 and 3. The frame is dark up to x = 21 and bright
         // from x = 22, inside net column 2 (frame x 16 … 23).
         let (nw, nh, fw, fh) = (8usize, 6usize, 64usize, 48usize);
-        let mut logits = vec![0f32; 2 * nw * nh];
-        for y in 0..nh {
-            for x in 0..nw {
-                logits[nw * nh + y * nw + x] = if x <= 2 { 1.0 } else { -1.0 };
-            }
-        }
-        let (mut net, mut best) = (vec![0u8; nw * nh], vec![0f32; nw * nh]);
-        argmax(&logits, 2, None, &mut net, &mut best);
+        let logits = two_classes(nw, nh, |x, _| (0.0, if x <= 2 { 1.0 } else { -1.0 }));
+        let net = net_labels(&logits, 2, nw * nh);
         let colour: Vec<u8> = (0..fw * fh)
             .flat_map(|i| {
                 if i % fw < 22 {
@@ -690,15 +700,8 @@ mod tests {
     #[test]
     fn guided_labels_are_the_same_on_two_bands_and_keep_agreeing_pixels() {
         let (nw, nh, fw, fh) = (40usize, 30usize, 320usize, 240usize);
-        let logits: Vec<f32> = (0..3 * nw * nh)
-            .map(|i| {
-                let (c, p) = (i / (nw * nh), i % (nw * nh));
-                let (x, y) = ((p % nw) as f32, (p / nw) as f32);
-                (x * 0.4 + c as f32 * 2.1).sin() + (y * 0.3 - c as f32).cos()
-            })
-            .collect();
-        let (mut net, mut best) = (vec![0u8; nw * nh], vec![0f32; nw * nh]);
-        argmax(&logits, 3, None, &mut net, &mut best);
+        let logits = waves(nw, nh);
+        let net = net_labels(&logits, 3, nw * nh);
         let colour: Vec<u8> = (0..fw * fh * 3).map(|i| (i * 7 % 251) as u8).collect();
         let up = Upsampler::new((nw as u32, nh as u32), (fw as u32, fh as u32));
         let mut two = vec![0u8; fw * fh];
