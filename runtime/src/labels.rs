@@ -100,11 +100,11 @@ pub fn softmax(
 }
 
 /// Net pixels per axis that [`Upsampler::run_guided`] mixes for a frame pixel: the two around
-/// it, the bilinear resize's support. Measured (BENCHMARKS.md "Runtime", labels guided by the
-/// colour; a demo's onboarded nets, 20 bin scenes of six objects) on the net's labels: mIoU
-/// 0.806 bilinear, 0.834 with 2 × 2 taps, 0.847 with 4 × 4, 0.851 with 6 × 6 (a Python probe);
-/// in the runtime 2 × 2 costs about 1.3 ms more per 640 × 480 frame than the bilinear
-/// boundaries and 4 × 4 about 15 ms, beyond the frame's budget.
+/// it, the bilinear resize's support. Measured (BENCHMARKS.md "Runtime", "Class boundaries
+/// guided by the frame's colour"; a demo's onboarded nets, 20 bin scenes of six objects) on the
+/// net's labels: mIoU 0.806 bilinear, 0.834 with 2 × 2 taps, 0.847 with 4 × 4, 0.851 with 6 × 6
+/// (a Python probe); in the runtime 2 × 2 costs about 0.9 ms more per 640 × 480 frame than the
+/// bilinear boundaries and 4 × 4 about 15 ms, beyond the frame's budget.
 pub const GUIDE_TAPS: usize = 2;
 
 /// Spatial spread of [`Upsampler::run_guided`]'s weights, in net pixels (the probe: 0.5 and
