@@ -1051,7 +1051,11 @@ fn batch_loss(
         .min_pair((dp.clone() * dp).sum_dim(1));
     let exy_sum = e_xy.sum();
     let eq_sum = e_q.sum();
-    let (w_xy, w_q) = loss_weights(config);
+    let beta = config.beta as f32;
+    let (w_xy, w_q) = match config.loss {
+        LossForm::Weighted => (beta, 1.0 - beta),
+        LossForm::Inverse => (1.0 / beta, 1.0),
+    };
     let loss = exy_sum.clone().mul_scalar(w_xy) + eq_sum.clone().mul_scalar(w_q);
     let lv = f64::from(loss.clone().into_scalar::<f32>());
     if !lv.is_finite() {
@@ -1142,33 +1146,26 @@ pub fn nearest_block(
         ));
     }
     let [c, h, w] = prepared.cache.manifest.dims;
-    let (w_xy, w_q) = loss_weights(config);
     let s_px = prepared.input.width;
+    // Each candidate's outputs scored as the training scores one block's.
+    let single = PoseTrainConfig {
+        blocks: PoseBlocks::Single,
+        ..config.clone()
+    };
     let batches: Vec<Vec<SampleRef>> = samples.chunks(64).map(|c| c.to_vec()).collect();
     let mut sums = vec![0f64; candidates.len()];
     let loader = prepared
         .cache
         .loader(batches.clone(), config.loader_threads, 2);
     for (batch, x) in batches.iter().zip(loader) {
-        let t = Tensor::<4>::from_data(TensorData::new(x?, [batch.len(), c, h, w]), device);
-        let y = values(head.forward(t), "pose")?;
-        for (k, s) in batch.iter().enumerate() {
-            let r = set.record(*s);
-            let tg = target(
-                r,
-                config.xy,
-                s_px,
-                config.canonical,
-                set.upright(*s),
-                set.objects[own].point_m,
-            );
-            for (sum, &b) in sums.iter_mut().zip(candidates) {
-                let v = &y[(k * nb + b) * BLOCK..(k * nb + b + 1) * BLOCK];
-                let e_xy = (v[0] - tg[0]).powi(2) + (v[1] - tg[1]).powi(2);
-                let dm: f32 = (2..BLOCK).map(|i| (v[i] - tg[i]).powi(2)).sum();
-                let dp: f32 = (2..BLOCK).map(|i| (v[i] + tg[i]).powi(2)).sum();
-                *sum += f64::from(w_xy * e_xy + w_q * dm.min(dp));
-            }
+        let n = batch.len();
+        let t = Tensor::<4>::from_data(TensorData::new(x?, [n, c, h, w]), device);
+        let y = head.forward(t);
+        for (sum, &b) in sums.iter_mut().zip(candidates) {
+            let pred = y.clone().slice([0..n, b..b + 1, 0..BLOCK]);
+            // `batch_loss` refuses a loss that is not finite: that candidate cannot win.
+            *sum += batch_loss(pred, batch, set, &single, s_px, 0, device)
+                .map_or(f64::INFINITY, |(_, loss, _, _)| loss);
         }
     }
     let n = samples.len() as f64;
@@ -1188,15 +1185,6 @@ pub fn nearest_block(
             samples: samples.len(),
         },
     ))
-}
-
-/// The weights of the loss's two sums (`e_xy`, `e_q`) as `config.loss` and `config.beta` say.
-fn loss_weights(config: &PoseTrainConfig) -> (f32, f32) {
-    let beta = config.beta as f32;
-    match config.loss {
-        LossForm::Weighted => (beta, 1.0 - beta),
-        LossForm::Inverse => (1.0 / beta, 1.0),
-    }
 }
 
 fn check_config(config: &PoseTrainConfig) -> Result<()> {
@@ -1429,16 +1417,12 @@ pub fn train_prepared_from(
     // Each new block (grown as the old blocks' mean) takes the old block that fits it best.
     let mut copied_blocks = Vec::new();
     if config.blocks == PoseBlocks::Multi && !new_classes.is_empty() {
+        // Copying into one new block leaves the old blocks and the other new ones as they are.
+        let grown = head.valid();
         for id in first_new..set.classes.len() {
             let candidates: Vec<usize> = (0..first_new - 1).chain([id - 1]).collect();
-            let (best, copy) = nearest_block(
-                &head.valid(),
-                prepared,
-                config,
-                id as u8,
-                &candidates,
-                &infer,
-            )?;
+            let (best, copy) =
+                nearest_block(&grown, prepared, config, id as u8, &candidates, &infer)?;
             if let Some(b) = best {
                 head = head.copy_block(id - 1, &[b])?;
             }
