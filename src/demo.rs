@@ -244,7 +244,7 @@ pub fn run_demo(o: &DemoOptions, say: &mut dyn FnMut(&str)) -> Result<DemoSummar
         depth_jump_m: None,
         fragment_pixels: None,
         edge_band_px: None,
-        colour_guided_labels: false,
+        bilinear_labels: false,
     };
     let eval_dir = o.out.join("eval");
     std::fs::create_dir_all(&eval_dir).with_context(|| format!("create {}", eval_dir.display()))?;

@@ -1622,7 +1622,7 @@ fn eval(a: EvalArgs) -> Result<()> {
         depth_jump_m: a.instances.depth_jump_m().map_err(anyhow::Error::msg)?,
         fragment_pixels: a.instances.fragment_pixels,
         edge_band_px: a.instances.edge_band_px,
-        colour_guided_labels: a.instances.colour_guided_labels,
+        bilinear_labels: a.instances.bilinear_labels,
     };
     let (report, sheet) =
         kreisel_trainer::eval::evaluate(&a.models, &objects, &options, &mut |i, _| {

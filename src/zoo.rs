@@ -240,7 +240,7 @@ pub fn make_zoo(o: &ZooOptions, say: &mut dyn FnMut(&str)) -> Result<MadeZoo> {
         depth_jump_m: None,
         fragment_pixels: None,
         edge_band_px: None,
-        colour_guided_labels: false,
+        bilinear_labels: false,
     };
     let (mut eval, sheet) = evaluate(&nets, &objects, &options, &mut |_, _| {})
         .context("scoring the zoo's nets on bin scenes")?;

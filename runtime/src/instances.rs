@@ -55,6 +55,8 @@ pub struct Components {
     cuts: Vec<(u32, u32, u32)>,
     /// Pixels per root run.
     size: Vec<u64>,
+    /// Pixels to visit in [`Self::adopt`].
+    queue: Vec<u32>,
 }
 
 /// The depth that cuts components at its edges.
@@ -374,6 +376,121 @@ impl Components {
         self.cuts = edges;
     }
 
+    /// Moves the instance map onto `labels`, another labelling of the same frame whose class
+    /// edges lie elsewhere (the colour-guided boundaries,
+    /// [`crate::labels::Upsampler::run_guided`]): the instances stay the ones parted on the
+    /// labels [`Self::find`] saw (`class_of[i]` the class of instance `i + 1`), their masks take
+    /// the new labels' edges. A pixel leaves its instance where `labels` gives it another
+    /// class; a pixel of class `c` in `labels` that no instance holds joins the instance of
+    /// class `c` it reaches through pixels of `c` (8-neighbourhood, breadth first: the nearest
+    /// one), and stays without an instance where none is reached. So a thin part that the new
+    /// labels cut off its body does not become an instance of its own. Returns each
+    /// instance's statistics over its moved mask, in the map's order (`pixels` 0 where it
+    /// kept none). `labels` of another size than the map leaves it as it was and returns
+    /// nothing.
+    pub fn adopt(
+        &mut self,
+        labels: &[u8],
+        width: u32,
+        height: u32,
+        class_of: &[u8],
+    ) -> Vec<Component> {
+        let (w, h) = (width as usize, height as usize);
+        if labels.len() != w * h || self.map.len() != w * h {
+            return Vec::new();
+        }
+        let class = |m: u32| {
+            class_of
+                .get((m as usize).wrapping_sub(1))
+                .copied()
+                .unwrap_or(0)
+        };
+        for (m, &l) in self.map.iter_mut().zip(labels) {
+            if *m > 0 && class(*m) != l {
+                *m = 0;
+            }
+        }
+        let neighbours = |p: usize, f: &mut dyn FnMut(usize)| {
+            let (x, y) = (p % w, p / w);
+            for ny in y.saturating_sub(1)..(y + 2).min(h) {
+                for nx in x.saturating_sub(1)..(x + 2).min(w) {
+                    if (nx, ny) != (x, y) {
+                        f(ny * w + nx);
+                    }
+                }
+            }
+        };
+        // Seeds: instance pixels beside a pixel of their class that no instance holds.
+        let mut queue = std::mem::take(&mut self.queue);
+        queue.clear();
+        for p in 0..w * h {
+            let m = self.map[p];
+            if m == 0 {
+                continue;
+            }
+            let c = class(m);
+            let mut seed = false;
+            neighbours(p, &mut |q| seed |= self.map[q] == 0 && labels[q] == c);
+            if seed {
+                queue.push(p as u32);
+            }
+        }
+        let mut head = 0;
+        while head < queue.len() {
+            let p = queue[head] as usize;
+            head += 1;
+            let m = self.map[p];
+            let c = class(m);
+            let map = &mut self.map;
+            neighbours(p, &mut |q| {
+                if map[q] == 0 && labels[q] == c {
+                    map[q] = m;
+                    queue.push(q as u32);
+                }
+            });
+        }
+        self.queue = queue;
+        let mut moved: Vec<(Component, f64, f64)> = class_of
+            .iter()
+            .map(|&class_id| {
+                let c = Component {
+                    class_id,
+                    pixels: 0,
+                    bbox: [u32::MAX, u32::MAX, 0, 0],
+                    centroid_px: [0.0, 0.0],
+                    touches_border: false,
+                };
+                (c, 0.0, 0.0)
+            })
+            .collect();
+        for (p, &m) in self.map.iter().enumerate() {
+            let Some((c, sx, sy)) = (m as usize).checked_sub(1).and_then(|i| moved.get_mut(i))
+            else {
+                continue;
+            };
+            let (x, y) = ((p % w) as u32, (p / w) as u32);
+            c.pixels += 1;
+            c.bbox = [
+                c.bbox[0].min(x),
+                c.bbox[1].min(y),
+                c.bbox[2].max(x),
+                c.bbox[3].max(y),
+            ];
+            *sx += f64::from(x) + 0.5;
+            *sy += f64::from(y) + 0.5;
+            c.touches_border |= x == 0 || y == 0 || x as usize + 1 == w || y as usize + 1 == h;
+        }
+        moved
+            .into_iter()
+            .map(|(mut c, sx, sy)| {
+                if c.pixels > 0 {
+                    c.centroid_px = [sx / c.pixels as f64, sy / c.pixels as f64];
+                }
+                c
+            })
+            .collect()
+    }
+
     /// Renumbers the map: component `i + 1` becomes `new_id[i]` (0: none); ids past the table
     /// become 0.
     pub fn renumber(&mut self, new_id: &[u32]) {
@@ -501,6 +618,59 @@ mod tests {
 
     /// The run-based search against a plain flood fill on random label maps, with and without
     /// random depth (holes and three depths, two of them close enough to join).
+    #[test]
+    fn adopted_labels_move_the_masks_and_keep_the_instances() {
+        // Parted on these: a class-1 body with a thin arm (x = 6), a small class-2 object.
+        #[rustfmt::skip]
+        let plain = [
+            0, 1, 1, 1, 1, 1, 1, 0, 0, 0,
+            0, 1, 1, 1, 1, 0, 1, 0, 0, 0,
+            0, 1, 1, 1, 1, 0, 0, 0, 0, 0,
+            0, 0, 0, 0, 0, 0, 0, 2, 2, 0,
+            0, 0, 0, 0, 0, 0, 0, 2, 2, 0,
+        ];
+        // The other labelling: the arm's root (5, 0) is floor, so the arm stands apart; the
+        // body is one column wider on the left; a class-1 speck far off; the class-2 object
+        // mostly floor.
+        #[rustfmt::skip]
+        let moved = [
+            1, 1, 1, 1, 1, 0, 1, 0, 0, 0,
+            1, 1, 1, 1, 1, 0, 1, 0, 0, 0,
+            1, 1, 1, 1, 1, 0, 0, 0, 0, 1,
+            0, 0, 0, 0, 0, 0, 0, 2, 0, 0,
+            0, 0, 0, 0, 0, 0, 0, 0, 0, 0,
+        ];
+        let mut cc = Components::default();
+        let found = cc.find(&plain, 10, 5, 1, None);
+        assert_eq!(found.len(), 2);
+        // Parted on the moved labels, the arm would be an instance of its own.
+        assert_eq!(Components::default().find(&moved, 10, 5, 1, None).len(), 4);
+        let classes: Vec<u8> = found.iter().map(|c| c.class_id).collect();
+        let after = cc.adopt(&moved, 10, 5, &classes);
+        assert_eq!(after.len(), 2);
+        let body = &after[0];
+        assert_eq!((body.class_id, body.pixels), (1, 17));
+        assert_eq!(body.bbox, [0, 0, 6, 2]);
+        assert!(body.touches_border);
+        let mean_x = (3 * (1 + 2 + 3 + 4) + 2 * 6) as f64 / 17.0 + 0.5;
+        assert!((body.centroid_px[0] - mean_x).abs() < 1e-9, "{body:?}");
+        assert_eq!((after[1].class_id, after[1].pixels), (2, 1));
+        assert_eq!(after[1].bbox, [7, 3, 7, 3]);
+        let map = cc.map();
+        for (p, &m) in map.iter().enumerate() {
+            let expected = match moved[p] {
+                1 if p != 29 => 1,
+                2 => 2,
+                _ => 0,
+            };
+            assert_eq!(m, expected, "pixel ({}, {})", p % 10, p / 10);
+        }
+        // Labels of another size change nothing.
+        let before = cc.map().to_vec();
+        assert!(cc.adopt(&moved[..40], 10, 4, &classes).is_empty());
+        assert_eq!(cc.map(), &before[..]);
+    }
+
     #[test]
     fn runs_and_union_find_agree_with_a_flood_fill() {
         let (w, h) = (37usize, 23usize);

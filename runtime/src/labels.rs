@@ -7,8 +7,9 @@
 //! interpolated logits (half-pixel centres, as the trainer's `Resize`) of the classes those
 //! four pixels hold: the full-resolution argmax at a fraction of its cost.
 //!
-//! With the frame's colour ([`Upsampler::run_guided`], the pipeline's `colour_guided_labels`) the boundaries
-//! follow the image instead: a joint bilateral upsampling (Kopf et al. 2007) of the logits,
+//! With the frame's colour ([`Upsampler::run_guided`]; the pipeline's masks take these edges
+//! unless `RunOptions::bilinear_labels` says otherwise, while its instances are parted on
+//! [`Upsampler::run`]'s labels, see `Components::adopt`) the boundaries follow the image instead: a joint bilateral upsampling (Kopf et al. 2007) of the logits,
 //! each frame pixel's logits the mean of the [`GUIDE_TAPS`]² net pixels around it weighted by
 //! their distance ([`GUIDE_SIGMA_NET_PX`]) and by how far the frame pixel's colour lies from
 //! each net pixel's mean colour ([`GUIDE_SIGMA_RGB`]). A net pixel covers 8 × 8 frame pixels of
@@ -281,78 +282,173 @@ impl Upsampler {
         })
     }
 
+    /// [`Upsampler::run`] into `plain` and [`Upsampler::run_guided`] into `guided` in one pass
+    /// (the pipeline parts instances on the first and takes the masks' edges from the
+    /// second); returns the boundary pixels of `plain`. A colour of another size gives
+    /// `guided` the plain labels.
+    pub fn run_both(
+        &self,
+        logits: &[f32],
+        net_labels: &[u8],
+        colour: &[u8],
+        plain: &mut [u8],
+        guided: &mut [u8],
+    ) -> usize {
+        let (nw, nh) = (self.net.0 as usize, self.net.1 as usize);
+        let (fw, fh) = (self.frame.0 as usize, self.frame.1 as usize);
+        let plane = nw * nh;
+        if colour.len() != fw * fh * 3 || guided.len() != plain.len() {
+            let boundary = self.run(logits, net_labels, plain);
+            if guided.len() == plain.len() {
+                guided.copy_from_slice(plain);
+            }
+            return boundary;
+        }
+        if net_labels.len() != plane || plain.len() != fw * fh || logits.len() < plane {
+            return 0;
+        }
+        let guide = Guide::new(self, net_labels, colour);
+        let job = GuidedJob {
+            logits,
+            net_labels,
+            classes: logits.len() / plane,
+            guide: &guide,
+            colour,
+        };
+        if fw * fh < PARALLEL_PIXELS || fh < 2 {
+            return self.both_band(&job, 0, plain, guided);
+        }
+        // Two bands of frame rows, one per thread.
+        let (p_top, p_bottom) = plain.split_at_mut(fh / 2 * fw);
+        let (g_top, g_bottom) = guided.split_at_mut(fh / 2 * fw);
+        std::thread::scope(|scope| {
+            let lower = scope.spawn(|| self.both_band(&job, fh / 2, p_bottom, g_bottom));
+            let upper = self.both_band(&job, 0, p_top, g_top);
+            upper
+                + lower
+                    .join()
+                    .unwrap_or_else(|e| std::panic::resume_unwind(e))
+        })
+    }
+
     /// Frame rows `first..` (as many as `out` holds) of [`Upsampler::run_guided`]; returns
     /// the pixels decided from the logits among them.
     fn guided_band(&self, job: &GuidedJob, first: usize, out: &mut [u8]) -> usize {
-        let nw = self.net.0 as usize;
         let fw = self.frame.0 as usize;
-        let plane = nw * self.net.1 as usize;
+        let mut scratch = GuidedScratch::default();
         let mut decided = 0;
-        let mut held: Vec<u8> = Vec::with_capacity(GUIDE_TAPS * GUIDE_TAPS);
-        let mut cells = [0usize; GUIDE_TAPS * GUIDE_TAPS];
-        let mut weights = [0f32; GUIDE_TAPS * GUIDE_TAPS];
         for (i, row) in out.chunks_exact_mut(fw).enumerate() {
-            let fy = first + i;
-            let (ty, wy) = (&self.y.taps[fy], &self.y.spatial[fy]);
             for (fx, o) in row.iter_mut().enumerate() {
-                let (tx, wx) = (&self.x.taps[fx], &self.x.spatial[fx]);
-                let window = job.guide.window[ty[0] as usize * nw + tx[0] as usize];
-                if let Some(c) = window {
-                    *o = c;
-                    continue;
-                }
-                decided += 1;
-                let k = 3 * (fy * fw + fx);
-                let p = [job.colour[k], job.colour[k + 1], job.colour[k + 2]].map(f32::from);
-                let mut total = 0.0;
-                held.clear();
-                for (a, (&r, &sy)) in ty.iter().zip(wy).enumerate() {
-                    for (b, (&c, &sx)) in tx.iter().zip(wx).enumerate() {
-                        let q = r as usize * nw + c as usize;
-                        let m = job.guide.mean[q];
-                        let d2 =
-                            (p[0] - m[0]).powi(2) + (p[1] - m[1]).powi(2) + (p[2] - m[2]).powi(2);
-                        let wr = self
-                            .range
-                            .get((d2 / RANGE_STEP) as usize)
-                            .copied()
-                            .unwrap_or(0.0);
-                        let t = a * GUIDE_TAPS + b;
-                        cells[t] = q;
-                        weights[t] = sy * sx * wr;
-                        total += weights[t];
-                        let l = job.net_labels[q];
-                        if usize::from(l) < job.classes && !held.contains(&l) {
-                            held.push(l);
-                        }
-                    }
-                }
-                // A colour unlike every tap's: the distances alone decide.
-                if total < 1e-6 {
-                    for (a, &sy) in wy.iter().enumerate() {
-                        for (b, &sx) in wx.iter().enumerate() {
-                            weights[a * GUIDE_TAPS + b] = sy * sx;
-                        }
-                    }
-                }
-                let (mut best_c, mut best_v) =
-                    (held.first().copied().unwrap_or(0), f32::NEG_INFINITY);
-                for &c in &held {
-                    let base = usize::from(c) * plane;
-                    let v: f32 = cells
-                        .iter()
-                        .zip(&weights)
-                        .map(|(&q, &w)| w * job.logits[base + q])
-                        .sum();
-                    if v > best_v {
-                        best_v = v;
-                        best_c = c;
-                    }
-                }
-                *o = best_c;
+                let (l, computed) = self.guided_pixel(job, fx, first + i, &mut scratch);
+                *o = l;
+                decided += usize::from(computed);
             }
         }
         decided
+    }
+
+    /// Frame rows `first..` of both [`Upsampler::run`] (into `plain`) and
+    /// [`Upsampler::run_guided`] (into `guided`, as many rows): where the bilinear taps agree,
+    /// so do the guided ones (they are the same net pixels or, at the net's top and left
+    /// edges, fewer of them), and one test serves both. Returns the boundary pixels of the
+    /// bilinear labels.
+    fn both_band(
+        &self,
+        job: &GuidedJob,
+        first: usize,
+        plain: &mut [u8],
+        guided: &mut [u8],
+    ) -> usize {
+        let fw = self.frame.0 as usize;
+        let mut scratch = GuidedScratch::default();
+        let mut boundary = 0;
+        for (i, (p_row, g_row)) in plain
+            .chunks_exact_mut(fw)
+            .zip(guided.chunks_exact_mut(fw))
+            .enumerate()
+        {
+            let fy = first + i;
+            let r = self.bilinear_row(fy);
+            for (fx, (p, g)) in p_row.iter_mut().zip(g_row.iter_mut()).enumerate() {
+                let (l, on_boundary) =
+                    self.bilinear_pixel(job.logits, job.net_labels, job.classes, fx, r);
+                *p = l;
+                *g = if on_boundary {
+                    boundary += 1;
+                    self.guided_pixel(job, fx, fy, &mut scratch).0
+                } else {
+                    l
+                };
+            }
+        }
+        boundary
+    }
+
+    /// Frame pixel `(fx, fy)`'s guided label, and whether it was computed from the logits
+    /// (its taps holding more than one class).
+    #[inline]
+    fn guided_pixel(
+        &self,
+        job: &GuidedJob,
+        fx: usize,
+        fy: usize,
+        s: &mut GuidedScratch,
+    ) -> (u8, bool) {
+        let nw = self.net.0 as usize;
+        let fw = self.frame.0 as usize;
+        let plane = nw * self.net.1 as usize;
+        let (ty, wy) = (&self.y.taps[fy], &self.y.spatial[fy]);
+        let (tx, wx) = (&self.x.taps[fx], &self.x.spatial[fx]);
+        if let Some(c) = job.guide.window[ty[0] as usize * nw + tx[0] as usize] {
+            return (c, false);
+        }
+        let k = 3 * (fy * fw + fx);
+        let p = [job.colour[k], job.colour[k + 1], job.colour[k + 2]].map(f32::from);
+        let mut total = 0.0;
+        s.held.clear();
+        for (a, (&r, &sy)) in ty.iter().zip(wy).enumerate() {
+            for (b, (&c, &sx)) in tx.iter().zip(wx).enumerate() {
+                let q = r as usize * nw + c as usize;
+                let m = job.guide.mean[q];
+                let d2 = (p[0] - m[0]).powi(2) + (p[1] - m[1]).powi(2) + (p[2] - m[2]).powi(2);
+                let wr = self
+                    .range
+                    .get((d2 / RANGE_STEP) as usize)
+                    .copied()
+                    .unwrap_or(0.0);
+                let t = a * GUIDE_TAPS + b;
+                s.cells[t] = q;
+                s.weights[t] = sy * sx * wr;
+                total += s.weights[t];
+                let l = job.net_labels[q];
+                if usize::from(l) < job.classes && !s.held.contains(&l) {
+                    s.held.push(l);
+                }
+            }
+        }
+        // A colour unlike every tap's: the distances alone decide.
+        if total < 1e-6 {
+            for (a, &sy) in wy.iter().enumerate() {
+                for (b, &sx) in wx.iter().enumerate() {
+                    s.weights[a * GUIDE_TAPS + b] = sy * sx;
+                }
+            }
+        }
+        let (mut best_c, mut best_v) = (s.held.first().copied().unwrap_or(0), f32::NEG_INFINITY);
+        for &c in &s.held {
+            let base = usize::from(c) * plane;
+            let v: f32 = s
+                .cells
+                .iter()
+                .zip(&s.weights)
+                .map(|(&q, &w)| w * job.logits[base + q])
+                .sum();
+            if v > best_v {
+                best_v = v;
+                best_c = c;
+            }
+        }
+        (best_c, true)
     }
 
     /// `class`'s probability (`probs` of [`softmax`] at the net's size) at the net pixel
@@ -417,51 +513,91 @@ impl Upsampler {
         first: usize,
         out: &mut [u8],
     ) -> usize {
-        let nw = self.net.0 as usize;
         let fw = self.frame.0 as usize;
-        let plane = nw * self.net.1 as usize;
         let mut boundary = 0;
         for (i, row) in out.chunks_exact_mut(fw).enumerate() {
-            let fy = first + i;
-            let (y0, y1, ty) = (self.y.lo[fy] as usize, self.y.hi[fy] as usize, self.y.t[fy]);
+            let r = self.bilinear_row(first + i);
             for (fx, o) in row.iter_mut().enumerate() {
-                let (x0, x1, tx) = (self.x.lo[fx] as usize, self.x.hi[fx] as usize, self.x.t[fx]);
-                let idx = [y0 * nw + x0, y0 * nw + x1, y1 * nw + x0, y1 * nw + x1];
-                let l = idx.map(|i| net_labels[i]);
-                if l[0] == l[1] && l[0] == l[2] && l[0] == l[3] {
-                    *o = l[0];
-                    continue;
-                }
-                boundary += 1;
-                let w = [
-                    (1.0 - tx) * (1.0 - ty),
-                    tx * (1.0 - ty),
-                    (1.0 - tx) * ty,
-                    tx * ty,
-                ];
-                // The nearest net pixel's class unless an interpolated logit beats it.
-                let nearest = l[usize::from(tx >= 0.5) + 2 * usize::from(ty >= 0.5)];
-                let (mut best_c, mut best_v) = (nearest, f32::NEG_INFINITY);
-                for (k, &c) in l.iter().enumerate() {
-                    if l[..k].contains(&c) || usize::from(c) >= classes {
-                        continue;
-                    }
-                    let base = usize::from(c) * plane;
-                    let v: f32 = idx
-                        .iter()
-                        .zip(&w)
-                        .map(|(&i, &wi)| wi * logits[base + i])
-                        .sum();
-                    if v > best_v {
-                        best_v = v;
-                        best_c = c;
-                    }
-                }
-                *o = best_c;
+                let (l, on_boundary) = self.bilinear_pixel(logits, net_labels, classes, fx, r);
+                *o = l;
+                boundary += usize::from(on_boundary);
             }
         }
         boundary
     }
+
+    /// Frame row `fy`'s two net rows (their first pixels) and the weight of the second.
+    fn bilinear_row(&self, fy: usize) -> BilinearRow {
+        let nw = self.net.0 as usize;
+        BilinearRow {
+            r0: self.y.lo[fy] as usize * nw,
+            r1: self.y.hi[fy] as usize * nw,
+            t: self.y.t[fy],
+        }
+    }
+
+    /// Frame pixel `(fx, row)`'s label from the net's, and whether it lies on a boundary (its
+    /// four net pixels disagree; the label is then the argmax of the bilinearly
+    /// interpolated logits of their classes).
+    #[inline(always)]
+    fn bilinear_pixel(
+        &self,
+        logits: &[f32],
+        net_labels: &[u8],
+        classes: usize,
+        fx: usize,
+        row: BilinearRow,
+    ) -> (u8, bool) {
+        let plane = self.net.0 as usize * self.net.1 as usize;
+        let BilinearRow { r0, r1, t: ty } = row;
+        let (x0, x1, tx) = (self.x.lo[fx] as usize, self.x.hi[fx] as usize, self.x.t[fx]);
+        let idx = [r0 + x0, r0 + x1, r1 + x0, r1 + x1];
+        let l = idx.map(|i| net_labels[i]);
+        if l[0] == l[1] && l[0] == l[2] && l[0] == l[3] {
+            return (l[0], false);
+        }
+        let w = [
+            (1.0 - tx) * (1.0 - ty),
+            tx * (1.0 - ty),
+            (1.0 - tx) * ty,
+            tx * ty,
+        ];
+        // The nearest net pixel's class unless an interpolated logit beats it.
+        let nearest = l[usize::from(tx >= 0.5) + 2 * usize::from(ty >= 0.5)];
+        let (mut best_c, mut best_v) = (nearest, f32::NEG_INFINITY);
+        for (k, &c) in l.iter().enumerate() {
+            if l[..k].contains(&c) || usize::from(c) >= classes {
+                continue;
+            }
+            let base = usize::from(c) * plane;
+            let v: f32 = idx
+                .iter()
+                .zip(&w)
+                .map(|(&i, &wi)| wi * logits[base + i])
+                .sum();
+            if v > best_v {
+                best_v = v;
+                best_c = c;
+            }
+        }
+        (best_c, true)
+    }
+}
+
+/// [`Upsampler::bilinear_row`].
+#[derive(Debug, Clone, Copy)]
+struct BilinearRow {
+    r0: usize,
+    r1: usize,
+    t: f32,
+}
+
+/// One band's scratch for [`Upsampler::guided_pixel`].
+#[derive(Default)]
+struct GuidedScratch {
+    held: Vec<u8>,
+    cells: [usize; GUIDE_TAPS * GUIDE_TAPS],
+    weights: [f32; GUIDE_TAPS * GUIDE_TAPS],
 }
 
 /// [`Upsampler::run_guided`]'s inputs, shared by its two bands.
@@ -734,6 +870,30 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn both_labellings_in_one_pass_equal_each_alone() {
+        let (nw, nh, fw, fh) = (40usize, 30usize, 320usize, 240usize);
+        let logits = waves(nw, nh);
+        let net = net_labels(&logits, 3, nw * nh);
+        let colour: Vec<u8> = (0..fw * fh * 3).map(|i| (i * 7 % 251) as u8).collect();
+        let up = Upsampler::new((nw as u32, nh as u32), (fw as u32, fh as u32));
+        let (mut plain, mut guided) = (vec![0u8; fw * fh], vec![0u8; fw * fh]);
+        let boundary = up.run(&logits, &net, &mut plain);
+        up.run_guided(&logits, &net, &colour, &mut guided);
+        let (mut p, mut g) = (vec![9u8; fw * fh], vec![9u8; fw * fh]);
+        assert_eq!(
+            up.run_both(&logits, &net, &colour, &mut p, &mut g),
+            boundary
+        );
+        assert_eq!(p, plain);
+        assert_eq!(g, guided);
+        assert_ne!(plain, guided, "the colour moves some boundaries");
+        // Without a usable colour both are the plain labels.
+        g.fill(9);
+        up.run_both(&logits, &net, &colour[3..], &mut p, &mut g);
+        assert_eq!((&p, &g), (&plain, &plain));
     }
 
     #[test]

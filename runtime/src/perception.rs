@@ -1,6 +1,6 @@
 //! The pipeline of one RGB-D frame (thesis figure 6.1): resize + normalise → segmentation
 //! logits (tract) → argmax, uninformed or informed → labels at the frame's size (their class
-//! boundaries guided by the frame's colour where [`RunOptions::colour_guided_labels`] asks) →
+//! boundaries guided by the frame's colour unless [`RunOptions::bilinear_labels`] asks otherwise) →
 //! connected
 //! components per class, cut at depth edges, into instances ([`crate::instances`]: a heap of
 //! one class is one component of the label map) → observed depth over each → the pose stage.
@@ -63,12 +63,13 @@ pub struct RunOptions {
     /// edges ([`crate::snap`], with the depth jump above; default
     /// [`crate::snap::DEFAULT_EDGE_BAND_PX`], 0: the net's labels as they are).
     pub edge_band_px: Option<u32>,
-    /// Class boundaries guided by the frame's colour
-    /// ([`crate::labels::Upsampler::run_guided`]); off: the bilinear logits'. On the nets
-    /// measured (BENCHMARKS.md "Runtime") the net's labels gain 0.03 mIoU and the pipeline's
-    /// 0.005–0.018, but thin and dark parts come apart into more instances (mAP 0.02–0.04
-    /// lower), so it is off by default.
-    pub colour_guided_labels: bool,
+    /// The masks' class boundaries from the bilinear logits alone. By default they follow
+    /// the frame's colour ([`crate::labels::Upsampler::run_guided`]) while the instances are
+    /// still parted, posed and refined on the bilinear labels
+    /// ([`crate::instances::Components::adopt`]): on the nets measured (BENCHMARKS.md
+    /// "Runtime") mIoU 0.010–0.015 higher with the mean average precision level; the guided
+    /// labels alone would part thin and dark objects into more instances.
+    pub bilinear_labels: bool,
     /// Class ids to pose (`None`: every class the pose net knows).
     pub pose_classes: Option<Vec<u8>>,
     /// Pose at most this many instances, the largest first (`None`: all).
@@ -107,10 +108,10 @@ pub struct InstanceFlags {
     /// edges (default 20; 0: the net's labels as they are; off with `--no-depth-cut`).
     #[arg(long)]
     pub edge_band_px: Option<u32>,
-    /// Class boundaries follow the frame's colour (a joint bilateral upsampling of the logits):
-    /// better masks, but thin and dark parts split into more instances.
+    /// The masks' class boundaries from the bilinear logits alone, not following the frame's
+    /// colour (the default: a joint bilateral upsampling of the logits).
     #[arg(long)]
-    pub colour_guided_labels: bool,
+    pub bilinear_labels: bool,
 }
 
 impl InstanceFlags {
@@ -298,7 +299,8 @@ pub struct StageTimes {
     /// ICP refinement of the poses (0 when not asked for).
     #[serde(default)]
     pub refine_ms: f64,
-    /// Masks completed from the refined poses (0 when not asked for).
+    /// Masks moved onto the colour-guided labels (unless [`RunOptions::bilinear_labels`]) and
+    /// completed from the refined poses (0 when neither ran).
     #[serde(default)]
     pub complete_ms: f64,
     pub total_ms: f64,
@@ -351,6 +353,9 @@ struct FrameBuffers {
     labels: GrayImage,
     /// The net's labels before [`crate::complete`] changed `labels` (only then filled).
     net_labels: GrayImage,
+    /// The colour-guided labels, unless [`RunOptions::bilinear_labels`] asks otherwise
+    /// (`labels` then holds the bilinear ones until the instances are parted).
+    guided: GrayImage,
 }
 
 /// The robot's perception: the nets and every buffer a frame needs.
@@ -572,6 +577,7 @@ impl Perception {
                 upsampler: Upsampler::new(self.seg.logits_size(), (fw, fh)),
                 labels: GrayImage::new(fw, fh),
                 net_labels: GrayImage::new(fw, fh),
+                guided: GrayImage::new(fw, fh),
             });
         }
         let Some(buffers) = self.frame.as_mut() else {
@@ -599,17 +605,18 @@ impl Perception {
             seg_ms = ms(t);
             argmax(logits, classes, allowed, net_labels, best);
             softmax(logits, classes, allowed, probs, softmax_scratch);
-            if options.colour_guided_labels {
-                buffers.upsampler.run_guided(
+            if options.bilinear_labels {
+                buffers
+                    .upsampler
+                    .run(logits, net_labels, &mut buffers.labels)
+            } else {
+                buffers.upsampler.run_both(
                     logits,
                     net_labels,
                     frame.colour.as_raw(),
                     &mut buffers.labels,
+                    &mut buffers.guided,
                 )
-            } else {
-                buffers
-                    .upsampler
-                    .run(logits, net_labels, &mut buffers.labels)
             }
         })?;
         times.segmentation_ms = seg_ms;
@@ -647,9 +654,17 @@ impl Perception {
             });
         let band = options.edge_band_px.unwrap_or(DEFAULT_EDGE_BAND_PX);
         let mut snapped_pixels = 0;
-        if let Some(cut) = cut.as_ref().filter(|_| band > 0) {
-            buffers.net_labels.clone_from(&buffers.labels);
+        let guided = !options.bilinear_labels;
+        if guided {
+            // The net's own labels are the guided ones; the bilinear ones only part instances.
+            buffers.net_labels.clone_from(&buffers.guided);
             self.labels_changed = true;
+        }
+        if let Some(cut) = cut.as_ref().filter(|_| band > 0) {
+            if !guided {
+                buffers.net_labels.clone_from(&buffers.labels);
+                self.labels_changed = true;
+            }
             snapped_pixels = self.snap.run(
                 &mut buffers.labels,
                 fw as usize,
@@ -658,6 +673,12 @@ impl Perception {
                 cut.jump_m,
                 band,
             );
+            if guided {
+                // The depth edge that took a pixel off a bilinear mask takes it off the
+                // guided one (measured as good as snapping the guided labels on their own,
+                // at a fraction of the cost: BENCHMARKS.md "Runtime").
+                self.snap.repeat_on(&mut buffers.guided);
+            }
         }
         let found = self
             .components
@@ -744,6 +765,38 @@ impl Perception {
         }
         times.refine_ms = ms(t);
         let t = Instant::now();
+        if guided {
+            // The instances were parted, posed and refined on the bilinear labels; their masks
+            // now take the guided labels' edges: the guided edges without the guided labels'
+            // splits of thin and dark parts, and the pose net's crops as it was trained on.
+            let class_of: Vec<u8> = instances.iter().map(|d| d.class_id).collect();
+            let moved = self
+                .components
+                .adopt(buffers.guided.as_raw(), fw, fh, &class_of);
+            let moved = if moved.len() == instances.len() {
+                moved
+            } else {
+                Vec::new()
+            };
+            let mut new_id = vec![0u32; moved.len()];
+            let mut kept = 0;
+            for ((d, c), id) in instances.iter_mut().zip(&moved).zip(new_id.iter_mut()) {
+                if c.pixels > 0 {
+                    kept += 1;
+                    *id = kept;
+                    d.pixels = c.pixels;
+                    d.bbox = c.bbox;
+                    d.centroid_px = c.centroid_px;
+                    d.touches_border = c.touches_border;
+                }
+            }
+            if !moved.is_empty() && kept as usize != instances.len() {
+                self.components.renumber(&new_id);
+                let mut ids = new_id.iter();
+                instances.retain(|_| ids.next().is_some_and(|&id| id > 0));
+            }
+            buffers.labels.clone_from(&buffers.guided);
+        }
         if let (Some(refine), Some(k), Some(rule)) = (
             options.refine.as_ref(),
             intrinsics.as_ref(),

@@ -60,6 +60,8 @@ pub struct EdgeSnap {
     queue: Vec<u32>,
     component: Vec<u32>,
     taken: Vec<u32>,
+    /// What the last [`EdgeSnap::run`] changed: frame pixel index and its new label.
+    changed: Vec<(u32, u8)>,
 }
 
 const OTHER: u8 = 0;
@@ -97,6 +99,7 @@ impl EdgeSnap {
             return 0;
         }
         let h = n / w;
+        self.changed.clear();
         let Some(r) = Region::around_objects(labels, w, h) else {
             return 0;
         };
@@ -204,9 +207,22 @@ impl EdgeSnap {
         for &t in &self.taken {
             let t = t as usize;
             let (x, y) = (t % gw - 1, t / gw - 1);
-            labels[(r.y0 + y) * w + r.x0 + x] = if state[t] == TAKEN { 0 } else { grid[t] };
+            let p = (r.y0 + y) * w + r.x0 + x;
+            labels[p] = if state[t] == TAKEN { 0 } else { grid[t] };
+            self.changed.push((p as u32, labels[p]));
         }
         self.taken.len() as u64
+    }
+
+    /// Gives the pixels the last [`EdgeSnap::run`] changed the same new labels in `other`,
+    /// another labelling of the same frame (the colour-guided one): the depth edge that took
+    /// a pixel off one mask takes it off the other's. Pixels past `other`'s end are skipped.
+    pub fn repeat_on(&self, other: &mut [u8]) {
+        for &(p, l) in &self.changed {
+            if let Some(o) = other.get_mut(p as usize) {
+                *o = l;
+            }
+        }
     }
 
     /// Marks every object pixel of the `bw` × `bh` box [`CORE`] when no label-edge pixel (one
@@ -426,6 +442,43 @@ mod tests {
             .count();
         assert_eq!(wrong, 0);
         assert_eq!(changed, 26 * 26 - 20 * 20);
+    }
+
+    #[test]
+    fn the_changes_repeat_on_another_labelling() {
+        let (w, depth, _) = scene();
+        let swollen = |grow: i64| -> Vec<u8> {
+            (0..depth.len())
+                .map(|k| {
+                    let (x, y) = ((k % w) as i64, (k / w) as i64);
+                    u8::from(
+                        (10 - grow..30 + grow).contains(&x) && (10 - grow..30 + grow).contains(&y),
+                    )
+                })
+                .collect()
+        };
+        let (mut labels, before) = (swollen(3), swollen(3));
+        let mut snap = EdgeSnap::default();
+        let changed = snap.run(&mut labels, w, &depth, rule(), 0.02, 8);
+        assert!(changed > 0);
+        // A labelling one pixel narrower on the left: the pixels the snap took off the first
+        // go the same way, the others stay as they were.
+        let mut other = before.clone();
+        for y in 0..depth.len() / w {
+            other[y * w + 7] = 0;
+        }
+        let kept = other.clone();
+        snap.repeat_on(&mut other);
+        for k in 0..other.len() {
+            let expected = if labels[k] != before[k] {
+                labels[k]
+            } else {
+                kept[k]
+            };
+            assert_eq!(other[k], expected, "pixel {k}");
+        }
+        // A shorter labelling takes what fits.
+        snap.repeat_on(&mut other[..10]);
     }
 
     #[test]

@@ -207,7 +207,7 @@ fn main() {
         depth_jump_m: None,
         fragment_pixels: None,
         edge_band_px: None,
-        colour_guided_labels: false,
+        bilinear_labels: false,
     };
     let (eval, sheet) = evaluate(&nets, &objects, &options, &mut |_, _| {}).expect("bin scenes");
     if let Some(sheet) = sheet {

@@ -428,8 +428,8 @@ pub struct EvalOptions {
     pub fragment_pixels: Option<u64>,
     /// [`RunOptions::edge_band_px`] (`None`: the runtime's default).
     pub edge_band_px: Option<u32>,
-    /// [`RunOptions::colour_guided_labels`].
-    pub colour_guided_labels: bool,
+    /// [`RunOptions::bilinear_labels`].
+    pub bilinear_labels: bool,
 }
 
 /// Per class name: `sim_from_model` from the nets' `pose_net.json` (empty without one).
@@ -581,7 +581,7 @@ pub fn evaluate(
             depth_jump_m: options.depth_jump_m,
             fragment_pixels: options.fragment_pixels,
             edge_band_px: options.edge_band_px,
-            colour_guided_labels: options.colour_guided_labels,
+            bilinear_labels: options.bilinear_labels,
             ..RunOptions::default()
         };
         let d = perception.run(&bin.frame, &run_options)?;
@@ -736,7 +736,7 @@ pub fn evaluate(
             depth_jump_m: options.depth_jump_m,
             fragment_pixels: options.fragment_pixels,
             edge_band_px: options.edge_band_px,
-            colour_guided_labels: options.colour_guided_labels,
+            bilinear_labels: options.bilinear_labels,
             ..RunOptions::default()
         };
         perception.run(&bin.frame, &options)?;

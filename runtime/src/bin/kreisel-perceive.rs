@@ -184,7 +184,7 @@ fn open(nets: &Nets) -> Result<(Perception, RunOptions)> {
         depth_jump_m: nets.instances.depth_jump_m().map_err(anyhow::Error::msg)?,
         fragment_pixels: nets.instances.fragment_pixels,
         edge_band_px: nets.instances.edge_band_px,
-        colour_guided_labels: nets.instances.colour_guided_labels,
+        bilinear_labels: nets.instances.bilinear_labels,
         pose_classes,
         max_poses: nets.max_poses,
         refine: nets.icp.then(|| RefineOptions {
