@@ -769,6 +769,7 @@ impl Perception {
             // The instances were parted, posed and refined on the bilinear labels; their masks
             // now take the guided labels' edges: the guided edges without the guided labels'
             // splits of thin and dark parts, and the pose net's crops as it was trained on.
+            // An instance left with fewer than `min_pixels` is no instance any more.
             let class_of: Vec<u8> = instances.iter().map(|d| d.class_id).collect();
             let moved = self
                 .components
@@ -781,7 +782,7 @@ impl Perception {
             let mut new_id = vec![0u32; moved.len()];
             let mut kept = 0;
             for ((d, c), id) in instances.iter_mut().zip(&moved).zip(new_id.iter_mut()) {
-                if c.pixels > 0 {
+                if c.pixels >= min_pixels.max(1) {
                     kept += 1;
                     *id = kept;
                     d.pixels = c.pixels;
