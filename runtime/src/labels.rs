@@ -14,9 +14,8 @@
 //! their distance ([`GUIDE_SIGMA_NET_PX`]) and by how far the frame pixel's colour lies from
 //! each net pixel's mean colour ([`GUIDE_SIGMA_RGB`]). A net pixel covers 8 × 8 frame pixels of
 //! a 640 × 480 frame through a 320 × 240 net; where an object's edge crosses it, the colour says
-//! on which side a frame pixel lies. Only pixels whose taps hold more than one class are
-//! computed: where every tap's argmax is one class, so is that of any weighted mean of their
-//! logits.
+//! on which side a frame pixel lies. Only pixels whose bilinear taps hold more than one class
+//! are computed (the others keep that class), over the [`GUIDE_TAPS`]² net pixels around them.
 
 /// Class per pixel of `logits` (`classes × pixels`, channel-major as the net writes them);
 /// with `allowed`, only the classes marked there compete (class 0 always does). `best` is
@@ -100,17 +99,18 @@ pub fn softmax(
     }
 }
 
-/// Net pixels per axis that [`Upsampler::run_guided`] mixes for a frame pixel: the two around
-/// it, the bilinear resize's support. Measured (BENCHMARKS.md "Runtime", "Class boundaries
-/// guided by the frame's colour"; a demo's onboarded nets, 20 bin scenes of six objects) on the
-/// net's labels: mIoU 0.806 bilinear, 0.834 with 2 × 2 taps, 0.847 with 4 × 4, 0.851 with 6 × 6
-/// (a Python probe); in the runtime 2 × 2 costs about 0.9 ms more per 640 × 480 frame than the
-/// bilinear boundaries and 4 × 4 about 15 ms, beyond the frame's budget.
-pub const GUIDE_TAPS: usize = 2;
+/// Net pixels per axis that [`Upsampler::run_guided`] mixes for a frame pixel: the four around
+/// it (one beyond the bilinear resize's support on each side). Measured (BENCHMARKS.md
+/// "Runtime", "Class boundaries guided by the frame's colour"; a demo's onboarded nets, 20 bin
+/// scenes of six objects) on the net's labels, a Python probe: mIoU 0.806 bilinear, 0.836 with
+/// 2 × 2 taps, 0.846 with 4 × 4 everywhere, 0.851 with 6 × 6; 4 × 4 only at the pixels whose
+/// 2 × 2 bilinear taps disagree (as the runtime computes it) 0.844. Everywhere, 4 × 4 cost about
+/// 15 ms per 640 × 480 frame in the runtime; only there, about a millisecond (session 35).
+pub const GUIDE_TAPS: usize = 4;
 
 /// Spatial spread of [`Upsampler::run_guided`]'s weights, in net pixels (the probe: 0.5 and
-/// 1.0 alike with two taps).
-pub const GUIDE_SIGMA_NET_PX: f32 = 1.0;
+/// 1.0 alike with two taps; with four, 1.5 0.8437 against 1.0 0.8424).
+pub const GUIDE_SIGMA_NET_PX: f32 = 1.5;
 
 /// Colour spread of [`Upsampler::run_guided`]'s weights: the Euclidean distance in 8-bit RGB
 /// at which a tap's weight falls to `e^-1/2` (the probe, two taps: 8 → 0.830, 12 → 0.834,
@@ -259,7 +259,7 @@ impl Upsampler {
             return 0;
         }
         let classes = logits.len() / plane;
-        let guide = Guide::new(self, net_labels, colour);
+        let guide = Guide::new(self, colour);
         let job = GuidedJob {
             logits,
             net_labels,
@@ -307,7 +307,7 @@ impl Upsampler {
         if net_labels.len() != plane || plain.len() != fw * fh || logits.len() < plane {
             return 0;
         }
-        let guide = Guide::new(self, net_labels, colour);
+        let guide = Guide::new(self, colour);
         let job = GuidedJob {
             logits,
             net_labels,
@@ -338,13 +338,26 @@ impl Upsampler {
         let mut scratch = GuidedScratch::default();
         let mut decided = 0;
         for (i, row) in out.chunks_exact_mut(fw).enumerate() {
+            let fy = first + i;
+            let r = self.bilinear_row(fy);
             for (fx, o) in row.iter_mut().enumerate() {
-                let (l, computed) = self.guided_pixel(job, fx, first + i, &mut scratch);
-                *o = l;
-                decided += usize::from(computed);
+                *o = if self.taps_agree(job.net_labels, fx, r) {
+                    job.net_labels[r.r0 + self.x.lo[fx] as usize]
+                } else {
+                    decided += 1;
+                    self.guided_pixel(job, fx, fy, &mut scratch)
+                };
             }
         }
         decided
+    }
+
+    /// Whether the four net pixels of frame pixel `(fx, row)`'s bilinear taps hold one class.
+    #[inline(always)]
+    fn taps_agree(&self, net_labels: &[u8], fx: usize, row: BilinearRow) -> bool {
+        let (x0, x1) = (self.x.lo[fx] as usize, self.x.hi[fx] as usize);
+        let l = net_labels[row.r0 + x0];
+        net_labels[row.r0 + x1] == l && net_labels[row.r1 + x0] == l && net_labels[row.r1 + x1] == l
     }
 
     /// Frame rows `first..` of both [`Upsampler::run`] (into `plain`) and
@@ -375,7 +388,7 @@ impl Upsampler {
                 *p = l;
                 *g = if on_boundary {
                     boundary += 1;
-                    self.guided_pixel(job, fx, fy, &mut scratch).0
+                    self.guided_pixel(job, fx, fy, &mut scratch)
                 } else {
                     l
                 };
@@ -384,24 +397,16 @@ impl Upsampler {
         boundary
     }
 
-    /// Frame pixel `(fx, fy)`'s guided label, and whether it was computed from the logits
-    /// (its taps holding more than one class).
+    /// Frame pixel `(fx, fy)`'s guided label: the argmax of the [`GUIDE_TAPS`]² net pixels'
+    /// logits weighted by distance and colour, over the classes those pixels hold. Asked for
+    /// only where the bilinear taps disagree: elsewhere the pixel keeps their one class.
     #[inline]
-    fn guided_pixel(
-        &self,
-        job: &GuidedJob,
-        fx: usize,
-        fy: usize,
-        s: &mut GuidedScratch,
-    ) -> (u8, bool) {
+    fn guided_pixel(&self, job: &GuidedJob, fx: usize, fy: usize, s: &mut GuidedScratch) -> u8 {
         let nw = self.net.0 as usize;
         let fw = self.frame.0 as usize;
         let plane = nw * self.net.1 as usize;
         let (ty, wy) = (&self.y.taps[fy], &self.y.spatial[fy]);
         let (tx, wx) = (&self.x.taps[fx], &self.x.spatial[fx]);
-        if let Some(c) = job.guide.window[ty[0] as usize * nw + tx[0] as usize] {
-            return (c, false);
-        }
         let k = 3 * (fy * fw + fx);
         let p = [job.colour[k], job.colour[k + 1], job.colour[k + 2]].map(f32::from);
         let mut total = 0.0;
@@ -448,7 +453,7 @@ impl Upsampler {
                 best_c = c;
             }
         }
-        (best_c, true)
+        best_c
     }
 
     /// `class`'s probability (`probs` of [`softmax`] at the net's size) at the net pixel
@@ -614,15 +619,10 @@ struct Guide {
     /// The mean colour of the frame pixels whose nearest net pixel it is, over every other
     /// row and column (8-bit RGB).
     mean: Vec<[f32; 3]>,
-    /// For the [`GUIDE_TAPS`] × [`GUIDE_TAPS`] window of net pixels whose first row and column
-    /// it is (cut at the net's edge): its one class, or `None` when it holds several. A frame
-    /// pixel's taps lie within the window of its first tap (they equal it but at the net's
-    /// top and left edges, where they are fewer).
-    window: Vec<Option<u8>>,
 }
 
 impl Guide {
-    fn new(up: &Upsampler, net_labels: &[u8], colour: &[u8]) -> Self {
+    fn new(up: &Upsampler, colour: &[u8]) -> Self {
         let (nw, nh) = (up.net.0 as usize, up.net.1 as usize);
         let fw = up.frame.0 as usize;
         // Every other frame pixel in each direction (16 of an 8 × 8 block) gives the mean.
@@ -642,19 +642,7 @@ impl Guide {
             .iter()
             .map(|(s, n)| s.map(|v| v / (*n).max(1) as f32))
             .collect();
-        let mut window = vec![None; nw * nh];
-        for r in 0..nh {
-            for c in 0..nw {
-                let first = net_labels[r * nw + c];
-                let one = (r..(r + GUIDE_TAPS).min(nh)).all(|y| {
-                    net_labels[y * nw + c..(c + GUIDE_TAPS).min(nw) + y * nw]
-                        .iter()
-                        .all(|&l| l == first)
-                });
-                window[r * nw + c] = one.then_some(first);
-            }
-        }
-        Guide { mean, window }
+        Guide { mean }
     }
 }
 
@@ -842,7 +830,7 @@ mod tests {
         let up = Upsampler::new((nw as u32, nh as u32), (fw as u32, fh as u32));
         let mut two = vec![0u8; fw * fh];
         let d2 = up.run_guided(&logits, &net, &colour, &mut two);
-        let guide = Guide::new(&up, &net, &colour);
+        let guide = Guide::new(&up, &colour);
         let job = GuidedJob {
             logits: &logits,
             net_labels: &net,
@@ -854,19 +842,21 @@ mod tests {
         let d1 = up.guided_band(&job, 0, &mut one);
         assert_eq!((d1, &one), (d2, &two));
         assert!(d2 > 1000, "{d2} pixels decided");
-        // Where the four net pixels around a frame pixel agree, it keeps their class; elsewhere
-        // it takes one of theirs.
-        let mut plain = vec![0u8; fw * fh];
-        up.run(&logits, &net, &mut plain);
+        // Where the four net pixels of the bilinear taps agree, a frame pixel keeps their
+        // class; elsewhere it takes one of the classes of its guided taps.
         for fy in 0..fh {
             for fx in 0..fw {
                 let cells = [up.y.lo[fy], up.y.hi[fy]]
                     .map(|y| [up.x.lo[fx], up.x.hi[fx]].map(|x| net[y as usize * nw + x as usize]));
-                let held: Vec<u8> = cells.iter().flatten().copied().collect();
+                let bilinear: Vec<u8> = cells.iter().flatten().copied().collect();
+                let taps: Vec<u8> = up.y.taps[fy]
+                    .iter()
+                    .flat_map(|&y| up.x.taps[fx].map(|x| net[y as usize * nw + x as usize]))
+                    .collect();
                 let got = two[fy * fw + fx];
-                assert!(held.contains(&got), "({fx}, {fy}): {got} not in {held:?}");
-                if held.iter().all(|&l| l == held[0]) {
-                    assert_eq!(got, held[0]);
+                assert!(taps.contains(&got), "({fx}, {fy}): {got} not in {taps:?}");
+                if bilinear.iter().all(|&l| l == bilinear[0]) {
+                    assert_eq!(got, bilinear[0]);
                 }
             }
         }
