@@ -436,6 +436,10 @@ struct SegArgs {
     /// (`PROBABILITY,SHARE`), or `off` for the plain cross-entropy over all pixels.
     #[arg(long, default_value = "0.7,0.25")]
     hard_pixels: String,
+    /// With --from: train the grown classifier alone for STEPS on the starting net's features
+    /// before the whole net trains (a linear probe, then fine-tuning); 0 skips it.
+    #[arg(long, default_value_t = 0, value_name = "STEPS")]
+    probe_steps: u32,
     /// Train on windows of WIDTHxHEIGHT pixels of each scene instead of the whole frame (the
     /// net applies what it learns to the whole frame): a step costs about the window's share
     /// of the pixels.
@@ -1223,6 +1227,7 @@ fn train_seg(a: SegArgs) -> Result<()> {
         progress_val_scenes: a.progress_val_scenes,
         progress_val_every_s: a.progress_val_every,
         freeze_backbone: a.freeze_backbone,
+        probe_steps: a.probe_steps,
         hard_pixels: match a.hard_pixels.as_str() {
             "off" => None,
             v => Some(

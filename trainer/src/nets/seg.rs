@@ -177,7 +177,17 @@ impl SegNet {
 
     /// The head and the classifier on the last refined maps.
     fn logits_of(&self, features: Tensor<4>) -> Tensor<4> {
-        self.classifier.forward(relu(self.head.forward(features)))
+        self.classifier.forward(self.head_of(features))
+    }
+
+    /// The head on the last refined maps: the classifier's input.
+    fn head_of(&self, features: Tensor<4>) -> Tensor<4> {
+        relu(self.head.forward(features))
+    }
+
+    /// The classifier's input at 1/4 of the input (its logits are `classifier` of these).
+    pub fn classifier_input(&self, x: Tensor<4>) -> Tensor<4> {
+        self.head_of(self.features(x))
     }
 
     /// Per-pixel class logits `[batch, classes, height, width]` at the input's size.

@@ -15,6 +15,8 @@
 //! `--freeze-backbone` keeps the starting net's backbone as it is (weights and batch-norm
 //! statistics: [`SegNet::coarse_logits_frozen_backbone`]) and trains the refinement, the head
 //! and the classifier only; a step then has no backward pass through the backbone.
+//! `--probe-steps N` (with `--from`) trains the grown classifier alone for N steps on the
+//! starting net's cached classifier inputs before the whole net trains ([`Probe`]).
 //! `--crop WxH` trains on windows of the scenes ([`super::data::Crop`]), most of them centred on
 //! a pixel of a new class (`--crop-focus`): onboarding's time budget then takes about four
 //! times the steps, each holding more of what is new; validation and export stay on whole
@@ -114,6 +116,10 @@ pub struct SegTrainConfig {
     /// Bootstrapped cross-entropy: only the hard pixels enter the loss ([`HardPixels`]).
     #[serde(default)]
     pub hard_pixels: Option<HardPixels>,
+    /// With `from`: steps of a linear probe before the whole net trains ([`Probe`]); 0 skips
+    /// it.
+    #[serde(default)]
+    pub probe_steps: u32,
 }
 
 impl Default for SegTrainConfig {
@@ -140,6 +146,7 @@ impl Default for SegTrainConfig {
             progress_val_every_s: None,
             freeze_backbone: false,
             hard_pixels: Some(HardPixels::default()),
+            probe_steps: 0,
         }
     }
 }
@@ -190,6 +197,8 @@ pub struct RunIdentity {
     pub freeze_backbone: bool,
     #[serde(default)]
     pub hard_pixels: Option<HardPixels>,
+    #[serde(default)]
+    pub probe_steps: u32,
 }
 
 /// `checkpoint/state.json`.
@@ -211,6 +220,22 @@ pub struct TrainState {
     /// Files of this checkpoint, relative to the checkpoint folder.
     pub model_file: String,
     pub optimizer_file: String,
+    /// The linear probe before the first step ([`Probe`]), when it ran.
+    #[serde(default)]
+    pub probe: Option<ProbeReport>,
+}
+
+/// What the linear probe ([`Probe`]) did.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ProbeReport {
+    pub steps: u32,
+    /// Training windows whose classifier inputs were cached.
+    pub windows: usize,
+    /// The cross-entropy over the cached windows with the grown classifier and with the
+    /// probed one.
+    pub loss_before: f64,
+    pub loss_after: f64,
+    pub seconds: f64,
 }
 
 /// How the exported file compares with burn on a validation scene.
@@ -259,6 +284,9 @@ pub struct SegReport {
     pub config: SegTrainConfig,
     pub net: SegNetConfig,
     pub curve: Curve,
+    /// The linear probe before training (`--probe-steps`), when it ran.
+    #[serde(default)]
+    pub probe: Option<ProbeReport>,
 }
 
 /// The devices: training (autodiff) and inference. burn's pure-Rust CPU backend (`flex`); built
@@ -625,6 +653,89 @@ pub(crate) fn learning_rate(base: f64, steps: u64, progress: f64) -> f64 {
     base * warm * (0.02 + 0.98 * 0.5 * (1.0 + (std::f64::consts::PI * p).cos()))
 }
 
+/// Windows whose classifier inputs [`Probe`] caches: batches of the training's size.
+pub const PROBE_BATCHES: usize = 16;
+
+/// Adam's learning rate in the probe (constant: a few hundred steps on a linear layer).
+pub const PROBE_LEARNING_RATE: f64 = 1e-2;
+
+/// The linear probe before fine-tuning (LP-FT, Kumar et al. 2022, "Fine-Tuning can Distort
+/// Pretrained Features and Underperform Out-of-Distribution"): under `--from`, the grown
+/// classifier's new rows start from noise, and the first steps of training the whole net
+/// push large gradients from them into features the old classes rely on while the new
+/// classes still lose every pixel to the background. The probe trains the classifier alone
+/// (old rows and new) on the starting net's own classifier inputs, computed once for
+/// `batches` training batches (the inference copy, running batch-norm statistics) and cached;
+/// the whole net then trains from a classifier that already tells the new classes apart as
+/// far as the old features allow. Its seconds count in the training's budget.
+pub struct Probe {
+    pub steps: u32,
+    pub batches: usize,
+    pub learning_rate: f64,
+}
+
+impl Probe {
+    /// Trains a copy of `model`'s classifier on what `loader` yields; returns it with the
+    /// loss over the cached batches before and after.
+    fn run(
+        &self,
+        model: &SegNet,
+        loader: Loader,
+        batch: usize,
+        weights: &[f32],
+        hard: Option<HardPixels>,
+        (device, infer_device): (&Device, &Device),
+    ) -> Result<(burn::nn::conv::Conv2d, f64, f64)> {
+        let valid = model.valid();
+        let mut cached = Vec::with_capacity(self.batches);
+        let mut samples = Vec::with_capacity(batch);
+        let mut loader = loader.peekable();
+        while loader.peek().is_some() {
+            samples.clear();
+            for s in loader.by_ref().take(batch) {
+                samples.push(s?);
+            }
+            let (x, y, v) = batch_tensors(&samples, true, Some(weights), infer_device);
+            let h = valid.classifier_input(x);
+            let h = Tensor::<4>::from_data(h.into_data(), device);
+            let y = Tensor::<4, Int>::from_data(y.into_data(), device);
+            let v = Tensor::<4>::from_data(v.into_data(), device);
+            cached.push((h, y, v));
+        }
+        if cached.is_empty() {
+            return Err(TrainError::invalid(
+                "probe",
+                "no training window to probe on",
+            ));
+        }
+        let mean_loss = |c: &burn::nn::conv::Conv2d| {
+            let total: f64 = cached
+                .iter()
+                .map(|(h, y, v)| cross_entropy(c.forward(h.clone()), y.clone(), v.clone(), None).1)
+                .sum();
+            total / cached.len() as f64
+        };
+        let mut classifier = model.classifier.clone();
+        let before = mean_loss(&classifier);
+        let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
+        for step in 0..self.steps as usize {
+            let (h, y, v) = &cached[step % cached.len()];
+            let (loss, value) =
+                cross_entropy(classifier.forward(h.clone()), y.clone(), v.clone(), hard);
+            if !value.is_finite() {
+                return Err(TrainError::invalid(
+                    "probe",
+                    format!("the loss became {value} at step {step}"),
+                ));
+            }
+            let grads = GradientsParams::from_grads(loss.backward(), &classifier);
+            classifier = optim.step(self.learning_rate, classifier, grads);
+        }
+        let after = mean_loss(&classifier);
+        Ok((classifier, before, after))
+    }
+}
+
 fn read_bytes(path: &Path) -> Result<Vec<u8>> {
     std::fs::read(path).map_err(|e| TrainError::file("read", path, e))
 }
@@ -834,6 +945,11 @@ pub fn train_seg(
         backbone_weights: config.backbone_weights.clone(),
         freeze_backbone: config.freeze_backbone,
         hard_pixels,
+        probe_steps: if new_classes.is_empty() {
+            0
+        } else {
+            config.probe_steps
+        },
     };
     let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
     let state_path = ckpt_dir.join("state.json");
@@ -882,6 +998,7 @@ pub fn train_seg(
             curve: Curve::default(),
             model_file: String::new(),
             optimizer_file: String::new(),
+            probe: None,
         }
     };
 
@@ -972,6 +1089,48 @@ pub fn train_seg(
             eval.scenes
         ));
         last_eval = Some((0, eval, progress_limit == config.val_limit));
+    }
+    if state.steps == 0 && state.identity.probe_steps > 0 {
+        let t = Instant::now();
+        let probe = Probe {
+            steps: state.identity.probe_steps,
+            batches: PROBE_BATCHES,
+            learning_rate: PROBE_LEARNING_RATE,
+        };
+        let spec = LoaderSpec {
+            scenes: train_scenes.clone(),
+            input: input.clone(),
+            classes,
+            augment: Some((config.augment.clone(), config.seed ^ 0x9b0b_e000)),
+            focus_from,
+            threads: config.loader_threads,
+            depth: config.batch,
+        };
+        let order = epoch_order(&train_indices, config.seed ^ 0x9b0b_e000, 0);
+        let take = (probe.batches * config.batch).min(order.len());
+        let loader = Loader::spawn(&spec, order[..take].to_vec());
+        let (classifier, before, after) = probe.run(
+            &model,
+            loader,
+            config.batch,
+            &weights,
+            hard_pixels,
+            (&device, &infer_device),
+        )?;
+        model.classifier = classifier;
+        let seconds = t.elapsed().as_secs_f64();
+        state.train_seconds += seconds;
+        progress.note(&format!(
+            "linear probe of the classifier: {} steps on {take} cached windows, loss {before:.4} -> {after:.4}, {seconds:.1} s",
+            probe.steps
+        ));
+        state.probe = Some(ProbeReport {
+            steps: probe.steps,
+            windows: take,
+            loss_before: before,
+            loss_after: after,
+            seconds,
+        });
     }
     let mut loss_since = (0.0f64, 0u64);
     let mut loss_window = (0.0f64, 0u64);
@@ -1158,6 +1317,7 @@ pub fn train_seg(
         config: config.clone(),
         net: net_config,
         curve: state.curve.clone(),
+        probe: state.probe.clone(),
     };
     write_png_atomic(&out.join("seg_curves.png"), &curves_image(&report.curve))?;
     let examples = examples_image(

@@ -201,7 +201,9 @@ fn training_learns_resumes_and_grows() {
     // --crop: the growth on windows of 80 × 64 centred on the new class, validated and
     // exported on whole frames; validations at least 1e6 s apart leave the one before
     // training and the last. A window larger than the frame is refused naming the option.
+    // The linear probe before it (--probe-steps) lowers the loss on its cached windows.
     let mut cropped = small(2);
+    cropped.probe_steps = 40;
     cropped.from = Some(nets.clone());
     cropped.augment.crop = Some(Crop {
         width: 80,
@@ -221,6 +223,15 @@ fn training_learns_resumes_and_grows() {
         "validations"
     );
     assert!(c.per_class_iou.contains_key("paper_roll"));
+    let probe = c.probe.as_ref().expect("the probe ran");
+    assert_eq!(probe.steps, 40);
+    assert!(probe.windows > 0, "{probe:?}");
+    assert!(probe.loss_after < probe.loss_before, "{probe:?}");
+    assert!(
+        g.probe.is_none(),
+        "no probe unless asked for: {:?}",
+        g.probe
+    );
     assert!(
         c.export.max_abs_diff <= 1e-4 && c.export.argmax_agreement >= 0.9999,
         "{:?}",
