@@ -145,12 +145,18 @@ fn depth_edges_part_heaped_instances_of_one_class() {
 /// The runtime snaps the net's label edges to the depth edges (`runtime/src/snap.rs`): on
 /// fresh bin scenes, with the shipped nets and no ICP (so nothing else changes the labels), the
 /// snapped labels score higher than the net's own, the share of the objects' unions lost to
-/// false positives at their edges falls, and with the band at 0 the labels are the net's.
+/// false positives at their edges falls, and with the band at 0 the labels are the net's. The
+/// snap is measured on the bilinear labels it parts the instances on (`--bilinear-labels`):
+/// the colour-guided ones swell less, and without ICP the snap repeated on them costs their
+/// mIoU 0.005 on these scenes (BENCHMARKS.md, "Runtime").
 #[test]
 fn depth_edges_mend_the_nets_swollen_masks() {
     let tmp = tempfile::tempdir().unwrap();
-    let eval =
-        |name: &str, extra: &[&str]| eval_without_icp(&tmp.path().join(name), 20, 777, extra);
+    let eval = |name: &str, extra: &[&str]| {
+        let mut args = vec!["--bilinear-labels"];
+        args.extend_from_slice(extra);
+        eval_without_icp(&tmp.path().join(name), 20, 777, &args)
+    };
     let edge_fp = |e: &serde_json::Value, key: &str| -> f64 {
         let losses = e[key].as_object().unwrap();
         let objects: Vec<_> = losses.iter().filter(|(c, _)| *c != "background").collect();
